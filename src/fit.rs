@@ -1,0 +1,1 @@
+//! Placeholder: module `fit` (being written).

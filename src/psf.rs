@@ -1,0 +1,1 @@
+//! Placeholder: module `psf` (being written).

@@ -1,0 +1,1 @@
+//! Placeholder: module `register` (being written).

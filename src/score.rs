@@ -1,0 +1,1 @@
+//! Placeholder: module `score` (being written).

@@ -1,0 +1,1 @@
+//! Placeholder: module `simulate` (being written).

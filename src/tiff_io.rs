@@ -1,0 +1,1 @@
+//! Placeholder: module `tiff_io` (being written).
