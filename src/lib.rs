@@ -25,3 +25,4 @@ pub mod pair;
 pub mod table;
 pub mod score;
 pub mod render;
+pub mod util;
