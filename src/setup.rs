@@ -284,7 +284,7 @@ impl RegionSpec {
         key: &str,
     ) -> Result<Rect, SetupError> {
         let even = |dim: usize, what: &str| -> Result<usize, SetupError> {
-            if dim == 0 || dim % 2 != 0 {
+            if dim == 0 || !dim.is_multiple_of(2) {
                 Err(SetupError::invalid(
                     key,
                     format!(
@@ -1409,7 +1409,8 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert_names(&msg, "pixel_size_nm", "out of range");
-        let checks: Vec<(fn(&mut Setup), &str)> = vec![
+        type Edit = fn(&mut Setup);
+        let checks: Vec<(Edit, &str)> = vec![
             (|s| s.pixel_size_nm = f64::NAN, "pixel_size_nm"),
             (|s| s.camera.offset_adu = f64::NAN, "camera.offset_adu"),
             (
