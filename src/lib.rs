@@ -26,3 +26,4 @@ pub mod table;
 pub mod score;
 pub mod render;
 pub mod util;
+pub mod zcal;
