@@ -369,43 +369,36 @@ fn check_inputs(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<(), RegisterEr
     Ok(())
 }
 
-/// Merge source points closer than `tol`; returns merged (src, dst) lists (mean positions).
-fn merge_duplicates(
-    src: &[(f64, f64)],
-    dst: &[(f64, f64)],
-    tol: f64,
-) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+/// A list of 2D points.
+type Points = Vec<(f64, f64)>;
+
+/// Merge source points closer than `tol` (clusters linked by such distances); returns the merged (src,
+/// dst) lists with mean positions, in order of each cluster's lowest original index.
+fn merge_duplicates(src: &[(f64, f64)], dst: &[(f64, f64)], tol: f64) -> (Points, Points) {
     let n = src.len();
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| src[a].0.total_cmp(&src[b].0).then(a.cmp(&b)));
-    // rep[i] = representative (lowest original index within tol, greedy in index order).
+    // rep[i] = lowest index within tol of point i (always <= i, so the chains below terminate).
     let mut rep: Vec<usize> = (0..n).collect();
     let tol2 = tol * tol;
+    let near = |i: usize, o: usize| {
+        let (dx, dy) = (src[i].0 - src[o].0, src[i].1 - src[o].1);
+        dx * dx + dy * dy <= tol2
+    };
     for (k, &i) in order.iter().enumerate() {
-        // Look for an earlier-indexed representative within tol among neighbours in x order.
-        let mut best = i;
-        let mut j = k;
-        while j > 0 {
-            j -= 1;
-            let o = order[j];
-            if src[i].0 - src[o].0 > tol {
-                break;
-            }
-            let (dx, dy) = (src[i].0 - src[o].0, src[i].1 - src[o].1);
-            if dx * dx + dy * dy <= tol2 && rep[o] == o && o < best {
-                best = o;
-            }
-        }
-        for &o in &order[k + 1..] {
-            if src[o].0 - src[i].0 > tol {
-                break;
-            }
-            let (dx, dy) = (src[i].0 - src[o].0, src[i].1 - src[o].1);
-            if o < best && dx * dx + dy * dy <= tol2 {
-                best = o;
-            }
-        }
-        rep[i] = best;
+        let left = order[..k]
+            .iter()
+            .rev()
+            .take_while(|&&o| src[i].0 - src[o].0 <= tol);
+        let right = order[k + 1..]
+            .iter()
+            .take_while(|&&o| src[o].0 - src[i].0 <= tol);
+        rep[i] = left
+            .chain(right)
+            .copied()
+            .filter(|&o| o < i && near(i, o))
+            .min()
+            .unwrap_or(i);
     }
     // Resolve chains so that every point maps to a self-representative.
     for i in 0..n {
@@ -435,6 +428,12 @@ fn merge_duplicates(
     (ms, md)
 }
 
+/// True if a shape quality is numerically degenerate (or NaN from overflowing coordinates).
+fn degenerate(q: f64) -> bool {
+    q.is_nan() || q < DEGENERATE_QUALITY
+}
+
+/// Shape quality `4√3·area / (l₀² + l₁² + l₂²)`: 1 for equilateral, 0 for degenerate.
 fn quality(p: [(f64, f64); 3]) -> f64 {
     let area2 =
         ((p[1].0 - p[0].0) * (p[2].1 - p[0].1) - (p[2].0 - p[0].0) * (p[1].1 - p[0].1)).abs();
@@ -500,7 +499,7 @@ fn peel(src: &[(f64, f64)], tris: &[[u32; 3]], min_q: f64) -> Vec<[u32; 3]> {
     let mut kept = vec![true; nt];
     let mut peeled = vec![false; nt];
     for t in 0..nt {
-        if !(q[t] >= DEGENERATE_QUALITY) {
+        if degenerate(q[t]) {
             kept[t] = false;
         }
     }
@@ -634,7 +633,7 @@ impl PiecewiseAffine {
             }
             let s = [src[t[0] as usize], src[t[1] as usize], src[t[2] as usize]];
             let d = [dst[t[0] as usize], dst[t[1] as usize], dst[t[2] as usize]];
-            if !(quality(s) >= DEGENERATE_QUALITY) {
+            if degenerate(quality(s)) {
                 return bad(format!("triangle {k} is degenerate in the source channel"));
             }
             let es = from_bary(s);
@@ -643,7 +642,7 @@ impl PiecewiseAffine {
                 return bad(format!("triangle {k} is degenerate in the source channel"));
             };
             let fwd = ed.compose(&src_bary);
-            let dst_bary = if quality(d) >= DEGENERATE_QUALITY {
+            let dst_bary = if !degenerate(quality(d)) {
                 ed.inverse()
             } else {
                 None
