@@ -81,7 +81,11 @@ pub struct ChannelOptics {
 }
 
 /// Build the channels of a configuration from the instrument's cubic pupil and the two channel focus offsets.
-pub fn channels_for(config: CrlbConfig, base: &PupilParams, offsets_nm: [f64; 2]) -> Vec<ChannelOptics> {
+pub fn channels_for(
+    config: CrlbConfig,
+    base: &PupilParams,
+    offsets_nm: [f64; 2],
+) -> Vec<ChannelOptics> {
     let two = |pupil: PupilParams| {
         offsets_nm
             .iter()
@@ -208,11 +212,17 @@ pub fn bounds_from_fisher(fisher: &DMatrix<f64>) -> Vec<Option<f64>> {
     let p = fisher.nrows();
     // Scale to unit diagonal for conditioning.
     let d: Vec<f64> = (0..p).map(|i| fisher[(i, i)].max(0.0).sqrt()).collect();
-    let dmax = d.iter().copied().filter(|v| v.is_finite()).fold(0.0, f64::max);
+    let dmax = d
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max);
     // A parameter whose information is zero up to rounding (e.g. ∂ν/∂z of a z-symmetric PSF at focus, which
     // is ~1e-16 of the lateral one) is not identifiable; it decouples, so the others are bounded by the
     // sub-matrix without it.
-    let informative: Vec<usize> = (0..p).filter(|&i| d[i].is_finite() && d[i] > 1e-9 * dmax).collect();
+    let informative: Vec<usize> = (0..p)
+        .filter(|&i| d[i].is_finite() && d[i] > 1e-9 * dmax)
+        .collect();
     if informative.len() < p {
         let mut out = vec![None; p];
         if informative.is_empty() {
@@ -330,21 +340,34 @@ pub fn compute(
         return bad("--photons", format!("must be > 0, got {}", params.photons));
     }
     if !(params.background.is_finite() && params.background >= 0.0) {
-        return bad("--background", format!("must be ≥ 0, got {}", params.background));
+        return bad(
+            "--background",
+            format!("must be ≥ 0, got {}", params.background),
+        );
     }
     if !(params.z_step_nm.is_finite() && params.z_step_nm > 0.0) {
-        return bad("--z-step-nm", format!("must be > 0, got {}", params.z_step_nm));
+        return bad(
+            "--z-step-nm",
+            format!("must be > 0, got {}", params.z_step_nm),
+        );
     }
-    if !(params.z_min_nm.is_finite() && params.z_max_nm.is_finite() && params.z_min_nm <= params.z_max_nm) {
+    if !(params.z_min_nm.is_finite()
+        && params.z_max_nm.is_finite()
+        && params.z_min_nm <= params.z_max_nm)
+    {
         return bad(
             "--z-min-nm/--z-max-nm",
-            format!("need finite min ≤ max, got {} … {}", params.z_min_nm, params.z_max_nm),
+            format!(
+                "need finite min ≤ max, got {} … {}",
+                params.z_min_nm, params.z_max_nm
+            ),
         );
     }
     if params.background == 0.0 {
         // Zero background is allowed, but pixels with ν = 0 carry no information (skipped).
     }
-    let count = ((params.z_max_nm - params.z_min_nm) / params.z_step_nm + 1e-9).floor() as usize + 1;
+    let count =
+        ((params.z_max_nm - params.z_min_nm) / params.z_step_nm + 1e-9).floor() as usize + 1;
     if count > 100_000 {
         return bad("--z-step-nm", format!("{count} depths is too many"));
     }
@@ -461,7 +484,9 @@ mod tests {
         let mut dx = vec![0.0; w * w];
         let mut dy = vec![0.0; w * w];
         let s2 = std::f64::consts::SQRT_2 * sigma;
-        let g = |x: f64| (-(x * x) / (2.0 * sigma * sigma)).exp() / ((2.0 * std::f64::consts::PI).sqrt() * sigma);
+        let g = |x: f64| {
+            (-(x * x) / (2.0 * sigma * sigma)).exp() / ((2.0 * std::f64::consts::PI).sqrt() * sigma)
+        };
         for r in 0..w {
             for c in 0..w {
                 let (x0, x1) = (c as f64 * a - xe, (c + 1) as f64 * a - xe);
@@ -479,7 +504,10 @@ mod tests {
         let expect = mortensen_var(sigma, a, n, b).sqrt();
         for v in bnd {
             let v = v.unwrap();
-            assert!((v / expect - 1.0).abs() < 0.05, "bound {v} vs Mortensen {expect}");
+            assert!(
+                (v / expect - 1.0).abs() < 0.05,
+                "bound {v} vs Mortensen {expect}"
+            );
         }
     }
 

@@ -117,7 +117,8 @@ impl Affine2 {
         let mut m = [[0.0; 3]; 2];
         for i in 0..2 {
             for j in 0..3 {
-                m[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j] + if j == 2 { a[i][2] } else { 0.0 };
+                m[i][j] =
+                    a[i][0] * b[0][j] + a[i][1] * b[1][j] + if j == 2 { a[i][2] } else { 0.0 };
             }
         }
         Self { m }
@@ -212,9 +213,24 @@ mod tests {
 
     #[test]
     fn rect_overlap() {
-        let a = Rect { x: 0, y: 0, width: 10, height: 10 };
-        let b = Rect { x: 10, y: 0, width: 10, height: 10 };
-        let c = Rect { x: 9, y: 9, width: 2, height: 2 };
+        let a = Rect {
+            x: 0,
+            y: 0,
+            width: 10,
+            height: 10,
+        };
+        let b = Rect {
+            x: 10,
+            y: 0,
+            width: 10,
+            height: 10,
+        };
+        let c = Rect {
+            x: 9,
+            y: 9,
+            width: 2,
+            height: 2,
+        };
         assert!(!a.overlaps(&b));
         assert!(a.overlaps(&c) && b.overlaps(&c));
         assert!(b.fits_in(20, 10) && !b.fits_in(19, 10));

@@ -12,18 +12,18 @@
 
 pub mod camera;
 pub mod crlb;
-pub mod geometry;
-pub mod psf;
-pub mod setup;
-pub mod simulate;
-pub mod tiff_io;
 pub mod deconvolve;
 pub mod detect;
 pub mod fit;
-pub mod register;
+pub mod geometry;
 pub mod pair;
-pub mod table;
-pub mod score;
+pub mod psf;
+pub mod register;
 pub mod render;
+pub mod score;
+pub mod setup;
+pub mod simulate;
+pub mod table;
+pub mod tiff_io;
 pub mod util;
 pub mod zcal;

@@ -1,1 +1,16 @@
-fn main() {}
+//! `ckm` command-line interface: simulate, bound, calibrate, localise, score, render and serve.
+//!
+//! Raw arguments are parsed by clap into validated parameters in one step per command; errors go through
+//! `anyhow` here only (the library has typed errors).
+
+mod cmd;
+
+use clap::Parser;
+
+fn main() {
+    let cli = cmd::Cli::parse();
+    if let Err(e) = cmd::run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

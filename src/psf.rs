@@ -126,7 +126,10 @@ impl PupilParams {
             );
         }
         if !(self.wavelength_nm.is_finite() && self.wavelength_nm > 0.0) {
-            return bad("wavelength_nm", format!("must be > 0, got {}", self.wavelength_nm));
+            return bad(
+                "wavelength_nm",
+                format!("must be > 0, got {}", self.wavelength_nm),
+            );
         }
         for (name, v) in [
             ("cubic_alpha_waves", self.cubic_alpha_waves),
@@ -301,10 +304,10 @@ const MIN_PUPIL_SAMPLES: f64 = 48.0;
 pub fn fast_size(n: usize) -> usize {
     let mut m = n.max(2);
     loop {
-        if m % 2 == 0 {
+        if m.is_multiple_of(2) {
             let mut r = m;
             for f in [2, 3, 5] {
-                while r % f == 0 {
+                while r.is_multiple_of(f) {
                     r /= f;
                 }
             }
@@ -336,7 +339,9 @@ impl PsfModel {
                 problem: format!("must be > 0, got {pixel_nm}"),
             });
         }
-        if !(defocus_min_nm.is_finite() && defocus_max_nm.is_finite() && defocus_min_nm <= defocus_max_nm)
+        if !(defocus_min_nm.is_finite()
+            && defocus_max_nm.is_finite()
+            && defocus_min_nm <= defocus_max_nm)
         {
             return Err(PsfError::Parameter {
                 name: "defocus range",
@@ -354,7 +359,12 @@ impl PsfModel {
         // Ray bounds over the defocus range: position = −∂φ/∂k (φ in waves, k in cycles/nm).
         let (sx, sy) = params.aperture_shift;
         let nd = 9;
-        let mut bb = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+        let mut bb = [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
         let nr = 64;
         for i in 0..=nr {
             for j in 0..=nr {
@@ -368,7 +378,8 @@ impl PsfModel {
                 let ky = v * kna;
                 let kz = (kn * kn - kx * kx - ky * ky).sqrt();
                 for t in 0..nd {
-                    let d = defocus_min_nm + (defocus_max_nm - defocus_min_nm) * t as f64 / (nd - 1) as f64;
+                    let d = defocus_min_nm
+                        + (defocus_max_nm - defocus_min_nm) * t as f64 / (nd - 1) as f64;
                     let x = -du / kna + d * kx / kz;
                     let y = -dv / kna + d * ky / kz;
                     bb[0] = bb[0].min(x);
@@ -657,6 +668,7 @@ impl PsfModel {
     ///
     /// # Errors
     /// `out` of the wrong length.
+    #[allow(clippy::too_many_arguments)]
     pub fn render_roi(
         &self,
         spec: &PsfSpectrum,
@@ -685,6 +697,7 @@ impl PsfModel {
 
     /// Add `photons ×` the PSF of an emitter at `(x_nm, y_nm)` into `image` (row-major, `roi.width ×
     /// roi.height`, whose first pixel is channel pixel `(roi.x, roi.y)`), clipped to the image.
+    #[allow(clippy::too_many_arguments)]
     pub fn add_to_image(
         &self,
         spec: &PsfSpectrum,
@@ -785,7 +798,15 @@ mod tests {
 
     /// Brute-force reference: direct pupil integral at point positions, integrated over each pixel by a fine
     /// midpoint rule, normalised by Parseval.
-    fn brute_pixel(p: &PupilParams, pixel: f64, d: f64, x_e: f64, y_e: f64, col: i64, row: i64) -> f64 {
+    fn brute_pixel(
+        p: &PupilParams,
+        pixel: f64,
+        d: f64,
+        x_e: f64,
+        y_e: f64,
+        col: i64,
+        row: i64,
+    ) -> f64 {
         let kna = p.k_na();
         let kn = p.immersion_index / p.wavelength_nm;
         let m = 40;
@@ -828,9 +849,16 @@ mod tests {
         let d = 2000.0;
         let spec = model.spectrum(d, false, &mut s);
         let (xe, ye) = (1000.3, 1200.7);
-        let roi = Rect { x: 0, y: 0, width: 20, height: 20 };
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: 20,
+            height: 20,
+        };
         let mut out = vec![0.0; 400];
-        model.render_roi(&spec, xe, ye, &roi, Deriv::Value, &mut s, &mut out).unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Value, &mut s, &mut out)
+            .unwrap();
         // Compare the brightest few pixels to the brute-force integral.
         let mut idx: Vec<usize> = (0..400).collect();
         idx.sort_by(|a, b| out[*b].partial_cmp(&out[*a]).unwrap());
@@ -839,7 +867,12 @@ mod tests {
             let bf = brute_pixel(&p, 162.5, d, xe, ye, c, r);
             let rel = (out[i] - bf).abs() / bf;
             eprintln!("brute pixel ({c},{r}): rel err {rel:.2e}");
-            assert!(rel < 0.03, "pixel ({c},{r}): model {} brute {} rel {rel}", out[i], bf);
+            assert!(
+                rel < 0.03,
+                "pixel ({c},{r}): model {} brute {} rel {rel}",
+                out[i],
+                bf
+            );
         }
     }
 
@@ -850,18 +883,35 @@ mod tests {
         for d in [-8000.0, 0.0, 5000.0] {
             let spec = model.spectrum(d, false, &mut s);
             let n = model.domain_px();
-            let big = Rect { x: 0, y: 0, width: 3 * n, height: 3 * n };
+            let big = Rect {
+                x: 0,
+                y: 0,
+                width: 3 * n,
+                height: 3 * n,
+            };
             let mut out = vec![0.0; big.width * big.height];
             let c = 1.5 * n as f64 * 162.5;
-            let total = model.render_roi(&spec, c, c, &big, Deriv::Value, &mut s, &mut out).unwrap();
+            let total = model
+                .render_roi(&spec, c, c, &big, Deriv::Value, &mut s, &mut out)
+                .unwrap();
             assert!((total - 1.0).abs() < 1e-9, "d={d}: total {total}");
             // A 20×20 window truncates the large cubic PSF.
             let (c0, r0) = ((c / 162.5) as usize - 10, (c / 162.5) as usize - 10);
-            let small = Rect { x: c0, y: r0, width: 20, height: 20 };
+            let small = Rect {
+                x: c0,
+                y: r0,
+                width: 20,
+                height: 20,
+            };
             let mut o2 = vec![0.0; 400];
-            let part = model.render_roi(&spec, c, c, &small, Deriv::Value, &mut s, &mut o2).unwrap();
+            let part = model
+                .render_roi(&spec, c, c, &small, Deriv::Value, &mut s, &mut o2)
+                .unwrap();
             let direct: f64 = o2.iter().sum();
-            assert!(part < 0.9 && part > 0.1 && (part - direct).abs() < 1e-12, "{part}");
+            assert!(
+                part < 0.9 && part > 0.1 && (part - direct).abs() < 1e-12,
+                "{part}"
+            );
         }
     }
 
@@ -874,10 +924,25 @@ mod tests {
         let mut s = model.scratch();
         let spec = model.spectrum(0.0, false, &mut s);
         let w = 80;
-        let roi = Rect { x: 0, y: 0, width: w, height: w };
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: w,
+            height: w,
+        };
         let mut out = vec![0.0; w * w];
         let c = 40.0 * pix; // emitter at a pixel corner → symmetric about x = 40 px
-        model.render_roi(&spec, c + pix / 2.0, c + pix / 2.0, &roi, Deriv::Value, &mut s, &mut out).unwrap();
+        model
+            .render_roi(
+                &spec,
+                c + pix / 2.0,
+                c + pix / 2.0,
+                &roi,
+                Deriv::Value,
+                &mut s,
+                &mut out,
+            )
+            .unwrap();
         let row = &out[40 * w..41 * w];
         let peak = row[40];
         // Linear interpolation of the half-maximum crossing.
@@ -899,36 +964,63 @@ mod tests {
         let model = PsfModel::new(&p, 162.5, -6000.0, 6000.0, 0).unwrap();
         let mut s = model.scratch();
         let (xe, ye, d) = (3010.0, 2990.0, 2500.0);
-        let roi = Rect { x: 5, y: 5, width: 30, height: 30 };
+        let roi = Rect {
+            x: 5,
+            y: 5,
+            width: 30,
+            height: 30,
+        };
         let nn = 900;
         let spec = model.spectrum(d, true, &mut s);
         let mut dx = vec![0.0; nn];
         let mut dy = vec![0.0; nn];
         let mut dz = vec![0.0; nn];
-        model.render_roi(&spec, xe, ye, &roi, Deriv::X, &mut s, &mut dx).unwrap();
-        model.render_roi(&spec, xe, ye, &roi, Deriv::Y, &mut s, &mut dy).unwrap();
-        model.render_roi(&spec, xe, ye, &roi, Deriv::Z, &mut s, &mut dz).unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::X, &mut s, &mut dx)
+            .unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Y, &mut s, &mut dy)
+            .unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Z, &mut s, &mut dz)
+            .unwrap();
         let h = 1.0;
         let mut a = vec![0.0; nn];
         let mut b = vec![0.0; nn];
         let check = |ana: &[f64], a: &[f64], b: &[f64], hh: f64, what: &str| {
             let num: Vec<f64> = a.iter().zip(b).map(|(p, m)| (p - m) / (2.0 * hh)).collect();
             let scale = num.iter().map(|v| v.abs()).fold(0.0, f64::max);
-            let err = ana.iter().zip(&num).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            let err = ana
+                .iter()
+                .zip(&num)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
             assert!(err < 1e-3 * scale, "{what}: max err {err} scale {scale}");
         };
         let s0 = model.spectrum(d, false, &mut s);
-        model.render_roi(&s0, xe + h, ye, &roi, Deriv::Value, &mut s, &mut a).unwrap();
-        model.render_roi(&s0, xe - h, ye, &roi, Deriv::Value, &mut s, &mut b).unwrap();
+        model
+            .render_roi(&s0, xe + h, ye, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&s0, xe - h, ye, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
         check(&dx, &a, &b, h, "x");
-        model.render_roi(&s0, xe, ye + h, &roi, Deriv::Value, &mut s, &mut a).unwrap();
-        model.render_roi(&s0, xe, ye - h, &roi, Deriv::Value, &mut s, &mut b).unwrap();
+        model
+            .render_roi(&s0, xe, ye + h, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&s0, xe, ye - h, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
         check(&dy, &a, &b, h, "y");
         let hz = 2.0;
         let sp = model.spectrum(d + hz, false, &mut s);
         let sm = model.spectrum(d - hz, false, &mut s);
-        model.render_roi(&sp, xe, ye, &roi, Deriv::Value, &mut s, &mut a).unwrap();
-        model.render_roi(&sm, xe, ye, &roi, Deriv::Value, &mut s, &mut b).unwrap();
+        model
+            .render_roi(&sp, xe, ye, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&sm, xe, ye, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
         check(&dz, &a, &b, hz, "z");
     }
 
@@ -998,7 +1090,10 @@ mod tests {
             }
             eprintln!("angle {angle_deg}: measured/predicted shift {ratios:?}");
             for r in &ratios {
-                assert!((r - 1.0).abs() < 0.10, "angle {angle_deg}: ratios {ratios:?}");
+                assert!(
+                    (r - 1.0).abs() < 0.10,
+                    "angle {angle_deg}: ratios {ratios:?}"
+                );
             }
         }
     }

@@ -117,13 +117,25 @@ impl ChannelTransform {
         let r2 = u * u + v * v;
         // At the corner (r = 1) the radial term has magnitude 1 and the quadratic term ≤ 1; scale by 1/2.
         let k = 0.5 * self.distortion_px * self.pixel_nm;
-        (ax + k * (u * r2 + (u * u - v * v)), ay + k * (v * r2 + 2.0 * u * v))
+        (
+            ax + k * (u * r2 + (u * u - v * v)),
+            ay + k * (v * r2 + 2.0 * u * v),
+        )
     }
 
     /// The default transform of the simulator: rotation 0.4°, scale 1.006, shear 0.001, shift (1.3, −0.8) px,
     /// distortion 0.3 px.
     pub fn simulator_default(width_nm: f64, height_nm: f64, pixel_nm: f64) -> Self {
-        Self::from_parts(width_nm, height_nm, pixel_nm, 0.4, 1.006, 0.001, (1.3, -0.8), 0.3)
+        Self::from_parts(
+            width_nm,
+            height_nm,
+            pixel_nm,
+            0.4,
+            1.006,
+            0.001,
+            (1.3, -0.8),
+            0.3,
+        )
     }
 }
 
@@ -192,8 +204,17 @@ impl BiplaneRenderer {
             })?;
         let p = setup.pixel_size_nm;
         let base = pupil_from_setup(setup);
-        let offsets_nm = [setup.channels[0].focus_offset_nm, setup.channels[1].focus_offset_nm];
-        let m1 = PsfModel::new(&base, p, z_min_nm - offsets_nm[0], z_max_nm - offsets_nm[0], 0)?;
+        let offsets_nm = [
+            setup.channels[0].focus_offset_nm,
+            setup.channels[1].focus_offset_nm,
+        ];
+        let m1 = PsfModel::new(
+            &base,
+            p,
+            z_min_nm - offsets_nm[0],
+            z_max_nm - offsets_nm[0],
+            0,
+        )?;
         // Channel 2: mask rotated by the transform's rotation, pixels covering p/scale of object space.
         let rot = transform.affine.rotation_rad();
         let scale = transform.affine.mean_scale();
@@ -259,7 +280,10 @@ impl BiplaneRenderer {
         out: &mut Array2<f64>,
     ) -> Result<(), SimError> {
         if out.dim() != (self.frame.1, self.frame.0) {
-            return bad("frame", format!("buffer {:?} does not match the frame", out.dim()));
+            return bad(
+                "frame",
+                format!("buffer {:?} does not match the frame", out.dim()),
+            );
         }
         let scale = self.transform.affine.mean_scale();
         for c in 0..2 {
@@ -356,7 +380,10 @@ pub fn frame_size_for(setup: &Setup, w: usize, h: usize) -> Result<(usize, usize
         }
     }
     if halves_h && halves_v {
-        return bad("setup.channels", "mixes left/right with top/bottom halves".into());
+        return bad(
+            "setup.channels",
+            "mixes left/right with top/bottom halves".into(),
+        );
     }
     if halves_h {
         fw = fw.max(2 * w);
@@ -475,7 +502,10 @@ fn layout(
         if !r.inside(x, y, margin_px) {
             continue;
         }
-        if pts.iter().all(|&(a, b)| (a - x).powi(2) + (b - y).powi(2) >= sep2) {
+        if pts
+            .iter()
+            .all(|&(a, b)| (a - x).powi(2) + (b - y).powi(2) >= sep2)
+        {
             pts.push((x, y));
         }
     }
@@ -568,10 +598,21 @@ pub fn simulate_calibration(
     let (fw, fh) = frame_size_for(setup, p.channel_px.0, p.channel_px.1)?;
     let pix = setup.pixel_size_nm;
     let t = transform.unwrap_or_else(|| {
-        ChannelTransform::simulator_default(p.channel_px.0 as f64 * pix, p.channel_px.1 as f64 * pix, pix)
+        ChannelTransform::simulator_default(
+            p.channel_px.0 as f64 * pix,
+            p.channel_px.1 as f64 * pix,
+            pix,
+        )
     });
     let z_end = p.z_start_nm + p.z_step_nm * (p.z_count - 1) as f64;
-    let r = BiplaneRenderer::new(setup, fw, fh, p.z_start_nm.min(z_end), p.z_start_nm.max(z_end), t)?;
+    let r = BiplaneRenderer::new(
+        setup,
+        fw,
+        fh,
+        p.z_start_nm.min(z_end),
+        p.z_start_nm.max(z_end),
+        t,
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
     let pts = layout(&r, p.beads, p.min_separation_px, p.margin_px, &mut rng);
     let truth: Vec<Vec<Emitter>> = (0..p.z_count)
@@ -629,7 +670,11 @@ pub fn simulate_movie(
     let (fw, fh) = frame_size_for(setup, p.channel_px.0, p.channel_px.1)?;
     let pix = setup.pixel_size_nm;
     let t = transform.unwrap_or_else(|| {
-        ChannelTransform::simulator_default(p.channel_px.0 as f64 * pix, p.channel_px.1 as f64 * pix, pix)
+        ChannelTransform::simulator_default(
+            p.channel_px.0 as f64 * pix,
+            p.channel_px.1 as f64 * pix,
+            pix,
+        )
     });
     let r = BiplaneRenderer::new(setup, fw, fh, p.z_min_nm, p.z_max_nm, t)?;
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);

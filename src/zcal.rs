@@ -56,7 +56,9 @@ impl Poly {
         }
         let (lo, hi) = x
             .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
         if !(lo.is_finite() && hi.is_finite()) {
             return None;
         }
@@ -91,7 +93,12 @@ impl Poly {
 
 /// Choose a polynomial degree in `degrees` by `folds`-fold cross-validation (interleaved folds over the sample
 /// order); returns (degree, CV rms residual). `None` if no degree could be fitted.
-pub fn select_degree(x: &[f64], y: &[f64], degrees: &[usize], folds: usize) -> Option<(usize, f64)> {
+pub fn select_degree(
+    x: &[f64],
+    y: &[f64],
+    degrees: &[usize],
+    folds: usize,
+) -> Option<(usize, f64)> {
     let n = x.len();
     let folds = folds.max(2).min(n.max(2));
     let mut best: Option<(usize, f64)> = None;
@@ -159,11 +166,13 @@ pub struct ZLookup {
 impl ZTable {
     /// Build a table from `d(z)` restricted to `[lo, hi]`; `None` if `d` is not increasing there.
     pub fn new(poly: Poly, lo: f64, hi: f64, cv_rms_nm: f64) -> Option<ZTable> {
-        if !(lo < hi) {
+        if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
             return None;
         }
         let n = 2001;
-        let grid_z: Vec<f64> = (0..n).map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64).collect();
+        let grid_z: Vec<f64> = (0..n)
+            .map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64)
+            .collect();
         let grid_d: Vec<f64> = grid_z.iter().map(|&z| poly.eval(z)).collect();
         if grid_d.windows(2).any(|w| w[1] <= w[0]) {
             return None;
@@ -227,7 +236,7 @@ pub fn fit_table(
     let (deg, cv) = select_degree(z, d, degrees, 5)?;
     let poly = Poly::fit(z, d, None, deg)?;
     let s0 = poly.deriv(z_centre);
-    if !(s0 > 0.0) {
+    if s0.is_nan() || s0 <= 0.0 {
         return None;
     }
     let step = ((z_hi - z_lo) / 2000.0).max(1e-3);
@@ -295,8 +304,10 @@ impl SectionTables {
     /// Index of the section containing `(x, y)`.
     pub fn section_of(&self, x_nm: f64, y_nm: f64) -> usize {
         let (nx, ny) = self.grid;
-        let ix = ((x_nm / self.field_nm.0 * nx as f64).floor().max(0.0) as usize).min(nx.saturating_sub(1));
-        let iy = ((y_nm / self.field_nm.1 * ny as f64).floor().max(0.0) as usize).min(ny.saturating_sub(1));
+        let ix = ((x_nm / self.field_nm.0 * nx as f64).floor().max(0.0) as usize)
+            .min(nx.saturating_sub(1));
+        let iy = ((y_nm / self.field_nm.1 * ny as f64).floor().max(0.0) as usize)
+            .min(ny.saturating_sub(1));
         iy * nx + ix
     }
 }
@@ -339,11 +350,16 @@ mod tests {
         // Cubic truth with noise: CV must not pick a line, and must not overfit to 5 without gain.
         let mut s = 12345u64;
         let mut noise = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0
         };
         let x: Vec<f64> = (0..200).map(|i| -10.0 + 0.1 * i as f64).collect();
-        let y: Vec<f64> = x.iter().map(|&v| 2.0 * v + 0.05 * v * v * v + 0.5 * noise()).collect();
+        let y: Vec<f64> = x
+            .iter()
+            .map(|&v| 2.0 * v + 0.05 * v * v * v + 0.5 * noise())
+            .collect();
         let (deg, _) = select_degree(&x, &y, &[1, 2, 3, 4, 5], 5).unwrap();
         assert!(deg == 3 || deg == 4, "picked degree {deg}");
     }
@@ -364,7 +380,11 @@ mod tests {
         let d2: Vec<f64> = z.iter().map(|&v| 0.15 * v + 1.2e-5 * v * v).collect();
         let t2 = fit_table(&z, &d2, &[2], 0.0, -10000.0, 10000.0, 0.2).unwrap();
         // Slope 0.15 + 2.4e-5 z hits 0.03 at z = −5000.
-        assert!((t2.z_range_nm.0 + 5000.0).abs() < 20.0, "{:?}", t2.z_range_nm);
+        assert!(
+            (t2.z_range_nm.0 + 5000.0).abs() < 20.0,
+            "{:?}",
+            t2.z_range_nm
+        );
     }
 
     #[test]

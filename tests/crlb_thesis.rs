@@ -22,7 +22,11 @@ fn thesis(config: CrlbConfig, z: f64, step: f64) -> CrlbReport {
 fn within(got: Option<f64>, published: f64, what: &str) {
     let got = got.expect("finite mean");
     let rel = got / published - 1.0;
-    assert!(rel.abs() < 0.10, "{what}: CKM {got:.2} nm vs published {published} nm ({:+.1} %)", 100.0 * rel);
+    assert!(
+        rel.abs() < 0.10,
+        "{what}: CKM {got:.2} nm vs published {published} nm ({:+.1} %)",
+        100.0 * rel
+    );
 }
 
 #[test]
@@ -39,7 +43,13 @@ fn clear_aperture_rows_match_table_2_1() {
 
 #[test]
 fn astigmatic_row_matches_table_2_1() {
-    let r = thesis(CrlbConfig::Astigmatic { separation_nm: 5650.0 }, 5000.0, 100.0);
+    let r = thesis(
+        CrlbConfig::Astigmatic {
+            separation_nm: 5650.0,
+        },
+        5000.0,
+        100.0,
+    );
     within(r.mean.sigma_x_nm, 15.88, "astigmatic ±5 µm σx");
     within(r.mean.sigma_y_nm, 15.88, "astigmatic ±5 µm σy");
     within(r.mean.sigma_z_nm, 47.36, "astigmatic ±5 µm σz");
@@ -51,7 +61,11 @@ fn biplane_bound_is_finite_everywhere_and_worse_than_published() {
     // BENCHMARKS.md); what must hold is that σz exists at every depth (no singularity: the biplane breaks the
     // symmetry about focus) and that the bound is well above the published numbers.
     let r = thesis(CrlbConfig::Biplane, 20000.0, 500.0);
-    assert!(r.sigma_z_nm.iter().all(|v| v.is_some()), "{:?}", r.sigma_z_nm);
+    assert!(
+        r.sigma_z_nm.iter().all(|v| v.is_some()),
+        "{:?}",
+        r.sigma_z_nm
+    );
     let (sx, sz) = (r.mean.sigma_x_nm.unwrap(), r.mean.sigma_z_nm.unwrap());
     assert!(sx > 30.0 && sx < 42.0, "biplane σx {sx}");
     assert!(sz > 180.0 && sz < 230.0, "biplane σz {sz}");
