@@ -460,8 +460,7 @@ fn match_pairs(
     for k in 0..s.edges.len() {
         s.edges[k].0 = find(&mut s.parent, s.edges[k].1);
     }
-    s.edges
-        .sort_unstable_by(|a, b| (a.0, a.1, a.2).cmp(&(b.0, b.1, b.2)));
+    s.edges.sort_unstable_by_key(|e| (e.0, e.1, e.2));
     s.col_of.clear();
     s.col_of.resize(found.len(), usize::MAX);
     let mut start = 0;
@@ -1068,7 +1067,7 @@ pub fn repeat_precision_alternate_frames(
         frames: FramePairing::SameFrame,
         ..*params
     };
-    let even = |l: &&Localization| l.frame % 2 == 0;
+    let even = |l: &&Localization| l.frame.is_multiple_of(2);
     let pa = points(locs.iter().enumerate().filter(|(_, l)| even(l)), |f| f / 2);
     let pb = points(locs.iter().enumerate().filter(|(_, l)| !even(l)), |f| f / 2);
     let n_a = locs.iter().filter(even).count();
