@@ -601,6 +601,58 @@ impl PsfModel {
         }
     }
 
+    /// Translation (nm) of the PSF at defocus `d_nm` relative to the PSF at `d_ref_nm`, from the peak of their
+    /// cross-correlation (computed from the spectra; coarse search on a 40 nm grid within ±600 nm of `guess`,
+    /// then parabola refinement). This is how the thesis measured the cubic PSF's shifts (§4.2).
+    pub fn correlation_shift_nm(&self, d_nm: f64, d_ref_nm: f64, guess: (f64, f64)) -> (f64, f64) {
+        let mut s = self.scratch();
+        let a = self.spectrum(d_nm, false, &mut s);
+        let r = self.spectrum(d_ref_nm, false, &mut s);
+        let b = a.band as i64;
+        let w = 2 * a.band + 1;
+        let df = 1.0 / self.period_nm;
+        let cross: Vec<Complex64> = a.g.iter().zip(&r.g).map(|(x, y)| x * y.conj()).collect();
+        let corr = |x: f64, y: f64| {
+            let mut acc = 0.0;
+            for my in -b..=b {
+                let ry = Complex64::from_polar(1.0, 2.0 * PI * df * my as f64 * y);
+                for mx in -b..=b {
+                    let k = (my + b) as usize * w + (mx + b) as usize;
+                    let ph = Complex64::from_polar(1.0, 2.0 * PI * df * mx as f64 * x);
+                    acc += (cross[k] * ph * ry).re;
+                }
+            }
+            acc
+        };
+        let mut best = (guess.0, guess.1, f64::NEG_INFINITY);
+        let step = 40.0;
+        for i in -15..=15 {
+            for j in -15..=15 {
+                let (x, y) = (guess.0 + i as f64 * step, guess.1 + j as f64 * step);
+                let c = corr(x, y);
+                if c > best.2 {
+                    best = (x, y, c);
+                }
+            }
+        }
+        let (mut x, mut y) = (best.0, best.1);
+        for h in [10.0, 2.0] {
+            for _ in 0..3 {
+                let (cm, c0, cp) = (corr(x - h, y), corr(x, y), corr(x + h, y));
+                let den = cm - 2.0 * c0 + cp;
+                if den < 0.0 {
+                    x += h * 0.5 * (cm - cp) / den;
+                }
+                let (cm, c0, cp) = (corr(x, y - h), corr(x, y), corr(x, y + h));
+                let den = cm - 2.0 * c0 + cp;
+                if den < 0.0 {
+                    y += h * 0.5 * (cm - cp) / den;
+                }
+            }
+        }
+        (x, y)
+    }
+
     /// Channel pixel `(col, row)` of the rendering domain's first pixel for an emitter at `(x_nm, y_nm)`.
     pub fn domain_origin(&self, x_nm: f64, y_nm: f64) -> (i64, i64) {
         let half = (self.n / 2) as f64;
@@ -1024,51 +1076,6 @@ mod tests {
         check(&dz, &a, &b, hz, "z");
     }
 
-    /// Shift of the PSF at defocus d relative to the in-focus PSF, by the peak of their cross-correlation
-    /// (evaluated from the spectra on a fine grid, parabola refined), nm.
-    fn measured_shift(model: &PsfModel, d: f64, guess: (f64, f64)) -> (f64, f64) {
-        let mut s = model.scratch();
-        let a = model.spectrum(d, false, &mut s);
-        let r = model.spectrum(0.0, false, &mut s);
-        let b = a.band as i64;
-        let w = 2 * a.band + 1;
-        let df = 1.0 / model.period_nm;
-        let corr = |x: f64, y: f64| {
-            let mut acc = 0.0;
-            for my in -b..=b {
-                for mx in -b..=b {
-                    let k = (my + b) as usize * w + (mx + b) as usize;
-                    let c = a.g[k] * r.g[k].conj();
-                    let ph = 2.0 * PI * df * (mx as f64 * x + my as f64 * y);
-                    acc += (c * Complex64::from_polar(1.0, ph)).re;
-                }
-            }
-            acc
-        };
-        // Coarse search around the guess, then parabola refinement along each axis.
-        let mut best = (guess.0, guess.1, f64::NEG_INFINITY);
-        let step = 40.0;
-        for i in -15..=15 {
-            for j in -15..=15 {
-                let (x, y) = (guess.0 + i as f64 * step, guess.1 + j as f64 * step);
-                let c = corr(x, y);
-                if c > best.2 {
-                    best = (x, y, c);
-                }
-            }
-        }
-        let (mut x, mut y) = (best.0, best.1);
-        for h in [10.0, 2.0] {
-            for _ in 0..3 {
-                let (cm, c0, cp) = (corr(x - h, y), corr(x, y), corr(x + h, y));
-                x += h * 0.5 * (cm - cp) / (cm - 2.0 * c0 + cp);
-                let (cm, c0, cp) = (corr(x, y - h), corr(x, y), corr(x, y + h));
-                y += h * 0.5 * (cm - cp) / (cm - 2.0 * c0 + cp);
-            }
-        }
-        (x, y)
-    }
-
     #[test]
     fn cubic_shift_follows_quadratic_law_and_rotates_with_mask() {
         for angle_deg in [0.0_f64, 30.0] {
@@ -1079,7 +1086,7 @@ mod tests {
                 let pred = predicted_cubic_shift_nm(&p, d);
                 // The measured shift is along the predicted direction but it includes the defocus-dependent
                 // change of shape; use the prediction only as a search start.
-                let (mx, my) = measured_shift(&model, d, (0.8 * pred.0, 0.8 * pred.1));
+                let (mx, my) = model.correlation_shift_nm(d, 0.0, (0.8 * pred.0, 0.8 * pred.1));
                 let mag_pred = (pred.0 * pred.0 + pred.1 * pred.1).sqrt();
                 let mag = (mx * mx + my * my).sqrt();
                 // Direction: within 5° of the rotated diagonal.
