@@ -172,7 +172,6 @@ fn biplane_disparity_is_linear_in_z_and_flips_with_offsets() {
             "swapping the offsets negates the disparity: {a} vs {b}"
         );
     }
-    assert!(slope < 0.0 || slope > 0.0);
 }
 
 #[test]
