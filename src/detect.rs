@@ -1,1 +1,695 @@
-//! Placeholder: module `detect` (being written).
+//! Candidate detection on deconvolved frames: threshold + local maxima + weighted centroid (thesis §2.6.2).
+//!
+//! After Wiener deconvolution ([`crate::deconvolve`]) every emitter is a compact, roughly Gaussian spot
+//! and the noise is band-limited, which makes plain intensity thresholding viable (§2.6.2). The steps:
+//!
+//! 1. **Background and noise** ([`estimate_background_noise`]): a robust location/scale estimate of all
+//!    finite pixels. Start from the median and `1.4826 · MAD`, then iterate a 3σ-clipped mean and
+//!    standard deviation (divided by 0.98658, the standard deviation of a unit Gaussian truncated at
+//!    ±3σ) until it settles. The clipped mean is unbiased on low, integer-valued (Poisson) counts,
+//!    where a median is quantised. Spots cover a small part of a sparse frame and are clipped. On a
+//!    deconvolved frame the noise is spatially correlated; that does not bias these per-pixel
+//!    estimates; it only lowers the number of independent noise peaks.
+//! 2. **Local maxima** above `background + threshold_sigma · noise`, in the 8-neighbourhood. Ties are
+//!    broken by raster order: a pixel must be strictly greater than its neighbours that come before it
+//!    (row-major) and at least equal to those after it, so a flat two-pixel top yields its first pixel.
+//! 3. **Non-maximum suppression**: maxima are visited from brightest to dimmest (equal values in raster
+//!    order); a maximum closer than `min_separation_px` (Euclidean, between peak pixels) to an already
+//!    accepted one is dropped.
+//! 4. **Border exclusion**: maxima with a peak pixel within `border_px` of the frame edge are not
+//!    reported. They still suppress dimmer maxima near them (those are most likely the same spot).
+//! 5. **Weighted centroid** of the background-subtracted pixels in the `(2·centroid_radius_px + 1)²`
+//!    window around the peak (clipped at the frame edge). Negative weights are clamped to zero for the
+//!    position; [`Candidate::sum`] is the unclamped background-subtracted sum (a flux estimate).
+//!
+//! **Non-finite pixels** (NaN, ±∞) are ignored: never a candidate, not a neighbour in the maximum test,
+//! excluded from the background/noise estimate and from centroid sums.
+//!
+//! Coordinates: rows = y, cols = x; sub-pixel positions use the crate convention that the centre of
+//! pixel `(r, c)` is at `(x, y) = (c + 0.5, r + 0.5)` px. Intensities keep the frame's units
+//! (photoelectrons in the pipeline).
+//!
+//! [`Detector`] keeps all scratch buffers so that repeated calls allocate nothing but the output
+//! (nothing at all with [`Detector::candidates_into`] once the output has grown); [`candidates`] is a
+//! convenience wrapper.
+
+use ndarray::ArrayView2;
+
+/// Errors from validating detection parameters.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DetectError {
+    /// A parameter is out of its valid range (name and value given).
+    #[error("invalid detection parameter {name} = {value}")]
+    InvalidParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// Offending value.
+        value: f64,
+    },
+}
+
+/// Largest accepted `min_separation_px` and `centroid_radius_px` (px).
+pub const MAX_WINDOW_PX: usize = 256;
+
+/// Clipping half-width of the sigma-clipped noise estimate (in σ).
+const CLIP_SIGMA: f64 = 3.0;
+/// Standard deviation of a unit Gaussian truncated at ±[`CLIP_SIGMA`].
+const CLIP_STD_FACTOR: f64 = 0.986_580;
+/// MAD → σ for a Gaussian.
+const MAD_TO_SIGMA: f64 = 1.482_602;
+
+/// Detection parameters (see the module docs for their exact meaning).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectParams {
+    /// Threshold above the background in units of the noise σ (dimensionless). Default 5.
+    pub threshold_sigma: f64,
+    /// Minimum Euclidean distance between reported peak pixels (px). Default 4.
+    pub min_separation_px: usize,
+    /// Half-width of the square centroid window (px); the window is `2·r + 1` px wide. Default 2.
+    pub centroid_radius_px: usize,
+    /// Peaks closer than this to the frame edge are not reported (px). Default 2.
+    pub border_px: usize,
+}
+
+impl Default for DetectParams {
+    fn default() -> Self {
+        DetectParams {
+            threshold_sigma: 5.0,
+            min_separation_px: 4,
+            centroid_radius_px: 2,
+            border_px: 2,
+        }
+    }
+}
+
+impl DetectParams {
+    /// Checks the parameters: finite threshold, windows ≤ [`MAX_WINDOW_PX`].
+    ///
+    /// [`Detector::candidates`] does not fail: with a NaN threshold it reports nothing, and it clamps
+    /// windows to [`MAX_WINDOW_PX`]; call this at the edge to reject such input instead.
+    ///
+    /// # Errors
+    /// [`DetectError::InvalidParameter`] naming the first offending field.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        if !self.threshold_sigma.is_finite() {
+            return Err(DetectError::InvalidParameter {
+                name: "threshold_sigma",
+                value: self.threshold_sigma,
+            });
+        }
+        for (name, v) in [
+            ("min_separation_px", self.min_separation_px),
+            ("centroid_radius_px", self.centroid_radius_px),
+        ] {
+            if v > MAX_WINDOW_PX {
+                return Err(DetectError::InvalidParameter {
+                    name,
+                    value: v as f64,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One detected candidate spot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Candidate {
+    /// Weighted-centroid x (px, centre of the first pixel = 0.5).
+    pub x_px: f64,
+    /// Weighted-centroid y (px, centre of the first pixel = 0.5).
+    pub y_px: f64,
+    /// Row of the peak pixel.
+    pub row: usize,
+    /// Column of the peak pixel.
+    pub col: usize,
+    /// Peak pixel value (frame units, background included).
+    pub peak: f32,
+    /// Frame background level used (frame units per pixel).
+    pub background: f32,
+    /// Frame noise σ used (frame units per pixel).
+    pub noise: f32,
+    /// Background-subtracted sum over the centroid window (frame units).
+    pub sum: f32,
+}
+
+/// Reusable detector holding scratch buffers (pixel copy, maxima list, suppression mask).
+#[derive(Debug, Default, Clone)]
+pub struct Detector {
+    values: Vec<f32>,
+    maxima: Vec<(f32, usize)>,
+    suppressed: Vec<bool>,
+}
+
+impl Detector {
+    /// Creates a detector with empty scratch buffers (they grow on first use).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Robust `(background, noise σ)` of the finite pixels of `img` (frame units); `(0, 0)` if none.
+    pub fn background_noise(&mut self, img: ArrayView2<f32>) -> (f32, f32) {
+        self.values.clear();
+        self.values
+            .extend(img.iter().copied().filter(|v| v.is_finite()));
+        let n = self.values.len();
+        if n == 0 {
+            return (0.0, 0.0);
+        }
+        let vals = &mut self.values[..];
+        let (_, &mut med, _) = vals.select_nth_unstable_by(n / 2, f32::total_cmp);
+        for v in vals.iter_mut() {
+            *v = (*v - med).abs();
+        }
+        let (_, &mut mad, _) = vals.select_nth_unstable_by(n / 2, f32::total_cmp);
+        let mut loc = f64::from(med);
+        let mut scale = MAD_TO_SIGMA * f64::from(mad);
+        if scale <= 0.0 {
+            // More than half the pixels are equal: start from the plain moments instead.
+            let (m, s) = moments(img, f64::NEG_INFINITY, f64::INFINITY);
+            loc = m;
+            scale = s;
+        }
+        if scale <= 0.0 {
+            return (loc as f32, 0.0);
+        }
+        for _ in 0..20 {
+            let (lo, hi) = (loc - CLIP_SIGMA * scale, loc + CLIP_SIGMA * scale);
+            let (m, s) = moments(img, lo, hi);
+            let s = s / CLIP_STD_FACTOR;
+            let converged = (m - loc).abs() <= 1e-6 * scale && (s - scale).abs() <= 1e-6 * scale;
+            loc = m;
+            scale = s;
+            if converged || scale <= 0.0 {
+                break;
+            }
+        }
+        (loc as f32, scale.max(0.0) as f32)
+    }
+
+    /// Detects candidates in `img` (rows = y, cols = x); allocates only the returned vector.
+    pub fn candidates(&mut self, img: ArrayView2<f32>, params: &DetectParams) -> Vec<Candidate> {
+        let mut out = Vec::new();
+        self.candidates_into(img, params, &mut out);
+        out
+    }
+
+    /// As [`Detector::candidates`], writing into `out` (cleared first); allocation-free once the
+    /// scratch buffers and `out` have grown to size.
+    pub fn candidates_into(
+        &mut self,
+        img: ArrayView2<f32>,
+        params: &DetectParams,
+        out: &mut Vec<Candidate>,
+    ) {
+        out.clear();
+        let (h, w) = img.dim();
+        if h == 0 || w == 0 {
+            return;
+        }
+        let (bg, noise) = self.background_noise(img);
+        let threshold = f64::from(bg) + params.threshold_sigma * f64::from(noise);
+        if threshold.is_nan() {
+            return;
+        }
+
+        // 1. Local maxima above threshold (raster-order tie break).
+        self.maxima.clear();
+        for r in 0..h {
+            for c in 0..w {
+                let v = img[[r, c]];
+                if !v.is_finite() || f64::from(v) <= threshold {
+                    continue;
+                }
+                let mut is_max = true;
+                'nb: for dr in -1isize..=1 {
+                    for dc in -1isize..=1 {
+                        if dr == 0 && dc == 0 {
+                            continue;
+                        }
+                        let (rr, cc) = (r as isize + dr, c as isize + dc);
+                        if rr < 0 || cc < 0 || rr >= h as isize || cc >= w as isize {
+                            continue;
+                        }
+                        let nv = img[[rr as usize, cc as usize]];
+                        if !nv.is_finite() {
+                            continue;
+                        }
+                        let before = dr < 0 || (dr == 0 && dc < 0);
+                        if (before && v <= nv) || (!before && v < nv) {
+                            is_max = false;
+                            break 'nb;
+                        }
+                    }
+                }
+                if is_max {
+                    self.maxima.push((v, r * w + c));
+                }
+            }
+        }
+        self.maxima
+            .sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+
+        // 2. Greedy non-maximum suppression, border exclusion, centroid.
+        self.suppressed.clear();
+        self.suppressed.resize(h * w, false);
+        let sep = params.min_separation_px.min(MAX_WINDOW_PX);
+        let rad = params.centroid_radius_px.min(MAX_WINDOW_PX);
+        let border = params.border_px;
+        let sep2 = (sep * sep) as isize;
+        for &(peak, idx) in &self.maxima {
+            if self.suppressed[idx] {
+                continue;
+            }
+            let (r, c) = (idx / w, idx % w);
+            if sep > 1 {
+                let s = sep as isize - 1;
+                for dr in -s..=s {
+                    for dc in -s..=s {
+                        if dr * dr + dc * dc >= sep2 {
+                            continue;
+                        }
+                        let (rr, cc) = (r as isize + dr, c as isize + dc);
+                        if rr >= 0 && cc >= 0 && rr < h as isize && cc < w as isize {
+                            self.suppressed[rr as usize * w + cc as usize] = true;
+                        }
+                    }
+                }
+            }
+            // Excluded if fewer than `border` pixels lie between the peak pixel and an edge.
+            if r < border || c < border || r + border >= h || c + border >= w {
+                continue;
+            }
+            out.push(centroid(img, r, c, rad, peak, bg, noise));
+        }
+    }
+}
+
+/// Mean and standard deviation (f64) of finite pixels with values in `[lo, hi]`; `(lo, 0)`-ish if empty.
+fn moments(img: ArrayView2<f32>, lo: f64, hi: f64) -> (f64, f64) {
+    let (mut n, mut s, mut s2) = (0usize, 0.0f64, 0.0f64);
+    // Shift by a rough centre for numerical stability of the one-pass variance.
+    let shift = if lo.is_finite() && hi.is_finite() {
+        0.5 * (lo + hi)
+    } else {
+        img.iter()
+            .copied()
+            .find(|v| v.is_finite())
+            .map_or(0.0, f64::from)
+    };
+    for &v in img.iter() {
+        let v = f64::from(v);
+        if v.is_finite() && v >= lo && v <= hi {
+            let d = v - shift;
+            n += 1;
+            s += d;
+            s2 += d * d;
+        }
+    }
+    if n == 0 {
+        return (shift, 0.0);
+    }
+    let mean = s / n as f64;
+    let var = (s2 / n as f64 - mean * mean).max(0.0);
+    (shift + mean, var.sqrt())
+}
+
+/// Weighted centroid of background-subtracted pixels in the window of half-width `rad` around (r, c).
+fn centroid(
+    img: ArrayView2<f32>,
+    r: usize,
+    c: usize,
+    rad: usize,
+    peak: f32,
+    bg: f32,
+    noise: f32,
+) -> Candidate {
+    let (h, w) = img.dim();
+    let bgd = f64::from(bg);
+    let (mut sum, mut sw, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for rr in r.saturating_sub(rad)..(r + rad + 1).min(h) {
+        for cc in c.saturating_sub(rad)..(c + rad + 1).min(w) {
+            let v = img[[rr, cc]];
+            if !v.is_finite() {
+                continue;
+            }
+            let d = f64::from(v) - bgd;
+            sum += d;
+            let wgt = d.max(0.0);
+            sw += wgt;
+            sx += wgt * (cc as f64 + 0.5);
+            sy += wgt * (rr as f64 + 0.5);
+        }
+    }
+    let (x_px, y_px) = if sw > 0.0 {
+        (sx / sw, sy / sw)
+    } else {
+        (c as f64 + 0.5, r as f64 + 0.5)
+    };
+    Candidate {
+        x_px,
+        y_px,
+        row: r,
+        col: c,
+        peak,
+        background: bg,
+        noise,
+        sum: sum as f32,
+    }
+}
+
+/// Robust `(background, noise σ)` of the finite pixels of `img` (frame units); allocates a scratch copy.
+pub fn estimate_background_noise(img: ArrayView2<f32>) -> (f32, f32) {
+    Detector::new().background_noise(img)
+}
+
+/// Convenience wrapper: detects candidates in `img` with a fresh [`Detector`].
+pub fn candidates(img: ArrayView2<f32>, params: &DetectParams) -> Vec<Candidate> {
+    Detector::new().candidates(img, params)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array2;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal, Poisson};
+
+    /// Pixel-integrated isotropic Gaussian spot of `photons` at (x, y) px (centre-of-first-pixel = 0.5).
+    fn add_spot(img: &mut Array2<f64>, x: f64, y: f64, sigma: f64, photons: f64) {
+        let erf_int = |a: f64, b: f64, m: f64| {
+            let s = sigma * std::f64::consts::SQRT_2;
+            0.5 * (libm::erf((b - m) / s) - libm::erf((a - m) / s))
+        };
+        let (h, w) = img.dim();
+        for r in 0..h {
+            let fy = erf_int(r as f64, r as f64 + 1.0, y);
+            if fy < 1e-12 {
+                continue;
+            }
+            for c in 0..w {
+                img[[r, c]] += photons * fy * erf_int(c as f64, c as f64 + 1.0, x);
+            }
+        }
+    }
+
+    fn poisson_noise(mean: &Array2<f64>, rng: &mut ChaCha8Rng) -> Array2<f32> {
+        mean.mapv(|m| {
+            if m > 0.0 {
+                Poisson::new(m).map_or(0.0, |p| p.sample(rng) as f32)
+            } else {
+                0.0
+            }
+        })
+    }
+
+    #[test]
+    fn finds_gaussian_spots_with_accurate_centroids() {
+        let mut rng = ChaCha8Rng::seed_from_u64(42);
+        let (h, w) = (128, 128);
+        let (bg, photons, sigma) = (20.0, 3000.0, 1.0);
+        let mut mean = Array2::<f64>::from_elem((h, w), bg);
+        let mut truth = Vec::new();
+        for i in 0..5 {
+            for j in 0..5 {
+                let x = 12.0 + 25.0 * j as f64 + rng.gen_range(-0.5..0.5);
+                let y = 12.0 + 25.0 * i as f64 + rng.gen_range(-0.5..0.5);
+                add_spot(&mut mean, x, y, sigma, photons);
+                truth.push((x, y));
+            }
+        }
+        let img = poisson_noise(&mean, &mut rng);
+        let params = DetectParams::default();
+        let found = candidates(img.view(), &params);
+        assert_eq!(found.len(), truth.len(), "found {}", found.len());
+        let mut worst = 0.0f64;
+        let mut sq = 0.0f64;
+        for &(x, y) in &truth {
+            let best = found
+                .iter()
+                .map(|c| ((c.x_px - x).powi(2) + (c.y_px - y).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            worst = worst.max(best);
+            sq += best * best;
+        }
+        for c in &found {
+            let frac = f64::from(c.sum) / photons;
+            assert!((0.85..1.05).contains(&frac), "window sum fraction {frac}");
+            assert!((f64::from(c.background) / bg - 1.0).abs() < 0.05);
+            assert!((f64::from(c.noise) / bg.sqrt() - 1.0).abs() < 0.05);
+        }
+        let rms = (sq / truth.len() as f64).sqrt();
+        eprintln!("gaussian spots: centroid error max {worst:.4} px, rms {rms:.4} px");
+        assert!(worst < 0.15, "worst centroid error {worst}");
+    }
+
+    #[test]
+    fn few_false_positives_on_pure_noise() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (h, w) = (256, 256);
+        let nd = Normal::new(100.0, 5.0).unwrap();
+        let gauss = Array2::from_shape_fn((h, w), |_| nd.sample(&mut rng) as f32);
+        let pois = poisson_noise(&Array2::from_elem((h, w), 100.0), &mut rng);
+        // Spatially correlated noise (3×3 box filter of white noise), as after deconvolution.
+        let white = Array2::from_shape_fn((h + 2, w + 2), |_| nd.sample(&mut rng) as f32);
+        let corr = Array2::from_shape_fn((h, w), |(r, c)| {
+            let mut s = 0.0;
+            for i in 0..3 {
+                for j in 0..3 {
+                    s += white[[r + i, c + j]];
+                }
+            }
+            s / 3.0
+        });
+        let p5 = DetectParams::default();
+        let p3 = DetectParams {
+            threshold_sigma: 3.0,
+            min_separation_px: 1,
+            border_px: 0,
+            ..DetectParams::default()
+        };
+        let mut det = Detector::new();
+        for (name, img) in [
+            ("gaussian", &gauss),
+            ("poisson", &pois),
+            ("correlated", &corr),
+        ] {
+            let (b, s) = det.background_noise(img.view());
+            eprintln!("pure {name} noise: background {b:.3}, noise {s:.4}");
+            let n5 = det.candidates(img.view(), &p5).len();
+            let n3 = det.candidates(img.view(), &p3).len();
+            eprintln!("pure {name} noise 256²: {n5} candidates at 5σ, {n3} local maxima at 3σ");
+            assert!(n5 <= 2, "{name}: {n5} false positives at 5σ");
+            // P(>3σ) · 65536 ≈ 88 pixels, most of them local maxima for white noise: this fails if the
+            // noise estimate were inflated (then the 5σ test above would be vacuous).
+            if name != "correlated" {
+                assert!((40..=140).contains(&n3), "{name}: {n3} maxima at 3σ");
+            } else {
+                assert!((5..=140).contains(&n3), "{name}: {n3} maxima at 3σ");
+            }
+        }
+    }
+
+    #[test]
+    fn close_spots_merge_separated_spots_split() {
+        let params = DetectParams {
+            min_separation_px: 4,
+            ..DetectParams::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let nd = Normal::new(0.0, 1.0).unwrap();
+        for (dist, expect) in [(2.0, 1usize), (3.0, 1), (5.0, 2), (7.0, 2)] {
+            let mut mean = Array2::<f64>::zeros((48, 48));
+            add_spot(&mut mean, 20.5, 24.5, 0.7, 400.0);
+            add_spot(&mut mean, 20.5 + dist, 24.5, 0.7, 300.0);
+            let img = mean.mapv(|v| (v + 10.0 + nd.sample(&mut rng)) as f32);
+            let found = candidates(img.view(), &params);
+            assert_eq!(found.len(), expect, "distance {dist}: {found:?}");
+            // The brighter spot always survives.
+            assert!(
+                found.iter().any(|c| (c.row, c.col) == (24, 20)),
+                "{found:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn border_exclusion() {
+        let mut mean = Array2::<f64>::from_elem((64, 64), 5.0);
+        add_spot(&mut mean, 30.5, 1.5, 0.7, 500.0); // peak pixel row 1
+        add_spot(&mut mean, 62.5, 30.5, 0.7, 500.0); // peak pixel col 62
+        add_spot(&mut mean, 3.5, 40.5, 0.7, 500.0); // peak pixel col 3
+        add_spot(&mut mean, 30.5, 30.5, 0.7, 500.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let nd = Normal::new(0.0, 0.5).unwrap();
+        let img = mean.mapv(|v| (v + nd.sample(&mut rng)) as f32);
+        let pos = |p: &DetectParams| {
+            let mut v: Vec<_> = candidates(img.view(), p)
+                .iter()
+                .map(|c| (c.row, c.col))
+                .collect();
+            v.sort_unstable();
+            v
+        };
+        let p = |border_px| DetectParams {
+            border_px,
+            ..DetectParams::default()
+        };
+        let all = vec![(1, 30), (30, 30), (30, 62), (40, 3)];
+        assert_eq!(pos(&p(0)), all);
+        assert_eq!(pos(&p(1)), all);
+        // Row 1 and col 62 both have one pixel between them and the edge: excluded from border 2 on.
+        assert_eq!(pos(&p(2)), vec![(30, 30), (40, 3)]);
+        assert_eq!(pos(&p(3)), vec![(30, 30), (40, 3)]); // col 3 is kept up to border 3
+        assert_eq!(pos(&p(4)), vec![(30, 30)]);
+    }
+
+    #[test]
+    fn background_and_noise_estimates() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (h, w) = (128, 128);
+        // Gaussian noise with a few bright spots.
+        let nd = Normal::new(50.0, 3.0).unwrap();
+        let mut mean = Array2::<f64>::zeros((h, w));
+        for k in 0..12 {
+            add_spot(
+                &mut mean,
+                10.5 + 9.0 * k as f64,
+                15.0 + 8.0 * k as f64,
+                1.2,
+                2000.0,
+            );
+        }
+        let img =
+            Array2::from_shape_fn((h, w), |(r, c)| (mean[[r, c]] + nd.sample(&mut rng)) as f32);
+        let (b, s) = estimate_background_noise(img.view());
+        eprintln!("gaussian N(50, 3²) + spots: background {b:.3}, noise {s:.4}");
+        assert!(
+            (b / 50.0 - 1.0).abs() < 0.05 && (s / 3.0 - 1.0).abs() < 0.05,
+            "{b} {s}"
+        );
+        // Poisson backgrounds, including low, quantised counts where a median would be off.
+        for lam in [4.3, 10.5, 25.7, 100.0] {
+            let mut m = Array2::from_elem((h, w), lam);
+            for k in 0..8 {
+                add_spot(&mut m, 12.5 + 14.0 * k as f64, 64.5, 1.0, 50.0 * lam);
+            }
+            let img = poisson_noise(&m, &mut rng);
+            let (b, s) = estimate_background_noise(img.view());
+            let (eb, es) = (f64::from(b) / lam - 1.0, f64::from(s) / lam.sqrt() - 1.0);
+            eprintln!("poisson λ={lam}: background {b:.3} ({eb:+.3}), noise {s:.3} ({es:+.3})");
+            assert!(eb.abs() < 0.05 && es.abs() < 0.05, "λ={lam}: {b} {s}");
+        }
+        // Degenerate inputs.
+        assert_eq!(
+            estimate_background_noise(Array2::<f32>::zeros((0, 4)).view()),
+            (0.0, 0.0)
+        );
+        assert_eq!(
+            estimate_background_noise(Array2::from_elem((4, 4), 7.0f32).view()),
+            (7.0, 0.0)
+        );
+        assert_eq!(
+            estimate_background_noise(Array2::from_elem((4, 4), f32::NAN).view()),
+            (0.0, 0.0)
+        );
+        // More than half equal (MAD = 0): falls back to moments and still finds the spread.
+        let mut half = Array2::from_elem((20, 20), 3.0f32);
+        for (i, v) in half.iter_mut().enumerate().take(150) {
+            *v = if i % 2 == 0 { 2.0 } else { 4.0 };
+        }
+        let (b, s) = estimate_background_noise(half.view());
+        assert!((b - 3.0).abs() < 1e-5 && s > 0.5 && s < 0.8, "{b} {s}");
+    }
+
+    #[test]
+    fn non_finite_pixels_are_ignored() {
+        let mut mean = Array2::<f64>::from_elem((40, 40), 10.0);
+        add_spot(&mut mean, 20.5, 20.5, 0.8, 500.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let nd = Normal::new(0.0, 1.0).unwrap();
+        let clean = mean.mapv(|v| (v + nd.sample(&mut rng)) as f32);
+        let mut img = clean.clone();
+        img[[5, 5]] = f32::INFINITY;
+        img[[30, 8]] = f32::NAN;
+        img[[21, 20]] = f32::NAN; // inside the spot's window
+        img[[10, 30]] = f32::NEG_INFINITY;
+        let found = candidates(img.view(), &DetectParams::default());
+        assert_eq!(found.len(), 1, "{found:?}");
+        assert_eq!((found[0].row, found[0].col), (20, 20));
+        assert!((found[0].x_px - 20.5).abs() < 0.2 && (found[0].y_px - 20.5).abs() < 0.3);
+        let (b0, s0) = estimate_background_noise(clean.view());
+        let (b1, s1) = estimate_background_noise(img.view());
+        assert!((b0 - b1).abs() < 0.02 && (s0 - s1).abs() < 0.02);
+        assert!(found[0].sum.is_finite());
+    }
+
+    #[test]
+    fn ties_and_centroid_convention() {
+        // A symmetric 3×3 spot centred on pixel (10, 20): centroid exactly at its centre (20.5, 10.5).
+        let mut img = Array2::<f32>::zeros((32, 40));
+        for (dr, dc, v) in [
+            (0, 0, 9.0),
+            (-1, 0, 3.0),
+            (1, 0, 3.0),
+            (0, -1, 3.0),
+            (0, 1, 3.0),
+        ] {
+            img[[(10 + dr) as usize, (20 + dc) as usize]] = v;
+        }
+        for (dr, dc) in [(-1, -1), (-1, 1), (1, -1), (1, 1)] {
+            img[[(10 + dr) as usize, (20 + dc) as usize]] = 1.0;
+        }
+        // Flat two-pixel top: exactly one candidate, the first in raster order, even without NMS.
+        img[[5, 7]] = 6.0;
+        img[[5, 8]] = 6.0;
+        let params = DetectParams {
+            min_separation_px: 0,
+            ..DetectParams::default()
+        };
+        let found = candidates(img.view(), &params);
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert_eq!((found[0].row, found[0].col), (10, 20)); // brightest first
+        assert!((found[0].x_px - 20.5).abs() < 1e-12 && (found[0].y_px - 10.5).abs() < 1e-12);
+        assert!((found[0].sum - 25.0).abs() < 1e-4 && found[0].peak == 9.0);
+        assert_eq!((found[1].row, found[1].col), (5, 7));
+        assert!((found[1].x_px - 8.0).abs() < 1e-12 && (found[1].y_px - 5.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn detector_reuse_and_parameter_validation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let nd = Normal::new(0.0, 1.0).unwrap();
+        let mut det = Detector::new();
+        let mut buf = Vec::new();
+        for (h, w) in [(64, 80), (30, 30), (64, 80)] {
+            let mut mean = Array2::<f64>::from_elem((h, w), 10.0);
+            add_spot(&mut mean, 15.3, 12.8, 1.0, 800.0);
+            let img = mean.mapv(|v| (v + nd.sample(&mut rng)) as f32);
+            let p = DetectParams::default();
+            det.candidates_into(img.view(), &p, &mut buf);
+            assert_eq!(buf, candidates(img.view(), &p));
+            assert_eq!(buf.len(), 1);
+        }
+        assert!(DetectParams::default().validate().is_ok());
+        let bad = DetectParams {
+            threshold_sigma: f64::NAN,
+            ..DetectParams::default()
+        };
+        assert!(bad.validate().is_err());
+        let img = Array2::<f32>::from_elem((8, 8), 1.0);
+        assert!(candidates(img.view(), &bad).is_empty());
+        let big = DetectParams {
+            centroid_radius_px: MAX_WINDOW_PX + 1,
+            ..DetectParams::default()
+        };
+        assert!(big.validate().is_err());
+        assert!(candidates(
+            Array2::<f32>::zeros((0, 0)).view(),
+            &DetectParams::default()
+        )
+        .is_empty());
+    }
+}
