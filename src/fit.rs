@@ -1,1 +1,0 @@
-//! Placeholder: module `fit` (being written).

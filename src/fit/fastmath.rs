@@ -1,0 +1,162 @@
+//! Branch-free, inlinable `exp` and `ln` for the per-pixel kernels.
+//!
+//! `f64::exp` / `f64::ln` are calls into the C library, which stops the compiler from vectorising the
+//! per-pixel loops; the Gaussian exponent (and, for MLE, the log-likelihood) is then the most expensive
+//! part of a fit iteration. The versions here are plain arithmetic, so loops over pixels vectorise:
+//! * [`exp`]: Cody–Waite range reduction `x = k·ln2 + r`, `|r| ≤ ln2/2`, a degree-12 Taylor polynomial in
+//!   Estrin form, and `2^k` built from the exponent bits. Relative error < 1e-15 on `[−708, 709]`;
+//!   arguments below −708 return `e^−708 ≈ 3e−308` instead of a subnormal (fast, and far below any
+//!   photon count).
+//! * [`ln`]: `x = 2^e·m` with `m ∈ [√½, √2)`, `ln m = 2·atanh(s)`, `s = (m − 1)/(m + 1)`, odd series to
+//!   `s¹⁹`. Error < 1e-15 (relative, or absolute near `x = 1`) for positive normal `x`; callers must
+//!   ensure `x > 0` and normal.
+//!
+//! Both are checked against the C library in the tests.
+
+/// `log2(e)`.
+const LOG2E: f64 = std::f64::consts::LOG2_E;
+/// High part of `ln 2` (trailing mantissa bits zero, so `k·LN2_HI` is exact for `|k| < 2^20`).
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+/// Low part of `ln 2`.
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+/// `1.5·2^52`: adding it rounds to the nearest integer and leaves that integer in the low mantissa bits.
+const SHIFT: f64 = 6_755_399_441_055_744.0;
+
+/// `e^x`, relative error < 1e-15 for `x ∈ [−708, 709]`; clamps the argument to that range.
+#[inline(always)]
+pub(crate) fn exp(x: f64) -> f64 {
+    let x = x.clamp(-708.0, 709.0);
+    let t = x * LOG2E + SHIFT;
+    let k = t - SHIFT;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // Taylor coefficients 1/j!, j = 0..12; |r| ≤ 0.3466 so the truncation error is < 2e-16.
+    const C2: f64 = 1.0 / 2.0;
+    const C3: f64 = 1.0 / 6.0;
+    const C4: f64 = 1.0 / 24.0;
+    const C5: f64 = 1.0 / 120.0;
+    const C6: f64 = 1.0 / 720.0;
+    const C7: f64 = 1.0 / 5040.0;
+    const C8: f64 = 1.0 / 40320.0;
+    const C9: f64 = 1.0 / 362_880.0;
+    const C10: f64 = 1.0 / 3_628_800.0;
+    const C11: f64 = 1.0 / 39_916_800.0;
+    const C12: f64 = 1.0 / 479_001_600.0;
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let p01 = 1.0 + r;
+    let p23 = C2 + C3 * r;
+    let p45 = C4 + C5 * r;
+    let p67 = C6 + C7 * r;
+    let p89 = C8 + C9 * r;
+    let p1011 = C10 + C11 * r;
+    let lo = p01 + r2 * p23 + r4 * (p45 + r2 * p67);
+    let hi = p89 + r2 * p1011 + r4 * C12;
+    let p = lo + r8 * hi;
+    // k is in the low bits of t's mantissa: bits(t) − bits(SHIFT) = k (two's complement).
+    let ki = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+    let scale = f64::from_bits(((ki + 1023) as u64) << 52);
+    p * scale
+}
+
+/// `ln x` for positive, normal, finite `x` (error < 1e-15); other inputs give meaningless finite values.
+#[inline(always)]
+pub(crate) fn ln(x: f64) -> f64 {
+    const MANTISSA: u64 = 0x000F_FFFF_FFFF_FFFF;
+    const ONE_BITS: u64 = 0x3FF0_0000_0000_0000;
+    const TWO52: f64 = 4_503_599_627_370_496.0;
+    let bits = x.to_bits();
+    // Biased exponent as f64 without an int→float conversion: 2^52 + e_biased, minus 2^52.
+    let e_biased = f64::from_bits(0x4330_0000_0000_0000 | (bits >> 52)) - TWO52;
+    let m = f64::from_bits((bits & MANTISSA) | ONE_BITS);
+    let big = m > std::f64::consts::SQRT_2;
+    let m = if big { m * 0.5 } else { m };
+    let e = e_biased - if big { 1022.0 } else { 1023.0 };
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let s4 = s2 * s2;
+    let s8 = s4 * s4;
+    // 1 + s²/3 + s⁴/5 + … + s¹⁸/19 in Estrin form.
+    let p01 = 1.0 + s2 * (1.0 / 3.0);
+    let p23 = 1.0 / 5.0 + s2 * (1.0 / 7.0);
+    let p45 = 1.0 / 9.0 + s2 * (1.0 / 11.0);
+    let p67 = 1.0 / 13.0 + s2 * (1.0 / 15.0);
+    let p89 = 1.0 / 17.0 + s2 * (1.0 / 19.0);
+    let p = (p01 + s4 * p23) + s8 * ((p45 + s4 * p67) + s8 * p89);
+    let lnm = 2.0 * s * p;
+    e * LN2_HI + (lnm + e * LN2_LO)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn exp_matches_std_exp() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut worst: f64 = 0.0;
+        for i in 0..200_000 {
+            // Dense near 0 (where the model lives) plus the whole valid range.
+            let x: f64 = if i % 2 == 0 {
+                rng.gen_range(-50.0..5.0)
+            } else {
+                rng.gen_range(-708.0..709.0)
+            };
+            let want = x.exp();
+            let got = exp(x);
+            worst = worst.max(((got - want) / want).abs());
+        }
+        for x in [
+            0.0,
+            -0.5 * std::f64::consts::LN_2,
+            0.5 * std::f64::consts::LN_2,
+            -708.0,
+            709.0,
+        ] {
+            let want = f64::exp(x);
+            worst = worst.max(((exp(x) - want) / want).abs());
+        }
+        assert!(worst < 1e-15, "worst relative error {worst:e}");
+        assert_eq!(exp(0.0), 1.0);
+        // Clamping: very negative arguments give a tiny normal number, never a subnormal or NaN.
+        let tiny = exp(-1.0e6);
+        assert!(tiny > 0.0 && tiny.is_normal() && tiny < 1e-300);
+        assert!(exp(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn ln_matches_std_ln() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut worst: f64 = 0.0;
+        let mut check = |x: f64| {
+            let want = x.ln();
+            let err = (ln(x) - want).abs() / want.abs().max(1.0);
+            worst = worst.max(err);
+        };
+        for i in 0..200_000 {
+            match i % 3 {
+                0 => check(rng.gen_range(1e-3..1e4)),
+                1 => check(rng.gen_range(0.5..2.0)),
+                _ => check(10f64.powf(rng.gen_range(-300.0..300.0))),
+            }
+        }
+        for x in [
+            1.0,
+            std::f64::consts::SQRT_2,
+            0.5,
+            2.0,
+            f64::MIN_POSITIVE,
+            f64::MAX,
+            1.0 + 1e-15,
+        ] {
+            check(x);
+        }
+        assert!(worst < 1e-15, "worst error {worst:e}");
+        assert_eq!(ln(1.0), 0.0);
+        // Near 1 the relative error must stay small too (s is computed without cancellation).
+        let x = 1.0 + 1e-10;
+        assert!(((ln(x) - x.ln()) / x.ln()).abs() < 1e-14);
+    }
+}
