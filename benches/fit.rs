@@ -3,7 +3,9 @@
 //! Windows of 7×7, 9×9 and 11×11 px with one Poisson-noise elliptical Gaussian spot (σ = 1.3 px,
 //! background 10 e⁻/px, photons scaled with the window: 1000 / 2000 / 3000, random sub-pixel position)
 //! are generated once, outside the timed loop. Timed: one `Fitter::fit` per window from the model's own
-//! initial guess (single thread), and `fit_batch` over all windows on all rayon threads. The throughput
+//! initial guess (single thread), and `fit_batch` over all windows on all rayon threads. Cases: least
+//! squares with θ = 0.5 rad (general kernel) and θ = 0 (separable kernel) with the default sandwich
+//! errors, least squares with the cheaper homoscedastic errors, and Poisson MLE. The throughput
 //! criterion prints is in fits (elements) per second.
 //!
 //! Run: `CARGO_TARGET_DIR=/work/target-shared cargo bench --bench fit`.
@@ -11,7 +13,9 @@
 // `criterion_group!` expands to an undocumented `pub fn`.
 #![allow(missing_docs)]
 
-use ckm::fit::{fit_batch, EllipticalGaussian, FitModel, FitOptions, Fitter, Objective};
+use ckm::fit::{
+    fit_batch, EllipticalGaussian, FitModel, FitOptions, Fitter, LsErrorModel, Objective,
+};
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -70,15 +74,23 @@ fn report(label: &str, model: EllipticalGaussian, opts: FitOptions, rois: &[f32]
 }
 
 fn bench_fit(c: &mut Criterion) {
+    let sandwich = LsErrorModel::Sandwich;
     let cases = [
-        ("ls_theta0.5", 0.5, Objective::LeastSquares),
-        ("ls_theta0", 0.0, Objective::LeastSquares),
-        ("mle_theta0.5", 0.5, Objective::PoissonMle),
+        ("ls_theta0.5", 0.5, Objective::LeastSquares, sandwich),
+        ("ls_theta0", 0.0, Objective::LeastSquares, sandwich),
+        (
+            "ls_homoscedastic_theta0.5",
+            0.5,
+            Objective::LeastSquares,
+            LsErrorModel::Homoscedastic,
+        ),
+        ("mle_theta0.5", 0.5, Objective::PoissonMle, sandwich),
     ];
-    for (label, theta, objective) in cases {
+    for (label, theta, objective, ls_errors) in cases {
         let model = EllipticalGaussian::new(theta).expect("finite angle");
         let opts = FitOptions {
             objective,
+            ls_errors,
             ..FitOptions::default()
         };
         let mut group = c.benchmark_group(format!("fit_{label}"));

@@ -478,7 +478,8 @@ pub trait FitModel<const N: usize>: Sync {
         }
     }
 
-    /// A starting point computed from the window alone (`window.len() == width·height`, finite values).
+    /// A starting point computed from the window alone (`window.len() == width·height`, finite values;
+    /// other input may give non-finite parameters but must not panic).
     fn initial_guess(&self, window: &[f32], width: usize, height: usize) -> [f64; N];
 
     /// Project parameters onto the model's feasible set in place (e.g. widths ≥ 0.3 px, amplitude > 0,
@@ -489,8 +490,8 @@ pub trait FitModel<const N: usize>: Sync {
     fn position(&self, params: &[f64; N]) -> (f64, f64);
 }
 
-/// Reusable buffers of a [`Fitter`]: pixel grid, data, model values, weights, residuals and the Jacobian
-/// planes. Sized on the first window of a given shape; fitting further windows of that shape allocates
+/// Reusable buffers of a [`Fitter`]: pixel grid, data, model values, weights, residuals, the Jacobian
+/// planes and a second set of planes for the standard errors. Sized on the first window of a given shape; fitting further windows of that shape allocates
 /// nothing.
 #[derive(Debug, Clone, Default)]
 pub struct FitScratch {
@@ -500,6 +501,7 @@ pub struct FitScratch {
     weight: Vec<f64>,
     resid: Vec<f64>,
     jac: Vec<f64>,
+    aux: Vec<f64>,
 }
 
 impl FitScratch {
@@ -519,8 +521,10 @@ impl FitScratch {
             self.weight = vec![0.0; stride];
             self.resid = vec![0.0; stride];
             self.jac = vec![0.0; stride * n_params];
+            self.aux = vec![0.0; stride * n_params];
         } else if self.jac.len() != self.grid.stride() * n_params {
             self.jac = vec![0.0; self.grid.stride() * n_params];
+            self.aux = vec![0.0; self.grid.stride() * n_params];
         }
     }
 }
@@ -665,46 +669,48 @@ fn evaluate<M: FitModel<N>, const N: usize>(
 }
 
 /// Sandwich (HC2) standard errors of a least-squares fit from the scratch buffers at the result: `h` is
-/// `JᵀJ`, `s.jac` holds `J`, `s.resid` holds `r` (both zero past the window).
+/// `JᵀJ`, `s.jac` holds `J`, `s.resid` holds `r` (both zero past the window). Overwrites `s.aux`.
 ///
 /// `se_k² = Σᵢ wᵢ tₖᵢ²` with the influence `tᵢ = (JᵀJ)⁻¹Jᵢ`, leverage `hᵢ = Jᵢᵀtᵢ` and
-/// `wᵢ = rᵢ²/(1 − hᵢ)`, i.e. the diagonal of `(JᵀJ)⁻¹ (Σ wᵢ JᵢJᵢᵀ) (JᵀJ)⁻¹`, in one pass over the pixels.
-/// (Computing the leverages by forward substitution and the meat by dot products was tried: more
-/// instructions with SSE2.)
-fn sandwich_std_errors<const N: usize>(s: &FitScratch, h: &[[f64; N]; N]) -> Option<[f64; N]> {
-    const L: usize = 2;
+/// `wᵢ = rᵢ²/(1 − hᵢ)`, i.e. the diagonal of `(JᵀJ)⁻¹ (Σ wᵢ JᵢJᵢᵀ) (JᵀJ)⁻¹`. One pass over the pixels writes
+/// `wᵢ tₖᵢ²` into `N` planes (a loop without reductions, which the compiler vectorises across pixels),
+/// then `N` plane sums.
+fn sandwich_std_errors<const N: usize>(s: &mut FitScratch, h: &[[f64; N]; N]) -> Option<[f64; N]> {
+    let n = s.grid.len();
     let stride = s.grid.stride();
     let inv = linalg::inverse(h)?;
-    let rs = s.resid[..stride].as_chunks::<L>().0;
-    let js: [&[[f64; L]]; N] = std::array::from_fn(|k| {
-        &s.jac[k * stride..(k + 1) * stride].as_chunks::<L>().0[..rs.len()]
-    });
-    let mut acc = [[0.0f64; L]; N];
-    for (c, r) in rs.iter().enumerate() {
-        let j: [[f64; L]; N] = std::array::from_fn(|k| js[k][c]);
-        let mut t = [[0.0f64; L]; N];
+    let jac = &s.jac[..N * stride];
+    let js: [&[f64]; N] = std::array::from_fn(|k| &jac[k * stride..k * stride + n]);
+    let resid = &s.resid[..n];
+    let mut outs = planes::<N>(&mut s.aux, stride, n);
+    for i in 0..n {
+        let j: [f64; N] = std::array::from_fn(|k| js[k][i]);
+        let t: [f64; N] = std::array::from_fn(|k| (0..N).map(|m| inv[k][m] * j[m]).sum());
+        let lev: f64 = (0..N).map(|k| j[k] * t[k]).sum();
+        let w = resid[i] * resid[i] / (1.0 - lev).max(1e-9);
         for k in 0..N {
-            for m in 0..N {
-                for l in 0..L {
-                    t[k][l] += inv[k][m] * j[m][l];
-                }
-            }
-        }
-        let mut lev = [0.0f64; L];
-        for k in 0..N {
-            for l in 0..L {
-                lev[l] += j[k][l] * t[k][l];
-            }
-        }
-        let w: [f64; L] = std::array::from_fn(|l| r[l] * r[l] / (1.0 - lev[l]).max(1e-9));
-        for k in 0..N {
-            for l in 0..L {
-                acc[k][l] += w[l] * t[k][l] * t[k][l];
-            }
+            outs[k][i] = w * t[k] * t[k];
         }
     }
-    Some(acc.map(|a| a.iter().sum::<f64>().sqrt()))
+    let mut se = [0.0; N];
+    for (e, out) in se.iter_mut().zip(outs.iter_mut()) {
+        let mut acc = [0.0f64; 4];
+        let chunks = out.as_chunks::<4>();
+        for c in chunks.0 {
+            for t in 0..4 {
+                acc[t] += c[t];
+            }
+        }
+        let tail: f64 = chunks.1.iter().sum();
+        *e = ((acc[0] + acc[2]) + (acc[1] + acc[3]) + tail).sqrt();
+    }
+    Some(se)
 }
+
+/// Bounds of the Marquardt damping λ (keep it from underflowing to 0 or overflowing in long runs).
+const LAMBDA_MIN: f64 = 1e-15;
+/// See [`LAMBDA_MIN`].
+const LAMBDA_MAX: f64 = 1e15;
 
 /// Largest damping λ at which a step's predicted objective decrease is trusted to declare convergence
 /// without evaluating the step (the damped step is then within ~1 % of the Gauss–Newton step).
@@ -871,7 +877,7 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
                 p = trial;
                 cur = 1 - cur;
                 scratch_at_p = true;
-                lambda *= 0.1;
+                lambda = (lambda * 0.1).max(LAMBDA_MIN);
                 if small_change {
                     status = FitStatus::Converged;
                     break;
@@ -882,7 +888,7 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
                 }
             } else {
                 scratch_at_p = false;
-                lambda *= 10.0;
+                lambda = (lambda * 10.0).min(LAMBDA_MAX);
                 if ok && trial_eval.obj - at_p.obj <= tol * at_p.obj {
                     // The objective is flat to within the tolerance around p.
                     status = FitStatus::Converged;
@@ -983,7 +989,7 @@ where
     M: FitModel<N> + Clone,
 {
     opts.validate()?;
-    let n = size * size;
+    let n = size.checked_mul(size).unwrap_or(0);
     if n == 0 || !rois.len().is_multiple_of(n) {
         return Err(FitError::RoiLength {
             len: rois.len(),
@@ -1122,8 +1128,21 @@ pub(crate) struct SpotMoments {
 }
 
 impl SpotMoments {
-    /// Moments of a finite `width × height` window (`window.len() == width·height ≥ 1`).
+    /// Moments of a finite `width × height` window (`window.len() == width·height ≥ 1`); all NaN if the
+    /// size does not match (never panics).
     pub(crate) fn of(window: &[f32], width: usize, height: usize) -> Self {
+        if width == 0 || height == 0 || width.checked_mul(height) != Some(window.len()) {
+            return Self {
+                x: f64::NAN,
+                y: f64::NAN,
+                amplitude: f64::NAN,
+                background: f64::NAN,
+                mxx: f64::NAN,
+                myy: f64::NAN,
+                mxy: f64::NAN,
+                mass: f64::NAN,
+            };
+        }
         // Pass 1: peak, total, and the background = mean of the border ring (the whole window if it is
         // thinner than 3 px).
         let mut peak = f32::NEG_INFINITY;

@@ -467,6 +467,11 @@ fn invalid_input_is_a_status_not_a_panic() {
             f.fit(&good, 9, 9, Some(&init)).status,
             FitStatus::InvalidInput
         );
+        // The models' own guesses do not panic on inconsistent sizes either.
+        assert!(model.initial_guess(&good, 0, 0)[0].is_nan());
+        assert!(model.initial_guess(&good, 5, 5)[0].is_nan());
+        assert!(SymmetricGaussian.initial_guess(&[], 3, 3)[0].is_nan());
+        assert!(EllipticalGaussianFreeTheta.initial_guess(&good, 81, 0)[0].is_nan());
         // The fitter is still usable afterwards.
         let r = f.fit(&good, 9, 9, None);
         assert_eq!(r.status, FitStatus::Converged);
@@ -643,6 +648,10 @@ fn batch_matches_sequential_fits() {
         Err(FitError::RoiLength { .. })
     ));
     assert!(matches!(
+        fit_batch(&model, &FitOptions::default(), &rois, usize::MAX, 1),
+        Err(FitError::RoiLength { .. })
+    ));
+    assert!(matches!(
         fit_batch_with_init(&model, &FitOptions::default(), &rois, size, &inits[..5], 1),
         Err(FitError::InitCount { .. })
     ));
@@ -661,5 +670,52 @@ fn fitter_handles_changing_window_sizes() {
         let r = f.fit(&render(&model, &truth, w, h), w, h, None);
         assert_eq!(r.status, FitStatus::Converged, "{w}×{h}");
         assert!((r.params[0] - truth[0]).abs() < 1e-6 && (r.params[1] - truth[1]).abs() < 1e-6);
+    }
+}
+
+/// The default tolerance stops within a small fraction of the statistical error of the exact optimum
+/// (found with a much tighter tolerance), for both objectives; and needs few iterations.
+#[test]
+fn default_tolerance_stops_close_to_the_optimum() {
+    let model = EllipticalGaussian::new(0.5).unwrap();
+    let a = amplitude(2000.0, 1.3, 1.3);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for objective in [Objective::LeastSquares, Objective::PoissonMle] {
+        let loose = FitOptions {
+            objective,
+            ..FitOptions::default()
+        };
+        let tight = FitOptions {
+            objective,
+            tolerance: 1e-14,
+            max_iterations: 200,
+            ..FitOptions::default()
+        };
+        let mut f_loose = Fitter::new(model, loose).unwrap();
+        let mut f_tight = Fitter::new(model, tight).unwrap();
+        let (mut worst, mut iters) = (0.0f64, 0u32);
+        for _ in 0..300 {
+            let truth = [
+                4.5 + rng.gen_range(-0.5..0.5),
+                4.5 + rng.gen_range(-0.5..0.5),
+                1.3,
+                1.3,
+                a,
+                10.0,
+            ];
+            let win = render_poisson(&model, &truth, 9, &mut rng);
+            let r = f_loose.fit(&win, 9, 9, None);
+            let t = f_tight.fit(&win, 9, 9, None);
+            assert_eq!(r.status, FitStatus::Converged);
+            assert!(t.status == FitStatus::Converged, "{t:?}");
+            for k in 0..2 {
+                worst = worst.max((r.params[k] - t.params[k]).abs() / t.std_errors[k]);
+            }
+            iters += r.iterations;
+        }
+        let mean_iters = f64::from(iters) / 300.0;
+        eprintln!("{objective:?}: worst |Δx|/se = {worst:e}, mean iterations {mean_iters}");
+        assert!(worst < 0.02, "{objective:?}: {worst}");
+        assert!(mean_iters < 6.0, "{objective:?}: {mean_iters}");
     }
 }
