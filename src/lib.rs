@@ -10,6 +10,7 @@
 //! name says `_px`; intensities in photoelectrons; angles in radians in code.
 #![deny(missing_docs)]
 
+pub mod calibrate;
 pub mod camera;
 pub mod crlb;
 pub mod deconvolve;
@@ -17,6 +18,7 @@ pub mod detect;
 pub mod fit;
 pub mod geometry;
 pub mod pair;
+pub mod profile;
 pub mod psf;
 pub mod register;
 pub mod render;

@@ -91,6 +91,210 @@ impl Poly {
     }
 }
 
+/// A least-squares cubic B-spline on uniform knots over `[lo, hi]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BSpline {
+    /// Start of the knot range.
+    pub lo: f64,
+    /// Knot spacing.
+    pub h: f64,
+    /// Number of knot intervals.
+    pub intervals: usize,
+    /// Coefficients (`intervals + 3`).
+    pub coeffs: Vec<f64>,
+}
+
+impl BSpline {
+    fn basis(&self, x: f64) -> (usize, [f64; 4], [f64; 4]) {
+        let t = ((x - self.lo) / self.h).clamp(0.0, self.intervals as f64);
+        let j = (t.floor() as usize).min(self.intervals - 1);
+        let u = t - j as f64;
+        let (u2, u3) = (u * u, u * u * u);
+        let b = [
+            (1.0 - u).powi(3) / 6.0,
+            (3.0 * u3 - 6.0 * u2 + 4.0) / 6.0,
+            (-3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0) / 6.0,
+            u3 / 6.0,
+        ];
+        let d = [
+            -(1.0 - u).powi(2) / 2.0,
+            (9.0 * u2 - 12.0 * u) / 6.0,
+            (-9.0 * u2 + 6.0 * u + 3.0) / 6.0,
+            u2 / 2.0,
+        ];
+        (j, b, d)
+    }
+
+    /// Value at `x` (clamped to the knot range).
+    pub fn eval(&self, x: f64) -> f64 {
+        let (j, b, _) = self.basis(x);
+        (0..4).map(|k| self.coeffs[j + k] * b[k]).sum()
+    }
+
+    /// Derivative at `x`.
+    pub fn deriv(&self, x: f64) -> f64 {
+        let (j, _, d) = self.basis(x);
+        (0..4).map(|k| self.coeffs[j + k] * d[k]).sum::<f64>() / self.h
+    }
+
+    /// Least-squares fit with knots about every `spacing` over the data range; `None` if under-determined.
+    pub fn fit(x: &[f64], y: &[f64], spacing: f64) -> Option<BSpline> {
+        let n = x.len();
+        if n != y.len() || spacing.is_nan() || spacing <= 0.0 {
+            return None;
+        }
+        let (lo, hi) = x
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        if !(lo.is_finite() && hi > lo) {
+            return None;
+        }
+        let intervals = (((hi - lo) / spacing).round() as usize).max(1);
+        let m = intervals + 3;
+        if n < m + 2 {
+            return None;
+        }
+        let mut sp = BSpline {
+            lo,
+            h: (hi - lo) / intervals as f64,
+            intervals,
+            coeffs: vec![0.0; m],
+        };
+        let mut a = DMatrix::zeros(n, m);
+        let b = DVector::from_column_slice(y);
+        for i in 0..n {
+            let (j, bb, _) = sp.basis(x[i]);
+            for k in 0..4 {
+                a[(i, j + k)] = bb[k];
+            }
+        }
+        let sol = a.svd(true, true).solve(&b, 1e-12).ok()?;
+        sp.coeffs = sol.iter().copied().collect();
+        if sp.coeffs.iter().any(|c| !c.is_finite()) {
+            return None;
+        }
+        Some(sp)
+    }
+}
+
+/// A smooth 1D curve: polynomial or B-spline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Curve {
+    /// Polynomial.
+    Poly(Poly),
+    /// Cubic B-spline.
+    Spline(BSpline),
+}
+
+/// How a [`Curve`] is fitted.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", content = "value", rename_all = "snake_case")]
+pub enum CurveSpec {
+    /// Polynomial of this degree.
+    Poly(usize),
+    /// Cubic B-spline with about this knot spacing (same unit as x).
+    Spline(f64),
+}
+
+impl Curve {
+    /// Value at `x`.
+    pub fn eval(&self, x: f64) -> f64 {
+        match self {
+            Curve::Poly(p) => p.eval(x),
+            Curve::Spline(s) => s.eval(x),
+        }
+    }
+
+    /// Derivative at `x`.
+    pub fn deriv(&self, x: f64) -> f64 {
+        match self {
+            Curve::Poly(p) => p.deriv(x),
+            Curve::Spline(s) => s.deriv(x),
+        }
+    }
+
+    /// Fit by `spec`.
+    pub fn fit(x: &[f64], y: &[f64], spec: CurveSpec) -> Option<Curve> {
+        match spec {
+            CurveSpec::Poly(d) => Poly::fit(x, y, None, d).map(Curve::Poly),
+            CurveSpec::Spline(h) => BSpline::fit(x, y, h).map(Curve::Spline),
+        }
+    }
+
+    /// Add a constant.
+    pub fn offset(&mut self, c: f64) {
+        match self {
+            Curve::Poly(p) => p.coeffs[0] += c,
+            // B-spline bases sum to one: a constant shifts every coefficient.
+            Curve::Spline(s) => s.coeffs.iter_mut().for_each(|v| *v += c),
+        }
+    }
+
+    /// Short description, e.g. `poly(3)` or `spline(500)`.
+    pub fn describe(&self) -> String {
+        match self {
+            Curve::Poly(p) => format!("polynomial, degree {}", p.degree()),
+            Curve::Spline(s) => format!("cubic B-spline, knots every {:.0}", s.h),
+        }
+    }
+
+    /// The spec that reproduces this curve's kind on other data.
+    pub fn spec(&self) -> CurveSpec {
+        match self {
+            Curve::Poly(p) => CurveSpec::Poly(p.degree()),
+            Curve::Spline(s) => CurveSpec::Spline(s.h),
+        }
+    }
+}
+
+/// Choose among curve specs by `folds`-fold interleaved cross-validation; returns (spec, CV rms). Simpler
+/// candidates (earlier in the list) win unless a later one is better by more than 2 %.
+pub fn select_curve(
+    x: &[f64],
+    y: &[f64],
+    specs: &[CurveSpec],
+    folds: usize,
+) -> Option<(CurveSpec, f64)> {
+    let n = x.len();
+    let folds = folds.max(2).min(n.max(2));
+    let mut best: Option<(CurveSpec, f64)> = None;
+    for &spec in specs {
+        let mut ss = 0.0;
+        let mut cnt = 0usize;
+        let mut ok = true;
+        for f in 0..folds {
+            let (mut xt, mut yt) = (Vec::new(), Vec::new());
+            for i in 0..n {
+                if i % folds != f {
+                    xt.push(x[i]);
+                    yt.push(y[i]);
+                }
+            }
+            let Some(c) = Curve::fit(&xt, &yt, spec) else {
+                ok = false;
+                break;
+            };
+            for i in (f..n).step_by(folds) {
+                let r = c.eval(x[i]) - y[i];
+                ss += r * r;
+                cnt += 1;
+            }
+        }
+        if !ok || cnt == 0 {
+            continue;
+        }
+        let rms = (ss / cnt as f64).sqrt();
+        match best {
+            Some((_, b)) if rms >= 0.98 * b => {}
+            _ => best = Some((spec, rms)),
+        }
+    }
+    best
+}
+
 /// Choose a polynomial degree in `degrees` by `folds`-fold cross-validation (interleaved folds over the sample
 /// order); returns (degree, CV rms residual). `None` if no degree could be fitted.
 pub fn select_degree(
@@ -141,7 +345,7 @@ pub fn select_degree(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ZTable {
     /// Disparity as a function of depth, `d(z)` (nm → nm).
-    pub poly: Poly,
+    pub curve: Curve,
     /// Usable depth range `[lo, hi]` (nm) where `d(z)` is monotone increasing.
     pub z_range_nm: (f64, f64),
     /// Fine depth grid (nm) over the range.
@@ -165,7 +369,7 @@ pub struct ZLookup {
 
 impl ZTable {
     /// Build a table from `d(z)` restricted to `[lo, hi]`; `None` if `d` is not increasing there.
-    pub fn new(poly: Poly, lo: f64, hi: f64, cv_rms_nm: f64) -> Option<ZTable> {
+    pub fn new(curve: Curve, lo: f64, hi: f64, cv_rms_nm: f64) -> Option<ZTable> {
         if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
             return None;
         }
@@ -173,12 +377,12 @@ impl ZTable {
         let grid_z: Vec<f64> = (0..n)
             .map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64)
             .collect();
-        let grid_d: Vec<f64> = grid_z.iter().map(|&z| poly.eval(z)).collect();
+        let grid_d: Vec<f64> = grid_z.iter().map(|&z| curve.eval(z)).collect();
         if grid_d.windows(2).any(|w| w[1] <= w[0]) {
             return None;
         }
         Some(ZTable {
-            poly,
+            curve,
             z_range_nm: (lo, hi),
             grid_z_nm: grid_z,
             grid_d_nm: grid_d,
@@ -202,45 +406,45 @@ impl ZTable {
             let z = if d_nm <= g[0] { zs[0] } else { zs[last] };
             return ZLookup {
                 z_nm: z,
-                slope: self.poly.deriv(z),
+                slope: self.curve.deriv(z),
                 clamped: true,
             };
         }
         let i = g.partition_point(|&v| v < d_nm).clamp(1, last);
         let t = (d_nm - g[i - 1]) / (g[i] - g[i - 1]);
         let mut z = zs[i - 1] + t * (zs[i] - zs[i - 1]);
-        let s = self.poly.deriv(z);
+        let s = self.curve.deriv(z);
         if s > 0.0 {
-            z -= (self.poly.eval(z) - d_nm) / s;
+            z -= (self.curve.eval(z) - d_nm) / s;
         }
         ZLookup {
             z_nm: z,
-            slope: self.poly.deriv(z),
+            slope: self.curve.deriv(z),
             clamped: false,
         }
     }
 }
 
-/// Fit a disparity table from per-plane mean disparities: degree by cross-validation among `degrees`, then the
-/// largest interval around `z_centre` inside `[z_lo, z_hi]` where the fit is increasing with a slope of at least
-/// `min_slope_frac` of its slope at `z_centre`.
+/// Fit a disparity table from per-plane mean disparities: curve chosen by cross-validation among `specs`, then
+/// the largest interval around `z_centre` inside `[z_lo, z_hi]` where the fit is increasing with a slope of at
+/// least `min_slope_frac` of its slope at `z_centre`.
 pub fn fit_table(
     z: &[f64],
     d: &[f64],
-    degrees: &[usize],
+    specs: &[CurveSpec],
     z_centre: f64,
     z_lo: f64,
     z_hi: f64,
     min_slope_frac: f64,
 ) -> Option<ZTable> {
-    let (deg, cv) = select_degree(z, d, degrees, 5)?;
-    let poly = Poly::fit(z, d, None, deg)?;
-    let s0 = poly.deriv(z_centre);
+    let (spec, cv) = select_curve(z, d, specs, 5)?;
+    let curve = Curve::fit(z, d, spec)?;
+    let s0 = curve.deriv(z_centre);
     if s0.is_nan() || s0 <= 0.0 {
         return None;
     }
     let step = ((z_hi - z_lo) / 2000.0).max(1e-3);
-    let ok = |zz: f64| poly.deriv(zz) >= min_slope_frac * s0;
+    let ok = |zz: f64| curve.deriv(zz) >= min_slope_frac * s0;
     let mut lo = z_centre.clamp(z_lo, z_hi);
     while lo - step >= z_lo && ok(lo - step) {
         lo -= step;
@@ -249,7 +453,22 @@ pub fn fit_table(
     while hi + step <= z_hi && ok(hi + step) {
         hi += step;
     }
-    ZTable::new(poly, lo, hi, cv)
+    ZTable::new(curve, lo, hi, cv)
+}
+
+/// Default candidate curves for the disparity table: the thesis' quadratic, other low-order polynomials, and
+/// cubic B-splines with knots every 4, 2, 1 and 0.5 µm.
+pub fn default_table_specs() -> Vec<CurveSpec> {
+    vec![
+        CurveSpec::Poly(2),
+        CurveSpec::Poly(1),
+        CurveSpec::Poly(3),
+        CurveSpec::Poly(5),
+        CurveSpec::Spline(4000.0),
+        CurveSpec::Spline(2000.0),
+        CurveSpec::Spline(1000.0),
+        CurveSpec::Spline(500.0),
+    ]
 }
 
 /// Per-section disparity tables over the reference channel's field, with global fallback.
@@ -316,9 +535,9 @@ impl SectionTables {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LateralTable {
     /// x translation (px) as a function of z (nm).
-    pub x: Poly,
+    pub x: Curve,
     /// y translation (px) as a function of z (nm).
-    pub y: Poly,
+    pub y: Curve,
     /// Depth of the turning point (nm), where the translation is zero.
     pub turning_point_nm: f64,
 }
@@ -368,7 +587,16 @@ mod tests {
     fn table_inverts_and_clamps() {
         let z: Vec<f64> = (0..201).map(|i| -10000.0 + 100.0 * i as f64).collect();
         let d: Vec<f64> = z.iter().map(|&v| 0.15 * v + 1e-6 * v * v).collect();
-        let t = fit_table(&z, &d, &[1, 2, 3], 0.0, -10000.0, 10000.0, 0.2).unwrap();
+        let t = fit_table(
+            &z,
+            &d,
+            &[CurveSpec::Poly(1), CurveSpec::Poly(2), CurveSpec::Poly(3)],
+            0.0,
+            -10000.0,
+            10000.0,
+            0.2,
+        )
+        .unwrap();
         for &zz in &[-9000.0, -1234.5, 0.0, 7777.0] {
             let r = t.z_of(0.15 * zz + 1e-6 * zz * zz);
             assert!((r.z_nm - zz).abs() < 1e-3 && !r.clamped, "{zz}: {r:?}");
@@ -378,7 +606,7 @@ mod tests {
         // The range stops where the slope falls below 20 % of the central slope: 0.15 + 2e-6 z ≥ 0.03.
         assert!(t.z_range_nm.0 >= -10000.0 - 1e-6);
         let d2: Vec<f64> = z.iter().map(|&v| 0.15 * v + 1.2e-5 * v * v).collect();
-        let t2 = fit_table(&z, &d2, &[2], 0.0, -10000.0, 10000.0, 0.2).unwrap();
+        let t2 = fit_table(&z, &d2, &[CurveSpec::Poly(2)], 0.0, -10000.0, 10000.0, 0.2).unwrap();
         // Slope 0.15 + 2.4e-5 z hits 0.03 at z = −5000.
         assert!(
             (t2.z_range_nm.0 + 5000.0).abs() < 20.0,
@@ -388,11 +616,35 @@ mod tests {
     }
 
     #[test]
+    fn spline_captures_wiggles_and_cv_prefers_it() {
+        // A linear disparity with a ±20 nm ripple of 3.5 µm period (as deconvolution artefacts produce): the
+        // splines must win the cross-validation and follow the ripple to < 2 nm; a cubic cannot.
+        let z: Vec<f64> = (0..201).map(|i| -10000.0 + 100.0 * i as f64).collect();
+        let f = |v: f64| 0.16 * v + 20.0 * (2.0 * std::f64::consts::PI * v / 3500.0).sin();
+        let d: Vec<f64> = z.iter().map(|&v| f(v)).collect();
+        let (spec, cv) = select_curve(&z, &d, &default_table_specs(), 5).unwrap();
+        assert!(
+            matches!(spec, CurveSpec::Spline(h) if h <= 1000.0),
+            "{spec:?}"
+        );
+        assert!(cv < 2.0, "cv {cv}");
+        let c = Curve::fit(&z, &d, spec).unwrap();
+        for &v in &[-8765.0, -123.0, 4321.0] {
+            assert!((c.eval(v) - f(v)).abs() < 2.0);
+            let num = (c.eval(v + 1.0) - c.eval(v - 1.0)) / 2.0;
+            assert!((c.deriv(v) - num).abs() < 1e-6);
+        }
+        let mut c2 = c.clone();
+        c2.offset(5.0);
+        assert!((c2.eval(100.0) - c.eval(100.0) - 5.0).abs() < 1e-9);
+    }
+
+    #[test]
     fn sections_blend_and_fall_back() {
         let z: Vec<f64> = (0..101).map(|i| -5000.0 + 100.0 * i as f64).collect();
         let mk = |off: f64| {
             let d: Vec<f64> = z.iter().map(|&v| 0.2 * v + off).collect();
-            fit_table(&z, &d, &[1], 0.0, -5000.0, 5000.0, 0.2).unwrap()
+            fit_table(&z, &d, &[CurveSpec::Poly(1)], 0.0, -5000.0, 5000.0, 0.2).unwrap()
         };
         let global = mk(0.0);
         let s = SectionTables {

@@ -52,6 +52,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         photons: 50000.0,
         background: 5.0,
         min_separation_px: 16.0,
+        margin_px: 8.0,
         seed: a.seed,
         transform: default_transform(),
     };
@@ -68,6 +69,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         z_min_nm: -8000.0,
         z_max_nm: 8000.0,
         min_separation_px: 12.0,
+        margin_px: 10.0,
         seed: a.seed + 1,
         transform: default_transform(),
     };

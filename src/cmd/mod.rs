@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use ckm::setup::Setup;
 
 mod bench;
+mod calibrate;
 mod crlb;
 mod demo;
 mod simulate;
@@ -34,6 +35,11 @@ pub enum Command {
     Simulate(simulate::SimulateCommand),
     /// Cramér–Rao lower bound of 3D localisation per depth (Poisson data model, thesis §2.5).
     Crlb(crlb::CrlbArgs),
+    /// Calibrate from a through-focus bead stack: PSFs, channel maps, disparity→z and lateral tables.
+    Calibrate(calibrate::CalibrateArgs),
+    /// Inspect calibration profiles.
+    #[command(subcommand)]
+    Calibration(calibrate::CalibrationCommand),
     /// Benchmarks that print throughput (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -45,6 +51,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Simulate(c) => simulate::run(c),
         Command::Crlb(a) => crlb::run(a),
+        Command::Calibrate(a) => calibrate::run(a).map(|_| ()),
+        Command::Calibration(c) => calibrate::run_calibration(c),
         Command::Bench(c) => bench::run(c),
     }
 }

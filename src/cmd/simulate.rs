@@ -94,6 +94,9 @@ pub struct CalibrationArgs {
     /// Minimum distance between beads (px).
     #[arg(long, default_value_t = 16.0, value_parser = finite)]
     pub min_separation_px: f64,
+    /// Keep beads this far inside both channels (px).
+    #[arg(long, default_value_t = 8.0, value_parser = finite)]
+    pub margin_px: f64,
     /// Random seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -136,6 +139,9 @@ pub struct MovieArgs {
     /// Minimum distance between emitters of one frame (px).
     #[arg(long, default_value_t = 12.0, value_parser = finite)]
     pub min_separation_px: f64,
+    /// Keep emitters this far inside both channels (px).
+    #[arg(long, default_value_t = 10.0, value_parser = finite)]
+    pub margin_px: f64,
     /// Random seed.
     #[arg(long, default_value_t = 2)]
     pub seed: u64,
@@ -169,8 +175,8 @@ pub fn calibration(setup: &Setup, a: &CalibrationArgs) -> Result<Simulated> {
         photons: a.photons,
         background: a.background,
         min_separation_px: a.min_separation_px,
+        margin_px: a.margin_px,
         seed: a.seed,
-        ..CalibrationSim::default()
     };
     ensure_dir(&a.out)?;
     let t = a.transform.build(setup, a.channel_px);
@@ -207,8 +213,8 @@ pub fn movie(setup: &Setup, a: &MovieArgs) -> Result<Simulated> {
         z_min_nm: a.z_min_nm,
         z_max_nm: a.z_max_nm,
         min_separation_px: a.min_separation_px,
+        margin_px: a.margin_px,
         seed: a.seed,
-        ..MovieSim::default()
     };
     ensure_dir(&a.out)?;
     let t = a.transform.build(setup, a.channel_px);
