@@ -17,6 +17,7 @@ pub mod deconvolve;
 pub mod detect;
 pub mod fit;
 pub mod geometry;
+pub mod localize;
 pub mod pair;
 pub mod profile;
 pub mod psf;

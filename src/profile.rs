@@ -92,24 +92,33 @@ pub struct CalibrationSummary {
     /// Turning points (focus) of the first and second channel (nm, calibration z).
     pub channel_focus_nm: [f64; 2],
     /// Nominal focus: mean of the two turning points (thesis Eq. 4.3) (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub nominal_focus_nm: f64,
     /// Measured focus offset between the channels, second − first (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub focus_separation_nm: f64,
     /// |d disparity / d z| at the nominal focus (nm per nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub responsivity_nm_per_nm: f64,
     /// The same in camera pixels per µm of depth.
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub responsivity_px_per_um: f64,
     /// Depth range where the disparity table is monotone and reliable (nm).
     pub usable_z_range_nm: [f64; 2],
     /// Per-plane re-localisation rms error of the focus channel map (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub map_residual_nm: f64,
     /// Leave-one-out rms error of the piecewise-affine map on interior beads (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub map_loo_residual_nm: f64,
     /// The same leave-one-out test with a single global affine (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub affine_loo_residual_nm: f64,
     /// Rms z error of the tables on the calibration beads over the usable range (nm).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub lut_residual_nm: f64,
     /// Slope of table z versus stage z on the calibration beads.
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub lut_slope: f64,
     /// Kind of curve of the global disparity table (chosen by cross-validation).
     pub z_table_curve: String,
@@ -161,8 +170,10 @@ pub struct PrecisionModel {
     /// Scale of the reported x, y errors per channel (measured/reported), from consecutive-plane differences.
     pub lateral_scale: [f64; 2],
     /// Scale of the propagated disparity error (measured/reported).
+    #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub disparity_scale: f64,
     /// Per plane: measured lateral precision of each channel's corrected position (px), NaN where unknown.
+    #[serde(deserialize_with = "crate::util::nan_serde::vec2_f64")]
     pub lateral_sigma_px: [Vec<f64>; 2],
 }
 
@@ -204,6 +215,7 @@ pub struct Profile {
     /// Fixed orientation θ (rad) of the deconvolved spots per channel.
     pub fit_theta_rad: [f64; 2],
     /// Median fitted widths (σx, σy px) per plane per channel; NaN where unknown.
+    #[serde(deserialize_with = "crate::util::nan_serde::vec2_pair_f64")]
     pub widths_px: [Vec<(f64, f64)>; 2],
     /// Precision model.
     pub precision: PrecisionModel,

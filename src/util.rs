@@ -59,6 +59,44 @@ pub fn sha256_file(path: &Path) -> std::io::Result<String> {
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
+/// Serde helpers for values that may be NaN: serde_json writes NaN as `null`; these read `null` back as NaN.
+pub mod nan_serde {
+    use serde::{Deserialize, Deserializer};
+
+    /// `f64` or `null` (→ NaN).
+    pub fn f64<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    /// `[f64 | null]`.
+    pub fn vec_f64<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<Option<f64>>::deserialize(d)?
+            .into_iter()
+            .map(|v| v.unwrap_or(f64::NAN))
+            .collect())
+    }
+
+    /// Two arrays of `f64 | null`.
+    pub fn vec2_f64<'de, D: Deserializer<'de>>(d: D) -> Result<[Vec<f64>; 2], D::Error> {
+        let [a, b] = <[Vec<Option<f64>>; 2]>::deserialize(d)?;
+        let f = |v: Vec<Option<f64>>| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect();
+        Ok([f(a), f(b)])
+    }
+
+    /// Two arrays of pairs of `f64 | null`.
+    pub fn vec2_pair_f64<'de, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<[Vec<(f64, f64)>; 2], D::Error> {
+        let [a, b] = <[Vec<(Option<f64>, Option<f64>)>; 2]>::deserialize(d)?;
+        let f = |v: Vec<(Option<f64>, Option<f64>)>| {
+            v.into_iter()
+                .map(|(x, y)| (x.unwrap_or(f64::NAN), y.unwrap_or(f64::NAN)))
+                .collect()
+        };
+        Ok([f(a), f(b)])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

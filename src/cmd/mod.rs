@@ -11,6 +11,8 @@ mod bench;
 mod calibrate;
 mod crlb;
 mod demo;
+mod localize;
+mod score;
 mod simulate;
 
 /// CKM: 3D localisation for biplane cubic-phase-mask microscopy (complementary kernel matching).
@@ -37,6 +39,12 @@ pub enum Command {
     Crlb(crlb::CrlbArgs),
     /// Calibrate from a through-focus bead stack: PSFs, channel maps, disparity→z and lateral tables.
     Calibrate(calibrate::CalibrateArgs),
+    /// Localise emitters in 3D in frame stacks with a calibration profile.
+    Localize(localize::LocalizeArgs),
+    /// Score localisations against ground truth (SMLM Challenge 2016 metrics).
+    Score(score::ScoreArgs),
+    /// Render a super-resolution image (PNG) coloured by z.
+    Render(score::RenderArgs),
     /// Inspect calibration profiles.
     #[command(subcommand)]
     Calibration(calibrate::CalibrationCommand),
@@ -53,6 +61,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Crlb(a) => crlb::run(a),
         Command::Calibrate(a) => calibrate::run(a).map(|_| ()),
         Command::Calibration(c) => calibrate::run_calibration(c),
+        Command::Localize(a) => localize::run_cli(a).map(|_| ()),
+        Command::Score(a) => score::run(a),
+        Command::Render(a) => score::run_render(a),
         Command::Bench(c) => bench::run(c),
     }
 }

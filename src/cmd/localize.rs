@@ -1,0 +1,320 @@
+//! `ckm localize`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use serde_json::json;
+
+use ckm::localize::{
+    run, FrameResult, LateralMode, LocalizeError, LocalizeParams, Localizer, RunStats,
+};
+use ckm::profile::Profile;
+use ckm::table::{CsvWriter, LocTable, Localization, TableFormat};
+use ckm::tiff_io::{FrameSource, MultiFileReader};
+
+use super::finite;
+
+/// Output format of the localisation table.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FormatArg {
+    /// ThunderSTORM CSV (frames 1-based) plus a `<out>.json` metadata sidecar.
+    Csv,
+    /// JSON `{columns, units, rows, metadata}` (frames 0-based).
+    Json,
+    /// One JSON object per localisation (frames 0-based) plus a `<out>.json` sidecar.
+    Ndjson,
+}
+
+/// Lateral combination of the channels.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LateralArg {
+    /// Variance-minimising weighted mean of both corrected channels.
+    Weighted,
+    /// Plain mean of both corrected channels (thesis).
+    Average,
+    /// Reference channel only.
+    Reference,
+}
+
+/// Options of `ckm localize`.
+#[derive(Args, Debug, Clone)]
+pub struct LocalizeArgs {
+    /// Frames to localise: one or more TIFF files (multi-page, BigTIFF, u8/u16/u32/f32), read in order.
+    #[arg(value_name = "MOVIE.tif", required = true)]
+    pub movie: Vec<PathBuf>,
+    /// Calibration profile directory (from `ckm calibrate`).
+    #[arg(long, value_name = "CALDIR")]
+    pub calibration: PathBuf,
+    /// Output table.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Output format (default: from the extension of --out, else csv).
+    #[arg(long, value_enum)]
+    pub format: Option<FormatArg>,
+    /// Frames to process, 1-based inclusive `A:B` (either side may be empty).
+    #[arg(long, value_parser = parse_range)]
+    pub frames: Option<(usize, usize)>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Report z relative to the calibrated nominal focus.
+    #[arg(long)]
+    pub z_relative_to_focus: bool,
+    /// Detection threshold on deconvolved frames (robust σ).
+    #[arg(long, default_value_t = 6.0, value_parser = finite)]
+    pub threshold_sigma: f64,
+    /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
+    #[arg(long, default_value_t = 1.5, value_parser = finite)]
+    pub pair_max_px: f64,
+    /// Lateral combination of the two channels.
+    #[arg(long, value_enum, default_value_t = LateralArg::Weighted)]
+    pub lateral: LateralArg,
+}
+
+/// Parse `A:B` (1-based inclusive) into a 0-based half-open range.
+fn parse_range(s: &str) -> Result<(usize, usize), String> {
+    let (a, b) = s
+        .split_once(':')
+        .ok_or_else(|| format!("expected A:B, got {s:?}"))?;
+    let a: usize = if a.trim().is_empty() {
+        1
+    } else {
+        a.trim().parse().map_err(|_| format!("bad start {a:?}"))?
+    };
+    let b: usize = if b.trim().is_empty() {
+        usize::MAX
+    } else {
+        b.trim().parse().map_err(|_| format!("bad end {b:?}"))?
+    };
+    if a == 0 || b < a {
+        return Err(format!("frames are 1-based and A ≤ B, got {s:?}"));
+    }
+    Ok((a - 1, b))
+}
+
+fn format_of(a: &LocalizeArgs) -> FormatArg {
+    a.format
+        .unwrap_or_else(|| match TableFormat::from_path(&a.out) {
+            Some(TableFormat::Json) => FormatArg::Json,
+            Some(TableFormat::Ndjson) => FormatArg::Ndjson,
+            _ => FormatArg::Csv,
+        })
+}
+
+/// Metadata of a run (the CSV sidecar, embedded in JSON output).
+pub fn metadata(
+    profile: &Profile,
+    params: &LocalizeParams,
+    inputs: &[PathBuf],
+    stats: &RunStats,
+) -> serde_json::Value {
+    json!({
+        "ckm_version": env!("CARGO_PKG_VERSION"),
+        "calibration_id": profile.summary.id,
+        "calibration_source_sha256": profile.source_sha256,
+        "setup": serde_json::to_value(&profile.setup).unwrap_or_default(),
+        "inputs": inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "params": params,
+        "counts": stats.totals,
+        "unpaired_per_frame": stats.unpaired_per_frame,
+        "seconds": stats.seconds,
+        "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
+        "status_codes": {"0": "converged", "1": "a fit hit the iteration limit", "5": "z clamped to the calibrated range", "6": "outside the channel map triangulation (affine used)"},
+        "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
+        "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
+    })
+}
+
+/// Streaming writer into a temporary file next to the output; renamed into place only on success.
+struct Out {
+    tmp: tempfile::NamedTempFile,
+    format: FormatArg,
+    csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
+    json_rows: Vec<Localization>,
+    id: u64,
+}
+
+impl Out {
+    fn new(path: &Path, format: FormatArg) -> Result<Self> {
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let tmp = tempfile::Builder::new()
+            .prefix(".ckm-locs-")
+            .tempfile_in(&dir)
+            .with_context(|| format!("creating a temporary file in {}", dir.display()))?;
+        let mut csv = None;
+        if format == FormatArg::Csv {
+            let f = tmp.reopen()?;
+            let mut w = CsvWriter::new(std::io::BufWriter::new(f));
+            w.write_header()?;
+            csv = Some(w);
+        }
+        Ok(Self {
+            tmp,
+            format,
+            csv,
+            json_rows: Vec::new(),
+            id: 0,
+        })
+    }
+
+    fn push(&mut self, r: &FrameResult) -> Result<()> {
+        for l in &r.locs {
+            self.id += 1;
+            match self.format {
+                FormatArg::Csv => {
+                    if let Some(w) = self.csv.as_mut() {
+                        w.write_row(l, self.id)?;
+                    }
+                }
+                FormatArg::Ndjson => {
+                    let mut v = serde_json::to_value(l)?;
+                    if let Some(o) = v.as_object_mut() {
+                        o.insert("id".into(), json!(self.id));
+                    }
+                    writeln!(self.tmp.as_file_mut(), "{v}")?;
+                }
+                FormatArg::Json => self.json_rows.push(l.clone()),
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(mut self, path: &Path, meta: serde_json::Value) -> Result<()> {
+        match self.format {
+            FormatArg::Csv => {
+                if let Some(w) = self.csv.take() {
+                    let mut inner = w.into_inner()?;
+                    inner.flush()?;
+                }
+            }
+            FormatArg::Ndjson => self.tmp.as_file_mut().flush()?,
+            FormatArg::Json => {
+                let table = LocTable {
+                    rows: std::mem::take(&mut self.json_rows),
+                    metadata: meta.clone(),
+                };
+                let f = self.tmp.reopen()?;
+                let mut w = std::io::BufWriter::new(f);
+                ckm::table::write_json(&table, &mut w)?;
+                w.flush()?;
+            }
+        }
+        self.tmp.as_file().sync_all()?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            self.tmp
+                .as_file()
+                .set_permissions(std::fs::Permissions::from_mode(0o644))?;
+        }
+        self.tmp
+            .persist(path)
+            .map_err(|e| e.error)
+            .with_context(|| format!("writing {}", path.display()))?;
+        if self.format != FormatArg::Json {
+            let side = sidecar(path);
+            let text = serde_json::to_string_pretty(&meta)?;
+            ckm::util::write_atomic(&side, text.as_bytes())
+                .with_context(|| format!("writing {}", side.display()))?;
+        }
+        Ok(())
+    }
+}
+
+/// `<out>.json` next to a CSV/NDJSON table.
+pub fn sidecar(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_os_string();
+    s.push(".json");
+    PathBuf::from(s)
+}
+
+/// Run `ckm localize`; returns the run statistics.
+pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
+    if let Some(t) = a.threads {
+        if t == 0 {
+            bail!("--threads must be ≥ 1");
+        }
+        // The global pool can be configured once; a second call (tests) keeps the first setting.
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global();
+    }
+    let profile = Profile::load(&a.calibration)?;
+    let params = LocalizeParams {
+        threshold_sigma: a.threshold_sigma,
+        pair_max_perp_px: a.pair_max_px,
+        z_relative_to_focus: a.z_relative_to_focus,
+        lateral: match a.lateral {
+            LateralArg::Weighted => LateralMode::Weighted,
+            LateralArg::Average => LateralMode::Average,
+            LateralArg::Reference => LateralMode::Reference,
+        },
+        ..LocalizeParams::default()
+    };
+    let loc = Localizer::new(&profile, &params)?;
+    let mut source = MultiFileReader::open(&a.movie)?;
+    let total = a
+        .movie
+        .iter()
+        .map(|p| ckm::tiff_io::count_frames(p).unwrap_or(0))
+        .sum::<usize>();
+    let (first, end) = a.frames.unwrap_or((0, usize::MAX));
+    let n = end.min(total).saturating_sub(first);
+    let format = format_of(&a);
+    let mut out = Out::new(&a.out, format)?;
+    let pb = super::progress(n as u64, "localize");
+    let mut sink_err: Option<anyhow::Error> = None;
+    let res = run(
+        &loc,
+        &mut source as &mut dyn FrameSource,
+        a.frames,
+        &mut |_, r| {
+            out.push(&r).map_err(|e| {
+                let msg = e.to_string();
+                sink_err = Some(e);
+                LocalizeError::Sink(msg)
+            })
+        },
+        &|d| pb.set_position(d as u64),
+        &|| false,
+    );
+    pb.finish_and_clear();
+    let stats = match res {
+        Ok(s) => s,
+        Err(e) => {
+            // The temporary output is removed when `out` is dropped: no partial file is left behind.
+            if let Some(se) = sink_err {
+                return Err(se);
+            }
+            return Err(e.into());
+        }
+    };
+    let meta = metadata(&profile, &params, &a.movie, &stats);
+    out.finish(&a.out, meta)?;
+    let t = &stats.totals;
+    eprintln!(
+        "{} localisations from {} frames in {:.2} s ({:.1} frames/s); detections {}/{}, pairs {}, unpaired {}/{}, \
+         fits converged {} (max-iter {}, failed {}), z clamped {} → {}",
+        t.localizations,
+        t.frames,
+        stats.seconds,
+        t.frames as f64 / stats.seconds.max(1e-9),
+        t.detections[0],
+        t.detections[1],
+        t.pairs,
+        t.unpaired[0],
+        t.unpaired[1],
+        t.fits_by_status[0],
+        t.fits_by_status[1],
+        t.fits_by_status[2] + t.fits_by_status[3] + t.fits_by_status[4],
+        t.z_clamped,
+        a.out.display()
+    );
+    Ok(stats)
+}

@@ -1,0 +1,721 @@
+//! Point localisation (thesis §2.6.2, §2.7.2, §4.4): deconvolve → detect → pair → fit → disparity → z → x, y.
+//!
+//! Per frame and channel: photoelectrons from the setup's camera; **Wiener deconvolution** with the channel's
+//! in-focus PSF from the calibration (same NSR as the calibration, so the disparity tables apply);
+//! **detection** (robust background/noise, threshold, local maxima, weighted centroid); **pairing**: a
+//! channel-1 detection `q₁` and a channel-2 detection `q₂` are candidates when `q₂ − F(q₁)` (F the focus
+//! channel map) lies within `pair_max_perp_px` of the calibrated disparity segment (direction `u`, extent the
+//! usable z range), then mutual-best assignment; **fit**: elliptical Gaussian with the calibrated orientation
+//! by Levenberg–Marquardt on each deconvolved channel (unweighted least squares, thesis Eq. 2.87);
+//! **z** from the signed disparity `u·(p₂ − F(p₁))` through the per-section tables; **x, y** from each channel
+//! with the cubic translation removed (lateral tables, referred to the reference channel at its turning point)
+//! and combined with the variance-minimising weight.
+//!
+//! **Uncertainties**: the fitter's position errors, scaled by the calibration's precision model, are propagated
+//! through the whole chain (disparity → z → lateral correction → combination) with a numerical Jacobian, so
+//! `uncertainty_x/y/z` include the coupling between z error and lateral correction (thesis Eq. 4.14 is the
+//! z part).
+//!
+//! Status codes of the `status` column: 0 converged; 1 a fit hit the iteration limit; 5 disparity outside
+//! the calibrated range (z clamped to the range end); 6 emitter outside the channel map's triangulation
+//! (global affine used). Fits that failed (singular, out of window, invalid) produce no row; they are counted
+//! in [`FrameStats`].
+
+// Per-channel arrays ([0] = reference channel, [1] = second) are indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use ndarray::{Array2, ArrayView2};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::camera::Camera;
+use crate::deconvolve::Wiener;
+use crate::detect::{Candidate, DetectParams, Detector};
+use crate::fit::{EllipticalGaussian, FitOptions, FitStatus, Fitter};
+use crate::geometry::{Affine2, Rect};
+use crate::profile::Profile;
+use crate::register::PiecewiseAffine;
+use crate::table::Localization;
+use crate::tiff_io::FrameSource;
+use crate::zcal::ZLookup;
+
+/// Errors of localisation.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LocalizeError {
+    /// Invalid option or input.
+    #[error("{0}")]
+    Input(String),
+    /// The calibration profile cannot be used.
+    #[error("calibration: {0}")]
+    Profile(String),
+    /// Reading frames failed.
+    #[error("reading frames: {0}")]
+    Read(String),
+    /// The consumer of the results failed (e.g. writing the output).
+    #[error("{0}")]
+    Sink(String),
+    /// The run was cancelled.
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// How the reported lateral position combines the two channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LateralMode {
+    /// Variance-minimising weighted mean of both corrected channels (default).
+    Weighted,
+    /// Plain mean of both corrected channels (thesis).
+    Average,
+    /// Only the reference channel.
+    Reference,
+}
+
+/// Options of localisation.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct LocalizeParams {
+    /// Detection threshold on the deconvolved image (robust σ above background).
+    pub threshold_sigma: f64,
+    /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
+    pub pair_max_perp_px: f64,
+    /// Allowance (nm of disparity) beyond the table's range when pairing.
+    pub pair_margin_nm: f64,
+    /// Report z relative to the calibrated nominal focus instead of the stack's axial coordinates.
+    pub z_relative_to_focus: bool,
+    /// Lateral combination.
+    pub lateral: LateralMode,
+    /// Fit iteration limit.
+    pub max_iterations: u32,
+}
+
+impl Default for LocalizeParams {
+    fn default() -> Self {
+        Self {
+            threshold_sigma: 6.0,
+            pair_max_perp_px: 1.5,
+            pair_margin_nm: 300.0,
+            z_relative_to_focus: false,
+            lateral: LateralMode::Weighted,
+            max_iterations: 30,
+        }
+    }
+}
+
+impl LocalizeParams {
+    /// Validate ranges.
+    ///
+    /// # Errors
+    /// Non-finite or out-of-range values, naming the option.
+    pub fn validate(&self) -> Result<(), LocalizeError> {
+        let bad = |n: &str, v: f64| {
+            Err(LocalizeError::Input(format!(
+                "{n} must be finite and > 0, got {v}"
+            )))
+        };
+        if !(self.threshold_sigma.is_finite() && self.threshold_sigma > 0.0) {
+            return bad("--threshold-sigma", self.threshold_sigma);
+        }
+        if !(self.pair_max_perp_px.is_finite() && self.pair_max_perp_px > 0.0) {
+            return bad("--pair-max-px", self.pair_max_perp_px);
+        }
+        if !(self.pair_margin_nm.is_finite() && self.pair_margin_nm >= 0.0) {
+            return bad("--pair-margin-nm", self.pair_margin_nm);
+        }
+        if self.max_iterations == 0 {
+            return Err(LocalizeError::Input("--max-iterations must be ≥ 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Counts of one frame (or, summed, of a run).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct FrameStats {
+    /// Frames processed.
+    pub frames: usize,
+    /// Detections per channel.
+    pub detections: [usize; 2],
+    /// Pairs formed.
+    pub pairs: usize,
+    /// Unpaired detections per channel.
+    pub unpaired: [usize; 2],
+    /// Pairs by outcome: [converged, max-iterations, singular, out-of-window, invalid].
+    pub fits_by_status: [usize; 5],
+    /// Localisations written.
+    pub localizations: usize,
+    /// Localisations whose disparity was outside the table (z clamped).
+    pub z_clamped: usize,
+}
+
+impl FrameStats {
+    /// Add another frame's counts.
+    pub fn add(&mut self, o: &FrameStats) {
+        self.frames += o.frames;
+        for c in 0..2 {
+            self.detections[c] += o.detections[c];
+            self.unpaired[c] += o.unpaired[c];
+        }
+        self.pairs += o.pairs;
+        for i in 0..5 {
+            self.fits_by_status[i] += o.fits_by_status[i];
+        }
+        self.localizations += o.localizations;
+        self.z_clamped += o.z_clamped;
+    }
+}
+
+/// The result of one frame.
+#[derive(Debug, Clone, Default)]
+pub struct FrameResult {
+    /// Localisations (frame numbers 0-based).
+    pub locs: Vec<Localization>,
+    /// Counts.
+    pub stats: FrameStats,
+}
+
+/// A planned localiser for one calibration profile: immutable and shareable across threads.
+pub struct Localizer {
+    profile: Profile,
+    params: LocalizeParams,
+    camera: Camera,
+    map: PiecewiseAffine,
+    map_inv_affine: Affine2,
+    rects: [Rect; 2],
+    pixel_nm: f64,
+    fit_window: usize,
+    focus_z: f64,
+    /// Disparity range (nm) of the table, for pairing.
+    d_range: (f64, f64),
+    u: (f64, f64),
+}
+
+/// Per-thread buffers of a [`Localizer`].
+pub struct LocalizeScratch {
+    wiener: Vec<Wiener>,
+    electrons: Array2<f32>,
+    chan: [Array2<f32>; 2],
+    decon: [Array2<f32>; 2],
+    detector: Detector,
+    cands: [Vec<Candidate>; 2],
+    fitters: Vec<Fitter<EllipticalGaussian, 6>>,
+    window: Vec<f32>,
+}
+
+/// One channel's fit of an emitter (px in its region).
+#[derive(Debug, Clone, Copy)]
+struct SpotFit {
+    x: f64,
+    y: f64,
+    sx: f64,
+    sy: f64,
+    amp: f64,
+    bg: f64,
+    ex: f64,
+    ey: f64,
+    chi2: f64,
+    status: FitStatus,
+}
+
+impl Localizer {
+    /// Plan a localiser.
+    ///
+    /// # Errors
+    /// Invalid options; a profile without PSFs (loaded with `load_summary`) or with a malformed map.
+    pub fn new(profile: &Profile, params: &LocalizeParams) -> Result<Self, LocalizeError> {
+        params.validate()?;
+        if profile.psf_focus.len() != 2 {
+            return Err(LocalizeError::Profile(
+                "the profile's in-focus PSFs are not loaded".into(),
+            ));
+        }
+        let camera = Camera::from_spec(&profile.setup.camera, None, None)
+            .map_err(|e| LocalizeError::Profile(format!("camera: {e}")))?;
+        let map = profile
+            .focus_map()
+            .map_err(|e| LocalizeError::Profile(e.to_string()))?;
+        let map_inv_affine = map
+            .global()
+            .inverse()
+            .ok_or_else(|| LocalizeError::Profile("singular channel map".into()))?;
+        let t = &profile.z_table;
+        let d_range = (t.curve.eval(t.z_range_nm.0), t.curve.eval(t.z_range_nm.1));
+        Ok(Self {
+            profile: profile.clone(),
+            params: params.clone(),
+            camera,
+            map,
+            map_inv_affine,
+            rects: profile.rects,
+            pixel_nm: profile.setup.pixel_size_nm,
+            fit_window: profile.psf.fit_window_px,
+            focus_z: profile.summary.nominal_focus_nm,
+            d_range,
+            u: profile.maps.disparity_dir,
+        })
+    }
+
+    /// The profile.
+    pub fn profile(&self) -> &Profile {
+        &self.profile
+    }
+
+    /// Frame size (width, height) px the localiser expects.
+    pub fn frame_size(&self) -> (usize, usize) {
+        self.profile.frame_size_px
+    }
+
+    /// Allocate per-thread buffers (plans the Wiener filters).
+    ///
+    /// # Errors
+    /// Wiener planning errors.
+    pub fn scratch(&self) -> Result<LocalizeScratch, LocalizeError> {
+        let (fw, fh) = self.frame_size();
+        let mut wiener = Vec::new();
+        let mut fitters = Vec::new();
+        let opts = FitOptions {
+            max_iterations: self.params.max_iterations,
+            ..FitOptions::default()
+        };
+        for c in 0..2 {
+            let r = self.rects[c];
+            wiener.push(
+                Wiener::new(
+                    r.height,
+                    r.width,
+                    self.profile.psf_focus[c].view(),
+                    self.profile.psf.origin_px[c],
+                    self.profile.psf.nsr,
+                )
+                .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?,
+            );
+            let m = EllipticalGaussian::new(self.profile.fit_theta_rad[c])
+                .map_err(|e| LocalizeError::Profile(format!("fit model: {e}")))?;
+            fitters.push(
+                Fitter::new(m, opts).map_err(|e| LocalizeError::Profile(format!("fitter: {e}")))?,
+            );
+        }
+        let z = |r: &Rect| Array2::<f32>::zeros((r.height, r.width));
+        Ok(LocalizeScratch {
+            wiener,
+            electrons: Array2::zeros((fh, fw)),
+            chan: [z(&self.rects[0]), z(&self.rects[1])],
+            decon: [z(&self.rects[0]), z(&self.rects[1])],
+            detector: Detector::new(),
+            cands: [Vec::new(), Vec::new()],
+            fitters,
+            window: Vec::with_capacity(self.fit_window * self.fit_window),
+        })
+    }
+
+    /// Localise one frame (ADU, full frame, rows = y); `frame` is the 0-based frame number.
+    ///
+    /// # Errors
+    /// A frame whose size does not match the calibration, or non-finite pixels.
+    pub fn frame(
+        &self,
+        frame: u32,
+        adu: ArrayView2<f32>,
+        s: &mut LocalizeScratch,
+    ) -> Result<FrameResult, LocalizeError> {
+        let (fw, fh) = self.frame_size();
+        if adu.dim() != (fh, fw) {
+            return Err(LocalizeError::Input(format!(
+                "frame {} is {}×{} px but the calibration is for {fw}×{fh} px",
+                frame + 1,
+                adu.ncols(),
+                adu.nrows()
+            )));
+        }
+        if adu.iter().any(|v| !v.is_finite()) {
+            return Err(LocalizeError::Input(format!(
+                "frame {} has non-finite pixel values",
+                frame + 1
+            )));
+        }
+        self.camera
+            .to_photoelectrons_into(adu, s.electrons.view_mut())
+            .map_err(|e| LocalizeError::Input(format!("camera: {e}")))?;
+        let mut stats = FrameStats {
+            frames: 1,
+            ..FrameStats::default()
+        };
+        let mut noise = [0.0f32; 2];
+        let border = self.fit_window / 2 + 1;
+        for c in 0..2 {
+            let r = self.rects[c];
+            for i in 0..r.height {
+                for j in 0..r.width {
+                    s.chan[c][(i, j)] = s.electrons[(r.y + i, r.x + j)];
+                }
+            }
+            s.wiener[c]
+                .apply_into(s.chan[c].view(), s.decon[c].view_mut())
+                .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;
+            let dp = DetectParams {
+                threshold_sigma: self.params.threshold_sigma,
+                min_separation_px: 3,
+                centroid_radius_px: 2,
+                border_px: border,
+            };
+            let mut v = std::mem::take(&mut s.cands[c]);
+            s.detector.candidates_into(s.decon[c].view(), &dp, &mut v);
+            noise[c] = v.first().map_or(0.0, |c| c.noise);
+            stats.detections[c] = v.len();
+            s.cands[c] = v;
+        }
+        // Pairing along the disparity segment.
+        let pairs = self.pair(&s.cands[0], &s.cands[1]);
+        stats.pairs = pairs.len();
+        stats.unpaired = [
+            s.cands[0].len() - pairs.len(),
+            s.cands[1].len() - pairs.len(),
+        ];
+        let mut locs = Vec::with_capacity(pairs.len());
+        for &(a, b) in &pairs {
+            let f1 = self.fit(0, (s.cands[0][a].x_px, s.cands[0][a].y_px), s);
+            let f2 = self.fit(1, (s.cands[1][b].x_px, s.cands[1][b].y_px), s);
+            let worst = match (f1, f2) {
+                (Ok(x), Ok(y)) => {
+                    if x.status == FitStatus::MaxIterations || y.status == FitStatus::MaxIterations
+                    {
+                        FitStatus::MaxIterations
+                    } else {
+                        FitStatus::Converged
+                    }
+                }
+                (Err(e), _) | (_, Err(e)) => e,
+            };
+            stats.fits_by_status[worst.code() as usize] += 1;
+            let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
+            let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
+            let l = self.assemble(frame, &f1, &f2, bkgstd);
+            if l.status == 5 {
+                stats.z_clamped += 1;
+            }
+            locs.push(l);
+        }
+        stats.localizations = locs.len();
+        Ok(FrameResult { locs, stats })
+    }
+
+    /// Mutual-best pairs (indices) by distance from the disparity segment.
+    fn pair(&self, a: &[Candidate], b: &[Candidate]) -> Vec<(usize, usize)> {
+        let p = self.pixel_nm;
+        let (u0, u1) = self.u;
+        let (dlo, dhi) = (
+            self.d_range.0.min(self.d_range.1) - self.params.pair_margin_nm,
+            self.d_range.0.max(self.d_range.1) + self.params.pair_margin_nm,
+        );
+        let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+        for (i, ca) in a.iter().enumerate() {
+            let m = self.map.apply(ca.x_px, ca.y_px);
+            for (j, cb) in b.iter().enumerate() {
+                let (dx, dy) = (cb.x_px - m.x, cb.y_px - m.y);
+                let along = (dx * u0 + dy * u1) * p;
+                if along < dlo || along > dhi {
+                    continue;
+                }
+                let perp = (dx * u1 - dy * u0).abs();
+                if perp <= self.params.pair_max_perp_px {
+                    cand.push((perp, i, j));
+                }
+            }
+        }
+        cand.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let mut used_a = vec![false; a.len()];
+        let mut used_b = vec![false; b.len()];
+        let mut out = Vec::new();
+        for (_, i, j) in cand {
+            if !used_a[i] && !used_b[j] {
+                used_a[i] = true;
+                used_b[j] = true;
+                out.push((i, j));
+            }
+        }
+        out
+    }
+
+    /// Fit channel `c` around `pos` (px); Err(status) when the fit gives no position.
+    fn fit(
+        &self,
+        c: usize,
+        pos: (f64, f64),
+        s: &mut LocalizeScratch,
+    ) -> Result<SpotFit, FitStatus> {
+        let win = self.fit_window;
+        let img = &s.decon[c];
+        let (h, w) = img.dim();
+        let half = (win / 2) as i64;
+        let c0 = pos.0.floor() as i64 - half;
+        let r0 = pos.1.floor() as i64 - half;
+        if c0 < 0 || r0 < 0 || c0 + win as i64 > w as i64 || r0 + win as i64 > h as i64 {
+            return Err(FitStatus::OutOfWindow);
+        }
+        s.window.clear();
+        for r in 0..win {
+            for cc in 0..win {
+                s.window.push(img[(r0 as usize + r, c0 as usize + cc)]);
+            }
+        }
+        let (mn, mx) = s
+            .window
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        let wid = self.profile.widths_px[c]
+            .get(self.profile.psf.deconvolution_plane[c])
+            .copied()
+            .filter(|w| w.0.is_finite() && w.1.is_finite())
+            .unwrap_or((1.5, 1.5));
+        let init = [
+            pos.0 - c0 as f64,
+            pos.1 - r0 as f64,
+            wid.0,
+            wid.1,
+            (mx - mn) as f64,
+            mn as f64,
+        ];
+        let r = s.fitters[c].fit(&s.window, win, win, Some(&init));
+        match r.status {
+            FitStatus::Converged | FitStatus::MaxIterations => {}
+            st => return Err(st),
+        }
+        let p = r.params;
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            return Err(FitStatus::InvalidInput);
+        }
+        Ok(SpotFit {
+            x: p[0] + c0 as f64,
+            y: p[1] + r0 as f64,
+            sx: p[2].abs(),
+            sy: p[3].abs(),
+            amp: p[4],
+            bg: p[5],
+            ex: r.std_errors[0],
+            ey: r.std_errors[1],
+            chi2: r.chi2,
+            status: r.status,
+        })
+    }
+
+    /// Disparity (nm), z lookup and the two channels' corrected reference positions (px) for measured positions.
+    fn chain(
+        &self,
+        p1: (f64, f64),
+        p2: (f64, f64),
+    ) -> (f64, ZLookup, (f64, f64), (f64, f64), bool) {
+        let pix = self.pixel_nm;
+        let m = self.map.apply(p1.0, p1.1);
+        let d = ((p2.0 - m.x) * self.u.0 + (p2.1 - m.y) * self.u.1) * pix;
+        let zl = self
+            .profile
+            .sections
+            .z_of(&self.profile.z_table, p1.0 * pix, p1.1 * pix, d);
+        let z = zl.z_nm;
+        let l1 = &self.profile.lateral[0];
+        let l2 = &self.profile.lateral[1];
+        let s1 = l1.shift_px(z);
+        let a = (p1.0 - s1.0, p1.1 - s1.1);
+        // Channel 2 → its position at the focus plane → channel 1 at the focus plane → turning point.
+        let zf = self.profile.z_nm[self.profile.maps.focus_plane];
+        let s2 = l2.shift_px(z);
+        let s2f = l2.shift_px(zf);
+        let q = (p2.0 - s2.0 + s2f.0, p2.1 - s2.1 + s2f.1);
+        let back = self
+            .map
+            .inverse_apply(q.0, q.1)
+            .map(|mp| (mp.x, mp.y))
+            .unwrap_or_else(|| self.map_inv_affine.apply(q.0, q.1));
+        let s1f = l1.shift_px(zf);
+        let b = (back.0 - s1f.0, back.1 - s1f.1);
+        (d, zl, a, b, m.inside)
+    }
+
+    /// Build the localisation row with propagated uncertainties.
+    fn assemble(&self, frame: u32, f1: &SpotFit, f2: &SpotFit, bkgstd: f64) -> Localization {
+        let pix = self.pixel_nm;
+        let (d, zl, a, b, inside) = self.chain((f1.x, f1.y), (f2.x, f2.y));
+        // Input errors (px), scaled by the calibrated precision model.
+        let k = &self.profile.precision.lateral_scale;
+        let sig = [f1.ex * k[0], f1.ey * k[0], f2.ex * k[1], f2.ey * k[1]];
+        let sig: Vec<f64> = sig
+            .iter()
+            .map(|v| if v.is_finite() && *v > 0.0 { *v } else { 0.05 })
+            .collect();
+        // Numerical Jacobian of (z, ax, ay, bx, by) with respect to (p1x, p1y, p2x, p2y).
+        let base = [f1.x, f1.y, f2.x, f2.y];
+        let mut jac = [[0.0f64; 4]; 5];
+        for i in 0..4 {
+            let h = (0.05 * sig[i]).max(1e-4);
+            let mut pp = base;
+            let mut pm = base;
+            pp[i] += h;
+            pm[i] -= h;
+            let (_, zp, ap, bp, _) = self.chain((pp[0], pp[1]), (pp[2], pp[3]));
+            let (_, zm, am, bm, _) = self.chain((pm[0], pm[1]), (pm[2], pm[3]));
+            let vp = [zp.z_nm, ap.0, ap.1, bp.0, bp.1];
+            let vm = [zm.z_nm, am.0, am.1, bm.0, bm.1];
+            for o in 0..5 {
+                jac[o][i] = (vp[o] - vm[o]) / (2.0 * h);
+            }
+        }
+        // Covariance of the outputs (inputs independent).
+        let cov = |o1: usize, o2: usize| -> f64 {
+            (0..4)
+                .map(|i| jac[o1][i] * jac[o2][i] * sig[i] * sig[i])
+                .sum()
+        };
+        let combine = |ia: usize, ib: usize, va: f64, vb: f64| -> (f64, f64) {
+            let (vaa, vbb, vab) = (cov(ia, ia), cov(ib, ib), cov(ia, ib));
+            let w = match self.params.lateral {
+                LateralMode::Reference => 1.0,
+                LateralMode::Average => 0.5,
+                LateralMode::Weighted => {
+                    let den = vaa + vbb - 2.0 * vab;
+                    if den > 0.0 {
+                        ((vbb - vab) / den).clamp(0.0, 1.0)
+                    } else {
+                        0.5
+                    }
+                }
+            };
+            let var = w * w * vaa + (1.0 - w) * (1.0 - w) * vbb + 2.0 * w * (1.0 - w) * vab;
+            (w * va + (1.0 - w) * vb, var.max(0.0).sqrt())
+        };
+        let (x_px, sx_px) = combine(1, 3, a.0, b.0);
+        let (y_px, sy_px) = combine(2, 4, a.1, b.1);
+        let sz = cov(0, 0).max(0.0).sqrt();
+        let z = if self.params.z_relative_to_focus {
+            zl.z_nm - self.focus_z
+        } else {
+            zl.z_nm
+        };
+        let nsr = self.profile.psf.nsr;
+        let flux = |f: &SpotFit| f.amp * 2.0 * std::f64::consts::PI * f.sx * f.sy * (1.0 + nsr);
+        let status = if zl.clamped {
+            5
+        } else if !inside {
+            6
+        } else {
+            f1.status.code().max(f2.status.code())
+        };
+        let (ux, uy) = (sx_px * pix, sy_px * pix);
+        Localization {
+            frame,
+            x_nm: x_px * pix,
+            y_nm: y_px * pix,
+            z_nm: z,
+            sigma1_nm: f1.sx * pix,
+            sigma2_nm: f1.sy * pix,
+            intensity: flux(f1) + flux(f2),
+            offset: 0.5 * (f1.bg + f2.bg),
+            bkgstd,
+            chi2: f1.chi2 + f2.chi2,
+            uncertainty_xy_nm: (0.5 * (ux * ux + uy * uy)).sqrt(),
+            uncertainty_z_nm: sz,
+            uncertainty_x_nm: ux,
+            uncertainty_y_nm: uy,
+            disparity_nm: d,
+            status,
+        }
+    }
+}
+
+/// Totals of a run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RunStats {
+    /// Summed counts.
+    pub totals: FrameStats,
+    /// Unpaired detections per frame (0-based frame, [channel 1, channel 2]).
+    pub unpaired_per_frame: Vec<[usize; 2]>,
+    /// Wall time (s).
+    pub seconds: f64,
+}
+
+/// Localise frames from a source in order, streaming: frames are read in batches of a few per thread, processed
+/// in parallel, and handed to `sink` in frame order, so memory is bounded by the batch, not the movie.
+/// `range` = (first, end) 0-based, end exclusive. `progress(frames_done)`; `cancel()` is polled per batch.
+///
+/// # Errors
+/// Read errors, frame-size mismatch, sink errors, cancellation.
+pub fn run(
+    loc: &Localizer,
+    source: &mut dyn FrameSource,
+    range: Option<(usize, usize)>,
+    sink: &mut dyn FnMut(u32, FrameResult) -> Result<(), LocalizeError>,
+    progress: &dyn Fn(usize),
+    cancel: &dyn Fn() -> bool,
+) -> Result<RunStats, LocalizeError> {
+    let t0 = std::time::Instant::now();
+    let (fw, fh) = loc.frame_size();
+    if source.width() != fw || source.height() != fh {
+        return Err(LocalizeError::Input(format!(
+            "frames are {}×{} px but the calibration is for {fw}×{fh} px",
+            source.width(),
+            source.height()
+        )));
+    }
+    let (first, end) = range.unwrap_or((0, usize::MAX));
+    let threads = rayon::current_num_threads().max(1);
+    let batch = 4 * threads;
+    let mut bufs: Vec<Array2<f32>> = (0..batch).map(|_| Array2::zeros((fh, fw))).collect();
+    let scratch: Vec<std::sync::Mutex<LocalizeScratch>> = (0..threads)
+        .map(|_| loc.scratch().map(std::sync::Mutex::new))
+        .collect::<Result<_, _>>()?;
+    let mut stats = RunStats::default();
+    let mut index = 0usize;
+    let mut done = 0usize;
+    let mut eof = false;
+    while !eof && index < end {
+        if cancel() {
+            return Err(LocalizeError::Cancelled);
+        }
+        let mut n = 0;
+        let mut ids = Vec::with_capacity(batch);
+        while n < batch && index < end {
+            let got = source
+                .next_frame_into(&mut bufs[n])
+                .map_err(|e| LocalizeError::Read(e.to_string()))?;
+            if !got {
+                eof = true;
+                break;
+            }
+            if index >= first {
+                ids.push(index);
+                n += 1;
+            }
+            index += 1;
+        }
+        if n == 0 {
+            continue;
+        }
+        let results: Vec<Result<FrameResult, LocalizeError>> = bufs[..n]
+            .par_iter()
+            .zip(ids.par_iter())
+            .map(|(buf, &id)| {
+                let slot = rayon::current_thread_index().unwrap_or(0) % scratch.len();
+                let mut s = scratch[slot]
+                    .lock()
+                    .map_err(|_| LocalizeError::Input("worker state poisoned".into()))?;
+                loc.frame(id as u32, buf.view(), &mut s)
+            })
+            .collect();
+        for (r, &id) in results.into_iter().zip(&ids) {
+            let r = r?;
+            stats.totals.add(&r.stats);
+            stats.unpaired_per_frame.push(r.stats.unpaired);
+            sink(id as u32, r)?;
+        }
+        done += n;
+        progress(done);
+    }
+    if done == 0 {
+        return Err(LocalizeError::Input(
+            "no frames to localise (empty stack or range)".into(),
+        ));
+    }
+    stats.seconds = t0.elapsed().as_secs_f64();
+    Ok(stats)
+}
