@@ -635,7 +635,19 @@ pub fn calibrate(
     // The table needs d increasing with z; z may be given decreasing.
     let table = fit_table(&zz, &dd, &params.table_specs, z_nom, z_lo, z_hi, 0.2)
         .ok_or_else(|| CalibrateError::Failed("no monotone disparity → z relation found".into()))?;
-    let resp = table.curve.deriv(z_nom);
+    // Responsivity: slope of a straight line through the per-plane mean disparity within ±2 µm of the nominal
+    // focus (the table's local derivative carries the deconvolution ripple of a few nm).
+    let near: Vec<(f64, f64)> = zz
+        .iter()
+        .zip(&dd)
+        .filter(|(z0, _)| (**z0 - z_nom).abs() <= 2000.0)
+        .map(|(a, b)| (*a, *b))
+        .collect();
+    let resp = if near.len() >= 5 {
+        slope(&near)
+    } else {
+        table.curve.deriv(z_nom)
+    };
     // Sections over the reference channel's field.
     let (sx_n, sy_n) = params.sections;
     let field = (cw as f64 * pix, ch as f64 * pix);

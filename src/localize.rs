@@ -87,6 +87,16 @@ pub struct LocalizeParams {
     pub lateral: LateralMode,
     /// Fit iteration limit.
     pub max_iterations: u32,
+    /// Deconvolution ghosts: a detection dimmer than this fraction of a brighter one within
+    /// `ghost_radius_px` is dropped (Wiener residual artefacts of bright, defocused emitters).
+    pub ghost_ratio: f64,
+    /// Radius of the ghost test (px).
+    pub ghost_radius_px: f64,
+    /// Largest ratio between the two channels' detected intensities of a pair.
+    pub pair_max_intensity_ratio: f64,
+    /// Largest ratio between a fitted width and the calibrated width at the estimated z (either way); spots
+    /// outside are rejected as artefacts or overlapping emitters (thesis §2.6.2 suggests this test).
+    pub max_width_ratio: f64,
 }
 
 impl Default for LocalizeParams {
@@ -98,6 +108,10 @@ impl Default for LocalizeParams {
             z_relative_to_focus: false,
             lateral: LateralMode::Weighted,
             max_iterations: 30,
+            ghost_ratio: 0.2,
+            ghost_radius_px: 24.0,
+            pair_max_intensity_ratio: 4.0,
+            max_width_ratio: 1.6,
         }
     }
 }
@@ -121,6 +135,23 @@ impl LocalizeParams {
         }
         if !(self.pair_margin_nm.is_finite() && self.pair_margin_nm >= 0.0) {
             return bad("--pair-margin-nm", self.pair_margin_nm);
+        }
+        if !(self.ghost_ratio.is_finite() && (0.0..1.0).contains(&self.ghost_ratio)) {
+            return Err(LocalizeError::Input(format!(
+                "--ghost-ratio must be in [0, 1), got {}",
+                self.ghost_ratio
+            )));
+        }
+        if !(self.ghost_radius_px.is_finite() && self.ghost_radius_px >= 0.0) {
+            return bad("--ghost-radius-px", self.ghost_radius_px);
+        }
+        if !(self.pair_max_intensity_ratio.is_finite() && self.pair_max_intensity_ratio >= 1.0) {
+            return Err(LocalizeError::Input(
+                "--pair-max-intensity-ratio must be ≥ 1".into(),
+            ));
+        }
+        if !(self.max_width_ratio.is_finite() && self.max_width_ratio > 1.0) {
+            return Err(LocalizeError::Input("--max-width-ratio must be > 1".into()));
         }
         if self.max_iterations == 0 {
             return Err(LocalizeError::Input("--max-iterations must be ≥ 1".into()));
@@ -146,6 +177,8 @@ pub struct FrameStats {
     pub localizations: usize,
     /// Localisations whose disparity was outside the table (z clamped).
     pub z_clamped: usize,
+    /// Pairs rejected because their fitted widths did not match the calibration at their z.
+    pub rejected_shape: usize,
 }
 
 impl FrameStats {
@@ -162,6 +195,7 @@ impl FrameStats {
         }
         self.localizations += o.localizations;
         self.z_clamped += o.z_clamped;
+        self.rejected_shape += o.rejected_shape;
     }
 }
 
@@ -360,6 +394,7 @@ impl Localizer {
             };
             let mut v = std::mem::take(&mut s.cands[c]);
             s.detector.candidates_into(s.decon[c].view(), &dp, &mut v);
+            self.drop_ghosts(&mut v);
             noise[c] = v.first().map_or(0.0, |c| c.noise);
             stats.detections[c] = v.len();
             s.cands[c] = v;
@@ -390,6 +425,10 @@ impl Localizer {
             let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
             let l = self.assemble(frame, &f1, &f2, bkgstd);
+            if !self.shape_ok(l.z_nm, &f1, &f2) {
+                stats.rejected_shape += 1;
+                continue;
+            }
             if l.status == 5 {
                 stats.z_clamped += 1;
             }
@@ -397,6 +436,55 @@ impl Localizer {
         }
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
+    }
+
+    /// Widths of both fits within `max_width_ratio` of the calibrated widths at the plane nearest `z`.
+    fn shape_ok(&self, z_reported: f64, f1: &SpotFit, f2: &SpotFit) -> bool {
+        let z = if self.params.z_relative_to_focus {
+            z_reported + self.focus_z
+        } else {
+            z_reported
+        };
+        let zs = &self.profile.z_nm;
+        let Some(k) =
+            (0..zs.len()).min_by(|&a, &b| (zs[a] - z).abs().total_cmp(&(zs[b] - z).abs()))
+        else {
+            return true;
+        };
+        let r = self.params.max_width_ratio;
+        let ok = |got: f64, want: f64| {
+            !want.is_finite() || want <= 0.0 || (got / want <= r && want / got <= r)
+        };
+        let w1 = self.profile.widths_px[0][k];
+        let w2 = self.profile.widths_px[1][k];
+        ok(f1.sx, w1.0) && ok(f1.sy, w1.1) && ok(f2.sx, w2.0) && ok(f2.sy, w2.1)
+    }
+
+    /// Remove detections much dimmer than a brighter detection nearby (deconvolution artefacts).
+    fn drop_ghosts(&self, v: &mut Vec<Candidate>) {
+        let (ratio, r2) = (self.params.ghost_ratio, self.params.ghost_radius_px.powi(2));
+        if ratio <= 0.0 || v.len() < 2 {
+            return;
+        }
+        let n = v.len();
+        let mut keep = vec![true; n];
+        for i in 0..n {
+            for j in 0..n {
+                if i != j && v[j].peak > v[i].peak && (v[i].peak as f64) < ratio * v[j].peak as f64
+                {
+                    let d2 = (v[i].x_px - v[j].x_px).powi(2) + (v[i].y_px - v[j].y_px).powi(2);
+                    if d2 < r2 {
+                        keep[i] = false;
+                        break;
+                    }
+                }
+            }
+        }
+        let mut k = 0;
+        v.retain(|_| {
+            k += 1;
+            keep[k - 1]
+        });
     }
 
     /// Mutual-best pairs (indices) by distance from the disparity segment.
@@ -417,7 +505,9 @@ impl Localizer {
                     continue;
                 }
                 let perp = (dx * u1 - dy * u0).abs();
-                if perp <= self.params.pair_max_perp_px {
+                let ratio = (ca.sum.max(1e-3) / cb.sum.max(1e-3)) as f64;
+                let rmax = self.params.pair_max_intensity_ratio;
+                if perp <= self.params.pair_max_perp_px && ratio <= rmax && ratio >= 1.0 / rmax {
                     cand.push((perp, i, j));
                 }
             }

@@ -1,0 +1,331 @@
+//! Calibration acceptance (issue 3) on stacks from the simulator with the non-linear channel distortion on.
+use std::sync::OnceLock;
+
+use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
+use ckm::localize::{LocalizeParams, Localizer};
+use ckm::profile::Profile;
+use ckm::psf::{predicted_cubic_shift_nm, PsfModel};
+use ckm::setup::Setup;
+use ckm::simulate::{
+    pupil_from_setup, simulate_calibration, BiplaneRenderer, CalibrationSim, Simulated,
+};
+
+const Z0: f64 = -8000.0;
+const DZ: f64 = 100.0;
+const NZ: usize = 161;
+
+fn stack(seed: u64, beads: usize, z_step: f64, z_count: usize) -> Simulated {
+    let p = CalibrationSim {
+        channel_px: (256, 256),
+        beads,
+        z_start_nm: Z0,
+        z_step_nm: z_step,
+        z_count,
+        photons: 1e6,
+        background: 5.0,
+        min_separation_px: 40.0,
+        margin_px: 26.0,
+        seed,
+        ..CalibrationSim::default()
+    };
+    simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate")
+}
+
+fn frames(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
+    s.frames.iter().map(|f| f.mapv(|v| v as f32)).collect()
+}
+
+/// One calibration shared by the tests of this file.
+fn profile() -> &'static Profile {
+    static P: OnceLock<Profile> = OnceLock::new();
+    P.get_or_init(|| {
+        let s = stack(11, 30, DZ, NZ);
+        calibrate(
+            &Setup::demo(),
+            &frames(&s),
+            &ZAxis::Uniform {
+                start_nm: Z0,
+                step_nm: DZ,
+            },
+            &CalibrateParams::default(),
+            (None, None),
+            &|_, _, _| {},
+        )
+        .expect("calibrate")
+    })
+}
+
+#[test]
+fn channel_map_and_turning_points() {
+    let p = profile();
+    let s = &p.summary;
+    eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+    // Leave-one-out residual of the piecewise-affine map at high SNR (thesis: 3.2 nm on its beads) …
+    assert!(
+        s.map_loo_residual_nm <= 5.0,
+        "map LOO {} nm",
+        s.map_loo_residual_nm
+    );
+    // … and a single global affine measurably worse on the same beads.
+    assert!(
+        s.affine_loo_residual_nm > 1.5 * s.map_loo_residual_nm,
+        "affine LOO {} vs piecewise {}",
+        s.affine_loo_residual_nm,
+        s.map_loo_residual_nm
+    );
+    // Turning points within 100 nm of the simulator's truth (the setup's focus offsets).
+    assert!(
+        (s.channel_focus_nm[0] + 3850.0).abs() < 100.0,
+        "{:?}",
+        s.channel_focus_nm
+    );
+    assert!(
+        (s.channel_focus_nm[1] - 3850.0).abs() < 100.0,
+        "{:?}",
+        s.channel_focus_nm
+    );
+    assert!(s.nominal_focus_nm.abs() < 100.0);
+    assert!(s.beads_used >= 10, "{} beads", s.beads_used);
+}
+
+/// The same calibration stack rendered without any noise (expected photons → ADU, as f32).
+fn noise_free(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
+    let setup = Setup::demo();
+    let (fh, fw) = s.frames[0].dim();
+    let r = BiplaneRenderer::new(
+        &setup,
+        fw,
+        fh,
+        Z0 - 1000.0,
+        Z0 + DZ * NZ as f64 + 1000.0,
+        s.transform,
+    )
+    .unwrap();
+    let mut scr = r.scratch();
+    let c = &setup.camera;
+    s.truth
+        .iter()
+        .map(|ems| {
+            let mut buf = ndarray::Array2::<f64>::zeros((fh, fw));
+            r.render_frame(ems, 5.0, &mut scr, &mut buf).unwrap();
+            buf.mapv(|e| (e / c.sensitivity_e_per_adu + c.offset_adu) as f32)
+        })
+        .collect()
+}
+
+#[test]
+fn responsivity_matches_noise_free_psfs() {
+    // The same stack rendered from the simulator's noise-free PSFs, calibrated by the same pipeline: the
+    // responsivity of the noisy calibration must be within 5 % of it.
+    let s = stack(11, 30, DZ, NZ);
+    let clean = calibrate(
+        &Setup::demo(),
+        &noise_free(&s),
+        &ZAxis::Uniform {
+            start_nm: Z0,
+            step_nm: DZ,
+        },
+        &CalibrateParams::default(),
+        (None, None),
+        &|_, _, _| {},
+    )
+    .expect("noise-free calibration");
+    let r = profile().summary.responsivity_nm_per_nm;
+    let r0 = clean.summary.responsivity_nm_per_nm;
+    // Independent cross-check with the PSF model's cross-correlation shifts (thesis §4.2 measured shifts this
+    // way): the deconvolved-spot disparity weights frequencies differently, so only ~10 % agreement is expected.
+    let setup = Setup::demo();
+    let base = pupil_from_setup(&setup);
+    let offs = [
+        setup.channels[0].focus_offset_nm,
+        setup.channels[1].focus_offset_nm,
+    ];
+    let models: Vec<PsfModel> = offs
+        .iter()
+        .map(|o| PsfModel::new(&base, 162.5, -10000.0 - o, 10000.0 - o, 0).unwrap())
+        .collect();
+    let zs: Vec<f64> = (-4..=4).map(|i| i as f64 * 500.0).collect();
+    let u = std::f64::consts::FRAC_1_SQRT_2;
+    let d: Vec<f64> = zs
+        .iter()
+        .map(|&z| {
+            let s: Vec<(f64, f64)> = models
+                .iter()
+                .zip(offs)
+                .map(|(m, o)| {
+                    let g = predicted_cubic_shift_nm(&base, z - o);
+                    m.correlation_shift_nm(z - o, 0.0, (0.9 * g.0, 0.9 * g.1))
+                })
+                .collect();
+            u * (s[1].0 - s[0].0) + u * (s[1].1 - s[0].1)
+        })
+        .collect();
+    let n = zs.len() as f64;
+    let (mz, md) = (zs.iter().sum::<f64>() / n, d.iter().sum::<f64>() / n);
+    let corr = (zs
+        .iter()
+        .zip(&d)
+        .map(|(z, v)| (z - mz) * (v - md))
+        .sum::<f64>()
+        / zs.iter().map(|z| (z - mz).powi(2)).sum::<f64>())
+    .abs();
+    eprintln!("responsivity: calibration {r:.4}, noise-free stack {r0:.4}, PSF cross-correlation {corr:.4} nm/nm");
+    assert!(
+        (r / r0 - 1.0).abs() < 0.05,
+        "calibration {r} vs noise-free {r0}"
+    );
+    assert!(
+        (r / corr - 1.0).abs() < 0.12,
+        "calibration {r} vs correlation {corr}"
+    );
+}
+
+#[test]
+fn second_stack_with_other_layout_localises_on_the_unity_line() {
+    let p = profile();
+    let s2 = stack(29, 30, 250.0, 65);
+    let loc = Localizer::new(p, &LocalizeParams::default()).expect("localizer");
+    let mut scr = loc.scratch().expect("scratch");
+    let (lo, hi) = (
+        p.summary.usable_z_range_nm[0],
+        p.summary.usable_z_range_nm[1],
+    );
+    let mut pts = Vec::new();
+    for (k, f) in frames(&s2).iter().enumerate() {
+        let z = Z0 + 250.0 * k as f64;
+        if z < lo || z > hi {
+            continue;
+        }
+        let r = loc.frame(k as u32, f.view(), &mut scr).expect("frame");
+        for l in r.locs.iter().filter(|l| l.status == 0) {
+            if std::env::var_os("CKM_DEBUG").is_some() && (l.z_nm - z).abs() > 400.0 {
+                eprintln!("outlier z {z}: {l:?}");
+            }
+            pts.push((z, l.z_nm));
+        }
+    }
+    if std::env::var_os("CKM_DEBUG").is_some() {
+        let mut by: std::collections::BTreeMap<i64, Vec<f64>> = Default::default();
+        for p in &pts {
+            by.entry(p.0 as i64).or_default().push(p.1 - p.0);
+        }
+        for (z, e) in by {
+            let mut e = e.clone();
+            e.sort_by(|a, b| a.total_cmp(b));
+            eprintln!(
+                "z {z}: n {} err min {:.0} med {:.0} max {:.0}",
+                e.len(),
+                e[0],
+                e[e.len() / 2],
+                e[e.len() - 1]
+            );
+        }
+    }
+    assert!(pts.len() > 300, "{} localisations", pts.len());
+    let n = pts.len() as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let slope = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>()
+        / pts.iter().map(|p| (p.0 - mx).powi(2)).sum::<f64>();
+    let rms = (pts.iter().map(|p| (p.1 - p.0).powi(2)).sum::<f64>() / n).sqrt();
+    eprintln!(
+        "second stack: {} localisations, slope {slope:.4}, rms {rms:.1} nm",
+        pts.len()
+    );
+    assert!((slope - 1.0).abs() <= 0.01, "slope {slope}");
+    assert!(rms <= 50.0, "rms {rms} nm");
+}
+
+#[test]
+fn profile_round_trips_through_disk() {
+    let p = profile();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cal");
+    p.save(&path, false).expect("save");
+    assert!(
+        p.save(&path, false).is_err(),
+        "existing profile must not be overwritten without force"
+    );
+    let q = Profile::load(&path).expect("load");
+    assert_eq!(q.summary, p.summary);
+    assert_eq!(q.psf_focus[0], p.psf_focus[0]);
+    assert_eq!(q.psf_stacks[1].len(), NZ);
+    // A profile of another schema is refused with a clear error.
+    let text = std::fs::read_to_string(path.join("profile.json")).unwrap();
+    std::fs::write(
+        path.join("profile.json"),
+        text.replace("ckm-calibration/1", "ckm-calibration/0"),
+    )
+    .unwrap();
+    let e = Profile::load(&path).unwrap_err().to_string();
+    assert!(e.contains("schema"), "{e}");
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let setup = Setup::demo();
+    let s = stack(5, 4, 500.0, 8);
+    let f = frames(&s);
+    let z = ZAxis::Uniform {
+        start_nm: 0.0,
+        step_nm: 100.0,
+    };
+    let run = |fr: &[ndarray::Array2<f32>], z: &ZAxis| {
+        calibrate(
+            &setup,
+            fr,
+            z,
+            &CalibrateParams::default(),
+            (None, None),
+            &|_, _, _| {},
+        )
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default()
+    };
+    assert!(
+        run(&f[..4], &z).contains("at least 5"),
+        "{}",
+        run(&f[..4], &z)
+    );
+    assert!(run(
+        &f,
+        &ZAxis::Uniform {
+            start_nm: 0.0,
+            step_nm: 0.0
+        }
+    )
+    .contains("z-step"));
+    assert!(run(
+        &f,
+        &ZAxis::Uniform {
+            start_nm: f64::NAN,
+            step_nm: 10.0
+        }
+    )
+    .contains("z-start"));
+    assert!(run(&f, &ZAxis::List(vec![1.0; 3])).contains("3 depths"));
+    // Frames of the wrong size for the setup's halves (odd width).
+    let odd: Vec<_> = f
+        .iter()
+        .map(|a| {
+            a.slice_axis(ndarray::Axis(1), (0..a.ncols() - 1).into())
+                .to_owned()
+        })
+        .collect();
+    assert!(
+        run(&odd, &z).contains("does not match the setup"),
+        "{}",
+        run(&odd, &z)
+    );
+    // No beads: a flat background stack.
+    let flat: Vec<_> = f.iter().map(|a| a.mapv(|_| 110.0)).collect();
+    let e = run(&flat, &z);
+    assert!(e.contains("no beads") || e.contains("beads"), "{e}");
+    // Non-finite pixels.
+    let mut nan = f.clone();
+    nan[2][(3, 3)] = f32::NAN;
+    assert!(run(&nan, &z).contains("non-finite"));
+}
