@@ -26,7 +26,6 @@ fn stack(seed: u64, beads: usize, z_step: f64, z_count: usize) -> Simulated {
         min_separation_px: 40.0,
         margin_px: 26.0,
         seed,
-        ..CalibrationSim::default()
     };
     simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate")
 }
