@@ -1,4 +1,4 @@
-//! `ckm demo`: the main job on built-in defaults.
+//! `ckm demo`: the main job on built-in defaults — simulate → calibrate → localise → score → render.
 
 use std::path::PathBuf;
 
@@ -7,7 +7,10 @@ use clap::Args;
 
 use ckm::setup::Setup;
 
+use super::calibrate::CalibrateArgs;
 use super::crlb::{ConfigArg, CrlbArgs};
+use super::localize::{LateralArg, LocalizeArgs};
+use super::score::{RenderArgs, ScoreArgs};
 use super::simulate::{CalibrationArgs, MovieArgs, TransformArgs};
 use super::SetupArg;
 
@@ -20,6 +23,9 @@ pub struct DemoArgs {
     /// Random seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Frames of the simulated movie.
+    #[arg(long, default_value_t = 200)]
+    pub frames: usize,
 }
 
 fn default_transform() -> TransformArgs {
@@ -38,49 +44,97 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let setup = Setup::demo();
     let setup_arg = SetupArg { setup: None };
     eprintln!(
-        "ckm demo → {}/ (thesis instrument: 40×, 0.5 NA, 532 nm, α = 3 waves, ±3.85 µm planes)",
+        "ckm demo → {}/ (thesis instrument: 40×, 0.5 NA, 532 nm, α = 3 waves, focal planes at ∓3.85 µm)",
         a.out.display()
     );
+    std::fs::create_dir_all(&a.out)?;
+    let cal_dir = a.out.join("calibration");
     let cal = CalibrationArgs {
         setup: setup_arg.clone(),
-        out: a.out.join("calibration"),
-        channel_px: (128, 128),
+        out: cal_dir.clone(),
+        channel_px: (256, 256),
         beads: 30,
         z_start_nm: -10000.0,
         z_step_nm: 100.0,
         z_count: 201,
-        photons: 50000.0,
+        photons: 1e6,
         background: 5.0,
-        min_separation_px: 16.0,
-        margin_px: 8.0,
+        min_separation_px: 40.0,
+        margin_px: 26.0,
         seed: a.seed,
         transform: default_transform(),
     };
+    eprintln!("1/5 simulate a calibration bead stack (201 planes, −10 … +10 µm)");
     super::simulate::calibration(&setup, &cal)?;
+    eprintln!("2/5 calibrate");
+    let profile_dir = a.out.join("profile");
+    super::calibrate::run(CalibrateArgs {
+        stack: cal_dir.join("stack.tif"),
+        setup: Some(cal_dir.join("setup.json")),
+        z_start_nm: Some(-10000.0),
+        z_step_nm: Some(100.0),
+        z_file: None,
+        out: profile_dir.clone(),
+        force: true,
+        json: false,
+        nsr: 0.02,
+        psf_window_px: None,
+        fit_window_px: 11,
+        sections: (3, 3),
+    })?;
+    let mov_dir = a.out.join("movie");
     let mov = MovieArgs {
         setup: setup_arg.clone(),
-        out: a.out.join("movie"),
-        channel_px: (128, 128),
-        frames: 200,
-        density_per_um2: 0.01,
+        out: mov_dir.clone(),
+        channel_px: (256, 256),
+        frames: a.frames,
+        density_per_um2: 0.004,
         photons_min: 1000.0,
         photons_max: 5000.0,
-        background: 5.0,
+        background: 2.0,
         z_min_nm: -8000.0,
         z_max_nm: 8000.0,
         min_separation_px: 12.0,
-        margin_px: 10.0,
+        margin_px: 20.0,
         seed: a.seed + 1,
         transform: default_transform(),
     };
+    eprintln!("3/5 simulate a movie of blinking emitters (z −8 … +8 µm, 1,000–5,000 photons)");
     super::simulate::movie(&setup, &mov)?;
+    eprintln!("4/5 localise");
+    let locs = a.out.join("localizations.csv");
+    super::localize::run_cli(LocalizeArgs {
+        movie: vec![mov_dir.join("movie.tif")],
+        calibration: profile_dir,
+        out: locs.clone(),
+        format: None,
+        frames: None,
+        threads: None,
+        z_relative_to_focus: false,
+        threshold_sigma: 6.0,
+        pair_max_px: 1.5,
+        lateral: LateralArg::Weighted,
+    })?;
+    eprintln!("5/5 score and render");
+    let sa = ScoreArgs {
+        truth: mov_dir.join("truth.csv"),
+        locs: locs.clone(),
+        max_lateral_nm: 250.0,
+        max_axial_nm: 500.0,
+        remove_lateral_offset: true,
+        converged_only: false,
+        json: false,
+    };
+    let report = super::score::report(&sa)?;
+    let png = a.out.join("render.png");
+    super::score::run_render(RenderArgs { locs, out: png.clone(), pixel_nm: 20.0, histogram: false })?;
     let cr = CrlbArgs {
         setup: setup_arg,
         photons: 3000.0,
-        background: 5.0,
+        background: 2.0,
         z_min_nm: -8000.0,
         z_max_nm: 8000.0,
-        z_step_nm: 1000.0,
+        z_step_nm: 2000.0,
         config: ConfigArg::Biplane,
         astig_separation_nm: 5650.0,
         aperture_shift: 0.52,
@@ -90,9 +144,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         json: false,
     };
     let r = super::crlb::report(&cr)?;
-    println!(
-        "Cramér–Rao bound for the demo movie (3,000 photons, 5 e⁻/px background per channel):"
-    );
+    println!("Scores against the simulator's ground truth (SMLM Challenge 2016 metrics):");
+    print!("{}", report.to_text());
+    println!("\nCramér–Rao bound for these conditions (3,000 photons, 2 e⁻/px background per channel):");
     print!("{}", r.to_text());
+    println!("\nOutputs in {}: calibration/, profile/, movie/, localizations.csv (+ .json), render.png", a.out.display());
     Ok(())
 }
