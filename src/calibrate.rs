@@ -1005,7 +1005,9 @@ fn average_psf(
     window: usize,
     origin: (f64, f64),
 ) -> Option<Array2<f32>> {
-    let (bg, _) = detect::estimate_background_noise(img.view());
+    // The background is removed after averaging, from the border ring of the averaged window: with many
+    // beads, the cubic PSFs' tails cover the whole frame and a frame-level estimate is far too high.
+    let bg = 0.0;
     let wins: Vec<Array2<f32>> = pos
         .iter()
         .filter(|p| p.0.is_finite() && p.1.is_finite())
@@ -1028,6 +1030,13 @@ fn average_psf(
             out[(r, c)] = sl.iter().sum::<f32>() / sl.len() as f32;
         }
     }
+    let mut ring: Vec<f32> = Vec::with_capacity(4 * window);
+    for i in 0..window {
+        ring.extend([out[(0, i)], out[(window - 1, i)], out[(i, 0)], out[(i, window - 1)]]);
+    }
+    ring.sort_by(|a, b| a.total_cmp(b));
+    let offset = ring[ring.len() / 2];
+    out.mapv_inplace(|v| v - offset);
     let sum: f32 = out.iter().sum();
     if !(sum.is_finite() && sum > 0.0) {
         return None;
