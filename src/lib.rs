@@ -19,6 +19,7 @@ pub mod fit;
 pub mod geometry;
 pub mod localize;
 pub mod pair;
+pub mod plot;
 pub mod profile;
 pub mod psf;
 pub mod register;

@@ -74,6 +74,9 @@ fn parse_sections(s: &str) -> Result<(usize, usize), String> {
 pub enum CalibrationCommand {
     /// Print a profile's summary.
     Show(ShowArgs),
+    /// Write diagnostic figures (PNG) of a profile: disparity and z error vs z, lateral tables, widths,
+    /// in-focus PSFs, focus-map residuals.
+    Plots(super::plots::PlotsArgs),
 }
 
 /// Options of `ckm calibration show`.
@@ -218,5 +221,6 @@ pub fn run_calibration(c: CalibrationCommand) -> Result<()> {
             }
             Ok(())
         }
+        CalibrationCommand::Plots(a) => super::plots::run(a),
     }
 }

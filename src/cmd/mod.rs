@@ -11,7 +11,10 @@ mod bench;
 mod calibrate;
 mod crlb;
 mod demo;
+mod fitrois;
 mod localize;
+mod plots;
+mod precision;
 mod score;
 mod simulate;
 
@@ -45,6 +48,12 @@ pub enum Command {
     Score(score::ScoreArgs),
     /// Render a super-resolution image (PNG) coloured by z.
     Render(score::RenderArgs),
+    /// Experimental precision (nm) per z bin from two acquisitions of the same beads (thesis Eq. 4.8), with a
+    /// Kolmogorov–Smirnov normality test.
+    Precision(precision::PrecisionArgs),
+    /// Fit one emitter per page of a stack of square ROIs (LM fitter); writes x, y (px), widths, photons.
+    #[command(name = "fit-rois")]
+    FitRois(fitrois::FitRoisArgs),
     /// Inspect calibration profiles.
     #[command(subcommand)]
     Calibration(calibrate::CalibrationCommand),
@@ -64,6 +73,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Localize(a) => localize::run_cli(a).map(|_| ()),
         Command::Score(a) => score::run(a),
         Command::Render(a) => score::run_render(a),
+        Command::Precision(a) => precision::run(a),
+        Command::FitRois(a) => fitrois::run(a),
         Command::Bench(c) => bench::run(c),
     }
 }
