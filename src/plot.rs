@@ -335,12 +335,12 @@ pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
         }
     }
 
-    draw_legend(&mut img, plot, px1, py0);
+    draw_legend(&mut img, plot, &area);
     img
 }
 
-/// Legend box in the top-right corner of the plot area.
-fn draw_legend(img: &mut RgbImage, plot: &Plot, px1: u32, py0: u32) {
+/// Legend box in the corner of the plot area that covers the fewest data points (top-right on ties).
+fn draw_legend(img: &mut RgbImage, plot: &Plot, area: &Area) {
     let named: Vec<&Series> = plot.series.iter().filter(|s| !s.name.is_empty()).collect();
     if named.is_empty() {
         return;
@@ -354,8 +354,40 @@ fn draw_legend(img: &mut RgbImage, plot: &Plot, px1: u32, py0: u32) {
         .unwrap_or(0) as i64;
     let bw = sample_w + 8 + text_w + 12;
     let bh = row_h * named.len() as i64 + 8;
-    let bx = px1 as i64 - 8 - bw;
-    let by = py0 as i64 + 8;
+    let (ax0, ax1, ay0, ay1) = (
+        area.px0 as i64,
+        area.px1 as i64,
+        area.py0 as i64,
+        area.py1 as i64,
+    );
+    let corners = [
+        (ax1 - 8 - bw, ay0 + 8),
+        (ax0 + 8, ay0 + 8),
+        (ax1 - 8 - bw, ay1 - 8 - bh),
+        (ax0 + 8, ay1 - 8 - bh),
+    ];
+    let covered = |&(bx, by): &(i64, i64)| -> usize {
+        plot.series
+            .iter()
+            .flat_map(|s| s.points.iter())
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .filter(|p| {
+                let (u, v) = area.to_px(p.0, p.1);
+                (bx as f64..=(bx + bw) as f64).contains(&u)
+                    && (by as f64..=(by + bh) as f64).contains(&v)
+            })
+            .count()
+    };
+    let mut best = corners[0];
+    let mut best_n = covered(&best);
+    for c in &corners[1..] {
+        let n = covered(c);
+        if n < best_n {
+            best = *c;
+            best_n = n;
+        }
+    }
+    let (bx, by) = best;
     fill_rect(img, bx, by, bw, bh, WHITE);
     hline(img, bx, bx + bw, by, BLACK);
     hline(img, bx, bx + bw, by + bh, BLACK);
@@ -491,9 +523,16 @@ fn thick_line(img: &mut RgbImage, clip: &Area, a: (f64, f64), b: (f64, f64), c: 
 }
 
 /// Grey-scale panels side by side: each array (rows = y, cols = x, any linear unit) magnified `zoom`× (≥ 1)
-/// with its caption above. With `log`, values are shown as `log10(max(v, max·10⁻⁴))` (four decades); else
-/// linearly from 0 (or the minimum, if negative) to the maximum. Non-finite pixels are drawn red.
-pub fn grey_panels(panels: &[(&str, ArrayView2<'_, f32>)], zoom: u32, log: bool) -> RgbImage {
+/// with its caption above. With `log_decades = Some(k)` (k > 0), values are shown as
+/// `log10(max(v, max·10⁻ᵏ))`, black at `max·10⁻ᵏ` and below, white at the maximum; with `None` linearly from
+/// 0 (or the minimum, if negative) to the maximum. Each panel is scaled to its own maximum. Non-finite
+/// pixels are drawn red.
+pub fn grey_panels(
+    panels: &[(&str, ArrayView2<'_, f32>)],
+    zoom: u32,
+    log_decades: Option<f64>,
+) -> RgbImage {
+    let log_decades = log_decades.filter(|k| k.is_finite() && *k > 0.0);
     let zoom = zoom.clamp(1, 64);
     let gap = 16u32;
     let caption_h = GH * S + 8;
@@ -522,12 +561,12 @@ pub fn grey_panels(panels: &[(&str, ArrayView2<'_, f32>)], zoom: u32, log: bool)
                 return None;
             }
             let v = v as f64;
-            let t = if log {
+            let t = if let Some(k) = log_decades {
                 if hi <= 0.0 {
                     0.0
                 } else {
-                    let floor = hi * 1e-4;
-                    (v.max(floor) / floor).log10() / 4.0
+                    let floor = hi * 10f64.powf(-k);
+                    (v.max(floor) / floor).log10() / k
                 }
             } else {
                 let base = lo.min(0.0);
@@ -930,7 +969,7 @@ mod tests {
         a[(1, 2)] = 1.0;
         a[(0, 0)] = 1e-2;
         a[(2, 3)] = f32::NAN;
-        let img = grey_panels(&[("a", a.view()), ("b", a.view())], 5, true);
+        let img = grey_panels(&[("a", a.view()), ("b", a.view())], 5, Some(4.0));
         // The maximum is white, 1e-2 is half way in four decades (log10(100)/4 = 0.5), zero is black.
         let caption_h = GH * S + 8;
         let (x0, y0) = (16u32, 8 + caption_h);
@@ -943,7 +982,7 @@ mod tests {
         );
         assert_eq!(at(0, 1), [0, 0, 0]);
         assert_eq!(at(2, 3), [255, 0, 0]);
-        let lin = grey_panels(&[("a", a.view())], 5, false);
+        let lin = grey_panels(&[("a", a.view())], 5, None);
         assert_eq!(lin.get_pixel(x0 + 2, y0 + 2).0, [3, 3, 3]);
     }
 }

@@ -8,7 +8,7 @@
 //!   per-plane rms; the overall rms is printed and matches the profile's `lut_residual_nm`;
 //! * `lateral_shift.png` — both channels' lateral tables (x and y shift, px, relative to the turning point);
 //! * `widths_vs_z.png` — median fitted σx, σy (px) of each channel per plane;
-//! * `psf_focus.png` — the two in-focus PSFs side by side, log-scaled grey (four decades);
+//! * `psf_focus.png` — the two in-focus PSFs side by side, log-scaled grey (three decades);
 //! * `map_residuals.png` — bead positions at the focus plane (channel 1, px) with the focus map's residual
 //!   vectors `p₂ − F(p₁)` (mean removed), magnified.
 
@@ -106,6 +106,9 @@ struct Disparities {
     ref_nm: Vec<(f64, f64)>,
 }
 
+/// A candidate reference position: (rank, (x, y) nm).
+type RankedPos = (usize, (f64, f64));
+
 fn disparities(p: &Profile, rows: &[FiducialRow]) -> Result<Disparities> {
     let map = p.focus_map()?;
     let pix = p.setup.pixel_size_nm;
@@ -118,22 +121,19 @@ fn disparities(p: &Profile, rows: &[FiducialRow]) -> Result<Disparities> {
         })
         .collect();
     let nb = rows.iter().map(|r| r.bead + 1).max().unwrap_or(0);
-    let mut best: Vec<Option<(bool, usize, (f64, f64))>> = vec![None; nb];
+    // Per bead: (rank, position nm); rank 0 = the focus plane, else plane + 1 (earliest plane wins).
+    let rank = |k: usize| if k == p.maps.focus_plane { 0 } else { k + 1 };
+    let mut best: Vec<Option<RankedPos>> = vec![None; nb];
     for r in rows {
-        let at_focus = r.plane == p.maps.focus_plane;
-        let cand = (at_focus, r.plane, (r.p1.0 * pix, r.p1.1 * pix));
+        let cand = (rank(r.plane), (r.p1.0 * pix, r.p1.1 * pix));
         let slot = &mut best[r.bead];
-        let better = match slot {
-            None => true,
-            Some((f, k, _)) => (at_focus && !*f) || (at_focus == *f && r.plane < *k),
-        };
-        if better {
+        if slot.is_none_or(|b| cand.0 < b.0) {
             *slot = Some(cand);
         }
     }
     let ref_nm = rows
         .iter()
-        .map(|r| best[r.bead].map_or((f64::NAN, f64::NAN), |b| b.2))
+        .map(|r| best[r.bead].map_or((f64::NAN, f64::NAN), |b| b.1))
         .collect();
     Ok(Disparities { d_nm, ref_nm })
 }
@@ -205,7 +205,7 @@ pub fn run(a: PlotsArgs) -> Result<()> {
     let curve = |z: f64| p.z_table.curve.eval(z);
     let plot = Plot {
         title: format!(
-            "Disparity vs z ({}; usable {:.0} to {:.0} nm)",
+            "Disparity vs z ({}), usable {:.0} to {:.0} nm",
             p.summary.z_table_curve, ulo, uhi
         ),
         x_label: "stage z [nm]".into(),
@@ -337,7 +337,7 @@ pub fn run(a: PlotsArgs) -> Result<()> {
         .collect();
     let side = p.psf.window_px.max(1) as u32;
     let zoom = (360 / side).clamp(1, 16);
-    save("psf_focus.png", &grey_panels(&panels, zoom, true))?;
+    save("psf_focus.png", &grey_panels(&panels, zoom, Some(3.0)))?;
 
     // Focus-map residual vectors.
     let map = p.focus_map()?;
