@@ -1032,7 +1032,12 @@ fn average_psf(
     }
     let mut ring: Vec<f32> = Vec::with_capacity(4 * window);
     for i in 0..window {
-        ring.extend([out[(0, i)], out[(window - 1, i)], out[(i, 0)], out[(i, window - 1)]]);
+        ring.extend([
+            out[(0, i)],
+            out[(window - 1, i)],
+            out[(i, 0)],
+            out[(i, window - 1)],
+        ]);
     }
     ring.sort_by(|a, b| a.total_cmp(b));
     let offset = ring[ring.len() / 2];

@@ -127,7 +127,12 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     let report = super::score::report(&sa)?;
     let png = a.out.join("render.png");
-    super::score::run_render(RenderArgs { locs, out: png.clone(), pixel_nm: 20.0, histogram: false })?;
+    super::score::run_render(RenderArgs {
+        locs,
+        out: png.clone(),
+        pixel_nm: 20.0,
+        histogram: false,
+    })?;
     let cr = CrlbArgs {
         setup: setup_arg,
         photons: 3000.0,
@@ -146,8 +151,13 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let r = super::crlb::report(&cr)?;
     println!("Scores against the simulator's ground truth (SMLM Challenge 2016 metrics):");
     print!("{}", report.to_text());
-    println!("\nCramér–Rao bound for these conditions (3,000 photons, 2 e⁻/px background per channel):");
+    println!(
+        "\nCramér–Rao bound for these conditions (3,000 photons, 2 e⁻/px background per channel):"
+    );
     print!("{}", r.to_text());
-    println!("\nOutputs in {}: calibration/, profile/, movie/, localizations.csv (+ .json), render.png", a.out.display());
+    println!(
+        "\nOutputs in {}: calibration/, profile/, movie/, localizations.csv (+ .json), render.png",
+        a.out.display()
+    );
     Ok(())
 }
