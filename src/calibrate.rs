@@ -1005,8 +1005,10 @@ fn average_psf(
     window: usize,
     origin: (f64, f64),
 ) -> Option<Array2<f32>> {
-    // The background is removed after averaging, from the border ring of the averaged window: with many
-    // beads, the cubic PSFs' tails cover the whole frame and a frame-level estimate is far too high.
+    // The background is removed after averaging: the frame's robust level, unless the border ring of the
+    // averaged window is lower — with many beads the cubic PSFs' tails cover the whole frame and the frame-level
+    // estimate is far too high, while with sparse beads the ring still holds some of the PSF's own tails.
+    let (frame_bg, _) = detect::estimate_background_noise(img.view());
     let bg = 0.0;
     let wins: Vec<Array2<f32>> = pos
         .iter()
@@ -1040,7 +1042,7 @@ fn average_psf(
         ]);
     }
     ring.sort_by(|a, b| a.total_cmp(b));
-    let offset = ring[ring.len() / 2];
+    let offset = ring[ring.len() / 2].min(frame_bg);
     out.mapv_inplace(|v| v - offset);
     let sum: f32 = out.iter().sum();
     if !(sum.is_finite() && sum > 0.0) {
