@@ -10,6 +10,7 @@
 //! name says `_px`; intensities in photoelectrons; angles in radians in code.
 #![deny(missing_docs)]
 
+pub mod api;
 pub mod calibrate;
 pub mod camera;
 pub mod crlb;

@@ -13,6 +13,7 @@ mod crlb;
 mod demo;
 mod localize;
 mod score;
+mod serve;
 mod simulate;
 
 /// CKM: 3D localisation for biplane cubic-phase-mask microscopy (complementary kernel matching).
@@ -51,6 +52,8 @@ pub enum Command {
     /// Benchmarks that print throughput (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Run the HTTP service (calibrations, localisation jobs, live sessions) on a local address.
+    Serve(serve::ServeArgs),
 }
 
 /// Run a parsed command line.
@@ -65,6 +68,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Score(a) => score::run(a),
         Command::Render(a) => score::run_render(a),
         Command::Bench(c) => bench::run(c),
+        Command::Serve(a) => serve::run(a),
     }
 }
 
