@@ -1,0 +1,416 @@
+openapi: 3.0.3
+info:
+  title: CKM localisation service (ckm serve)
+  version: 0.1.0
+  description: |
+    Calibrate a biplane cubic-phase-mask microscope from a bead z-stack, localise uploaded movies as
+    background jobs, and localise frames live as they arrive (sessions). Units follow CONVENTIONS.md:
+    nanometres on the object side, photons = photoelectrons; frames are 1-based in CSV and 0-based in
+    JSON / NDJSON.
+
+    Ids are server-generated UUIDs; a path id that is not a UUID gets 400. Every error is
+    `application/problem+json` (schema `Problem`). With `--token-file`, every route except `/healthz` needs
+    `Authorization: Bearer <token>` (401 otherwise). Work left `queued` or `running` when the server stopped
+    is marked `failed` with error `interrupted` at the next start.
+servers:
+  - url: http://127.0.0.1:8571
+security:
+  - bearer: []
+paths:
+  /healthz:
+    get:
+      summary: Liveness (never needs a token; answers while all workers are busy)
+      security: []
+      responses:
+        '200':
+          description: ready
+          content:
+            application/json:
+              schema: {type: object, properties: {status: {type: string, enum: [ok]}}}
+  /metrics:
+    get:
+      summary: Prometheus metrics (items by kind and state, frames processed, localisations, queue depth, busy workers)
+      responses:
+        '200':
+          description: Prometheus text exposition format 0.0.4
+          content:
+            text/plain: {schema: {type: string}}
+        '401': {$ref: '#/components/responses/Problem'}
+  /v1/calibrations:
+    get:
+      summary: List calibrations, newest first
+      responses:
+        '200':
+          description: all calibrations
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  calibrations: {type: array, items: {$ref: '#/components/schemas/Calibration'}}
+        '401': {$ref: '#/components/responses/Problem'}
+    post:
+      summary: Calibrate from a through-focus bead stack (runs asynchronously)
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [stack, z_start_nm, z_step_nm]
+              properties:
+                stack: {type: string, format: binary, description: 'multi-page TIFF (u8/u16/i16/u32/f32), both channels per frame, ≥ 5 planes'}
+                setup: {type: string, description: 'setup.json text (CONVENTIONS.md); default the built-in thesis instrument'}
+                z_start_nm: {type: number, description: depth of the bead layer in the first frame (nm), finite}
+                z_step_nm: {type: number, description: depth step between frames (nm), finite, non-zero}
+      responses:
+        '202':
+          description: accepted
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [queued]}
+                  status_url: {type: string}
+        '400': {$ref: '#/components/responses/Problem'}
+        '401': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+        '429': {$ref: '#/components/responses/TooMany'}
+  /v1/calibrations/{id}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+    get:
+      summary: State of a calibration; its summary when done
+      responses:
+        '200':
+          description: the calibration
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Calibration'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+    delete:
+      summary: Delete a finished (done or failed) calibration and its profile
+      responses:
+        '204': {description: deleted}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/jobs:
+    get:
+      summary: List jobs, newest first
+      responses:
+        '200':
+          description: all jobs
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  jobs: {type: array, items: {$ref: '#/components/schemas/Job'}}
+    post:
+      summary: Localise a movie with a calibration (the upload is streamed to disk; runs asynchronously)
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [frames, calibration_id]
+              properties:
+                frames: {type: string, format: binary, description: multi-page TIFF of camera frames (ADU)}
+                calibration_id: {type: string, format: uuid, description: a calibration in state done}
+                z_relative_to_focus: {type: boolean, default: false, description: report z relative to the calibrated nominal focus}
+                threshold_sigma: {type: number, default: 6.0, description: detection threshold (robust sigma), finite, > 0}
+                pair_max_px: {type: number, default: 1.5, description: largest distance (px) from the disparity segment, finite, > 0}
+                lateral: {type: string, enum: [weighted, average, reference], default: weighted}
+                frame_range: {type: string, example: '1:500', description: 'frames to process, 1-based inclusive A:B (either side may be empty)'}
+      responses:
+        '202':
+          description: accepted
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [queued]}
+                  frames_total: {type: integer}
+                  status_url: {type: string}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+        '429': {$ref: '#/components/responses/TooMany'}
+  /v1/jobs/{id}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+    get:
+      summary: State and progress of a job
+      responses:
+        '200':
+          description: the job
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+    delete:
+      summary: Cancel a queued or running job (202), or delete a finished one and its result (204)
+      responses:
+        '202': {description: cancellation requested}
+        '204': {description: deleted}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/localizations:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - name: format
+        in: query
+        schema: {type: string, enum: [csv, json, ndjson], default: csv}
+      - name: frames
+        in: query
+        description: 1-based inclusive frame range A:B
+        schema: {type: string, example: '1:100'}
+    get:
+      summary: The localisation table of a done job, streamed from its result file
+      responses:
+        '200':
+          description: the table (columns in schema Localization)
+          content:
+            text/csv: {schema: {type: string, description: 'ThunderSTORM CSV, header "id","frame","x [nm]",…; frame 1-based'}}
+            application/json: {schema: {$ref: '#/components/schemas/LocTable'}}
+            application/x-ndjson: {schema: {$ref: '#/components/schemas/Localization'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/render.png:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - {name: pixel_nm, in: query, schema: {type: number, default: 10}, description: output pixel size (nm)}
+      - {name: z_min_nm, in: query, schema: {type: number}, description: low end of the depth colormap (nm)}
+      - {name: z_max_nm, in: query, schema: {type: number}, description: high end of the depth colormap (nm)}
+    get:
+      summary: Super-resolution image of a done job, coloured by z
+      responses:
+        '200':
+          description: PNG
+          content:
+            image/png: {schema: {type: string, format: binary}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/sessions:
+    post:
+      summary: Open a live session
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [calibration_id]
+              additionalProperties: false
+              properties:
+                calibration_id: {type: string, format: uuid}
+                options:
+                  type: object
+                  additionalProperties: false
+                  properties:
+                    z_relative_to_focus: {type: boolean}
+                    threshold_sigma: {type: number}
+                    pair_max_px: {type: number}
+                    lateral: {type: string, enum: [weighted, average, reference]}
+      responses:
+        '201':
+          description: opened
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [open]}
+                  frame_width: {type: integer, description: px}
+                  frame_height: {type: integer, description: px}
+                  frames_url: {type: string}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/sessions/{id}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+    get:
+      summary: State of a session
+      responses:
+        '200':
+          description: the session
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Session'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+    delete:
+      summary: Close a session; its table becomes the result of a new job (kind session)
+      responses:
+        '200':
+          description: closed
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [closed]}
+                  job_id: {type: string, format: uuid}
+                  frames: {type: integer}
+                  localizations: {type: integer}
+                  localizations_url: {type: string}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/sessions/{id}/frames:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - {name: width, in: query, schema: {type: integer}, description: raw frames only - frame width (px)}
+      - {name: height, in: query, schema: {type: integer}, description: raw frames only - frame height (px)}
+      - {name: count, in: query, schema: {type: integer}, description: raw frames only - number of frames (checked against the body length)}
+    post:
+      summary: Localise a batch of frames; frame numbers continue across batches
+      requestBody:
+        required: true
+        content:
+          image/tiff: {schema: {type: string, format: binary}}
+          application/octet-stream:
+            schema: {type: string, format: binary, description: 'count × height × width little-endian u16 (ADU), row-major'}
+      responses:
+        '200':
+          description: the batch's localisations (JSON table; NDJSON with Accept application/x-ndjson)
+          content:
+            application/json: {schema: {$ref: '#/components/schemas/LocTable'}}
+            application/x-ndjson: {schema: {$ref: '#/components/schemas/Localization'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/sessions/{id}/localizations:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - {name: since_frame, in: query, schema: {type: integer, default: 0}, description: 0-based first frame to return}
+      - {name: format, in: query, schema: {type: string, enum: [json, csv, ndjson], default: json}}
+    get:
+      summary: Localisations of an open session so far
+      responses:
+        '200':
+          description: the table
+          content:
+            application/json: {schema: {$ref: '#/components/schemas/LocTable'}}
+            text/csv: {schema: {type: string}}
+            application/x-ndjson: {schema: {$ref: '#/components/schemas/Localization'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+components:
+  securitySchemes:
+    bearer: {type: http, scheme: bearer}
+  parameters:
+    Id:
+      name: id
+      in: path
+      required: true
+      schema: {type: string, format: uuid}
+  responses:
+    Problem:
+      description: an error (RFC 7807)
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    TooMany:
+      description: too many queued jobs; retry after the given seconds
+      headers:
+        Retry-After: {schema: {type: integer}}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+  schemas:
+    Problem:
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type: {type: string, example: /problems/invalid-input, description: 'one of /problems/{bad-request, unauthorized, not-found, method-not-allowed, conflict, payload-too-large, unsupported-media-type, invalid-input, too-many-requests, internal, unavailable}'}
+        title: {type: string, example: Unprocessable Entity}
+        status: {type: integer, example: 422}
+        detail: {type: string, description: what is wrong (5xx - a generic text; internals are only logged)}
+    Calibration:
+      type: object
+      properties:
+        id: {type: string, format: uuid}
+        state: {type: string, enum: [queued, running, done, failed]}
+        error: {type: string, description: 'when failed; "interrupted" if the server stopped while it was queued or running'}
+        created_unix_s: {type: integer}
+        source_name: {type: string}
+        summary: {type: object, description: CalibrationSummary (as printed by ckm calibration show --json) when done}
+    Job:
+      type: object
+      properties:
+        id: {type: string, format: uuid}
+        kind: {type: string, enum: [job, session]}
+        calibration_id: {type: string, format: uuid}
+        state: {type: string, enum: [queued, running, done, failed, cancelled]}
+        error: {type: string, description: 'when failed; "interrupted" after a server crash'}
+        frames_done: {type: integer}
+        frames_total: {type: integer}
+        localizations: {type: integer}
+        params: {type: object}
+        created_unix_s: {type: integer}
+        localizations_url: {type: string}
+    Session:
+      type: object
+      properties:
+        id: {type: string, format: uuid}
+        calibration_id: {type: string, format: uuid}
+        state: {type: string, enum: [open, closed, failed]}
+        frames: {type: integer}
+        localizations: {type: integer}
+        job_id: {type: string, format: uuid}
+        created_unix_s: {type: integer}
+    LocTable:
+      type: object
+      description: JSON table; rows are arrays in the order of columns; frame 0-based; null = non-finite
+      properties:
+        columns: {type: array, items: {type: string}, example: [id, frame, x, y, z, sigma1, sigma2, intensity, offset, bkgstd, chi2, uncertainty_xy, uncertainty_z, uncertainty_x, uncertainty_y, disparity, status]}
+        units: {type: object, additionalProperties: {type: string}}
+        rows: {type: array, items: {type: array, items: {type: number, nullable: true}}}
+        metadata: {type: object}
+    Localization:
+      type: object
+      description: 'one localisation (NDJSON line); CSV headers in brackets'
+      properties:
+        id: {type: integer, description: '1-based row id ["id"]'}
+        frame: {type: integer, description: 'frame, 0-based here, 1-based in CSV ["frame"]'}
+        x: {type: number, description: 'nm, reference-channel frame ["x [nm]"]'}
+        y: {type: number, description: 'nm ["y [nm]"]'}
+        z: {type: number, description: 'nm, calibration-stack axial frame ["z [nm]"]'}
+        sigma1: {type: number, description: 'nm, fitted Gaussian width ["sigma1 [nm]"]'}
+        sigma2: {type: number, description: 'nm ["sigma2 [nm]"]'}
+        intensity: {type: number, description: 'photons (e-), both channels ["intensity [photon]"]'}
+        offset: {type: number, description: 'e-/px, fitted background ["offset [photon]"]'}
+        bkgstd: {type: number, description: 'e-/px, background noise ["bkgstd [photon]"]'}
+        chi2: {type: number, description: 'fit residual sum of squares ["chi2"]'}
+        uncertainty_xy: {type: number, description: 'nm ["uncertainty_xy [nm]"]'}
+        uncertainty_z: {type: number, description: 'nm ["uncertainty_z [nm]"]'}
+        uncertainty_x: {type: number, description: 'nm ["uncertainty_x [nm]"]'}
+        uncertainty_y: {type: number, description: 'nm ["uncertainty_y [nm]"]'}
+        disparity: {type: number, description: 'nm, signed disparity ["disparity [nm]"]'}
+        status: {type: integer, description: '0 converged, 1 iteration limit, 5 z clamped, 6 outside the channel map ["status"]'}
