@@ -251,7 +251,6 @@ async fn post_calibration(
     State(st): State<AppState>,
     mp: Result<Multipart, MultipartRejection>,
 ) -> ApiResult<Response> {
-    check_queue(&st)?;
     let mut mp = mp.map_err(mp_rejection)?;
     let limit = st.cfg.max_upload_bytes;
     let id = Uuid::new_v4();
@@ -293,6 +292,8 @@ async fn post_calibration(
     if step_nm == 0.0 {
         return Err(ApiError::Unprocessable("z_step_nm must be non-zero".into()));
     }
+    // Checked after the body is read: clients that send a whole body before reading fail on early replies.
+    check_queue(&st)?;
     let setup = match setup_text {
         Some(t) => {
             Setup::from_json_str(&t).map_err(|e| ApiError::Unprocessable(format!("setup: {e}")))?
@@ -401,7 +402,6 @@ async fn post_job(
     State(st): State<AppState>,
     mp: Result<Multipart, MultipartRejection>,
 ) -> ApiResult<Response> {
-    check_queue(&st)?;
     let mut mp = mp.map_err(mp_rejection)?;
     let limit = st.cfg.max_upload_bytes;
     let id = Uuid::new_v4();
@@ -446,6 +446,7 @@ async fn post_job(
         .validate()
         .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
     let cal = done_calibration(&st, &cal)?;
+    check_queue(&st)?;
     let (w, h, n) = probe_tiff(tmp_path.clone(), st.cfg.limits).await?;
     let st2 = st.clone();
     let profile = tokio::task::spawn_blocking(move || st2.profile(&cal)).await??;

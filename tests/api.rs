@@ -1,0 +1,870 @@
+//! End-to-end tests of `ckm serve`: the real binary on a loopback port with a temporary data directory,
+//! driven over HTTP with tiny simulated data; results compared row for row with `ckm localize`.
+
+use std::io::Read;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use ckm::setup::Setup;
+use ckm::simulate::{simulate_calibration, simulate_movie, CalibrationSim, MovieSim};
+use reqwest::blocking::{multipart, Client};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_ckm");
+
+/// Simulated inputs, written once per test process.
+struct Fixtures {
+    dir: tempfile::TempDir,
+    stack: Vec<u8>,
+    movie: Vec<u8>,
+    movie_frames: Vec<ndarray::Array2<u16>>,
+    setup_json: String,
+}
+
+impl Fixtures {
+    fn stack_path(&self) -> PathBuf {
+        self.dir.path().join("stack.tif")
+    }
+    fn movie_path(&self) -> PathBuf {
+        self.dir.path().join("movie.tif")
+    }
+}
+
+fn fixtures() -> &'static Fixtures {
+    static F: OnceLock<Fixtures> = OnceLock::new();
+    F.get_or_init(|| {
+        let setup = Setup::demo();
+        let cal = simulate_calibration(
+            &setup,
+            &CalibrationSim {
+                channel_px: (128, 128),
+                beads: 8,
+                min_separation_px: 40.0,
+                margin_px: 24.0,
+                z_start_nm: -6000.0,
+                z_step_nm: 200.0,
+                z_count: 61,
+                photons: 1e6,
+                ..Default::default()
+            },
+            None,
+            &|_| {},
+        )
+        .unwrap();
+        let movie = simulate_movie(
+            &setup,
+            &MovieSim {
+                channel_px: (128, 128),
+                frames: 10,
+                density_per_um2: 0.003,
+                margin_px: 20.0,
+                z_min_nm: -5000.0,
+                z_max_nm: 5000.0,
+                ..Default::default()
+            },
+            None,
+            &|_| {},
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let stack = ckm::tiff_io::to_bytes_u16(&cal.frames).unwrap();
+        let movie_bytes = ckm::tiff_io::to_bytes_u16(&movie.frames).unwrap();
+        let setup_json = serde_json::to_string_pretty(&setup).unwrap();
+        std::fs::write(dir.path().join("stack.tif"), &stack).unwrap();
+        std::fs::write(dir.path().join("movie.tif"), &movie_bytes).unwrap();
+        std::fs::write(dir.path().join("setup.json"), &setup_json).unwrap();
+        Fixtures {
+            dir,
+            stack,
+            movie: movie_bytes,
+            movie_frames: movie.frames,
+            setup_json,
+        }
+    })
+}
+
+/// A running `ckm serve` child process (killed on drop).
+struct Server {
+    child: Option<Child>,
+    base: String,
+    data: PathBuf,
+    _keep: Option<tempfile::TempDir>,
+    args: Vec<String>,
+    port: u16,
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+impl Server {
+    fn start(extra: &[&str]) -> Server {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        Self::start_on(data, Some(tmp), extra, free_port())
+    }
+
+    fn start_on(data: PathBuf, keep: Option<tempfile::TempDir>, extra: &[&str], port: u16) -> Server {
+        let args: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        let child = Command::new(BIN)
+            .arg("serve")
+            .arg("--addr")
+            .arg(format!("127.0.0.1:{port}"))
+            .arg("--data")
+            .arg(&data)
+            .args(&args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let s = Server {
+            child: Some(child),
+            base: format!("http://127.0.0.1:{port}"),
+            data,
+            _keep: keep,
+            args,
+            port,
+        };
+        s.wait_ready();
+        s
+    }
+
+    fn wait_ready(&self) {
+        let c = Client::builder().timeout(Duration::from_secs(2)).build().unwrap();
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(30) {
+            if let Ok(r) = c.get(self.url("/healthz")).send() {
+                if r.status() == 200 {
+                    return;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        panic!("server did not become ready");
+    }
+
+    fn url(&self, p: &str) -> String {
+        format!("{}{p}", self.base)
+    }
+
+    /// kill -9 and restart on the same data directory and port.
+    fn crash_and_restart(mut self) -> Server {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let keep = self._keep.take();
+        let args: Vec<&str> = self.args.iter().map(|s| s.as_str()).collect();
+        Server::start_on(self.data.clone(), keep, &args, self.port)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn client() -> Client {
+    Client::builder().timeout(Duration::from_secs(120)).build().unwrap()
+}
+
+fn calibration_form(f: &Fixtures) -> multipart::Form {
+    multipart::Form::new()
+        .part("stack", multipart::Part::bytes(f.stack.clone()).file_name("stack.tif"))
+        .text("setup", f.setup_json.clone())
+        .text("z_start_nm", "-6000")
+        .text("z_step_nm", "200")
+}
+
+fn job_form(f: &Fixtures, cal: &str) -> multipart::Form {
+    multipart::Form::new()
+        .text("calibration_id", cal.to_string())
+        .part("frames", multipart::Part::bytes(f.movie.clone()).file_name("movie.tif"))
+}
+
+/// Poll `url` until `state` is terminal; returns the final JSON.
+fn wait_done(c: &Client, url: &str) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let v: Value = c.get(url).send().unwrap().json().unwrap();
+        let s = v["state"].as_str().unwrap_or("").to_string();
+        if ["done", "failed", "cancelled"].contains(&s.as_str()) {
+            return v;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "timeout waiting for {url}: {v}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn calibrate(s: &Server, c: &Client) -> String {
+    let r = c
+        .post(s.url("/v1/calibrations"))
+        .multipart(calibration_form(fixtures()))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let v: Value = r.json().unwrap();
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = wait_done(c, &s.url(&format!("/v1/calibrations/{id}")));
+    assert_eq!(done["state"], "done", "{done}");
+    id
+}
+
+fn run_cli(args: &[&str]) {
+    let out = Command::new(BIN).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "ckm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn json_rows(v: &Value) -> Vec<Vec<f64>> {
+    v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect()
+}
+
+fn same_rows(a: &[Vec<f64>], b: &[Vec<f64>]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| {
+            x.len() == y.len()
+                && x.iter()
+                    .zip(y)
+                    .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()))
+        })
+}
+
+#[test]
+fn job_and_session_results_equal_the_cli_row_for_row() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "2"]);
+    let c = client();
+    let cal = calibrate(&s, &c);
+    let calv: Value = c.get(s.url(&format!("/v1/calibrations/{cal}"))).send().unwrap().json().unwrap();
+    assert!(calv["summary"]["beads_used"].as_u64().unwrap() >= 4, "{calv}");
+    let list: Value = c.get(s.url("/v1/calibrations")).send().unwrap().json().unwrap();
+    assert_eq!(list["calibrations"].as_array().unwrap().len(), 1);
+
+    // The CLI calibrates the same stack to the same summary.
+    let work = tempfile::tempdir().unwrap();
+    let cli_cal = work.path().join("cal");
+    run_cli(&[
+        "calibrate",
+        f.stack_path().to_str().unwrap(),
+        "--setup",
+        f.dir.path().join("setup.json").to_str().unwrap(),
+        "--z-start-nm=-6000",
+        "--z-step-nm=200",
+        "--out",
+        cli_cal.to_str().unwrap(),
+    ]);
+    let cli_summary = ckm::profile::Profile::load_summary(&cli_cal).unwrap().summary;
+    assert_eq!(serde_json::to_value(&cli_summary).unwrap(), calv["summary"]);
+
+    // Job.
+    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let t0 = Instant::now();
+    let job = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")));
+    let server_s = t0.elapsed().as_secs_f64();
+    assert_eq!(job["state"], "done", "{job}");
+    assert_eq!(job["frames_done"], 10);
+    assert_eq!(job["frames_total"], 10);
+
+    // The CLI on the same files with the server's profile.
+    let prof = s.data.join("calibrations").join(&cal);
+    let cli_csv = work.path().join("cli.csv");
+    let cli_json = work.path().join("cli.json");
+    let t0 = Instant::now();
+    run_cli(&["localize", f.movie_path().to_str().unwrap(), "--calibration", prof.to_str().unwrap(), "--out", cli_csv.to_str().unwrap()]);
+    let cli_s = t0.elapsed().as_secs_f64();
+    run_cli(&["localize", f.movie_path().to_str().unwrap(), "--calibration", prof.to_str().unwrap(), "--out", cli_json.to_str().unwrap()]);
+    eprintln!("10 frames: server job {server_s:.3} s (submit→done, incl. polling), CLI {cli_s:.3} s (process incl. startup)");
+
+    let csv = c.get(s.url(&format!("/v1/jobs/{id}/localizations?format=csv"))).send().unwrap();
+    assert_eq!(csv.status(), 200);
+    assert_eq!(csv.headers()["content-type"], "text/csv");
+    let csv = csv.text().unwrap();
+    let cli_csv_text = std::fs::read_to_string(&cli_csv).unwrap();
+    let n = cli_csv_text.lines().count() - 1;
+    assert!(n >= 5, "too few localisations ({n}) for a meaningful comparison");
+    assert_eq!(csv, cli_csv_text, "server CSV differs from ckm localize");
+    assert_eq!(job["localizations"].as_u64().unwrap() as usize, n);
+
+    let js: Value = c.get(s.url(&format!("/v1/jobs/{id}/localizations?format=json"))).send().unwrap().json().unwrap();
+    let cli_js: Value = serde_json::from_str(&std::fs::read_to_string(&cli_json).unwrap()).unwrap();
+    assert_eq!(js["columns"], cli_js["columns"]);
+    assert_eq!(js["units"], cli_js["units"]);
+    assert!(same_rows(&json_rows(&js), &json_rows(&cli_js)), "server JSON rows differ from ckm localize");
+    assert_eq!(js["metadata"]["counts"], cli_js["metadata"]["counts"]);
+
+    // NDJSON and a frame filter (1-based inclusive 3:5 = 0-based frames 2, 3, 4).
+    let nd = c
+        .get(s.url(&format!("/v1/jobs/{id}/localizations?format=ndjson&frames=3:5")))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    let all = json_rows(&cli_js);
+    let want: Vec<&Vec<f64>> = all.iter().filter(|r| (2.0..=4.0).contains(&r[1])).collect();
+    let got: Vec<Value> = nd.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!(g["id"].as_f64().unwrap(), w[0]);
+        assert_eq!(g["frame"].as_f64().unwrap(), w[1]);
+        assert_eq!(g["x"].as_f64().unwrap(), w[2]);
+    }
+
+    // Render.
+    let png = c.get(s.url(&format!("/v1/jobs/{id}/render.png?pixel_nm=50"))).send().unwrap();
+    assert_eq!(png.status(), 200);
+    assert_eq!(png.headers()["content-type"], "image/png");
+    assert_eq!(&png.bytes().unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+
+    // Live session: 4 frames as TIFF, the remaining 6 as raw u16, frame numbers continue.
+    let r = c
+        .post(s.url("/v1/sessions"))
+        .json(&serde_json::json!({"calibration_id": cal, "options": {}}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let tiff4 = ckm::tiff_io::to_bytes_u16(&f.movie_frames[..4]).unwrap();
+    let b1: Value = c
+        .post(s.url(&format!("/v1/sessions/{sid}/frames")))
+        .header("content-type", "image/tiff")
+        .body(tiff4)
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(b1["metadata"]["first_frame"], 0);
+    let (h, w) = f.movie_frames[0].dim();
+    let mut raw = Vec::new();
+    for fr in &f.movie_frames[4..] {
+        for v in fr.iter() {
+            raw.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let b2 = c
+        .post(s.url(&format!("/v1/sessions/{sid}/frames?width={w}&height={h}&count=6")))
+        .header("content-type", "application/octet-stream")
+        .header("accept", "application/x-ndjson")
+        .body(raw)
+        .send()
+        .unwrap();
+    assert_eq!(b2.status(), 200);
+    assert_eq!(b2.headers()["content-type"], "application/x-ndjson");
+    let b2: Vec<Value> = b2.text().unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let mut live = json_rows(&b1);
+    for o in &b2 {
+        let cols = cli_js["columns"].as_array().unwrap();
+        live.push(cols.iter().map(|k| o[k.as_str().unwrap()].as_f64().unwrap_or(f64::NAN)).collect());
+    }
+    assert!(same_rows(&live, &json_rows(&cli_js)), "live session rows differ from ckm localize");
+    let since: Value = c
+        .get(s.url(&format!("/v1/sessions/{sid}/localizations?since_frame=4")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(json_rows(&since).len(), b2.len());
+    let closed: Value = c.delete(s.url(&format!("/v1/sessions/{sid}"))).send().unwrap().json().unwrap();
+    assert_eq!(closed["state"], "closed");
+    let sjob = closed["job_id"].as_str().unwrap();
+    let scsv = c.get(s.url(&format!("/v1/jobs/{sjob}/localizations"))).send().unwrap().text().unwrap();
+    assert_eq!(scsv, cli_csv_text, "closed session table differs from ckm localize");
+    // A closed session accepts no more frames.
+    let r = c
+        .post(s.url(&format!("/v1/sessions/{sid}/frames")))
+        .header("content-type", "image/tiff")
+        .body(f.movie.clone())
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 409);
+
+    // Metrics.
+    let m = c.get(s.url("/metrics")).send().unwrap().text().unwrap();
+    assert!(m.contains("ckm_items{kind=\"job\",state=\"done\"} 2"), "{m}");
+    assert!(m.contains("ckm_frames_processed_total 20"), "{m}");
+    assert!(m.contains(&format!("ckm_localizations_total {}", 2 * n)), "{m}");
+
+    // Deleting a finished job removes it and its files.
+    assert_eq!(c.delete(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().status(), 204);
+    assert_eq!(c.get(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().status(), 404);
+    assert!(!s.data.join("results").join(format!("{id}.csv")).exists());
+}
+
+fn assert_problem(r: reqwest::blocking::Response, status: u16, case: &str) {
+    assert_eq!(r.status().as_u16(), status, "case {case}");
+    assert_eq!(
+        r.headers().get("content-type").map(|v| v.to_str().unwrap().to_string()),
+        Some("application/problem+json".to_string()),
+        "case {case}"
+    );
+    let v: Value = r.json().unwrap_or_else(|e| panic!("case {case}: body is not JSON: {e}"));
+    assert_eq!(v["status"], status, "case {case}: {v}");
+    for k in ["type", "title", "detail"] {
+        assert!(v[k].is_string(), "case {case}: no {k} in {v}");
+    }
+}
+
+#[test]
+fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "2", "--max-frame-px", "1024"]);
+    let c = client();
+    let cal = calibrate(&s, &c);
+    let stack = f.stack.clone();
+    let movie = f.movie.clone();
+    let truncated = movie[..movie.len() / 2].to_vec();
+    let mut corrupt = movie.clone();
+    for b in corrupt.iter_mut().skip(4).take(64) {
+        *b = 0xff;
+    }
+    let small = ckm::tiff_io::to_bytes_u16(&vec![ndarray::Array2::<u16>::zeros((64, 64)); 3]).unwrap();
+    let wide = ckm::tiff_io::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((8, 2048))]).unwrap();
+    let part = |b: &[u8]| multipart::Part::bytes(b.to_vec()).file_name("x.tif");
+    let cal_form = |stack: &[u8]| {
+        multipart::Form::new()
+            .part("stack", part(stack))
+            .text("z_start_nm", "-6000")
+            .text("z_step_nm", "200")
+    };
+    let jf = |frames: &[u8]| {
+        multipart::Form::new()
+            .text("calibration_id", cal.clone())
+            .part("frames", part(frames))
+    };
+    let post_cal = |form: multipart::Form| c.post(s.url("/v1/calibrations")).multipart(form).send().unwrap();
+    let post_job = |form: multipart::Form| c.post(s.url("/v1/jobs")).multipart(form).send().unwrap();
+    let r = c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal})).send().unwrap();
+    assert_eq!(r.status(), 201);
+    let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let frames_url = s.url(&format!("/v1/sessions/{sid}/frames"));
+    let raw = |q: &str, body: Vec<u8>| {
+        c.post(format!("{frames_url}{q}"))
+            .header("content-type", "application/octet-stream")
+            .body(body)
+            .send()
+            .unwrap()
+    };
+    let unknown = uuid_like();
+    let mut n = 0;
+    let mut case = |r: reqwest::blocking::Response, status: u16, name: &str| {
+        assert_problem(r, status, name);
+        n += 1;
+        // The server keeps answering.
+        assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200, "after {name}");
+    };
+
+    // Calibrations.
+    case(post_cal(cal_form(&[])), 422, "zero-byte stack");
+    case(post_cal(cal_form(b"GIF89a not a tiff")), 422, "not a TIFF");
+    case(post_cal(cal_form(&stack[..stack.len() / 3])), 422, "truncated stack");
+    case(post_cal(cal_form(&small)), 422, "stack with 3 planes");
+    case(post_cal(multipart::Form::new().text("z_start_nm", "0").text("z_step_nm", "1")), 400, "missing stack");
+    case(post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_step_nm", "1")), 400, "missing z_start_nm");
+    case(post_cal(cal_form(&stack).text("setup", "{not json")), 422, "malformed setup JSON");
+    case(post_cal(cal_form(&stack).text("setup", "{\"schema\":\"ckm-setup/1\",\"pixel_size_nm\":-1}")), 422, "invalid setup");
+    case(
+        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "NaN").text("z_step_nm", "200")),
+        422,
+        "NaN z_start_nm",
+    );
+    case(
+        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "0").text("z_step_nm", "abc")),
+        400,
+        "non-numeric z_step_nm",
+    );
+    case(
+        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "0").text("z_step_nm", "0")),
+        422,
+        "zero z step",
+    );
+    case(post_cal(cal_form(&stack).text("colour", "blue")), 400, "unknown calibration field");
+    case(
+        c.post(s.url("/v1/calibrations")).header("content-type", "application/json").body("{}").send().unwrap(),
+        415,
+        "calibration as JSON",
+    );
+    case(c.get(s.url(&format!("/v1/calibrations/{unknown}"))).send().unwrap(), 404, "unknown calibration id");
+    case(c.get(s.url("/v1/calibrations/..%2F..%2Fetc%2Fpasswd")).send().unwrap(), 400, "path-like calibration id");
+    case(c.delete(s.url("/v1/calibrations/not-a-uuid")).send().unwrap(), 400, "malformed calibration id");
+
+    // Jobs.
+    case(post_job(jf(&[])), 422, "zero-byte movie");
+    case(post_job(jf(&truncated)), 422, "truncated movie");
+    case(post_job(jf(&corrupt)), 422, "corrupt movie header");
+    case(post_job(jf(&small)), 422, "frame size mismatch");
+    case(post_job(jf(&wide)), 422, "frame wider than --max-frame-px");
+    case(post_job(multipart::Form::new().part("frames", part(&movie))), 400, "missing calibration_id");
+    case(post_job(multipart::Form::new().text("calibration_id", cal.clone())), 400, "missing frames");
+    case(
+        post_job(multipart::Form::new().text("calibration_id", unknown.clone()).part("frames", part(&movie))),
+        404,
+        "unknown calibration id in job",
+    );
+    case(
+        post_job(multipart::Form::new().text("calibration_id", "../../etc").part("frames", part(&movie))),
+        400,
+        "path-like calibration id in job",
+    );
+    case(post_job(jf(&movie).text("threshold_sigma", "NaN")), 422, "NaN threshold_sigma");
+    case(post_job(jf(&movie).text("threshold_sigma", "-3")), 422, "negative threshold_sigma");
+    case(post_job(jf(&movie).text("pair_max_px", "inf")), 422, "infinite pair_max_px");
+    case(post_job(jf(&movie).text("lateral", "sideways")), 400, "unknown lateral mode");
+    case(post_job(jf(&movie).text("frame_range", "5:2")), 400, "reversed frame range");
+    case(post_job(jf(&movie).text("frame_range", "50:60")), 422, "frame range past the end");
+    case(post_job(jf(&movie).text("z_relative_to_focus", "maybe")), 400, "bad boolean");
+    case(
+        c.post(s.url("/v1/jobs")).header("content-type", "text/plain").body("hello").send().unwrap(),
+        415,
+        "job as text/plain",
+    );
+    case(
+        c.post(s.url("/v1/jobs"))
+            .header("content-type", "multipart/form-data; boundary=XYZ")
+            .body("--XYZ\r\nContent-Disposition: form-data; name=\"frames\"\r\n\r\nabc")
+            .send()
+            .unwrap(),
+        400,
+        "malformed multipart body",
+    );
+    case(c.get(s.url(&format!("/v1/jobs/{unknown}"))).send().unwrap(), 404, "unknown job id");
+    case(c.get(s.url("/v1/jobs/..%2F..%2Fetc/localizations")).send().unwrap(), 400, "path-like job id");
+    case(c.get(s.url("/v1/jobs/%2Fetc%2Fpasswd/render.png")).send().unwrap(), 400, "absolute-path job id");
+    case(c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?format=xml"))).send().unwrap(), 400, "unknown table format");
+    case(c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?bogus=1"))).send().unwrap(), 400, "unknown query parameter");
+
+    // Sessions.
+    case(
+        c.post(s.url("/v1/sessions")).header("content-type", "application/json").body("{\"calibration_id\":").send().unwrap(),
+        400,
+        "truncated session JSON",
+    );
+    case(
+        c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal, "options": {"threshold_sigma": -1}})).send().unwrap(),
+        422,
+        "invalid session option",
+    );
+    case(
+        c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal, "options": {"speed": 11}})).send().unwrap(),
+        400,
+        "unknown session option",
+    );
+    case(
+        c.post(s.url("/v1/sessions")).header("content-type", "text/plain").body("{}").send().unwrap(),
+        415,
+        "session as text/plain",
+    );
+    case(c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": unknown})).send().unwrap(), 404, "session with unknown calibration");
+    case(raw("?width=256&height=128&count=2", vec![0u8; 256 * 128 * 2]), 422, "raw count mismatch");
+    case(raw("?width=256&height=128", vec![0u8; 1000]), 422, "raw length not a whole frame");
+    case(raw("?width=128&height=128", vec![0u8; 128 * 128 * 2]), 422, "raw frame size mismatch");
+    case(raw("?width=0&height=128", vec![0u8; 10]), 422, "raw zero width");
+    case(raw("?width=-5&height=128", vec![0u8; 10]), 400, "raw negative width");
+    case(raw("", vec![0u8; 256 * 128 * 2]), 400, "raw without width/height");
+    case(raw("?width=256&height=128", vec![]), 422, "raw empty body");
+    case(
+        c.post(&frames_url).header("content-type", "image/tiff").body(truncated.clone()).send().unwrap(),
+        422,
+        "truncated TIFF batch",
+    );
+    case(
+        c.post(&frames_url).header("content-type", "image/tiff").body(small.clone()).send().unwrap(),
+        422,
+        "TIFF batch of the wrong frame size",
+    );
+    case(
+        c.post(&frames_url).header("content-type", "image/png").body(vec![1, 2, 3]).send().unwrap(),
+        415,
+        "frames as PNG",
+    );
+    case(
+        c.post(s.url(&format!("/v1/sessions/{unknown}/frames"))).header("content-type", "image/tiff").body(movie.clone()).send().unwrap(),
+        404,
+        "frames to unknown session",
+    );
+    case(c.get(s.url("/v1/sessions/..%2F..%2Fetc")).send().unwrap(), 400, "path-like session id");
+
+    // Routing.
+    case(c.get(s.url("/v1/nothing")).send().unwrap(), 404, "unknown route");
+    case(c.put(s.url("/v1/jobs")).send().unwrap(), 405, "wrong method");
+    drop(case);
+    assert!(n >= 30, "only {n} cases");
+
+    // The session still works after all the rejected batches.
+    let ok: Value = c
+        .post(&frames_url)
+        .header("content-type", "image/tiff")
+        .body(f.movie.clone())
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(ok["metadata"]["first_frame"], 0);
+    assert_eq!(ok["metadata"]["frames"], 10);
+    // No stray uploads were left behind by the rejected requests.
+    assert_eq!(std::fs::read_dir(s.data.join("tmp")).unwrap().count(), 0);
+
+    // Oversized uploads on a server with a 1 MiB limit: the server answers from the headers (as curl sees it
+    // with `Expect: 100-continue`), without waiting for the body.
+    let tiny = Server::start(&["--max-upload-mb", "1"]);
+    for (path, ct) in [
+        ("/v1/calibrations".to_string(), "multipart/form-data; boundary=XYZ"),
+        ("/v1/jobs".to_string(), "multipart/form-data; boundary=XYZ"),
+        (format!("/v1/sessions/{unknown}/frames?width=8&height=8"), "application/octet-stream"),
+    ] {
+        let (status, ct_resp, body) = raw_request_headers_only(tiny.port, &path, ct, 3 * 1024 * 1024 / 2);
+        assert_eq!(status, 413, "{path}: {body}");
+        assert_eq!(ct_resp, "application/problem+json");
+        let v: Value = serde_json::from_str(&body).unwrap();
+        assert_eq!(v["status"], 413);
+    }
+    assert_eq!(c.get(tiny.url("/healthz")).send().unwrap().status(), 200);
+}
+
+/// Send only the request line and headers (with `Content-Length: len`), then read the response:
+/// (status, content type, body).
+fn raw_request_headers_only(port: u16, path: &str, ct: &str, len: usize) -> (u16, String, String) {
+    use std::io::Write;
+    let mut sock = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        sock,
+        "POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {len}\r\n\
+         Expect: 100-continue\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut resp = String::new();
+    let _ = sock.read_to_string(&mut resp);
+    let (head, body) = resp.split_once("\r\n\r\n").unwrap_or((&resp, ""));
+    let status = head.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let ct = head
+        .lines()
+        .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-type:").map(|v| v.trim().to_string()))
+        .unwrap_or_default();
+    (status, ct, body.to_string())
+}
+
+fn uuid_like() -> String {
+    "0b7e7c52-3f1a-4d2e-9c7b-1a2b3c4d5e6f".to_string()
+}
+
+#[test]
+fn a_crash_leaves_interrupted_work_failed_and_serves_no_partial_result() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "1"]);
+    let c = client();
+    let cal = calibrate(&s, &c);
+    // One worker: the first job runs, the others wait; a calibration waits too.
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+        assert_eq!(r.status(), 202);
+        ids.push(r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string());
+    }
+    let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
+    let cal2 = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let s = s.crash_and_restart();
+    let mut interrupted = 0;
+    for id in &ids {
+        let v: Value = c.get(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().json().unwrap();
+        let r = c.get(s.url(&format!("/v1/jobs/{id}/localizations"))).send().unwrap();
+        match v["state"].as_str().unwrap() {
+            "failed" => {
+                assert_eq!(v["error"], "interrupted", "{v}");
+                interrupted += 1;
+                assert_problem(r, 409, "results of an interrupted job");
+                assert!(!s.data.join("results").join(format!("{id}.csv")).exists());
+            }
+            // The first job may have finished before the kill: then its result is complete.
+            "done" => {
+                assert_eq!(r.status(), 200);
+                assert_eq!(r.text().unwrap().lines().count() as u64, v["localizations"].as_u64().unwrap() + 1);
+            }
+            other => panic!("job {id} is {other} after restart"),
+        }
+    }
+    assert!(interrupted >= 2, "at least the queued jobs are interrupted");
+    let v: Value = c.get(s.url(&format!("/v1/calibrations/{cal2}"))).send().unwrap().json().unwrap();
+    assert_eq!(v["state"], "failed");
+    assert_eq!(v["error"], "interrupted");
+    // Nothing half-written is left in tmp/ or uploads/, and the old calibration still works.
+    assert_eq!(std::fs::read_dir(s.data.join("tmp")).unwrap().count(), 0);
+    assert_eq!(std::fs::read_dir(s.data.join("uploads")).unwrap().count(), 0);
+    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    assert_eq!(wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["state"], "done");
+}
+
+#[test]
+fn bearer_token_is_required_except_on_healthz() {
+    let dir = tempfile::tempdir().unwrap();
+    let tok = dir.path().join("token");
+    std::fs::write(&tok, "s3cret-token-value\n").unwrap();
+    let s = Server::start(&["--token-file", tok.to_str().unwrap()]);
+    let c = client();
+    assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
+    assert_problem(c.get(s.url("/v1/jobs")).send().unwrap(), 401, "no token");
+    assert_problem(c.get(s.url("/v1/jobs")).bearer_auth("s3cret-token-valuX").send().unwrap(), 401, "wrong token");
+    assert_problem(c.get(s.url("/v1/jobs")).bearer_auth("s3cret").send().unwrap(), 401, "prefix of the token");
+    assert_problem(c.get(s.url("/metrics")).send().unwrap(), 401, "metrics without token");
+    assert_problem(
+        c.post(s.url("/v1/calibrations"))
+            .multipart(multipart::Form::new().text("z_start_nm", "0"))
+            .send()
+            .unwrap(),
+        401,
+        "upload without token",
+    );
+    // An upload with a body: rejected from the headers, before the body is read.
+    let (status, ct, _) = raw_request_headers_only(s.port, "/v1/jobs", "multipart/form-data; boundary=X", 1 << 20);
+    assert_eq!((status, ct.as_str()), (401, "application/problem+json"));
+    let r = c.get(s.url("/v1/jobs")).bearer_auth("s3cret-token-value").send().unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.headers().contains_key("x-request-id"));
+}
+
+#[test]
+fn healthz_answers_quickly_while_all_workers_are_busy_and_the_queue_is_bounded() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "1", "--max-queued", "2"]);
+    let c = client();
+    // Keep the only worker busy with calibrations (about a second each) and fill the queue.
+    let mut accepted = 0;
+    let mut rejected = None;
+    for _ in 0..4 {
+        let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
+        match r.status().as_u16() {
+            202 => accepted += 1,
+            429 => {
+                assert!(r.headers().contains_key("retry-after"));
+                rejected = Some(r);
+                break;
+            }
+            st => panic!("unexpected {st}"),
+        }
+    }
+    assert_eq!(accepted, 3, "one running + two queued");
+    assert_problem(rejected.expect("the fourth submission is refused"), 429, "queue full");
+    let m = c.get(s.url("/metrics")).send().unwrap().text().unwrap();
+    assert!(m.contains("ckm_busy_workers 1"), "{m}");
+    assert!(m.contains("ckm_queue_depth 2"), "{m}");
+    let mut ms = Vec::new();
+    for _ in 0..20 {
+        let t0 = Instant::now();
+        let r = c.get(s.url("/healthz")).send().unwrap();
+        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        assert_eq!(r.status(), 200);
+    }
+    ms.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    eprintln!("healthz while busy: median {:.2} ms, max {:.2} ms", ms[10], ms[19]);
+    assert!(ms[10] < 50.0, "median healthz latency {:.1} ms while workers are busy", ms[10]);
+}
+
+#[test]
+#[ignore = "load test: 20 concurrent clients (slow on 2 cores)"]
+fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "2", "--max-queued", "64"]);
+    let c = client();
+    let cal = calibrate(&s, &c);
+    // Reference row count from one job.
+    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let want = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["localizations"].as_u64().unwrap();
+    let t0 = Instant::now();
+    std::thread::scope(|sc| {
+        for _ in 0..20 {
+            sc.spawn(|| {
+                let c = client();
+                let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+                assert_eq!(r.status(), 202);
+                let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+                let r = c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal})).send().unwrap();
+                assert_eq!(r.status(), 201);
+                let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+                let mut live = 0;
+                for k in 0..f.movie_frames.len() {
+                    let b = ckm::tiff_io::to_bytes_u16(&f.movie_frames[k..k + 1]).unwrap();
+                    let r = c
+                        .post(s.url(&format!("/v1/sessions/{sid}/frames")))
+                        .header("content-type", "image/tiff")
+                        .body(b)
+                        .send()
+                        .unwrap();
+                    assert_eq!(r.status(), 200);
+                    live += json_rows(&r.json::<Value>().unwrap()).len() as u64;
+                }
+                assert_eq!(live, want);
+                let closed: Value = c.delete(s.url(&format!("/v1/sessions/{sid}"))).send().unwrap().json().unwrap();
+                assert_eq!(closed["localizations"].as_u64().unwrap(), want);
+                let v = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")));
+                assert_eq!(v["state"], "done");
+                assert_eq!(v["localizations"].as_u64().unwrap(), want);
+                let mut body = String::new();
+                c.get(s.url(&format!("/v1/jobs/{id}/localizations")))
+                    .send()
+                    .unwrap()
+                    .read_to_string(&mut body)
+                    .unwrap();
+                assert_eq!(body.lines().count() as u64, want + 1);
+            });
+        }
+    });
+    eprintln!("20 clients × (10-frame job + 10-frame session): {:.2} s", t0.elapsed().as_secs_f64());
+}
+
+/// Every route of the router is in `api/openapi.yaml` and vice versa (line scan of `paths:`).
+#[test]
+fn openapi_lists_exactly_the_routes_of_the_router() {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml")).unwrap();
+    let mut in_paths = false;
+    let mut path = String::new();
+    let mut spec = std::collections::BTreeSet::new();
+    for line in text.lines() {
+        if !line.starts_with(' ') && !line.trim().is_empty() {
+            in_paths = line.trim_end() == "paths:";
+            continue;
+        }
+        if !in_paths {
+            continue;
+        }
+        if let Some(p) = line.strip_prefix("  /") {
+            path = format!("/{}", p.trim_end().trim_end_matches(':').trim_matches('\''));
+        } else if let Some(m) = line.strip_prefix("    ") {
+            let m = m.trim_end().trim_end_matches(':');
+            if ["get", "post", "put", "delete", "patch"].contains(&m) {
+                spec.insert((m.to_uppercase(), path.clone()));
+            }
+        }
+    }
+    let routes: std::collections::BTreeSet<(String, String)> =
+        ckm::api::ROUTES.iter().map(|(m, p)| (m.to_string(), p.to_string())).collect();
+    assert_eq!(spec, routes);
+}
