@@ -681,15 +681,15 @@ fn a_crash_leaves_interrupted_work_failed_and_serves_no_partial_result() {
     let s = Server::start(&["--workers", "1"]);
     let c = client();
     let cal = calibrate(&s, &c);
-    // One worker: the first job runs, the others wait; a calibration waits too.
+    // One worker: a second calibration (about a second) runs, the jobs wait behind it.
+    let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
+    let cal2 = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
     let mut ids = Vec::new();
     for _ in 0..3 {
         let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
         assert_eq!(r.status(), 202);
         ids.push(r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string());
     }
-    let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
-    let cal2 = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
     let s = s.crash_and_restart();
     let mut interrupted = 0;
     for id in &ids {
@@ -710,7 +710,7 @@ fn a_crash_leaves_interrupted_work_failed_and_serves_no_partial_result() {
             other => panic!("job {id} is {other} after restart"),
         }
     }
-    assert!(interrupted >= 2, "at least the queued jobs are interrupted");
+    assert!(interrupted >= 2, "the queued jobs are interrupted");
     let v: Value = c.get(s.url(&format!("/v1/calibrations/{cal2}"))).send().unwrap().json().unwrap();
     assert_eq!(v["state"], "failed");
     assert_eq!(v["error"], "interrupted");
