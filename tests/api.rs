@@ -111,7 +111,12 @@ impl Server {
         Self::start_on(data, Some(tmp), extra, free_port())
     }
 
-    fn start_on(data: PathBuf, keep: Option<tempfile::TempDir>, extra: &[&str], port: u16) -> Server {
+    fn start_on(
+        data: PathBuf,
+        keep: Option<tempfile::TempDir>,
+        extra: &[&str],
+        port: u16,
+    ) -> Server {
         let args: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
         let child = Command::new(BIN)
             .arg("serve")
@@ -138,7 +143,10 @@ impl Server {
     }
 
     fn wait_ready(&self) {
-        let c = Client::builder().timeout(Duration::from_secs(2)).build().unwrap();
+        let c = Client::builder()
+            .timeout(Duration::from_secs(2))
+            .build()
+            .unwrap();
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(30) {
             if let Ok(r) = c.get(self.url("/healthz")).send() {
@@ -177,12 +185,18 @@ impl Drop for Server {
 }
 
 fn client() -> Client {
-    Client::builder().timeout(Duration::from_secs(120)).build().unwrap()
+    Client::builder()
+        .timeout(Duration::from_secs(120))
+        .build()
+        .unwrap()
 }
 
 fn calibration_form(f: &Fixtures) -> multipart::Form {
     multipart::Form::new()
-        .part("stack", multipart::Part::bytes(f.stack.clone()).file_name("stack.tif"))
+        .part(
+            "stack",
+            multipart::Part::bytes(f.stack.clone()).file_name("stack.tif"),
+        )
         .text("setup", f.setup_json.clone())
         .text("z_start_nm", "-6000")
         .text("z_step_nm", "200")
@@ -191,7 +205,10 @@ fn calibration_form(f: &Fixtures) -> multipart::Form {
 fn job_form(f: &Fixtures, cal: &str) -> multipart::Form {
     multipart::Form::new()
         .text("calibration_id", cal.to_string())
-        .part("frames", multipart::Part::bytes(f.movie.clone()).file_name("movie.tif"))
+        .part(
+            "frames",
+            multipart::Part::bytes(f.movie.clone()).file_name("movie.tif"),
+        )
 }
 
 /// Poll `url` until `state` is terminal; returns the final JSON.
@@ -203,7 +220,10 @@ fn wait_done(c: &Client, url: &str) -> Value {
         if ["done", "failed", "cancelled"].contains(&s.as_str()) {
             return v;
         }
-        assert!(t0.elapsed() < Duration::from_secs(120), "timeout waiting for {url}: {v}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "timeout waiting for {url}: {v}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -262,9 +282,22 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
     let s = Server::start(&["--workers", "2"]);
     let c = client();
     let cal = calibrate(&s, &c);
-    let calv: Value = c.get(s.url(&format!("/v1/calibrations/{cal}"))).send().unwrap().json().unwrap();
-    assert!(calv["summary"]["beads_used"].as_u64().unwrap() >= 4, "{calv}");
-    let list: Value = c.get(s.url("/v1/calibrations")).send().unwrap().json().unwrap();
+    let calv: Value = c
+        .get(s.url(&format!("/v1/calibrations/{cal}")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert!(
+        calv["summary"]["beads_used"].as_u64().unwrap() >= 4,
+        "{calv}"
+    );
+    let list: Value = c
+        .get(s.url("/v1/calibrations"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
     assert_eq!(list["calibrations"].as_array().unwrap().len(), 1);
 
     // The CLI calibrates the same stack to the same summary.
@@ -280,13 +313,22 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         "--out",
         cli_cal.to_str().unwrap(),
     ]);
-    let cli_summary = ckm::profile::Profile::load_summary(&cli_cal).unwrap().summary;
+    let cli_summary = ckm::profile::Profile::load_summary(&cli_cal)
+        .unwrap()
+        .summary;
     assert_eq!(serde_json::to_value(&cli_summary).unwrap(), calv["summary"]);
 
     // Job.
-    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+    let r = c
+        .post(s.url("/v1/jobs"))
+        .multipart(job_form(f, &cal))
+        .send()
+        .unwrap();
     assert_eq!(r.status(), 202);
-    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let t0 = Instant::now();
     let job = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")));
     let server_s = t0.elapsed().as_secs_f64();
@@ -299,38 +341,71 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
     let cli_csv = work.path().join("cli.csv");
     let cli_json = work.path().join("cli.json");
     let t0 = Instant::now();
-    run_cli(&["localize", f.movie_path().to_str().unwrap(), "--calibration", prof.to_str().unwrap(), "--out", cli_csv.to_str().unwrap()]);
+    run_cli(&[
+        "localize",
+        f.movie_path().to_str().unwrap(),
+        "--calibration",
+        prof.to_str().unwrap(),
+        "--out",
+        cli_csv.to_str().unwrap(),
+    ]);
     let cli_s = t0.elapsed().as_secs_f64();
-    run_cli(&["localize", f.movie_path().to_str().unwrap(), "--calibration", prof.to_str().unwrap(), "--out", cli_json.to_str().unwrap()]);
+    run_cli(&[
+        "localize",
+        f.movie_path().to_str().unwrap(),
+        "--calibration",
+        prof.to_str().unwrap(),
+        "--out",
+        cli_json.to_str().unwrap(),
+    ]);
     eprintln!("10 frames: server job {server_s:.3} s (submit→done, incl. polling), CLI {cli_s:.3} s (process incl. startup)");
 
-    let csv = c.get(s.url(&format!("/v1/jobs/{id}/localizations?format=csv"))).send().unwrap();
+    let csv = c
+        .get(s.url(&format!("/v1/jobs/{id}/localizations?format=csv")))
+        .send()
+        .unwrap();
     assert_eq!(csv.status(), 200);
     assert_eq!(csv.headers()["content-type"], "text/csv");
     let csv = csv.text().unwrap();
     let cli_csv_text = std::fs::read_to_string(&cli_csv).unwrap();
     let n = cli_csv_text.lines().count() - 1;
-    assert!(n >= 5, "too few localisations ({n}) for a meaningful comparison");
+    assert!(
+        n >= 5,
+        "too few localisations ({n}) for a meaningful comparison"
+    );
     assert_eq!(csv, cli_csv_text, "server CSV differs from ckm localize");
     assert_eq!(job["localizations"].as_u64().unwrap() as usize, n);
 
-    let js: Value = c.get(s.url(&format!("/v1/jobs/{id}/localizations?format=json"))).send().unwrap().json().unwrap();
+    let js: Value = c
+        .get(s.url(&format!("/v1/jobs/{id}/localizations?format=json")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
     let cli_js: Value = serde_json::from_str(&std::fs::read_to_string(&cli_json).unwrap()).unwrap();
     assert_eq!(js["columns"], cli_js["columns"]);
     assert_eq!(js["units"], cli_js["units"]);
-    assert!(same_rows(&json_rows(&js), &json_rows(&cli_js)), "server JSON rows differ from ckm localize");
+    assert!(
+        same_rows(&json_rows(&js), &json_rows(&cli_js)),
+        "server JSON rows differ from ckm localize"
+    );
     assert_eq!(js["metadata"]["counts"], cli_js["metadata"]["counts"]);
 
     // NDJSON and a frame filter (1-based inclusive 3:5 = 0-based frames 2, 3, 4).
     let nd = c
-        .get(s.url(&format!("/v1/jobs/{id}/localizations?format=ndjson&frames=3:5")))
+        .get(s.url(&format!(
+            "/v1/jobs/{id}/localizations?format=ndjson&frames=3:5"
+        )))
         .send()
         .unwrap()
         .text()
         .unwrap();
     let all = json_rows(&cli_js);
     let want: Vec<&Vec<f64>> = all.iter().filter(|r| (2.0..=4.0).contains(&r[1])).collect();
-    let got: Vec<Value> = nd.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let got: Vec<Value> = nd
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(got.len(), want.len());
     for (g, w) in got.iter().zip(&want) {
         assert_eq!(g["id"].as_f64().unwrap(), w[0]);
@@ -339,7 +414,10 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
     }
 
     // Render.
-    let png = c.get(s.url(&format!("/v1/jobs/{id}/render.png?pixel_nm=50"))).send().unwrap();
+    let png = c
+        .get(s.url(&format!("/v1/jobs/{id}/render.png?pixel_nm=50")))
+        .send()
+        .unwrap();
     assert_eq!(png.status(), 200);
     assert_eq!(png.headers()["content-type"], "image/png");
     assert_eq!(&png.bytes().unwrap()[..8], b"\x89PNG\r\n\x1a\n");
@@ -351,7 +429,10 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         .send()
         .unwrap();
     assert_eq!(r.status(), 201);
-    let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let sid = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let tiff4 = ckm::tiff_io::to_bytes_u16(&f.movie_frames[..4]).unwrap();
     let b1: Value = c
         .post(s.url(&format!("/v1/sessions/{sid}/frames")))
@@ -370,7 +451,9 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         }
     }
     let b2 = c
-        .post(s.url(&format!("/v1/sessions/{sid}/frames?width={w}&height={h}&count=6")))
+        .post(s.url(&format!(
+            "/v1/sessions/{sid}/frames?width={w}&height={h}&count=6"
+        )))
         .header("content-type", "application/octet-stream")
         .header("accept", "application/x-ndjson")
         .body(raw)
@@ -378,13 +461,25 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         .unwrap();
     assert_eq!(b2.status(), 200);
     assert_eq!(b2.headers()["content-type"], "application/x-ndjson");
-    let b2: Vec<Value> = b2.text().unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let b2: Vec<Value> = b2
+        .text()
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let mut live = json_rows(&b1);
     for o in &b2 {
         let cols = cli_js["columns"].as_array().unwrap();
-        live.push(cols.iter().map(|k| o[k.as_str().unwrap()].as_f64().unwrap_or(f64::NAN)).collect());
+        live.push(
+            cols.iter()
+                .map(|k| o[k.as_str().unwrap()].as_f64().unwrap_or(f64::NAN))
+                .collect(),
+        );
     }
-    assert!(same_rows(&live, &json_rows(&cli_js)), "live session rows differ from ckm localize");
+    assert!(
+        same_rows(&live, &json_rows(&cli_js)),
+        "live session rows differ from ckm localize"
+    );
     let since: Value = c
         .get(s.url(&format!("/v1/sessions/{sid}/localizations?since_frame=4")))
         .send()
@@ -392,11 +487,24 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         .json()
         .unwrap();
     assert_eq!(json_rows(&since).len(), b2.len());
-    let closed: Value = c.delete(s.url(&format!("/v1/sessions/{sid}"))).send().unwrap().json().unwrap();
+    let closed: Value = c
+        .delete(s.url(&format!("/v1/sessions/{sid}")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
     assert_eq!(closed["state"], "closed");
     let sjob = closed["job_id"].as_str().unwrap();
-    let scsv = c.get(s.url(&format!("/v1/jobs/{sjob}/localizations"))).send().unwrap().text().unwrap();
-    assert_eq!(scsv, cli_csv_text, "closed session table differs from ckm localize");
+    let scsv = c
+        .get(s.url(&format!("/v1/jobs/{sjob}/localizations")))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    assert_eq!(
+        scsv, cli_csv_text,
+        "closed session table differs from ckm localize"
+    );
     // A closed session accepts no more frames.
     let r = c
         .post(s.url(&format!("/v1/sessions/{sid}/frames")))
@@ -408,24 +516,46 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
 
     // Metrics.
     let m = c.get(s.url("/metrics")).send().unwrap().text().unwrap();
-    assert!(m.contains("ckm_items{kind=\"job\",state=\"done\"} 2"), "{m}");
+    assert!(
+        m.contains("ckm_items{kind=\"job\",state=\"done\"} 2"),
+        "{m}"
+    );
     assert!(m.contains("ckm_frames_processed_total 20"), "{m}");
-    assert!(m.contains(&format!("ckm_localizations_total {}", 2 * n)), "{m}");
+    assert!(
+        m.contains(&format!("ckm_localizations_total {}", 2 * n)),
+        "{m}"
+    );
 
     // Deleting a finished job removes it and its files.
-    assert_eq!(c.delete(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().status(), 204);
-    assert_eq!(c.get(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().status(), 404);
+    assert_eq!(
+        c.delete(s.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .unwrap()
+            .status(),
+        204
+    );
+    assert_eq!(
+        c.get(s.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .unwrap()
+            .status(),
+        404
+    );
     assert!(!s.data.join("results").join(format!("{id}.csv")).exists());
 }
 
 fn assert_problem(r: reqwest::blocking::Response, status: u16, case: &str) {
     assert_eq!(r.status().as_u16(), status, "case {case}");
     assert_eq!(
-        r.headers().get("content-type").map(|v| v.to_str().unwrap().to_string()),
+        r.headers()
+            .get("content-type")
+            .map(|v| v.to_str().unwrap().to_string()),
         Some("application/problem+json".to_string()),
         "case {case}"
     );
-    let v: Value = r.json().unwrap_or_else(|e| panic!("case {case}: body is not JSON: {e}"));
+    let v: Value = r
+        .json()
+        .unwrap_or_else(|e| panic!("case {case}: body is not JSON: {e}"));
     assert_eq!(v["status"], status, "case {case}: {v}");
     for k in ["type", "title", "detail"] {
         assert!(v[k].is_string(), "case {case}: no {k} in {v}");
@@ -445,7 +575,8 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
     for b in corrupt.iter_mut().skip(4).take(64) {
         *b = 0xff;
     }
-    let small = ckm::tiff_io::to_bytes_u16(&vec![ndarray::Array2::<u16>::zeros((64, 64)); 3]).unwrap();
+    let small =
+        ckm::tiff_io::to_bytes_u16(&vec![ndarray::Array2::<u16>::zeros((64, 64)); 3]).unwrap();
     let wide = ckm::tiff_io::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((8, 2048))]).unwrap();
     let part = |b: &[u8]| multipart::Part::bytes(b.to_vec()).file_name("x.tif");
     let cal_form = |stack: &[u8]| {
@@ -459,11 +590,24 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
             .text("calibration_id", cal.clone())
             .part("frames", part(frames))
     };
-    let post_cal = |form: multipart::Form| c.post(s.url("/v1/calibrations")).multipart(form).send().unwrap();
-    let post_job = |form: multipart::Form| c.post(s.url("/v1/jobs")).multipart(form).send().unwrap();
-    let r = c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal})).send().unwrap();
+    let post_cal = |form: multipart::Form| {
+        c.post(s.url("/v1/calibrations"))
+            .multipart(form)
+            .send()
+            .unwrap()
+    };
+    let post_job =
+        |form: multipart::Form| c.post(s.url("/v1/jobs")).multipart(form).send().unwrap();
+    let r = c
+        .post(s.url("/v1/sessions"))
+        .json(&serde_json::json!({"calibration_id": cal}))
+        .send()
+        .unwrap();
     assert_eq!(r.status(), 201);
-    let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let sid = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let frames_url = s.url(&format!("/v1/sessions/{sid}/frames"));
     let raw = |q: &str, body: Vec<u8>| {
         c.post(format!("{frames_url}{q}"))
@@ -478,42 +622,117 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
         assert_problem(r, status, name);
         n += 1;
         // The server keeps answering.
-        assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200, "after {name}");
+        assert_eq!(
+            c.get(s.url("/healthz")).send().unwrap().status(),
+            200,
+            "after {name}"
+        );
     };
 
     // Calibrations.
     case(post_cal(cal_form(&[])), 422, "zero-byte stack");
     case(post_cal(cal_form(b"GIF89a not a tiff")), 422, "not a TIFF");
-    case(post_cal(cal_form(&stack[..stack.len() / 3])), 422, "truncated stack");
-    case(post_cal(cal_form(&small)), 422, "stack with 3 planes");
-    case(post_cal(multipart::Form::new().text("z_start_nm", "0").text("z_step_nm", "1")), 400, "missing stack");
-    case(post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_step_nm", "1")), 400, "missing z_start_nm");
-    case(post_cal(cal_form(&stack).text("setup", "{not json")), 422, "malformed setup JSON");
-    case(post_cal(cal_form(&stack).text("setup", "{\"schema\":\"ckm-setup/1\",\"pixel_size_nm\":-1}")), 422, "invalid setup");
     case(
-        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "NaN").text("z_step_nm", "200")),
+        post_cal(cal_form(&stack[..stack.len() / 3])),
+        422,
+        "truncated stack",
+    );
+    case(post_cal(cal_form(&small)), 422, "stack with 3 planes");
+    case(
+        post_cal(
+            multipart::Form::new()
+                .text("z_start_nm", "0")
+                .text("z_step_nm", "1"),
+        ),
+        400,
+        "missing stack",
+    );
+    case(
+        post_cal(
+            multipart::Form::new()
+                .part("stack", part(&stack))
+                .text("z_step_nm", "1"),
+        ),
+        400,
+        "missing z_start_nm",
+    );
+    case(
+        post_cal(cal_form(&stack).text("setup", "{not json")),
+        422,
+        "malformed setup JSON",
+    );
+    case(
+        post_cal(
+            cal_form(&stack).text("setup", "{\"schema\":\"ckm-setup/1\",\"pixel_size_nm\":-1}"),
+        ),
+        422,
+        "invalid setup",
+    );
+    case(
+        post_cal(
+            multipart::Form::new()
+                .part("stack", part(&stack))
+                .text("z_start_nm", "NaN")
+                .text("z_step_nm", "200"),
+        ),
         422,
         "NaN z_start_nm",
     );
     case(
-        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "0").text("z_step_nm", "abc")),
+        post_cal(
+            multipart::Form::new()
+                .part("stack", part(&stack))
+                .text("z_start_nm", "0")
+                .text("z_step_nm", "abc"),
+        ),
         400,
         "non-numeric z_step_nm",
     );
     case(
-        post_cal(multipart::Form::new().part("stack", part(&stack)).text("z_start_nm", "0").text("z_step_nm", "0")),
+        post_cal(
+            multipart::Form::new()
+                .part("stack", part(&stack))
+                .text("z_start_nm", "0")
+                .text("z_step_nm", "0"),
+        ),
         422,
         "zero z step",
     );
-    case(post_cal(cal_form(&stack).text("colour", "blue")), 400, "unknown calibration field");
     case(
-        c.post(s.url("/v1/calibrations")).header("content-type", "application/json").body("{}").send().unwrap(),
+        post_cal(cal_form(&stack).text("colour", "blue")),
+        400,
+        "unknown calibration field",
+    );
+    case(
+        c.post(s.url("/v1/calibrations"))
+            .header("content-type", "application/json")
+            .body("{}")
+            .send()
+            .unwrap(),
         415,
         "calibration as JSON",
     );
-    case(c.get(s.url(&format!("/v1/calibrations/{unknown}"))).send().unwrap(), 404, "unknown calibration id");
-    case(c.get(s.url("/v1/calibrations/..%2F..%2Fetc%2Fpasswd")).send().unwrap(), 400, "path-like calibration id");
-    case(c.delete(s.url("/v1/calibrations/not-a-uuid")).send().unwrap(), 400, "malformed calibration id");
+    case(
+        c.get(s.url(&format!("/v1/calibrations/{unknown}")))
+            .send()
+            .unwrap(),
+        404,
+        "unknown calibration id",
+    );
+    case(
+        c.get(s.url("/v1/calibrations/..%2F..%2Fetc%2Fpasswd"))
+            .send()
+            .unwrap(),
+        400,
+        "path-like calibration id",
+    );
+    case(
+        c.delete(s.url("/v1/calibrations/not-a-uuid"))
+            .send()
+            .unwrap(),
+        400,
+        "malformed calibration id",
+    );
 
     // Jobs.
     case(post_job(jf(&[])), 422, "zero-byte movie");
@@ -521,27 +740,75 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
     case(post_job(jf(&corrupt)), 422, "corrupt movie header");
     case(post_job(jf(&small)), 422, "frame size mismatch");
     case(post_job(jf(&wide)), 422, "frame wider than --max-frame-px");
-    case(post_job(multipart::Form::new().part("frames", part(&movie))), 400, "missing calibration_id");
-    case(post_job(multipart::Form::new().text("calibration_id", cal.clone())), 400, "missing frames");
     case(
-        post_job(multipart::Form::new().text("calibration_id", unknown.clone()).part("frames", part(&movie))),
+        post_job(multipart::Form::new().part("frames", part(&movie))),
+        400,
+        "missing calibration_id",
+    );
+    case(
+        post_job(multipart::Form::new().text("calibration_id", cal.clone())),
+        400,
+        "missing frames",
+    );
+    case(
+        post_job(
+            multipart::Form::new()
+                .text("calibration_id", unknown.clone())
+                .part("frames", part(&movie)),
+        ),
         404,
         "unknown calibration id in job",
     );
     case(
-        post_job(multipart::Form::new().text("calibration_id", "../../etc").part("frames", part(&movie))),
+        post_job(
+            multipart::Form::new()
+                .text("calibration_id", "../../etc")
+                .part("frames", part(&movie)),
+        ),
         400,
         "path-like calibration id in job",
     );
-    case(post_job(jf(&movie).text("threshold_sigma", "NaN")), 422, "NaN threshold_sigma");
-    case(post_job(jf(&movie).text("threshold_sigma", "-3")), 422, "negative threshold_sigma");
-    case(post_job(jf(&movie).text("pair_max_px", "inf")), 422, "infinite pair_max_px");
-    case(post_job(jf(&movie).text("lateral", "sideways")), 400, "unknown lateral mode");
-    case(post_job(jf(&movie).text("frame_range", "5:2")), 400, "reversed frame range");
-    case(post_job(jf(&movie).text("frame_range", "50:60")), 422, "frame range past the end");
-    case(post_job(jf(&movie).text("z_relative_to_focus", "maybe")), 400, "bad boolean");
     case(
-        c.post(s.url("/v1/jobs")).header("content-type", "text/plain").body("hello").send().unwrap(),
+        post_job(jf(&movie).text("threshold_sigma", "NaN")),
+        422,
+        "NaN threshold_sigma",
+    );
+    case(
+        post_job(jf(&movie).text("threshold_sigma", "-3")),
+        422,
+        "negative threshold_sigma",
+    );
+    case(
+        post_job(jf(&movie).text("pair_max_px", "inf")),
+        422,
+        "infinite pair_max_px",
+    );
+    case(
+        post_job(jf(&movie).text("lateral", "sideways")),
+        400,
+        "unknown lateral mode",
+    );
+    case(
+        post_job(jf(&movie).text("frame_range", "5:2")),
+        400,
+        "reversed frame range",
+    );
+    case(
+        post_job(jf(&movie).text("frame_range", "50:60")),
+        422,
+        "frame range past the end",
+    );
+    case(
+        post_job(jf(&movie).text("z_relative_to_focus", "maybe")),
+        400,
+        "bad boolean",
+    );
+    case(
+        c.post(s.url("/v1/jobs"))
+            .header("content-type", "text/plain")
+            .body("hello")
+            .send()
+            .unwrap(),
         415,
         "job as text/plain",
     );
@@ -554,67 +821,167 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
         400,
         "malformed multipart body",
     );
-    case(c.get(s.url(&format!("/v1/jobs/{unknown}"))).send().unwrap(), 404, "unknown job id");
-    case(c.get(s.url("/v1/jobs/..%2F..%2Fetc/localizations")).send().unwrap(), 400, "path-like job id");
-    case(c.get(s.url("/v1/jobs/%2Fetc%2Fpasswd/render.png")).send().unwrap(), 400, "absolute-path job id");
-    case(c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?format=xml"))).send().unwrap(), 400, "unknown table format");
-    case(c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?bogus=1"))).send().unwrap(), 400, "unknown query parameter");
+    case(
+        c.get(s.url(&format!("/v1/jobs/{unknown}"))).send().unwrap(),
+        404,
+        "unknown job id",
+    );
+    case(
+        c.get(s.url("/v1/jobs/..%2F..%2Fetc/localizations"))
+            .send()
+            .unwrap(),
+        400,
+        "path-like job id",
+    );
+    case(
+        c.get(s.url("/v1/jobs/%2Fetc%2Fpasswd/render.png"))
+            .send()
+            .unwrap(),
+        400,
+        "absolute-path job id",
+    );
+    case(
+        c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?format=xml")))
+            .send()
+            .unwrap(),
+        400,
+        "unknown table format",
+    );
+    case(
+        c.get(s.url(&format!("/v1/jobs/{unknown}/localizations?bogus=1")))
+            .send()
+            .unwrap(),
+        400,
+        "unknown query parameter",
+    );
 
     // Sessions.
     case(
-        c.post(s.url("/v1/sessions")).header("content-type", "application/json").body("{\"calibration_id\":").send().unwrap(),
+        c.post(s.url("/v1/sessions"))
+            .header("content-type", "application/json")
+            .body("{\"calibration_id\":")
+            .send()
+            .unwrap(),
         400,
         "truncated session JSON",
     );
     case(
-        c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal, "options": {"threshold_sigma": -1}})).send().unwrap(),
+        c.post(s.url("/v1/sessions"))
+            .json(&serde_json::json!({"calibration_id": cal, "options": {"threshold_sigma": -1}}))
+            .send()
+            .unwrap(),
         422,
         "invalid session option",
     );
     case(
-        c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal, "options": {"speed": 11}})).send().unwrap(),
+        c.post(s.url("/v1/sessions"))
+            .json(&serde_json::json!({"calibration_id": cal, "options": {"speed": 11}}))
+            .send()
+            .unwrap(),
         400,
         "unknown session option",
     );
     case(
-        c.post(s.url("/v1/sessions")).header("content-type", "text/plain").body("{}").send().unwrap(),
+        c.post(s.url("/v1/sessions"))
+            .header("content-type", "text/plain")
+            .body("{}")
+            .send()
+            .unwrap(),
         415,
         "session as text/plain",
     );
-    case(c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": unknown})).send().unwrap(), 404, "session with unknown calibration");
-    case(raw("?width=256&height=128&count=2", vec![0u8; 256 * 128 * 2]), 422, "raw count mismatch");
-    case(raw("?width=256&height=128", vec![0u8; 1000]), 422, "raw length not a whole frame");
-    case(raw("?width=128&height=128", vec![0u8; 128 * 128 * 2]), 422, "raw frame size mismatch");
-    case(raw("?width=0&height=128", vec![0u8; 10]), 422, "raw zero width");
-    case(raw("?width=-5&height=128", vec![0u8; 10]), 400, "raw negative width");
-    case(raw("", vec![0u8; 256 * 128 * 2]), 400, "raw without width/height");
+    case(
+        c.post(s.url("/v1/sessions"))
+            .json(&serde_json::json!({"calibration_id": unknown}))
+            .send()
+            .unwrap(),
+        404,
+        "session with unknown calibration",
+    );
+    case(
+        raw("?width=256&height=128&count=2", vec![0u8; 256 * 128 * 2]),
+        422,
+        "raw count mismatch",
+    );
+    case(
+        raw("?width=256&height=128", vec![0u8; 1000]),
+        422,
+        "raw length not a whole frame",
+    );
+    case(
+        raw("?width=128&height=128", vec![0u8; 128 * 128 * 2]),
+        422,
+        "raw frame size mismatch",
+    );
+    case(
+        raw("?width=0&height=128", vec![0u8; 10]),
+        422,
+        "raw zero width",
+    );
+    case(
+        raw("?width=-5&height=128", vec![0u8; 10]),
+        400,
+        "raw negative width",
+    );
+    case(
+        raw("", vec![0u8; 256 * 128 * 2]),
+        400,
+        "raw without width/height",
+    );
     case(raw("?width=256&height=128", vec![]), 422, "raw empty body");
     case(
-        c.post(&frames_url).header("content-type", "image/tiff").body(truncated.clone()).send().unwrap(),
+        c.post(&frames_url)
+            .header("content-type", "image/tiff")
+            .body(truncated.clone())
+            .send()
+            .unwrap(),
         422,
         "truncated TIFF batch",
     );
     case(
-        c.post(&frames_url).header("content-type", "image/tiff").body(small.clone()).send().unwrap(),
+        c.post(&frames_url)
+            .header("content-type", "image/tiff")
+            .body(small.clone())
+            .send()
+            .unwrap(),
         422,
         "TIFF batch of the wrong frame size",
     );
     case(
-        c.post(&frames_url).header("content-type", "image/png").body(vec![1, 2, 3]).send().unwrap(),
+        c.post(&frames_url)
+            .header("content-type", "image/png")
+            .body(vec![1, 2, 3])
+            .send()
+            .unwrap(),
         415,
         "frames as PNG",
     );
     case(
-        c.post(s.url(&format!("/v1/sessions/{unknown}/frames"))).header("content-type", "image/tiff").body(movie.clone()).send().unwrap(),
+        c.post(s.url(&format!("/v1/sessions/{unknown}/frames")))
+            .header("content-type", "image/tiff")
+            .body(movie.clone())
+            .send()
+            .unwrap(),
         404,
         "frames to unknown session",
     );
-    case(c.get(s.url("/v1/sessions/..%2F..%2Fetc")).send().unwrap(), 400, "path-like session id");
+    case(
+        c.get(s.url("/v1/sessions/..%2F..%2Fetc")).send().unwrap(),
+        400,
+        "path-like session id",
+    );
 
     // Routing.
-    case(c.get(s.url("/v1/nothing")).send().unwrap(), 404, "unknown route");
-    case(c.put(s.url("/v1/jobs")).send().unwrap(), 405, "wrong method");
-    drop(case);
+    case(
+        c.get(s.url("/v1/nothing")).send().unwrap(),
+        404,
+        "unknown route",
+    );
+    case(
+        c.put(s.url("/v1/jobs")).send().unwrap(),
+        405,
+        "wrong method",
+    );
     assert!(n >= 30, "only {n} cases");
 
     // The session still works after all the rejected batches.
@@ -635,11 +1002,18 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
     // with `Expect: 100-continue`), without waiting for the body.
     let tiny = Server::start(&["--max-upload-mb", "1"]);
     for (path, ct) in [
-        ("/v1/calibrations".to_string(), "multipart/form-data; boundary=XYZ"),
+        (
+            "/v1/calibrations".to_string(),
+            "multipart/form-data; boundary=XYZ",
+        ),
         ("/v1/jobs".to_string(), "multipart/form-data; boundary=XYZ"),
-        (format!("/v1/sessions/{unknown}/frames?width=8&height=8"), "application/octet-stream"),
+        (
+            format!("/v1/sessions/{unknown}/frames?width=8&height=8"),
+            "application/octet-stream",
+        ),
     ] {
-        let (status, ct_resp, body) = raw_request_headers_only(tiny.port, &path, ct, 3 * 1024 * 1024 / 2);
+        let (status, ct_resp, body) =
+            raw_request_headers_only(tiny.port, &path, ct, 3 * 1024 * 1024 / 2);
         assert_eq!(status, 413, "{path}: {body}");
         assert_eq!(ct_resp, "application/problem+json");
         let v: Value = serde_json::from_str(&body).unwrap();
@@ -653,7 +1027,8 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
 fn raw_request_headers_only(port: u16, path: &str, ct: &str, len: usize) -> (u16, String, String) {
     use std::io::Write;
     let mut sock = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    sock.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
     write!(
         sock,
         "POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {len}\r\n\
@@ -663,10 +1038,18 @@ fn raw_request_headers_only(port: u16, path: &str, ct: &str, len: usize) -> (u16
     let mut resp = String::new();
     let _ = sock.read_to_string(&mut resp);
     let (head, body) = resp.split_once("\r\n\r\n").unwrap_or((&resp, ""));
-    let status = head.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
     let ct = head
         .lines()
-        .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-type:").map(|v| v.trim().to_string()))
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("content-type:")
+                .map(|v| v.trim().to_string())
+        })
         .unwrap_or_default();
     (status, ct, body.to_string())
 }
@@ -682,19 +1065,43 @@ fn a_crash_leaves_interrupted_work_failed_and_serves_no_partial_result() {
     let c = client();
     let cal = calibrate(&s, &c);
     // One worker: a second calibration (about a second) runs, the jobs wait behind it.
-    let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
-    let cal2 = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let r = c
+        .post(s.url("/v1/calibrations"))
+        .multipart(calibration_form(f))
+        .send()
+        .unwrap();
+    let cal2 = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let mut ids = Vec::new();
     for _ in 0..3 {
-        let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+        let r = c
+            .post(s.url("/v1/jobs"))
+            .multipart(job_form(f, &cal))
+            .send()
+            .unwrap();
         assert_eq!(r.status(), 202);
-        ids.push(r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string());
+        ids.push(
+            r.json::<Value>().unwrap()["id"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
     }
     let s = s.crash_and_restart();
     let mut interrupted = 0;
     for id in &ids {
-        let v: Value = c.get(s.url(&format!("/v1/jobs/{id}"))).send().unwrap().json().unwrap();
-        let r = c.get(s.url(&format!("/v1/jobs/{id}/localizations"))).send().unwrap();
+        let v: Value = c
+            .get(s.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        let r = c
+            .get(s.url(&format!("/v1/jobs/{id}/localizations")))
+            .send()
+            .unwrap();
         match v["state"].as_str().unwrap() {
             "failed" => {
                 assert_eq!(v["error"], "interrupted", "{v}");
@@ -705,21 +1112,42 @@ fn a_crash_leaves_interrupted_work_failed_and_serves_no_partial_result() {
             // The first job may have finished before the kill: then its result is complete.
             "done" => {
                 assert_eq!(r.status(), 200);
-                assert_eq!(r.text().unwrap().lines().count() as u64, v["localizations"].as_u64().unwrap() + 1);
+                assert_eq!(
+                    r.text().unwrap().lines().count() as u64,
+                    v["localizations"].as_u64().unwrap() + 1
+                );
             }
             other => panic!("job {id} is {other} after restart"),
         }
     }
     assert!(interrupted >= 2, "the queued jobs are interrupted");
-    let v: Value = c.get(s.url(&format!("/v1/calibrations/{cal2}"))).send().unwrap().json().unwrap();
+    let v: Value = c
+        .get(s.url(&format!("/v1/calibrations/{cal2}")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
     assert_eq!(v["state"], "failed");
     assert_eq!(v["error"], "interrupted");
     // Nothing half-written is left in tmp/ or uploads/, and the old calibration still works.
     assert_eq!(std::fs::read_dir(s.data.join("tmp")).unwrap().count(), 0);
-    assert_eq!(std::fs::read_dir(s.data.join("uploads")).unwrap().count(), 0);
-    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
-    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
-    assert_eq!(wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["state"], "done");
+    assert_eq!(
+        std::fs::read_dir(s.data.join("uploads")).unwrap().count(),
+        0
+    );
+    let r = c
+        .post(s.url("/v1/jobs"))
+        .multipart(job_form(f, &cal))
+        .send()
+        .unwrap();
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["state"],
+        "done"
+    );
 }
 
 #[test]
@@ -731,9 +1159,27 @@ fn bearer_token_is_required_except_on_healthz() {
     let c = client();
     assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
     assert_problem(c.get(s.url("/v1/jobs")).send().unwrap(), 401, "no token");
-    assert_problem(c.get(s.url("/v1/jobs")).bearer_auth("s3cret-token-valuX").send().unwrap(), 401, "wrong token");
-    assert_problem(c.get(s.url("/v1/jobs")).bearer_auth("s3cret").send().unwrap(), 401, "prefix of the token");
-    assert_problem(c.get(s.url("/metrics")).send().unwrap(), 401, "metrics without token");
+    assert_problem(
+        c.get(s.url("/v1/jobs"))
+            .bearer_auth("s3cret-token-valuX")
+            .send()
+            .unwrap(),
+        401,
+        "wrong token",
+    );
+    assert_problem(
+        c.get(s.url("/v1/jobs"))
+            .bearer_auth("s3cret")
+            .send()
+            .unwrap(),
+        401,
+        "prefix of the token",
+    );
+    assert_problem(
+        c.get(s.url("/metrics")).send().unwrap(),
+        401,
+        "metrics without token",
+    );
     assert_problem(
         c.post(s.url("/v1/calibrations"))
             .multipart(multipart::Form::new().text("z_start_nm", "0"))
@@ -743,9 +1189,18 @@ fn bearer_token_is_required_except_on_healthz() {
         "upload without token",
     );
     // An upload with a body: rejected from the headers, before the body is read.
-    let (status, ct, _) = raw_request_headers_only(s.port, "/v1/jobs", "multipart/form-data; boundary=X", 1 << 20);
+    let (status, ct, _) = raw_request_headers_only(
+        s.port,
+        "/v1/jobs",
+        "multipart/form-data; boundary=X",
+        1 << 20,
+    );
     assert_eq!((status, ct.as_str()), (401, "application/problem+json"));
-    let r = c.get(s.url("/v1/jobs")).bearer_auth("s3cret-token-value").send().unwrap();
+    let r = c
+        .get(s.url("/v1/jobs"))
+        .bearer_auth("s3cret-token-value")
+        .send()
+        .unwrap();
     assert_eq!(r.status(), 200);
     assert!(r.headers().contains_key("x-request-id"));
 }
@@ -759,7 +1214,11 @@ fn healthz_answers_quickly_while_all_workers_are_busy_and_the_queue_is_bounded()
     let mut accepted = 0;
     let mut rejected = None;
     for _ in 0..4 {
-        let r = c.post(s.url("/v1/calibrations")).multipart(calibration_form(f)).send().unwrap();
+        let r = c
+            .post(s.url("/v1/calibrations"))
+            .multipart(calibration_form(f))
+            .send()
+            .unwrap();
         match r.status().as_u16() {
             202 => accepted += 1,
             429 => {
@@ -771,7 +1230,11 @@ fn healthz_answers_quickly_while_all_workers_are_busy_and_the_queue_is_bounded()
         }
     }
     assert_eq!(accepted, 3, "one running + two queued");
-    assert_problem(rejected.expect("the fourth submission is refused"), 429, "queue full");
+    assert_problem(
+        rejected.expect("the fourth submission is refused"),
+        429,
+        "queue full",
+    );
     let m = c.get(s.url("/metrics")).send().unwrap().text().unwrap();
     assert!(m.contains("ckm_busy_workers 1"), "{m}");
     assert!(m.contains("ckm_queue_depth 2"), "{m}");
@@ -783,8 +1246,15 @@ fn healthz_answers_quickly_while_all_workers_are_busy_and_the_queue_is_bounded()
         assert_eq!(r.status(), 200);
     }
     ms.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    eprintln!("healthz while busy: median {:.2} ms, max {:.2} ms", ms[10], ms[19]);
-    assert!(ms[10] < 50.0, "median healthz latency {:.1} ms while workers are busy", ms[10]);
+    eprintln!(
+        "healthz while busy: median {:.2} ms, max {:.2} ms",
+        ms[10], ms[19]
+    );
+    assert!(
+        ms[10] < 50.0,
+        "median healthz latency {:.1} ms while workers are busy",
+        ms[10]
+    );
 }
 
 #[test]
@@ -795,20 +1265,43 @@ fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
     let c = client();
     let cal = calibrate(&s, &c);
     // Reference row count from one job.
-    let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
-    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
-    let want = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["localizations"].as_u64().unwrap();
+    let r = c
+        .post(s.url("/v1/jobs"))
+        .multipart(job_form(f, &cal))
+        .send()
+        .unwrap();
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let want = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")))["localizations"]
+        .as_u64()
+        .unwrap();
     let t0 = Instant::now();
     std::thread::scope(|sc| {
         for _ in 0..20 {
             sc.spawn(|| {
                 let c = client();
-                let r = c.post(s.url("/v1/jobs")).multipart(job_form(f, &cal)).send().unwrap();
+                let r = c
+                    .post(s.url("/v1/jobs"))
+                    .multipart(job_form(f, &cal))
+                    .send()
+                    .unwrap();
                 assert_eq!(r.status(), 202);
-                let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
-                let r = c.post(s.url("/v1/sessions")).json(&serde_json::json!({"calibration_id": cal})).send().unwrap();
+                let id = r.json::<Value>().unwrap()["id"]
+                    .as_str()
+                    .unwrap()
+                    .to_string();
+                let r = c
+                    .post(s.url("/v1/sessions"))
+                    .json(&serde_json::json!({"calibration_id": cal}))
+                    .send()
+                    .unwrap();
                 assert_eq!(r.status(), 201);
-                let sid = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+                let sid = r.json::<Value>().unwrap()["id"]
+                    .as_str()
+                    .unwrap()
+                    .to_string();
                 let mut live = 0;
                 for k in 0..f.movie_frames.len() {
                     let b = ckm::tiff_io::to_bytes_u16(&f.movie_frames[k..k + 1]).unwrap();
@@ -822,7 +1315,12 @@ fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
                     live += json_rows(&r.json::<Value>().unwrap()).len() as u64;
                 }
                 assert_eq!(live, want);
-                let closed: Value = c.delete(s.url(&format!("/v1/sessions/{sid}"))).send().unwrap().json().unwrap();
+                let closed: Value = c
+                    .delete(s.url(&format!("/v1/sessions/{sid}")))
+                    .send()
+                    .unwrap()
+                    .json()
+                    .unwrap();
                 assert_eq!(closed["localizations"].as_u64().unwrap(), want);
                 let v = wait_done(&c, &s.url(&format!("/v1/jobs/{id}")));
                 assert_eq!(v["state"], "done");
@@ -837,13 +1335,18 @@ fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
             });
         }
     });
-    eprintln!("20 clients × (10-frame job + 10-frame session): {:.2} s", t0.elapsed().as_secs_f64());
+    eprintln!(
+        "20 clients × (10-frame job + 10-frame session): {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
 }
 
 /// Every route of the router is in `api/openapi.yaml` and vice versa (line scan of `paths:`).
 #[test]
 fn openapi_lists_exactly_the_routes_of_the_router() {
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml")).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml"))
+            .unwrap();
     let mut in_paths = false;
     let mut path = String::new();
     let mut spec = std::collections::BTreeSet::new();
@@ -864,7 +1367,9 @@ fn openapi_lists_exactly_the_routes_of_the_router() {
             }
         }
     }
-    let routes: std::collections::BTreeSet<(String, String)> =
-        ckm::api::ROUTES.iter().map(|(m, p)| (m.to_string(), p.to_string())).collect();
+    let routes: std::collections::BTreeSet<(String, String)> = ckm::api::ROUTES
+        .iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect();
     assert_eq!(spec, routes);
 }

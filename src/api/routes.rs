@@ -430,10 +430,12 @@ async fn post_job(
             "pair_max_px" => params.pair_max_perp_px = number(&name, &field_text(f, limit).await?)?,
             "lateral" => params.lateral = lateral(&field_text(f, limit).await?)?,
             "frame_range" => range = Some(frame_range(&name, &field_text(f, limit).await?)?),
-            other => return Err(ApiError::BadRequest(format!(
+            other => {
+                return Err(ApiError::BadRequest(format!(
                 "unknown field {other:?} (expected frames, calibration_id, z_relative_to_focus, \
                      threshold_sigma, pair_max_px, lateral, frame_range)"
-            ))),
+            )))
+            }
         }
     }
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
@@ -870,7 +872,7 @@ fn decode_frames(
                 )));
             }
             let frame_bytes = w * h * 2;
-            if body.is_empty() || body.len() % frame_bytes != 0 {
+            if body.is_empty() || !body.len().is_multiple_of(frame_bytes) {
                 return Err(ApiError::Unprocessable(format!(
                     "body is {} bytes, not a whole number (≥ 1) of {w}×{h} u16 frames ({frame_bytes} bytes each)",
                     body.len()
