@@ -16,6 +16,7 @@ mod localize;
 mod plots;
 mod precision;
 mod score;
+mod serve;
 mod simulate;
 
 /// CKM: 3D localisation for biplane cubic-phase-mask microscopy (complementary kernel matching).
@@ -60,6 +61,8 @@ pub enum Command {
     /// Benchmarks that print throughput (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Run the HTTP service (calibrations, localisation jobs, live sessions) on a local address.
+    Serve(serve::ServeArgs),
 }
 
 /// Run a parsed command line.
@@ -76,6 +79,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Precision(a) => precision::run(a),
         Command::FitRois(a) => fitrois::run(a),
         Command::Bench(c) => bench::run(c),
+        Command::Serve(a) => serve::run(a),
     }
 }
 
