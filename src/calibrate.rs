@@ -380,7 +380,7 @@ pub fn calibrate(
     let mut fits: Vec<Vec<Vec<Option<BeadFit>>>> = Vec::new();
     for c in 0..2 {
         let decon = deconvolve_all(&chans[c], &psf_focus[c], origin, params.nsr, 1, progress)?;
-        fits.push(track_and_fit(
+        fits.push(track_and_fit_from(
             &decon,
             &start[c],
             k_mid,
@@ -563,8 +563,7 @@ pub fn calibrate(
     let aloo_s = summarize_loo(&aloo_same);
     // Per-plane re-localisation residual of the map.
     let mut rs = Vec::new();
-    for (j, &i) in fid_idx.iter().enumerate() {
-        let _ = j;
+    for &i in &fid_idx {
         for &k in &avg_planes {
             if let (Some(a), Some(b), Some(s1), Some(s2), Some(f1s), Some(f2s)) = (
                 fc[0][i][k],
@@ -1240,17 +1239,7 @@ fn fit_at(
     })
 }
 
-/// Track each bead from plane `k0` outwards and fit it on every plane (pass 1: free θ).
-fn track_and_fit(
-    decon: &[Array2<f32>],
-    start: &[(f64, f64)],
-    k0: usize,
-    theta: Option<f64>,
-    win: usize,
-) -> Vec<Vec<Option<BeadFit>>> {
-    track_and_fit_from(decon, start, k0, theta, win)
-}
-
+/// Track each bead from plane `k0` outwards and fit it on every plane (free θ when `theta` is `None`).
 fn track_and_fit_from(
     decon: &[Array2<f32>],
     start: &[(f64, f64)],

@@ -303,42 +303,11 @@ pub fn select_degree(
     degrees: &[usize],
     folds: usize,
 ) -> Option<(usize, f64)> {
-    let n = x.len();
-    let folds = folds.max(2).min(n.max(2));
-    let mut best: Option<(usize, f64)> = None;
-    for &deg in degrees {
-        let mut ss = 0.0;
-        let mut cnt = 0usize;
-        let mut ok = true;
-        for f in 0..folds {
-            let (mut xt, mut yt) = (Vec::new(), Vec::new());
-            for i in 0..n {
-                if i % folds != f {
-                    xt.push(x[i]);
-                    yt.push(y[i]);
-                }
-            }
-            let Some(p) = Poly::fit(&xt, &yt, None, deg) else {
-                ok = false;
-                break;
-            };
-            for i in (f..n).step_by(folds) {
-                let r = p.eval(x[i]) - y[i];
-                ss += r * r;
-                cnt += 1;
-            }
-        }
-        if !ok || cnt == 0 {
-            continue;
-        }
-        let rms = (ss / cnt as f64).sqrt();
-        // Prefer the lower degree unless the higher one is better by more than 2 %.
-        match best {
-            Some((_, b)) if rms >= 0.98 * b => {}
-            _ => best = Some((deg, rms)),
-        }
+    let specs: Vec<CurveSpec> = degrees.iter().map(|&d| CurveSpec::Poly(d)).collect();
+    match select_curve(x, y, &specs, folds)? {
+        (CurveSpec::Poly(d), rms) => Some((d, rms)),
+        _ => None,
     }
-    best
 }
 
 /// A monotone disparity → z table over a depth range.

@@ -9,7 +9,7 @@ use ckm::calibrate::{calibrate, CalibrateParams, Stage, ZAxis};
 use ckm::profile::Profile;
 use ckm::setup::Setup;
 
-use super::{finite, parse_size};
+use super::finite;
 
 /// Options of `ckm calibrate`.
 #[derive(Args, Debug, Clone)]
@@ -65,7 +65,6 @@ fn parse_sections(s: &str) -> Result<(usize, usize), String> {
     if a == 0 || b == 0 || a > 32 || b > 32 {
         return Err("section counts must be 1…32".into());
     }
-    let _ = parse_size;
     Ok((a, b))
 }
 
