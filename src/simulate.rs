@@ -418,6 +418,9 @@ pub struct CalibrationSim {
     pub margin_px: f64,
     /// Random seed.
     pub seed: u64,
+    /// Seed of the camera noise if different from `seed` (same layout, new noise: repeated acquisitions).
+    #[serde(default)]
+    pub noise_seed: Option<u64>,
 }
 
 impl Default for CalibrationSim {
@@ -433,6 +436,7 @@ impl Default for CalibrationSim {
             min_separation_px: 16.0,
             margin_px: 8.0,
             seed: 1,
+            noise_seed: None,
         }
     }
 }
@@ -630,7 +634,7 @@ pub fn simulate_calibration(
         .collect();
     let camera = camera_for(setup)?;
     let qe = setup.camera.quantum_efficiency;
-    let frames = render_all(&r, &camera, &truth, p.background, qe, p.seed, progress)?;
+    let frames = render_all(&r, &camera, &truth, p.background, qe, p.noise_seed.unwrap_or(p.seed), progress)?;
     Ok(Simulated {
         frames,
         truth,

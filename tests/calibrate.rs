@@ -26,6 +26,7 @@ fn stack(seed: u64, beads: usize, z_step: f64, z_count: usize) -> Simulated {
         min_separation_px: 40.0,
         margin_px: 26.0,
         seed,
+        noise_seed: None,
     };
     simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate")
 }

@@ -62,6 +62,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         min_separation_px: 40.0,
         margin_px: 26.0,
         seed: a.seed,
+        noise_seed: None,
         transform: default_transform(),
     };
     eprintln!("1/5 simulate a calibration bead stack (201 planes, −10 … +10 µm)");

@@ -97,9 +97,12 @@ pub struct CalibrationArgs {
     /// Keep beads this far inside both channels (px).
     #[arg(long, default_value_t = 8.0, value_parser = finite)]
     pub margin_px: f64,
-    /// Random seed.
+    /// Random seed (bead layout and camera noise).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Separate seed for the camera noise: the same layout with new noise (repeated acquisitions, Eq. 4.8).
+    #[arg(long)]
+    pub noise_seed: Option<u64>,
     #[command(flatten)]
     pub transform: TransformArgs,
 }
@@ -177,6 +180,7 @@ pub fn calibration(setup: &Setup, a: &CalibrationArgs) -> Result<Simulated> {
         min_separation_px: a.min_separation_px,
         margin_px: a.margin_px,
         seed: a.seed,
+        noise_seed: a.noise_seed,
     };
     ensure_dir(&a.out)?;
     let t = a.transform.build(setup, a.channel_px);
