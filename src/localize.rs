@@ -11,10 +11,11 @@
 //! with the cubic translation removed (lateral tables, referred to the reference channel at its turning point)
 //! and combined with the variance-minimising weight.
 //!
-//! **Uncertainties**: the fitter's position errors, scaled by the calibration's precision model, are propagated
-//! through the whole chain (disparity → z → lateral correction → combination) with a numerical Jacobian, so
-//! `uncertainty_x/y/z` include the coupling between z error and lateral correction (thesis Eq. 4.14 is the
-//! z part).
+//! **Uncertainties**: each fit's position errors come from the least-squares sandwich with the *coloured* noise
+//! of deconvolved frames (`Cov = A⁻¹ Jᵀ R J A⁻¹`, `R` = the frame's robust noise variance × the Wiener filter's
+//! normalised autocorrelation), and are propagated through the whole chain (disparity → z → lateral correction
+//! → combination) with a numerical Jacobian, so `uncertainty_x/y/z` include the coupling between z error and
+//! lateral correction (thesis Eq. 4.14 is the z part).
 //!
 //! Status codes of the `status` column: 0 converged; 1 a fit hit the iteration limit; 5 disparity outside
 //! the calibrated range (z clamped to the range end); 6 emitter outside the channel map's triangulation
@@ -222,6 +223,9 @@ pub struct Localizer {
     /// Disparity range (nm) of the table, for pairing.
     d_range: (f64, f64),
     u: (f64, f64),
+    /// Per channel: normalised autocorrelation of the Wiener filter's impulse response on a
+    /// `(2w−1) × (2w−1)` grid (w = fit window), the correlation of the noise in deconvolved frames.
+    noise_corr: [Vec<f64>; 2],
 }
 
 /// Per-thread buffers of a [`Localizer`].
@@ -286,6 +290,18 @@ impl Localizer {
             focus_z: profile.summary.nominal_focus_nm,
             d_range,
             u: profile.maps.disparity_dir,
+            noise_corr: [
+                wiener_noise_correlation(
+                    &profile.psf_focus[0],
+                    profile.psf.nsr,
+                    profile.psf.fit_window_px,
+                ),
+                wiener_noise_correlation(
+                    &profile.psf_focus[1],
+                    profile.psf.nsr,
+                    profile.psf.fit_window_px,
+                ),
+            ],
         })
     }
 
@@ -408,8 +424,18 @@ impl Localizer {
         ];
         let mut locs = Vec::with_capacity(pairs.len());
         for &(a, b) in &pairs {
-            let f1 = self.fit(0, (s.cands[0][a].x_px, s.cands[0][a].y_px), s);
-            let f2 = self.fit(1, (s.cands[1][b].x_px, s.cands[1][b].y_px), s);
+            let f1 = self.fit(
+                0,
+                (s.cands[0][a].x_px, s.cands[0][a].y_px),
+                noise[0] as f64,
+                s,
+            );
+            let f2 = self.fit(
+                1,
+                (s.cands[1][b].x_px, s.cands[1][b].y_px),
+                noise[1] as f64,
+                s,
+            );
             let worst = match (f1, f2) {
                 (Ok(x), Ok(y)) => {
                     if x.status == FitStatus::MaxIterations || y.status == FitStatus::MaxIterations
@@ -531,6 +557,7 @@ impl Localizer {
         &self,
         c: usize,
         pos: (f64, f64),
+        noise_sd: f64,
         s: &mut LocalizeScratch,
     ) -> Result<SpotFit, FitStatus> {
         let win = self.fit_window;
@@ -576,6 +603,9 @@ impl Localizer {
         if !(p[0].is_finite() && p[1].is_finite()) {
             return Err(FitStatus::InvalidInput);
         }
+        let (ex, ey) = self
+            .colored_noise_errors(c, &p, win, noise_sd)
+            .unwrap_or((r.std_errors[0], r.std_errors[1]));
         Ok(SpotFit {
             x: p[0] + c0 as f64,
             y: p[1] + r0 as f64,
@@ -583,11 +613,76 @@ impl Localizer {
             sy: p[3].abs(),
             amp: p[4],
             bg: p[5],
-            ex: r.std_errors[0],
-            ey: r.std_errors[1],
+            ex,
+            ey,
             chi2: r.chi2,
             status: r.status,
         })
+    }
+
+    /// Position errors (px) of an unweighted least-squares fit on a deconvolved frame whose noise has standard
+    /// deviation `noise_sd` and the Wiener filter's correlation: `Cov = A⁻¹ (Jᵀ R J) A⁻¹` with `A = JᵀJ`,
+    /// `R = σ²ρ` (sandwich with the coloured noise). `None` if the normal matrix is singular.
+    fn colored_noise_errors(
+        &self,
+        c: usize,
+        p: &[f64; 6],
+        win: usize,
+        noise_sd: f64,
+    ) -> Option<(f64, f64)> {
+        if !(noise_sd.is_finite() && noise_sd > 0.0) {
+            return None;
+        }
+        let (sn, cs) = self.profile.fit_theta_rad[c].sin_cos();
+        let n = win * win;
+        let mut jac = vec![[0.0f64; 6]; n];
+        for r in 0..win {
+            for q in 0..win {
+                let (dx, dy) = (q as f64 + 0.5 - p[0], r as f64 + 0.5 - p[1]);
+                let u = cs * dx + sn * dy;
+                let v = -sn * dx + cs * dy;
+                let (sx2, sy2) = (p[2] * p[2], p[3] * p[3]);
+                let e = (-0.5 * (u * u / sx2 + v * v / sy2)).exp();
+                let ae = p[4] * e;
+                jac[r * win + q] = [
+                    ae * (u * cs / sx2 - v * sn / sy2),
+                    ae * (u * sn / sx2 + v * cs / sy2),
+                    ae * u * u / (sx2 * p[2]),
+                    ae * v * v / (sy2 * p[3]),
+                    e,
+                    1.0,
+                ];
+            }
+        }
+        let rho = &self.noise_corr[c];
+        let side = 2 * win - 1;
+        let mut a = nalgebra::Matrix6::<f64>::zeros();
+        let mut b = nalgebra::Matrix6::<f64>::zeros();
+        for i in 0..n {
+            let (ri, qi) = ((i / win) as i64, (i % win) as i64);
+            let mut rj = [0.0f64; 6];
+            for j in 0..n {
+                let (rr, qq) = ((j / win) as i64, (j % win) as i64);
+                let k = ((rr - ri + win as i64 - 1) as usize) * side
+                    + (qq - qi + win as i64 - 1) as usize;
+                let w = rho[k];
+                if w != 0.0 {
+                    for m in 0..6 {
+                        rj[m] += w * jac[j][m];
+                    }
+                }
+            }
+            for m in 0..6 {
+                for l in 0..6 {
+                    a[(m, l)] += jac[i][m] * jac[i][l];
+                    b[(m, l)] += jac[i][m] * rj[l];
+                }
+            }
+        }
+        let ai = a.try_inverse()?;
+        let cov = ai * b * ai * (noise_sd * noise_sd);
+        let (vx, vy) = (cov[(0, 0)], cov[(1, 1)]);
+        (vx > 0.0 && vy > 0.0).then(|| (vx.sqrt(), vy.sqrt()))
     }
 
     /// Disparity (nm), z lookup and the two channels' corrected reference positions (px) for measured positions.
@@ -627,9 +722,8 @@ impl Localizer {
     fn assemble(&self, frame: u32, f1: &SpotFit, f2: &SpotFit, bkgstd: f64) -> Localization {
         let pix = self.pixel_nm;
         let (d, zl, a, b, inside) = self.chain((f1.x, f1.y), (f2.x, f2.y));
-        // Input errors (px), scaled by the calibrated precision model.
-        let k = &self.profile.precision.lateral_scale;
-        let sig = [f1.ex * k[0], f1.ey * k[0], f2.ex * k[1], f2.ey * k[1]];
+        // Input errors (px): least-squares errors under the deconvolved frames' coloured noise.
+        let sig = [f1.ex, f1.ey, f2.ex, f2.ey];
         let sig: Vec<f64> = sig
             .iter()
             .map(|v| if v.is_finite() && *v > 0.0 { *v } else { 0.05 })
@@ -711,6 +805,63 @@ impl Localizer {
             status,
         }
     }
+}
+
+/// Normalised autocorrelation (ρ(0) = 1) of the Wiener filter `G = H*/(|H|² + nsr)` for a PSF, on a
+/// `(2w−1) × (2w−1)` grid of lags (row-major, zero lag in the middle): the correlation of white noise after
+/// deconvolution.
+fn wiener_noise_correlation(psf: &Array2<f32>, nsr: f64, w: usize) -> Vec<f64> {
+    use rustfft::num_complex::Complex64;
+    let side = 2 * w - 1;
+    let n = crate::psf::fast_size(psf.nrows().max(psf.ncols()).max(2 * side) * 2);
+    let mut buf = vec![Complex64::default(); n * n];
+    let sum: f64 = psf.iter().map(|&v| v as f64).sum::<f64>();
+    let sum = if sum.abs() > 0.0 { sum } else { 1.0 };
+    for ((r, c), &v) in psf.indexed_iter() {
+        buf[r * n + c] = Complex64::new(v as f64 / sum, 0.0);
+    }
+    let mut planner = rustfft::FftPlanner::new();
+    let fwd = planner.plan_fft_forward(n);
+    let inv = planner.plan_fft_inverse(n);
+    let fft2 = |b: &mut Vec<Complex64>, f: &std::sync::Arc<dyn rustfft::Fft<f64>>| {
+        f.process(b);
+        let mut t = vec![Complex64::default(); n * n];
+        for r in 0..n {
+            for c in 0..n {
+                t[c * n + r] = b[r * n + c];
+            }
+        }
+        f.process(&mut t);
+        for r in 0..n {
+            for c in 0..n {
+                b[c * n + r] = t[r * n + c];
+            }
+        }
+    };
+    fft2(&mut buf, &fwd);
+    for v in buf.iter_mut() {
+        let h2 = v.norm_sqr();
+        let g2 = h2 / ((h2 + nsr) * (h2 + nsr));
+        *v = Complex64::new(g2, 0.0);
+    }
+    fft2(&mut buf, &inv);
+    let zero = buf[0].re;
+    let mut out = vec![0.0; side * side];
+    if zero <= 0.0 {
+        out[(w - 1) * side + (w - 1)] = 1.0;
+        return out;
+    }
+    for dr in 0..side {
+        for dc in 0..side {
+            let (lr, lc) = (dr as i64 - (w as i64 - 1), dc as i64 - (w as i64 - 1));
+            let (ir, ic) = (
+                lr.rem_euclid(n as i64) as usize,
+                lc.rem_euclid(n as i64) as usize,
+            );
+            out[dr * side + dc] = buf[ir * n + ic].re / zero;
+        }
+    }
+    out
 }
 
 /// Totals of a run.

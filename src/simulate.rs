@@ -634,7 +634,15 @@ pub fn simulate_calibration(
         .collect();
     let camera = camera_for(setup)?;
     let qe = setup.camera.quantum_efficiency;
-    let frames = render_all(&r, &camera, &truth, p.background, qe, p.noise_seed.unwrap_or(p.seed), progress)?;
+    let frames = render_all(
+        &r,
+        &camera,
+        &truth,
+        p.background,
+        qe,
+        p.noise_seed.unwrap_or(p.seed),
+        progress,
+    )?;
     Ok(Simulated {
         frames,
         truth,
