@@ -392,20 +392,6 @@ pub fn calibrate(
 
     // 5. Turning points from pass 1.
     let mut tp = [0.0; 2];
-    if std::env::var_os("CKM_DEBUG").is_some() {
-        eprintln!(
-            "beads {} window {window} cands {:?} paired {beads_paired}",
-            beads.len(),
-            beads_detected
-        );
-        for c in 0..2 {
-            let per_k: Vec<usize> = (0..np)
-                .map(|k| fits[c].iter().filter(|f| f[k].is_some()).count())
-                .collect();
-            eprintln!("ch{c} fitted per plane: {:?}", per_k);
-            eprintln!("ch{c} start {:?}", &start[c][..3.min(start[c].len())]);
-        }
-    }
     for c in 0..2 {
         let (_, shift) = decompose(&fits[c], np);
         tp[c] = turning_point(&z, &shift)?.0;

@@ -164,7 +164,8 @@ pub struct ChannelMaps {
     pub disparity_dir: (f64, f64),
 }
 
-/// Precision model: scale factors turning the fitter's least-squares errors into calibrated uncertainties.
+/// Precision diagnostics of the calibration beads (localisation derives its uncertainties from the coloured-noise
+/// sandwich; these ratios show how far white-noise least-squares errors are from the measured scatter).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PrecisionModel {
     /// Scale of the reported x, y errors per channel (measured/reported), from consecutive-plane differences.
