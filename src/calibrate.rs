@@ -202,6 +202,9 @@ struct BeadFit {
 /// Minimal sizes.
 const MIN_PLANES: usize = 5;
 
+/// Padding (px) of the patch that is Fourier-shifted when registering bead windows.
+const REGISTER_PAD: usize = 4;
+
 /// Calibrate from a stack of frames (ADU, full frames, rows = y).
 ///
 /// `source_file` / `source_sha256` are recorded in the profile's metadata.
@@ -995,10 +998,13 @@ fn average_psf(
     // estimate is far too high, while with sparse beads the ring still holds some of the PSF's own tails.
     let (frame_bg, _) = detect::estimate_background_noise(img.view());
     let bg = 0.0;
+    let n = crate::psf::fast_size(window + 2 * REGISTER_PAD);
+    let mut planner = FftPlanner::new();
+    let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
     let wins: Vec<Array2<f32>> = pos
         .iter()
         .filter(|p| p.0.is_finite() && p.1.is_finite())
-        .map(|&(x, y)| extract_registered(img, x, y, window, origin, bg))
+        .map(|&(x, y)| extract_registered(img, x, y, window, origin, bg, (&*fwd, &*inv)))
         .collect();
     if wins.is_empty() {
         return None;
@@ -1047,8 +1053,9 @@ fn extract_registered(
     window: usize,
     origin: (f64, f64),
     bg: f32,
+    plans: (&dyn rustfft::Fft<f64>, &dyn rustfft::Fft<f64>),
 ) -> Array2<f32> {
-    let pad = 4usize;
+    let pad = REGISTER_PAD;
     let n = crate::psf::fast_size(window + 2 * pad);
     // Window pixel (r, c) samples the image at (x − ox + c + 0.5, y − oy + r + 0.5).
     let x0 = x - origin.1;
@@ -1066,10 +1073,8 @@ fn extract_registered(
             }
         }
     }
-    let mut planner = FftPlanner::new();
-    let fwd = planner.plan_fft_forward(n);
-    let inv = planner.plan_fft_inverse(n);
-    fft2_square(&mut buf, n, &*fwd);
+    let (fwd, inv) = plans;
+    fft2_square(&mut buf, n, fwd);
     for r in 0..n {
         let my = if r <= n / 2 {
             r as f64
@@ -1087,13 +1092,14 @@ fn extract_registered(
             buf[r * n + c] *= Complex64::from_polar(1.0 / (n * n) as f64, ph);
         }
     }
-    fft2_square(&mut buf, n, &*inv);
+    fft2_square(&mut buf, n, inv);
     Array2::from_shape_fn((window, window), |(r, c)| {
         buf[(r + pad) * n + c + pad].re as f32
     })
 }
 
-fn fft2_square(buf: &mut [Complex64], n: usize, fft: &dyn rustfft::Fft<f64>) {
+/// In-place 2D FFT of a square `n × n` row-major buffer (unnormalised; direction given by the plan).
+pub(crate) fn fft2_square(buf: &mut [Complex64], n: usize, fft: &dyn rustfft::Fft<f64>) {
     fft.process(buf);
     let mut t = vec![Complex64::default(); n * n];
     for r in 0..n {

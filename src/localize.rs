@@ -823,28 +823,13 @@ fn wiener_noise_correlation(psf: &Array2<f32>, nsr: f64, w: usize) -> Vec<f64> {
     let mut planner = rustfft::FftPlanner::new();
     let fwd = planner.plan_fft_forward(n);
     let inv = planner.plan_fft_inverse(n);
-    let fft2 = |b: &mut Vec<Complex64>, f: &std::sync::Arc<dyn rustfft::Fft<f64>>| {
-        f.process(b);
-        let mut t = vec![Complex64::default(); n * n];
-        for r in 0..n {
-            for c in 0..n {
-                t[c * n + r] = b[r * n + c];
-            }
-        }
-        f.process(&mut t);
-        for r in 0..n {
-            for c in 0..n {
-                b[c * n + r] = t[r * n + c];
-            }
-        }
-    };
-    fft2(&mut buf, &fwd);
+    crate::calibrate::fft2_square(&mut buf, n, &*fwd);
     for v in buf.iter_mut() {
         let h2 = v.norm_sqr();
         let g2 = h2 / ((h2 + nsr) * (h2 + nsr));
         *v = Complex64::new(g2, 0.0);
     }
-    fft2(&mut buf, &inv);
+    crate::calibrate::fft2_square(&mut buf, n, &*inv);
     let zero = buf[0].re;
     let mut out = vec![0.0; side * side];
     if zero <= 0.0 {

@@ -858,35 +858,7 @@ pub fn write<W: Write>(table: &LocTable, out: W, format: TableFormat) -> io::Res
     }
 }
 
-/// Writes a file atomically: `fill` writes into a buffered temporary file in `path`'s directory, which is
-/// then synced and renamed over `path` (mode 0644 on Unix). On any error the temporary file is removed and
-/// `path` is left as it was.
-pub fn write_atomic(
-    path: &Path,
-    fill: impl FnOnce(&mut dyn Write) -> io::Result<()>,
-) -> io::Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".ckm-tmp-")
-        .tempfile_in(dir)?;
-    {
-        let mut w = io::BufWriter::new(tmp.as_file_mut());
-        fill(&mut w)?;
-        w.flush()?;
-    }
-    tmp.as_file().sync_all()?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644))?;
-    }
-    tmp.persist(path).map_err(|e| e.error)?;
-    Ok(())
-}
+pub use crate::util::write_atomic_with as write_atomic;
 
 /// Writes `table` to `path` in `format`, atomically ([`write_atomic`]).
 pub fn write_path(table: &LocTable, path: &Path, format: TableFormat) -> Result<(), TableError> {

@@ -3,21 +3,28 @@
 use std::io::Write;
 use std::path::Path;
 
-/// Write `bytes` to `path` atomically: a temporary file in the same directory, flushed and fsynced, then renamed
-/// over the target. On error nothing is left behind (the temporary file is removed).
+/// Write a file atomically: `fill` writes into a buffered temporary file in `path`'s directory, which is then
+/// flushed, fsynced, given mode 0644 (Unix) and renamed over `path`. On any error the temporary file is removed
+/// and `path` is left as it was.
 ///
 /// # Errors
-/// I/O errors, with the path in the message.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// I/O errors of the temporary file, of `fill`, or of the rename.
+pub fn write_atomic_with(
+    path: &Path,
+    fill: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
     let mut tmp = tempfile::Builder::new()
         .prefix(".ckm-tmp-")
-        .tempfile_in(dir)
-        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
-    tmp.write_all(bytes)?;
+        .tempfile_in(dir)?;
+    {
+        let mut w = std::io::BufWriter::new(tmp.as_file_mut());
+        fill(&mut w)?;
+        w.flush()?;
+    }
     tmp.as_file().sync_all()?;
     // tempfile creates 0600; results are meant to be shared like any other output file.
     #[cfg(unix)]
@@ -26,10 +33,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         tmp.as_file()
             .set_permissions(std::fs::Permissions::from_mode(0o644))?;
     }
-    tmp.persist(path).map_err(|e| {
-        std::io::Error::new(e.error.kind(), format!("{}: {}", path.display(), e.error))
-    })?;
+    tmp.persist(path).map_err(|e| e.error)?;
     Ok(())
+}
+
+/// Write `bytes` to `path` atomically ([`write_atomic_with`]); errors name the path.
+///
+/// # Errors
+/// I/O errors, with the path in the message.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_atomic_with(path, |w| w.write_all(bytes))
+        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
 }
 
 /// SHA-256 of a byte slice, lowercase hex.
