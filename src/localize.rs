@@ -98,6 +98,9 @@ pub struct LocalizeParams {
     /// Largest ratio between a fitted width and the calibrated width at the estimated z (either way); spots
     /// outside are rejected as artefacts or overlapping emitters (thesis §2.6.2 suggests this test).
     pub max_width_ratio: f64,
+    /// Floor of the per-pixel raw variance (e⁻²) in the noise model, so that the detection threshold of an
+    /// empty, noise-free frame (no background, no read noise) is not zero.
+    pub min_variance_e2: f64,
 }
 
 impl Default for LocalizeParams {
@@ -113,6 +116,7 @@ impl Default for LocalizeParams {
             ghost_radius_px: 24.0,
             pair_max_intensity_ratio: 4.0,
             max_width_ratio: 1.6,
+            min_variance_e2: 1.0,
         }
     }
 }
@@ -153,6 +157,12 @@ impl LocalizeParams {
         }
         if !(self.max_width_ratio.is_finite() && self.max_width_ratio > 1.0) {
             return Err(LocalizeError::Input("--max-width-ratio must be > 1".into()));
+        }
+        if !(self.min_variance_e2.is_finite() && self.min_variance_e2 >= 0.0) {
+            return Err(LocalizeError::Input(format!(
+                "--min-variance-e2 must be finite and ≥ 0, got {}",
+                self.min_variance_e2
+            )));
         }
         if self.max_iterations == 0 {
             return Err(LocalizeError::Input("--max-iterations must be ≥ 1".into()));
@@ -226,6 +236,82 @@ pub struct Localizer {
     /// Per channel: normalised autocorrelation of the Wiener filter's impulse response on a
     /// `(2w−1) × (2w−1)` grid (w = fit window), the correlation of the noise in deconvolved frames.
     noise_corr: [Vec<f64>; 2],
+    /// Per channel: how raw-pixel variance reaches a deconvolved pixel (signal shot noise included).
+    noise_kernel: [NoiseKernel; 2],
+    /// Variance of photoelectron counts per mean (EM excess-noise factor F², 1 without EM gain).
+    excess: f64,
+    /// Read-noise variance (e⁻²).
+    read_var_e2: f64,
+}
+
+/// The Wiener filter's squared impulse response as taps: a deconvolved pixel at `p` has noise variance
+/// `gain · Σ w·var_raw(p + d)` over the taps `(d, w)`, `Σ w = 1` (truncated to 99.5 % of the energy).
+#[derive(Debug, Clone)]
+struct NoiseKernel {
+    /// Noise-variance gain `Σ g²` of the filter (deconvolved variance per unit raw variance).
+    gain: f64,
+    /// `(Δrow, Δcol, weight)` of raw pixels around the deconvolved pixel; weights sum to 1.
+    taps: Vec<(i32, i32, f64)>,
+}
+
+impl NoiseKernel {
+    /// Impulse response of the planned Wiener filter for `psf` (`origin` and `nsr` as in deconvolution).
+    fn new(psf: &Array2<f32>, origin: (f64, f64), nsr: f64) -> Result<Self, LocalizeError> {
+        let n = crate::psf::fast_size(2 * psf.nrows().max(psf.ncols()) + 8);
+        let mut w = Wiener::new(n, n, psf.view(), origin, nsr)
+            .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
+        let c0 = (n / 2) as i32;
+        let mut delta = Array2::<f32>::zeros((n, n));
+        delta[(c0 as usize, c0 as usize)] = 1.0;
+        let mut resp = Array2::<f32>::zeros((n, n));
+        w.apply_into(delta.view(), resp.view_mut())
+            .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
+        // resp(r) = g(r − c0); raw pixel q = p + d reaches p with weight g(−d)² = resp(c0 − d)².
+        let mut taps: Vec<(i32, i32, f64)> = resp
+            .indexed_iter()
+            .map(|((r, c), &v)| (c0 - r as i32, c0 - c as i32, f64::from(v) * f64::from(v)))
+            .collect();
+        let gain: f64 = taps.iter().map(|t| t.2).sum();
+        if !(gain.is_finite() && gain > 0.0) {
+            return Err(LocalizeError::Profile(
+                "the Wiener filter of an in-focus PSF is zero".into(),
+            ));
+        }
+        taps.sort_by(|a, b| b.2.total_cmp(&a.2));
+        let mut acc = 0.0;
+        let keep = taps
+            .iter()
+            .position(|t| {
+                acc += t.2;
+                acc >= 0.995 * gain
+            })
+            .map_or(taps.len(), |k| k + 1);
+        taps.truncate(keep);
+        let kept: f64 = taps.iter().map(|t| t.2).sum();
+        for t in &mut taps {
+            t.2 /= kept;
+        }
+        Ok(Self { gain, taps })
+    }
+
+    /// Weighted mean raw value (e⁻) around `(row, col)` of `raw`, negative values clipped; taps outside the
+    /// image are left out (weights renormalised).
+    fn local_mean(&self, raw: &Array2<f32>, row: i64, col: i64) -> f64 {
+        let (h, w) = raw.dim();
+        let (mut s, mut ws) = (0.0, 0.0);
+        for &(dr, dc, wt) in &self.taps {
+            let (r, c) = (row + i64::from(dr), col + i64::from(dc));
+            if r >= 0 && c >= 0 && (r as usize) < h && (c as usize) < w {
+                s += wt * f64::from(raw[(r as usize, c as usize)].max(0.0));
+                ws += wt;
+            }
+        }
+        if ws > 0.0 {
+            s / ws
+        } else {
+            0.0
+        }
+    }
 }
 
 /// Per-thread buffers of a [`Localizer`].
@@ -278,10 +364,21 @@ impl Localizer {
             .ok_or_else(|| LocalizeError::Profile("singular channel map".into()))?;
         let t = &profile.z_table;
         let d_range = (t.curve.eval(t.z_range_nm.0), t.curve.eval(t.z_range_nm.1));
+        let noise_kernel = [
+            NoiseKernel::new(
+                &profile.psf_focus[0],
+                profile.psf.origin_px[0],
+                profile.psf.nsr,
+            )?,
+            NoiseKernel::new(
+                &profile.psf_focus[1],
+                profile.psf.origin_px[1],
+                profile.psf.nsr,
+            )?,
+        ];
         Ok(Self {
             profile: profile.clone(),
             params: params.clone(),
-            camera,
             map,
             map_inv_affine,
             rects: profile.rects,
@@ -302,6 +399,10 @@ impl Localizer {
                     profile.psf.fit_window_px,
                 ),
             ],
+            noise_kernel,
+            excess: camera.em_excess_noise().unwrap_or(1.0),
+            read_var_e2: camera.read_noise_e().powi(2),
+            camera,
         })
     }
 
@@ -410,6 +511,7 @@ impl Localizer {
             };
             let mut v = std::mem::take(&mut s.cands[c]);
             s.detector.candidates_into(s.decon[c].view(), &dp, &mut v);
+            self.drop_below_local_noise(c, &s.chan[c], &mut v);
             self.drop_ghosts(&mut v);
             noise[c] = v.first().map_or(0.0, |c| c.noise);
             stats.detections[c] = v.len();
@@ -487,6 +589,32 @@ impl Localizer {
     }
 
     /// Remove detections much dimmer than a brighter detection nearby (deconvolution artefacts).
+    /// Noise σ (deconvolved frame units) at raw pixel `(row, col)` of channel `c`: the local raw variance —
+    /// background, emitters' shot noise, read noise — through the Wiener filter, at least `frame_noise`.
+    fn local_noise(
+        &self,
+        c: usize,
+        raw: &Array2<f32>,
+        row: i64,
+        col: i64,
+        frame_noise: f64,
+    ) -> f64 {
+        let k = &self.noise_kernel[c];
+        let var = (self.excess * k.local_mean(raw, row, col) + self.read_var_e2)
+            .max(self.params.min_variance_e2);
+        frame_noise.max((k.gain * var).sqrt())
+    }
+
+    /// Drop candidates whose peak is below `threshold_sigma` × the local noise (the frame-level robust σ
+    /// underestimates the noise near bright emitters, whose own shot noise dominates at low background).
+    fn drop_below_local_noise(&self, c: usize, raw: &Array2<f32>, v: &mut Vec<Candidate>) {
+        let k = self.params.threshold_sigma;
+        v.retain(|d| {
+            let sd = self.local_noise(c, raw, d.row as i64, d.col as i64, f64::from(d.noise));
+            f64::from(d.peak - d.background) >= k * sd
+        });
+    }
+
     fn drop_ghosts(&self, v: &mut Vec<Candidate>) {
         let (ratio, r2) = (self.params.ghost_ratio, self.params.ghost_radius_px.powi(2));
         if ratio <= 0.0 || v.len() < 2 {
@@ -603,6 +731,10 @@ impl Localizer {
         if !(p[0].is_finite() && p[1].is_finite()) {
             return Err(FitStatus::InvalidInput);
         }
+        // Noise of the deconvolved window: the frame's robust level, or (if larger) the local raw variance —
+        // background, the emitter's own shot noise and read noise — carried through the Wiener filter.
+        let (row, col) = (pos.1.floor() as i64, pos.0.floor() as i64);
+        let noise_sd = self.local_noise(c, &s.chan[c], row, col, noise_sd);
         let (ex, ey) = self
             .colored_noise_errors(c, &p, win, noise_sd)
             .unwrap_or((r.std_errors[0], r.std_errors[1]));

@@ -847,6 +847,19 @@ pub struct PrecisionBin {
     pub ks_y: KsTest,
     /// KS normality test of the standardised z differences.
     pub ks_z: KsTest,
+    /// Root-mean-square reported uncertainty in x of the bin's localisations (nm); NaN if not reported.
+    pub uncertainty_x_nm: f64,
+    /// Root-mean-square reported uncertainty in y (nm).
+    pub uncertainty_y_nm: f64,
+    /// Root-mean-square reported uncertainty in z (nm).
+    pub uncertainty_z_nm: f64,
+    /// Standard deviation of the x difference divided by its reported uncertainty `√(u_A² + u_B²)`
+    /// (1 = calibrated uncertainties); NaN if uncertainties are missing.
+    pub error_ratio_x: f64,
+    /// The same for y.
+    pub error_ratio_y: f64,
+    /// The same for z.
+    pub error_ratio_z: f64,
 }
 
 /// Indices of the two localisations of one bead (into A and B, or both into the single table).
@@ -875,6 +888,13 @@ pub struct PrecisionReport {
     pub mean_sigma_y_nm: f64,
     /// Unweighted mean of the bins' σz (nm).
     pub mean_sigma_z_nm: f64,
+    /// Over all binned pairs: standard deviation of (x_A − x_B) / √(u_A² + u_B²) with the reported
+    /// uncertainties u (1 = calibrated); NaN if uncertainties are missing.
+    pub error_ratio_x: f64,
+    /// The same for y.
+    pub error_ratio_y: f64,
+    /// The same for z.
+    pub error_ratio_z: f64,
     /// The parameters used.
     pub params: PrecisionParams,
     /// All pairs, sorted by A index (not serialised).
@@ -888,6 +908,8 @@ struct Point {
     index: usize,
     frame: u32,
     p: [f64; 3],
+    /// Reported uncertainties (nm; NaN if absent).
+    u: [f64; 3],
 }
 
 fn points<'a>(
@@ -899,6 +921,7 @@ fn points<'a>(
             index,
             frame: frame(l.frame),
             p: [l.x_nm, l.y_nm, l.z_nm],
+            u: [l.uncertainty_x_nm, l.uncertainty_y_nm, l.uncertainty_z_nm],
         })
         .collect()
 }
@@ -951,6 +974,25 @@ fn axis_stats(eps: impl Iterator<Item = f64> + Clone, buf: &mut Vec<f64>) -> (f6
     (sigma, mean, ks)
 }
 
+/// Standard deviation of `(A − B) / √(u_A² + u_B²)` on one axis, after removing the mean difference; NaN if
+/// fewer than 2 pairs or any uncertainty is missing or not positive.
+fn error_ratio_std<'a>(pairs: impl Iterator<Item = (&'a Point, &'a Point)>, axis: usize) -> f64 {
+    let mut v = Vec::new();
+    for (pa, pb) in pairs {
+        let s2 = pa.u[axis].powi(2) + pb.u[axis].powi(2);
+        if !(s2.is_finite() && s2 > 0.0) {
+            return f64::NAN;
+        }
+        v.push((pa.p[axis] - pb.p[axis]) / s2.sqrt());
+    }
+    if v.len() < 2 {
+        return f64::NAN;
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (v.iter().map(|e| (e - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+}
+
 fn precision_core(
     a: &[Point],
     b: &[Point],
@@ -991,6 +1033,15 @@ fn precision_core(
         let (sigma_x_nm, mean_diff_x_nm, ks_x) = axis_stats(eps(0), &mut buf);
         let (sigma_y_nm, mean_diff_y_nm, ks_y) = axis_stats(eps(1), &mut buf);
         let (sigma_z_nm, mean_diff_z_nm, ks_z) = axis_stats(eps(2), &mut buf);
+        let rms_u = |axis: usize| {
+            let ss: f64 = group
+                .iter()
+                .map(|&(_, i, j)| a[i].u[axis].powi(2) + b[j].u[axis].powi(2))
+                .sum();
+            (ss / (2 * group.len()) as f64).sqrt()
+        };
+        let ratio =
+            |axis: usize| error_ratio_std(group.iter().map(|&(_, i, j)| (&a[i], &b[j])), axis);
         let z_center_nm = params.z_bin_origin_nm + group[0].0 as f64 * w;
         bins.push(PrecisionBin {
             z_center_nm,
@@ -1006,6 +1057,12 @@ fn precision_core(
             ks_x,
             ks_y,
             ks_z,
+            uncertainty_x_nm: rms_u(0),
+            uncertainty_y_nm: rms_u(1),
+            uncertainty_z_nm: rms_u(2),
+            error_ratio_x: ratio(0),
+            error_ratio_y: ratio(1),
+            error_ratio_z: ratio(2),
         });
     }
     let mean_over_bins = |f: fn(&PrecisionBin) -> f64| {
@@ -1023,7 +1080,17 @@ fn precision_core(
         })
         .collect();
     out_pairs.sort_unstable_by_key(|p| p.a);
+    // Pairs in reported bins only.
+    let binned: Vec<(&Point, &Point)> = pairs
+        .chunk_by(|p, q| p.0 == q.0)
+        .filter(|g| g.len() >= params.min_pairs_per_bin)
+        .flatten()
+        .map(|&(_, i, j)| (&a[i], &b[j]))
+        .collect();
     PrecisionReport {
+        error_ratio_x: error_ratio_std(binned.iter().copied(), 0),
+        error_ratio_y: error_ratio_std(binned.iter().copied(), 1),
+        error_ratio_z: error_ratio_std(binned.iter().copied(), 2),
         mean_sigma_x_nm: mean_over_bins(|b| b.sigma_x_nm),
         mean_sigma_y_nm: mean_over_bins(|b| b.sigma_y_nm),
         mean_sigma_z_nm: mean_over_bins(|b| b.sigma_z_nm),
@@ -1085,13 +1152,23 @@ impl PrecisionReport {
         );
         let _ = writeln!(
             s,
-            "{:>10} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8}",
-            "z [nm]", "n", "sx [nm]", "sy [nm]", "sz [nm]", "KS p x", "KS p y", "KS p z"
+            "{:>10} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7}",
+            "z [nm]",
+            "n",
+            "sx [nm]",
+            "sy [nm]",
+            "sz [nm]",
+            "KS p x",
+            "KS p y",
+            "KS p z",
+            "err/u x",
+            "err/u y",
+            "err/u z"
         );
         for b in &self.bins {
             let _ = writeln!(
                 s,
-                "{:>10.0} {:>7} {:>9.2} {:>9.2} {:>9.2} {:>8.3} {:>8.3} {:>8.3}",
+                "{:>10.0} {:>7} {:>9.2} {:>9.2} {:>9.2} {:>8.3} {:>8.3} {:>8.3} {:>7.2} {:>7.2} {:>7.2}",
                 b.z_center_nm,
                 b.n,
                 b.sigma_x_nm,
@@ -1099,7 +1176,10 @@ impl PrecisionReport {
                 b.sigma_z_nm,
                 b.ks_x.p_value,
                 b.ks_y.p_value,
-                b.ks_z.p_value
+                b.ks_z.p_value,
+                b.error_ratio_x,
+                b.error_ratio_y,
+                b.error_ratio_z
             );
         }
         let _ = writeln!(
@@ -1109,6 +1189,12 @@ impl PrecisionReport {
             self.mean_sigma_x_nm,
             self.mean_sigma_y_nm,
             self.mean_sigma_z_nm
+        );
+        let _ = writeln!(
+            s,
+            "uncertainty calibration (std of difference / reported uncertainty, 1 = calibrated): \
+             x {:.2}, y {:.2}, z {:.2}",
+            self.error_ratio_x, self.error_ratio_y, self.error_ratio_z
         );
         s
     }
@@ -1524,10 +1610,33 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(42);
         let truth = beads(20_000, &mut rng);
         let sigma = [10.0, 15.0, 50.0];
-        let a = jitter(&truth, sigma, &mut rng);
-        let b = jitter(&truth, sigma, &mut rng);
+        let mut a = jitter(&truth, sigma, &mut rng);
+        let mut b = jitter(&truth, sigma, &mut rng);
+        // Reported uncertainties: 2× too large in x, right in y, 2× too small in z.
+        for l in a.iter_mut().chain(b.iter_mut()) {
+            l.uncertainty_x_nm = 2.0 * sigma[0];
+            l.uncertainty_y_nm = sigma[1];
+            l.uncertainty_z_nm = 0.5 * sigma[2];
+        }
         let r = repeat_precision(&a, &b, &PrecisionParams::default()).unwrap();
         assert!(r.n_pairs >= 19_990, "{}", r.n_pairs);
+        for (got, want) in [
+            (r.error_ratio_x, 0.5),
+            (r.error_ratio_y, 1.0),
+            (r.error_ratio_z, 2.0),
+        ] {
+            assert!(
+                (got / want - 1.0).abs() < 0.03,
+                "error ratio {got} vs {want}"
+            );
+        }
+        let b0 = &r.bins[0];
+        assert!((b0.uncertainty_x_nm / 20.0 - 1.0).abs() < 1e-12);
+        assert!(
+            (b0.error_ratio_z / 2.0 - 1.0).abs() < 0.06,
+            "{}",
+            b0.error_ratio_z
+        );
         let centres: Vec<f64> = r.bins.iter().map(|b| b.z_center_nm).collect();
         assert_eq!(centres, vec![-2000.0, -1000.0, 0.0, 1000.0, 2000.0]);
         for bin in &r.bins {
