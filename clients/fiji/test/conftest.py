@@ -11,11 +11,9 @@ sys.modules["ckm_server_fixtures"] = _mod
 _spec.loader.exec_module(_mod)
 
 from ckm_server_fixtures import (  # noqa: E402,F401  (fixtures are found by name)
-    MOVIE_FRAMES,
     calibration,
     cli_table,
     client,
     data,
-    run_ckm,
     server,
 )

@@ -472,15 +472,15 @@ class Client:
     def calibrate(
         self,
         stack: Frames,
-        setup: Union[None, str, "os.PathLike[str]", Mapping[str, Any]] = None,
-        z_start_nm: float = 0.0,
-        z_step_nm: float = 100.0,
+        setup: Union[None, str, "os.PathLike[str]", Mapping[str, Any]],
+        z_start_nm: float,
+        z_step_nm: float,
         wait: bool = True,
         timeout_s: Optional[float] = None,
     ) -> Calibration:
         """Calibrate from a bead z-stack (frame k at depth ``z_start_nm + k·z_step_nm``, nm).
 
-        ``setup``: setup.json as a dict, JSON text or path (default: the server's built-in instrument).
+        ``setup``: setup.json as a dict, JSON text or path; None: the server's built-in instrument.
         Waits until done unless ``wait=False``; raises :class:`CkmError` if the calibration fails.
         """
         fields = [("z_start_nm", repr(float(z_start_nm))), ("z_step_nm", repr(float(z_step_nm)))]

@@ -11,7 +11,7 @@ Non-finite values are NaN.
 from __future__ import annotations
 
 import io
-from typing import Any, Dict, Iterable, List, Mapping, Optional
+from typing import Any, Dict, Iterable, List, Mapping
 
 import numpy as np
 import pandas as pd
