@@ -297,6 +297,7 @@ pub fn calibrate(
             min_separation_px: 3,
             centroid_radius_px: 2,
             border_px: 2,
+            min_noise: 0.0,
         };
         let mut v = detect::candidates(out.view(), &dp);
         // The cubic PSF's side lobes survive the matched filter as weaker peaks: keep candidates within a

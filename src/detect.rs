@@ -70,6 +70,9 @@ pub struct DetectParams {
     pub centroid_radius_px: usize,
     /// Peaks closer than this to the frame edge are not reported (px). Default 2.
     pub border_px: usize,
+    /// Lower bound of the noise σ used for the threshold (frame units): keeps the threshold of an empty,
+    /// noise-free frame above zero. Default 0.
+    pub min_noise: f64,
 }
 
 impl Default for DetectParams {
@@ -79,6 +82,7 @@ impl Default for DetectParams {
             min_separation_px: 4,
             centroid_radius_px: 2,
             border_px: 2,
+            min_noise: 0.0,
         }
     }
 }
@@ -209,6 +213,7 @@ impl Detector {
             return;
         }
         let (bg, noise) = self.background_noise(img);
+        let noise = noise.max(params.min_noise as f32);
         let threshold = f64::from(bg) + params.threshold_sigma * f64::from(noise);
         if threshold.is_nan() {
             return;

@@ -88,11 +88,11 @@ pub struct LocalizeParams {
     pub lateral: LateralMode,
     /// Fit iteration limit.
     pub max_iterations: u32,
-    /// Deconvolution ghosts: a detection dimmer than this fraction of a brighter one within
-    /// `ghost_radius_px` is dropped (Wiener residual artefacts of bright, defocused emitters).
-    pub ghost_ratio: f64,
-    /// Radius of the ghost test (px).
-    pub ghost_radius_px: f64,
+    /// Deconvolution ghosts (side lobes of bright, defocused emitters): a detection is dropped when its
+    /// peak above background is at most `ghost_margin` × the calibrated lobe envelope at its offset from a
+    /// brighter detection × that detection's peak (the envelope is the largest relative deconvolved PSF
+    /// value over all calibration planes, aligned on the deconvolved peak). 0 disables the test.
+    pub ghost_margin: f64,
     /// Largest ratio between the two channels' detected intensities of a pair.
     pub pair_max_intensity_ratio: f64,
     /// Largest ratio between a fitted width and the calibrated width at the estimated z (either way); spots
@@ -112,8 +112,7 @@ impl Default for LocalizeParams {
             z_relative_to_focus: false,
             lateral: LateralMode::Weighted,
             max_iterations: 30,
-            ghost_ratio: 0.2,
-            ghost_radius_px: 24.0,
+            ghost_margin: 1.5,
             pair_max_intensity_ratio: 4.0,
             max_width_ratio: 1.6,
             min_variance_e2: 1.0,
@@ -141,14 +140,11 @@ impl LocalizeParams {
         if !(self.pair_margin_nm.is_finite() && self.pair_margin_nm >= 0.0) {
             return bad("--pair-margin-nm", self.pair_margin_nm);
         }
-        if !(self.ghost_ratio.is_finite() && (0.0..1.0).contains(&self.ghost_ratio)) {
+        if !(self.ghost_margin.is_finite() && self.ghost_margin >= 0.0) {
             return Err(LocalizeError::Input(format!(
-                "--ghost-ratio must be in [0, 1), got {}",
-                self.ghost_ratio
+                "--ghost-margin must be finite and ≥ 0, got {}",
+                self.ghost_margin
             )));
-        }
-        if !(self.ghost_radius_px.is_finite() && self.ghost_radius_px >= 0.0) {
-            return bad("--ghost-radius-px", self.ghost_radius_px);
         }
         if !(self.pair_max_intensity_ratio.is_finite() && self.pair_max_intensity_ratio >= 1.0) {
             return Err(LocalizeError::Input(
@@ -238,10 +234,86 @@ pub struct Localizer {
     noise_corr: [Vec<f64>; 2],
     /// Per channel: how raw-pixel variance reaches a deconvolved pixel (signal shot noise included).
     noise_kernel: [NoiseKernel; 2],
+    /// Per channel: side-lobe envelope of deconvolved calibration PSFs (for the ghost test).
+    ghost_envelope: [GhostEnvelope; 2],
     /// Variance of photoelectron counts per mean (EM excess-noise factor F², 1 without EM gain).
     excess: f64,
     /// Read-noise variance (e⁻²).
     read_var_e2: f64,
+}
+
+/// Largest value, over all calibration planes, of the deconvolved PSF relative to its peak, on a grid of
+/// offsets (rows, cols) from the peak: how bright a side lobe of a deconvolved emitter can be.
+#[derive(Debug, Clone)]
+struct GhostEnvelope {
+    /// Half side of the grid (px): offsets −half…half.
+    half: i64,
+    /// `(2·half+1)²` values, row-major, zero offset in the middle.
+    values: Vec<f32>,
+}
+
+impl GhostEnvelope {
+    /// Deconvolve every plane of `stack` with the in-focus Wiener filter and take the envelope.
+    fn new(
+        stack: &[Array2<f32>],
+        focus: &Array2<f32>,
+        origin: (f64, f64),
+        nsr: f64,
+    ) -> Result<Self, LocalizeError> {
+        let wpx = stack
+            .iter()
+            .chain(std::iter::once(focus))
+            .map(|p| p.nrows().max(p.ncols()))
+            .max()
+            .unwrap_or(1);
+        let half = wpx as i64;
+        let side = (2 * half + 1) as usize;
+        let mut values = vec![0.0f32; side * side];
+        values[(half as usize) * side + half as usize] = 1.0;
+        if stack.is_empty() {
+            return Ok(Self { half, values });
+        }
+        let n = crate::psf::fast_size(2 * wpx + 8);
+        let mut w = Wiener::new(n, n, focus.view(), origin, nsr)
+            .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
+        let mut img = Array2::<f32>::zeros((n, n));
+        let mut out = Array2::<f32>::zeros((n, n));
+        let off = (n - wpx) / 2;
+        for p in stack {
+            img.fill(0.0);
+            for ((r, c), &v) in p.indexed_iter() {
+                img[(off + r, off + c)] = v;
+            }
+            w.apply_into(img.view(), out.view_mut())
+                .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
+            let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
+            for ((r, c), &v) in out.indexed_iter() {
+                if v > pk {
+                    (pk, pr, pc) = (v, r as i64, c as i64);
+                }
+            }
+            if !(pk.is_finite() && pk > 0.0) {
+                continue;
+            }
+            for ((r, c), &v) in out.indexed_iter() {
+                let (dr, dc) = (r as i64 - pr, c as i64 - pc);
+                if dr.abs() <= half && dc.abs() <= half {
+                    let k = ((dr + half) as usize) * side + (dc + half) as usize;
+                    values[k] = values[k].max(v / pk);
+                }
+            }
+        }
+        Ok(Self { half, values })
+    }
+
+    /// Envelope at offset `(dr, dc)` px; 0 outside the grid.
+    fn at(&self, dr: i64, dc: i64) -> f64 {
+        if dr.abs() > self.half || dc.abs() > self.half {
+            return 0.0;
+        }
+        let side = 2 * self.half + 1;
+        f64::from(self.values[((dr + self.half) * side + dc + self.half) as usize])
+    }
 }
 
 /// The Wiener filter's squared impulse response as taps: a deconvolved pixel at `p` has noise variance
@@ -376,7 +448,22 @@ impl Localizer {
                 profile.psf.nsr,
             )?,
         ];
+        let ghost_envelope = [
+            GhostEnvelope::new(
+                profile.psf_stacks.first().map_or(&[][..], |v| &v[..]),
+                &profile.psf_focus[0],
+                profile.psf.origin_px[0],
+                profile.psf.nsr,
+            )?,
+            GhostEnvelope::new(
+                profile.psf_stacks.get(1).map_or(&[][..], |v| &v[..]),
+                &profile.psf_focus[1],
+                profile.psf.origin_px[1],
+                profile.psf.nsr,
+            )?,
+        ];
         Ok(Self {
+            ghost_envelope,
             profile: profile.clone(),
             params: params.clone(),
             map,
@@ -508,11 +595,14 @@ impl Localizer {
                 min_separation_px: 3,
                 centroid_radius_px: 2,
                 border_px: border,
+                min_noise: (self.noise_kernel[c].gain
+                    * (self.read_var_e2.max(self.params.min_variance_e2)))
+                .sqrt(),
             };
             let mut v = std::mem::take(&mut s.cands[c]);
             s.detector.candidates_into(s.decon[c].view(), &dp, &mut v);
             self.drop_below_local_noise(c, &s.chan[c], &mut v);
-            self.drop_ghosts(&mut v);
+            self.drop_ghosts(c, &mut v);
             noise[c] = v.first().map_or(0.0, |c| c.noise);
             stats.detections[c] = v.len();
             s.cands[c] = v;
@@ -615,22 +705,28 @@ impl Localizer {
         });
     }
 
-    fn drop_ghosts(&self, v: &mut Vec<Candidate>) {
-        let (ratio, r2) = (self.params.ghost_ratio, self.params.ghost_radius_px.powi(2));
-        if ratio <= 0.0 || v.len() < 2 {
+    fn drop_ghosts(&self, c: usize, v: &mut Vec<Candidate>) {
+        let m = self.params.ghost_margin;
+        let env = &self.ghost_envelope[c];
+        if m <= 0.0 || v.len() < 2 {
             return;
         }
         let n = v.len();
         let mut keep = vec![true; n];
         for i in 0..n {
+            let hi = f64::from(v[i].peak - v[i].background);
             for j in 0..n {
-                if i != j && v[j].peak > v[i].peak && (v[i].peak as f64) < ratio * v[j].peak as f64
-                {
-                    let d2 = (v[i].x_px - v[j].x_px).powi(2) + (v[i].y_px - v[j].y_px).powi(2);
-                    if d2 < r2 {
-                        keep[i] = false;
-                        break;
-                    }
+                let hj = f64::from(v[j].peak - v[j].background);
+                if i == j || hj <= hi {
+                    continue;
+                }
+                let e = env.at(
+                    v[i].row as i64 - v[j].row as i64,
+                    v[i].col as i64 - v[j].col as i64,
+                );
+                if hi <= m * e * hj {
+                    keep[i] = false;
+                    break;
                 }
             }
         }

@@ -1756,7 +1756,11 @@ mod tests {
         assert_eq!(two.n_pairs, 1200);
         assert_eq!(alt.n_pairs, 1200);
         assert_eq!((alt.n_a, alt.n_b), (1200, 1200));
-        assert_eq!(two.bins, alt.bins);
+        // NaN uncertainties (none reported) compare unequal; compare the serialised bins (NaN → null).
+        assert_eq!(
+            serde_json::to_string(&two.bins).unwrap(),
+            serde_json::to_string(&alt.bins).unwrap()
+        );
         // Pair indices refer to the interleaved table: A even rows, B the following odd row.
         assert!(alt.pairs.iter().all(|p| p.a % 2 == 0 && p.b == p.a + 1));
         let bad = PrecisionParams {

@@ -115,6 +115,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         threshold_sigma: 6.0,
         pair_max_px: 1.5,
         lateral: LateralArg::Weighted,
+        max_width_ratio: 1.6,
+        ghost_margin: 1.5,
+        min_variance_e2: 1.0,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

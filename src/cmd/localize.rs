@@ -71,6 +71,17 @@ pub struct LocalizeArgs {
     /// Lateral combination of the two channels.
     #[arg(long, value_enum, default_value_t = LateralArg::Weighted)]
     pub lateral: LateralArg,
+    /// Reject pairs whose fitted widths differ from the calibrated widths at their z by more than this
+    /// factor (either way): overlapping emitters and artefacts.
+    #[arg(long, default_value_t = 1.6, value_parser = finite)]
+    pub max_width_ratio: f64,
+    /// Side-lobe test: drop a detection at most this many times the calibrated lobe envelope of a brighter
+    /// one (0 disables).
+    #[arg(long, default_value_t = 1.5, value_parser = finite)]
+    pub ghost_margin: f64,
+    /// Floor of the per-pixel raw variance (e⁻²) in the noise model (empty, noise-free frames).
+    #[arg(long, default_value_t = 1.0, value_parser = finite)]
+    pub min_variance_e2: f64,
 }
 
 /// Parse `A:B` (1-based inclusive) into a 0-based half-open range.
@@ -255,6 +266,9 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             LateralArg::Average => LateralMode::Average,
             LateralArg::Reference => LateralMode::Reference,
         },
+        max_width_ratio: a.max_width_ratio,
+        ghost_margin: a.ghost_margin,
+        min_variance_e2: a.min_variance_e2,
         ..LocalizeParams::default()
     };
     let loc = Localizer::new(&profile, &params)?;
