@@ -855,11 +855,12 @@ pub fn calibrate(
         z_table_curve: table.curve.describe(),
         sections_with_table,
         planes: np,
+        model_lateral_offset_nm: None,
     };
     let created = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    Ok(Profile {
+    let mut profile = Profile {
         schema: PROFILE_SCHEMA.to_string(),
         summary,
         ckm_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -905,7 +906,10 @@ pub fn calibrate(
         psf_stacks,
         plane_maps,
         fiducial_rows,
-    })
+    };
+    // Absolute centring predicted from the PSF model (a failure leaves it unknown rather than failing).
+    profile.summary.model_lateral_offset_nm = crate::localize::model_lateral_offset_nm(&profile).ok();
+    Ok(profile)
 }
 
 /// Photoelectrons of one channel region of a frame.

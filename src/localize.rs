@@ -1014,10 +1014,11 @@ impl Localizer {
             f1.status.code().max(f2.status.code())
         };
         let (ux, uy) = (sx_px * pix, sy_px * pix);
+        let off = self.profile.summary.model_lateral_offset_nm.unwrap_or([0.0; 2]);
         Localization {
             frame,
-            x_nm: x_px * pix,
-            y_nm: y_px * pix,
+            x_nm: x_px * pix - off[0],
+            y_nm: y_px * pix - off[1],
             z_nm: z,
             sigma1_nm: f1.sx * pix,
             sigma2_nm: f1.sy * pix,
@@ -1033,6 +1034,96 @@ impl Localizer {
             status,
         }
     }
+}
+
+/// Predicted offset (x, y; nm) between the pipeline's lateral position and the true position of an emitter:
+/// the setup's PSF model is rendered noise-free at the first channel's turning point at a grid of sub-pixel
+/// positions over the first channel, deconvolved and fitted exactly as in [`Localizer::frame`]; the mean
+/// difference is the offset (the lateral tables are zero at the turning point by construction).
+///
+/// # Errors
+/// PSF planning or fit failures (no position could be fitted).
+pub fn model_lateral_offset_nm(profile: &Profile) -> Result<[f64; 2], LocalizeError> {
+    use crate::simulate::{BiplaneRenderer, ChannelTransform, Emitter};
+    let mut plain = profile.clone();
+    plain.summary.model_lateral_offset_nm = None;
+    let loc = Localizer::new(&plain, &LocalizeParams::default())?;
+    let pix = loc.pixel_nm;
+    let (fw, fh) = loc.frame_size();
+    let r1 = loc.rects[0];
+    let z = profile.summary.channel_focus_nm[0];
+    let z = if z.is_finite() {
+        z
+    } else {
+        profile.z_nm[profile.maps.focus_plane]
+    };
+    let (wn, hn) = (r1.width as f64 * pix, r1.height as f64 * pix);
+    let sim = |e: String| LocalizeError::Profile(format!("PSF model: {e}"));
+    let renderer = BiplaneRenderer::new(
+        &profile.setup,
+        fw,
+        fh,
+        z - 1.0,
+        z + 1.0,
+        ChannelTransform::identity(wn, hn, pix),
+    )
+    .map_err(|e| sim(e.to_string()))?;
+    let mut rs = renderer.scratch();
+    let mut s = loc.scratch()?;
+    let mut frame = Array2::<f64>::zeros((fh, fw));
+    let margin = (loc.fit_window as f64).max(0.2 * r1.width.min(r1.height) as f64);
+    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+    for gy in 0..3 {
+        for gx in 0..3 {
+            // Positions spread over the field with sub-pixel phases 0, 1/3, 2/3.
+            let px = margin + (r1.width as f64 - 2.0 * margin) * gx as f64 / 2.0 + gx as f64 / 3.0;
+            let py = margin + (r1.height as f64 - 2.0 * margin) * gy as f64 / 2.0 + gy as f64 / 3.0;
+            let e = Emitter {
+                x_nm: px * pix,
+                y_nm: py * pix,
+                z_nm: z,
+                photons: 1e6,
+            };
+            renderer
+                .render_frame(&[e], 0.0, &mut rs, &mut frame)
+                .map_err(|e| sim(e.to_string()))?;
+            for i in 0..r1.height {
+                for j in 0..r1.width {
+                    s.chan[0][(i, j)] = frame[(r1.y + i, r1.x + j)] as f32;
+                }
+            }
+            s.wiener[0]
+                .apply_into(s.chan[0].view(), s.decon[0].view_mut())
+                .map_err(|e| LocalizeError::Profile(format!("deconvolution: {e}")))?;
+            // Start the fit at the deconvolved peak near the expected position (the cubic PSF's peak).
+            let (mut best, mut at) = (f32::NEG_INFINITY, (px, py));
+            let rad = 6i64;
+            for dr in -rad..=rad {
+                for dc in -rad..=rad {
+                    let (r, c) = (py.floor() as i64 + dr, px.floor() as i64 + dc);
+                    if r >= 0 && c >= 0 && (r as usize) < r1.height && (c as usize) < r1.width {
+                        let v = s.decon[0][(r as usize, c as usize)];
+                        if v > best {
+                            best = v;
+                            at = (c as f64 + 0.5, r as f64 + 0.5);
+                        }
+                    }
+                }
+            }
+            if let Ok(f) = loc.fit(0, at, 1.0, &mut s) {
+                let sh = profile.lateral[0].shift_px(z);
+                sx += (f.x - sh.0 - px) * pix;
+                sy += (f.y - sh.1 - py) * pix;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        return Err(LocalizeError::Profile(
+            "the PSF model could not be localised".into(),
+        ));
+    }
+    Ok([sx / n as f64, sy / n as f64])
 }
 
 /// Normalised autocorrelation (ρ(0) = 1) of the Wiener filter `G = H*/(|H|² + nsr)` for a PSF, on a

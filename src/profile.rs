@@ -126,6 +126,11 @@ pub struct CalibrationSummary {
     pub sections_with_table: usize,
     /// Number of calibration planes.
     pub planes: usize,
+    /// Offset (x, y; nm) between the pipeline's position of an emitter and its true position, predicted by
+    /// localising the setup's PSF model at the first channel's turning point; subtracted by `ckm localize`.
+    /// Absent in profiles made before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_lateral_offset_nm: Option<[f64; 2]>,
 }
 
 /// Counts and positions of the bead fiducials.

@@ -158,7 +158,13 @@ pub fn summary_text(p: &Profile) -> String {
         lr = s.lut_residual_nm,
         ls = s.lut_slope,
         sec = s.sections_with_table,
-    )
+    ) + &match s.model_lateral_offset_nm {
+        Some([x, y]) => format!(
+            "absolute centring (PSF model): localisations offset by x {x:.1} nm, y {y:.1} nm, removed by \
+             ckm localize\n"
+        ),
+        None => "absolute centring: not predicted (older profile); positions keep the PSF's centring\n".into(),
+    }
 }
 
 /// Run `ckm calibrate`; returns the profile.
