@@ -908,7 +908,8 @@ pub fn calibrate(
         fiducial_rows,
     };
     // Absolute centring predicted from the PSF model (a failure leaves it unknown rather than failing).
-    profile.summary.model_lateral_offset_nm = crate::localize::model_lateral_offset_nm(&profile).ok();
+    profile.summary.model_lateral_offset_nm =
+        crate::localize::model_lateral_offset_nm(&profile).ok();
     Ok(profile)
 }
 

@@ -1014,7 +1014,11 @@ impl Localizer {
             f1.status.code().max(f2.status.code())
         };
         let (ux, uy) = (sx_px * pix, sy_px * pix);
-        let off = self.profile.summary.model_lateral_offset_nm.unwrap_or([0.0; 2]);
+        let off = self
+            .profile
+            .summary
+            .model_lateral_offset_nm
+            .unwrap_or([0.0; 2]);
         Localization {
             frame,
             x_nm: x_px * pix - off[0],

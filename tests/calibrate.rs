@@ -329,3 +329,79 @@ fn bad_inputs_give_clear_errors() {
     nan[2][(3, 3)] = f32::NAN;
     assert!(run(&nan, &z).contains("non-finite"));
 }
+
+/// Issue 4: reported uncertainties are calibrated (error / uncertainty has a standard deviation of 0.8–1.25
+/// per axis against the simulator's truth) and, with the PSF model's predicted centring removed, the lateral
+/// bias is ≤ 10 nm and the z bias ≤ 30 nm. Beads at 4,000 photons, background 5 e⁻/px.
+#[test]
+fn uncertainties_calibrated_and_biases_small_against_truth() {
+    let p = profile();
+    let off = p
+        .summary
+        .model_lateral_offset_nm
+        .expect("calibration predicts the centring offset");
+    // The simulator's centring offset of this PSF is ≈ −100 nm in x and y (measured); the prediction must
+    // be close to it, or the bias test below would fail anyway.
+    assert!(off.iter().all(|o| (-130.0..-70.0).contains(o)), "{off:?}");
+    let sim = CalibrationSim {
+        channel_px: (256, 256),
+        beads: 30,
+        z_start_nm: -5000.0,
+        z_step_nm: 500.0,
+        z_count: 21,
+        photons: 4000.0,
+        background: 5.0,
+        min_separation_px: 40.0,
+        margin_px: 26.0,
+        seed: 41,
+        noise_seed: Some(7),
+    };
+    let s = simulate_calibration(&Setup::demo(), &sim, None, &|_| {}).expect("simulate");
+    let loc = Localizer::new(p, &LocalizeParams::default()).expect("localizer");
+    let mut scr = loc.scratch().expect("scratch");
+    let mut norm: [Vec<f64>; 3] = Default::default();
+    let mut err: [Vec<f64>; 3] = Default::default();
+    for (k, f) in frames(&s).iter().enumerate() {
+        let r = loc.frame(k as u32, f.view(), &mut scr).expect("frame");
+        for l in r.locs.iter().filter(|l| l.status == 0) {
+            let t = s.truth[k]
+                .iter()
+                .min_by(|a, b| {
+                    let da = (a.x_nm - l.x_nm).hypot(a.y_nm - l.y_nm);
+                    let db = (b.x_nm - l.x_nm).hypot(b.y_nm - l.y_nm);
+                    da.total_cmp(&db)
+                })
+                .expect("truth");
+            if (t.x_nm - l.x_nm).hypot(t.y_nm - l.y_nm) > 250.0 {
+                continue;
+            }
+            let e = [l.x_nm - t.x_nm, l.y_nm - t.y_nm, l.z_nm - t.z_nm];
+            let u = [l.uncertainty_x_nm, l.uncertainty_y_nm, l.uncertainty_z_nm];
+            for a in 0..3 {
+                err[a].push(e[a]);
+                norm[a].push(e[a] / u[a]);
+            }
+        }
+    }
+    let n = err[0].len();
+    assert!(n > 250, "{n} matched localisations");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let std = |v: &[f64]| {
+        let m = mean(v);
+        (v.iter().map(|e| (e - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+    };
+    let ratio: Vec<f64> = norm.iter().map(|v| std(v)).collect();
+    let bias: Vec<f64> = err.iter().map(|v| mean(v)).collect();
+    eprintln!("{n} localisations: error/uncertainty std {ratio:.3?}, bias {bias:.1?} nm, offset {off:.1?}");
+    for (a, r) in ratio.iter().enumerate() {
+        assert!(
+            (0.8..=1.25).contains(r),
+            "axis {a}: error/uncertainty std {r}"
+        );
+    }
+    assert!(
+        bias[0].abs() <= 10.0 && bias[1].abs() <= 10.0,
+        "lateral bias {bias:?}"
+    );
+    assert!(bias[2].abs() <= 30.0, "z bias {bias:?}");
+}
