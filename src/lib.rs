@@ -15,6 +15,7 @@ pub mod calibrate;
 pub mod camera;
 pub mod crlb;
 pub mod deconvolve;
+pub mod depthmap;
 pub mod detect;
 pub mod fit;
 pub mod geometry;

@@ -756,7 +756,7 @@ fn text_width(text: &str, s: u32) -> u32 {
 }
 
 /// Draw `text` left to right with its top-left corner at (x, y); clipped to the image.
-fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, s: u32, c: Rgb<u8>) {
+pub(crate) fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, s: u32, c: Rgb<u8>) {
     let s = s as i64;
     for (k, ch) in text.chars().enumerate() {
         let Some(cols) = glyph(ch) else { continue };

@@ -11,6 +11,7 @@ mod bench;
 mod calibrate;
 mod crlb;
 mod demo;
+mod depthmap;
 mod fitrois;
 mod localize;
 mod plots;
@@ -45,6 +46,9 @@ pub enum Command {
     Calibrate(calibrate::CalibrateArgs),
     /// Localise emitters in 3D in frame stacks with a calibration profile.
     Localize(localize::LocalizeArgs),
+    /// Dense depth map, extended-depth-of-field intensity and confidence of an extended scene from one
+    /// biplane frame (thesis §2.6.1): depth.tif, intensity.tif, confidence.tif, preview.png, summary.json.
+    Depthmap(depthmap::DepthmapArgs),
     /// Score localisations against ground truth (SMLM Challenge 2016 metrics).
     Score(score::ScoreArgs),
     /// Render a super-resolution image (PNG) coloured by z.
@@ -74,6 +78,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Calibrate(a) => calibrate::run(a).map(|_| ()),
         Command::Calibration(c) => calibrate::run_calibration(c),
         Command::Localize(a) => localize::run_cli(a).map(|_| ()),
+        Command::Depthmap(a) => depthmap::run(a),
         Command::Score(a) => score::run(a),
         Command::Render(a) => score::run_render(a),
         Command::Precision(a) => precision::run(a),

@@ -1,4 +1,4 @@
-//! `ckm simulate calibration|movie`.
+//! `ckm simulate calibration|movie|scene`.
 
 use std::path::{Path, PathBuf};
 
@@ -21,6 +21,11 @@ pub enum SimulateCommand {
     /// Sparse blinking emitters at random x, y, z. Writes DIR/movie.tif, DIR/truth.csv, DIR/setup.json,
     /// DIR/simulation.json.
     Movie(MovieArgs),
+    /// A textured extended scene on a known smooth depth surface (tilted plane + bump, with a featureless
+    /// patch), rendered by depth-layered convolution through both channels (the dense depth-map mode, thesis
+    /// §2.6.1). Writes DIR/frame.tif (32-bit float ADU), DIR/depth_truth.tif (nm), DIR/intensity_truth.tif
+    /// (photons), DIR/texture_truth.tif (1 textured … 0 featureless), DIR/setup.json, DIR/simulation.json.
+    Scene(SceneArgs),
 }
 
 /// The second channel's transform relative to the first.
@@ -152,6 +157,118 @@ pub struct MovieArgs {
     pub transform: TransformArgs,
 }
 
+/// Options of `ckm simulate scene`.
+#[derive(Args, Debug, Clone)]
+pub struct SceneArgs {
+    #[command(flatten)]
+    pub setup: SetupArg,
+    /// Output directory.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Size of each channel region (px), WIDTHxHEIGHT.
+    #[arg(long, default_value = "128x128", value_parser = parse_size)]
+    pub channel_px: (usize, usize),
+    /// Signal-to-noise ratio, 20·log10(mean / noise σ) of a channel (thesis Eq. 4.5; Poisson + read noise).
+    #[arg(long, default_value_t = 60.0, value_parser = finite)]
+    pub snr_db: f64,
+    /// Depth at the field centre before the bump (nm, calibration z).
+    #[arg(long, default_value_t = 0.0, value_parser = finite, allow_negative_numbers = true)]
+    pub z_centre_nm: f64,
+    /// Depth change across the field along x (nm).
+    #[arg(long, default_value_t = 7000.0, value_parser = finite, allow_negative_numbers = true)]
+    pub tilt_nm: f64,
+    /// Height of the Gaussian bump at (0.7 w, 0.35 h) (nm).
+    #[arg(long, default_value_t = 2500.0, value_parser = finite, allow_negative_numbers = true)]
+    pub bump_nm: f64,
+    /// Bump σ as a fraction of the channel width.
+    #[arg(long, default_value_t = 0.15, value_parser = finite)]
+    pub bump_sigma: f64,
+    /// Texture blob σ (px).
+    #[arg(long, default_value_t = 1.2, value_parser = finite)]
+    pub texture_px: f64,
+    /// Texture contrast (0…1).
+    #[arg(long, default_value_t = 0.6, value_parser = finite)]
+    pub contrast: f64,
+    /// Radius of the featureless patch at (0.25 w, 0.72 h) (px); 0 = none.
+    #[arg(long, default_value_t = 22.0, value_parser = finite)]
+    pub flat_radius_px: f64,
+    /// Depth-layer spacing of the layered convolution (nm).
+    #[arg(long, default_value_t = 50.0, value_parser = finite)]
+    pub layer_nm: f64,
+    /// Random seed (texture and camera noise).
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub transform: TransformArgs,
+}
+
+/// Simulate an extended scene into `a.out`.
+pub fn scene(setup: &Setup, a: &SceneArgs) -> Result<()> {
+    let p = simulate::SceneSim {
+        channel_px: a.channel_px,
+        z_centre_nm: a.z_centre_nm,
+        tilt_nm: a.tilt_nm,
+        bump_nm: a.bump_nm,
+        bump_sigma: a.bump_sigma,
+        texture_px: a.texture_px,
+        contrast: a.contrast,
+        flat_radius_px: a.flat_radius_px,
+        layer_nm: a.layer_nm,
+        seed: a.seed,
+    };
+    ensure_dir(&a.out)?;
+    let t = a.transform.build(setup, a.channel_px);
+    let sc = simulate::render_scene(setup, &p, Some(t))?;
+    let ex = sc.expose(setup, a.snr_db, a.seed)?;
+    let w = |name: &str, img: &ndarray::Array2<f32>| -> Result<()> {
+        let path = a.out.join(name);
+        ckm::tiff_io::write_stack_f32(&path, std::slice::from_ref(img))
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    w("frame.tif", &ex.frame_adu)?;
+    w("depth_truth.tif", &sc.depth_nm)?;
+    let level = ex.object_mean as f32;
+    w("intensity_truth.tif", &sc.intensity.mapv(|v| v * level))?;
+    w("texture_truth.tif", &sc.texture)?;
+    ckm::util::write_atomic(&a.out.join("setup.json"), setup.to_json_pretty().as_bytes())
+        .context("writing setup.json")?;
+    let (zlo, zhi) = sc
+        .depth_nm
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
+            (l.min(v), h.max(v))
+        });
+    write_json(
+        &a.out.join("simulation.json"),
+        &json!({
+            "schema": "ckm-simulation/1",
+            "kind": "scene",
+            "ckm_version": env!("CARGO_PKG_VERSION"),
+            "params": serde_json::to_value(&p)?,
+            "snr_db": a.snr_db,
+            "mean_photons_per_channel_px": simulate::mean_photons_for_snr(a.snr_db, setup.camera.read_noise_e),
+            "object_mean_photons_per_px": ex.object_mean,
+            "depth_range_nm": [zlo, zhi],
+            "frame_size_px": [sc.frame_size.0, sc.frame_size.1],
+            "channel_rects": sc.rects,
+            "channel_transform": sc.transform,
+            "frame_convention": "frame.tif is 32-bit float ADU = photons / sensitivity + offset, not rounded or \
+                clipped (high SNRs exceed 16 bits)",
+            "truth_convention": "depth_truth.tif (nm, calibration z), intensity_truth.tif (photons channel 1 \
+                collects per pixel in focus) and texture_truth.tif are per pixel of the reference channel region",
+            "setup": serde_json::from_str::<serde_json::Value>(&setup.to_json_pretty())?,
+        }),
+    )?;
+    eprintln!(
+        "simulated scene: {}×{} px channels, depth {zlo:.0} … {zhi:.0} nm, {} dB → {}",
+        a.channel_px.0,
+        a.channel_px.1,
+        a.snr_db,
+        a.out.join("frame.tif").display()
+    );
+    Ok(())
+}
+
 /// Run a simulate subcommand.
 pub fn run(c: SimulateCommand) -> Result<()> {
     match c {
@@ -162,6 +279,10 @@ pub fn run(c: SimulateCommand) -> Result<()> {
         SimulateCommand::Movie(a) => {
             let setup = a.setup.load()?;
             movie(&setup, &a)?;
+        }
+        SimulateCommand::Scene(a) => {
+            let setup = a.setup.load()?;
+            scene(&setup, &a)?;
         }
     }
     Ok(())

@@ -1,0 +1,1800 @@
+//! Dense depth maps and extended-depth-of-field intensity images of extended scenes (thesis §2.6.1, §2.7.1).
+//!
+//! For every candidate depth ρ of a sweep, each channel of one biplane snapshot is Wiener-deconvolved with
+//! its calibrated PSF at ρ, the second channel is resampled onto the first with the calibrated channel map of
+//! depth ρ, and the squared difference is aggregated with a Gaussian support (thesis Eq. 2.77–2.79):
+//!
+//! ```text
+//! β(x, y, ρ) = [i_r1(x, y, ρ) − i_r2(M_ρ(x, y), ρ)]²,      f(x, y, ρ) = (G_σ ∗ β)(x, y)
+//! ```
+//!
+//! Where the scene is at depth ρ both recovered images agree (β ≈ noise); elsewhere the cubic mask's
+//! depth-dependent translation leaves a disparity. Per pixel the depth is `argmin_ρ f` (Eq. 2.83), refined
+//! below the sweep step by the vertex of the parabola through the minimum and its two neighbours. The
+//! intensity image takes, at each pixel, the recovered value of the channel whose focal plane (calibrated
+//! turning point) is nearer to the recovered depth, the mean of both where they are equally far (Eq. 2.84).
+//!
+//! # Geometry
+//! The calibrated PSF of plane k (`psf_stack_c.tif`) is centred on where a bead at that plane appears on the
+//! focus-deconvolved image, i.e. on its reference position plus the channel's cubic translation `s_c(z_k)`
+//! (the lateral table). Channel 1 is deconvolved with its origin moved by `−s_1(ρ)`, so its recovered image is
+//! in the reference frame of CONVENTIONS.md (translation removed). Channel 2 is recovered with its plane PSF
+//! as calibrated and sampled at `M_ρ(p + s_1(ρ))`, where `M_ρ` is the piecewise-affine plane map (channel-1 px
+//! at that plane → channel-2 px at that plane) — so a point at depth ρ lands on the same pixel in both. The
+//! depth, intensity and confidence maps are therefore in the first channel's reference frame, one value per
+//! pixel of its region. Depths between calibration planes use linearly interpolated PSFs, maps and shifts.
+//!
+//! # The depth-dependent NSR default
+//! The thesis found a constant Wiener NSR biased the depth map (≈ 20 % slope error) and used an empirical
+//! quartic `NSR(z)` rising towards the ends of the range, where the MTF loses contrast (Eq. 4.6). The reason
+//! is visible in the cost: with white noise of variance σ² in both channels, `E[f(ρ)] = signal term +
+//! σ²·(g₁(ρ) + g₂(ρ))`, where `g_c(ρ) = mean_u |G_c(u; ρ)|²` is the noise gain of that depth's filter. A
+//! constant NSR gives filters for low-MTF depths a larger gain, which adds a ρ-dependent floor to the cost
+//! and drags the minimum. [`NsrMode::Auto`] (experimental, not the default) removes that floor: every filter gets the NSR
+//! that gives it the *same* noise gain, so the noise term is constant over ρ. The common gain is that of the
+//! image-MSE-optimal constant Wiener NSR `K₀` at each channel's own focus (object power estimated from the
+//! image spectrum above the noise; σ² = mean photons + read noise², the Poisson + read noise of a
+//! photon-calibrated frame). The resulting `NSR_c(ρ)` rises where the MTF drops, like Eq. 4.6,
+//! without a hand-tuned constant; it is reported per depth in [`DepthResult::nsr`].
+//!
+//! # Confidence
+//! The thesis' suggested future work: a pixel whose cost curve is flat over ρ (no texture) has no reliable
+//! depth. The confidence is `1 − exp(−(Z/Z₀)²)` with the curve contrast in units of its own noise,
+//! `Z = (mean_ρ f − min_ρ f) / min_ρ f · √(N/2)`, where `N = 4πσ²` is the number of pixels in the
+//! aggregation support (the relative noise of a mean of `N` squared Gaussian values is `√(2/N)`) and
+//! `Z₀` = [`CONFIDENCE_Z0`]. Featureless regions give `Z` of order 1 and confidences near 0; textured regions
+//! give `Z ≫ Z₀` and confidences near 1.
+//!
+//! # Optional smoothing
+//! [`guided_filter`] (He et al., thesis §4.3, ref. 105) with the confidence as per-pixel weight: the local
+//! linear model `depth ≈ a·I + b` of the guided filter is fitted by confidence-weighted least squares in each
+//! window, so confident pixels carry the fit and low-confidence pixels take the depth their textured
+//! neighbours imply.
+//!
+//! # Cost and memory
+//! The two frames are padded and transformed once. Per depth and channel: one forward FFT of the (padded)
+//! PSF, one filter product and one inverse FFT; then one resampling, one squared difference and one separable
+//! Gaussian. Depths are processed in parallel (rayon), a few at a time, into per-worker buffers allocated
+//! once; a streaming per-pixel reduction keeps the minimum, its neighbours, the running mean and the chosen
+//! intensity, so memory does not grow with the number of depths.
+
+use std::sync::Arc;
+
+use ndarray::{Array2, ArrayView2};
+use rayon::prelude::*;
+use realfft::num_complex::Complex;
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::{Fft, FftPlanner};
+use serde::{Deserialize, Serialize};
+
+use crate::deconvolve::{fast_fft_len, Wiener};
+use crate::profile::Profile;
+use crate::register::PiecewiseAffine;
+
+/// Scale `Z₀` of the curve-contrast z-score in the confidence `1 − exp(−(Z/Z₀)²)` (module docs).
+pub const CONFIDENCE_Z0: f64 = 6.0;
+/// Spacing (px) of the grid on which the channel maps are evaluated and then bilinearly interpolated.
+const MAP_GRID_PX: usize = 8;
+/// Raised-cosine taper length (px) that blends the frame edges into the padding.
+const TAPER_PX: f64 = 8.0;
+/// Largest number of sweep depths.
+pub const MAX_DEPTHS: usize = 4096;
+
+/// Errors of the depth-map mode.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DepthError {
+    /// A channel image does not have the calibration's channel size.
+    #[error("channel {channel} is {got_rows}×{got_cols} px (rows×cols) but the calibration is for {rows}×{cols} px channels")]
+    FrameSize {
+        /// Channel (1 or 2).
+        channel: usize,
+        /// Rows of the image.
+        got_rows: usize,
+        /// Columns of the image.
+        got_cols: usize,
+        /// Calibrated rows.
+        rows: usize,
+        /// Calibrated columns.
+        cols: usize,
+    },
+    /// The requested depth range is not covered by calibrated planes.
+    #[error("depth range {z_min_nm} … {z_max_nm} nm is outside the calibrated planes {lo_nm} … {hi_nm} nm")]
+    RangeOutsideCalibration {
+        /// Requested minimum depth (nm).
+        z_min_nm: f64,
+        /// Requested maximum depth (nm).
+        z_max_nm: f64,
+        /// First usable calibrated plane (nm).
+        lo_nm: f64,
+        /// Last usable calibrated plane (nm).
+        hi_nm: f64,
+    },
+    /// A parameter is out of range.
+    #[error("{name}: {problem}")]
+    Parameter {
+        /// Parameter name.
+        name: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The calibration cannot be used for depth maps.
+    #[error("calibration: {0}")]
+    Calibration(String),
+    /// An input pixel is NaN or infinite.
+    #[error("channel {channel} has a non-finite pixel at row {row}, col {col}")]
+    NonFinite {
+        /// Channel (1 or 2).
+        channel: usize,
+        /// Row.
+        row: usize,
+        /// Column.
+        col: usize,
+    },
+    /// The FFT library rejected a buffer (internal).
+    #[error("FFT failed: {0}")]
+    Fft(String),
+    /// Conventional deconvolution failed.
+    #[error(transparent)]
+    Deconv(#[from] crate::deconvolve::DeconvError),
+}
+
+fn param<T>(name: &'static str, problem: String) -> Result<T, DepthError> {
+    Err(DepthError::Parameter { name, problem })
+}
+
+/// What the depth sweep needs from a calibration: per-plane PSFs and channel maps (thesis §2.7.1 items 1–2).
+#[derive(Debug, Clone)]
+pub struct DepthCalibration {
+    /// Depth of each usable plane (nm, calibration z, strictly increasing).
+    pub z_nm: Vec<f64>,
+    /// PSF of each channel at each plane (rows = y, cols = x, unit sum).
+    pub psf: [Vec<Array2<f32>>; 2],
+    /// Zero-shift origin (row, col; px, centre of first pixel 0.5) inside each channel's PSF window.
+    pub origin_px: [(f64, f64); 2],
+    /// Per plane: channel-1 px at that plane → channel-2 px at that plane.
+    pub maps: Vec<PiecewiseAffine>,
+    /// Per plane: channel 1's cubic-mask translation relative to its reference frame (x, y px).
+    pub shift1_px: Vec<(f64, f64)>,
+    /// Focal plane (turning point) of each channel (nm, calibration z).
+    pub focus_nm: [f64; 2],
+    /// Channel region size (rows, cols) px.
+    pub channel_shape: (usize, usize),
+}
+
+impl DepthCalibration {
+    /// The usable planes of a calibration profile: PSFs finite in both channels and a plane map present.
+    ///
+    /// # Errors
+    /// Fewer than 2 usable planes, inconsistent PSF sizes or a malformed plane map.
+    pub fn from_profile(p: &Profile) -> Result<DepthCalibration, DepthError> {
+        let np = p.z_nm.len();
+        if p.psf_stacks.len() != 2 || p.psf_stacks.iter().any(|s| s.len() != np) {
+            return Err(DepthError::Calibration(
+                "profile has no PSF stacks for every plane (load it with Profile::load)".into(),
+            ));
+        }
+        if p.plane_maps.len() != np {
+            return Err(DepthError::Calibration(format!(
+                "plane_maps.json has {} planes, profile has {np}",
+                p.plane_maps.len()
+            )));
+        }
+        let mut order: Vec<usize> = (0..np).collect();
+        order.sort_by(|&a, &b| p.z_nm[a].total_cmp(&p.z_nm[b]));
+        let mut cal = DepthCalibration {
+            z_nm: Vec::new(),
+            psf: [Vec::new(), Vec::new()],
+            origin_px: p.psf.origin_px,
+            maps: Vec::new(),
+            shift1_px: Vec::new(),
+            focus_nm: p.summary.channel_focus_nm,
+            channel_shape: (p.rects[0].height, p.rects[0].width),
+        };
+        for k in order {
+            let finite = |c: usize| {
+                p.psf_stacks[c][k].iter().all(|v| v.is_finite()) && p.psf_stacks[c][k].sum() > 0.0
+            };
+            let Some(parts) = &p.plane_maps[k] else {
+                continue;
+            };
+            if !(finite(0) && finite(1)) {
+                continue;
+            }
+            if cal.z_nm.last().is_some_and(|&z| z >= p.z_nm[k]) {
+                continue;
+            }
+            let map = PiecewiseAffine::from_parts(parts.clone())
+                .map_err(|e| DepthError::Calibration(format!("plane {k} map: {e}")))?;
+            cal.z_nm.push(p.z_nm[k]);
+            cal.psf[0].push(p.psf_stacks[0][k].clone());
+            cal.psf[1].push(p.psf_stacks[1][k].clone());
+            cal.maps.push(map);
+            cal.shift1_px.push(p.lateral[0].shift_px(p.z_nm[k]));
+        }
+        cal.validate()?;
+        Ok(cal)
+    }
+
+    /// A calibration computed from the simulator's PSF model and a known channel transform (for benchmarks
+    /// and tests that must not depend on `calibrate`): PSFs rendered at `z_nm` with the emitter at the window
+    /// centre (so no lateral shift table is needed), maps fitted to the transform on a 9×9 grid of points.
+    ///
+    /// # Errors
+    /// PSF model errors, fewer than 2 depths, an even or too small window.
+    pub fn from_model(
+        setup: &crate::setup::Setup,
+        transform: &crate::simulate::ChannelTransform,
+        channel_px: (usize, usize),
+        z_nm: &[f64],
+        window_px: usize,
+    ) -> Result<DepthCalibration, DepthError> {
+        use crate::geometry::Rect;
+        use crate::psf::{Deriv, PsfModel};
+        if window_px < 9 || window_px.is_multiple_of(2) {
+            return param("window_px", format!("must be odd and ≥ 9, got {window_px}"));
+        }
+        let (w, h) = channel_px;
+        let (zlo, zhi) = z_nm
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &z| {
+                (a.min(z), b.max(z))
+            });
+        let pix = setup.pixel_size_nm;
+        let base = crate::simulate::pupil_from_setup(setup);
+        let off = [
+            setup.channels[0].focus_offset_nm,
+            setup.channels[1].focus_offset_nm,
+        ];
+        let scale = transform.affine.mean_scale();
+        let mut p2 = base;
+        p2.cubic_angle_rad += transform.affine.rotation_rad();
+        let sim = |e: crate::psf::PsfError| DepthError::Calibration(e.to_string());
+        let models = [
+            PsfModel::new(&base, pix, zlo - off[0], zhi - off[0], 0).map_err(sim)?,
+            PsfModel::new(&p2, pix / scale, zlo - off[1], zhi - off[1], 0).map_err(sim)?,
+        ];
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: window_px,
+            height: window_px,
+        };
+        let half = window_px as f64 / 2.0;
+        let mut psf: [Vec<Array2<f32>>; 2] = [Vec::new(), Vec::new()];
+        for c in 0..2 {
+            let m = &models[c];
+            let stack: Vec<Array2<f32>> = z_nm
+                .par_iter()
+                .map_init(
+                    || (m.scratch(), vec![0.0f64; window_px * window_px]),
+                    |(s, buf), &z| {
+                        let spec = m.spectrum(z - off[c], false, s);
+                        let p = m.pixel_nm();
+                        m.render_roi(&spec, half * p, half * p, &roi, Deriv::Value, s, buf)
+                            .map_err(sim)?;
+                        Ok(Array2::from_shape_fn((window_px, window_px), |(r, cc)| {
+                            buf[r * window_px + cc] as f32
+                        }))
+                    },
+                )
+                .collect::<Result<_, DepthError>>()?;
+            psf[c] = stack;
+        }
+        let mut src = Vec::new();
+        let mut dst = Vec::new();
+        for i in 0..9 {
+            for j in 0..9 {
+                let x = w as f64 * j as f64 / 8.0;
+                let y = h as f64 * i as f64 / 8.0;
+                let (u, v) = transform.apply(x * pix, y * pix);
+                src.push((x, y));
+                dst.push((u / pix, v / pix));
+            }
+        }
+        let map = PiecewiseAffine::fit(&src, &dst)
+            .map_err(|e| DepthError::Calibration(format!("channel map: {e}")))?;
+        let cal = DepthCalibration {
+            z_nm: z_nm.to_vec(),
+            psf,
+            origin_px: [(half, half), (half, half)],
+            maps: vec![map; z_nm.len()],
+            shift1_px: vec![(0.0, 0.0); z_nm.len()],
+            focus_nm: off,
+            channel_shape: (h, w),
+        };
+        cal.validate()?;
+        Ok(cal)
+    }
+
+    fn validate(&self) -> Result<(), DepthError> {
+        let n = self.z_nm.len();
+        if n < 2 {
+            return Err(DepthError::Calibration(format!(
+                "{n} usable planes (finite PSFs in both channels and a channel map); need ≥ 2"
+            )));
+        }
+        if self.z_nm.windows(2).any(|w| w[1] <= w[0]) {
+            return Err(DepthError::Calibration(
+                "plane depths must be strictly increasing".into(),
+            ));
+        }
+        if self.psf.iter().any(|s| s.len() != n)
+            || self.maps.len() != n
+            || self.shift1_px.len() != n
+        {
+            return Err(DepthError::Calibration(
+                "PSFs, maps and shifts must have one entry per plane".into(),
+            ));
+        }
+        let d = self.psf[0][0].dim();
+        if d.0 == 0 || d.1 == 0 || self.psf.iter().flatten().any(|p| p.dim() != d) {
+            return Err(DepthError::Calibration(
+                "all PSF windows must have the same non-zero size".into(),
+            ));
+        }
+        let (h, w) = self.channel_shape;
+        if h < 8 || w < 8 {
+            return Err(DepthError::Calibration(format!(
+                "channel {h}×{w} px is too small"
+            )));
+        }
+        Ok(())
+    }
+
+    /// First and last usable plane depth (nm).
+    pub fn range_nm(&self) -> (f64, f64) {
+        (self.z_nm[0], self.z_nm[self.z_nm.len() - 1])
+    }
+
+    /// Bracketing planes and weight for depth `z` (must be inside the range).
+    fn bracket(&self, z: f64) -> (usize, f64) {
+        let n = self.z_nm.len();
+        let hi = self.z_nm.partition_point(|&v| v <= z).clamp(1, n - 1);
+        let lo = hi - 1;
+        let t = ((z - self.z_nm[lo]) / (self.z_nm[hi] - self.z_nm[lo])).clamp(0.0, 1.0);
+        (lo, t)
+    }
+
+    /// Index of the plane nearest to `z`.
+    fn nearest(&self, z: f64) -> usize {
+        let mut best = 0;
+        for (k, &v) in self.z_nm.iter().enumerate() {
+            if (v - z).abs() < (self.z_nm[best] - z).abs() {
+                best = k;
+            }
+        }
+        best
+    }
+}
+
+/// How the Wiener noise-to-signal ratio of each depth's filter is chosen. The default of [`DepthParams`] is
+/// `Constant(1e-3)`: on the simulated scenes of `tests/depthmap.rs` it gave lower depth errors than `Auto`
+/// (whose image-MSE-optimal K₀ is too small for matching at high SNR; see BENCHMARKS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", content = "value")]
+pub enum NsrMode {
+    /// Depth-dependent, derived from the PSFs and the image noise (module docs).
+    Auto,
+    /// The automatic profile multiplied by a factor (> 0).
+    AutoScaled(f64),
+    /// One constant NSR (≥ 0) for every depth and channel (as conventional wavefront coding).
+    Constant(f64),
+}
+
+/// Edge-aware smoothing of the depth map (guided filter weighted by confidence).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GuidedParams {
+    /// Window radius (px); the window is `(2r + 1)²`.
+    pub radius_px: usize,
+    /// Regularisation ε of the guided filter, in units of (intensity / robust intensity range)².
+    pub eps: f64,
+}
+
+/// Parameters of [`depth_map`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthParams {
+    /// First sweep depth (nm); default: the first usable calibration plane.
+    pub z_min_nm: Option<f64>,
+    /// Last sweep depth (nm); default: the last usable calibration plane.
+    pub z_max_nm: Option<f64>,
+    /// Sweep step (nm); default: the mean calibration plane spacing.
+    pub z_step_nm: Option<f64>,
+    /// Standard deviation of the Gaussian cost aggregation (px, thesis Eq. 2.77).
+    pub sigma_px: f64,
+    /// Wiener NSR choice.
+    pub nsr: NsrMode,
+    /// RMS read noise (e⁻) for the noise model of the NSR default.
+    pub read_noise_e: f64,
+    /// Optional confidence-weighted guided-filter smoothing of the depth map.
+    pub guided: Option<GuidedParams>,
+}
+
+impl Default for DepthParams {
+    fn default() -> Self {
+        DepthParams {
+            z_min_nm: None,
+            z_max_nm: None,
+            z_step_nm: None,
+            sigma_px: 5.0,
+            nsr: NsrMode::Constant(1e-3),
+            read_noise_e: 0.0,
+            guided: None,
+        }
+    }
+}
+
+/// Output of [`depth_map`]: maps in the first channel's reference frame, plus what was used.
+#[derive(Debug, Clone)]
+pub struct DepthResult {
+    /// Depth per pixel (nm, calibration z); smoothed if guided filtering was asked for.
+    pub depth_nm: Array2<f32>,
+    /// Depth before smoothing (nm).
+    pub raw_depth_nm: Array2<f32>,
+    /// Composed extended-depth-of-field intensity (photons per pixel, channel-1 scale).
+    pub intensity: Array2<f32>,
+    /// Confidence 0…1 from the cost-curve contrast.
+    pub confidence: Array2<f32>,
+    /// Sweep depths (nm).
+    pub depths_nm: Vec<f64>,
+    /// NSR used per channel per sweep depth.
+    pub nsr: [Vec<f64>; 2],
+    /// Noise gain of each filter (output/input variance for white noise) per channel per depth.
+    pub noise_gain: [Vec<f64>; 2],
+    /// Per-pixel noise variance estimate of each channel (photons², after the gain match).
+    pub noise_var: [f64; 2],
+    /// Factor applied to channel 2 to match channel 1's mean level.
+    pub channel2_gain: f64,
+    /// Padded FFT canvas (rows, cols).
+    pub canvas_px: (usize, usize),
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// FFT plans and buffers.
+
+fn fft_err(e: realfft::FftError) -> DepthError {
+    DepthError::Fft(e.to_string())
+}
+
+/// Shared 2D real FFT plans of an `hp × wp` canvas (spectrum transposed: `spec[k·hp + r]`).
+struct Plans {
+    hp: usize,
+    wp: usize,
+    r2c: Arc<dyn RealToComplex<f32>>,
+    c2r: Arc<dyn ComplexToReal<f32>>,
+    col_fwd: Arc<dyn Fft<f32>>,
+    col_inv: Arc<dyn Fft<f32>>,
+}
+
+/// Per-worker FFT buffers.
+struct FftBuf {
+    row_real: Vec<f32>,
+    row_spec: Vec<Complex<f32>>,
+    row_scratch: Vec<Complex<f32>>,
+    col_scratch: Vec<Complex<f32>>,
+    spec: Vec<Complex<f32>>,
+}
+
+impl Plans {
+    fn new(hp: usize, wp: usize) -> Plans {
+        let mut rp = RealFftPlanner::<f32>::new();
+        let mut cp = FftPlanner::<f32>::new();
+        Plans {
+            hp,
+            wp,
+            r2c: rp.plan_fft_forward(wp),
+            c2r: rp.plan_fft_inverse(wp),
+            col_fwd: cp.plan_fft_forward(hp),
+            col_inv: cp.plan_fft_inverse(hp),
+        }
+    }
+
+    fn wc(&self) -> usize {
+        self.wp / 2 + 1
+    }
+
+    fn buffers(&self) -> FftBuf {
+        let z = Complex::new(0.0f32, 0.0);
+        FftBuf {
+            row_real: vec![0.0; self.wp],
+            row_spec: vec![z; self.wc()],
+            row_scratch: vec![z; self.r2c.get_scratch_len().max(self.c2r.get_scratch_len())],
+            col_scratch: vec![
+                z;
+                self.col_fwd
+                    .get_inplace_scratch_len()
+                    .max(self.col_inv.get_inplace_scratch_len())
+            ],
+            spec: vec![z; self.wc() * self.hp],
+        }
+    }
+
+    /// Forward transform of the canvas whose row `r` is written by `fill(r, row)` into `b.spec`.
+    fn forward(
+        &self,
+        b: &mut FftBuf,
+        mut fill: impl FnMut(usize, &mut [f32]),
+    ) -> Result<(), DepthError> {
+        let hp = self.hp;
+        for r in 0..hp {
+            fill(r, &mut b.row_real);
+            self.r2c
+                .process_with_scratch(&mut b.row_real, &mut b.row_spec, &mut b.row_scratch)
+                .map_err(fft_err)?;
+            for (k, &v) in b.row_spec.iter().enumerate() {
+                b.spec[k * hp + r] = v;
+            }
+        }
+        self.col_fwd
+            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
+        Ok(())
+    }
+
+    /// Unnormalised inverse of `b.spec` (destroyed); rows `0..rows` handed to `sink(r, row)`.
+    fn inverse(
+        &self,
+        b: &mut FftBuf,
+        rows: usize,
+        mut sink: impl FnMut(usize, &[f32]),
+    ) -> Result<(), DepthError> {
+        let hp = self.hp;
+        self.col_inv
+            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
+        for r in 0..rows.min(hp) {
+            for (k, v) in b.row_spec.iter_mut().enumerate() {
+                *v = b.spec[k * hp + r];
+            }
+            b.row_spec[0].im = 0.0;
+            if let Some(last) = b.row_spec.last_mut() {
+                last.im = 0.0;
+            }
+            self.c2r
+                .process_with_scratch(&mut b.row_spec, &mut b.row_real, &mut b.row_scratch)
+                .map_err(fft_err)?;
+            sink(r, &b.row_real);
+        }
+        Ok(())
+    }
+}
+
+/// Phase ramp `e^{+2πi u f / n}` (signed frequency u) that moves a kernel by `−f` samples; real `cos(πf)` at
+/// an even Nyquist bin so the filter stays Hermitian.
+fn ramp(u: usize, n: usize, f: f64) -> Complex<f32> {
+    if n.is_multiple_of(2) && u == n / 2 {
+        return Complex::new((std::f64::consts::PI * f).cos() as f32, 0.0);
+    }
+    let us = if u > n / 2 {
+        u as f64 - n as f64
+    } else {
+        u as f64
+    };
+    let c = Complex::from_polar(1.0, 2.0 * std::f64::consts::PI * us * f / n as f64);
+    Complex::new(c.re as f32, c.im as f32)
+}
+
+/// Raised-cosine weights `w[j]`, `j = 0..=gap`, falling from 1 to 0 over `len` px.
+fn taper(gap: usize, len: f64) -> Vec<f32> {
+    let len = len.min(gap as f64 / 2.0).max(1.0);
+    (0..=gap)
+        .map(|j| {
+            let t = j as f64 / len;
+            if t < 1.0 {
+                (0.5 * (1.0 + (std::f64::consts::PI * t).cos())) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// Spectrum of a frame embedded in the periodic canvas: each padding pixel blends the nearest edge values
+/// (across the periodic wrap) by a raised cosine into the mean of the border ring.
+fn frame_spectrum(
+    plans: &Plans,
+    b: &mut FftBuf,
+    frame: ArrayView2<f32>,
+) -> Result<Vec<Complex<f32>>, DepthError> {
+    let (h, w) = frame.dim();
+    let (hp, wp) = (plans.hp, plans.wp);
+    let mut ring = 0.0f64;
+    for c in 0..w {
+        ring += f64::from(frame[[0, c]]) + f64::from(frame[[h - 1, c]]);
+    }
+    for r in 0..h {
+        ring += f64::from(frame[[r, 0]]) + f64::from(frame[[r, w - 1]]);
+    }
+    let bg = (ring / (2 * (h + w)) as f64) as f32;
+    let (gw, gh) = (wp - w, hp - h);
+    let tw = taper(gw, TAPER_PX);
+    let th = taper(gh, TAPER_PX);
+    let extend = |r: usize, buf: &mut [f32]| {
+        for (d, s) in buf.iter_mut().zip(frame.row(r)) {
+            *d = *s;
+        }
+        let (first, last) = (buf[0] - bg, buf[w - 1] - bg);
+        for j in 1..=gw {
+            buf[w - 1 + j] = bg + last * tw[j] + first * tw[gw + 1 - j];
+        }
+    };
+    let mut top = vec![0.0f32; wp];
+    let mut bottom = vec![0.0f32; wp];
+    extend(0, &mut top);
+    extend(h - 1, &mut bottom);
+    plans.forward(b, |r, buf| {
+        if r < h {
+            extend(r, buf);
+        } else {
+            let j = r + 1 - h;
+            let (a, c) = (th[j], th[gh + 1 - j]);
+            for ((d, &lo), &hi) in buf.iter_mut().zip(&bottom).zip(&top) {
+                *d = bg + (lo - bg) * a + (hi - bg) * c;
+            }
+        }
+    })?;
+    Ok(b.spec.clone())
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// NSR planning.
+
+/// `|H(u)|²` of a unit-sum PSF on a small `n × n` canvas, with the multiplicity of each half-spectrum bin.
+fn otf_power(psf: ArrayView2<f32>, n: usize) -> Vec<(f64, f64)> {
+    let (ph, pw) = psf.dim();
+    let mut planner = FftPlanner::<f64>::new();
+    let fft = planner.plan_fft_forward(n);
+    let sum: f64 = psf.iter().map(|&v| f64::from(v)).sum();
+    let mut buf = vec![realfft::num_complex::Complex64::new(0.0, 0.0); n * n];
+    for ((r, c), &v) in psf.indexed_iter() {
+        buf[(r % n) * n + (c % n)] += f64::from(v) / sum;
+    }
+    let _ = (ph, pw);
+    crate::calibrate::fft2_square(&mut buf, n, fft.as_ref());
+    let mut out = Vec::with_capacity(n * (n / 2 + 1));
+    for r in 0..n {
+        for k in 0..=n / 2 {
+            let mult = if k == 0 || k == n / 2 { 1.0 } else { 2.0 };
+            out.push((buf[r * n + k].norm_sqr(), mult));
+        }
+    }
+    out
+}
+
+/// Noise gain `mean_u |G|²` of the Wiener filter with NSR `k` for the power spectrum `hs`.
+fn noise_gain(hs: &[(f64, f64)], k: f64) -> f64 {
+    let (mut s, mut m) = (0.0, 0.0);
+    for &(h, mult) in hs {
+        let d = h + k;
+        if d > 0.0 {
+            s += mult * h / (d * d);
+        }
+        m += mult;
+    }
+    s / m
+}
+
+/// NSR whose noise gain equals `target` (bisection in log NSR over 1e-9 … 1e3).
+fn nsr_for_gain(hs: &[(f64, f64)], target: f64) -> f64 {
+    let (mut lo, mut hi) = (-9.0f64, 3.0f64);
+    if noise_gain(hs, 10f64.powf(lo)) <= target {
+        return 10f64.powf(lo);
+    }
+    if noise_gain(hs, 10f64.powf(hi)) >= target {
+        return 10f64.powf(hi);
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if noise_gain(hs, 10f64.powf(mid)) > target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    10f64.powf(0.5 * (lo + hi))
+}
+
+/// The constant Wiener NSR that minimises the expected squared recovery error of this image with `psf`:
+/// `Σ_u (K/(|H|²+K))² S(u) + |H|²/(|H|²+K)² · Nσ²` with the object power `S = max(|F|² − Nσ², 0)/|H|²`
+/// estimated from the image spectrum `spec` (`noise_power` = Nσ², the white-noise level of `|F|²`); searched
+/// on a 0.1-decade grid over 1e-8 … 1.
+fn optimal_constant_nsr(
+    plans: &Plans,
+    b: &mut FftBuf,
+    psf: ArrayView2<f32>,
+    spec: &[Complex<f32>],
+    noise_power: f64,
+) -> Result<f64, DepthError> {
+    let (ph, pw) = psf.dim();
+    let sum: f64 = psf.iter().map(|&v| f64::from(v)).sum();
+    let inv = if sum > 0.0 { (1.0 / sum) as f32 } else { 0.0 };
+    plans.forward(b, |r, buf| {
+        buf.iter_mut().for_each(|v| *v = 0.0);
+        if r < ph {
+            for c in 0..pw {
+                buf[c] = psf[[r, c]] * inv;
+            }
+        }
+    })?;
+    let hp = plans.hp;
+    let wc = plans.wc();
+    let mut terms: Vec<(f64, f64, f64)> = Vec::with_capacity(hp * wc);
+    for k in 0..wc {
+        let mult = if k == 0 || k == plans.wp / 2 {
+            1.0
+        } else {
+            2.0
+        };
+        for r in 0..hp {
+            if k == 0 && r == 0 {
+                continue;
+            }
+            let idx = k * hp + r;
+            let h2 = f64::from(b.spec[idx].norm_sqr());
+            let f2 = f64::from(spec[idx].norm_sqr());
+            // Only bins clearly above the noise count as object power (|F|² of noise is exponential
+            // with mean Nσ²; P(|F|² > 4Nσ²) = e⁻⁴), so noise peaks at weak |H| do not fake object power.
+            let s = if h2 > 1e-12 && f2 > 4.0 * noise_power {
+                (f2 - noise_power) / h2
+            } else {
+                0.0
+            };
+            terms.push((h2, s, mult));
+        }
+    }
+    let mse = |kk: f64| -> f64 {
+        terms
+            .iter()
+            .map(|&(h2, s, m)| {
+                let d = h2 + kk;
+                m * ((kk / d).powi(2) * s + h2 / (d * d) * noise_power)
+            })
+            .sum()
+    };
+    let mut best = (f64::INFINITY, 1e-3);
+    for i in 0..=80 {
+        let kk = 10f64.powf(-8.0 + 0.1 * i as f64);
+        let e = mse(kk);
+        if e < best.0 {
+            best = (e, kk);
+        }
+    }
+    Ok(best.1)
+}
+
+/// Interpolated unit-sum PSF of channel `c` at depth `z` into `out`.
+fn psf_at(cal: &DepthCalibration, c: usize, z: f64, out: &mut Array2<f32>) {
+    let (lo, t) = cal.bracket(z);
+    let (a, b) = (&cal.psf[c][lo], &cal.psf[c][lo + 1]);
+    let t = t as f32;
+    let mut s = 0.0f64;
+    for ((o, &x), &y) in out.iter_mut().zip(a.iter()).zip(b.iter()) {
+        *o = (1.0 - t) * x + t * y;
+        s += f64::from(*o);
+    }
+    if s > 0.0 {
+        let inv = (1.0 / s) as f32;
+        out.mapv_inplace(|v| v * inv);
+    }
+}
+
+/// Per-pixel noise variance (photons²) of a photon-calibrated image: mean photons (Poisson) + read noise².
+pub fn noise_variance(image: ArrayView2<f32>, read_noise_e: f64) -> f64 {
+    let n = image.len().max(1) as f64;
+    let mean: f64 = image.iter().map(|&v| f64::from(v).max(0.0)).sum::<f64>() / n;
+    mean + read_noise_e * read_noise_e
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// The sweep.
+
+/// Per-depth plan: PSF interpolation, channel-1 shift, map grid, NSRs.
+struct DepthPlan {
+    z: f64,
+    shift1: (f64, f64),
+    nsr: [f64; 2],
+    /// Which channel composes the intensity: 0, 1, or 2 = mean.
+    pick: u8,
+}
+
+/// Per-worker buffers of one depth.
+struct Slot {
+    fft: FftBuf,
+    psf: Array2<f32>,
+    r1: Vec<f32>,
+    r2: Vec<f32>,
+    beta: Vec<f32>,
+    wgt: Vec<f32>,
+    tmp: Vec<f32>,
+    tmp2: Vec<f32>,
+    cost: Vec<f32>,
+    comp: Vec<f32>,
+    grid: Vec<(f32, f32)>,
+    /// Wiener filter `G_c / (hp·wp)` and effective transfer `W_c = |H_c|² / (|H_c|² + K_c)` per channel.
+    g: [Vec<Complex<f32>>; 2],
+    wt: [Vec<f32>; 2],
+    /// Cross-equalised recoveries used for the cost.
+    x1: Vec<f32>,
+    x2: Vec<f32>,
+}
+
+/// Streaming per-pixel reduction over depths.
+#[derive(Clone, Copy)]
+struct Px {
+    best: f32,
+    j: u32,
+    prev: f32,
+    fm: f32,
+    fp: f32,
+    sum: f32,
+    inten: f32,
+    need_next: bool,
+}
+
+impl Px {
+    fn new() -> Px {
+        Px {
+            best: f32::INFINITY,
+            j: 0,
+            prev: f32::NAN,
+            fm: f32::NAN,
+            fp: f32::NAN,
+            sum: 0.0,
+            inten: f32::NAN,
+            need_next: false,
+        }
+    }
+
+    #[inline]
+    fn update(&mut self, j: u32, f: f32, comp: f32) {
+        if self.need_next {
+            self.fp = f;
+            self.need_next = false;
+        }
+        if f < self.best {
+            self.best = f;
+            self.j = j;
+            self.fm = if j > 0 { self.prev } else { f32::NAN };
+            self.fp = f32::NAN;
+            self.need_next = true;
+            self.inten = comp;
+        }
+        self.sum += f;
+        self.prev = f;
+    }
+}
+
+/// Keys cubic-convolution weights (a = −0.5) for fractional offset `t` ∈ [0, 1).
+#[inline]
+fn keys(t: f32) -> [f32; 4] {
+    let a = -0.5f32;
+    let w = |x: f32| {
+        let x = x.abs();
+        if x < 1.0 {
+            (a + 2.0) * x * x * x - (a + 3.0) * x * x + 1.0
+        } else if x < 2.0 {
+            a * x * x * x - 5.0 * a * x * x + 8.0 * a * x - 4.0 * a
+        } else {
+            0.0
+        }
+    };
+    [w(1.0 + t), w(t), w(1.0 - t), w(2.0 - t)]
+}
+
+/// Cubic interpolation of a row-major `h × w` image at array coordinates (x = col, y = row); `None` outside
+/// `[0, w−1] × [0, h−1]`.
+#[inline]
+fn sample_cubic(img: &[f32], h: usize, w: usize, x: f32, y: f32) -> Option<f32> {
+    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32) {
+        return None;
+    }
+    let (x0, y0) = (x.floor(), y.floor());
+    let (wx, wy) = (keys(x - x0), keys(y - y0));
+    let (x0, y0) = (x0 as isize, y0 as isize);
+    let mut acc = 0.0f32;
+    for (i, &ay) in wy.iter().enumerate() {
+        let r = (y0 - 1 + i as isize).clamp(0, h as isize - 1) as usize;
+        let row = &img[r * w..(r + 1) * w];
+        let mut s = 0.0f32;
+        for (jj, &ax) in wx.iter().enumerate() {
+            let c = (x0 - 1 + jj as isize).clamp(0, w as isize - 1) as usize;
+            s += ax * row[c];
+        }
+        acc += ay * s;
+    }
+    Some(acc)
+}
+
+/// Separable Gaussian blur with zero padding: `out = G ∗ inp` (row-major `h × w`).
+fn blur(inp: &[f32], out: &mut [f32], tmp: &mut [f32], h: usize, w: usize, k: &[f32]) {
+    let r = (k.len() / 2) as isize;
+    for y in 0..h {
+        let row = &inp[y * w..(y + 1) * w];
+        let o = &mut tmp[y * w..(y + 1) * w];
+        for (x, ov) in o.iter_mut().enumerate() {
+            let lo = (x as isize - r).max(0) as usize;
+            let hi = (x as isize + r).min(w as isize - 1) as usize;
+            let mut s = 0.0f32;
+            for (xx, &v) in row.iter().enumerate().take(hi + 1).skip(lo) {
+                s += v * k[(xx as isize - x as isize + r) as usize];
+            }
+            *ov = s;
+        }
+    }
+    out.iter_mut().for_each(|v| *v = 0.0);
+    for (t, &kv) in k.iter().enumerate() {
+        let dy = t as isize - r;
+        for y in 0..h {
+            let ys = y as isize + dy;
+            if ys < 0 || ys >= h as isize {
+                continue;
+            }
+            let src = &tmp[ys as usize * w..(ys as usize + 1) * w];
+            let dst = &mut out[y * w..(y + 1) * w];
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d += kv * s;
+            }
+        }
+    }
+}
+
+/// Dense depth map, composed intensity and confidence from one biplane snapshot (module docs).
+///
+/// `ch1`, `ch2`: the two channel regions (rows = y, cols = x, photons per pixel), each of the calibration's
+/// channel size. Depths are on the calibration z axis (nm).
+///
+/// # Errors
+/// [`DepthError::FrameSize`] for a channel of the wrong size, [`DepthError::RangeOutsideCalibration`] for a
+/// sweep outside the usable planes, [`DepthError::Parameter`] for a bad σ, step, NSR or guided-filter
+/// parameter, [`DepthError::NonFinite`] for a NaN/inf pixel.
+pub fn depth_map<'a>(
+    cal: &DepthCalibration,
+    ch1: ArrayView2<'a, f32>,
+    ch2: ArrayView2<'a, f32>,
+    params: &DepthParams,
+) -> Result<DepthResult, DepthError> {
+    let (h, w) = cal.channel_shape;
+    for (i, ch) in [ch1, ch2].iter().enumerate() {
+        if ch.dim() != (h, w) {
+            return Err(DepthError::FrameSize {
+                channel: i + 1,
+                got_rows: ch.nrows(),
+                got_cols: ch.ncols(),
+                rows: h,
+                cols: w,
+            });
+        }
+        if let Some(((r, c), _)) = ch.indexed_iter().find(|(_, v)| !v.is_finite()) {
+            return Err(DepthError::NonFinite {
+                channel: i + 1,
+                row: r,
+                col: c,
+            });
+        }
+    }
+    let sigma = params.sigma_px;
+    if !(sigma.is_finite() && (0.3..=64.0).contains(&sigma)) {
+        return param("sigma_px", format!("must be in 0.3 … 64 px, got {sigma}"));
+    }
+    if !(params.read_noise_e.is_finite() && params.read_noise_e >= 0.0) {
+        return param(
+            "read_noise_e",
+            format!("must be finite and ≥ 0, got {}", params.read_noise_e),
+        );
+    }
+    match params.nsr {
+        NsrMode::Constant(k) if !(k.is_finite() && k >= 0.0) => {
+            return param("nsr", format!("must be finite and ≥ 0, got {k}"))
+        }
+        NsrMode::AutoScaled(k) if !(k.is_finite() && k > 0.0) => {
+            return param("nsr", format!("scale must be finite and > 0, got {k}"))
+        }
+        _ => {}
+    }
+    if let Some(g) = params.guided {
+        if g.radius_px == 0 || g.radius_px > 256 {
+            return param(
+                "guided.radius_px",
+                format!("must be 1 … 256, got {}", g.radius_px),
+            );
+        }
+        if !(g.eps.is_finite() && g.eps > 0.0) {
+            return param(
+                "guided.eps",
+                format!("must be finite and > 0, got {}", g.eps),
+            );
+        }
+    }
+
+    // Sweep depths.
+    let (lo, hi) = cal.range_nm();
+    let z0 = params.z_min_nm.unwrap_or(lo);
+    let z1 = params.z_max_nm.unwrap_or(hi);
+    if !(z0.is_finite() && z1.is_finite() && z0 < z1) {
+        return param(
+            "z_min_nm/z_max_nm",
+            format!("need finite z_min < z_max, got {z0} … {z1}"),
+        );
+    }
+    let tol = 1e-6 * (hi - lo);
+    if z0 < lo - tol || z1 > hi + tol {
+        return Err(DepthError::RangeOutsideCalibration {
+            z_min_nm: z0,
+            z_max_nm: z1,
+            lo_nm: lo,
+            hi_nm: hi,
+        });
+    }
+    let step = params
+        .z_step_nm
+        .unwrap_or((hi - lo) / (cal.z_nm.len() - 1) as f64);
+    if !(step.is_finite() && step > 0.0) {
+        return param("z_step_nm", format!("must be finite and > 0, got {step}"));
+    }
+    let nd = ((z1 - z0) / step + 1e-9).floor() as usize + 1;
+    if !(3..=MAX_DEPTHS).contains(&nd) {
+        return param(
+            "z_step_nm",
+            format!("gives {nd} depths over {z0} … {z1} nm; need 3 … {MAX_DEPTHS}"),
+        );
+    }
+    let depths: Vec<f64> = (0..nd).map(|j| z0 + j as f64 * step).collect();
+
+    // Channel gain match and noise model.
+    let n_px = (h * w) as f64;
+    let m1 = ch1.iter().map(|&v| f64::from(v)).sum::<f64>() / n_px;
+    let m2 = ch2.iter().map(|&v| f64::from(v)).sum::<f64>() / n_px;
+    let gain2 = if m1 > 0.0 && m2 > 0.0 { m1 / m2 } else { 1.0 };
+    let ch2s = ch2.mapv(|v| v * gain2 as f32);
+    let frames: [ArrayView2<f32>; 2] = [ch1.view(), ch2s.view()];
+    let rn = params.read_noise_e;
+    let noise_var = [
+        noise_variance(ch1, rn),
+        noise_variance(ch2, rn) * gain2 * gain2,
+    ];
+
+    let (ph, pw) = cal.psf[0][0].dim();
+    // FFT canvas and frame spectra.
+    let hp = fast_fft_len(h + ph.max(16));
+    let wp = fast_fft_len(w + pw.max(16));
+    let fplans = Plans::new(hp, wp);
+    let wc = fplans.wc();
+    let mut fb = fplans.buffers();
+    let spectra = [
+        frame_spectrum(&fplans, &mut fb, frames[0])?,
+        frame_spectrum(&fplans, &mut fb, frames[1])?,
+    ];
+
+    // NSR per channel per depth.
+    let ns = fast_fft_len(2 * ph.max(pw));
+    let hs_at = |c: usize, z: f64| {
+        let mut p = Array2::<f32>::zeros((ph, pw));
+        psf_at(cal, c, z, &mut p);
+        otf_power(p.view(), ns)
+    };
+    let mut nsr: [Vec<f64>; 2] = [vec![0.0; nd], vec![0.0; nd]];
+    let mut gains: [Vec<f64>; 2] = [vec![0.0; nd], vec![0.0; nd]];
+    match params.nsr {
+        NsrMode::Constant(k) => {
+            for c in 0..2 {
+                let g: Vec<f64> = depths
+                    .par_iter()
+                    .map(|&z| noise_gain(&hs_at(c, z), k))
+                    .collect();
+                nsr[c] = vec![k; nd];
+                gains[c] = g;
+            }
+        }
+        NsrMode::Auto | NsrMode::AutoScaled(_) => {
+            let mut targets = [0.0; 2];
+            let mut k0s = [0.0; 2];
+            for c in 0..2 {
+                let kf = cal.nearest(cal.focus_nm[c]);
+                let k0 = optimal_constant_nsr(
+                    &fplans,
+                    &mut fb,
+                    cal.psf[c][kf].view(),
+                    &spectra[c],
+                    noise_var[c] * n_px,
+                )?;
+                k0s[c] = k0;
+                targets[c] = noise_gain(&hs_at(c, cal.z_nm[kf]), k0);
+            }
+            let _ = k0s;
+            let target = (targets[0] * targets[1]).sqrt();
+            let scale = match params.nsr {
+                NsrMode::AutoScaled(s) => s,
+                _ => 1.0,
+            };
+            for c in 0..2 {
+                let v: Vec<(f64, f64)> = depths
+                    .par_iter()
+                    .map(|&z| {
+                        let hs = hs_at(c, z);
+                        let k = nsr_for_gain(&hs, target) * scale;
+                        (k, noise_gain(&hs, k))
+                    })
+                    .collect();
+                nsr[c] = v.iter().map(|p| p.0).collect();
+                gains[c] = v.iter().map(|p| p.1).collect();
+            }
+        }
+    }
+
+    let plans: Vec<DepthPlan> = depths
+        .iter()
+        .enumerate()
+        .map(|(j, &z)| {
+            let (lo, t) = cal.bracket(z);
+            let (a, b) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
+            let shift1 = (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
+            let (d1, d2) = ((z - cal.focus_nm[0]).abs(), (z - cal.focus_nm[1]).abs());
+            let pick = if (d1 - d2).abs() <= 0.5 * step {
+                2
+            } else if d1 < d2 {
+                0
+            } else {
+                1
+            };
+            DepthPlan {
+                z,
+                shift1,
+                nsr: [nsr[0][j], nsr[1][j]],
+                pick,
+            }
+        })
+        .collect();
+
+    // Map grids per calibration plane: channel-1 px p (grid nodes at multiples of MAP_GRID_PX) →
+    // M_k(p + s1(z_k)) in channel-2 px. Interpolated per depth between planes.
+    let gx = w.div_ceil(MAP_GRID_PX) + 1;
+    let gy = h.div_ceil(MAP_GRID_PX) + 1;
+    let plane_grids: Vec<Vec<(f64, f64)>> = (0..cal.z_nm.len())
+        .into_par_iter()
+        .map(|k| {
+            let s = cal.shift1_px[k];
+            let mut g = Vec::with_capacity(gx * gy);
+            for i in 0..gy {
+                for jx in 0..gx {
+                    let (x, y) = ((jx * MAP_GRID_PX) as f64, (i * MAP_GRID_PX) as f64);
+                    let m = cal.maps[k].apply(x + s.0, y + s.1);
+                    g.push((m.x, m.y));
+                }
+            }
+            g
+        })
+        .collect();
+
+    // Gaussian kernel and the border normalisation of the all-valid case.
+    let rad = (3.0 * sigma).ceil() as usize;
+    let kern: Vec<f32> = {
+        let v: Vec<f64> = (0..=2 * rad)
+            .map(|i| {
+                let d = i as f64 - rad as f64;
+                (-0.5 * d * d / (sigma * sigma)).exp()
+            })
+            .collect();
+        let s: f64 = v.iter().sum();
+        v.iter().map(|x| (x / s) as f32).collect()
+    };
+    let norm_axis = |n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                (0..kern.len())
+                    .filter(|&t| {
+                        let j = i as isize + t as isize - rad as isize;
+                        j >= 0 && j < n as isize
+                    })
+                    .map(|t| kern[t])
+                    .sum()
+            })
+            .collect()
+    };
+    let (nr, nc) = (norm_axis(h), norm_axis(w));
+
+    let nthreads = rayon::current_num_threads().max(1);
+    let nslots = nthreads.min(nd);
+    let mut slots: Vec<Slot> = (0..nslots)
+        .map(|_| Slot {
+            fft: fplans.buffers(),
+            psf: Array2::zeros((ph, pw)),
+            r1: vec![0.0; h * w],
+            r2: vec![0.0; h * w],
+            beta: vec![0.0; h * w],
+            wgt: vec![0.0; h * w],
+            tmp: vec![0.0; h * w],
+            tmp2: vec![0.0; h * w],
+            cost: vec![0.0; h * w],
+            comp: vec![0.0; h * w],
+            grid: vec![(0.0, 0.0); gx * gy],
+            g: [
+                vec![Complex::new(0.0, 0.0); hp * wc],
+                vec![Complex::new(0.0, 0.0); hp * wc],
+            ],
+            wt: [vec![0.0; hp * wc], vec![0.0; hp * wc]],
+            x1: vec![0.0; h * w],
+            x2: vec![0.0; h * w],
+        })
+        .collect();
+    let mut state = vec![Px::new(); h * w];
+    let scale = 1.0 / (hp as f64 * wp as f64);
+
+    let process = |j: usize, s: &mut Slot| -> Result<(), DepthError> {
+        let dp = &plans[j];
+        for c in 0..2 {
+            psf_at(cal, c, dp.z, &mut s.psf);
+            let (or, oc) = if c == 0 {
+                (
+                    cal.origin_px[0].0 - dp.shift1.1,
+                    cal.origin_px[0].1 - dp.shift1.0,
+                )
+            } else {
+                cal.origin_px[1]
+            };
+            let (dr, dc) = (or - 0.5, oc - 0.5);
+            let (nrr, ncc) = (dr.round(), dc.round());
+            let (fr, fc) = (dr - nrr, dc - ncc);
+            let (nrr, ncc) = (nrr as i64, ncc as i64);
+            let psf = &s.psf;
+            // Canvas row r holds PSF row i = (r + nrr) mod hp (if < ph); column k holds (k + ncc) mod wp.
+            fplans.forward(&mut s.fft, |r, buf| {
+                buf.iter_mut().for_each(|v| *v = 0.0);
+                let i = (r as i64 + nrr).rem_euclid(hp as i64) as usize;
+                if i < ph {
+                    for jx in 0..pw {
+                        let k = (jx as i64 - ncc).rem_euclid(wp as i64) as usize;
+                        buf[k] += psf[[i, jx]];
+                    }
+                }
+            })?;
+            let kk = dp.nsr[c] as f32;
+            for k in 0..wc {
+                let rc = ramp(k, wp, fc);
+                for r in 0..hp {
+                    let idx = k * hp + r;
+                    let hh = s.fft.spec[idx] * rc * ramp(r, hp, fr);
+                    let p2 = hh.norm_sqr();
+                    let den = p2 + kk;
+                    if den > 0.0 {
+                        s.g[c][idx] = hh.conj() * (scale as f32 / den);
+                        s.wt[c][idx] = p2 / den;
+                    } else {
+                        s.g[c][idx] = Complex::new(0.0, 0.0);
+                        s.wt[c][idx] = 0.0;
+                    }
+                }
+            }
+        }
+        // Recoveries: plain Wiener (intensity) and cross-equalised (cost): channel c's recovery low-passed by
+        // the other channel's effective transfer, so that both have the transfer W₁·W₂ at the true depth.
+        for (c, cross) in [(0usize, false), (1, false), (0, true), (1, true)] {
+            let spec = &spectra[c];
+            let g = &s.g[c];
+            let wo = &s.wt[1 - c];
+            for (idx, v) in s.fft.spec.iter_mut().enumerate() {
+                let mut x = spec[idx] * g[idx];
+                if cross {
+                    x *= wo[idx];
+                }
+                *v = x;
+            }
+            let out = match (c, cross) {
+                (0, false) => &mut s.r1,
+                (1, false) => &mut s.r2,
+                (0, true) => &mut s.x1,
+                _ => &mut s.x2,
+            };
+            fplans.inverse(&mut s.fft, h, |r, row| {
+                out[r * w..(r + 1) * w].copy_from_slice(&row[..w]);
+            })?;
+        }
+        // Map grid for this depth.
+        let (lo, t) = cal.bracket(dp.z);
+        for (g, (a, b)) in s
+            .grid
+            .iter_mut()
+            .zip(plane_grids[lo].iter().zip(&plane_grids[lo + 1]))
+        {
+            *g = (
+                (a.0 + t * (b.0 - a.0)) as f32,
+                (a.1 + t * (b.1 - a.1)) as f32,
+            );
+        }
+        // Resample channel 2, squared difference, intensity candidate.
+        let mut any_invalid = false;
+        let inv_g = 1.0 / MAP_GRID_PX as f32;
+        for r in 0..h {
+            let yc = r as f32 + 0.5;
+            let gyf = yc * inv_g;
+            let iy = (gyf as usize).min(gy - 2);
+            let ty = gyf - iy as f32;
+            for c in 0..w {
+                let xc = c as f32 + 0.5;
+                let gxf = xc * inv_g;
+                let ix = (gxf as usize).min(gx - 2);
+                let tx = gxf - ix as f32;
+                let g00 = s.grid[iy * gx + ix];
+                let g01 = s.grid[iy * gx + ix + 1];
+                let g10 = s.grid[(iy + 1) * gx + ix];
+                let g11 = s.grid[(iy + 1) * gx + ix + 1];
+                let qx = (1.0 - ty) * ((1.0 - tx) * g00.0 + tx * g01.0)
+                    + ty * ((1.0 - tx) * g10.0 + tx * g11.0);
+                let qy = (1.0 - ty) * ((1.0 - tx) * g00.1 + tx * g01.1)
+                    + ty * ((1.0 - tx) * g10.1 + tx * g11.1);
+                let i = r * w + c;
+                let v1 = s.r1[i];
+                match (
+                    sample_cubic(&s.x2, h, w, qx - 0.5, qy - 0.5),
+                    sample_cubic(&s.r2, h, w, qx - 0.5, qy - 0.5),
+                ) {
+                    (Some(u2), Some(v2)) => {
+                        let d = s.x1[i] - u2;
+                        s.beta[i] = d * d;
+                        s.wgt[i] = 1.0;
+                        s.comp[i] = match dp.pick {
+                            0 => v1,
+                            1 => v2,
+                            _ => 0.5 * (v1 + v2),
+                        };
+                    }
+                    _ => {
+                        any_invalid = true;
+                        s.beta[i] = 0.0;
+                        s.wgt[i] = 0.0;
+                        s.comp[i] = v1;
+                    }
+                }
+            }
+        }
+        blur(&s.beta, &mut s.cost, &mut s.tmp, h, w, &kern);
+        if any_invalid {
+            blur(&s.wgt, &mut s.tmp2, &mut s.tmp, h, w, &kern);
+            for (f, &n) in s.cost.iter_mut().zip(&s.tmp2) {
+                *f = if n > 1e-3 { *f / n } else { f32::INFINITY };
+            }
+        } else {
+            for (row, &a) in s.cost.chunks_mut(w).zip(&nr) {
+                for (f, &b) in row.iter_mut().zip(&nc) {
+                    *f /= a * b;
+                }
+            }
+        }
+        Ok(())
+    };
+
+    let mut j0 = 0;
+    while j0 < nd {
+        let n = (nd - j0).min(nslots);
+        slots[..n]
+            .par_iter_mut()
+            .enumerate()
+            .try_for_each(|(i, s)| process(j0 + i, s))?;
+        for (i, s) in slots[..n].iter().enumerate() {
+            let j = (j0 + i) as u32;
+            state
+                .par_chunks_mut(w)
+                .zip(s.cost.par_chunks(w).zip(s.comp.par_chunks(w)))
+                .for_each(|(st, (f, cp))| {
+                    for ((p, &fv), &cv) in st.iter_mut().zip(f).zip(cp) {
+                        let fv = if fv.is_finite() { fv } else { f32::MAX };
+                        p.update(j, fv, cv);
+                    }
+                });
+        }
+        j0 += n;
+    }
+
+    // Final: parabola refinement and confidence.
+    let n_eff = 4.0 * std::f64::consts::PI * sigma * sigma;
+    let zscale = (n_eff / 2.0).sqrt();
+    let mut raw = Array2::<f32>::zeros((h, w));
+    let mut inten = Array2::<f32>::zeros((h, w));
+    let mut conf = Array2::<f32>::zeros((h, w));
+    for (i, p) in state.iter().enumerate() {
+        let (r, c) = (i / w, i % w);
+        let mut delta = 0.0f64;
+        if p.fm.is_finite() && p.fp.is_finite() {
+            let (fm, f0, fp) = (f64::from(p.fm), f64::from(p.best), f64::from(p.fp));
+            let den = fm - 2.0 * f0 + fp;
+            if den > 0.0 {
+                delta = (0.5 * (fm - fp) / den).clamp(-0.5, 0.5);
+            }
+        }
+        raw[[r, c]] = (depths[p.j as usize] + delta * step) as f32;
+        inten[[r, c]] = p.inten;
+        let mean = f64::from(p.sum) / nd as f64;
+        let best = f64::from(p.best);
+        let z = if best > 0.0 {
+            (mean - best) / best * zscale
+        } else if mean > 0.0 {
+            f64::INFINITY
+        } else {
+            0.0
+        };
+        let q = (z / CONFIDENCE_Z0).max(0.0);
+        conf[[r, c]] = (1.0 - (-q * q).exp()) as f32;
+        if p.best >= f32::MAX {
+            conf[[r, c]] = 0.0;
+        }
+    }
+    let depth = match params.guided {
+        Some(g) => guided_filter(raw.view(), inten.view(), conf.view(), g)?,
+        None => raw.clone(),
+    };
+    Ok(DepthResult {
+        depth_nm: depth,
+        raw_depth_nm: raw,
+        intensity: inten,
+        confidence: conf,
+        depths_nm: depths,
+        nsr,
+        noise_gain: gains,
+        noise_var,
+        channel2_gain: gain2,
+        canvas_px: (hp, wp),
+    })
+}
+
+/// Box sums of radius `r` (window clipped at the borders) of a row-major `h × w` image, via an integral image.
+fn box_sum(a: &[f64], h: usize, w: usize, r: usize) -> Vec<f64> {
+    let mut ii = vec![0.0f64; (h + 1) * (w + 1)];
+    for y in 0..h {
+        let mut row = 0.0;
+        for x in 0..w {
+            row += a[y * w + x];
+            ii[(y + 1) * (w + 1) + x + 1] = ii[y * (w + 1) + x + 1] + row;
+        }
+    }
+    let mut out = vec![0.0; h * w];
+    for y in 0..h {
+        let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+        for x in 0..w {
+            let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+            out[y * w + x] = ii[y1 * (w + 1) + x1] - ii[y0 * (w + 1) + x1] - ii[y1 * (w + 1) + x0]
+                + ii[y0 * (w + 1) + x0];
+        }
+    }
+    out
+}
+
+/// Confidence-weighted guided filter (He et al. 2013) of `depth` guided by `guide` (module docs).
+///
+/// All arrays `rows × cols`; `weight` ≥ 0 (the confidence). The guide is normalised by its 1st–99th
+/// percentile range, so `eps` is in units of that range squared. Pixels whose whole window has zero weight
+/// keep their input depth.
+///
+/// # Errors
+/// Shape mismatch, zero radius or non-positive `eps`.
+pub fn guided_filter(
+    depth: ArrayView2<f32>,
+    guide: ArrayView2<f32>,
+    weight: ArrayView2<f32>,
+    p: GuidedParams,
+) -> Result<Array2<f32>, DepthError> {
+    let (h, w) = depth.dim();
+    if guide.dim() != (h, w) || weight.dim() != (h, w) {
+        return param(
+            "guided",
+            "depth, guide and weight must have one shape".into(),
+        );
+    }
+    if p.radius_px == 0 || !(p.eps.is_finite() && p.eps > 0.0) {
+        return param("guided", format!("need radius ≥ 1 and eps > 0, got {p:?}"));
+    }
+    let mut sorted: Vec<f32> = guide.iter().copied().filter(|v| v.is_finite()).collect();
+    sorted.sort_by(f32::total_cmp);
+    let (g_lo, g_hi) = if sorted.is_empty() {
+        (0.0, 1.0)
+    } else {
+        let q = |f: f64| f64::from(sorted[((sorted.len() - 1) as f64 * f).round() as usize]);
+        (q(0.01), q(0.99))
+    };
+    let range = if g_hi > g_lo { g_hi - g_lo } else { 1.0 };
+    let n = h * w;
+    let gi: Vec<f64> = guide
+        .iter()
+        .map(|&v| (f64::from(v) - g_lo) / range)
+        .collect();
+    let d: Vec<f64> = depth.iter().map(|&v| f64::from(v)).collect();
+    let wt: Vec<f64> = weight.iter().map(|&v| f64::from(v).max(0.0)).collect();
+    let r = p.radius_px;
+    let prod = |a: &[f64], b: &[f64]| -> Vec<f64> { a.iter().zip(b).map(|(x, y)| x * y).collect() };
+    let sw = box_sum(&wt, h, w, r);
+    let wi = prod(&wt, &gi);
+    let wd = prod(&wt, &d);
+    let swi = box_sum(&wi, h, w, r);
+    let swd = box_sum(&wd, h, w, r);
+    let swii = box_sum(&prod(&wi, &gi), h, w, r);
+    let swid = box_sum(&prod(&wi, &d), h, w, r);
+    let mut a = vec![0.0; n];
+    let mut b = vec![0.0; n];
+    let mut has = vec![0.0; n];
+    for k in 0..n {
+        if sw[k] > 1e-9 {
+            let mi = swi[k] / sw[k];
+            let md = swd[k] / sw[k];
+            let vi = swii[k] / sw[k] - mi * mi;
+            let cid = swid[k] / sw[k] - mi * md;
+            a[k] = cid / (vi + p.eps);
+            b[k] = md - a[k] * mi;
+            has[k] = 1.0;
+        }
+    }
+    let sa = box_sum(&a, h, w, r);
+    let sb = box_sum(&b, h, w, r);
+    let sh = box_sum(&has, h, w, r);
+    Ok(Array2::from_shape_fn((h, w), |(y, x)| {
+        let k = y * w + x;
+        if sh[k] > 0.5 {
+            ((sa[k] * gi[k] + sb[k]) / sh[k]) as f32
+        } else {
+            d[k] as f32
+        }
+    }))
+}
+
+/// Conventional wavefront-coding recovery of one channel (thesis Fig. 4.8b/c): Wiener deconvolution with the
+/// single PSF of the channel's own focal plane at constant `nsr`, returned in the first channel's reference
+/// frame (channel 2 resampled with the map of that plane) so it can be compared with [`depth_map`] output.
+///
+/// # Errors
+/// Wrong channel size, channel not 1 or 2, deconvolution errors.
+pub fn single_psf_recovery<'a>(
+    cal: &DepthCalibration,
+    ch1: ArrayView2<'a, f32>,
+    ch2: ArrayView2<'a, f32>,
+    channel: usize,
+    nsr: f64,
+) -> Result<Array2<f32>, DepthError> {
+    let (h, w) = cal.channel_shape;
+    if !(1..=2).contains(&channel) {
+        return param("channel", format!("must be 1 or 2, got {channel}"));
+    }
+    let c = channel - 1;
+    let img = if c == 0 { ch1 } else { ch2 };
+    if img.dim() != (h, w) {
+        return Err(DepthError::FrameSize {
+            channel,
+            got_rows: img.nrows(),
+            got_cols: img.ncols(),
+            rows: h,
+            cols: w,
+        });
+    }
+    let k = cal.nearest(cal.focus_nm[c]);
+    let s1 = cal.shift1_px[k];
+    let origin = if c == 0 {
+        (cal.origin_px[0].0 - s1.1, cal.origin_px[0].1 - s1.0)
+    } else {
+        cal.origin_px[1]
+    };
+    let mut wf = Wiener::new(h, w, cal.psf[c][k].view(), origin, nsr)?;
+    let rec = wf.apply(img)?;
+    if c == 0 {
+        return Ok(rec);
+    }
+    let flat: Vec<f32> = rec.iter().copied().collect();
+    Ok(Array2::from_shape_fn((h, w), |(r, cc)| {
+        let m = cal.maps[k].apply(cc as f64 + 0.5 + s1.0, r as f64 + 0.5 + s1.1);
+        sample_cubic(&flat, h, w, (m.x - 0.5) as f32, (m.y - 0.5) as f32).unwrap_or(f32::NAN)
+    }))
+}
+
+/// The two channel regions of a camera frame in photoelectrons: `(ADU − offset) × sensitivity`.
+///
+/// # Errors
+/// A region outside the frame.
+pub fn channels_photons(
+    frame_adu: ArrayView2<f32>,
+    rects: &[crate::geometry::Rect; 2],
+    camera: &crate::setup::CameraSpec,
+) -> Result<[Array2<f32>; 2], DepthError> {
+    let (fh, fw) = frame_adu.dim();
+    let mut out = Vec::with_capacity(2);
+    for (i, r) in rects.iter().enumerate() {
+        if !r.fits_in(fw, fh) {
+            return param(
+                "frame",
+                format!(
+                    "channel {} region {}×{} px at ({}, {}) does not fit the {fw}×{fh} px frame",
+                    i + 1,
+                    r.width,
+                    r.height,
+                    r.x,
+                    r.y
+                ),
+            );
+        }
+        let (off, sens) = (
+            camera.offset_adu as f32,
+            camera.sensitivity_e_per_adu as f32,
+        );
+        out.push(Array2::from_shape_fn((r.height, r.width), |(y, x)| {
+            (frame_adu[[r.y + y, r.x + x]] - off) * sens
+        }));
+    }
+    let b = out.pop().unwrap_or_default();
+    let a = out.pop().unwrap_or_default();
+    Ok([a, b])
+}
+
+/// Preview image: the intensity in grey (1st–99th percentile), tinted by depth (turbo colour map over the
+/// depth range shown) with opacity ∝ confidence, enlarged to at least 384 px, and a labelled colour bar (µm).
+pub fn preview_image(r: &DepthResult) -> image::RgbImage {
+    use crate::render::Colormap;
+    let (h, w) = r.depth_nm.dim();
+    let pct = |a: &Array2<f32>, q: &[f64]| -> Vec<f64> {
+        let mut v: Vec<f32> = a.iter().copied().filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            return vec![0.0; q.len()];
+        }
+        v.sort_by(f32::total_cmp);
+        q.iter()
+            .map(|&f| f64::from(v[((v.len() - 1) as f64 * f).round() as usize]))
+            .collect()
+    };
+    let iq = pct(&r.intensity, &[0.01, 0.99]);
+    let (i_lo, i_hi) = (iq[0], if iq[1] > iq[0] { iq[1] } else { iq[0] + 1.0 });
+    let (z_lo, z_hi) = match (r.depths_nm.first(), r.depths_nm.last()) {
+        (Some(&a), Some(&b)) if b > a => (a, b),
+        _ => (0.0, 1.0),
+    };
+    let k = (384 / h.min(w).max(1)).max(1) as u32;
+    let (pw, ph) = (w as u32 * k, h as u32 * k);
+    let bar_x = pw + 12;
+    let width = bar_x + 16 + 60;
+    let mut img = image::RgbImage::from_pixel(width, ph.max(120), image::Rgb([255, 255, 255]));
+    for y in 0..h {
+        for x in 0..w {
+            let g = ((f64::from(r.intensity[[y, x]]) - i_lo) / (i_hi - i_lo)).clamp(0.0, 1.0);
+            let t = (f64::from(r.depth_nm[[y, x]]) - z_lo) / (z_hi - z_lo);
+            let col = Colormap::Turbo.rgb(t);
+            let a = 0.65 * f64::from(r.confidence[[y, x]]).clamp(0.0, 1.0);
+            let px = col.map(|c| {
+                let v = (1.0 - a) * g + a * c * (0.35 + 0.65 * g);
+                (v.clamp(0.0, 1.0) * 255.0).round() as u8
+            });
+            for dy in 0..k {
+                for dx in 0..k {
+                    img.put_pixel(x as u32 * k + dx, y as u32 * k + dy, image::Rgb(px));
+                }
+            }
+        }
+    }
+    let bar_h = ph.max(120) - 20;
+    for yy in 0..bar_h {
+        let t = 1.0 - f64::from(yy) / f64::from(bar_h.max(2) - 1);
+        let c = Colormap::Turbo.rgb(t).map(|v| (v * 255.0).round() as u8);
+        for xx in 0..16 {
+            img.put_pixel(bar_x + xx, 10 + yy, image::Rgb(c));
+        }
+    }
+    let ticks = crate::plot::nice_ticks(z_lo / 1000.0, z_hi / 1000.0, 6);
+    let step = if ticks.len() > 1 {
+        ticks[1] - ticks[0]
+    } else {
+        1.0
+    };
+    for t in &ticks {
+        let f = (t * 1000.0 - z_lo) / (z_hi - z_lo);
+        let y = 10.0 + (1.0 - f) * f64::from(bar_h - 1);
+        let label = crate::plot::tick_label(*t, step);
+        crate::plot::draw_text(
+            &mut img,
+            i64::from(bar_x + 20),
+            y as i64 - 4,
+            &label,
+            1,
+            image::Rgb([0, 0, 0]),
+        );
+    }
+    crate::plot::draw_text(
+        &mut img,
+        i64::from(bar_x),
+        i64::from(bar_h + 11),
+        "z µm",
+        1,
+        image::Rgb([0, 0, 0]),
+    );
+    img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cubic_sampling_reproduces_quadratics_and_rejects_outside() {
+        let (h, w) = (12, 15);
+        let f = |x: f32, y: f32| 1.0 + 0.5 * x - 0.25 * y + 0.1 * x * y;
+        let img: Vec<f32> = (0..h * w)
+            .map(|i| f((i % w) as f32, (i / w) as f32))
+            .collect();
+        for &(x, y) in &[(3.3f32, 4.7f32), (7.5, 2.25), (10.9, 8.1)] {
+            let v = sample_cubic(&img, h, w, x, y).unwrap();
+            assert!((v - f(x, y)).abs() < 1e-3, "{v} vs {}", f(x, y));
+        }
+        assert!(sample_cubic(&img, h, w, -0.1, 3.0).is_none());
+        assert!(sample_cubic(&img, h, w, 3.0, 11.2).is_none());
+    }
+
+    #[test]
+    fn blur_matches_direct_convolution() {
+        let (h, w) = (9, 11);
+        let img: Vec<f32> = (0..h * w).map(|i| ((i * 37) % 13) as f32).collect();
+        let k = [0.1f32, 0.2, 0.4, 0.2, 0.1];
+        let (mut out, mut tmp) = (vec![0.0; h * w], vec![0.0; h * w]);
+        blur(&img, &mut out, &mut tmp, h, w, &k);
+        for y in 0..h {
+            for x in 0..w {
+                let mut s = 0.0;
+                for (dy, ky) in k.iter().enumerate() {
+                    for (dx, kx) in k.iter().enumerate() {
+                        let (yy, xx) = (y as isize + dy as isize - 2, x as isize + dx as isize - 2);
+                        if yy >= 0 && xx >= 0 && yy < h as isize && xx < w as isize {
+                            s += ky * kx * img[yy as usize * w + xx as usize];
+                        }
+                    }
+                }
+                assert!((out[y * w + x] - s).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn streaming_minimum_keeps_neighbours() {
+        let curve = [5.0f32, 4.0, 2.0, 1.0, 3.0, 6.0];
+        let mut p = Px::new();
+        for (j, &f) in curve.iter().enumerate() {
+            p.update(j as u32, f, j as f32 * 10.0);
+        }
+        assert_eq!(p.j, 3);
+        assert_eq!((p.fm, p.best, p.fp), (2.0, 1.0, 3.0));
+        assert_eq!(p.inten, 30.0);
+        assert!((p.sum - 21.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn nsr_for_gain_inverts_noise_gain() {
+        let hs: Vec<(f64, f64)> = (0..200)
+            .map(|i| ((-(i as f64) / 30.0).exp(), 1.0 + (i % 2) as f64))
+            .collect();
+        for &k in &[1e-4, 1e-2, 0.3] {
+            let g = noise_gain(&hs, k);
+            let k2 = nsr_for_gain(&hs, g);
+            assert!((k2 / k - 1.0).abs() < 1e-6, "{k} → {k2}");
+        }
+    }
+
+    #[test]
+    fn guided_filter_preserves_edges_and_follows_confident_pixels() {
+        // Depth steps where the guide steps; the right half has zero confidence and a wrong depth.
+        let (h, w) = (20, 40);
+        let guide = Array2::from_shape_fn((h, w), |(_, x)| if x < 20 { 0.0f32 } else { 1.0 });
+        let depth = Array2::from_shape_fn((h, w), |(y, x)| {
+            if x < 20 {
+                100.0f32
+            } else if y < 10 {
+                500.0
+            } else {
+                -900.0 // unreliable pixels
+            }
+        });
+        let wt = Array2::from_shape_fn(
+            (h, w),
+            |(y, x)| if x >= 20 && y >= 10 { 0.0f32 } else { 1.0 },
+        );
+        let out = guided_filter(
+            depth.view(),
+            guide.view(),
+            wt.view(),
+            GuidedParams {
+                radius_px: 4,
+                eps: 1e-4,
+            },
+        )
+        .unwrap();
+        // Left half stays at 100 right up to the edge; a pixel next to the unreliable block follows the
+        // confident neighbours (500), not its own input.
+        assert!((out[[5, 18]] - 100.0).abs() < 1.0, "{}", out[[5, 18]]);
+        assert!((out[[11, 30]] - 500.0).abs() < 5.0, "{}", out[[11, 30]]);
+    }
+}
