@@ -12,6 +12,11 @@ info:
     `application/problem+json` (schema `Problem`). With `--token-file`, every route except `/healthz` needs
     `Authorization: Bearer <token>` (401 otherwise). Work left `queued` or `running` when the server stopped
     is marked `failed` with error `interrupted` at the next start.
+
+    Timeouts (`--request-timeout-s`, default 60): a request body may not stall for longer (408); requests
+    other than the uploads (POST /v1/calibrations, /v1/calibrations:import, /v1/jobs,
+    /v1/sessions/{id}/frames) must reach their response head within it (408 otherwise, e.g. a plot or
+    render waiting for a busy worker). Streamed table downloads are not cut.
 servers:
   - url: http://127.0.0.1:8571
 security:
@@ -80,6 +85,48 @@ paths:
         '415': {$ref: '#/components/responses/Problem'}
         '422': {$ref: '#/components/responses/Problem'}
         '429': {$ref: '#/components/responses/TooMany'}
+  '/v1/calibrations:import':
+    post:
+      summary: Import an existing profile directory (calib/README.md) as a done calibration
+      description: |
+        The profile's seven files (profile.json, psf_focus_1.tif, psf_focus_2.tif, psf_stack_1.tif,
+        psf_stack_2.tif, plane_maps.json, fiducials.csv), each exactly once and nothing else, either as a tar
+        archive (optionally gzip-compressed; files at the top level or in one top-level directory) or as
+        multipart file fields named by their file names. Tar entries that are not regular files (symlinks,
+        links, devices), absolute paths, '..' components, deeper nesting, unknown or repeated names → 422;
+        an entry or a total unpacked size above --max-upload-mb → 413. The profile is validated in a
+        temporary directory (schema, PSF sizes, plane counts, channel maps, a localiser is built,
+        fiducials.csv parsed) and only then moved into place.
+      parameters:
+        - {name: name, in: query, schema: {type: string, maxLength: 200}, description: 'display name (source_name); default "import"'}
+      requestBody:
+        required: true
+        content:
+          application/x-tar: {schema: {type: string, format: binary}}
+          application/gzip: {schema: {type: string, format: binary, description: gzip-compressed tar}}
+          multipart/form-data:
+            schema:
+              type: object
+              description: one file field per profile file; the part's filename (else its field name) is the profile file name
+              additionalProperties: {type: string, format: binary}
+      responses:
+        '201':
+          description: imported
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [done]}
+                  status_url: {type: string}
+                  summary: {type: object, description: CalibrationSummary}
+        '400': {$ref: '#/components/responses/Problem'}
+        '401': {$ref: '#/components/responses/Problem'}
+        '408': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
   /v1/calibrations/{id}:
     parameters:
       - {$ref: '#/components/parameters/Id'}
@@ -99,6 +146,25 @@ paths:
         '204': {description: deleted}
         '400': {$ref: '#/components/responses/Problem'}
         '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/calibrations/{id}/plots/{file}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - name: file
+        in: path
+        required: true
+        description: 'the figure (as drawn by ckm calibration plots); any other name → 404'
+        schema: {type: string, enum: [disparity_vs_z.png, z_residuals.png, lateral_shift.png, widths_vs_z.png, psf_focus.png, map_residuals.png]}
+    get:
+      summary: Diagnostic figure of a done calibration (rendered on a worker once, then cached in the profile)
+      responses:
+        '200':
+          description: PNG (900 × 600 px line plots; psf_focus is the two in-focus PSFs, log grey)
+          content:
+            image/png: {schema: {type: string, format: binary}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '408': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
   /v1/jobs:
     get:
@@ -125,8 +191,8 @@ paths:
                 frames: {type: string, format: binary, description: multi-page TIFF of camera frames (ADU)}
                 calibration_id: {type: string, format: uuid, description: a calibration in state done}
                 z_relative_to_focus: {type: boolean, default: false, description: report z relative to the calibrated nominal focus}
-                threshold_sigma: {type: number, default: 6.0, description: detection threshold (robust sigma), finite, > 0}
-                pair_max_px: {type: number, default: 1.5, description: largest distance (px) from the disparity segment, finite, > 0}
+                threshold_sigma: {type: number, default: 6.0, description: 'detection threshold (robust sigma), finite, > 0'}
+                pair_max_px: {type: number, default: 1.5, description: 'largest distance (px) from the disparity segment, finite, > 0'}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
                 frame_range: {type: string, example: '1:500', description: 'frames to process, 1-based inclusive A:B (either side may be empty)'}
       responses:
@@ -348,7 +414,7 @@ components:
       type: object
       required: [type, title, status, detail]
       properties:
-        type: {type: string, example: /problems/invalid-input, description: 'one of /problems/{bad-request, unauthorized, not-found, method-not-allowed, conflict, payload-too-large, unsupported-media-type, invalid-input, too-many-requests, internal, unavailable}'}
+        type: {type: string, example: /problems/invalid-input, description: 'one of /problems/{bad-request, unauthorized, not-found, method-not-allowed, request-timeout, conflict, payload-too-large, unsupported-media-type, invalid-input, too-many-requests, internal, unavailable}'}
         title: {type: string, example: Unprocessable Entity}
         status: {type: integer, example: 422}
         detail: {type: string, description: what is wrong (5xx - a generic text; internals are only logged)}

@@ -36,6 +36,8 @@
 //! assert_eq!(img.dimensions(), (400, 300));
 //! ```
 
+pub mod calibration;
+
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};

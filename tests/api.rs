@@ -1358,8 +1358,13 @@ fn openapi_lists_exactly_the_routes_of_the_router() {
         if !in_paths {
             continue;
         }
-        if let Some(p) = line.strip_prefix("  /") {
-            path = format!("/{}", p.trim_end().trim_end_matches(':').trim_matches('\''));
+        if let Some(p) = line
+            .strip_prefix("  /")
+            .or_else(|| line.strip_prefix("  '/"))
+        {
+            // Paths with a ':' are quoted: `'/v1/calibrations:import':`.
+            let p = p.trim_end().strip_suffix(':').unwrap_or(p);
+            path = format!("/{}", p.trim_end_matches('\''));
         } else if let Some(m) = line.strip_prefix("    ") {
             let m = m.trim_end().trim_end_matches(':');
             if ["get", "post", "put", "delete", "patch"].contains(&m) {
@@ -1372,4 +1377,524 @@ fn openapi_lists_exactly_the_routes_of_the_router() {
         .map(|(m, p)| (m.to_string(), p.to_string()))
         .collect();
     assert_eq!(spec, routes);
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Profile import, calibration plots, request timeouts
+
+const DEMO_FILES: [&str; 7] = [
+    "profile.json",
+    "psf_focus_1.tif",
+    "psf_focus_2.tif",
+    "psf_stack_1.tif",
+    "psf_stack_2.tif",
+    "plane_maps.json",
+    "fiducials.csv",
+];
+
+fn demo_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/demo")
+}
+
+/// The demo profile's files as (name, bytes).
+fn demo_files() -> Vec<(String, Vec<u8>)> {
+    DEMO_FILES
+        .iter()
+        .map(|n| (n.to_string(), std::fs::read(demo_dir().join(n)).unwrap()))
+        .collect()
+}
+
+/// A tar of regular files; names are written into the header verbatim (so unsafe names can be tested).
+fn raw_tar(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+    let mut b = tar::Builder::new(Vec::new());
+    for (name, data) in entries {
+        let mut h = tar::Header::new_old();
+        h.as_old_mut().name[..name.len()].copy_from_slice(name.as_bytes());
+        h.set_size(data.len() as u64);
+        h.set_mode(0o644);
+        h.set_entry_type(tar::EntryType::Regular);
+        h.set_cksum();
+        b.append(&h, data.as_slice()).unwrap();
+    }
+    b.into_inner().unwrap()
+}
+
+fn with_prefix(prefix: &str, files: &[(String, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
+    files
+        .iter()
+        .map(|(n, d)| (format!("{prefix}{n}"), d.clone()))
+        .collect()
+}
+
+fn post_tar(c: &Client, s: &Server, ct: &str, body: Vec<u8>) -> reqwest::blocking::Response {
+    c.post(s.url("/v1/calibrations:import"))
+        .header("content-type", ct)
+        .body(body)
+        .send()
+        .unwrap()
+}
+
+#[test]
+fn profile_import_plots_and_unsafe_tarballs() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "2", "--max-upload-mb", "8"]);
+    let c = client();
+    let files = demo_files();
+    let demo_summary = serde_json::to_value(
+        ckm::profile::Profile::load_summary(&demo_dir())
+            .unwrap()
+            .summary,
+    )
+    .unwrap();
+
+    // 1. A tarball with the files in a top-level directory (as `tar -C calib -cf - demo` makes).
+    let mut b = tar::Builder::new(Vec::new());
+    b.append_dir_all("demo", demo_dir()).unwrap();
+    let tar_bytes = b.into_inner().unwrap();
+    let r = post_tar(&c, &s, "application/x-tar", tar_bytes.clone());
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().unwrap();
+    assert_eq!(v["state"], "done");
+    assert_eq!(v["summary"], demo_summary);
+    let cal = v["id"].as_str().unwrap().to_string();
+    let row: Value = c
+        .get(s.url(&format!("/v1/calibrations/{cal}")))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(row["state"], "done", "{row}");
+    assert_eq!(row["summary"], demo_summary);
+    // The files in place are byte-identical to the uploaded ones.
+    for (n, d) in &files {
+        let got = std::fs::read(s.data.join("calibrations").join(&cal).join(n)).unwrap();
+        assert!(got == *d, "{n} differs after import");
+    }
+
+    // 2. gzip-compressed, files at the top level.
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    std::io::Write::write_all(&mut gz, &raw_tar(&files)).unwrap();
+    let r = post_tar(&c, &s, "application/gzip", gz.finish().unwrap());
+    assert_eq!(r.status(), 201);
+
+    // 3. Multipart, one file field per profile file.
+    let mut form = multipart::Form::new();
+    for (n, d) in &files {
+        form = form.part(
+            "file",
+            multipart::Part::bytes(d.clone()).file_name(n.clone()),
+        );
+    }
+    let r = c
+        .post(s.url("/v1/calibrations:import"))
+        .multipart(form)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let list: Value = c
+        .get(s.url("/v1/calibrations"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(list["calibrations"].as_array().unwrap().len(), 3);
+
+    // The imported profile localises exactly like `ckm localize` with calib/demo.
+    let r = c
+        .post(s.url("/v1/jobs"))
+        .multipart(job_form(f, &cal))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let job = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        wait_done(&c, &s.url(&format!("/v1/jobs/{job}")))["state"],
+        "done"
+    );
+    let work = tempfile::tempdir().unwrap();
+    let cli_csv = work.path().join("cli.csv");
+    run_cli(&[
+        "localize",
+        f.movie_path().to_str().unwrap(),
+        "--calibration",
+        demo_dir().to_str().unwrap(),
+        "--out",
+        cli_csv.to_str().unwrap(),
+    ]);
+    let server_csv = c
+        .get(s.url(&format!("/v1/jobs/{job}/localizations")))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    let cli_text = std::fs::read_to_string(&cli_csv).unwrap();
+    assert!(cli_text.lines().count() > 5, "too few rows to compare");
+    assert_eq!(server_csv, cli_text);
+
+    // Plots: byte-identical to `ckm calibration plots`, cached in the profile directory.
+    let plots = work.path().join("plots");
+    run_cli(&[
+        "calibration",
+        "plots",
+        demo_dir().to_str().unwrap(),
+        "--out",
+        plots.to_str().unwrap(),
+    ]);
+    for name in [
+        "disparity_vs_z",
+        "z_residuals",
+        "lateral_shift",
+        "widths_vs_z",
+        "psf_focus",
+        "map_residuals",
+    ] {
+        let r = c
+            .get(s.url(&format!("/v1/calibrations/{cal}/plots/{name}.png")))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200, "{name}");
+        assert_eq!(r.headers()["content-type"], "image/png");
+        let png = r.bytes().unwrap();
+        let want = std::fs::read(plots.join(format!("{name}.png"))).unwrap();
+        assert!(
+            png.as_ref() == want.as_slice(),
+            "{name}.png differs from the CLI's"
+        );
+        let cached = s
+            .data
+            .join("calibrations")
+            .join(&cal)
+            .join("plots")
+            .join(format!("{name}.png"));
+        assert_eq!(std::fs::read(cached).unwrap(), want, "{name}: cache");
+    }
+    for (path, status) in [
+        (format!("/v1/calibrations/{cal}/plots/nope.png"), 404),
+        (format!("/v1/calibrations/{cal}/plots/psf_focus"), 404),
+        (
+            format!("/v1/calibrations/{cal}/plots/psf_focus.png.png"),
+            404,
+        ),
+        (
+            format!("/v1/calibrations/{cal}/plots/..%2Fprofile.json"),
+            404,
+        ),
+        (
+            format!("/v1/calibrations/{}/plots/psf_focus.png", uuid_like()),
+            404,
+        ),
+        (
+            "/v1/calibrations/not-a-uuid/plots/psf_focus.png".to_string(),
+            400,
+        ),
+    ] {
+        assert_problem(c.get(s.url(&path)).send().unwrap(), status, &path);
+    }
+
+    // Bad imports: each a problem+json 4xx, nothing left in tmp/ or calibrations/.
+    let mut schema = files.clone();
+    let pj = String::from_utf8(schema[0].1.clone()).unwrap();
+    schema[0].1 = pj
+        .replacen("\"ckm-calibration/1\"", "\"ckm-calibration/0\"", 1)
+        .into_bytes();
+    let mut broken_psf = files.clone();
+    broken_psf[1].1.truncate(300);
+    let mut symlink = tar::Builder::new(Vec::new());
+    for (n, d) in &files[1..] {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(d.len() as u64);
+        h.set_mode(0o644);
+        symlink.append_data(&mut h, n, d.as_slice()).unwrap();
+    }
+    let mut h = tar::Header::new_gnu();
+    h.set_entry_type(tar::EntryType::Symlink);
+    h.set_size(0);
+    symlink
+        .append_link(&mut h, "profile.json", "/etc/passwd")
+        .unwrap();
+    let symlink = symlink.into_inner().unwrap();
+    let mut huge = raw_tar(&files[..1]);
+    {
+        // A header that claims a 10 GB entry.
+        let mut h = tar::Header::new_old();
+        h.as_old_mut().name[..15].copy_from_slice(b"psf_stack_1.tif");
+        h.set_size(10_000_000_000);
+        h.set_mode(0o644);
+        h.set_cksum();
+        huge.truncate(huge.len() - 1024); // drop the end-of-archive blocks
+        huge.extend_from_slice(h.as_bytes());
+        huge.extend_from_slice(&[0u8; 4096]);
+    }
+    let mut dup = files.clone();
+    dup.push(files[6].clone());
+    let mut extra = files.clone();
+    extra.push(("notes.txt".into(), b"hello".to_vec()));
+    let cases: Vec<(&str, &str, Vec<u8>, u16, &str)> = vec![
+        (
+            "traversal",
+            "application/x-tar",
+            raw_tar(&with_prefix("../", &files)),
+            422,
+            "'..'",
+        ),
+        (
+            "traversal inside",
+            "application/x-tar",
+            raw_tar(&with_prefix("demo/../../", &files)),
+            422,
+            "'..'",
+        ),
+        (
+            "absolute",
+            "application/x-tar",
+            raw_tar(&with_prefix("/tmp/", &files)),
+            422,
+            "absolute",
+        ),
+        (
+            "two levels",
+            "application/x-tar",
+            raw_tar(&with_prefix("a/b/", &files)),
+            422,
+            "one directory",
+        ),
+        (
+            "symlink",
+            "application/x-tar",
+            symlink,
+            422,
+            "only regular files",
+        ),
+        (
+            "wrong schema",
+            "application/x-tar",
+            raw_tar(&schema),
+            422,
+            "ckm-calibration/0",
+        ),
+        (
+            "corrupt PSF TIFF",
+            "application/x-tar",
+            raw_tar(&broken_psf),
+            422,
+            "psf_focus_1.tif",
+        ),
+        (
+            "missing file",
+            "application/x-tar",
+            raw_tar(&files[..6]),
+            422,
+            "missing fiducials.csv",
+        ),
+        (
+            "duplicate",
+            "application/x-tar",
+            raw_tar(&dup),
+            422,
+            "appears twice",
+        ),
+        (
+            "unknown file",
+            "application/x-tar",
+            raw_tar(&extra),
+            422,
+            "notes.txt",
+        ),
+        (
+            "truncated",
+            "application/x-tar",
+            tar_bytes[..tar_bytes.len() / 2].to_vec(),
+            422,
+            "truncated",
+        ),
+        (
+            "truncated gzip",
+            "application/gzip",
+            {
+                let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+                std::io::Write::write_all(&mut gz, &tar_bytes).unwrap();
+                let g = gz.finish().unwrap();
+                g[..g.len() / 3].to_vec()
+            },
+            422,
+            "malformed tar",
+        ),
+        (
+            "oversized entry",
+            "application/x-tar",
+            huge,
+            413,
+            "10000000000 bytes",
+        ),
+        (
+            "not a tar",
+            "application/x-tar",
+            b"hello, this is not a tarball".repeat(40),
+            422,
+            "",
+        ),
+        (
+            "empty",
+            "application/x-tar",
+            Vec::new(),
+            422,
+            "no profile files",
+        ),
+        (
+            "wrong content type",
+            "text/plain",
+            raw_tar(&files[6..]),
+            415,
+            "text/plain",
+        ),
+    ];
+    for (case, ct, body, status, detail) in cases {
+        let r = post_tar(&c, &s, ct, body);
+        assert_eq!(r.status().as_u16(), status, "case {case}");
+        assert_eq!(
+            r.headers()["content-type"],
+            "application/problem+json",
+            "case {case}"
+        );
+        let v: Value = r.json().unwrap();
+        let d = v["detail"].as_str().unwrap_or("");
+        assert!(
+            d.contains(detail),
+            "case {case}: detail {d:?} lacks {detail:?}"
+        );
+    }
+    assert!(!s.data.parent().unwrap().join("tmp/profile.json").exists());
+    assert!(!s.data.parent().unwrap().join("profile.json").exists());
+    let left: Vec<_> = std::fs::read_dir(s.data.join("tmp")).unwrap().collect();
+    assert!(left.is_empty(), "tmp/ not cleaned: {left:?}");
+    let dirs = std::fs::read_dir(s.data.join("calibrations"))
+        .unwrap()
+        .count();
+    assert_eq!(dirs, 3, "only the three good imports are in calibrations/");
+    let mut form = multipart::Form::new();
+    for (n, d) in &files {
+        form = form.part(
+            "file",
+            multipart::Part::bytes(d.clone()).file_name(format!("x{n}")),
+        );
+    }
+    let r = c
+        .post(s.url("/v1/calibrations:import"))
+        .multipart(form)
+        .send()
+        .unwrap();
+    assert_problem(r, 422, "multipart with unknown file names");
+    assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
+}
+
+/// Send the head of a POST (declaring `len` body bytes) and `sent` body bytes, then stall; returns the
+/// status line's code and the seconds until the response.
+fn stalled_post(port: u16, path: &str, ct: &str, len: usize, sent: &[u8]) -> (u16, f64) {
+    use std::io::Write;
+    let mut sock = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    write!(
+        sock,
+        "POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {len}\r\n\r\n"
+    )
+    .unwrap();
+    sock.write_all(sent).unwrap();
+    let t0 = Instant::now();
+    let mut buf = [0u8; 512];
+    let n = sock.read(&mut buf).unwrap_or(0);
+    let head = String::from_utf8_lossy(&buf[..n]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    (status, t0.elapsed().as_secs_f64())
+}
+
+#[test]
+fn stalled_clients_get_408_but_slow_steady_uploads_are_not_cut() {
+    let f = fixtures();
+    let s = Server::start(&["--workers", "1", "--request-timeout-s", "0.6"]);
+    let c = client();
+    // A JSON request whose body never comes.
+    let (st, t) = stalled_post(s.port, "/v1/sessions", "application/json", 100, b"{\"calib");
+    assert_eq!(st, 408, "stalled JSON body");
+    assert!((0.5..5.0).contains(&t), "408 after {t:.2} s");
+    // An upload that stalls midway.
+    let (st, t) = stalled_post(
+        s.port,
+        "/v1/jobs",
+        "multipart/form-data; boundary=XyZ",
+        100_000,
+        b"--XyZ\r\nContent-Disposition: form-data; name=\"frames\"; filename=\"m.tif\"\r\n\r\nII*\0",
+    );
+    assert_eq!(st, 408, "stalled upload");
+    assert!((0.5..5.0).contains(&t), "408 after {t:.2} s");
+    // A slow but steady upload taking longer than the timeout (1.5 MB in 12 pieces over ~2 s) succeeds.
+    let tar = raw_tar(&demo_files());
+    let pieces: Vec<Vec<u8>> = tar.chunks(tar.len() / 12 + 1).map(|c| c.to_vec()).collect();
+    let stream = futures_free_body(pieces, Duration::from_millis(170));
+    let t0 = Instant::now();
+    let r = c
+        .post(s.url("/v1/calibrations:import"))
+        .header("content-type", "application/x-tar")
+        .body(reqwest::blocking::Body::new(stream))
+        .send()
+        .unwrap();
+    assert!(t0.elapsed() > Duration::from_millis(1200));
+    assert_eq!(r.status(), 201);
+    let cal = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // A non-upload request that cannot be answered in time (its worker is busy calibrating) → 408.
+    for _ in 0..2 {
+        let r = c
+            .post(s.url("/v1/calibrations"))
+            .multipart(calibration_form(f))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 202);
+    }
+    let r = c
+        .get(s.url(&format!("/v1/calibrations/{cal}/plots/psf_focus.png")))
+        .send()
+        .unwrap();
+    assert_problem(r, 408, "plot while the only worker is busy");
+    assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
+}
+
+/// A blocking reader that yields `pieces` with a pause before each (a slow client).
+fn futures_free_body(pieces: Vec<Vec<u8>>, pause: Duration) -> impl Read + Send + 'static {
+    struct Slow {
+        pieces: std::collections::VecDeque<Vec<u8>>,
+        cur: std::io::Cursor<Vec<u8>>,
+        pause: Duration,
+    }
+    impl Read for Slow {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            loop {
+                let n = self.cur.read(buf)?;
+                if n > 0 {
+                    return Ok(n);
+                }
+                match self.pieces.pop_front() {
+                    Some(p) => {
+                        std::thread::sleep(self.pause);
+                        self.cur = std::io::Cursor::new(p);
+                    }
+                    None => return Ok(0),
+                }
+            }
+        }
+    }
+    Slow {
+        pieces: pieces.into(),
+        cur: std::io::Cursor::new(Vec::new()),
+        pause,
+    }
 }

@@ -185,6 +185,26 @@ impl Db {
         })
     }
 
+    /// Insert a calibration that is already `done` (an imported profile, in place) with its summary JSON.
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn insert_done_calibration(
+        &self,
+        id: &str,
+        source_name: Option<&str>,
+        summary: &str,
+    ) -> Result<(), ApiError> {
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO calibrations (id, state, created_unix_s, source_name, summary) \
+                 VALUES (?1, 'done', ?2, ?3, ?4)",
+                params![id, now(), source_name, summary],
+            )
+            .map(drop)
+        })
+    }
+
     /// Set a calibration's state (and error, summary).
     ///
     /// # Errors

@@ -35,7 +35,9 @@
 
 pub mod db;
 pub mod error;
+pub mod import;
 mod jobs;
+mod plots;
 mod routes;
 mod tables;
 
@@ -56,6 +58,7 @@ use crate::profile::Profile;
 use crate::tiff_io::ReadLimits;
 
 pub use error::{ApiError, ApiResult};
+pub use routes::decode_frame_batch;
 
 /// Every route of the API as (HTTP method, axum path); the router is built from this list and the OpenAPI
 /// document must list exactly these.
@@ -65,7 +68,9 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("GET", "/v1/calibrations"),
     ("POST", "/v1/calibrations"),
     ("GET", "/v1/calibrations/{id}"),
+    ("POST", "/v1/calibrations:import"),
     ("DELETE", "/v1/calibrations/{id}"),
+    ("GET", "/v1/calibrations/{id}/plots/{file}"),
     ("GET", "/v1/jobs"),
     ("POST", "/v1/jobs"),
     ("GET", "/v1/jobs/{id}"),
@@ -94,7 +99,8 @@ pub struct Config {
     pub token: Option<String>,
     /// Frame size and count limits for uploaded TIFFs and raw frames.
     pub limits: ReadLimits,
-    /// Timeout of requests that do not upload (s).
+    /// Request timeout: idle time allowed while reading a body, and, on routes that do not upload, the
+    /// whole time until the response head ([`is_upload`]).
     pub request_timeout: Duration,
 }
 
@@ -264,6 +270,76 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
     next.run(req).await
 }
 
+/// Routes whose body is an upload of unbounded length: they get an idle timeout on the body (no bytes for
+/// `request_timeout` → 408) instead of a timeout on the whole request.
+pub fn is_upload(method: &str, path: &str) -> bool {
+    method == "POST"
+        && matches!(
+            path,
+            "/v1/calibrations"
+                | "/v1/calibrations:import"
+                | "/v1/jobs"
+                | "/v1/sessions/{id}/frames"
+        )
+}
+
+#[derive(Clone, Copy)]
+struct TimeoutCfg {
+    timeout: Duration,
+    upload: bool,
+}
+
+fn timeout_error(t: Duration, what: &str) -> Response {
+    ApiError::RequestTimeout(format!(
+        "{what} within the request timeout of {:.1} s",
+        t.as_secs_f64()
+    ))
+    .into_response()
+}
+
+/// Request timeouts. Every request body gets an idle timeout: when the client sends nothing for
+/// `timeout` while the handler waits for data, the body fails and the response is 408. Non-upload routes
+/// also get a timeout on the whole exchange up to the response head (408); a streamed response body (a
+/// large table) is not cut.
+async fn timeouts(State(t): State<TimeoutCfg>, req: Request, next: Next) -> Response {
+    use futures_util::StreamExt;
+    let stalled = Arc::new(AtomicBool::new(false));
+    let (parts, body) = req.into_parts();
+    let flag = stalled.clone();
+    let d = t.timeout;
+    let stream = futures_util::stream::unfold(Some(body.into_data_stream()), move |s| {
+        let flag = flag.clone();
+        async move {
+            let mut s = s?;
+            match tokio::time::timeout(d, s.next()).await {
+                Ok(Some(item)) => Some((item, Some(s))),
+                Ok(None) => None,
+                Err(_) => {
+                    flag.store(true, Ordering::SeqCst);
+                    let e = std::io::Error::new(
+                        std::io::ErrorKind::TimedOut,
+                        "the client sent no data within the request timeout",
+                    );
+                    Some((Err(axum::Error::new(e)), None))
+                }
+            }
+        }
+    });
+    let req = Request::from_parts(parts, axum::body::Body::from_stream(stream));
+    let resp = if t.upload {
+        next.run(req).await
+    } else {
+        match tokio::time::timeout(t.timeout, next.run(req)).await {
+            Ok(r) => r,
+            Err(_) => return timeout_error(t.timeout, "the request was not completed"),
+        }
+    };
+    if stalled.load(Ordering::SeqCst) {
+        return timeout_error(t.timeout, "the client sent no data");
+    }
+    resp
+}
+
 pub(crate) fn too_large(limit: usize) -> ApiError {
     ApiError::PayloadTooLarge(format!(
         "the request body exceeds the server's limit of {} MiB",
@@ -277,7 +353,14 @@ pub fn app(state: AppState) -> Router {
     let mut r: Router<AppState> = Router::new();
     for &(m, p) in ROUTES {
         if let Some(h) = routes::handler(m, p) {
-            r = r.route(p, h);
+            let t = TimeoutCfg {
+                timeout: state.cfg.request_timeout,
+                upload: is_upload(m, p),
+            };
+            r = r.route(
+                p,
+                h.layer(axum::middleware::from_fn_with_state(t, timeouts)),
+            );
         }
     }
     let limit = state.cfg.max_upload_bytes;

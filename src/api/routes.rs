@@ -35,7 +35,9 @@ pub(crate) fn handler(method: &str, path: &str) -> Option<MethodRouter<AppState>
         ("GET", "/v1/calibrations") => get(list_calibrations),
         ("POST", "/v1/calibrations") => post(post_calibration),
         ("GET", "/v1/calibrations/{id}") => get(get_calibration),
+        ("POST", "/v1/calibrations:import") => post(super::import::import_calibration),
         ("DELETE", "/v1/calibrations/{id}") => delete(delete_calibration),
+        ("GET", "/v1/calibrations/{id}/plots/{file}") => get(super::plots::calibration_plot),
         ("GET", "/v1/jobs") => get(list_jobs),
         ("POST", "/v1/jobs") => post(post_job),
         ("GET", "/v1/jobs/{id}") => get(get_job),
@@ -108,14 +110,14 @@ async fn metrics(State(st): State<AppState>) -> ApiResult<Response> {
 // ---------------------------------------------------------------------------------------------------------
 // Multipart helpers
 
-fn mp_rejection(e: MultipartRejection) -> ApiError {
+pub(crate) fn mp_rejection(e: MultipartRejection) -> ApiError {
     ApiError::UnsupportedMediaType(format!(
         "expected a multipart/form-data body: {}",
         e.body_text()
     ))
 }
 
-fn mp_err(e: MultipartError, limit: usize) -> ApiError {
+pub(crate) fn mp_err(e: MultipartError, limit: usize) -> ApiError {
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
         too_large(limit)
     } else {
@@ -133,7 +135,7 @@ async fn field_text(f: Field<'_>, limit: usize) -> ApiResult<String> {
 }
 
 /// Stream a file field to `path` chunk by chunk (never whole in memory); returns the bytes written.
-async fn save_field(mut f: Field<'_>, path: &Path, limit: usize) -> ApiResult<u64> {
+pub(crate) async fn save_field(mut f: Field<'_>, path: &Path, limit: usize) -> ApiResult<u64> {
     let mut file = tokio::fs::File::create(path).await?;
     let mut n = 0u64;
     while let Some(chunk) = f.chunk().await.map_err(|e| mp_err(e, limit))? {
@@ -578,7 +580,7 @@ fn table_format(s: Option<&str>) -> ApiResult<TableFormat> {
     }
 }
 
-fn query<T: serde::de::DeserializeOwned>(
+pub(crate) fn query<T: serde::de::DeserializeOwned>(
     q: Result<Query<T>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult<T> {
     q.map(|Query(t)| t)
@@ -727,7 +729,7 @@ impl TryFrom<SessionOptions> for LocalizeParams {
     }
 }
 
-fn content_type(h: &HeaderMap) -> String {
+pub(crate) fn content_type(h: &HeaderMap) -> String {
     h.get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .map(|v| {
@@ -824,7 +826,7 @@ struct RawQuery {
     count: Option<String>,
 }
 
-fn dim(name: &str, v: &Option<String>) -> ApiResult<Option<usize>> {
+fn dim(name: &str, v: Option<&str>) -> ApiResult<Option<usize>> {
     match v {
         None => Ok(None),
         Some(t) => t.trim().parse::<usize>().map(Some).map_err(|_| {
@@ -833,11 +835,17 @@ fn dim(name: &str, v: &Option<String>) -> ApiResult<Option<usize>> {
     }
 }
 
-/// Decode a batch body into frames (ADU): TIFF (`image/tiff`) or raw little-endian u16
-/// (`application/octet-stream` with `width`, `height`, optional `count`).
-fn decode_frames(
+/// Decode a session batch body into frames (ADU): TIFF (`ct` = `image/tiff`) or raw little-endian u16
+/// (`application/octet-stream`, with the `width`, `height` and optional `count` query values as given).
+///
+/// # Errors
+/// 415 for another content type, 400 for unparsable query values, 422 for a body that does not decode or
+/// breaks `limits`.
+pub fn decode_frame_batch(
     ct: &str,
-    q: &RawQuery,
+    width: Option<&str>,
+    height: Option<&str>,
+    count: Option<&str>,
     body: &[u8],
     limits: crate::tiff_io::ReadLimits,
 ) -> ApiResult<Vec<Array2<f32>>> {
@@ -860,7 +868,7 @@ fn decode_frames(
             Ok(out)
         }
         "application/octet-stream" => {
-            let (Some(w), Some(h)) = (dim("width", &q.width)?, dim("height", &q.height)?) else {
+            let (Some(w), Some(h)) = (dim("width", width)?, dim("height", height)?) else {
                 return Err(ApiError::BadRequest(
                     "raw frames need ?width=&height= (px) and optionally &count=".into(),
                 ));
@@ -871,7 +879,10 @@ fn decode_frames(
                     limits.max_width, limits.max_height
                 )));
             }
-            let frame_bytes = w * h * 2;
+            let frame_bytes = w
+                .checked_mul(h)
+                .and_then(|n| n.checked_mul(2))
+                .ok_or_else(|| ApiError::Unprocessable("frame size overflows".into()))?;
             if body.is_empty() || !body.len().is_multiple_of(frame_bytes) {
                 return Err(ApiError::Unprocessable(format!(
                     "body is {} bytes, not a whole number (≥ 1) of {w}×{h} u16 frames ({frame_bytes} bytes each)",
@@ -879,7 +890,7 @@ fn decode_frames(
                 )));
             }
             let n = body.len() / frame_bytes;
-            if let Some(c) = dim("count", &q.count)? {
+            if let Some(c) = dim("count", count)? {
                 if c != n {
                     return Err(ApiError::Unprocessable(format!(
                         "count={c} but the body holds {n} frames of {w}×{h} px"
@@ -895,11 +906,10 @@ fn decode_frames(
             Ok(body
                 .chunks_exact(frame_bytes)
                 .map(|c| {
-                    let v: Vec<f32> = c
-                        .chunks_exact(2)
-                        .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]])))
-                        .collect();
-                    Array2::from_shape_vec((h, w), v).unwrap_or_else(|_| Array2::zeros((h, w)))
+                    Array2::from_shape_fn((h, w), |(r, col)| {
+                        let i = 2 * (r * w + col);
+                        f32::from(u16::from_le_bytes([c[i], c[i + 1]]))
+                    })
                 })
                 .collect())
         }
@@ -910,6 +920,22 @@ fn decode_frames(
             "Content-Type {other} is not accepted: use image/tiff or application/octet-stream"
         ))),
     }
+}
+
+fn decode_frames(
+    ct: &str,
+    q: &RawQuery,
+    body: &[u8],
+    limits: crate::tiff_io::ReadLimits,
+) -> ApiResult<Vec<Array2<f32>>> {
+    decode_frame_batch(
+        ct,
+        q.width.as_deref(),
+        q.height.as_deref(),
+        q.count.as_deref(),
+        body,
+        limits,
+    )
 }
 
 fn wants_ndjson(h: &HeaderMap) -> bool {
@@ -1034,7 +1060,7 @@ async fn session_localizations(
 ) -> ApiResult<Response> {
     let (id, session) = open_session(&st, &id)?;
     let q = query(q)?;
-    let since = dim("since_frame", &q.since_frame)?.unwrap_or(0);
+    let since = dim("since_frame", q.since_frame.as_deref())?.unwrap_or(0);
     let format = table_format(q.format.as_deref().or(Some("json")))?;
     let out = tokio::task::spawn_blocking(move || -> ApiResult<Vec<u8>> {
         let s = session.lock().map_err(poison)?;

@@ -33,6 +33,10 @@ pub struct ServeArgs {
     /// Largest number of frames accepted in one upload or session.
     #[arg(long, default_value_t = 1_000_000)]
     pub max_frames: usize,
+    /// Request timeout (s): a request body may stall this long; requests that do not upload must be answered
+    /// (response head) within it, else 408. Streamed result downloads are not cut.
+    #[arg(long, default_value_t = 60.0)]
+    pub request_timeout_s: f64,
     /// Log as JSON lines instead of text (filter with RUST_LOG, default `info`).
     #[arg(long)]
     pub log_json: bool,
@@ -68,6 +72,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if a.max_upload_mb == 0 {
         bail!("--max-upload-mb must be ≥ 1");
     }
+    if !(a.request_timeout_s.is_finite()
+        && a.request_timeout_s > 0.0
+        && a.request_timeout_s <= 86_400.0)
+    {
+        bail!("--request-timeout-s must be in (0, 86400] s");
+    }
     let workers = match a.workers {
         Some(0) => bail!("--workers must be ≥ 1"),
         Some(w) => w,
@@ -83,6 +93,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
     cfg.limits.max_width = a.max_frame_px;
     cfg.limits.max_height = a.max_frame_px;
     cfg.limits.max_frames = a.max_frames;
+    cfg.request_timeout = std::time::Duration::from_secs_f64(a.request_timeout_s);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
