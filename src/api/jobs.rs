@@ -18,11 +18,12 @@ use crate::setup::Setup;
 use crate::table::{CsvWriter, Localization};
 use crate::tiff_io::{FrameReader, FrameSource};
 
-/// A live session: the localiser, its buffers and the table so far.
+/// A live session: the localiser, its buffers (one per rayon thread) and the table so far.
 /// (crate-internal)
 pub struct Session {
     pub(crate) loc: Localizer,
-    pub(crate) scratch: LocalizeScratch,
+    /// One scratch per rayon thread that has worked on this session (frames of a batch run in parallel).
+    pub(crate) scratch: Vec<std::sync::Mutex<LocalizeScratch>>,
     pub(crate) rows: Vec<Localization>,
     pub(crate) frames: u32,
     pub(crate) calibration_id: Uuid,

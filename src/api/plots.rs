@@ -75,7 +75,15 @@ fn render_and_cache(
     let figs = calibration_figures(&profile, &rows, DEFAULT_SIZE_PX.0, DEFAULT_SIZE_PX.1)
         .map_err(ApiError::internal)?;
     let plots = dir.join("plots");
-    std::fs::create_dir_all(&plots)?;
+    // Not `create_dir_all`: a calibration deleted meanwhile must not be re-created.
+    match std::fs::create_dir(&plots) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ApiError::NotFound(format!("calibration {id} was deleted")))
+        }
+        Err(e) => return Err(e.into()),
+    }
     let mut out = None;
     for (n, img) in &figs.images {
         let bytes = crate::plot::encode_png(img).map_err(ApiError::internal)?;

@@ -13,6 +13,7 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post, MethodRouter};
 use ndarray::Array2;
+use rayon::prelude::*;
 use serde::Deserialize;
 use serde_json::json;
 use tokio::io::AsyncWriteExt;
@@ -776,7 +777,7 @@ async fn post_session(
         let profile = st2.profile(&cal)?;
         let loc =
             Localizer::new(&profile, &p2).map_err(|e| ApiError::Unprocessable(e.to_string()))?;
-        let scratch = loc.scratch().map_err(ApiError::internal)?;
+        let scratch = vec![Mutex::new(loc.scratch().map_err(ApiError::internal)?)];
         Ok(Session {
             loc,
             scratch,
@@ -992,10 +993,26 @@ async fn post_frames(
             ));
         }
         let first = s.frames;
+        // Frames of a batch in parallel on the rayon pool (like `ckm localize`), each thread with its
+        // own scratch, kept in the session for the next batch; results in frame order.
+        let want = rayon::current_num_threads().max(1).min(frames.len());
+        while s.scratch.len() < want {
+            s.scratch
+                .push(Mutex::new(s.loc.scratch().map_err(ApiError::internal)?));
+        }
+        let (loc, pool) = (&s.loc, &s.scratch);
+        let per_frame: Vec<ApiResult<Vec<crate::table::Localization>>> = frames
+            .par_iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let slot = rayon::current_thread_index().unwrap_or(0) % pool.len();
+                let mut sc = pool[slot].lock().map_err(poison)?;
+                Ok(loc.frame(first + k as u32, f.view(), &mut sc)?.locs)
+            })
+            .collect();
         let mut batch = Vec::new();
-        for (k, f) in frames.iter().enumerate() {
-            let r = s.loc.frame(first + k as u32, f.view(), &mut s.scratch)?;
-            batch.extend(r.locs);
+        for r in per_frame {
+            batch.extend(r?);
         }
         s.frames += frames.len() as u32;
         let first_id = s.rows.len() as u64 + 1;

@@ -231,7 +231,7 @@ pub fn calibration_figures(
     let (ulo, uhi) = p.z_table.z_range_nm;
 
     // Disparity versus z.
-    let dis = disparities(&p, &rows)?;
+    let dis = disparities(p, rows)?;
     let zd: Vec<(f64, f64)> = rows
         .iter()
         .zip(&dis.d_nm)
