@@ -231,6 +231,7 @@ fn localize_job(
                     return Err(LocalizeError::Sink(m));
                 }
             }
+            ctl.localizations.fetch_add(r.locs.len(), Ordering::Relaxed);
             st.metrics.frames.fetch_add(1, Ordering::Relaxed);
             st.metrics
                 .localizations

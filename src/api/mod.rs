@@ -124,6 +124,8 @@ impl Config {
 pub struct JobCtl {
     pub(crate) cancel: AtomicBool,
     pub(crate) frames_done: AtomicUsize,
+    /// Localisations written so far (while running).
+    pub(crate) localizations: AtomicUsize,
 }
 
 /// Prometheus counters (frames, localisations, requests, busy workers).

@@ -501,6 +501,7 @@ fn job_json(st: &AppState, mut row: super::db::JobRow) -> ApiResult<serde_json::
     if row.state == state::RUNNING {
         if let Some(c) = st.jobs.lock().map_err(poison)?.get(&row.id) {
             row.frames_done = c.frames_done.load(Ordering::Relaxed) as i64;
+            row.localizations = c.localizations.load(Ordering::Relaxed) as i64;
         }
     }
     let mut v = serde_json::to_value(&row).map_err(ApiError::internal)?;
