@@ -128,6 +128,7 @@ paths:
                 threshold_sigma: {type: number, default: 6.0, description: detection threshold (robust sigma), finite, > 0}
                 pair_max_px: {type: number, default: 1.5, description: largest distance (px) from the disparity segment, finite, > 0}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
+                method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag, 8 = MLE failed)'}
                 frame_range: {type: string, example: '1:500', description: 'frames to process, 1-based inclusive A:B (either side may be empty)'}
       responses:
         '202':
@@ -228,6 +229,7 @@ paths:
                     threshold_sigma: {type: number}
                     pair_max_px: {type: number}
                     lateral: {type: string, enum: [weighted, average, reference]}
+                    method: {type: string, enum: [gaussian, spline-mle]}
       responses:
         '201':
           description: opened

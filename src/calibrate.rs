@@ -504,6 +504,33 @@ pub fn calibrate(
         progress(Stage::PsfStacks, c + 1, 2);
     }
 
+    // Spline PSF model of both channels (joint MLE), with the photon split measured on the beads: raw
+    // window sums of the same bead in both channels at the planes within ±1 µm of the nominal focus.
+    let spline = {
+        let mut sums = Vec::new();
+        for k in 0..np {
+            if (z[k] - z[k_f]).abs() > 1000.0 + 1e-9 {
+                continue;
+            }
+            let bg = [
+                detect::estimate_background_noise(chans[0][k].view()).0,
+                detect::estimate_background_noise(chans[1][k].view()).0,
+            ];
+            for i in 0..nbu {
+                if let (Some(a), Some(b)) = (fc[0][i][k], fc[1][i][k]) {
+                    sums.push((
+                        crate::spline::window_sum(&chans[0][k], a.x, a.y, 15, bg[0]),
+                        crate::spline::window_sum(&chans[1][k], b.x, b.y, 15, bg[1]),
+                    ));
+                }
+            }
+        }
+        let frac = crate::spline::channel_fraction_from_sums(&sums).unwrap_or(0.5);
+        crate::spline::SplineModel::build(&psf_stacks, &z, [origin, origin], frac)
+            .ok()
+            .map(std::sync::Arc::new)
+    };
+
     // 7. Channel map at the nominal focus from positions averaged over nearby planes.
     let avg_planes: Vec<usize> = (0..np)
         .filter(|&k| (z[k] - z[k_f]).abs() <= params.focus_average_nm + 1e-9)
@@ -905,6 +932,7 @@ pub fn calibrate(
         psf_stacks,
         plane_maps,
         fiducial_rows,
+        spline,
     })
 }
 

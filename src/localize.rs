@@ -19,7 +19,9 @@
 //!
 //! Status codes of the `status` column: 0 converged; 1 a fit hit the iteration limit; 5 disparity outside
 //! the calibrated range (z clamped to the range end); 6 emitter outside the channel map's triangulation
-//! (global affine used). Fits that failed (singular, out of window, invalid) produce no row; they are counted
+//! (global affine used); with `--method spline-mle` also 7 the joint MLE's goodness-of-fit flag (the spline
+//! PSF does not explain the data: overlapping emitters, artefacts) and 8 the joint MLE failed (the Gaussian
+//! estimate is kept). Fits that failed (singular, out of window, invalid) produce no row; they are counted
 //! in [`FrameStats`].
 
 // Per-channel arrays ([0] = reference channel, [1] = second) are indexed together.
@@ -73,9 +75,24 @@ pub enum LateralMode {
     Reference,
 }
 
+/// Localisation method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LocalizeMethod {
+    /// Elliptical Gaussians on deconvolved frames, disparity → z tables (thesis; default).
+    #[default]
+    Gaussian,
+    /// The Gaussian estimate refined by the joint biplane Poisson MLE with the calibrated spline PSFs on
+    /// the raw frames ([`crate::mle`]).
+    SplineMle,
+}
+
 /// Options of localisation.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct LocalizeParams {
+    /// Method (default Gaussian).
+    #[serde(default)]
+    pub method: LocalizeMethod,
     /// Detection threshold on the deconvolved image (robust σ above background).
     pub threshold_sigma: f64,
     /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
@@ -106,6 +123,7 @@ pub struct LocalizeParams {
 impl Default for LocalizeParams {
     fn default() -> Self {
         Self {
+            method: LocalizeMethod::Gaussian,
             threshold_sigma: 6.0,
             pair_max_perp_px: 1.5,
             pair_margin_nm: 300.0,
@@ -240,6 +258,8 @@ pub struct Localizer {
     excess: f64,
     /// Read-noise variance (e⁻²).
     read_var_e2: f64,
+    /// The joint spline MLE (method `SplineMle`).
+    mle: Option<crate::mle::JointFitter<crate::mle::ProfileGeometry>>,
 }
 
 /// Largest value, over all calibration planes, of the deconvolved PSF relative to its peak, on a grid of
@@ -396,6 +416,7 @@ pub struct LocalizeScratch {
     cands: [Vec<Candidate>; 2],
     fitters: Vec<Fitter<EllipticalGaussian, 6>>,
     window: Vec<f32>,
+    mle: crate::mle::MleScratch,
 }
 
 /// One channel's fit of an emitter (px in its region).
@@ -462,7 +483,15 @@ impl Localizer {
                 profile.psf.nsr,
             )?,
         ];
+        let mle = match params.method {
+            LocalizeMethod::Gaussian => None,
+            LocalizeMethod::SplineMle => Some(
+                crate::mle::JointFitter::for_profile(profile, camera.em_excess_noise())
+                    .map_err(|e| LocalizeError::Profile(e.to_string()))?,
+            ),
+        };
         Ok(Self {
+            mle,
             ghost_envelope,
             profile: profile.clone(),
             params: params.clone(),
@@ -543,6 +572,7 @@ impl Localizer {
             cands: [Vec::new(), Vec::new()],
             fitters,
             window: Vec::with_capacity(self.fit_window * self.fit_window),
+            mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
         })
     }
 
@@ -642,10 +672,18 @@ impl Localizer {
             stats.fits_by_status[worst.code() as usize] += 1;
             let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
-            let l = self.assemble(frame, &f1, &f2, bkgstd);
+            let mut l = self.assemble(frame, &f1, &f2, bkgstd);
             if !self.shape_ok(l.z_nm, &f1, &f2) {
                 stats.rejected_shape += 1;
                 continue;
+            }
+            if let Some(m) = &self.mle {
+                let zoff = if self.params.z_relative_to_focus {
+                    self.focus_z
+                } else {
+                    0.0
+                };
+                m.refine(&mut l, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
             }
             if l.status == 5 {
                 stats.z_clamped += 1;

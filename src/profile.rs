@@ -8,7 +8,9 @@
 //! * `psf_stack_1.tif`, `psf_stack_2.tif` — the PSF of each channel at every calibration plane (32-bit float,
 //!   one page per plane, unit sum);
 //! * `plane_maps.json` — the piecewise-affine channel map of every plane (for the dense depth-map mode);
-//! * `fiducials.csv` — every bead position in every plane and channel.
+//! * `fiducials.csv` — every bead position in every plane and channel;
+//! * `psf_spline.json`, `psf_spline_1.tif`, `psf_spline_2.tif` — optional: the tricubic spline PSF of each
+//!   channel built from the stacks ([`crate::spline`]), for the spline-MLE method; built on load when absent.
 //!
 //! The directory is written to a temporary sibling and renamed into place, so a reader never sees half a profile.
 
@@ -234,6 +236,10 @@ pub struct Profile {
     /// Bead positions per plane (not in profile.json; `fiducials.csv`): (bead, plane, x1, y1, x2, y2) px.
     #[serde(skip)]
     pub fiducial_rows: Vec<(usize, usize, f64, f64, f64, f64)>,
+    /// Spline PSFs of both channels (not in profile.json; `psf_spline*`), `None` if the stacks cannot be
+    /// interpolated.
+    #[serde(skip)]
+    pub spline: Option<std::sync::Arc<crate::spline::SplineModel>>,
 }
 
 impl Profile {
@@ -308,6 +314,12 @@ impl Profile {
             csv += &format!("{b},{k},{z},{x1:.4},{y1:.4},{x2:.4},{y2:.4}\n");
         }
         w("fiducials.csv", csv.as_bytes())?;
+        if let Some(sp) = &self.spline {
+            sp.save(t).map_err(|e| ProfileError::Malformed {
+                path: t.join("psf_spline.json"),
+                problem: e.to_string(),
+            })?;
+        }
         // Move into place. An existing profile is moved aside first and removed after the rename.
         let kept = tmp.keep();
         let backup = parent.join(format!(".ckm-profile-old-{}", std::process::id()));
@@ -408,6 +420,24 @@ impl Profile {
         })?;
         // Validate the focus map now so that localisation does not fail later.
         prof.focus_map()?;
+        // The stored spline, else one built from the stacks (photon split unknown: even).
+        prof.spline = match crate::spline::SplineModel::load(dir) {
+            Ok(Some(s)) => Some(std::sync::Arc::new(s)),
+            Ok(None) => crate::spline::SplineModel::build(
+                &prof.psf_stacks,
+                &prof.z_nm,
+                prof.psf.origin_px,
+                0.5,
+            )
+            .ok()
+            .map(std::sync::Arc::new),
+            Err(e) => {
+                return Err(ProfileError::Malformed {
+                    path: dir.join("psf_spline.json"),
+                    problem: e.to_string(),
+                })
+            }
+        };
         Ok(prof)
     }
 }

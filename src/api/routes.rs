@@ -190,6 +190,16 @@ fn lateral(text: &str) -> ApiResult<LateralMode> {
     }
 }
 
+fn method(text: &str) -> ApiResult<crate::localize::LocalizeMethod> {
+    match text.trim() {
+        "gaussian" => Ok(crate::localize::LocalizeMethod::Gaussian),
+        "spline-mle" => Ok(crate::localize::LocalizeMethod::SplineMle),
+        t => Err(ApiError::BadRequest(format!(
+            "method: expected gaussian or spline-mle, got {t:?}"
+        ))),
+    }
+}
+
 /// Parse `A:B` (1-based inclusive, either side may be empty) into a 0-based half-open range.
 fn frame_range(name: &str, s: &str) -> ApiResult<(usize, usize)> {
     let bad = || {
@@ -429,11 +439,12 @@ async fn post_job(
             }
             "pair_max_px" => params.pair_max_perp_px = number(&name, &field_text(f, limit).await?)?,
             "lateral" => params.lateral = lateral(&field_text(f, limit).await?)?,
+            "method" => params.method = method(&field_text(f, limit).await?)?,
             "frame_range" => range = Some(frame_range(&name, &field_text(f, limit).await?)?),
             other => {
                 return Err(ApiError::BadRequest(format!(
                 "unknown field {other:?} (expected frames, calibration_id, z_relative_to_focus, \
-                     threshold_sigma, pair_max_px, lateral, frame_range)"
+                     threshold_sigma, pair_max_px, lateral, method, frame_range)"
             )))
             }
         }
@@ -700,6 +711,7 @@ struct SessionOptions {
     threshold_sigma: Option<f64>,
     pair_max_px: Option<f64>,
     lateral: Option<LateralMode>,
+    method: Option<crate::localize::LocalizeMethod>,
 }
 
 #[derive(Deserialize)]
@@ -719,6 +731,7 @@ impl TryFrom<SessionOptions> for LocalizeParams {
             threshold_sigma: o.threshold_sigma.unwrap_or(d.threshold_sigma),
             pair_max_perp_px: o.pair_max_px.unwrap_or(d.pair_max_perp_px),
             lateral: o.lateral.unwrap_or(d.lateral),
+            method: o.method.unwrap_or(d.method),
             ..d
         };
         p.validate()

@@ -17,6 +17,28 @@ use super::SetupArg;
 pub enum BenchCommand {
     /// PSF model: a 2-channel stack of N planes on an R×R-pixel window.
     Psf(PsfBench),
+    /// Joint biplane spline MLE: fits/s on spots simulated from a calibration's spline PSFs.
+    Mle(MleBench),
+}
+
+/// Options of `ckm bench mle`.
+#[derive(Args, Debug)]
+pub struct MleBench {
+    /// Calibration profile directory.
+    #[arg(long, value_name = "CALDIR")]
+    pub calibration: std::path::PathBuf,
+    /// Spots to fit.
+    #[arg(long, default_value_t = 20000)]
+    pub spots: usize,
+    /// Photons per spot (both channels).
+    #[arg(long, default_value_t = 4000.0)]
+    pub photons: f64,
+    /// Background per pixel per channel (e⁻).
+    #[arg(long, default_value_t = 5.0)]
+    pub background: f64,
+    /// Fit window side (px, odd).
+    #[arg(long, default_value_t = 17)]
+    pub window_px: usize,
 }
 
 /// Options of `ckm bench psf`.
@@ -39,7 +61,110 @@ pub struct PsfBench {
 pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Psf(a) => psf(a),
+        BenchCommand::Mle(a) => mle(a),
     }
+}
+
+fn mle(a: MleBench) -> Result<()> {
+    use ckm::mle::{JointFitter, JointWindows, MleOptions, ProfileGeometry};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Poisson};
+    let prof = ckm::profile::Profile::load(&a.calibration)?;
+    let model = prof
+        .spline
+        .clone()
+        .ok_or_else(|| anyhow::anyhow!("the profile has no spline PSF"))?;
+    let opts = MleOptions {
+        window_px: a.window_px,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, ProfileGeometry::new(&prof)?, opts)?;
+    let (zlo, zhi) = fitter.z_range();
+    let (w, h) = (prof.rects[0].width, prof.rects[0].height);
+    let side = a.window_px;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut s = fitter.scratch();
+    let mut mu: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    // Spots near the field centre, z uniform over the model's range (500 nm from the ends).
+    let mut spots = Vec::with_capacity(a.spots);
+    for i in 0..a.spots {
+        let f = i as f64 / a.spots.max(1) as f64;
+        let z = zlo
+            + 500.0
+            + (zhi - zlo - 1000.0) * ((i * 7919) % a.spots.max(1)) as f64 / a.spots as f64;
+        let (x, y) = (0.5 * w as f64 + 3.0 * f, 0.5 * h as f64 - 2.0 * f);
+        let corner = [
+            fitter
+                .window_corner(0, x, y, z, w, h)
+                .ok_or_else(|| anyhow::anyhow!("window"))?,
+            fitter
+                .window_corner(1, x, y, z, w, h)
+                .ok_or_else(|| anyhow::anyhow!("window"))?,
+        ];
+        let p = [x, y, z, a.photons, a.background, a.background];
+        fitter.expected(&p, corner, side, &mut mu, &mut s);
+        let data: Vec<Vec<f32>> = mu
+            .iter()
+            .map(|m| {
+                m.iter()
+                    .map(|&v| {
+                        if v > 0.0 {
+                            Poisson::new(v).map_or(0.0, |d| d.sample(&mut rng)) as f32
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        // Start as the Gaussian pipeline would: 0.2 px, 100 nm off.
+        spots.push((data, corner, (x + 0.2, y - 0.2, z + 100.0), z));
+    }
+    let fit_all = |threads: usize| -> Result<(f64, usize, f64)> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        let t = Instant::now();
+        let res: Vec<(bool, f64)> = pool.install(|| {
+            spots
+                .par_iter()
+                .map_init(
+                    || fitter.scratch(),
+                    |s, (d, corner, start, z)| {
+                        let win = JointWindows {
+                            data: [&d[0], &d[1]],
+                            var_map: [None, None],
+                            var_e2: [0.0, 0.0],
+                            corner: *corner,
+                            side,
+                        };
+                        let f = fitter.fit(&win, *start, s);
+                        (f.status == ckm::fit::FitStatus::Converged, f.params[2] - z)
+                    },
+                )
+                .collect()
+        });
+        let dt = t.elapsed().as_secs_f64();
+        let ok = res.iter().filter(|r| r.0).count();
+        let rms = (res.iter().map(|r| r.1 * r.1).sum::<f64>() / res.len().max(1) as f64).sqrt();
+        Ok((res.len() as f64 / dt, ok, rms))
+    };
+    let one = fit_all(1)?;
+    let all = fit_all(rayon::current_num_threads())?;
+    println!(
+        "joint spline MLE, 2×{side}×{side} px windows, {} photons, background {} e⁻/px, z {:.0}…{:.0} nm:",
+        a.photons, a.background, zlo + 500.0, zhi - 500.0
+    );
+    println!(
+        "  1 thread: {:.0} fits/s; {} threads: {:.0} fits/s; converged {}/{}; rms z error {:.1} nm",
+        one.0,
+        rayon::current_num_threads(),
+        all.0,
+        all.1,
+        a.spots,
+        all.2
+    );
+    Ok(())
 }
 
 fn psf(a: PsfBench) -> Result<()> {

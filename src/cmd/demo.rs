@@ -118,6 +118,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         max_width_ratio: 1.6,
         ghost_margin: 1.5,
         min_variance_e2: 1.0,
+        method: super::localize::MethodArg::Gaussian,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

@@ -8,7 +8,8 @@ use clap::{Args, ValueEnum};
 use serde_json::json;
 
 use ckm::localize::{
-    run, FrameResult, LateralMode, LocalizeError, LocalizeParams, Localizer, RunStats,
+    run, FrameResult, LateralMode, LocalizeError, LocalizeMethod, LocalizeParams, Localizer,
+    RunStats,
 };
 use ckm::profile::Profile;
 use ckm::table::{CsvWriter, LocTable, Localization, TableFormat};
@@ -36,6 +37,16 @@ pub enum LateralArg {
     Average,
     /// Reference channel only.
     Reference,
+}
+
+/// Localisation method.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MethodArg {
+    /// Elliptical Gaussians on deconvolved frames, disparity → z tables (thesis).
+    Gaussian,
+    /// The Gaussian estimate refined by the joint biplane Poisson MLE with the calibrated spline PSFs on the
+    /// raw frames (status 7 = goodness-of-fit flag, 8 = MLE failed, Gaussian row kept).
+    SplineMle,
 }
 
 /// Options of `ckm localize`.
@@ -71,6 +82,9 @@ pub struct LocalizeArgs {
     /// Lateral combination of the two channels.
     #[arg(long, value_enum, default_value_t = LateralArg::Weighted)]
     pub lateral: LateralArg,
+    /// Localisation method.
+    #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
+    pub method: MethodArg,
     /// Reject pairs whose fitted widths differ from the calibrated widths at their z by more than this
     /// factor (either way): overlapping emitters and artefacts.
     #[arg(long, default_value_t = 1.6, value_parser = finite)]
@@ -269,6 +283,10 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         max_width_ratio: a.max_width_ratio,
         ghost_margin: a.ghost_margin,
         min_variance_e2: a.min_variance_e2,
+        method: match a.method {
+            MethodArg::Gaussian => LocalizeMethod::Gaussian,
+            MethodArg::SplineMle => LocalizeMethod::SplineMle,
+        },
         ..LocalizeParams::default()
     };
     let loc = Localizer::new(&profile, &params)?;

@@ -1,0 +1,906 @@
+//! Joint biplane maximum-likelihood localisation with the calibrated spline PSFs on the raw photoelectron
+//! frames (no deconvolution) — the thesis' future work (§5), in the style of SMAP / Gpufit.
+//!
+//! # Model
+//! Parameters `θ = [x, y, z, N, b₁, b₂]`: the reference position (px, channel-1 region, cubic translation
+//! removed as CONVENTIONS.md defines the reported x, y), depth (nm, calibration axial coordinates), photons in
+//! both channels' PSF windows (e⁻) and each channel's background (e⁻/px). Channel `c` sees the emitter at the
+//! image centre `p_c(x, y, z)` given by a [`ChannelGeometry`]; for a calibration profile
+//! ([`ProfileGeometry`]) `p₁ = (x, y) + s₁(z)` and `p₂ = F((x, y) + s₁(z_f)) + s₂(z) − s₂(z_f)` with `s_c` the
+//! lateral tables, `F` the piecewise-affine channel map at the focus plane `z_f` (its local Jacobian gives
+//! ∂p₂/∂(x, y)). Pixel `i` of channel `c` has expectation
+//! `μᵢ = N·f_c·P_c(pixelᵢ − p_c, z) + b_c` with `P_c` the channel's [`crate::spline::SplinePsf`],
+//! `f₁ = f`, `f₂ = 1 − f` the calibrated photon split.
+//!
+//! # Likelihood
+//! Poisson, with the sCMOS read-noise approximation of Huang et al. (2013): pixel variance `vᵢ` (e⁻²,
+//! `var/gain²`) is added to data and model, `d'ᵢ = max(dᵢ + vᵢ, 0)`, `μ'ᵢ = μᵢ + vᵢ`, and
+//! `−ln L = Σ μ'ᵢ − d'ᵢ ln μ'ᵢ + ln Γ(d'ᵢ + 1)`. With EM gain the counts are divided by the excess-noise
+//! factor `F²` (Poisson in `d'/F²`), which scales the log-likelihood and the Fisher information by `1/F²`.
+//!
+//! # Fit
+//! Levenberg–Marquardt with the Fisher information as the Hessian (Fisher scoring, as Gpufit's MLE):
+//! `g = Σ (1 − d'/μ') ∂μ`, `H = Σ ∂μ ∂μᵀ/μ'`, step `(H + λ·diag H) δ = −g`, `λ ÷ 10` on an accepted step and
+//! `× 10` on a rejected one; steps are limited to 1 px laterally and 250 nm in z; z is clamped to the spline's
+//! range, `N ≥ 1`, `b ≥ 1e-6`. Converged when an accepted step lowers `−ln L` by less than
+//! `tolerance` (absolute, log-likelihood units). The reported uncertainties are the CRLB `√diag(H⁻¹)` at the
+//! fitted parameters. Photons and backgrounds are first solved linearly at the starting position; if the fit
+//! from the caller's start does not converge, a coarse search over z (channel-1 image fixed) restarts it.
+//!
+//! # Goodness of fit
+//! The deviance `D = 2 Σ [μ' − d' + d' ln(d'/μ')]` is compared with its expectation under the fitted model
+//! (`Σ E[Dᵢ] − 6`, per-pixel Poisson expectations and variances from a table):
+//! `gof_z = (D − E[D]) / √Var[D]`; overlapping emitters or a wrong PSF push it up.
+
+// Per-channel arrays ([0] = reference channel, [1] = second) are indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use std::sync::{Arc, OnceLock};
+
+use nalgebra::{Matrix6, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::fit::FitStatus;
+use crate::profile::Profile;
+use crate::register::PiecewiseAffine;
+use crate::spline::{PsfWindow, SplineModel, SplineScratch};
+use crate::zcal::LateralTable;
+
+/// Number of fitted parameters (`[x, y, z, N, b₁, b₂]`).
+pub const N_PARAMS: usize = 6;
+
+/// Errors of the joint MLE set-up (bad spots are a per-fit [`FitStatus`], not errors).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum MleError {
+    /// An option is out of range.
+    #[error("spline MLE: {0}")]
+    Options(String),
+    /// The calibration cannot be used.
+    #[error("spline MLE calibration: {0}")]
+    Profile(String),
+}
+
+/// Where an emitter's image sits in each channel.
+pub trait ChannelGeometry: Send + Sync {
+    /// Image centres `p_c` (px, in channel c's region, first pixel centre 0.5) of an emitter at reference
+    /// position `(x, y)` px and depth `z` nm, with their Jacobians `[[∂px/∂x, ∂px/∂y, ∂px/∂z],
+    /// [∂py/∂x, ∂py/∂y, ∂py/∂z]]` (z derivatives per nm).
+    fn centres(&self, x: f64, y: f64, z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2];
+}
+
+/// The geometry of a calibration profile: lateral tables and the piecewise-affine focus map.
+#[derive(Debug, Clone)]
+pub struct ProfileGeometry {
+    pixel_nm: f64,
+    lateral: [LateralTable; 2],
+    map: PiecewiseAffine,
+    s1f: (f64, f64),
+    s2f: (f64, f64),
+}
+
+impl ProfileGeometry {
+    /// From a profile (its focus map, lateral tables, focus plane).
+    ///
+    /// # Errors
+    /// Malformed map.
+    pub fn new(profile: &Profile) -> Result<Self, MleError> {
+        let map = profile
+            .focus_map()
+            .map_err(|e| MleError::Profile(e.to_string()))?;
+        let zf = profile
+            .z_nm
+            .get(profile.maps.focus_plane)
+            .copied()
+            .ok_or_else(|| MleError::Profile("focus plane outside the z axis".into()))?;
+        let lateral = profile.lateral.clone();
+        let s1f = lateral[0].shift_px(zf);
+        let s2f = lateral[1].shift_px(zf);
+        Ok(Self {
+            pixel_nm: profile.setup.pixel_size_nm,
+            lateral,
+            map,
+            s1f,
+            s2f,
+        })
+    }
+}
+
+impl ChannelGeometry for ProfileGeometry {
+    fn centres(&self, x: f64, y: f64, z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2] {
+        let (l1, l2) = (&self.lateral[0], &self.lateral[1]);
+        let s1 = l1.shift_px(z);
+        let d1 = (l1.x.deriv(z), l1.y.deriv(z));
+        let s2 = l2.shift_px(z);
+        let d2 = (l2.x.deriv(z), l2.y.deriv(z));
+        let q = (x + self.s1f.0, y + self.s1f.1);
+        let m = self.map.apply(q.0, q.1);
+        let j = self.map.jacobian(q.0, q.1);
+        [
+            ((x + s1.0, y + s1.1), [[1.0, 0.0, d1.0], [0.0, 1.0, d1.1]]),
+            (
+                (m.x + s2.0 - self.s2f.0, m.y + s2.1 - self.s2f.1),
+                [[j[0][0], j[0][1], d2.0], [j[1][0], j[1][1], d2.1]],
+            ),
+        ]
+    }
+}
+
+/// Options of the joint fit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MleOptions {
+    /// Side of the square fit window in each channel (px, odd); default 17.
+    pub window_px: usize,
+    /// Iteration limit (accepted + rejected steps); default 40.
+    pub max_iterations: u32,
+    /// Convergence: decrease of `−ln L` below this (log-likelihood units); default 1e-4.
+    pub tolerance: f64,
+    /// Initial Marquardt λ; default 1e-3.
+    pub lambda_init: f64,
+    /// EM excess-noise factor F² (1 without EM gain); default 1.
+    pub excess_noise: f64,
+    /// A fit is flagged (goodness of fit) when `gof_z` exceeds this; default 4.
+    pub gof_max_z: f64,
+    /// Depths of the coarse z search when the fit from the start fails; default 27.
+    pub coarse_z_steps: usize,
+}
+
+impl Default for MleOptions {
+    fn default() -> Self {
+        Self {
+            window_px: 17,
+            max_iterations: 40,
+            tolerance: 1e-4,
+            lambda_init: 1e-3,
+            excess_noise: 1.0,
+            gof_max_z: 4.0,
+            coarse_z_steps: 27,
+        }
+    }
+}
+
+impl MleOptions {
+    /// Check ranges.
+    ///
+    /// # Errors
+    /// An out-of-range option, named.
+    pub fn validate(&self) -> Result<(), MleError> {
+        if self.window_px < 5 || self.window_px % 2 == 0 {
+            return Err(MleError::Options(format!(
+                "window must be odd and ≥ 5 px, got {}",
+                self.window_px
+            )));
+        }
+        if self.max_iterations == 0 {
+            return Err(MleError::Options("max_iterations must be ≥ 1".into()));
+        }
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.tolerance) || !pos(self.lambda_init) || !pos(self.gof_max_z) {
+            return Err(MleError::Options(
+                "tolerance, lambda_init and gof_max_z must be finite and > 0".into(),
+            ));
+        }
+        if !(self.excess_noise.is_finite() && self.excess_noise >= 1.0) {
+            return Err(MleError::Options(format!(
+                "excess noise factor F² must be ≥ 1, got {}",
+                self.excess_noise
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The data of one joint fit: a square window per channel (photoelectrons, row-major) and where it sits.
+#[derive(Debug, Clone, Copy)]
+pub struct JointWindows<'a> {
+    /// Window pixels per channel (e⁻), `side²` values each.
+    pub data: [&'a [f32]; 2],
+    /// Per-pixel read-noise variance per channel (e⁻², sCMOS `var/gain²`); `None` = the uniform value.
+    pub var_map: [Option<&'a [f32]>; 2],
+    /// Uniform read-noise variance per channel (e⁻²) when there is no map.
+    pub var_e2: [f64; 2],
+    /// Column and row (px, channel region) of each window's first pixel.
+    pub corner: [(i64, i64); 2],
+    /// Window side (px).
+    pub side: usize,
+}
+
+/// Result of one joint fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MleFit {
+    /// `[x px, y px, z nm, photons, background₁, background₂]`.
+    pub params: [f64; N_PARAMS],
+    /// CRLB of each parameter at the fit (same units), NaN if the Fisher matrix is singular.
+    pub crlb: [f64; N_PARAMS],
+    /// Fit status.
+    pub status: FitStatus,
+    /// Linear solves.
+    pub iterations: u32,
+    /// Log-likelihood `ln L` at the fit (including `−ln Γ(d' + 1)`).
+    pub log_likelihood: f64,
+    /// Poisson deviance against the saturated model.
+    pub deviance: f64,
+    /// Standardised deviance `(D − E[D])/√Var[D]` (see the module docs).
+    pub gof_z: f64,
+    /// Whether `gof_z` exceeds the option's limit (model does not explain the data).
+    pub gof_flag: bool,
+    /// Whether the coarse z search was used.
+    pub searched: bool,
+}
+
+/// Per-thread buffers of a [`JointFitter`].
+#[derive(Debug, Clone, Default)]
+pub struct MleScratch {
+    psf: [PsfWindow; 2],
+    spline: SplineScratch,
+    /// Window buffers the caller may fill (see [`JointFitter::extract`]).
+    pub win: [Vec<f32>; 2],
+}
+
+/// A planned joint fitter: spline model, geometry and options (immutable, shared across threads).
+pub struct JointFitter<G: ChannelGeometry> {
+    model: Arc<SplineModel>,
+    geometry: G,
+    opts: MleOptions,
+}
+
+/// Objective state at one parameter vector.
+struct Eval {
+    nll: f64,
+    g: Vector6<f64>,
+    h: Matrix6<f64>,
+}
+
+impl<G: ChannelGeometry> JointFitter<G> {
+    /// Plan a fitter.
+    ///
+    /// # Errors
+    /// Invalid options; a window larger than the spline's sample window.
+    pub fn new(model: Arc<SplineModel>, geometry: G, opts: MleOptions) -> Result<Self, MleError> {
+        opts.validate()?;
+        for c in 0..2 {
+            let (nx, ny) = model.psf[c].window_px();
+            if opts.window_px > nx.min(ny) {
+                return Err(MleError::Options(format!(
+                    "fit window {} px is larger than the PSF model's {}×{} px",
+                    opts.window_px, nx, ny
+                )));
+            }
+        }
+        Ok(Self {
+            model,
+            geometry,
+            opts,
+        })
+    }
+
+    /// The options.
+    pub fn options(&self) -> &MleOptions {
+        &self.opts
+    }
+
+    /// The spline model.
+    pub fn model(&self) -> &SplineModel {
+        &self.model
+    }
+
+    /// The geometry.
+    pub fn geometry(&self) -> &G {
+        &self.geometry
+    }
+
+    /// Allocate per-thread buffers.
+    pub fn scratch(&self) -> MleScratch {
+        let n = self.opts.window_px * self.opts.window_px;
+        MleScratch {
+            win: [Vec::with_capacity(n), Vec::with_capacity(n)],
+            ..MleScratch::default()
+        }
+    }
+
+    /// Corner (col, row) of the fit window of channel `c` for an emitter at reference `(x, y)`, depth `z`, in
+    /// a channel region of `width × height` px: centred on the predicted image, moved inside the region.
+    /// `None` if the region is smaller than the window.
+    pub fn window_corner(
+        &self,
+        c: usize,
+        x: f64,
+        y: f64,
+        z: f64,
+        width: usize,
+        height: usize,
+    ) -> Option<(i64, i64)> {
+        let w = self.opts.window_px;
+        if width < w || height < w {
+            return None;
+        }
+        let (p, _) = self.geometry.centres(x, y, z)[c];
+        if !(p.0.is_finite() && p.1.is_finite()) {
+            return None;
+        }
+        let half = (w / 2) as i64;
+        let col = (p.0.floor() as i64 - half).clamp(0, (width - w) as i64);
+        let row = (p.1.floor() as i64 - half).clamp(0, (height - w) as i64);
+        Some((col, row))
+    }
+
+    /// Expected photoelectrons `μ` of both windows (corners `corner`, side `side`) for parameters `p`
+    /// (without read noise), into `out[c]` (resized to `side²`).
+    pub fn expected(
+        &self,
+        p: &[f64; N_PARAMS],
+        corner: [(i64, i64); 2],
+        side: usize,
+        out: &mut [Vec<f64>; 2],
+        s: &mut MleScratch,
+    ) {
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        for c in 0..2 {
+            let ((px, py), _) = centres[c];
+            self.model.psf[c].eval_window(
+                px,
+                py,
+                p[2],
+                corner[c].0,
+                corner[c].1,
+                side,
+                side,
+                &mut s.psf[c],
+                &mut s.spline,
+            );
+            let nf = p[3] * self.frac(c);
+            out[c].clear();
+            out[c].extend(s.psf[c].v.iter().map(|&v| nf * v + p[4 + c]));
+        }
+    }
+
+    /// Photons and backgrounds by linear least squares at fixed position `(x, y, z)`.
+    fn linear_init(
+        &self,
+        w: &JointWindows,
+        x: f64,
+        y: f64,
+        z: f64,
+        s: &mut MleScratch,
+    ) -> [f64; 3] {
+        let n = w.side * w.side;
+        let centres = self.geometry.centres(x, y, z);
+        // Normal equations of d = N·f_c·v + b_c: unknowns (N, b1, b2).
+        let mut a = nalgebra::Matrix3::<f64>::zeros();
+        let mut r = nalgebra::Vector3::<f64>::zeros();
+        for c in 0..2 {
+            let fc = self.frac(c);
+            let (p, _) = centres[c];
+            self.model.psf[c].eval_window(
+                p.0,
+                p.1,
+                z,
+                w.corner[c].0,
+                w.corner[c].1,
+                w.side,
+                w.side,
+                &mut s.psf[c],
+                &mut s.spline,
+            );
+            for i in 0..n {
+                let u = fc * s.psf[c].v[i];
+                let d = f64::from(w.data[c][i]);
+                a[(0, 0)] += u * u;
+                a[(0, 1 + c)] += u;
+                a[(1 + c, 1 + c)] += 1.0;
+                r[0] += u * d;
+                r[1 + c] += d;
+            }
+        }
+        a[(1, 0)] = a[(0, 1)];
+        a[(2, 0)] = a[(0, 2)];
+        let sol = a.try_inverse().map(|ai| ai * r);
+        match sol {
+            Some(v) if v.iter().all(|t| t.is_finite()) => {
+                [v[0].max(1.0), v[1].max(1e-6), v[2].max(1e-6)]
+            }
+            _ => [1.0, 1e-6, 1e-6],
+        }
+    }
+
+    fn frac(&self, c: usize) -> f64 {
+        if c == 0 {
+            self.model.channel_fraction
+        } else {
+            1.0 - self.model.channel_fraction
+        }
+    }
+
+    /// Negative log-likelihood (without the constant), gradient and Fisher matrix at `p`; `with_derivs`
+    /// false computes only the objective.
+    fn evaluate(
+        &self,
+        w: &JointWindows,
+        p: &[f64; N_PARAMS],
+        with_derivs: bool,
+        s: &mut MleScratch,
+    ) -> Eval {
+        let n = w.side * w.side;
+        let inv_f2 = 1.0 / self.opts.excess_noise;
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        let mut ev = Eval {
+            nll: 0.0,
+            g: Vector6::zeros(),
+            h: Matrix6::zeros(),
+        };
+        let mut hh = [[0.0f64; 5]; 5];
+        for c in 0..2 {
+            let fc = self.frac(c);
+            let ((px, py), jac) = centres[c];
+            self.model.psf[c].eval_window(
+                px,
+                py,
+                p[2],
+                w.corner[c].0,
+                w.corner[c].1,
+                w.side,
+                w.side,
+                &mut s.psf[c],
+                &mut s.spline,
+            );
+            let ps = &s.psf[c];
+            let nf = p[3] * fc;
+            let b = p[4 + c];
+            // Per channel: the 5 free directions (x, y, z, N, b_c); accumulated in a 5×5 then scattered.
+            let mut g5 = [0.0f64; 5];
+            for h in hh.iter_mut() {
+                *h = [0.0; 5];
+            }
+            for i in 0..n {
+                let var = match w.var_map[c] {
+                    Some(m) => f64::from(m[i]),
+                    None => w.var_e2[c],
+                };
+                let mu = (nf * ps.v[i] + b + var).max(1e-9);
+                let d = (f64::from(w.data[c][i]) + var).max(0.0);
+                ev.nll += mu - if d > 0.0 { d * mu.ln() } else { 0.0 };
+                if with_derivs {
+                    let (vx, vy, vz) = (ps.dx[i], ps.dy[i], ps.dz[i]);
+                    let j = [
+                        nf * (vx * jac[0][0] + vy * jac[1][0]),
+                        nf * (vx * jac[0][1] + vy * jac[1][1]),
+                        nf * (vz + vx * jac[0][2] + vy * jac[1][2]),
+                        fc * ps.v[i],
+                        1.0,
+                    ];
+                    let wi = 1.0 / mu;
+                    let gi = 1.0 - d * wi;
+                    for a in 0..5 {
+                        g5[a] += gi * j[a];
+                        let ja = j[a] * wi;
+                        for bb in 0..=a {
+                            hh[a][bb] += ja * j[bb];
+                        }
+                    }
+                }
+            }
+            if with_derivs {
+                let idx = [0, 1, 2, 3, 4 + c];
+                for a in 0..5 {
+                    ev.g[idx[a]] += g5[a] * inv_f2;
+                    for bb in 0..=a {
+                        let v = hh[a][bb] * inv_f2;
+                        ev.h[(idx[a], idx[bb])] += v;
+                        if a != bb {
+                            ev.h[(idx[bb], idx[a])] += v;
+                        }
+                    }
+                }
+            }
+        }
+        ev.nll *= inv_f2;
+        ev
+    }
+
+    fn constrain(&self, p: &mut [f64; N_PARAMS]) {
+        let (lo, hi) = self.z_range();
+        p[2] = p[2].clamp(lo, hi);
+        p[3] = p[3].max(1.0);
+        p[4] = p[4].max(1e-6);
+        p[5] = p[5].max(1e-6);
+    }
+
+    /// Depth range the model covers (nm).
+    pub fn z_range(&self) -> (f64, f64) {
+        let (a0, a1) = self.model.psf[0].z_range_nm();
+        let (b0, b1) = self.model.psf[1].z_range_nm();
+        (a0.max(b0), a1.min(b1))
+    }
+
+    /// LM from `p` (photons and backgrounds already set).
+    fn lm(&self, w: &JointWindows, mut p: [f64; N_PARAMS], s: &mut MleScratch) -> (MleFit, Eval) {
+        let mut cur = self.evaluate(w, &p, true, s);
+        let mut lambda = self.opts.lambda_init;
+        let mut status = FitStatus::MaxIterations;
+        let mut it = 0u32;
+        while it < self.opts.max_iterations {
+            it += 1;
+            let mut a = cur.h;
+            for k in 0..N_PARAMS {
+                a[(k, k)] *= 1.0 + lambda;
+            }
+            let Some(ch) = a.cholesky() else {
+                lambda *= 10.0;
+                if lambda > 1e10 {
+                    status = FitStatus::Singular;
+                    break;
+                }
+                continue;
+            };
+            let mut d = ch.solve(&(-cur.g));
+            // Trust limits: 1 px laterally, 250 nm in z.
+            let lat = d[0].abs().max(d[1].abs());
+            if lat > 1.0 {
+                d[0] /= lat;
+                d[1] /= lat;
+            }
+            d[2] = d[2].clamp(-250.0, 250.0);
+            let mut q = p;
+            for k in 0..N_PARAMS {
+                q[k] += d[k];
+            }
+            self.constrain(&mut q);
+            if !q.iter().all(|v| v.is_finite()) {
+                status = FitStatus::InvalidInput;
+                break;
+            }
+            let next = self.evaluate(w, &q, true, s);
+            if next.nll.is_finite() && next.nll <= cur.nll {
+                let dec = cur.nll - next.nll;
+                p = q;
+                cur = next;
+                lambda = (lambda * 0.1).max(1e-9);
+                if dec < self.opts.tolerance {
+                    status = FitStatus::Converged;
+                    break;
+                }
+            } else {
+                lambda *= 10.0;
+                let small = d[0].abs() < 1e-5 && d[1].abs() < 1e-5 && d[2].abs() < 1e-3;
+                if (next.nll.is_finite() && next.nll - cur.nll < self.opts.tolerance && small)
+                    || lambda > 1e10
+                {
+                    status = if lambda > 1e10 {
+                        FitStatus::Singular
+                    } else {
+                        FitStatus::Converged
+                    };
+                    break;
+                }
+            }
+        }
+        let fit = MleFit {
+            params: p,
+            crlb: [f64::NAN; N_PARAMS],
+            status,
+            iterations: it,
+            log_likelihood: f64::NAN,
+            deviance: f64::NAN,
+            gof_z: f64::NAN,
+            gof_flag: false,
+            searched: false,
+        };
+        (fit, cur)
+    }
+
+    /// Fit from a start `(x px, y px, z nm)` (photons and backgrounds are solved linearly there); falls
+    /// back to a coarse z search when that fit does not converge or ends at the end of the z range.
+    pub fn fit(&self, w: &JointWindows, start: (f64, f64, f64), s: &mut MleScratch) -> MleFit {
+        let n = w.side * w.side;
+        if w.data[0].len() != n || w.data[1].len() != n {
+            return self.failed(start, FitStatus::InvalidInput);
+        }
+        for c in 0..2 {
+            if w.var_map[c].is_some_and(|m| m.len() != n) {
+                return self.failed(start, FitStatus::InvalidInput);
+            }
+        }
+        if !(start.0.is_finite() && start.1.is_finite() && start.2.is_finite()) {
+            return self.failed(start, FitStatus::InvalidInput);
+        }
+        let (zlo, zhi) = self.z_range();
+        let z0 = start.2.clamp(zlo, zhi);
+        let nb = self.linear_init(w, start.0, start.1, z0, s);
+        let p0 = [start.0, start.1, z0, nb[0], nb[1], nb[2]];
+        let (mut best, mut best_ev) = self.lm(w, p0, s);
+        let at_edge = |f: &MleFit| {
+            let m = 0.25 * self.model.psf[0].dz_nm();
+            f.params[2] <= zlo + m || f.params[2] >= zhi - m
+        };
+        if (best.status != FitStatus::Converged || at_edge(&best)) && self.opts.coarse_z_steps >= 2
+        {
+            // Keep the channel-1 image where the start put it; scan z.
+            let (p1, _) = self.geometry.centres(start.0, start.1, z0)[0];
+            let k = self.opts.coarse_z_steps;
+            let mut top: Option<(f64, [f64; N_PARAMS])> = None;
+            for i in 0..k {
+                let z = zlo + (zhi - zlo) * i as f64 / (k - 1) as f64;
+                let (q1, _) = self.geometry.centres(start.0, start.1, z)[0];
+                let (x, y) = (start.0 + p1.0 - q1.0, start.1 + p1.1 - q1.1);
+                let nb = self.linear_init(w, x, y, z, s);
+                let p = [x, y, z, nb[0], nb[1], nb[2]];
+                let e = self.evaluate(w, &p, false, s).nll;
+                if e.is_finite() && top.is_none_or(|t| e < t.0) {
+                    top = Some((e, p));
+                }
+            }
+            if let Some((_, p)) = top {
+                let (f, e) = self.lm(w, p, s);
+                let better = match (f.status, best.status) {
+                    (FitStatus::Converged, FitStatus::Converged) => e.nll < best_ev.nll,
+                    (FitStatus::Converged, _) => true,
+                    (_, FitStatus::Converged) => false,
+                    _ => e.nll < best_ev.nll,
+                };
+                if better {
+                    best = f;
+                    best_ev = e;
+                }
+                best.searched = true;
+            }
+        }
+        self.finish(w, best, &best_ev, s)
+    }
+
+    fn failed(&self, start: (f64, f64, f64), status: FitStatus) -> MleFit {
+        MleFit {
+            params: [start.0, start.1, start.2, f64::NAN, f64::NAN, f64::NAN],
+            crlb: [f64::NAN; N_PARAMS],
+            status,
+            iterations: 0,
+            log_likelihood: f64::NAN,
+            deviance: f64::NAN,
+            gof_z: f64::NAN,
+            gof_flag: false,
+            searched: false,
+        }
+    }
+
+    /// CRLB, log-likelihood, deviance and goodness of fit at the final parameters.
+    fn finish(&self, w: &JointWindows, mut f: MleFit, ev: &Eval, s: &mut MleScratch) -> MleFit {
+        if let Some(inv) = ev.h.try_inverse() {
+            for k in 0..N_PARAMS {
+                let v = inv[(k, k)];
+                f.crlb[k] = if v > 0.0 { v.sqrt() } else { f64::NAN };
+            }
+        }
+        // Model values at the fit for the deviance (the psf windows hold the last evaluation, which may be a
+        // rejected step: re-evaluate).
+        let p = f.params;
+        let n = w.side * w.side;
+        let inv_f2 = 1.0 / self.opts.excess_noise;
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        let (mut ll, mut dev, mut e_dev, mut v_dev) = (0.0, 0.0, 0.0, 0.0);
+        let table = deviance_table();
+        for c in 0..2 {
+            let fc = self.frac(c);
+            let ((px, py), _) = centres[c];
+            self.model.psf[c].eval_window(
+                px,
+                py,
+                p[2],
+                w.corner[c].0,
+                w.corner[c].1,
+                w.side,
+                w.side,
+                &mut s.psf[c],
+                &mut s.spline,
+            );
+            for i in 0..n {
+                let var = match w.var_map[c] {
+                    Some(m) => f64::from(m[i]),
+                    None => w.var_e2[c],
+                };
+                let mu = (p[3] * fc * s.psf[c].v[i] + p[4 + c] + var).max(1e-9) * inv_f2;
+                let d = (f64::from(w.data[c][i]) + var).max(0.0) * inv_f2;
+                let dl = if d > 0.0 { d * mu.ln() } else { 0.0 };
+                ll += dl - mu - libm::lgamma(d + 1.0);
+                dev += 2.0 * (mu - d + if d > 0.0 { d * (d / mu).ln() } else { 0.0 });
+                let (e, v) = table.at(mu);
+                e_dev += e;
+                v_dev += v;
+            }
+        }
+        f.log_likelihood = ll;
+        f.deviance = dev;
+        f.gof_z = (dev - (e_dev - N_PARAMS as f64)) / v_dev.max(1e-12).sqrt();
+        f.gof_flag = f.gof_z > self.opts.gof_max_z;
+        f
+    }
+}
+
+impl JointFitter<ProfileGeometry> {
+    /// The fitter of a calibration profile with default options; `excess_noise` = the camera's EM
+    /// excess-noise factor F² (None without EM gain).
+    ///
+    /// # Errors
+    /// No spline PSF in the profile; malformed map.
+    pub fn for_profile(profile: &Profile, excess_noise: Option<f64>) -> Result<Self, MleError> {
+        let model = profile.spline.clone().ok_or_else(|| {
+            MleError::Profile(
+                "the profile has no spline PSF (its PSF stacks are missing or cannot be interpolated)"
+                    .into(),
+            )
+        })?;
+        let (nx, ny) = model.psf[0].window_px();
+        let d = MleOptions::default();
+        let m = nx.min(ny);
+        let side = d.window_px.min(if m % 2 == 0 { m - 1 } else { m });
+        let opts = MleOptions {
+            window_px: side,
+            excess_noise: excess_noise.unwrap_or(1.0),
+            ..d
+        };
+        Self::new(model, ProfileGeometry::new(profile)?, opts)
+    }
+
+    /// Refine a localisation of the Gaussian pipeline in place with the joint MLE on the channels'
+    /// photoelectron images `chan` (rows = y), uniform read-noise variance `var_e2` (e⁻²) per channel;
+    /// `z_offset_nm` is added to the row's z to get calibration z (the nominal focus when z is reported
+    /// relative to focus). Position, z, photons, background, uncertainties (the CRLB), `chi2` (deviance) and
+    /// status are replaced: status 7 when the goodness-of-fit flag is raised, 1 at the iteration limit, the
+    /// row's own code otherwise; when the MLE fails the Gaussian row is kept with status 8.
+    pub fn refine(
+        &self,
+        l: &mut crate::table::Localization,
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        s: &mut MleScratch,
+    ) -> MleFit {
+        let pix = self.geometry.pixel_nm;
+        let start = (l.x_nm / pix, l.y_nm / pix, l.z_nm + z_offset_nm);
+        let side = self.opts.window_px;
+        let mut corner = [(0i64, 0i64); 2];
+        let mut bufs = std::mem::take(&mut s.win);
+        for c in 0..2 {
+            let (h, w) = chan[c].dim();
+            let Some(cr) = self.window_corner(c, start.0, start.1, start.2, w, h) else {
+                s.win = bufs;
+                l.status = 8;
+                return self.failed(start, FitStatus::OutOfWindow);
+            };
+            corner[c] = cr;
+            bufs[c].clear();
+            for r in 0..side {
+                for q in 0..side {
+                    bufs[c].push(chan[c][(cr.1 as usize + r, cr.0 as usize + q)]);
+                }
+            }
+        }
+        let f = {
+            let win = JointWindows {
+                data: [&bufs[0], &bufs[1]],
+                var_map: [None, None],
+                var_e2,
+                corner,
+                side,
+            };
+            self.fit(&win, start, s)
+        };
+        s.win = bufs;
+        match f.status {
+            FitStatus::Converged | FitStatus::MaxIterations => {
+                let p = f.params;
+                l.x_nm = p[0] * pix;
+                l.y_nm = p[1] * pix;
+                l.z_nm = p[2] - z_offset_nm;
+                l.intensity = p[3];
+                l.offset = 0.5 * (p[4] + p[5]);
+                l.chi2 = f.deviance;
+                let (ux, uy) = (f.crlb[0] * pix, f.crlb[1] * pix);
+                l.uncertainty_x_nm = ux;
+                l.uncertainty_y_nm = uy;
+                l.uncertainty_xy_nm = (0.5 * (ux * ux + uy * uy)).sqrt();
+                l.uncertainty_z_nm = f.crlb[2];
+                if f.gof_flag {
+                    l.status = 7;
+                } else if f.status == FitStatus::MaxIterations {
+                    l.status = 1;
+                } else if l.status == 5 || l.status == 1 {
+                    // The disparity was outside the table (or a Gaussian fit hit its limit) but the MLE
+                    // converged inside the model's range.
+                    l.status = 0;
+                }
+            }
+            _ => l.status = 8,
+        }
+        f
+    }
+}
+
+/// Expectation and variance of one pixel's Poisson deviance term `2[μ − k + k ln(k/μ)]`, `k ~ Poisson(μ)`,
+/// tabulated on a log grid of μ.
+struct DevianceTable {
+    log_mu0: f64,
+    step: f64,
+    e: Vec<f64>,
+    v: Vec<f64>,
+}
+
+impl DevianceTable {
+    fn exact(mu: f64) -> (f64, f64) {
+        let kmax = (mu + 12.0 * mu.sqrt() + 15.0).ceil() as u64;
+        let (mut e, mut e2) = (0.0, 0.0);
+        let mut lp = -mu; // ln P(k) for k = 0
+        for k in 0..=kmax {
+            if k > 0 {
+                lp += mu.ln() - (k as f64).ln();
+            }
+            let kf = k as f64;
+            let t = 2.0 * (mu - kf + if k > 0 { kf * (kf / mu).ln() } else { 0.0 });
+            let pk = lp.exp();
+            e += pk * t;
+            e2 += pk * t * t;
+        }
+        (e, (e2 - e * e).max(0.0))
+    }
+
+    fn at(&self, mu: f64) -> (f64, f64) {
+        let x = (mu.max(1e-12).ln() - self.log_mu0) / self.step;
+        let last = self.e.len() - 1;
+        if x >= last as f64 {
+            // Asymptotics: E = 1 + 1/(6μ), Var = 2.
+            return (1.0 + 1.0 / (6.0 * mu), 2.0);
+        }
+        if x <= 0.0 {
+            return Self::exact(mu);
+        }
+        let i = x.floor() as usize;
+        let t = x - i as f64;
+        (
+            self.e[i] * (1.0 - t) + self.e[i + 1] * t,
+            self.v[i] * (1.0 - t) + self.v[i + 1] * t,
+        )
+    }
+}
+
+fn deviance_table() -> &'static DevianceTable {
+    static T: OnceLock<DevianceTable> = OnceLock::new();
+    T.get_or_init(|| {
+        let (lo, hi, n) = (1e-4f64.ln(), 1e4f64.ln(), 321);
+        let step = (hi - lo) / (n - 1) as f64;
+        let (mut e, mut v) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for i in 0..n {
+            let (a, b) = DevianceTable::exact((lo + step * i as f64).exp());
+            e.push(a);
+            v.push(b);
+        }
+        DevianceTable {
+            log_mu0: lo,
+            step,
+            e,
+            v,
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deviance_table_matches_exact_and_asymptotics() {
+        let t = deviance_table();
+        for &mu in &[3e-4, 0.01, 0.3, 1.0, 4.7, 30.0, 500.0] {
+            let (e, v) = t.at(mu);
+            let (ee, vv) = DevianceTable::exact(mu);
+            assert!(
+                (e - ee).abs() < 2e-3 * ee.max(0.01),
+                "E at {mu}: {e} vs {ee}"
+            );
+            assert!(
+                (v - vv).abs() < 5e-3 * vv.max(0.01),
+                "Var at {mu}: {v} vs {vv}"
+            );
+        }
+        let (e, v) = DevianceTable::exact(200.0);
+        assert!((e - 1.0).abs() < 0.01 && (v - 2.0).abs() < 0.1, "{e} {v}");
+    }
+}

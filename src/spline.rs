@@ -1,0 +1,756 @@
+//! Experimental 3D PSF model: a tricubic B-spline through a channel's calibrated PSF stack (as SMAP /
+//! fit3Dcspline do for astigmatic PSFs), with analytic derivatives in x, y and z.
+//!
+//! # Model
+//! The calibration's PSF stack of a channel (`Profile::psf_stacks[c][k]`, sub-pixel registered and averaged
+//! beads, each plane of unit sum, bead reference point at window position `origin_px`) samples the
+//! pixel-integrated PSF `P(Δx, Δy, z)` at offsets `Δ = pixel centre − emitter` on the pixel grid and at the
+//! calibration depths `z_k = z₀ + k·Δz`. Sample index coordinates are `u = Δx + ox − ½`, `v = Δy + oy − ½`,
+//! `w = (z − z₀)/Δz`. The interpolant is the tensor-product cubic B-spline
+//! `P(u, v, w) = Σ C[a][b][c]·β(w − a)·β(v − b)·β(u − c)` whose control coefficients `C` are solved so that
+//! the spline passes through every sample (separable tridiagonal solves, natural end conditions: zero second
+//! derivative at both ends of each axis, which extends the grid by one control point per side). Outside the
+//! sampled box the model is 0 laterally and clamped to the end planes in z.
+//!
+//! # Evaluation
+//! For one emitter on a `w × h` window every pixel shares the same fractional offset, so the 64-term
+//! tensor sum is done separably: contract the 4 control planes in z (value and ∂/∂z), then rows in x, then
+//! columns in y — about 40 multiply–adds per pixel for value + 3 derivatives, nothing allocated after the
+//! [`SplineScratch`] has grown once.
+//!
+//! # Storage
+//! The control coefficients are built once per calibration (`ckm calibrate`) and stored in the profile as
+//! `psf_spline_1.tif`, `psf_spline_2.tif` (32-bit float, `nz + 2` pages of `(ny + 2) × (nx + 2)`) with
+//! `psf_spline.json` (grid, origin, photon split between the channels, residuals); profiles without these
+//! files get the spline built on load.
+
+use std::path::Path;
+
+use ndarray::Array2;
+use serde::{Deserialize, Serialize};
+
+/// Schema string of `psf_spline.json`.
+pub const SPLINE_SCHEMA: &str = "ckm-psf-spline/1";
+
+/// Errors building or reading a spline PSF.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SplineError {
+    /// The stack cannot be interpolated (too few planes, uneven z, wrong sizes, no finite plane).
+    #[error("PSF spline: {0}")]
+    Input(String),
+    /// Reading or writing the stored spline failed.
+    #[error("{path}: {problem}")]
+    File {
+        /// File involved.
+        path: String,
+        /// What went wrong.
+        problem: String,
+    },
+}
+
+/// The uniform cubic B-spline basis at local coordinate `t ∈ [0, 1]`: weights of control points
+/// `i − 1 … i + 2` of cell `i`, and their derivatives d/dt.
+#[inline]
+fn basis(t: f64) -> ([f64; 4], [f64; 4]) {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    let s = 1.0 - t;
+    (
+        [
+            s * s * s / 6.0,
+            (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+            (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+            t3 / 6.0,
+        ],
+        [
+            -0.5 * s * s,
+            1.5 * t2 - 2.0 * t,
+            -1.5 * t2 + t + 0.5,
+            0.5 * t2,
+        ],
+    )
+}
+
+/// Control coefficients (length `n + 2`, with the natural end extension) of the interpolating cubic spline
+/// through `f` (length `n ≥ 3`), written to `out`. `work` is scratch of length ≥ n.
+fn interpolate_line(f: &[f64], out: &mut [f64], work: &mut [f64]) {
+    let n = f.len();
+    // Natural ends give C₀ = f₀ and C_{n−1} = f_{n−1}; the interior solves C_{i−1} + 4C_i + C_{i+1} = 6f_i.
+    let c = &mut out[1..n + 1];
+    c[0] = f[0];
+    c[n - 1] = f[n - 1];
+    let m = n - 2;
+    if m > 0 {
+        // Thomas algorithm for the (1, 4, 1) system on unknowns 1..n−2: cp = modified super-diagonal,
+        // c[i + 1] = modified right-hand side, then back substitution.
+        let cp = &mut work[..m];
+        let mut prev = 0.0;
+        for i in 0..m {
+            let mut r = 6.0 * f[i + 1];
+            if i == 0 {
+                r -= c[0];
+            }
+            if i == m - 1 {
+                r -= c[n - 1];
+            }
+            let denom = if i == 0 { 4.0 } else { 4.0 - cp[i - 1] };
+            cp[i] = 1.0 / denom;
+            let rr = (r - if i == 0 { 0.0 } else { prev }) / denom;
+            c[i + 1] = rr;
+            prev = rr;
+        }
+        for i in (0..m - 1).rev() {
+            c[i + 1] -= cp[i] * c[i + 2];
+        }
+    }
+    out[0] = 2.0 * out[1] - out[2];
+    out[n + 1] = 2.0 * out[n] - out[n - 1];
+}
+
+/// Metadata of a stored spline (`psf_spline.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplineInfo {
+    /// Schema (`ckm-psf-spline/1`).
+    pub schema: String,
+    /// Samples per channel: (nx, ny, nz).
+    pub samples: (usize, usize, usize),
+    /// Depth of the first plane (nm).
+    pub z0_nm: f64,
+    /// Plane spacing (nm).
+    pub dz_nm: f64,
+    /// Bead reference point (row, col; px, first pixel centre 0.5) in each channel's window.
+    pub origin_px: [(f64, f64); 2],
+    /// Fraction of an emitter's photons detected in channel 1 (the rest in channel 2).
+    pub channel_fraction: f64,
+    /// Rms residual (relative to the peak) of the model against held-out calibration beads, per channel,
+    /// when measured at calibration.
+    pub held_out_rms_rel: [Option<f64>; 2],
+}
+
+/// A tricubic B-spline PSF of one channel (see the module docs).
+#[derive(Debug, Clone)]
+pub struct SplinePsf {
+    nx: usize,
+    ny: usize,
+    nz: usize,
+    z0_nm: f64,
+    dz_nm: f64,
+    /// (row, col) px of the reference point in the sample window.
+    origin_px: (f64, f64),
+    /// Control coefficients `(nz + 2) × (ny + 2) × (nx + 2)`, x fastest.
+    coef: Vec<f64>,
+}
+
+/// Buffers of [`SplinePsf::eval_window`]; grows once, then reused.
+#[derive(Debug, Clone, Default)]
+pub struct SplineScratch {
+    t: Vec<f64>,
+    tz: Vec<f64>,
+    ux: Vec<f64>,
+    udx: Vec<f64>,
+    uz: Vec<f64>,
+}
+
+/// Values and derivatives of the PSF on a window (row-major, pixel `r·w + c`).
+#[derive(Debug, Clone, Default)]
+pub struct PsfWindow {
+    /// PSF value (fraction of the photons in the stack window landing in the pixel).
+    pub v: Vec<f64>,
+    /// ∂v/∂x of the emitter (per px).
+    pub dx: Vec<f64>,
+    /// ∂v/∂y of the emitter (per px).
+    pub dy: Vec<f64>,
+    /// ∂v/∂z of the emitter (per nm).
+    pub dz: Vec<f64>,
+}
+
+impl PsfWindow {
+    /// Resize all planes to `n` pixels.
+    pub fn resize(&mut self, n: usize) {
+        self.v.resize(n, 0.0);
+        self.dx.resize(n, 0.0);
+        self.dy.resize(n, 0.0);
+        self.dz.resize(n, 0.0);
+    }
+}
+
+impl SplinePsf {
+    /// Build the interpolant through a stack (`planes[k]` at depth `z_nm[k]`, uniformly spaced, square or
+    /// rectangular windows of one size, reference point `origin_px` (row, col)). Non-finite planes (no bead
+    /// found at calibration) are filled by linear interpolation between the nearest finite planes.
+    ///
+    /// # Errors
+    /// Fewer than 4 planes, windows smaller than 4 px, planes of different sizes, uneven z spacing, no finite
+    /// plane.
+    pub fn build(
+        planes: &[Array2<f32>],
+        z_nm: &[f64],
+        origin_px: (f64, f64),
+    ) -> Result<Self, SplineError> {
+        let nz = planes.len();
+        if nz < 4 || z_nm.len() != nz {
+            return Err(SplineError::Input(format!(
+                "need ≥ 4 planes with one depth each, got {nz} planes and {} depths",
+                z_nm.len()
+            )));
+        }
+        let (ny, nx) = planes[0].dim();
+        if nx < 4 || ny < 4 {
+            return Err(SplineError::Input(format!("{nx}×{ny} px window too small")));
+        }
+        if planes.iter().any(|p| p.dim() != (ny, nx)) {
+            return Err(SplineError::Input("planes differ in size".into()));
+        }
+        let dz = (z_nm[nz - 1] - z_nm[0]) / (nz - 1) as f64;
+        if !(dz.is_finite() && dz > 0.0)
+            || z_nm
+                .iter()
+                .enumerate()
+                .any(|(k, &z)| (z - z_nm[0] - k as f64 * dz).abs() > 1e-3 * dz)
+        {
+            return Err(SplineError::Input(
+                "calibration depths must increase in equal steps".into(),
+            ));
+        }
+        let finite: Vec<bool> = planes
+            .iter()
+            .map(|p| p.iter().all(|v| v.is_finite()))
+            .collect();
+        if !finite.iter().any(|&f| f) {
+            return Err(SplineError::Input("no finite PSF plane".into()));
+        }
+        // Samples f[k][r][c], gaps filled along z.
+        let plane = nx * ny;
+        let mut f = vec![0.0f64; nz * plane];
+        for k in 0..nz {
+            let src = if finite[k] {
+                (k, k, 0.0)
+            } else {
+                let lo = (0..k).rev().find(|&j| finite[j]);
+                let hi = (k + 1..nz).find(|&j| finite[j]);
+                match (lo, hi) {
+                    (Some(a), Some(b)) => (a, b, (k - a) as f64 / (b - a) as f64),
+                    (Some(a), None) => (a, a, 0.0),
+                    (None, Some(b)) => (b, b, 0.0),
+                    (None, None) => unreachable!("a finite plane exists"),
+                }
+            };
+            let (a, b, w) = src;
+            for ((r, c), &va) in planes[a].indexed_iter() {
+                let vb = planes[b][(r, c)];
+                f[k * plane + r * nx + c] = (1.0 - w) * f64::from(va) + w * f64::from(vb);
+            }
+        }
+        let (ex, ey, ez) = (nx + 2, ny + 2, nz + 2);
+        let mut work = vec![0.0; nx.max(ny).max(nz)];
+        // Along x: f (nz, ny, nx) → a (nz, ny, ex).
+        let mut a = vec![0.0; nz * ny * ex];
+        for k in 0..nz {
+            for r in 0..ny {
+                let i0 = (k * ny + r) * nx;
+                let o0 = (k * ny + r) * ex;
+                interpolate_line(&f[i0..i0 + nx], &mut a[o0..o0 + ex], &mut work);
+            }
+        }
+        // Along y: a (nz, ny, ex) → b (nz, ey, ex).
+        let mut b = vec![0.0; nz * ey * ex];
+        let mut line = vec![0.0; ny.max(nz)];
+        let mut outl = vec![0.0; ey.max(ez)];
+        for k in 0..nz {
+            for c in 0..ex {
+                for r in 0..ny {
+                    line[r] = a[(k * ny + r) * ex + c];
+                }
+                interpolate_line(&line[..ny], &mut outl[..ey], &mut work);
+                for r in 0..ey {
+                    b[(k * ey + r) * ex + c] = outl[r];
+                }
+            }
+        }
+        // Along z: b (nz, ey, ex) → coef (ez, ey, ex).
+        let mut coef = vec![0.0; ez * ey * ex];
+        let pe = ey * ex;
+        for i in 0..pe {
+            for k in 0..nz {
+                line[k] = b[k * pe + i];
+            }
+            interpolate_line(&line[..nz], &mut outl[..ez], &mut work);
+            for k in 0..ez {
+                coef[k * pe + i] = outl[k];
+            }
+        }
+        Ok(Self {
+            nx,
+            ny,
+            nz,
+            z0_nm: z_nm[0],
+            dz_nm: dz,
+            origin_px,
+            coef,
+        })
+    }
+
+    /// Sample window size (nx, ny) px.
+    pub fn window_px(&self) -> (usize, usize) {
+        (self.nx, self.ny)
+    }
+
+    /// Depth range covered by the planes (nm).
+    pub fn z_range_nm(&self) -> (f64, f64) {
+        (self.z0_nm, self.z0_nm + (self.nz - 1) as f64 * self.dz_nm)
+    }
+
+    /// Plane spacing (nm).
+    pub fn dz_nm(&self) -> f64 {
+        self.dz_nm
+    }
+
+    /// Reference point (row, col) px in the sample window.
+    pub fn origin_px(&self) -> (f64, f64) {
+        self.origin_px
+    }
+
+    /// Model value at offset `(dx, dy)` px (pixel centre − emitter) and depth `z` (nm); 0 outside the window.
+    pub fn value(&self, dx: f64, dy: f64, z: f64) -> f64 {
+        let mut s = SplineScratch::default();
+        let mut out = PsfWindow::default();
+        // A 1×1 window whose pixel centre is at (0.5, 0.5) with the emitter at (0.5 − dx, 0.5 − dy).
+        self.eval_window(0.5 - dx, 0.5 - dy, z, 0, 0, 1, 1, &mut out, &mut s);
+        out.v[0]
+    }
+
+    /// Evaluate the PSF and its derivatives on a `w × h` window whose pixel `(r, c)` has its centre at
+    /// `(col0 + c + 0.5, row0 + r + 0.5)` px, for an emitter at `(x, y)` px and depth `z_nm` (clamped to the
+    /// planes' range; ∂/∂z is that of the end plane outside it). Pixels outside the sampled window get 0.
+    #[allow(clippy::too_many_arguments)]
+    pub fn eval_window(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        let n = w * h;
+        out.resize(n);
+        out.v.fill(0.0);
+        out.dx.fill(0.0);
+        out.dy.fill(0.0);
+        out.dz.fill(0.0);
+        if !(x.is_finite() && y.is_finite() && z_nm.is_finite()) {
+            return;
+        }
+        let (ex, ey) = (self.nx + 2, self.ny + 2);
+        // z cell and weights (per nm for the derivative).
+        let wz = ((z_nm - self.z0_nm) / self.dz_nm).clamp(0.0, (self.nz - 1) as f64);
+        let kz = (wz.floor() as usize).min(self.nz - 2);
+        let (bz, mut dbz) = basis(wz - kz as f64);
+        for d in &mut dbz {
+            *d /= self.dz_nm;
+        }
+        // x, y: sample coordinate of pixel c is u = u0 + c with a common fraction.
+        let u0 = col0 as f64 + self.origin_px.1 - x;
+        let v0 = row0 as f64 + self.origin_px.0 - y;
+        let (fu, fv) = (u0.floor(), v0.floor());
+        let (bx, dbx) = basis(u0 - fu);
+        let (by, dby) = basis(v0 - fv);
+        let (iu0, iv0) = (fu as i64, fv as i64);
+        // Valid pixel columns: 0 ≤ iu0 + c ≤ nx − 2; rows likewise.
+        let cmax = self.nx as i64 - 2;
+        let rmax = self.ny as i64 - 2;
+        let c_lo = (-iu0).max(0);
+        let c_hi = (cmax - iu0).min(w as i64 - 1);
+        let r_lo = (-iv0).max(0);
+        let r_hi = (rmax - iv0).min(h as i64 - 1);
+        if c_lo > c_hi || r_lo > r_hi {
+            return;
+        }
+        // Control columns / rows needed (extended indices): iu0 + c … iu0 + c + 3.
+        let xc0 = (iu0 + c_lo) as usize;
+        let ncx = (c_hi - c_lo + 4) as usize;
+        let yr0 = (iv0 + r_lo) as usize;
+        let nry = (r_hi - r_lo + 4) as usize;
+        debug_assert!(xc0 + ncx <= ex && yr0 + nry <= ey);
+        // 1. Contract z: T, Tz on (nry × ncx).
+        let m = nry * ncx;
+        s.t.clear();
+        s.t.resize(m, 0.0);
+        s.tz.clear();
+        s.tz.resize(m, 0.0);
+        let pe = ex * ey;
+        for a in 0..4 {
+            let base = (kz + a) * pe;
+            let (wa, da) = (bz[a], dbz[a]);
+            for r in 0..nry {
+                let src =
+                    &self.coef[base + (yr0 + r) * ex + xc0..base + (yr0 + r) * ex + xc0 + ncx];
+                let t = &mut s.t[r * ncx..(r + 1) * ncx];
+                let tz = &mut s.tz[r * ncx..(r + 1) * ncx];
+                for i in 0..ncx {
+                    t[i] += wa * src[i];
+                    tz[i] += da * src[i];
+                }
+            }
+        }
+        // 2. Contract x: for each control row, each valid pixel column.
+        let ncol = (c_hi - c_lo + 1) as usize;
+        let mm = nry * ncol;
+        s.ux.resize(mm, 0.0);
+        s.udx.resize(mm, 0.0);
+        s.uz.resize(mm, 0.0);
+        for r in 0..nry {
+            let t = &s.t[r * ncx..(r + 1) * ncx];
+            let tz = &s.tz[r * ncx..(r + 1) * ncx];
+            for c in 0..ncol {
+                let (mut v, mut d, mut z) = (0.0, 0.0, 0.0);
+                for a in 0..4 {
+                    v += bx[a] * t[c + a];
+                    d += dbx[a] * t[c + a];
+                    z += bx[a] * tz[c + a];
+                }
+                s.ux[r * ncol + c] = v;
+                s.udx[r * ncol + c] = d;
+                s.uz[r * ncol + c] = z;
+            }
+        }
+        // 3. Contract y into the output pixels. Emitter derivatives are −∂/∂u, −∂/∂v.
+        let nrow = (r_hi - r_lo + 1) as usize;
+        for rr in 0..nrow {
+            let orow = (r_lo as usize + rr) * w + c_lo as usize;
+            for c in 0..ncol {
+                let (mut v, mut ddx, mut ddy, mut ddz) = (0.0, 0.0, 0.0, 0.0);
+                for b in 0..4 {
+                    let k = (rr + b) * ncol + c;
+                    v += by[b] * s.ux[k];
+                    ddx += by[b] * s.udx[k];
+                    ddy += dby[b] * s.ux[k];
+                    ddz += by[b] * s.uz[k];
+                }
+                out.v[orow + c] = v;
+                out.dx[orow + c] = -ddx;
+                out.dy[orow + c] = -ddy;
+                out.dz[orow + c] = ddz;
+            }
+        }
+    }
+
+    /// Control coefficients as `nz + 2` planes of `(ny + 2) × (nx + 2)` (for storage).
+    pub fn to_planes(&self) -> Vec<Array2<f32>> {
+        let (ex, ey) = (self.nx + 2, self.ny + 2);
+        (0..self.nz + 2)
+            .map(|k| {
+                Array2::from_shape_fn((ey, ex), |(r, c)| self.coef[(k * ey + r) * ex + c] as f32)
+            })
+            .collect()
+    }
+
+    /// Rebuild from stored control planes (see [`SplinePsf::to_planes`]).
+    ///
+    /// # Errors
+    /// Plane count or sizes inconsistent with `samples`, non-finite values.
+    pub fn from_planes(
+        planes: &[Array2<f32>],
+        samples: (usize, usize, usize),
+        z0_nm: f64,
+        dz_nm: f64,
+        origin_px: (f64, f64),
+    ) -> Result<Self, SplineError> {
+        let (nx, ny, nz) = samples;
+        if nx < 4 || ny < 4 || nz < 4 || planes.len() != nz + 2 {
+            return Err(SplineError::Input(format!(
+                "{} control planes for {nx}×{ny}×{nz} samples",
+                planes.len()
+            )));
+        }
+        if !(dz_nm.is_finite() && dz_nm > 0.0 && z0_nm.is_finite()) {
+            return Err(SplineError::Input("bad z grid".into()));
+        }
+        let mut coef = Vec::with_capacity((nx + 2) * (ny + 2) * (nz + 2));
+        for p in planes {
+            if p.dim() != (ny + 2, nx + 2) {
+                return Err(SplineError::Input("control plane of the wrong size".into()));
+            }
+            for &v in p.iter() {
+                if !v.is_finite() {
+                    return Err(SplineError::Input("non-finite control coefficient".into()));
+                }
+                coef.push(f64::from(v));
+            }
+        }
+        Ok(Self {
+            nx,
+            ny,
+            nz,
+            z0_nm,
+            dz_nm,
+            origin_px,
+            coef,
+        })
+    }
+}
+
+/// The spline PSFs of both channels with the photon split: what the joint MLE needs from a calibration.
+#[derive(Debug, Clone)]
+pub struct SplineModel {
+    /// Per channel.
+    pub psf: [SplinePsf; 2],
+    /// Fraction of photons in channel 1.
+    pub channel_fraction: f64,
+    /// Held-out residuals (see [`SplineInfo::held_out_rms_rel`]).
+    pub held_out_rms_rel: [Option<f64>; 2],
+}
+
+impl SplineModel {
+    /// Build both channels' splines from a profile's stacks.
+    ///
+    /// # Errors
+    /// As [`SplinePsf::build`]; a fraction outside (0, 1).
+    pub fn build(
+        stacks: &[Vec<Array2<f32>>],
+        z_nm: &[f64],
+        origin_px: [(f64, f64); 2],
+        channel_fraction: f64,
+    ) -> Result<Self, SplineError> {
+        if stacks.len() != 2 {
+            return Err(SplineError::Input(format!(
+                "{} PSF stacks, need 2",
+                stacks.len()
+            )));
+        }
+        if !(channel_fraction > 0.0 && channel_fraction < 1.0) {
+            return Err(SplineError::Input(format!(
+                "channel fraction {channel_fraction} outside (0, 1)"
+            )));
+        }
+        Ok(Self {
+            psf: [
+                SplinePsf::build(&stacks[0], z_nm, origin_px[0])?,
+                SplinePsf::build(&stacks[1], z_nm, origin_px[1])?,
+            ],
+            channel_fraction,
+            held_out_rms_rel: [None; 2],
+        })
+    }
+
+    /// Write `psf_spline.json`, `psf_spline_1.tif`, `psf_spline_2.tif` into `dir`.
+    ///
+    /// # Errors
+    /// I/O errors.
+    pub fn save(&self, dir: &Path) -> Result<(), SplineError> {
+        let p0 = &self.psf[0];
+        let info = SplineInfo {
+            schema: SPLINE_SCHEMA.into(),
+            samples: (p0.nx, p0.ny, p0.nz),
+            z0_nm: p0.z0_nm,
+            dz_nm: p0.dz_nm,
+            origin_px: [self.psf[0].origin_px, self.psf[1].origin_px],
+            channel_fraction: self.channel_fraction,
+            held_out_rms_rel: self.held_out_rms_rel,
+        };
+        let err = |p: &Path, e: String| SplineError::File {
+            path: p.display().to_string(),
+            problem: e,
+        };
+        for c in 0..2 {
+            let p = dir.join(format!("psf_spline_{}.tif", c + 1));
+            crate::tiff_io::write_stack_f32(&p, &self.psf[c].to_planes())
+                .map_err(|e| err(&p, e.to_string()))?;
+        }
+        let p = dir.join("psf_spline.json");
+        let json = serde_json::to_string_pretty(&info).map_err(|e| err(&p, e.to_string()))?;
+        crate::util::write_atomic(&p, json.as_bytes()).map_err(|e| err(&p, e.to_string()))
+    }
+
+    /// Read a stored spline from `dir`; `Ok(None)` if `psf_spline.json` is absent.
+    ///
+    /// # Errors
+    /// Malformed or inconsistent files.
+    pub fn load(dir: &Path) -> Result<Option<Self>, SplineError> {
+        let p = dir.join("psf_spline.json");
+        if !p.exists() {
+            return Ok(None);
+        }
+        let err = |p: &Path, e: String| SplineError::File {
+            path: p.display().to_string(),
+            problem: e,
+        };
+        let text = std::fs::read_to_string(&p).map_err(|e| err(&p, e.to_string()))?;
+        let info: SplineInfo = serde_json::from_str(&text).map_err(|e| err(&p, e.to_string()))?;
+        if info.schema != SPLINE_SCHEMA {
+            return Err(err(
+                &p,
+                format!("schema {:?}, expected {SPLINE_SCHEMA:?}", info.schema),
+            ));
+        }
+        if !(info.channel_fraction > 0.0 && info.channel_fraction < 1.0) {
+            return Err(err(&p, "channel_fraction outside (0, 1)".into()));
+        }
+        let mut psf = Vec::new();
+        for c in 0..2 {
+            let pc = dir.join(format!("psf_spline_{}.tif", c + 1));
+            let planes = crate::tiff_io::read_stack(&pc).map_err(|e| err(&pc, e.to_string()))?;
+            psf.push(
+                SplinePsf::from_planes(
+                    &planes,
+                    info.samples,
+                    info.z0_nm,
+                    info.dz_nm,
+                    info.origin_px[c],
+                )
+                .map_err(|e| err(&pc, e.to_string()))?,
+            );
+        }
+        let p2 = psf.pop();
+        let p1 = psf.pop();
+        match (p1, p2) {
+            (Some(a), Some(b)) => Ok(Some(Self {
+                psf: [a, b],
+                channel_fraction: info.channel_fraction,
+                held_out_rms_rel: info.held_out_rms_rel,
+            })),
+            _ => Err(err(&p, "missing channel".into())),
+        }
+    }
+}
+
+/// Fraction of photons in channel 1 from bead windows of both channels: for each pair of equal-size,
+/// background-subtracted windows (channel 1, channel 2) of the same bead at the same plane, `s₁/(s₁ + s₂)`;
+/// the median over pairs. `None` without a pair of positive sums.
+pub fn channel_fraction_from_sums(pairs: &[(f64, f64)]) -> Option<f64> {
+    let mut v: Vec<f64> = pairs
+        .iter()
+        .filter(|(a, b)| a.is_finite() && b.is_finite() && *a > 0.0 && *b > 0.0)
+        .map(|(a, b)| a / (a + b))
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    Some(v[v.len() / 2])
+}
+
+/// Sum of `img − bg` (e⁻) over the `(2·half + 1)²` pixels around `(x, y)` px (centre convention), clipped to
+/// the image.
+pub fn window_sum(img: &Array2<f32>, x: f64, y: f64, half: i64, bg: f32) -> f64 {
+    let (h, w) = img.dim();
+    if !(x.is_finite() && y.is_finite()) {
+        return f64::NAN;
+    }
+    let (c0, r0) = (x.floor() as i64, y.floor() as i64);
+    let mut s = 0.0;
+    for r in (r0 - half).max(0)..(r0 + half + 1).min(h as i64) {
+        for c in (c0 - half).max(0)..(c0 + half + 1).min(w as i64) {
+            s += f64::from(img[(r as usize, c as usize)] - bg);
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn line_interpolation_passes_through_samples_and_is_natural() {
+        let f: Vec<f64> = (0..9)
+            .map(|i| ((i as f64) * 0.7).sin() + 0.1 * i as f64)
+            .collect();
+        let mut c = vec![0.0; 11];
+        let mut w = vec![0.0; 9];
+        interpolate_line(&f, &mut c, &mut w);
+        for i in 0..9 {
+            let v = (c[i] + 4.0 * c[i + 1] + c[i + 2]) / 6.0;
+            assert!((v - f[i]).abs() < 1e-12, "sample {i}: {v} vs {}", f[i]);
+        }
+        assert!((c[0] - 2.0 * c[1] + c[2]).abs() < 1e-12);
+        assert!((c[8] - 2.0 * c[9] + c[10]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn reproduces_a_trilinear_plus_cubic_function() {
+        // A function that is a cubic polynomial along each axis is reproduced by the natural spline only
+        // if linear; check exact reproduction of a trilinear field and interpolation at the samples.
+        let (nx, ny, nz) = (7, 6, 5);
+        let g = |u: f64, v: f64, w: f64| 1.0 + 0.3 * u - 0.2 * v + 0.05 * w + 0.01 * u * v * w;
+        let planes: Vec<Array2<f32>> = (0..nz)
+            .map(|k| {
+                Array2::from_shape_fn((ny, nx), |(r, c)| g(c as f64, r as f64, k as f64) as f32)
+            })
+            .collect();
+        let z: Vec<f64> = (0..nz).map(|k| -100.0 + 50.0 * k as f64).collect();
+        let s = SplinePsf::build(&planes, &z, (0.5, 0.5)).unwrap();
+        // Offsets: sample (c, r) is at Δ = c + 0.5 − ox = c.
+        for &(u, v, w) in &[
+            (1.3, 2.7, 1.5),
+            (0.0, 0.0, 0.0),
+            (5.9, 4.2, 3.99),
+            (3.0, 3.0, 2.0),
+        ] {
+            let got = s.value(u, v, -100.0 + 50.0 * w);
+            assert!(
+                (got - g(u, v, w)).abs() < 2e-5,
+                "{u},{v},{w}: {got} vs {}",
+                g(u, v, w)
+            );
+        }
+        assert_eq!(s.value(-0.5, 1.0, 0.0), 0.0);
+        assert_eq!(s.value(6.5, 1.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let (nx, ny, nz) = (9, 9, 7);
+        let planes: Vec<Array2<f32>> = (0..nz)
+            .map(|k| {
+                Array2::from_shape_fn((ny, nx), |(r, c)| {
+                    let (dx, dy) = (c as f64 - 4.0 - 0.2 * k as f64, r as f64 - 4.0);
+                    (-(dx * dx + dy * dy) / (2.0 * (1.0 + 0.1 * k as f64))).exp() as f32
+                })
+            })
+            .collect();
+        let z: Vec<f64> = (0..nz).map(|k| 100.0 * k as f64).collect();
+        let s = SplinePsf::build(&planes, &z, (4.5, 4.5)).unwrap();
+        let mut out = PsfWindow::default();
+        let mut sc = SplineScratch::default();
+        let (x, y, zz) = (3.37, 4.81, 270.0);
+        s.eval_window(x, y, zz, 0, 0, 7, 7, &mut out, &mut sc);
+        let val = |x: f64, y: f64, z: f64, i: usize| {
+            let mut o = PsfWindow::default();
+            let mut sc = SplineScratch::default();
+            s.eval_window(x, y, z, 0, 0, 7, 7, &mut o, &mut sc);
+            o.v[i]
+        };
+        let mut checked = 0;
+        for i in 0..49 {
+            let h = 1e-5;
+            let fx = (val(x + h, y, zz, i) - val(x - h, y, zz, i)) / (2.0 * h);
+            let fy = (val(x, y + h, zz, i) - val(x, y - h, zz, i)) / (2.0 * h);
+            let fz = (val(x, y, zz + 1e-3, i) - val(x, y, zz - 1e-3, i)) / 2e-3;
+            assert!(
+                (fx - out.dx[i]).abs() < 1e-6,
+                "dx {i}: {fx} vs {}",
+                out.dx[i]
+            );
+            assert!(
+                (fy - out.dy[i]).abs() < 1e-6,
+                "dy {i}: {fy} vs {}",
+                out.dy[i]
+            );
+            assert!(
+                (fz - out.dz[i]).abs() < 1e-7,
+                "dz {i}: {fz} vs {}",
+                out.dz[i]
+            );
+            if out.v[i] > 1e-3 {
+                checked += 1;
+            }
+        }
+        assert!(checked > 10);
+    }
+}

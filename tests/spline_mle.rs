@@ -1,0 +1,494 @@
+//! Spline PSF and joint biplane MLE against independent truth: the analytic pupil-model PSF (`ckm::psf`) as
+//! the "experimental" stack, Poisson data simulated from that analytic model (not from the spline), and the
+//! Cramér–Rao bound computed from the analytic model's own derivatives.
+
+use std::sync::Arc;
+
+use ckm::fit::FitStatus;
+use ckm::geometry::Rect;
+use ckm::mle::{ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS};
+use ckm::psf::{Deriv, PsfModel, PsfScratch, PsfSpectrum, PupilParams};
+use ckm::spline::{SplineModel, SplinePsf};
+use ndarray::Array2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal, Poisson};
+
+const PIX: f64 = 162.5;
+const OFFSETS: [f64; 2] = [-3850.0, 3850.0];
+const STACK_W: usize = 31;
+const ORIGIN: f64 = 15.5;
+const Z0: f64 = -1500.0;
+const DZ: f64 = 100.0;
+const NZ: usize = 31;
+/// Channel 2 = A·channel 1 + t (px).
+const A: [[f64; 2]; 2] = [[1.004, 0.007], [-0.006, 0.998]];
+const T: (f64, f64) = (1.3, -0.8);
+
+struct Affine;
+impl ChannelGeometry for Affine {
+    fn centres(&self, x: f64, y: f64, _z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2] {
+        let p2 = (
+            A[0][0] * x + A[0][1] * y + T.0,
+            A[1][0] * x + A[1][1] * y + T.1,
+        );
+        [
+            ((x, y), [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+            (p2, [[A[0][0], A[0][1], 0.0], [A[1][0], A[1][1], 0.0]]),
+        ]
+    }
+}
+
+struct Optics {
+    models: [PsfModel; 2],
+    scratch: [PsfScratch; 2],
+}
+
+impl Optics {
+    fn new(alpha: f64) -> Self {
+        let p = PupilParams::cubic(0.5, 1.0, 532.0, alpha, 0.0);
+        let m = |c: usize| {
+            PsfModel::new(
+                &p,
+                PIX,
+                Z0 - 600.0 - OFFSETS[c],
+                Z0 + NZ as f64 * DZ + 600.0 - OFFSETS[c],
+                64,
+            )
+            .unwrap()
+        };
+        let models = [m(0), m(1)];
+        let scratch = [models[0].scratch(), models[1].scratch()];
+        Self { models, scratch }
+    }
+
+    fn spec(&mut self, c: usize, z: f64, with_z: bool) -> PsfSpectrum {
+        self.models[c].spectrum(z - OFFSETS[c], with_z, &mut self.scratch[c])
+    }
+
+    /// Render channel `c` (emitter at `(x, y)` px) into `roi`.
+    fn render(
+        &mut self,
+        c: usize,
+        spec: &PsfSpectrum,
+        x: f64,
+        y: f64,
+        roi: &Rect,
+        d: Deriv,
+    ) -> Vec<f64> {
+        let mut out = vec![0.0; roi.width * roi.height];
+        self.models[c]
+            .render_roi(
+                spec,
+                x * PIX,
+                y * PIX,
+                roi,
+                d,
+                &mut self.scratch[c],
+                &mut out,
+            )
+            .unwrap();
+        out
+    }
+
+    /// Stack of channel `c`: emitter at window point (ORIGIN, ORIGIN), planes of unit sum.
+    fn stack(&mut self, c: usize) -> Vec<Array2<f32>> {
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: STACK_W,
+            height: STACK_W,
+        };
+        (0..NZ)
+            .map(|k| {
+                let spec = self.spec(c, Z0 + k as f64 * DZ, false);
+                let v = self.render(c, &spec, ORIGIN, ORIGIN, &roi, Deriv::Value);
+                let s: f64 = v.iter().sum();
+                Array2::from_shape_fn((STACK_W, STACK_W), |(r, q)| (v[r * STACK_W + q] / s) as f32)
+            })
+            .collect()
+    }
+
+    /// Energy of channel `c` in the stack window at depth z (the stack's normalisation).
+    fn stack_sum(&mut self, c: usize, z: f64) -> f64 {
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: STACK_W,
+            height: STACK_W,
+        };
+        let spec = self.spec(c, z, false);
+        self.render(c, &spec, ORIGIN, ORIGIN, &roi, Deriv::Value)
+            .iter()
+            .sum()
+    }
+}
+
+fn spline_model(optics: &mut Optics) -> SplineModel {
+    let z: Vec<f64> = (0..NZ).map(|k| Z0 + k as f64 * DZ).collect();
+    let stacks = vec![optics.stack(0), optics.stack(1)];
+    SplineModel::build(&stacks, &z, [(ORIGIN, ORIGIN); 2], 0.5).unwrap()
+}
+
+#[test]
+fn spline_matches_the_analytic_psf_between_samples() {
+    let mut o = Optics::new(3.0);
+    let model = spline_model(&mut o);
+    let sp: &SplinePsf = &model.psf[0];
+    let roi = Rect {
+        x: 0,
+        y: 0,
+        width: STACK_W,
+        height: STACK_W,
+    };
+    let mut worst = 0.0f64;
+    let mut worst_dz = 0.0f64;
+    // Off-grid sub-pixel positions and depths between planes.
+    for &(fx, fy, z) in &[
+        (0.31, 0.77, -1234.0),
+        (0.5, 0.5, -450.0),
+        (0.93, 0.12, 555.0),
+        (0.2, 0.6, 1271.0),
+    ] {
+        let (x, y) = (ORIGIN + fx, ORIGIN + fy);
+        let spec = o.spec(0, z, true);
+        let norm = o.stack_sum(0, z);
+        let truth = o.render(0, &spec, x, y, &roi, Deriv::Value);
+        let dz = o.render(0, &spec, x, y, &roi, Deriv::Z);
+        let peak = truth.iter().cloned().fold(0.0, f64::max) / norm;
+        let dzmax = dz.iter().map(|v| v.abs()).fold(0.0, f64::max) / norm;
+        let mut out = ckm::spline::PsfWindow::default();
+        let mut s = ckm::spline::SplineScratch::default();
+        // Compare on the central 21×21 pixels (the stack window edge is outside the model).
+        sp.eval_window(x, y, z, 0, 0, STACK_W, STACK_W, &mut out, &mut s);
+        for r in 5..26 {
+            for q in 5..26 {
+                let i = r * STACK_W + q;
+                worst = worst.max((out.v[i] - truth[i] / norm).abs() / peak);
+                // Analytic ∂/∂z of the unnormalised PSF; the normalisation changes far less over 100 nm.
+                worst_dz = worst_dz.max((out.dz[i] - dz[i] / norm).abs() / dzmax);
+            }
+        }
+    }
+    assert!(worst < 0.01, "spline value error {worst:.4} of the peak");
+    assert!(
+        worst_dz < 0.06,
+        "spline ∂/∂z error {worst_dz:.4} of the largest"
+    );
+}
+
+/// One simulated spot: windows, truth.
+struct Spot {
+    data: [Vec<f32>; 2],
+    corner: [(i64, i64); 2],
+    truth: [f64; N_PARAMS],
+}
+
+#[allow(clippy::too_many_arguments)]
+fn simulate_spot(
+    o: &mut Optics,
+    fitter: &JointFitter<Affine>,
+    truth: (f64, f64, f64),
+    photons: f64,
+    bg: f64,
+    rng: &mut ChaCha8Rng,
+    extra: Option<(f64, f64, f64)>,
+    read_var: Option<&[f32]>,
+) -> Spot {
+    let w = fitter.options().window_px;
+    let g = Affine;
+    let mut data: [Vec<f32>; 2] = [vec![], vec![]];
+    let mut corner = [(0, 0); 2];
+    let mut pn = 0.0;
+    for c in 0..2 {
+        let cr = fitter
+            .window_corner(c, truth.0, truth.1, truth.2, 128, 128)
+            .unwrap();
+        corner[c] = cr;
+        let roi = Rect {
+            x: cr.0 as usize,
+            y: cr.1 as usize,
+            width: w,
+            height: w,
+        };
+        let mut mu = vec![bg; w * w];
+        let mut add = |o: &mut Optics, e: (f64, f64, f64), n: f64| {
+            let (p, _) = g.centres(e.0, e.1, e.2)[c];
+            let spec = o.spec(c, e.2, false);
+            let norm = o.stack_sum(c, e.2);
+            let v = o.render(c, &spec, p.0, p.1, &roi, Deriv::Value);
+            for i in 0..w * w {
+                mu[i] += 0.5 * n * v[i] / norm;
+            }
+        };
+        add(o, truth, photons);
+        if let Some(e) = extra {
+            add(o, e, photons);
+        }
+        pn = photons;
+        data[c] = mu
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| {
+                let k = if m > 0.0 {
+                    Poisson::new(m).unwrap().sample(rng)
+                } else {
+                    0.0
+                };
+                let r = match read_var {
+                    Some(v) => Normal::new(0.0, f64::from(v[i]).sqrt())
+                        .unwrap()
+                        .sample(rng),
+                    None => 0.0,
+                };
+                (k + r) as f32
+            })
+            .collect();
+    }
+    Spot {
+        data,
+        corner,
+        truth: [truth.0, truth.1, truth.2, pn, bg, bg],
+    }
+}
+
+fn windows<'a>(s: &'a Spot, side: usize, var: Option<&'a [f32]>) -> JointWindows<'a> {
+    JointWindows {
+        data: [&s.data[0], &s.data[1]],
+        var_map: [var, var],
+        var_e2: [0.0, 0.0],
+        corner: s.corner,
+        side,
+    }
+}
+
+/// Analytic-model CRLB of (x, y, z) for a spot at the truth on the fit windows (independent of the spline).
+fn analytic_crlb(o: &mut Optics, fitter: &JointFitter<Affine>, s: &Spot) -> [f64; 3] {
+    let w = fitter.options().window_px;
+    let g = Affine;
+    let t = s.truth;
+    let (mut nu, mut d): (Vec<f64>, [Vec<f64>; 6]) = (vec![], Default::default());
+    for c in 0..2 {
+        let roi = Rect {
+            x: s.corner[c].0 as usize,
+            y: s.corner[c].1 as usize,
+            width: w,
+            height: w,
+        };
+        let ((px, py), jac) = g.centres(t[0], t[1], t[2])[c];
+        let spec = o.spec(c, t[2], true);
+        let norm = o.stack_sum(c, t[2]);
+        let dn = (o.stack_sum(c, t[2] + 1.0) - o.stack_sum(c, t[2] - 1.0)) / 2.0;
+        let v = o.render(c, &spec, px, py, &roi, Deriv::Value);
+        let vx = o.render(c, &spec, px, py, &roi, Deriv::X);
+        let vy = o.render(c, &spec, px, py, &roi, Deriv::Y);
+        let vz = o.render(c, &spec, px, py, &roi, Deriv::Z);
+        let nf = 0.5 * t[3];
+        for i in 0..w * w {
+            nu.push(nf * v[i] / norm + t[4 + c]);
+            // Deriv::X/Y are per nm of emitter position: × PIX per px.
+            let (ax, ay) = (vx[i] * PIX / norm, vy[i] * PIX / norm);
+            d[0].push(nf * (ax * jac[0][0] + ay * jac[1][0]));
+            d[1].push(nf * (ax * jac[0][1] + ay * jac[1][1]));
+            d[2].push(nf * (vz[i] / norm - v[i] * dn / (norm * norm)));
+            d[3].push(0.5 * v[i] / norm);
+            d[4].push(if c == 0 { 1.0 } else { 0.0 });
+            d[5].push(if c == 1 { 1.0 } else { 0.0 });
+        }
+    }
+    let refs: Vec<&[f64]> = d.iter().map(|v| &v[..]).collect();
+    let f = ckm::crlb::fisher_poisson(&nu, &refs);
+    let b = ckm::crlb::bounds_from_fisher(&f);
+    [b[0].unwrap(), b[1].unwrap(), b[2].unwrap()]
+}
+
+fn std_mean(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let s = (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)).sqrt();
+    (m, s)
+}
+
+#[test]
+fn joint_mle_is_unbiased_efficient_and_reports_the_crlb() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for &z in &[-900.0, 250.0] {
+        let (mut ex, mut ey, mut ez) = (vec![], vec![], vec![]);
+        let mut rep = [0.0; 3];
+        let mut gof = vec![];
+        let n = 150;
+        let mut ana = [0.0; 3];
+        for k in 0..n {
+            let t = (
+                40.0 + 0.37 * (k % 7) as f64 / 7.0,
+                41.0 + 0.61 * (k % 5) as f64 / 5.0,
+                z,
+            );
+            let spot = simulate_spot(&mut o, &fitter, t, 3000.0, 3.0, &mut rng, None, None);
+            if k == 0 {
+                ana = analytic_crlb(&mut o, &fitter, &spot);
+            }
+            // Start off the truth as a Gaussian pipeline would be: 0.3 px, 150 nm.
+            let f = fitter.fit(
+                &windows(&spot, 19, None),
+                (t.0 + 0.3, t.1 - 0.3, z + 150.0),
+                &mut s,
+            );
+            assert_eq!(f.status, FitStatus::Converged, "{f:?}");
+            ex.push((f.params[0] - t.0) / f.crlb[0]);
+            ey.push((f.params[1] - t.1) / f.crlb[1]);
+            ez.push((f.params[2] - t.2) / f.crlb[2]);
+            for i in 0..3 {
+                rep[i] += f.crlb[i] / n as f64;
+            }
+            gof.push(f.gof_z);
+        }
+        // The fit's own CRLB (spline Fisher matrix) equals the analytic bound.
+        for i in 0..3 {
+            assert!(
+                (rep[i] / ana[i] - 1.0).abs() < 0.08,
+                "z {z}: reported {:?} vs analytic {:?}",
+                rep,
+                ana
+            );
+        }
+        // Errors / reported uncertainty: mean ≈ 0 (no bias), std ≈ 1 (efficient and calibrated).
+        for (name, e) in [("x", &ex), ("y", &ey), ("z", &ez)] {
+            let (m, sd) = std_mean(e);
+            assert!(m.abs() < 0.3, "z {z}: {name} bias {m:.3} σ");
+            assert!(
+                (0.85..1.18).contains(&sd),
+                "z {z}: {name} error/crlb std {sd:.3}"
+            );
+        }
+        let (gm, gs) = std_mean(&gof);
+        assert!(
+            gm.abs() < 1.0 && gs < 1.6,
+            "gof of correct model: mean {gm:.2}, std {gs:.2}"
+        );
+    }
+}
+
+#[test]
+fn goodness_of_fit_flags_overlapping_emitters_and_search_recovers_bad_starts() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (mut single, mut double) = (0, 0);
+    let (mut gs, mut gd) = (vec![], vec![]);
+    let n = 40;
+    for k in 0..n {
+        let t = (40.2, 40.7, -300.0 + 10.0 * k as f64);
+        let one = simulate_spot(&mut o, &fitter, t, 5000.0, 3.0, &mut rng, None, None);
+        let f = fitter.fit(&windows(&one, 19, None), (t.0, t.1, t.2), &mut s);
+        single += usize::from(f.gof_flag);
+        gs.push(f.gof_z);
+        let two = simulate_spot(
+            &mut o,
+            &fitter,
+            t,
+            5000.0,
+            3.0,
+            &mut rng,
+            Some((t.0 + 3.0, t.1 + 1.5, t.2 + 600.0)),
+            None,
+        );
+        let f = fitter.fit(&windows(&two, 19, None), (t.0, t.1, t.2), &mut s);
+        double += usize::from(f.gof_flag);
+        gd.push(f.gof_z);
+    }
+    eprintln!(
+        "gof single {:?}\ngof double {:?}",
+        std_mean(&gs),
+        std_mean(&gd)
+    );
+    assert!(single <= 2, "{single}/{n} single emitters flagged");
+    assert!(
+        double >= n * 9 / 10,
+        "only {double}/{n} overlapping pairs flagged"
+    );
+
+    // A start 1.2 µm off in z (a failed disparity estimate) with the channel-1 image kept.
+    let t = (40.4, 40.3, 700.0);
+    let spot = simulate_spot(&mut o, &fitter, t, 4000.0, 2.0, &mut rng, None, None);
+    let f = fitter.fit(&windows(&spot, 19, None), (t.0, t.1, -1400.0), &mut s);
+    assert_eq!(f.status, FitStatus::Converged);
+    assert!(
+        (f.params[2] - t.2).abs() < 4.0 * f.crlb[2],
+        "z {} vs {}",
+        f.params[2],
+        t.2
+    );
+    assert!((f.params[0] - t.0).abs() < 4.0 * f.crlb[0]);
+}
+
+#[test]
+fn scmos_variance_maps_keep_the_fit_calibrated() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 15,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // Read-noise variance 1–60 e⁻² per pixel (a noisy sCMOS), same map for both windows.
+    let var: Vec<f32> = (0..15 * 15).map(|i| 1.0 + ((i * 37) % 60) as f32).collect();
+    let (mut with, mut without) = (vec![], vec![]);
+    for k in 0..120 {
+        let t = (40.0 + 0.1 * (k % 9) as f64, 40.5, 0.0);
+        let spot = simulate_spot(&mut o, &fitter, t, 1500.0, 2.0, &mut rng, None, Some(&var));
+        let f = fitter.fit(&windows(&spot, 15, Some(&var)), (t.0, t.1, t.2), &mut s);
+        assert_eq!(f.status, FitStatus::Converged);
+        with.push((f.params[2] - t.2) / f.crlb[2]);
+        let g = fitter.fit(&windows(&spot, 15, None), (t.0, t.1, t.2), &mut s);
+        if g.status == FitStatus::Converged {
+            without.push((g.params[2] - t.2) / g.crlb[2]);
+        }
+    }
+    let (m, sd) = std_mean(&with);
+    assert!(
+        m.abs() < 0.35 && (0.8..1.2).contains(&sd),
+        "with the map: mean {m:.2}, std {sd:.2}"
+    );
+    // Ignoring the read noise makes the reported CRLB optimistic.
+    let (_, sd0) = std_mean(&without);
+    assert!(
+        sd0 > 1.25,
+        "without the map the error/crlb std is only {sd0:.2}"
+    );
+}
+
+#[test]
+fn spline_model_round_trips_through_files() {
+    let mut o = Optics::new(3.0);
+    let model = spline_model(&mut o);
+    let dir = tempfile::tempdir().unwrap();
+    model.save(dir.path()).unwrap();
+    let back = SplineModel::load(dir.path()).unwrap().unwrap();
+    assert_eq!(back.channel_fraction, 0.5);
+    for c in 0..2 {
+        for &(dx, dy, z) in &[(0.3, -0.2, -1000.0), (1.7, 2.2, 333.0)] {
+            let (a, b) = (model.psf[c].value(dx, dy, z), back.psf[c].value(dx, dy, z));
+            assert!((a - b).abs() <= 1e-6 * a.abs().max(1e-3), "{a} vs {b}");
+        }
+    }
+    assert!(SplineModel::load(&dir.path().join("nothing"))
+        .unwrap()
+        .is_none());
+}
