@@ -93,6 +93,9 @@ pub struct LocalizeParams {
     /// Method (default Gaussian).
     #[serde(default)]
     pub method: LocalizeMethod,
+    /// Options of the joint spline MLE (method `SplineMle`; the EM excess noise comes from the camera).
+    #[serde(default)]
+    pub mle: crate::mle::MleOptions,
     /// Detection threshold on the deconvolved image (robust σ above background).
     pub threshold_sigma: f64,
     /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
@@ -124,6 +127,7 @@ impl Default for LocalizeParams {
     fn default() -> Self {
         Self {
             method: LocalizeMethod::Gaussian,
+            mle: crate::mle::MleOptions::default(),
             threshold_sigma: 6.0,
             pair_max_perp_px: 1.5,
             pair_margin_nm: 300.0,
@@ -486,8 +490,12 @@ impl Localizer {
         let mle = match params.method {
             LocalizeMethod::Gaussian => None,
             LocalizeMethod::SplineMle => Some(
-                crate::mle::JointFitter::for_profile(profile, camera.em_excess_noise())
-                    .map_err(|e| LocalizeError::Profile(e.to_string()))?,
+                crate::mle::JointFitter::for_profile(
+                    profile,
+                    &params.mle,
+                    camera.em_excess_noise(),
+                )
+                .map_err(|e| LocalizeError::Profile(e.to_string()))?,
             ),
         };
         Ok(Self {

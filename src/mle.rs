@@ -61,12 +61,15 @@ pub enum MleError {
     Profile(String),
 }
 
+/// One channel's image centre (px) and its Jacobian `[[∂px/∂x, ∂px/∂y, ∂px/∂z], [∂py/∂x, ∂py/∂y, ∂py/∂z]]`.
+pub type Centre = ((f64, f64), [[f64; 3]; 2]);
+
 /// Where an emitter's image sits in each channel.
 pub trait ChannelGeometry: Send + Sync {
     /// Image centres `p_c` (px, in channel c's region, first pixel centre 0.5) of an emitter at reference
     /// position `(x, y)` px and depth `z` nm, with their Jacobians `[[∂px/∂x, ∂px/∂y, ∂px/∂z],
     /// [∂py/∂x, ∂py/∂y, ∂py/∂z]]` (z derivatives per nm).
-    fn centres(&self, x: f64, y: f64, z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2];
+    fn centres(&self, x: f64, y: f64, z: f64) -> [Centre; 2];
 }
 
 /// The geometry of a calibration profile: lateral tables and the piecewise-affine focus map.
@@ -107,7 +110,7 @@ impl ProfileGeometry {
 }
 
 impl ChannelGeometry for ProfileGeometry {
-    fn centres(&self, x: f64, y: f64, z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2] {
+    fn centres(&self, x: f64, y: f64, z: f64) -> [Centre; 2] {
         let (l1, l2) = (&self.lateral[0], &self.lateral[1]);
         let s1 = l1.shift_px(z);
         let d1 = (l1.x.deriv(z), l1.y.deriv(z));
@@ -166,7 +169,7 @@ impl MleOptions {
     /// # Errors
     /// An out-of-range option, named.
     pub fn validate(&self) -> Result<(), MleError> {
-        if self.window_px < 5 || self.window_px % 2 == 0 {
+        if self.window_px < 5 || self.window_px.is_multiple_of(2) {
             return Err(MleError::Options(format!(
                 "window must be odd and ≥ 5 px, got {}",
                 self.window_px
@@ -234,7 +237,7 @@ pub struct MleFit {
 pub struct MleScratch {
     psf: [PsfWindow; 2],
     spline: SplineScratch,
-    /// Window buffers the caller may fill (see [`JointFitter::extract`]).
+    /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
     pub win: [Vec<f32>; 2],
 }
 
@@ -716,12 +719,16 @@ impl<G: ChannelGeometry> JointFitter<G> {
 }
 
 impl JointFitter<ProfileGeometry> {
-    /// The fitter of a calibration profile with default options; `excess_noise` = the camera's EM
-    /// excess-noise factor F² (None without EM gain).
+    /// The fitter of a calibration profile with options `opts` (the window is capped at the spline's
+    /// sample window); `excess_noise` = the camera's EM excess-noise factor F² (None without EM gain).
     ///
     /// # Errors
-    /// No spline PSF in the profile; malformed map.
-    pub fn for_profile(profile: &Profile, excess_noise: Option<f64>) -> Result<Self, MleError> {
+    /// No spline PSF in the profile; malformed map; invalid options.
+    pub fn for_profile(
+        profile: &Profile,
+        opts: &MleOptions,
+        excess_noise: Option<f64>,
+    ) -> Result<Self, MleError> {
         let model = profile.spline.clone().ok_or_else(|| {
             MleError::Profile(
                 "the profile has no spline PSF (its PSF stacks are missing or cannot be interpolated)"
@@ -729,9 +736,9 @@ impl JointFitter<ProfileGeometry> {
             )
         })?;
         let (nx, ny) = model.psf[0].window_px();
-        let d = MleOptions::default();
+        let d = *opts;
         let m = nx.min(ny);
-        let side = d.window_px.min(if m % 2 == 0 { m - 1 } else { m });
+        let side = d.window_px.min(if m.is_multiple_of(2) { m - 1 } else { m });
         let opts = MleOptions {
             window_px: side,
             excess_noise: excess_noise.unwrap_or(1.0),

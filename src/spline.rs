@@ -10,7 +10,8 @@
 //! `P(u, v, w) = Σ C[a][b][c]·β(w − a)·β(v − b)·β(u − c)` whose control coefficients `C` are solved so that
 //! the spline passes through every sample (separable tridiagonal solves, natural end conditions: zero second
 //! derivative at both ends of each axis, which extends the grid by one control point per side). Outside the
-//! sampled box the model is 0 laterally and clamped to the end planes in z.
+//! sampled box the model is 0 laterally and clamped to the end planes in z; negative values (undershoot, or a
+//! noisy background-subtracted stack) are clamped to 0.
 //!
 //! # Evaluation
 //! For one emitter on a `w × h` window every pixel shares the same fractional offset, so the 64-term
@@ -106,6 +107,30 @@ fn interpolate_line(f: &[f64], out: &mut [f64], work: &mut [f64]) {
     }
     out[0] = 2.0 * out[1] - out[2];
     out[n + 1] = 2.0 * out[n] - out[n - 1];
+}
+
+/// Undo a negative pedestal of a background-subtracted, unit-sum PSF plane: a calibration offset estimated
+/// too high (e.g. from a border ring that holds neighbours' tails) leaves most of the window slightly
+/// negative. The 5th percentile of the plane is taken as the pedestal where it is negative and added back;
+/// the remaining negative values are set to 0 and the plane is renormalised to unit sum.
+fn remove_pedestal(p: &mut [f64]) {
+    if p.is_empty() {
+        return;
+    }
+    let mut v: Vec<f64> = p.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = v[v.len() / 20];
+    let shift = if q < 0.0 { -q } else { 0.0 };
+    let mut sum = 0.0;
+    for x in p.iter_mut() {
+        *x = (*x + shift).max(0.0);
+        sum += *x;
+    }
+    if sum > 0.0 && sum.is_finite() {
+        for x in p.iter_mut() {
+            *x /= sum;
+        }
+    }
 }
 
 /// Metadata of a stored spline (`psf_spline.json`).
@@ -242,6 +267,7 @@ impl SplinePsf {
                 let vb = planes[b][(r, c)];
                 f[k * plane + r * nx + c] = (1.0 - w) * f64::from(va) + w * f64::from(vb);
             }
+            remove_pedestal(&mut f[k * plane..(k + 1) * plane]);
         }
         let (ex, ey, ez) = (nx + 2, ny + 2, nz + 2);
         let mut work = vec![0.0; nx.max(ny).max(nz)];
@@ -432,10 +458,15 @@ impl SplinePsf {
                     ddy += dby[b] * s.ux[k];
                     ddz += by[b] * s.uz[k];
                 }
-                out.v[orow + c] = v;
-                out.dx[orow + c] = -ddx;
-                out.dy[orow + c] = -ddy;
-                out.dz[orow + c] = ddz;
+                // A PSF is not negative: undershoot of the interpolant (or of a noisy, background-subtracted
+                // stack) is clamped to 0, with zero derivatives, so that no pixel has a spuriously tiny
+                // expectation with a finite slope (which would dominate Poisson weights 1/μ).
+                if v > 0.0 {
+                    out.v[orow + c] = v;
+                    out.dx[orow + c] = -ddx;
+                    out.dy[orow + c] = -ddy;
+                    out.dz[orow + c] = ddz;
+                }
             }
         }
     }
@@ -673,15 +704,17 @@ mod tests {
     }
 
     #[test]
-    fn reproduces_a_trilinear_plus_cubic_function() {
-        // A function that is a cubic polynomial along each axis is reproduced by the natural spline only
-        // if linear; check exact reproduction of a trilinear field and interpolation at the samples.
+    fn reproduces_a_bilinear_field_and_removes_a_pedestal() {
+        // The natural spline reproduces linear functions exactly; planes are renormalised to unit sum, so
+        // use a field that does not change with z and compare with it normalised.
         let (nx, ny, nz) = (7, 6, 5);
-        let g = |u: f64, v: f64, w: f64| 1.0 + 0.3 * u - 0.2 * v + 0.05 * w + 0.01 * u * v * w;
+        let g = |u: f64, v: f64| 2.0 + 0.3 * u - 0.2 * v + 0.01 * u * v;
+        let sum: f64 = (0..ny)
+            .flat_map(|r| (0..nx).map(move |c| g(c as f64, r as f64)))
+            .sum();
+        // A negative pedestal on every pixel: removed by the build.
         let planes: Vec<Array2<f32>> = (0..nz)
-            .map(|k| {
-                Array2::from_shape_fn((ny, nx), |(r, c)| g(c as f64, r as f64, k as f64) as f32)
-            })
+            .map(|_| Array2::from_shape_fn((ny, nx), |(r, c)| (g(c as f64, r as f64) / sum) as f32))
             .collect();
         let z: Vec<f64> = (0..nz).map(|k| -100.0 + 50.0 * k as f64).collect();
         let s = SplinePsf::build(&planes, &z, (0.5, 0.5)).unwrap();
@@ -693,14 +726,17 @@ mod tests {
             (3.0, 3.0, 2.0),
         ] {
             let got = s.value(u, v, -100.0 + 50.0 * w);
-            assert!(
-                (got - g(u, v, w)).abs() < 2e-5,
-                "{u},{v},{w}: {got} vs {}",
-                g(u, v, w)
-            );
+            let want = g(u, v) / sum;
+            assert!((got - want).abs() < 1e-6, "{u},{v},{w}: {got} vs {want}");
         }
         assert_eq!(s.value(-0.5, 1.0, 0.0), 0.0);
         assert_eq!(s.value(6.5, 1.0, 0.0), 0.0);
+        let mut p: Vec<f64> = (0..400)
+            .map(|i| if i < 40 { 0.02 } else { -1e-4 })
+            .collect();
+        remove_pedestal(&mut p);
+        assert!(p[100].abs() < 1e-12 && (p.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!((p[0] - 0.025).abs() < 1e-9, "{}", p[0]);
     }
 
     #[test]

@@ -2,11 +2,14 @@
 //! the "experimental" stack, Poisson data simulated from that analytic model (not from the spline), and the
 //! Cramér–Rao bound computed from the analytic model's own derivatives.
 
+// Parameter vectors ([x, y, z, …]) are indexed together with their bounds.
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use ckm::fit::FitStatus;
 use ckm::geometry::Rect;
-use ckm::mle::{ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS};
+use ckm::mle::{Centre, ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS};
 use ckm::psf::{Deriv, PsfModel, PsfScratch, PsfSpectrum, PupilParams};
 use ckm::spline::{SplineModel, SplinePsf};
 use ndarray::Array2;
@@ -27,7 +30,7 @@ const T: (f64, f64) = (1.3, -0.8);
 
 struct Affine;
 impl ChannelGeometry for Affine {
-    fn centres(&self, x: f64, y: f64, _z: f64) -> [((f64, f64), [[f64; 3]; 2]); 2] {
+    fn centres(&self, x: f64, y: f64, _z: f64) -> [Centre; 2] {
         let p2 = (
             A[0][0] * x + A[0][1] * y + T.0,
             A[1][0] * x + A[1][1] * y + T.1,

@@ -85,6 +85,9 @@ pub struct LocalizeArgs {
     /// Localisation method.
     #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
     pub method: MethodArg,
+    /// Fit window side (px, odd) of the spline MLE in each channel.
+    #[arg(long, default_value_t = 17)]
+    pub mle_window_px: usize,
     /// Reject pairs whose fitted widths differ from the calibrated widths at their z by more than this
     /// factor (either way): overlapping emitters and artefacts.
     #[arg(long, default_value_t = 1.6, value_parser = finite)]
@@ -283,6 +286,10 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         max_width_ratio: a.max_width_ratio,
         ghost_margin: a.ghost_margin,
         min_variance_e2: a.min_variance_e2,
+        mle: ckm::mle::MleOptions {
+            window_px: a.mle_window_px,
+            ..ckm::mle::MleOptions::default()
+        },
         method: match a.method {
             MethodArg::Gaussian => LocalizeMethod::Gaussian,
             MethodArg::SplineMle => LocalizeMethod::SplineMle,
