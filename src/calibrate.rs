@@ -526,9 +526,15 @@ pub fn calibrate(
             }
         }
         let frac = crate::spline::channel_fraction_from_sums(&sums).unwrap_or(0.5);
-        crate::spline::SplineModel::build(&psf_stacks, &z, [origin, origin], frac)
-            .ok()
-            .map(std::sync::Arc::new)
+        crate::spline::SplineModel::build(
+            &psf_stacks,
+            &z,
+            [origin, origin],
+            frac,
+            crate::spline::DEFAULT_Z_SMOOTH_NM,
+        )
+        .ok()
+        .map(std::sync::Arc::new)
     };
 
     // 7. Channel map at the nominal focus from positions averaged over nearby planes.

@@ -133,7 +133,8 @@ impl ChannelGeometry for ProfileGeometry {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MleOptions {
-    /// Side of the square fit window in each channel (px, odd); default 17.
+    /// Side of the square fit window in each channel (px, odd); default 31 (the cubic PSF is broad: 17 px hold
+    /// only 27–55 % of its energy).
     pub window_px: usize,
     /// Iteration limit (accepted + rejected steps); default 40.
     pub max_iterations: u32,
@@ -152,7 +153,7 @@ pub struct MleOptions {
 impl Default for MleOptions {
     fn default() -> Self {
         Self {
-            window_px: 17,
+            window_px: 31,
             max_iterations: 40,
             tolerance: 1e-4,
             lambda_init: 1e-3,

@@ -428,6 +428,7 @@ impl Profile {
                 &prof.z_nm,
                 prof.psf.origin_px,
                 0.5,
+                crate::spline::DEFAULT_Z_SMOOTH_NM,
             )
             .ok()
             .map(std::sync::Arc::new),

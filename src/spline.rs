@@ -30,6 +30,9 @@ use std::path::Path;
 use ndarray::Array2;
 use serde::{Deserialize, Serialize};
 
+/// Default Gaussian smoothing (σ, nm) of calibrated stacks along z before interpolation.
+pub const DEFAULT_Z_SMOOTH_NM: f64 = 250.0;
+
 /// Schema string of `psf_spline.json`.
 pub const SPLINE_SCHEMA: &str = "ckm-psf-spline/1";
 
@@ -107,6 +110,45 @@ fn interpolate_line(f: &[f64], out: &mut [f64], work: &mut [f64]) {
     }
     out[0] = 2.0 * out[1] - out[2];
     out[n + 1] = 2.0 * out[n] - out[n - 1];
+}
+
+/// Gaussian smoothing (σ in planes, mirrored ends) of every pixel's profile along z of `f` (`nz` planes of
+/// `plane` values): the planes of a calibrated stack carry independent noise, which an interpolating spline would
+/// turn into a noisy ∂/∂z (inflating the apparent z information); the cubic-mask PSF changes slowly with z.
+fn smooth_along_z(f: &mut [f64], plane: usize, nz: usize, sigma: f64) {
+    if sigma <= 0.0 || nz < 3 {
+        return;
+    }
+    let half = ((3.0 * sigma).ceil() as usize).min(nz - 1);
+    let w: Vec<f64> = (0..=half)
+        .map(|d| (-0.5 * (d as f64 / sigma).powi(2)).exp())
+        .collect();
+    let mirror = |k: i64| -> usize {
+        let n = nz as i64;
+        let m = if k < 0 {
+            -k
+        } else if k >= n {
+            2 * (n - 1) - k
+        } else {
+            k
+        };
+        m.clamp(0, n - 1) as usize
+    };
+    let mut line = vec![0.0; nz];
+    for i in 0..plane {
+        for k in 0..nz {
+            let (mut s, mut ws) = (0.0, 0.0);
+            for d in -(half as i64)..=(half as i64) {
+                let wt = w[d.unsigned_abs() as usize];
+                s += wt * f[mirror(k as i64 + d) * plane + i];
+                ws += wt;
+            }
+            line[k] = s / ws;
+        }
+        for k in 0..nz {
+            f[k * plane + i] = line[k];
+        }
+    }
 }
 
 /// Undo a negative pedestal of a background-subtracted, unit-sum PSF plane: a calibration offset estimated
@@ -213,8 +255,14 @@ impl SplinePsf {
         planes: &[Array2<f32>],
         z_nm: &[f64],
         origin_px: (f64, f64),
+        z_smooth_nm: f64,
     ) -> Result<Self, SplineError> {
         let nz = planes.len();
+        if !(z_smooth_nm.is_finite() && z_smooth_nm >= 0.0) {
+            return Err(SplineError::Input(format!(
+                "z smoothing must be finite and ≥ 0 nm, got {z_smooth_nm}"
+            )));
+        }
         if nz < 4 || z_nm.len() != nz {
             return Err(SplineError::Input(format!(
                 "need ≥ 4 planes with one depth each, got {nz} planes and {} depths",
@@ -269,6 +317,7 @@ impl SplinePsf {
             }
             remove_pedestal(&mut f[k * plane..(k + 1) * plane]);
         }
+        smooth_along_z(&mut f, plane, nz, z_smooth_nm / dz);
         let (ex, ey, ez) = (nx + 2, ny + 2, nz + 2);
         let mut work = vec![0.0; nx.max(ny).max(nz)];
         // Along x: f (nz, ny, nx) → a (nz, ny, ex).
@@ -547,6 +596,7 @@ impl SplineModel {
         z_nm: &[f64],
         origin_px: [(f64, f64); 2],
         channel_fraction: f64,
+        z_smooth_nm: f64,
     ) -> Result<Self, SplineError> {
         if stacks.len() != 2 {
             return Err(SplineError::Input(format!(
@@ -561,8 +611,8 @@ impl SplineModel {
         }
         Ok(Self {
             psf: [
-                SplinePsf::build(&stacks[0], z_nm, origin_px[0])?,
-                SplinePsf::build(&stacks[1], z_nm, origin_px[1])?,
+                SplinePsf::build(&stacks[0], z_nm, origin_px[0], z_smooth_nm)?,
+                SplinePsf::build(&stacks[1], z_nm, origin_px[1], z_smooth_nm)?,
             ],
             channel_fraction,
             held_out_rms_rel: [None; 2],
@@ -717,7 +767,7 @@ mod tests {
             .map(|_| Array2::from_shape_fn((ny, nx), |(r, c)| (g(c as f64, r as f64) / sum) as f32))
             .collect();
         let z: Vec<f64> = (0..nz).map(|k| -100.0 + 50.0 * k as f64).collect();
-        let s = SplinePsf::build(&planes, &z, (0.5, 0.5)).unwrap();
+        let s = SplinePsf::build(&planes, &z, (0.5, 0.5), 0.0).unwrap();
         // Offsets: sample (c, r) is at Δ = c + 0.5 − ox = c.
         for &(u, v, w) in &[
             (1.3, 2.7, 1.5),
@@ -751,7 +801,7 @@ mod tests {
             })
             .collect();
         let z: Vec<f64> = (0..nz).map(|k| 100.0 * k as f64).collect();
-        let s = SplinePsf::build(&planes, &z, (4.5, 4.5)).unwrap();
+        let s = SplinePsf::build(&planes, &z, (4.5, 4.5), 0.0).unwrap();
         let mut out = PsfWindow::default();
         let mut sc = SplineScratch::default();
         let (x, y, zz) = (3.37, 4.81, 270.0);

@@ -130,7 +130,7 @@ impl Optics {
 fn spline_model(optics: &mut Optics) -> SplineModel {
     let z: Vec<f64> = (0..NZ).map(|k| Z0 + k as f64 * DZ).collect();
     let stacks = vec![optics.stack(0), optics.stack(1)];
-    SplineModel::build(&stacks, &z, [(ORIGIN, ORIGIN); 2], 0.5).unwrap()
+    SplineModel::build(&stacks, &z, [(ORIGIN, ORIGIN); 2], 0.5, 0.0).unwrap()
 }
 
 #[test]

@@ -37,7 +37,7 @@ pub struct MleBench {
     #[arg(long, default_value_t = 5.0)]
     pub background: f64,
     /// Fit window side (px, odd).
-    #[arg(long, default_value_t = 17)]
+    #[arg(long, default_value_t = 31)]
     pub window_px: usize,
 }
 

@@ -119,7 +119,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         ghost_margin: 1.5,
         min_variance_e2: 1.0,
         method: super::localize::MethodArg::Gaussian,
-        mle_window_px: 17,
+        mle_window_px: 31,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

@@ -86,7 +86,7 @@ pub struct LocalizeArgs {
     #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
     pub method: MethodArg,
     /// Fit window side (px, odd) of the spline MLE in each channel.
-    #[arg(long, default_value_t = 17)]
+    #[arg(long, default_value_t = 31)]
     pub mle_window_px: usize,
     /// Reject pairs whose fitted widths differ from the calibrated widths at their z by more than this
     /// factor (either way): overlapping emitters and artefacts.
