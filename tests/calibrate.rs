@@ -329,3 +329,57 @@ fn bad_inputs_give_clear_errors() {
     nan[2][(3, 3)] = f32::NAN;
     assert!(run(&nan, &z).contains("non-finite"));
 }
+
+#[test]
+fn spline_mle_localises_the_second_stack() {
+    let p = profile();
+    let sp = p
+        .spline
+        .as_ref()
+        .expect("calibration builds the spline PSF");
+    assert!(
+        (sp.channel_fraction - 0.5).abs() < 0.03,
+        "photon split {}",
+        sp.channel_fraction
+    );
+    let s2 = stack(29, 30, 250.0, 65);
+    let params = LocalizeParams {
+        method: ckm::localize::LocalizeMethod::SplineMle,
+        ..LocalizeParams::default()
+    };
+    let loc = Localizer::new(p, &params).expect("localizer");
+    let mut scr = loc.scratch().expect("scratch");
+    let (lo, hi) = (
+        p.summary.usable_z_range_nm[0],
+        p.summary.usable_z_range_nm[1],
+    );
+    let (mut pts, mut failed) = (Vec::new(), 0);
+    for (k, f) in frames(&s2).iter().enumerate() {
+        let z = Z0 + 250.0 * k as f64;
+        if z < lo || z > hi {
+            continue;
+        }
+        let r = loc.frame(k as u32, f.view(), &mut scr).expect("frame");
+        for l in &r.locs {
+            match l.status {
+                0 | 7 => {
+                    assert!(l.uncertainty_z_nm.is_finite() && l.uncertainty_z_nm > 0.0);
+                    pts.push((z, l.z_nm));
+                }
+                8 => failed += 1,
+                _ => {}
+            }
+        }
+    }
+    assert!(pts.len() > 300, "{} localisations", pts.len());
+    assert!(failed * 20 < pts.len(), "{failed} MLE failures");
+    let n = pts.len() as f64;
+    let rms = (pts.iter().map(|p| (p.1 - p.0).powi(2)).sum::<f64>() / n).sqrt();
+    eprintln!(
+        "spline MLE on the second stack: {} localisations, rms {rms:.1} nm",
+        pts.len()
+    );
+    // Measured 63.6 nm (the Gaussian path reaches ≤ 50 nm on this crowded 50,000-photon stack: see BENCHMARKS.md
+    // for where the spline model still falls short); a wrong geometry or z derivative gives hundreds of nm.
+    assert!(rms <= 80.0, "rms {rms} nm");
+}
