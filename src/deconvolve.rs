@@ -272,105 +272,138 @@ fn fft_err(e: realfft::FftError) -> DeconvError {
     DeconvError::Fft(e.to_string())
 }
 
-/// Planned 2D real FFT of an `hp × wp` canvas. The half spectrum (`wc = wp/2 + 1` columns) is stored
-/// transposed (`spec[k * hp + r]`, column `k` contiguous) so the column transforms run in one batch call.
-struct Fft2<T: FftNum> {
-    hp: usize,
-    wp: usize,
+/// Shared 2D real FFT plans of an `hp × wp` canvas (`wp` even). The half spectrum (`wc = wp/2 + 1` columns)
+/// is stored transposed (`spec[k * hp + r]`, column `k` contiguous) so the column transforms run in one batch
+/// call. Buffers are separate ([`Fft2Buf`]) so that one plan serves several workers.
+pub(crate) struct Fft2Plans<T: FftNum> {
+    /// Canvas rows.
+    pub(crate) hp: usize,
+    /// Canvas columns.
+    pub(crate) wp: usize,
     r2c: Arc<dyn RealToComplex<T>>,
     c2r: Arc<dyn ComplexToReal<T>>,
     col_fwd: Arc<dyn Fft<T>>,
     col_inv: Arc<dyn Fft<T>>,
+}
+
+/// Per-worker buffers of an [`Fft2Plans`]; `spec` holds the transposed half spectrum.
+pub(crate) struct Fft2Buf<T: FftNum> {
     row_real: Vec<T>,
     row_spec: Vec<Complex<T>>,
     row_scratch: Vec<Complex<T>>,
     col_scratch: Vec<Complex<T>>,
-    spec: Vec<Complex<T>>,
+    /// Transposed half spectrum, `spec[k * hp + r]`.
+    pub(crate) spec: Vec<Complex<T>>,
+}
+
+impl<T: FftNum> Fft2Plans<T> {
+    /// Plans transforms for an `hp × wp` canvas; `wp` must be even.
+    pub(crate) fn new(hp: usize, wp: usize) -> Self {
+        let mut rp = RealFftPlanner::<T>::new();
+        let mut cp = FftPlanner::<T>::new();
+        Self {
+            hp,
+            wp,
+            r2c: rp.plan_fft_forward(wp),
+            c2r: rp.plan_fft_inverse(wp),
+            col_fwd: cp.plan_fft_forward(hp),
+            col_inv: cp.plan_fft_inverse(hp),
+        }
+    }
+
+    /// Columns of the half spectrum.
+    pub(crate) fn wc(&self) -> usize {
+        self.wp / 2 + 1
+    }
+
+    /// Buffers for one worker.
+    pub(crate) fn buffers(&self) -> Fft2Buf<T> {
+        let z = Complex::new(T::zero(), T::zero());
+        Fft2Buf {
+            row_real: vec![T::zero(); self.wp],
+            row_spec: vec![z; self.wc()],
+            row_scratch: vec![z; self.r2c.get_scratch_len().max(self.c2r.get_scratch_len())],
+            col_scratch: vec![
+                z;
+                self.col_fwd
+                    .get_inplace_scratch_len()
+                    .max(self.col_inv.get_inplace_scratch_len())
+            ],
+            spec: vec![z; self.wc() * self.hp],
+        }
+    }
+
+    /// Forward transform of the canvas whose row `r` is written by `fill(r, row)` into `b.spec`.
+    pub(crate) fn forward(
+        &self,
+        b: &mut Fft2Buf<T>,
+        mut fill: impl FnMut(usize, &mut [T]),
+    ) -> Result<(), realfft::FftError> {
+        let hp = self.hp;
+        for r in 0..hp {
+            fill(r, &mut b.row_real);
+            self.r2c
+                .process_with_scratch(&mut b.row_real, &mut b.row_spec, &mut b.row_scratch)?;
+            for (k, &v) in b.row_spec.iter().enumerate() {
+                b.spec[k * hp + r] = v;
+            }
+        }
+        self.col_fwd
+            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
+        Ok(())
+    }
+
+    /// Unnormalised inverse transform of `b.spec` (destroyed); rows `0..rows` are handed to `sink(r, row)`.
+    pub(crate) fn inverse(
+        &self,
+        b: &mut Fft2Buf<T>,
+        rows: usize,
+        mut sink: impl FnMut(usize, &[T]),
+    ) -> Result<(), realfft::FftError> {
+        let hp = self.hp;
+        self.col_inv
+            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
+        for r in 0..rows.min(hp) {
+            for (k, v) in b.row_spec.iter_mut().enumerate() {
+                *v = b.spec[k * hp + r];
+            }
+            // Hermitian symmetry makes these exactly real; clear the rounding residue realfft rejects.
+            b.row_spec[0].im = T::zero();
+            if let Some(last) = b.row_spec.last_mut() {
+                last.im = T::zero();
+            }
+            self.c2r
+                .process_with_scratch(&mut b.row_spec, &mut b.row_real, &mut b.row_scratch)?;
+            sink(r, &b.row_real);
+        }
+        Ok(())
+    }
+}
+
+/// One planned 2D real FFT with its own buffers (a Wiener plan is used by one thread at a time).
+struct Fft2<T: FftNum> {
+    plans: Fft2Plans<T>,
+    buf: Fft2Buf<T>,
 }
 
 impl<T: FftNum> Fft2<T> {
     /// Plans transforms for an `hp × wp` canvas; `wp` must be even.
     fn new(hp: usize, wp: usize) -> Self {
-        let mut rp = RealFftPlanner::<T>::new();
-        let r2c = rp.plan_fft_forward(wp);
-        let c2r = rp.plan_fft_inverse(wp);
-        let mut cp = FftPlanner::<T>::new();
-        let col_fwd = cp.plan_fft_forward(hp);
-        let col_inv = cp.plan_fft_inverse(hp);
-        let wc = wp / 2 + 1;
-        let zero = Complex::new(T::zero(), T::zero());
-        let row_scratch = vec![zero; r2c.get_scratch_len().max(c2r.get_scratch_len())];
-        let col_scratch = vec![
-            zero;
-            col_fwd
-                .get_inplace_scratch_len()
-                .max(col_inv.get_inplace_scratch_len())
-        ];
-        Self {
-            hp,
-            wp,
-            r2c,
-            c2r,
-            col_fwd,
-            col_inv,
-            row_real: vec![T::zero(); wp],
-            row_spec: vec![zero; wc],
-            row_scratch,
-            col_scratch,
-            spec: vec![zero; wc * hp],
-        }
+        let plans = Fft2Plans::new(hp, wp);
+        let buf = plans.buffers();
+        Self { plans, buf }
     }
 
-    /// Forward transform of the canvas whose row `r` is written by `fill(r, row)` into `self.spec`.
-    fn forward(&mut self, mut fill: impl FnMut(usize, &mut [T])) -> Result<(), DeconvError> {
-        let hp = self.hp;
-        for r in 0..hp {
-            fill(r, &mut self.row_real);
-            self.r2c
-                .process_with_scratch(
-                    &mut self.row_real,
-                    &mut self.row_spec,
-                    &mut self.row_scratch,
-                )
-                .map_err(fft_err)?;
-            for (k, &v) in self.row_spec.iter().enumerate() {
-                self.spec[k * hp + r] = v;
-            }
-        }
-        self.col_fwd
-            .process_with_scratch(&mut self.spec, &mut self.col_scratch);
-        Ok(())
+    /// See [`Fft2Plans::forward`].
+    fn forward(&mut self, fill: impl FnMut(usize, &mut [T])) -> Result<(), DeconvError> {
+        self.plans.forward(&mut self.buf, fill).map_err(fft_err)
     }
 
-    /// Unnormalised inverse transform of `self.spec`; rows `0..rows` are handed to `sink(r, row)`.
-    /// Destroys `self.spec`.
-    fn inverse(
-        &mut self,
-        rows: usize,
-        mut sink: impl FnMut(usize, &[T]),
-    ) -> Result<(), DeconvError> {
-        let hp = self.hp;
-        self.col_inv
-            .process_with_scratch(&mut self.spec, &mut self.col_scratch);
-        for r in 0..rows.min(hp) {
-            for (k, v) in self.row_spec.iter_mut().enumerate() {
-                *v = self.spec[k * hp + r];
-            }
-            // Hermitian symmetry makes these exactly real; clear the rounding residue realfft rejects.
-            self.row_spec[0].im = T::zero();
-            if let Some(last) = self.row_spec.last_mut() {
-                last.im = T::zero();
-            }
-            self.c2r
-                .process_with_scratch(
-                    &mut self.row_spec,
-                    &mut self.row_real,
-                    &mut self.row_scratch,
-                )
-                .map_err(fft_err)?;
-            sink(r, &self.row_real);
-        }
-        Ok(())
+    /// See [`Fft2Plans::inverse`].
+    fn inverse(&mut self, rows: usize, sink: impl FnMut(usize, &[T])) -> Result<(), DeconvError> {
+        self.plans
+            .inverse(&mut self.buf, rows, sink)
+            .map_err(fft_err)
     }
 }
 
@@ -615,7 +648,7 @@ impl Wiener {
             // Columns 0 and wp/2 appear once in the full spectrum, the others twice (conjugate pair).
             let mult = if k == 0 || k == wp / 2 { 1.0 } else { 2.0 };
             for r in 0..hp {
-                let h = f64fft.spec[k * hp + r] * ramp_r[r] * ramp_c[k];
+                let h = f64fft.buf.spec[k * hp + r] * ramp_r[r] * ramp_c[k];
                 otf[[r, k]] = h;
                 let den = h.norm_sqr() + nsr;
                 let g = if den > 0.0 {
@@ -668,7 +701,7 @@ impl Wiener {
 
     /// Padded FFT canvas shape `(rows, cols)` in px.
     pub fn padded_shape(&self) -> (usize, usize) {
-        (self.fft.hp, self.fft.wp)
+        (self.fft.plans.hp, self.fft.plans.wp)
     }
 
     /// OTF of the unit-sum PSF including the origin phase ramp, as the half spectrum of the padded canvas:
@@ -725,7 +758,7 @@ impl Wiener {
         let mid = n / 2;
         let (_, &mut bg, _) = ring.select_nth_unstable_by(mid, f32::total_cmp);
 
-        let (hp, wp) = (self.fft.hp, self.fft.wp);
+        let (hp, wp) = (self.fft.plans.hp, self.fft.plans.wp);
         let bg_out = (f64::from(bg) * self.dc_gain) as f32;
         for pass in 0..=self.refine_passes {
             let have_q = pass > 0;
@@ -741,7 +774,7 @@ impl Wiener {
                 })?;
                 self.fft
                     .forward(|r, buf| buf.copy_from_slice(&canvas[r * wp..(r + 1) * wp]))?;
-                for (s, g) in self.fft.spec.iter_mut().zip(&self.reconv) {
+                for (s, g) in self.fft.buf.spec.iter_mut().zip(&self.reconv) {
                     *s *= *g;
                 }
                 self.fft.inverse(hp, |r, row| {
@@ -783,7 +816,7 @@ impl Wiener {
                     }
                 }
             })?;
-            for (s, g) in self.fft.spec.iter_mut().zip(&self.filter) {
+            for (s, g) in self.fft.buf.spec.iter_mut().zip(&self.filter) {
                 *s *= *g;
             }
         }

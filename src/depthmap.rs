@@ -58,13 +58,10 @@
 //! once; a streaming per-pixel reduction keeps the minimum, its neighbours, the running mean and the chosen
 //! intensity, so memory does not grow with the number of depths.
 
-use std::sync::Arc;
-
 use ndarray::{Array2, ArrayView2};
 use rayon::prelude::*;
 use realfft::num_complex::Complex;
-use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
-use rustfft::{Fft, FftPlanner};
+use rustfft::FftPlanner;
 use serde::{Deserialize, Serialize};
 
 use crate::deconvolve::{fast_fft_len, Wiener};
@@ -452,110 +449,16 @@ pub struct DepthResult {
 // ---------------------------------------------------------------------------------------------------------
 // FFT plans and buffers.
 
-fn fft_err(e: realfft::FftError) -> DepthError {
-    DepthError::Fft(e.to_string())
+impl From<realfft::FftError> for DepthError {
+    fn from(e: realfft::FftError) -> Self {
+        DepthError::Fft(e.to_string())
+    }
 }
 
-/// Shared 2D real FFT plans of an `hp × wp` canvas (spectrum transposed: `spec[k·hp + r]`).
-struct Plans {
-    hp: usize,
-    wp: usize,
-    r2c: Arc<dyn RealToComplex<f32>>,
-    c2r: Arc<dyn ComplexToReal<f32>>,
-    col_fwd: Arc<dyn Fft<f32>>,
-    col_inv: Arc<dyn Fft<f32>>,
-}
-
+/// Shared 2D real FFT plans (spectrum transposed: `spec[k·hp + r]`), one per sweep.
+type Plans = crate::deconvolve::Fft2Plans<f32>;
 /// Per-worker FFT buffers.
-struct FftBuf {
-    row_real: Vec<f32>,
-    row_spec: Vec<Complex<f32>>,
-    row_scratch: Vec<Complex<f32>>,
-    col_scratch: Vec<Complex<f32>>,
-    spec: Vec<Complex<f32>>,
-}
-
-impl Plans {
-    fn new(hp: usize, wp: usize) -> Plans {
-        let mut rp = RealFftPlanner::<f32>::new();
-        let mut cp = FftPlanner::<f32>::new();
-        Plans {
-            hp,
-            wp,
-            r2c: rp.plan_fft_forward(wp),
-            c2r: rp.plan_fft_inverse(wp),
-            col_fwd: cp.plan_fft_forward(hp),
-            col_inv: cp.plan_fft_inverse(hp),
-        }
-    }
-
-    fn wc(&self) -> usize {
-        self.wp / 2 + 1
-    }
-
-    fn buffers(&self) -> FftBuf {
-        let z = Complex::new(0.0f32, 0.0);
-        FftBuf {
-            row_real: vec![0.0; self.wp],
-            row_spec: vec![z; self.wc()],
-            row_scratch: vec![z; self.r2c.get_scratch_len().max(self.c2r.get_scratch_len())],
-            col_scratch: vec![
-                z;
-                self.col_fwd
-                    .get_inplace_scratch_len()
-                    .max(self.col_inv.get_inplace_scratch_len())
-            ],
-            spec: vec![z; self.wc() * self.hp],
-        }
-    }
-
-    /// Forward transform of the canvas whose row `r` is written by `fill(r, row)` into `b.spec`.
-    fn forward(
-        &self,
-        b: &mut FftBuf,
-        mut fill: impl FnMut(usize, &mut [f32]),
-    ) -> Result<(), DepthError> {
-        let hp = self.hp;
-        for r in 0..hp {
-            fill(r, &mut b.row_real);
-            self.r2c
-                .process_with_scratch(&mut b.row_real, &mut b.row_spec, &mut b.row_scratch)
-                .map_err(fft_err)?;
-            for (k, &v) in b.row_spec.iter().enumerate() {
-                b.spec[k * hp + r] = v;
-            }
-        }
-        self.col_fwd
-            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
-        Ok(())
-    }
-
-    /// Unnormalised inverse of `b.spec` (destroyed); rows `0..rows` handed to `sink(r, row)`.
-    fn inverse(
-        &self,
-        b: &mut FftBuf,
-        rows: usize,
-        mut sink: impl FnMut(usize, &[f32]),
-    ) -> Result<(), DepthError> {
-        let hp = self.hp;
-        self.col_inv
-            .process_with_scratch(&mut b.spec, &mut b.col_scratch);
-        for r in 0..rows.min(hp) {
-            for (k, v) in b.row_spec.iter_mut().enumerate() {
-                *v = b.spec[k * hp + r];
-            }
-            b.row_spec[0].im = 0.0;
-            if let Some(last) = b.row_spec.last_mut() {
-                last.im = 0.0;
-            }
-            self.c2r
-                .process_with_scratch(&mut b.row_spec, &mut b.row_real, &mut b.row_scratch)
-                .map_err(fft_err)?;
-            sink(r, &b.row_real);
-        }
-        Ok(())
-    }
-}
+type FftBuf = crate::deconvolve::Fft2Buf<f32>;
 
 /// Phase ramp `e^{+2πi u f / n}` (signed frequency u) that moves a kernel by `−f` samples; real `cos(πf)` at
 /// an even Nyquist bin so the filter stays Hermitian.
