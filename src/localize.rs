@@ -420,6 +420,8 @@ pub struct LocalizeScratch {
     cands: [Vec<Candidate>; 2],
     fitters: Vec<Fitter<EllipticalGaussian, 6>>,
     window: Vec<f32>,
+    /// Model Jacobian of the current fit window (coloured-noise errors), reused across fits.
+    jac: Vec<[f64; 6]>,
     mle: crate::mle::MleScratch,
 }
 
@@ -580,6 +582,7 @@ impl Localizer {
             cands: [Vec::new(), Vec::new()],
             fitters,
             window: Vec::with_capacity(self.fit_window * self.fit_window),
+            jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
         })
     }
@@ -878,7 +881,7 @@ impl Localizer {
         let (row, col) = (pos.1.floor() as i64, pos.0.floor() as i64);
         let noise_sd = self.local_noise(c, &s.chan[c], row, col, noise_sd);
         let (ex, ey) = self
-            .colored_noise_errors(c, &p, win, noise_sd)
+            .colored_noise_errors(c, &p, win, noise_sd, &mut s.jac)
             .unwrap_or((r.std_errors[0], r.std_errors[1]));
         Ok(SpotFit {
             x: p[0] + c0 as f64,
@@ -903,13 +906,14 @@ impl Localizer {
         p: &[f64; 6],
         win: usize,
         noise_sd: f64,
+        jac: &mut Vec<[f64; 6]>,
     ) -> Option<(f64, f64)> {
         if !(noise_sd.is_finite() && noise_sd > 0.0) {
             return None;
         }
         let (sn, cs) = self.profile.fit_theta_rad[c].sin_cos();
         let n = win * win;
-        let mut jac = vec![[0.0f64; 6]; n];
+        jac.resize(n, [0.0; 6]);
         for r in 0..win {
             for q in 0..win {
                 let (dx, dy) = (q as f64 + 0.5 - p[0], r as f64 + 0.5 - p[1]);

@@ -19,6 +19,25 @@ pub enum BenchCommand {
     Psf(PsfBench),
     /// Joint biplane spline MLE: fits/s on spots simulated from a calibration's spline PSFs.
     Mle(MleBench),
+    /// Elliptical-Gaussian LM fitter: fits/s per thread (wall and thread CPU time), portable vs AVX2 path.
+    Fit(FitBench),
+}
+
+/// Options of `ckm bench fit`.
+#[derive(Args, Debug)]
+pub struct FitBench {
+    /// Window sides to measure (px).
+    #[arg(long, value_delimiter = ',', default_value = "7,9,11")]
+    pub window_px: Vec<usize>,
+    /// Windows per size.
+    #[arg(long, default_value_t = 20000)]
+    pub count: usize,
+    /// Fixed orientation of the elliptical Gaussian (rad).
+    #[arg(long, default_value_t = 0.5)]
+    pub theta_rad: f64,
+    /// Repeats per case (the best is reported, which filters out interference from other processes).
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
 }
 
 /// Options of `ckm bench mle`.
@@ -62,7 +81,121 @@ pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Psf(a) => psf(a),
         BenchCommand::Mle(a) => mle(a),
+        BenchCommand::Fit(a) => fit(a),
     }
+}
+
+/// `count` Poisson windows of one elliptical Gaussian (σ = 1.3 px, background 10 e⁻/px, photons 1000 /
+/// 2000 / 3000 for ≤ 7, 9, ≥ 11 px, random sub-pixel position; as `benches/fit.rs`) and the true positions.
+fn fit_windows(
+    model: &ckm::fit::EllipticalGaussian,
+    size: usize,
+    count: usize,
+) -> (Vec<f32>, Vec<(f64, f64)>) {
+    use ckm::fit::FitModel;
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Poisson};
+    let photons = match size {
+        0..=7 => 1000.0,
+        8..=9 => 2000.0,
+        _ => 3000.0,
+    };
+    let (sx, sy) = (1.3, 1.3);
+    let amp = photons / (2.0 * std::f64::consts::PI * sx * sy);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(size as u64);
+    let mut out = Vec::with_capacity(count * size * size);
+    let mut truth = Vec::with_capacity(count);
+    let mut grad = [0.0; 6];
+    let c = size as f64 * 0.5;
+    for _ in 0..count {
+        let p = [
+            c + rng.gen_range(-0.5..0.5),
+            c + rng.gen_range(-0.5..0.5),
+            sx,
+            sy,
+            amp,
+            10.0,
+        ];
+        for i in 0..size * size {
+            let (x, y) = ((i % size) as f64 + 0.5, (i / size) as f64 + 0.5);
+            let mu = model.value_and_gradient(&p, x, y, &mut grad);
+            let v = Poisson::new(mu).map_or(0.0, |d| d.sample(&mut rng));
+            out.push(v as f32);
+        }
+        truth.push((p[0], p[1]));
+    }
+    (out, truth)
+}
+
+fn fit(a: FitBench) -> Result<()> {
+    use ckm::fit::{EllipticalGaussian, FitOptions, Fitter};
+    if a.count == 0 || a.repeats == 0 {
+        anyhow::bail!("--count and --repeats must be ≥ 1");
+    }
+    let model = EllipticalGaussian::new(a.theta_rad)?;
+    let opts = FitOptions::default();
+    println!(
+        "elliptical Gaussian, θ = {} rad, least squares, sandwich errors, {} windows per size, best of {}",
+        a.theta_rad, a.count, a.repeats
+    );
+    println!("window  path      fits/s (wall)  fits/s (thread CPU)  mean iter  x error std (px)  max |Δx| vs portable");
+    for &size in &a.window_px {
+        if size < 3 {
+            anyhow::bail!("--window-px must be ≥ 3, got {size}");
+        }
+        let (rois, truth) = fit_windows(&model, size, a.count);
+        let n = size * size;
+        let mut reference: Vec<f64> = Vec::new();
+        let paths: &[(&str, bool)] = if ckm::fit::simd_available() {
+            &[("portable", false), ("avx2", true)]
+        } else {
+            &[("portable", false)]
+        };
+        for &(name, simd) in paths {
+            ckm::fit::set_simd_enabled(simd);
+            let mut f = Fitter::new(model, opts)?;
+            let (mut best_wall, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
+            let mut xs = Vec::with_capacity(a.count);
+            let mut iters = 0u64;
+            for _ in 0..a.repeats {
+                xs.clear();
+                iters = 0;
+                let wall = Instant::now();
+                let cpu = cpu_time::ThreadTime::now();
+                for w in rois.chunks_exact(n) {
+                    let r = f.fit(w, size, size, None);
+                    iters += u64::from(r.iterations);
+                    xs.push(r.params[0]);
+                }
+                let (cw, cc) = (wall.elapsed().as_secs_f64(), cpu.elapsed().as_secs_f64());
+                best_wall = best_wall.min(cw);
+                best_cpu = best_cpu.min(cc);
+            }
+            let errs: Vec<f64> = xs.iter().zip(&truth).map(|(x, t)| x - t.0).collect();
+            let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+            let std =
+                (errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / errs.len() as f64).sqrt();
+            let dmax = if reference.is_empty() {
+                reference = xs.clone();
+                0.0
+            } else {
+                xs.iter()
+                    .zip(&reference)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max)
+            };
+            println!(
+                "{size:>3}×{size:<3} {name:<9} {:>13.3e}  {:>19.3e}  {:>9.2}  {:>16.4}  {:>20.2e}",
+                a.count as f64 / best_wall,
+                a.count as f64 / best_cpu,
+                iters as f64 / a.count as f64,
+                std,
+                dmax
+            );
+        }
+        ckm::fit::set_simd_enabled(true);
+    }
+    Ok(())
 }
 
 fn mle(a: MleBench) -> Result<()> {

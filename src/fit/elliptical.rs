@@ -95,6 +95,7 @@ impl FitModel<6> for EllipticalGaussian {
         ag + b
     }
 
+    #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 6], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
         let [jx, jy, jsx, jsy, ja, jb] = planes::<6>(jac, grid.stride(), n);

@@ -74,6 +74,7 @@ impl FitModel<7> for EllipticalGaussianFreeTheta {
         ag + b
     }
 
+    #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 7], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
         let [jx, jy, jsx, jsy, ja, jb, jt] = planes::<7>(jac, grid.stride(), n);

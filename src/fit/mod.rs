@@ -92,6 +92,8 @@ mod elliptical;
 mod elliptical_free;
 mod fastmath;
 mod linalg;
+#[cfg(target_arch = "x86_64")]
+mod simd;
 mod symmetric;
 
 pub use elliptical::EllipticalGaussian;
@@ -415,6 +417,57 @@ impl PixelGrid {
 /// Largest window side (px) for which the separable Gaussian kernels are used (stack tables).
 pub(crate) const SEPARABLE_MAX: usize = 64;
 
+/// Whether the AVX2 path may be used: 0 = not yet decided, 1 = yes, 2 = no.
+static SIMD_STATE: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Allow (`true`, the default unless the environment variable `CKM_NO_SIMD` is set) or forbid the fitter's
+/// AVX2 + FMA code path; it is only taken on CPUs that have those features. For A/B benchmarks and as an
+/// escape hatch; results agree to rounding either way.
+pub fn set_simd_enabled(enabled: bool) {
+    SIMD_STATE.store(
+        if enabled { 1 } else { 2 },
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
+/// True if this CPU has the AVX2 + FMA features of the fitter's fast path (whether or not it is enabled).
+pub fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        simd::avx2_fma()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// True if [`Fitter::fit`] runs its AVX2 + FMA instance (allowed and supported by this CPU).
+pub fn simd_active() -> bool {
+    use std::sync::atomic::Ordering;
+    let state = match SIMD_STATE.load(Ordering::Relaxed) {
+        0 => {
+            let s = if std::env::var_os("CKM_NO_SIMD").is_some() {
+                2
+            } else {
+                1
+            };
+            SIMD_STATE.store(s, Ordering::Relaxed);
+            s
+        }
+        s => s,
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        state == 1 && simd::avx2_fma()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = state;
+        false
+    }
+}
+
 /// Column and row factors `exp(−hx·(x − x0)²)`, `exp(−hy·(y − y0)²)` of a separable Gaussian for a grid
 /// whose sides are at most [`SEPARABLE_MAX`] px, else `None`.
 #[inline(always)]
@@ -587,7 +640,7 @@ fn hessian_row<const N: usize>(
 /// Evaluate the model at `p` into `out` (objective, gradient, Hessian); false if the objective is not
 /// finite (or, for MLE, some `μ ≤ 0`). `const_term = Σ_{d>0} (d ln d − d)` turns the MLE sum into the
 /// deviance. Leaves `s.jac` (weighted for MLE) and `s.resid` at `p` for the standard errors.
-#[inline]
+#[inline(always)]
 fn evaluate<M: FitModel<N>, const N: usize>(
     model: &M,
     s: &mut FitScratch,
@@ -675,6 +728,7 @@ fn evaluate<M: FitModel<N>, const N: usize>(
 /// `wᵢ = rᵢ²/(1 − hᵢ)`, i.e. the diagonal of `(JᵀJ)⁻¹ (Σ wᵢ JᵢJᵢᵀ) (JᵀJ)⁻¹`. One pass over the pixels writes
 /// `wᵢ tₖᵢ²` into `N` planes (a loop without reductions, which the compiler vectorises across pixels),
 /// then `N` plane sums.
+#[inline(always)]
 fn sandwich_std_errors<const N: usize>(s: &mut FitScratch, h: &[[f64; N]; N]) -> Option<[f64; N]> {
     let n = s.grid.len();
     let stride = s.grid.stride();
@@ -766,6 +820,22 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
     /// [`FitStatus::InvalidInput`]; a position more than [`OUT_OF_WINDOW_MARGIN_PX`] outside the window
     /// gives [`FitStatus::OutOfWindow`].
     pub fn fit(
+        &mut self,
+        window: &[f32],
+        width: usize,
+        height: usize,
+        init: Option<&[f64; N]>,
+    ) -> FitResult<N> {
+        #[cfg(target_arch = "x86_64")]
+        if simd_active() {
+            return simd::fit_avx2(self, window, width, height, init);
+        }
+        self.fit_impl(window, width, height, init)
+    }
+
+    /// The body of [`Fitter::fit`], inlined into each instruction-set variant (see [`simd`]).
+    #[inline(always)]
+    fn fit_impl(
         &mut self,
         window: &[f32],
         width: usize,

@@ -54,6 +54,7 @@ impl FitModel<5> for SymmetricGaussian {
         ag + b
     }
 
+    #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 5], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
         let [jx, jy, js, ja, jb] = planes::<5>(jac, grid.stride(), n);
