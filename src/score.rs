@@ -66,6 +66,9 @@ pub enum ScoreError {
     /// A cost matrix has the wrong size or a non-finite entry.
     #[error("cost matrix: {0}")]
     CostMatrix(String),
+    /// An input table is empty.
+    #[error("the {0} table is empty")]
+    Empty(&'static str),
 }
 
 fn positive_finite(name: &'static str, value: f64) -> Result<(), ScoreError> {
@@ -665,6 +668,69 @@ impl ScoreReport {
         }
         s
     }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Ideal scores of a bound-limited estimator
+// ---------------------------------------------------------------------------------------------------------
+
+/// Expected scores of an ideal estimator that finds every true emitter and localises it with unbiased
+/// Gaussian errors at the Cramér–Rao bound (what "CRLB-efficient and finds all" can reach under the gates).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct IdealScores {
+    /// Expected Jaccard index (%): `E[TP] / (N + E[FP])` with `E[FP] = N − E[TP]` (a localisation outside
+    /// the gates is both a false positive and a miss).
+    pub jaccard: f64,
+    /// Expected recall = precision (%).
+    pub recall: f64,
+    /// Emitters whose bound was available (the others count as misses).
+    pub n_with_bound: usize,
+    /// Number of true emitters.
+    pub n_truth: usize,
+}
+
+/// Probability that an estimate with independent Gaussian errors `σ = (σx, σy, σz)` (nm) falls inside the
+/// lateral gate `r` (disk) and the axial gate `g` (|Δz| ≤ g). The lateral part uses the Rayleigh law with
+/// `σ̄² = (σx² + σy²)/2` (exact when σx = σy).
+pub fn gate_probability(sigma: [f64; 3], max_lateral_nm: f64, max_axial_nm: Option<f64>) -> f64 {
+    let s2 = 0.5 * (sigma[0] * sigma[0] + sigma[1] * sigma[1]);
+    let lateral = 1.0 - (-max_lateral_nm * max_lateral_nm / (2.0 * s2)).exp();
+    let axial = max_axial_nm.map_or(1.0, |g| {
+        libm::erf(g / (sigma[2] * std::f64::consts::SQRT_2))
+    });
+    lateral * axial
+}
+
+/// [`IdealScores`] of `truth` for the bound `bound(photons, background, z_nm) → Some([σx, σy, σz])` (nm) under
+/// the gates of `p` (pairing is assumed unambiguous: the emitters are sparse).
+///
+/// # Errors
+/// Invalid gates; an empty truth table.
+pub fn ideal_scores(
+    truth: &[TruthRow],
+    p: &ScoreParams,
+    mut bound: impl FnMut(f64, f64, f64) -> Option<[f64; 3]>,
+) -> Result<IdealScores, ScoreError> {
+    p.validate()?;
+    if truth.is_empty() {
+        return Err(ScoreError::Empty("truth"));
+    }
+    let (mut tp, mut n_with) = (0.0, 0usize);
+    for t in truth {
+        if let Some(s) = bound(t.photons, t.background, t.z_nm) {
+            if s.iter().all(|v| v.is_finite() && *v > 0.0) {
+                tp += gate_probability(s, p.max_lateral_nm, p.max_axial_nm);
+                n_with += 1;
+            }
+        }
+    }
+    let n = truth.len() as f64;
+    Ok(IdealScores {
+        jaccard: 100.0 * tp / (n + (n - tp)),
+        recall: 100.0 * tp / n,
+        n_with_bound: n_with,
+        n_truth: truth.len(),
+    })
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -1768,5 +1834,55 @@ mod tests {
             ..PrecisionParams::default()
         };
         assert!(repeat_precision(&ta, &tb, &bad).is_err());
+    }
+
+    /// The ideal Jaccard equals the Monte-Carlo Jaccard of [`score`] on estimates drawn with the bound's
+    /// errors (σ growing as 1/√photons, some near the axial gate), and the closed form p/(2 − p).
+    #[test]
+    fn ideal_scores_match_monte_carlo_and_closed_form() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let bound = |photons: f64, _b: f64, _z: f64| {
+            let k = (4000.0 / photons).sqrt();
+            Some([30.0 * k, 40.0 * k, 220.0 * k])
+        };
+        let mut truth = Vec::new();
+        for f in 0..400u32 {
+            for j in 0..10 {
+                let mut t = truth_at(f, 2000.0 + 3000.0 * f64::from(j), 5000.0, 0.0);
+                t.photons = rng.gen_range(1000.0..5000.0);
+                truth.push(t);
+            }
+        }
+        let p = ScoreParams::default();
+        let ideal = ideal_scores(&truth, &p, bound).unwrap();
+        let found: Vec<Localization> = truth
+            .iter()
+            .map(|t| {
+                let s = bound(t.photons, t.background, t.z_nm).unwrap();
+                let n = |sd: f64, r: &mut ChaCha8Rng| Normal::new(0.0, sd).unwrap().sample(r);
+                Localization::new(
+                    t.frame,
+                    t.x_nm + n(s[0], &mut rng),
+                    t.y_nm + n(s[1], &mut rng),
+                    t.z_nm + n(s[2], &mut rng),
+                )
+            })
+            .collect();
+        let mc = score(&truth, &found, &p).unwrap();
+        assert!(ideal.jaccard < 95.0 && ideal.jaccard > 70.0, "{ideal:?}");
+        assert!(
+            (ideal.jaccard - mc.jaccard).abs() < 1.5,
+            "ideal {} vs Monte Carlo {}",
+            ideal.jaccard,
+            mc.jaccard
+        );
+        assert_eq!(ideal.n_with_bound, truth.len());
+        // One σ for all: J = p/(2 − p).
+        let one = |_: f64, _: f64, _: f64| Some([100.0, 100.0, 400.0]);
+        let q = gate_probability([100.0, 100.0, 400.0], 250.0, Some(500.0));
+        let expect = 100.0 * q / (2.0 - q);
+        let got = ideal_scores(&truth, &p, one).unwrap().jaccard;
+        assert!((got - expect).abs() < 1e-9, "{got} vs {expect}");
+        assert!(ideal_scores(&[], &p, one).is_err());
     }
 }

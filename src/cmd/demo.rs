@@ -129,6 +129,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         max_axial_nm: 500.0,
         remove_lateral_offset: true,
         converged_only: false,
+        ideal_setup: None,
         json: false,
     };
     let report = super::score::report(&sa)?;

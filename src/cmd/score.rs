@@ -29,9 +29,133 @@ pub struct ScoreArgs {
     /// Only localisations with status 0 count.
     #[arg(long)]
     pub converged_only: bool,
+    /// Also report the ideal scores of a CRLB-efficient estimator that finds every emitter, from the bound of
+    /// this setup (biplane, photons and backgrounds as nuisance parameters) at each true emitter's photons,
+    /// background and z.
+    #[arg(long, value_name = "SETUP")]
+    pub ideal_setup: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Ideal scores of `truth` for the biplane CRLB of `setup`: the bound is computed on a grid of photon counts
+/// (log-spaced over the truth's range), each distinct background and depths every 250 nm over the truth's
+/// range, then interpolated bilinearly in (ln photons, z).
+pub fn ideal(
+    truth: &[ckm::table::TruthRow],
+    setup: &ckm::setup::Setup,
+    p: &ScoreParams,
+) -> Result<ckm::score::IdealScores> {
+    use ckm::crlb::{channels_for, compute, CrlbConfig, CrlbParams};
+    if truth.is_empty() {
+        anyhow::bail!("the truth table is empty");
+    }
+    let fin = |v: f64| v.is_finite();
+    let (mut nmin, mut nmax, mut zmin, mut zmax) =
+        (f64::INFINITY, 0.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    let mut backgrounds: Vec<f64> = Vec::new();
+    for t in truth {
+        if !(fin(t.photons)
+            && t.photons > 0.0
+            && fin(t.z_nm)
+            && fin(t.background)
+            && t.background >= 0.0)
+        {
+            anyhow::bail!("truth row with invalid photons / z / background: {t:?}");
+        }
+        nmin = nmin.min(t.photons);
+        nmax = nmax.max(t.photons);
+        zmin = zmin.min(t.z_nm);
+        zmax = zmax.max(t.z_nm);
+        if !backgrounds
+            .iter()
+            .any(|b| (b - t.background).abs() <= 1e-9 * (1.0 + b))
+        {
+            backgrounds.push(t.background);
+        }
+    }
+    if backgrounds.len() > 8 {
+        anyhow::bail!(
+            "--ideal-setup supports up to 8 distinct backgrounds, the truth has {}",
+            backgrounds.len()
+        );
+    }
+    let photon_grid: Vec<f64> = if nmax / nmin < 1.0001 {
+        vec![nmin]
+    } else {
+        (0..7)
+            .map(|i| nmin * (nmax / nmin).powf(f64::from(i) / 6.0))
+            .collect()
+    };
+    let step = 250.0;
+    let z0 = (zmin / step).floor() * step;
+    let z1 = ((zmax / step).ceil() * step).max(z0 + step);
+    let base = ckm::simulate::pupil_from_setup(setup);
+    let offsets = [
+        setup.channels[0].focus_offset_nm,
+        setup.channels[1].focus_offset_nm,
+    ];
+    let channels = channels_for(CrlbConfig::Biplane, &base, offsets);
+    // tables[b][n] = (z grid, σ per z)
+    let mut tables: Vec<Vec<(Vec<f64>, Vec<Option<[f64; 3]>>)>> = Vec::new();
+    for &b in &backgrounds {
+        let mut row = Vec::new();
+        for &n in &photon_grid {
+            let r = compute(
+                "biplane",
+                &channels,
+                &CrlbParams {
+                    pixel_nm: setup.pixel_size_nm,
+                    photons: n,
+                    background: b,
+                    z_min_nm: z0,
+                    z_max_nm: z1,
+                    z_step_nm: step,
+                    roi_px: None,
+                    nuisance: true,
+                },
+            )?;
+            let s: Vec<Option<[f64; 3]>> = (0..r.z_nm.len())
+                .map(
+                    |i| match (r.sigma_x_nm[i], r.sigma_y_nm[i], r.sigma_z_nm[i]) {
+                        (Some(x), Some(y), Some(z)) => Some([x, y, z]),
+                        _ => None,
+                    },
+                )
+                .collect();
+            row.push((r.z_nm, s));
+        }
+        tables.push(row);
+    }
+    let at = |tab: &(Vec<f64>, Vec<Option<[f64; 3]>>), z: f64| -> Option<[f64; 3]> {
+        let (zs, s) = tab;
+        let i = zs
+            .partition_point(|&v| v <= z)
+            .clamp(1, zs.len().max(2) - 1);
+        if zs.len() < 2 {
+            return s.first().copied().flatten();
+        }
+        let t = ((z - zs[i - 1]) / (zs[i] - zs[i - 1])).clamp(0.0, 1.0);
+        let (a, b) = (s[i - 1]?, s[i]?);
+        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
+    };
+    let bound = |photons: f64, background: f64, z: f64| -> Option<[f64; 3]> {
+        let bi = backgrounds
+            .iter()
+            .position(|b| (b - background).abs() <= 1e-9 * (1.0 + b))?;
+        let row = &tables[bi];
+        if row.len() == 1 {
+            return at(&row[0], z);
+        }
+        let ln = |v: f64| v.ln();
+        let u = (ln(photons) - ln(photon_grid[0])) / (ln(photon_grid[1]) - ln(photon_grid[0]));
+        let j = (u.floor() as usize).min(row.len() - 2);
+        let t = (u - j as f64).clamp(0.0, 1.0);
+        let (a, b) = (at(&row[j], z)?, at(&row[j + 1], z)?);
+        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
+    };
+    Ok(ckm::score::ideal_scores(truth, p, bound)?)
 }
 
 /// Score a localisation table against ground truth.
@@ -56,10 +180,34 @@ pub fn report(a: &ScoreArgs) -> Result<ScoreReport> {
 /// Run `ckm score`.
 pub fn run(a: ScoreArgs) -> Result<()> {
     let r = report(&a)?;
+    let ideal = match &a.ideal_setup {
+        Some(path) => {
+            let setup = ckm::setup::Setup::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let truth = ckm::table::read_truth_csv(&a.truth)
+                .with_context(|| format!("reading {}", a.truth.display()))?;
+            let p = ScoreParams {
+                max_lateral_nm: a.max_lateral_nm,
+                max_axial_nm: Some(a.max_axial_nm),
+                ..ScoreParams::default()
+            };
+            Some(ideal(&truth, &setup, &p)?)
+        }
+        None => None,
+    };
     if a.json {
-        println!("{}", serde_json::to_string(&r)?);
+        let mut v = serde_json::to_value(&r)?;
+        if let (Some(i), Some(obj)) = (ideal, v.as_object_mut()) {
+            obj.insert("ideal".into(), serde_json::to_value(i)?);
+        }
+        println!("{v}");
     } else {
         print!("{}", r.to_text());
+        if let Some(i) = ideal {
+            println!(
+                "ideal (CRLB-efficient, finds every emitter): Jaccard {:.2} %   recall = precision {:.2} %",
+                i.jaccard, i.recall
+            );
+        }
     }
     Ok(())
 }
