@@ -31,7 +31,7 @@ pub struct ScoreArgs {
     pub converged_only: bool,
     /// Also report the ideal scores of a CRLB-efficient estimator that finds every emitter, from the bound of
     /// this setup (biplane, photons and backgrounds as nuisance parameters) at each true emitter's photons,
-    /// background and z.
+    /// background and z (read noise enters as extra background; an EM excess factor is not modelled).
     #[arg(long, value_name = "SETUP")]
     pub ideal_setup: Option<PathBuf>,
     /// Print JSON.
@@ -97,6 +97,8 @@ pub fn ideal(
         setup.channels[1].focus_offset_nm,
     ];
     let channels = channels_for(CrlbConfig::Biplane, &base, offsets);
+    // Read noise as extra Poisson-like background (the usual shifted-Poisson approximation).
+    let read_var = setup.camera.read_noise_e * setup.camera.read_noise_e;
     // tables[b][n] = (z grid, σ per z)
     let mut tables: Vec<Vec<(Vec<f64>, Vec<Option<[f64; 3]>>)>> = Vec::new();
     for &b in &backgrounds {
@@ -108,7 +110,7 @@ pub fn ideal(
                 &CrlbParams {
                     pixel_nm: setup.pixel_size_nm,
                     photons: n,
-                    background: b,
+                    background: b + read_var,
                     z_min_nm: z0,
                     z_max_nm: z1,
                     z_step_nm: step,
