@@ -4,7 +4,8 @@ info:
   version: 0.1.0
   description: |
     Calibrate a biplane cubic-phase-mask microscope from a bead z-stack, localise uploaded movies as
-    background jobs, and localise frames live as they arrive (sessions). Units follow CONVENTIONS.md:
+    background jobs, localise frames live as they arrive (sessions), and compute depth maps of extended
+    scenes from one biplane frame (depthmaps). Units follow CONVENTIONS.md:
     nanometres on the object side, photons = photoelectrons; frames are 1-based in CSV and 0-based in
     JSON / NDJSON.
 
@@ -14,7 +15,7 @@ info:
     is marked `failed` with error `interrupted` at the next start.
 
     Timeouts (`--request-timeout-s`, default 60): a request body may not stall for longer (408); requests
-    other than the uploads (POST /v1/calibrations, /v1/calibrations:import, /v1/jobs,
+    other than the uploads (POST /v1/calibrations, /v1/calibrations:import, /v1/jobs, /v1/depthmaps,
     /v1/sessions/{id}/frames) must reach their response head within it (408 otherwise, e.g. a plot or
     render waiting for a busy worker). Streamed table downloads are not cut.
 servers:
@@ -389,6 +390,89 @@ paths:
         '400': {$ref: '#/components/responses/Problem'}
         '404': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
+  /v1/depthmaps:
+    post:
+      summary: Depth map, extended-depth-of-field intensity and confidence of one biplane frame (as ckm depthmap; runs asynchronously)
+      description: |
+        The frame is decoded with the server's read limits and checked against the calibration (frame size,
+        sweep range, parameters) before the request is queued. Outputs are those of `ckm depthmap`, byte for
+        byte: depth.tif (32-bit float, nm, calibration z), intensity.tif (32-bit float, photons),
+        confidence.tif (32-bit float, 0…1), all per pixel of the first channel's region; preview.png; summary.json.
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [frame, calibration_id]
+              properties:
+                frame: {type: string, format: binary, description: 'TIFF with one biplane camera frame (ADU, full frame as calibrated; 16-bit or 32-bit float)'}
+                calibration_id: {type: string, format: uuid, description: a calibration in state done with PSF stacks and plane maps}
+                page: {type: integer, default: 1, description: 'page of the TIFF to use (1-based)'}
+                z_min_nm: {type: number, description: 'first sweep depth (nm, calibration z); default the first usable calibration plane'}
+                z_max_nm: {type: number, description: 'last sweep depth (nm); default the last usable plane'}
+                z_step_nm: {type: number, description: 'sweep step (nm, > 0, 3…4096 depths); default the plane spacing'}
+                sigma_px: {type: number, default: 5.0, description: 'σ of the Gaussian cost aggregation (px, 0.3…64)'}
+                nsr: {type: string, default: '1e-3', description: 'Wiener NSR - a number ≥ 0, auto, or auto*C (C > 0)'}
+                guided_radius_px: {type: integer, default: 0, description: 'confidence-weighted guided-filter radius (px, ≤ 256); 0 = off'}
+                guided_eps: {type: number, default: 0.01, description: 'guided-filter ε (> 0; used when guided_radius_px > 0)'}
+      responses:
+        '202':
+          description: accepted
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string, format: uuid}
+                  state: {type: string, enum: [queued]}
+                  status_url: {type: string}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+        '429': {$ref: '#/components/responses/TooMany'}
+  /v1/depthmaps/{id}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+    get:
+      summary: State of a depth map, its options, and its summary and file URLs when done
+      responses:
+        '200':
+          description: the depth map
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Depthmap'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+    delete:
+      summary: Delete a finished (done or failed) depth map and its files
+      responses:
+        '204': {description: deleted}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/depthmaps/{id}/{file}:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - name: file
+        in: path
+        required: true
+        schema: {type: string, enum: [depth.tif, intensity.tif, confidence.tif, preview.png, summary.json]}
+    get:
+      summary: One output file of a done depth map (the bytes ckm depthmap writes)
+      responses:
+        '200':
+          description: the file
+          content:
+            image/tiff: {schema: {type: string, format: binary, description: 'one page, 32-bit float, rows = y, cols = x'}}
+            image/png: {schema: {type: string, format: binary}}
+            application/json: {schema: {type: object, description: 'summary.json (schema ckm-depthmap/1)'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
 components:
   securitySchemes:
     bearer: {type: http, scheme: bearer}
@@ -452,6 +536,17 @@ components:
         frames: {type: integer}
         localizations: {type: integer}
         job_id: {type: string, format: uuid}
+        created_unix_s: {type: integer}
+    Depthmap:
+      type: object
+      properties:
+        id: {type: string, format: uuid}
+        calibration_id: {type: string, format: uuid}
+        state: {type: string, enum: [queued, running, done, failed]}
+        error: {type: string, description: 'when failed; "interrupted" after a server crash'}
+        params: {type: object, description: '{depthmap - the depth_map parameters used, page}'}
+        summary: {type: object, description: 'summary.json of the run when done (schema ckm-depthmap/1)'}
+        files: {type: object, additionalProperties: {type: string}, description: 'when done - output file name → URL'}
         created_unix_s: {type: integer}
     LocTable:
       type: object

@@ -16,6 +16,7 @@ pub mod camera;
 pub mod crlb;
 pub mod deconvolve;
 pub mod depthmap;
+pub mod depthmap_io;
 pub mod detect;
 pub mod fit;
 pub mod geometry;

@@ -1,5 +1,5 @@
-//! The server's SQLite database (`<data>/ckm.sqlite`, WAL mode): one row per calibration, job and live
-//! session. Files (profiles, results) live beside it; a row's state says `done` only after its file is in place.
+//! The server's SQLite database (`<data>/ckm.sqlite`, WAL mode): one row per calibration, job, live
+//! session and depth map. Files (profiles, results) live beside it; a row's state says `done` only after its file is in place.
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -96,6 +96,27 @@ pub struct SessionRow {
     pub created_unix_s: i64,
 }
 
+/// A depth-map row (`POST /v1/depthmaps`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DepthmapRow {
+    /// Server-generated UUID.
+    pub id: String,
+    /// Calibration used.
+    pub calibration_id: String,
+    /// queued | running | done | failed.
+    pub state: String,
+    /// Error message when failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Request options (JSON).
+    pub params: serde_json::Value,
+    /// The run's `summary.json` when done.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub summary: Option<serde_json::Value>,
+    /// Creation time (Unix s).
+    pub created_unix_s: i64,
+}
+
 /// The database handle (one connection behind a mutex; every statement is short).
 pub struct Db {
     conn: Mutex<Connection>,
@@ -133,7 +154,10 @@ impl Db {
              CREATE TABLE IF NOT EXISTS sessions (
                 id TEXT PRIMARY KEY, calibration_id TEXT NOT NULL, state TEXT NOT NULL,
                 frames INTEGER NOT NULL DEFAULT 0, localizations INTEGER NOT NULL DEFAULT 0, job_id TEXT,
-                params TEXT NOT NULL, created_unix_s INTEGER NOT NULL);",
+                params TEXT NOT NULL, created_unix_s INTEGER NOT NULL);
+             CREATE TABLE IF NOT EXISTS depthmaps (
+                id TEXT PRIMARY KEY, calibration_id TEXT NOT NULL, state TEXT NOT NULL, error TEXT,
+                params TEXT NOT NULL, summary TEXT, created_unix_s INTEGER NOT NULL);",
         )?;
         Ok(Self {
             conn: Mutex::new(conn),
@@ -149,7 +173,7 @@ impl Db {
     }
 
     /// Mark work left queued/running by a previous process as failed ("interrupted") and open sessions as
-    /// failed; returns (calibrations, jobs, sessions) changed.
+    /// failed; returns (calibrations, jobs + depth maps, sessions) changed.
     ///
     /// # Errors
     /// SQLite errors.
@@ -163,11 +187,15 @@ impl Db {
                 "UPDATE jobs SET state='failed', error=?1 WHERE state IN ('queued','running')",
                 params![INTERRUPTED],
             )?;
+            let d = c.execute(
+                "UPDATE depthmaps SET state='failed', error=?1 WHERE state IN ('queued','running')",
+                params![INTERRUPTED],
+            )?;
             let s = c.execute(
                 "UPDATE sessions SET state='failed' WHERE state='open'",
                 [],
             )?;
-            Ok((a, b, s))
+            Ok((a, b + d, s))
         })
     }
 
@@ -380,14 +408,15 @@ impl Db {
             let mut st = c.prepare(
                 "SELECT 'job', state, COUNT(*) FROM jobs GROUP BY state \
                  UNION ALL SELECT 'calibration', state, COUNT(*) FROM calibrations GROUP BY state \
-                 UNION ALL SELECT 'session', state, COUNT(*) FROM sessions GROUP BY state",
+                 UNION ALL SELECT 'session', state, COUNT(*) FROM sessions GROUP BY state \
+                 UNION ALL SELECT 'depthmap', state, COUNT(*) FROM depthmaps GROUP BY state",
             )?;
             let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
             rows.collect()
         })
     }
 
-    /// Number of queued jobs plus queued calibrations.
+    /// Number of queued jobs, calibrations and depth maps.
     ///
     /// # Errors
     /// SQLite errors.
@@ -395,7 +424,8 @@ impl Db {
         self.with(|c| {
             c.query_row(
                 "SELECT (SELECT COUNT(*) FROM jobs WHERE state='queued') + \
-                 (SELECT COUNT(*) FROM calibrations WHERE state='queued')",
+                 (SELECT COUNT(*) FROM calibrations WHERE state='queued') + \
+                 (SELECT COUNT(*) FROM depthmaps WHERE state='queued')",
                 [],
                 |r| r.get(0),
             )
@@ -471,6 +501,82 @@ impl Db {
     }
 }
 
+impl Db {
+    /// Insert a queued depth map.
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn insert_depthmap(
+        &self,
+        id: &str,
+        calibration_id: &str,
+        params_json: &str,
+    ) -> Result<(), ApiError> {
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO depthmaps (id, calibration_id, state, params, created_unix_s) \
+                 VALUES (?1, ?2, 'queued', ?3, ?4)",
+                params![id, calibration_id, params_json, now()],
+            )
+            .map(drop)
+        })
+    }
+
+    /// Set a depth map's state (and error, summary JSON).
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn set_depthmap(
+        &self,
+        id: &str,
+        state: &str,
+        error: Option<&str>,
+        summary: Option<&str>,
+    ) -> Result<(), ApiError> {
+        self.with(|c| {
+            c.execute(
+                "UPDATE depthmaps SET state=?2, error=?3, summary=COALESCE(?4, summary) WHERE id=?1",
+                params![id, state, error, summary],
+            )
+            .map(drop)
+        })
+    }
+
+    /// Delete a depth-map row; true if it existed.
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn delete_depthmap(&self, id: &str) -> Result<bool, ApiError> {
+        self.with(|c| Ok(c.execute("DELETE FROM depthmaps WHERE id=?1", params![id])? > 0))
+    }
+
+    /// One depth map.
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn depthmap(&self, id: &str) -> Result<Option<DepthmapRow>, ApiError> {
+        self.with(|c| {
+            c.query_row(
+                "SELECT id, calibration_id, state, error, params, summary, created_unix_s FROM depthmaps \
+                 WHERE id=?1",
+                params![id],
+                |r| {
+                    Ok(DepthmapRow {
+                        id: r.get(0)?,
+                        calibration_id: r.get(1)?,
+                        state: r.get(2)?,
+                        error: r.get(3)?,
+                        params: json_or_null(r.get(4)?).unwrap_or(serde_json::Value::Null),
+                        summary: json_or_null(r.get(5)?),
+                        created_unix_s: r.get(6)?,
+                    })
+                },
+            )
+            .optional()
+        })
+    }
+}
+
 fn cal_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<CalibrationRow> {
     Ok(CalibrationRow {
         id: r.get(0)?,
@@ -515,9 +621,21 @@ mod tests {
             .unwrap();
         db.insert_job("j3", "session", "c2", state::DONE, 4, 7, "{}")
             .unwrap();
-        assert_eq!(db.queued().unwrap(), 2);
+        db.insert_depthmap("d1", "c2", "{}").unwrap();
+        db.insert_depthmap("d2", "c2", "{}").unwrap();
+        db.set_depthmap("d2", state::DONE, None, Some("{\"b\":2}"))
+            .unwrap();
+        assert_eq!(db.queued().unwrap(), 3);
         let (a, b, _) = db.recover().unwrap();
-        assert_eq!((a, b), (1, 2));
+        assert_eq!((a, b), (1, 3));
+        let d1 = db.depthmap("d1").unwrap().unwrap();
+        assert_eq!(
+            (d1.state.as_str(), d1.error.as_deref()),
+            (state::FAILED, Some(INTERRUPTED))
+        );
+        let d2 = db.depthmap("d2").unwrap().unwrap();
+        assert_eq!(d2.state, state::DONE);
+        assert_eq!(d2.summary, Some(serde_json::json!({"b": 2})));
         for id in ["j1", "j2"] {
             let j = db.job(id).unwrap().unwrap();
             assert_eq!(j.state, state::FAILED);

@@ -1,7 +1,8 @@
 //! # HTTP service (`ckm serve`)
 //!
 //! A small REST service around the library: calibrate from an uploaded bead stack, localise uploaded movies as
-//! background jobs, and localise frames live as they arrive from a camera (sessions). Built on axum + tokio.
+//! background jobs, localise frames live as they arrive from a camera (sessions), and compute depth maps of
+//! extended scenes from one biplane frame (as `ckm depthmap`). Built on axum + tokio.
 //!
 //! ## Routes
 //! [`ROUTES`] is the single list of (method, path) pairs: [`app`] builds the router from it and a test checks
@@ -9,20 +10,22 @@
 //! rejected (400) before anything else happens, so no user string ever becomes part of a file path.
 //!
 //! ## State on disk (`--data DIR`)
-//! - `ckm.sqlite` — SQLite (WAL) with one row per calibration, job and session ([`db`]).
+//! - `ckm.sqlite` — SQLite (WAL) with one row per calibration, job, session and depth map ([`db`]).
 //! - `calibrations/<id>/` — calibration profiles (written with [`crate::profile::Profile::save`], atomic).
 //! - `uploads/<id>.tif` — a job's uploaded frames (streamed to disk while uploading; removed when the job ends).
 //! - `results/<id>.csv` + `results/<id>.json` — a finished job's table (ThunderSTORM CSV, frames 1-based) and
 //!   its metadata; written to `tmp/` and renamed into place, and the row is marked `done` only afterwards.
+//! - `depthmaps/<id>/` — a finished depth map's outputs (those of `ckm depthmap`), written into `tmp/` and
+//!   the directory renamed into place before the row is marked `done`.
 //! - `tmp/` — partial files; emptied at startup.
 //!
 //! On startup, calibrations and jobs left `queued` or `running` by a crash are marked `failed` with error
 //! `"interrupted"`, and open sessions `failed`: nothing half-written is ever served.
 //!
 //! ## Work scheduling
-//! CPU-heavy work (TIFF decoding of uploads, calibration, localisation, rendering) runs in
+//! CPU-heavy work (TIFF decoding of uploads, calibration, localisation, depth maps, rendering) runs in
 //! `tokio::task::spawn_blocking` behind a semaphore of `--workers` permits, so the async runtime stays free:
-//! `/healthz` answers while every worker is busy. At most `--max-queued` jobs + calibrations wait for a
+//! `/healthz` answers while every worker is busy. At most `--max-queued` jobs + calibrations + depth maps wait for a
 //! worker; beyond that submissions get `429 Too Many Requests` with `Retry-After`.
 //!
 //! ## Errors
@@ -34,6 +37,7 @@
 //! `Authorization: Bearer <token>` (compared in constant time); missing or wrong → 401.
 
 pub mod db;
+mod depthmaps;
 pub mod error;
 pub mod import;
 mod jobs;
@@ -82,6 +86,10 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("DELETE", "/v1/sessions/{id}"),
     ("POST", "/v1/sessions/{id}/frames"),
     ("GET", "/v1/sessions/{id}/localizations"),
+    ("POST", "/v1/depthmaps"),
+    ("GET", "/v1/depthmaps/{id}"),
+    ("DELETE", "/v1/depthmaps/{id}"),
+    ("GET", "/v1/depthmaps/{id}/{file}"),
 ];
 
 /// Server configuration (from `ckm serve` options).
@@ -168,7 +176,7 @@ impl AppState {
     /// # Errors
     /// The directory or database cannot be created.
     pub fn open(cfg: Config) -> Result<Self, ApiError> {
-        for d in ["calibrations", "uploads", "results", "tmp"] {
+        for d in ["calibrations", "uploads", "results", "depthmaps", "tmp"] {
             std::fs::create_dir_all(cfg.data_dir.join(d))?;
         }
         if let Ok(rd) = std::fs::read_dir(cfg.data_dir.join("tmp")) {
@@ -281,6 +289,7 @@ pub fn is_upload(method: &str, path: &str) -> bool {
             "/v1/calibrations"
                 | "/v1/calibrations:import"
                 | "/v1/jobs"
+                | "/v1/depthmaps"
                 | "/v1/sessions/{id}/frames"
         )
 }

@@ -50,6 +50,10 @@ pub(crate) fn handler(method: &str, path: &str) -> Option<MethodRouter<AppState>
         ("DELETE", "/v1/sessions/{id}") => delete(delete_session),
         ("POST", "/v1/sessions/{id}/frames") => post(post_frames),
         ("GET", "/v1/sessions/{id}/localizations") => get(session_localizations),
+        ("POST", "/v1/depthmaps") => post(super::depthmaps::post_depthmap),
+        ("GET", "/v1/depthmaps/{id}") => get(super::depthmaps::get_depthmap),
+        ("DELETE", "/v1/depthmaps/{id}") => delete(super::depthmaps::delete_depthmap),
+        ("GET", "/v1/depthmaps/{id}/{file}") => get(super::depthmaps::depthmap_file),
         _ => return None,
     })
 }
@@ -126,7 +130,7 @@ pub(crate) fn mp_err(e: MultipartError, limit: usize) -> ApiError {
     }
 }
 
-async fn field_text(f: Field<'_>, limit: usize) -> ApiResult<String> {
+pub(crate) async fn field_text(f: Field<'_>, limit: usize) -> ApiResult<String> {
     let name = f.name().unwrap_or("").to_string();
     let t = f.text().await.map_err(|e| mp_err(e, limit))?;
     if t.len() > 1024 * 1024 {
@@ -149,7 +153,7 @@ pub(crate) async fn save_field(mut f: Field<'_>, path: &Path, limit: usize) -> A
 }
 
 /// Removes a temporary upload when dropped unless it was moved.
-struct TempFile(Option<PathBuf>);
+pub(crate) struct TempFile(pub(crate) Option<PathBuf>);
 
 impl Drop for TempFile {
     fn drop(&mut self) {
@@ -159,7 +163,7 @@ impl Drop for TempFile {
     }
 }
 
-fn number(name: &str, text: &str) -> ApiResult<f64> {
+pub(crate) fn number(name: &str, text: &str) -> ApiResult<f64> {
     let v: f64 = text
         .trim()
         .parse()
@@ -227,11 +231,11 @@ fn frame_range(name: &str, s: &str) -> ApiResult<(usize, usize)> {
     Ok((a - 1, b))
 }
 
-fn check_queue(st: &AppState) -> ApiResult<()> {
+pub(crate) fn check_queue(st: &AppState) -> ApiResult<()> {
     if st.db.queued()? as usize >= st.cfg.max_queued {
         return Err(ApiError::TooManyRequests {
             msg: format!(
-                "{} jobs/calibrations are already waiting for a worker; retry later",
+                "{} jobs/calibrations/depth maps are already waiting for a worker; retry later",
                 st.cfg.max_queued
             ),
             retry_after_s: 5,
@@ -392,7 +396,7 @@ async fn delete_calibration(
 }
 
 /// A calibration that is done, or the right error.
-fn done_calibration(st: &AppState, text: &str) -> ApiResult<Uuid> {
+pub(crate) fn done_calibration(st: &AppState, text: &str) -> ApiResult<Uuid> {
     let id = Uuid::try_parse(text.trim())
         .map_err(|_| ApiError::BadRequest("calibration_id: malformed id (ids are UUIDs)".into()))?;
     let row = st

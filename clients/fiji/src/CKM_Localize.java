@@ -26,12 +26,14 @@ import javax.imageio.ImageIO;
  * ThunderSTORM's column names ("frame" 1-based, "x [nm]", "y [nm]", "z [nm]", ...) and opens the
  * rendered image. Macro-recordable:
  * {@code run("CKM Localize", "server=http://127.0.0.1:8571 calibration=<id> render_pixel_nm=20");}
- * Keys: server, token, calibration, file (empty: the current image), threshold_sigma, lateral
- * (weighted|average|reference), z_relative_to_focus (flag), render_pixel_nm (0: no render).
+ * Keys: server, token, calibration, file (empty: the current image), method (gaussian|spline-mle, as
+ * {@code ckm localize --method}), threshold_sigma, lateral (weighted|average|reference), z_relative_to_focus
+ * (flag), render_pixel_nm (0: no render).
  */
 public class CKM_Localize implements PlugIn {
     private static final String PREF = "ckm.";
     private static final String[] LATERAL = {"weighted", "average", "reference"};
+    private static final String[] METHOD = {"gaussian", "spline-mle"};
 
     /** Parameters of one run. */
     static final class Params {
@@ -39,6 +41,7 @@ public class CKM_Localize implements PlugIn {
         String token;
         String calibration;
         String file;
+        String method;
         double thresholdSigma;
         String lateral;
         boolean zRelative;
@@ -73,6 +76,7 @@ public class CKM_Localize implements PlugIn {
         p.token = Macro.getValue(o, "token", "");
         p.calibration = Macro.getValue(o, "calibration", "");
         p.file = Macro.getValue(o, "file", "");
+        p.method = Macro.getValue(o, "method", "gaussian");
         p.thresholdSigma = number(Macro.getValue(o, "threshold_sigma", "6"), "threshold_sigma");
         p.lateral = Macro.getValue(o, "lateral", "weighted");
         p.zRelative = (" " + o + " ").contains(" z_relative_to_focus ");
@@ -106,6 +110,7 @@ public class CKM_Localize implements PlugIn {
         gd.addStringField("Calibration", cal, 38);
         gd.addStringField("File", "", 30);
         gd.addMessage("(File empty: send the current image stack)");
+        gd.addChoice("Method", METHOD, Prefs.get(PREF + "method", "gaussian"));
         gd.addNumericField("Threshold_sigma", Prefs.get(PREF + "threshold", 6.0), 1);
         gd.addChoice("Lateral", LATERAL, Prefs.get(PREF + "lateral", "weighted"));
         gd.addCheckbox("Z_relative_to_focus", false);
@@ -117,6 +122,7 @@ public class CKM_Localize implements PlugIn {
         p.token = gd.getNextString();
         p.calibration = gd.getNextString().trim();
         p.file = gd.getNextString().trim();
+        p.method = gd.getNextChoice();
         p.thresholdSigma = gd.getNextNumber();
         p.lateral = gd.getNextChoice();
         p.zRelative = gd.getNextBoolean();
@@ -125,6 +131,7 @@ public class CKM_Localize implements PlugIn {
         Prefs.set(PREF + "calibration", p.calibration);
         Prefs.set(PREF + "threshold", p.thresholdSigma);
         Prefs.set(PREF + "lateral", p.lateral);
+        Prefs.set(PREF + "method", p.method);
         Prefs.set(PREF + "render", p.renderPixelNm);
         return p;
     }
@@ -135,11 +142,15 @@ public class CKM_Localize implements PlugIn {
         if (!(p.thresholdSigma > 0) || Double.isInfinite(p.thresholdSigma)) {
             throw new IllegalArgumentException("threshold_sigma must be finite and > 0");
         }
+        if (!java.util.Arrays.asList(METHOD).contains(p.method)) {
+            throw new IllegalArgumentException("method must be gaussian or spline-mle, got \"" + p.method + "\"");
+        }
         CkmClient c = new CkmClient(p.server, p.token);
         Map<String, String> fields = CkmClient.fields(
             "calibration_id", p.calibration,
             "threshold_sigma", Double.toString(p.thresholdSigma),
             "lateral", p.lateral,
+            "method", p.method,
             "z_relative_to_focus", p.zRelative ? "true" : "false");
         Map<String, Object> job;
         String source;
@@ -171,8 +182,8 @@ public class CKM_Localize implements PlugIn {
             for (int k = 0; k < t.headers.length; k++) rt.addValue(t.headers[k], row[k]);
         }
         if (!GraphicsEnvironment.isHeadless()) rt.show("Results");
-        IJ.log(String.format(Locale.ROOT, "CKM Localize: job %s: %d localisations from %s frames of %s",
-            id, t.rows.size(), str(st.get("frames_done")), source));
+        IJ.log(String.format(Locale.ROOT, "CKM Localize: job %s: %d localisations from %s frames of %s (%s)",
+            id, t.rows.size(), str(st.get("frames_done")), source, p.method));
         if (p.renderPixelNm > 0) {
             byte[] png = c.getBytes("/v1/jobs/" + id + "/render.png?pixel_nm="
                 + CkmClient.enc(Double.toString(p.renderPixelNm)));

@@ -1,16 +1,19 @@
 // Headless test macro for "CKM Localize" (driven by clients/fiji/test/test_fiji.py).
-// Argument: "server|calibration|movie.tif|out.tsv|mode"; mode "image" sends the open stack, "file" the path.
+// Argument: "server|calibration|movie.tif|out.tsv|mode[|method]"; mode "image" sends the open stack, "file"
+// the path; method (gaussian|spline-mle) is passed as the plugin's method option when given.
 // Writes the Results table (headings, every value with 9 decimals) and the render's title/size to out.tsv.
 args = split(getArgument(), "|");
 server = args[0]; cal = args[1]; movie = args[2]; out = args[3]; mode = args[4];
+opt = "";
+if (args.length > 5) opt = " method=" + args[5];
 setBatchMode(true);
 if (mode == "file") {
-    run("CKM Localize", "server=" + server + " calibration=" + cal + " file=[" + movie + "] render_pixel_nm=50");
+    run("CKM Localize", "server=" + server + " calibration=" + cal + " file=[" + movie + "] render_pixel_nm=50" + opt);
     frames = -1;
 } else {
     open(movie);
     frames = nSlices;
-    run("CKM Localize", "server=" + server + " calibration=" + cal + " render_pixel_nm=50");
+    run("CKM Localize", "server=" + server + " calibration=" + cal + " render_pixel_nm=50" + opt);
 }
 f = File.open(out);
 print(f, "frames\t" + frames);

@@ -13,6 +13,7 @@ _spec.loader.exec_module(_mod)
 from ckm_server_fixtures import (  # noqa: E402,F401  (fixtures are found by name)
     calibration,
     cli_table,
+    cli_table_mle,
     client,
     data,
     server,

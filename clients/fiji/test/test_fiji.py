@@ -52,6 +52,10 @@ def read_out(path: Path):
 
 def server_csv(cli_table):
     text = cli_table["csv"].decode()
+    return parse_csv(text)
+
+
+def parse_csv(text: str):
     r = list(csv.reader(io.StringIO(text)))
     return r[0], np.array([[float(v) for v in row] for row in r[1:]])
 
@@ -81,6 +85,25 @@ def test_results_table_matches_server_csv(plugin_jar, server, calibration, data,
 
     with Image.open(png) as im:
         assert (int(w), int(h)) == im.size
+
+
+def test_spline_mle_method_reaches_the_server(plugin_jar, server, calibration, data, cli_table, cli_table_mle, tmp_path):
+    """method=spline-mle in the macro options: the Results table equals `ckm localize --method spline-mle`."""
+    out = tmp_path / "out.tsv"
+    p = run_macro(plugin_jar, f"{server.url}|{calibration.id}|{data['movie']}|{out}|image|spline-mle")
+    assert p.returncode == 0 and "CKM_FIJI_MACRO_DONE" in p.stdout, p.stdout + p.stderr
+    assert "(spline-mle)" in p.stdout
+    info, rows = read_out(out)
+    head, want = parse_csv(cli_table_mle["csv"].decode())
+    assert int(info["rows"][0]) == len(want) >= 8
+    assert rows.shape == want.shape
+    np.testing.assert_allclose(rows, want, rtol=1e-12, atol=6e-10)
+    # The method really changed the fit: the Gaussian table differs in value.
+    _, gauss = server_csv(cli_table)
+    assert gauss.shape != want.shape or not np.allclose(gauss, want), "spline-mle gave the Gaussian table"
+    # A bad method is refused by the plugin before anything is sent.
+    p = run_macro(plugin_jar, f"{server.url}|{calibration.id}|{data['movie']}|{tmp_path / 'x.tsv'}|file|simplex")
+    assert "CKM Localize: error: " in p.stdout + p.stderr and "method must be gaussian or spline-mle" in p.stdout + p.stderr
 
 
 def test_server_error_reaches_the_macro(plugin_jar, server, data, tmp_path):

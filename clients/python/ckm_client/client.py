@@ -428,6 +428,90 @@ class Session:
         return f"Session(id={self.id!r})"
 
 
+class Depthmap:
+    """A depth map on the server (``POST /v1/depthmaps``): the outputs of ``ckm depthmap`` for one frame.
+
+    ``depth()`` (nm, calibration z), ``intensity()`` (photons) and ``confidence()`` (0…1) are float32 arrays
+    ``(height, width)`` of the first channel's region, decoded from the server's TIFFs (the bytes ``ckm
+    depthmap`` writes); ``summary`` is its ``summary.json``. The accessors wait for the run to finish.
+    """
+
+    def __init__(self, client: "Client", info: Mapping[str, Any]) -> None:
+        self._client = client
+        self.info: Dict[str, Any] = dict(info)
+
+    @property
+    def id(self) -> str:
+        """Server id (UUID)."""
+        return str(self.info["id"])
+
+    @property
+    def state(self) -> str:
+        """queued, running, done or failed (as of the last refresh)."""
+        return str(self.info.get("state", ""))
+
+    @property
+    def summary(self) -> Dict[str, Any]:
+        """The run's ``summary.json`` (depths, NSR, confident fraction, parameters, …) once done, else ``{}``."""
+        return dict(self.info.get("summary") or {})
+
+    def refresh(self) -> "Depthmap":
+        """Fetch the current state."""
+        self.info = self._client._json("GET", f"/v1/depthmaps/{self.id}")
+        return self
+
+    def wait(self, timeout_s: Optional[float] = None, poll_s: float = 0.2) -> "Depthmap":
+        """Poll until done; raises :class:`CkmError` if it failed or ``timeout_s`` passed."""
+        t0 = time.monotonic()
+        while self.refresh().state not in _TERMINAL:
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                raise CkmError(f"depth map {self.id} not done after {timeout_s} s", title="timeout")
+            time.sleep(poll_s)
+        if self.state != "done":
+            raise CkmError(
+                f"depth map {self.id} {self.state}: {self.info.get('error', '')}",
+                title=f"depth map {self.state}",
+                problem=self.info,
+            )
+        return self
+
+    def file(self, name: str) -> bytes:
+        """The bytes of one output: ``depth.tif``, ``intensity.tif``, ``confidence.tif``, ``preview.png`` or
+        ``summary.json`` (waits until done)."""
+        if self.state != "done":
+            self.wait()
+        return self._client._request("GET", f"/v1/depthmaps/{self.id}/{name}").content
+
+    def _tif(self, name: str) -> np.ndarray:
+        return np.asarray(tifffile.imread(io.BytesIO(self.file(name))), dtype=np.float32)
+
+    def depth(self) -> np.ndarray:
+        """Depth per pixel (nm, calibration z), float32 ``(height, width)``."""
+        return self._tif("depth.tif")
+
+    def intensity(self) -> np.ndarray:
+        """Extended-depth-of-field intensity (photons per pixel, channel-1 scale), float32 ``(height, width)``."""
+        return self._tif("intensity.tif")
+
+    def confidence(self) -> np.ndarray:
+        """Confidence of the depth (0…1), float32 ``(height, width)``; low where the scene has no texture."""
+        return self._tif("confidence.tif")
+
+    def preview(self) -> np.ndarray:
+        """The preview (intensity tinted by depth, with a colour bar) as a uint8 RGB array."""
+        from PIL import Image
+
+        with Image.open(io.BytesIO(self.file("preview.png"))) as im:
+            return np.asarray(im.convert("RGB")).copy()
+
+    def delete(self) -> None:
+        """Delete the depth map and its files on the server."""
+        self._client._request("DELETE", f"/v1/depthmaps/{self.id}")
+
+    def __repr__(self) -> str:
+        return f"Depthmap(id={self.id!r}, state={self.state!r})"
+
+
 class Client:
     """A CKM server at ``url`` (e.g. ``http://127.0.0.1:8571``), with an optional bearer ``token``."""
 
@@ -502,9 +586,11 @@ class Client:
     def localize(self, frames: Frames, calibration: Union[Calibration, str], **options: Any) -> Job:
         """Submit a localisation job for a movie (path, TIFF bytes or ``(n, h, w)`` array in ADU).
 
-        ``options`` as for ``ckm localize``: ``z_relative_to_focus`` (bool), ``threshold_sigma``,
-        ``pair_max_px``, ``lateral`` (weighted/average/reference), ``frame_range`` (1-based inclusive
-        ``"A:B"`` or a tuple). Returns the queued :class:`Job`; call ``job.wait()``.
+        ``options`` as for ``ckm localize``: ``method`` (``"gaussian"``, the thesis pipeline, or
+        ``"spline-mle"``, the joint biplane Poisson MLE with the calibrated spline PSFs, as ``--method``),
+        ``z_relative_to_focus`` (bool), ``threshold_sigma``, ``pair_max_px``, ``lateral``
+        (weighted/average/reference), ``frame_range`` (1-based inclusive ``"A:B"`` or a tuple). Returns the
+        queued :class:`Job`; call ``job.wait()``.
         """
         cal_id = calibration.id if isinstance(calibration, Calibration) else str(calibration)
         fields = [("calibration_id", cal_id)] + [(k, _form_value(v)) for k, v in options.items() if v is not None]
@@ -519,11 +605,47 @@ class Client:
         return [Job(self, j) for j in self._json("GET", "/v1/jobs")["jobs"]]
 
     def session(self, calibration: Union[Calibration, str], **options: Any) -> Session:
-        """Open a live session (options: ``z_relative_to_focus``, ``threshold_sigma``, ``pair_max_px``,
-        ``lateral``)."""
+        """Open a live session (options: ``method`` (``"gaussian"`` | ``"spline-mle"``),
+        ``z_relative_to_focus``, ``threshold_sigma``, ``pair_max_px``, ``lateral``)."""
         cal_id = calibration.id if isinstance(calibration, Calibration) else str(calibration)
         body = {"calibration_id": cal_id, "options": {k: v for k, v in options.items() if v is not None}}
         return Session(self, self._json("POST", "/v1/sessions", json=body))
+
+    def depthmap(
+        self, frame: Frames, calibration: Union[Calibration, str], wait: bool = False, **params: Any
+    ) -> Depthmap:
+        """Submit a depth map of one biplane frame (path, TIFF bytes or ``(height, width)`` array in ADU).
+
+        ``params`` as for ``ckm depthmap``: ``z_min_nm``, ``z_max_nm``, ``z_step_nm`` (nm, calibration z),
+        ``sigma_px``, ``nsr`` (a number, ``"auto"`` or ``"auto*C"``), ``guided_radius_px``, ``guided_eps``,
+        ``page`` (1-based page of a multi-page TIFF). Returns the queued :class:`Depthmap` (done if ``wait``).
+        """
+        if isinstance(frame, np.ndarray) and np.asarray(frame).ndim != 2:
+            raise ValueError(f"a depth map needs one frame (height, width), got shape {np.shape(frame)}")
+        cal_id = calibration.id if isinstance(calibration, Calibration) else str(calibration)
+        fields = [("calibration_id", cal_id)] + [(k, _form_value(v)) for k, v in params.items() if v is not None]
+        d = Depthmap(self, self._post_multipart("/v1/depthmaps", fields, "frame", frame))
+        return d.wait() if wait else d
+
+    def import_calibration(self, directory: Union[str, "os.PathLike[str]"]) -> Calibration:
+        """Upload an existing profile directory (e.g. ``calib/demo``) as a tarball; returns the done calibration."""
+        import tarfile
+
+        root = os.fspath(directory)
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w") as tar:
+            for name in sorted(os.listdir(root)):
+                path = os.path.join(root, name)
+                if os.path.isfile(path):
+                    tar.add(path, arcname=name)
+        r = self._json(
+            "POST", "/v1/calibrations:import", data=buf.getvalue(), headers={"content-type": "application/x-tar"}
+        )
+        return Calibration(self, r)
+
+    def depthmap_by_id(self, id: str) -> Depthmap:
+        """An existing depth map by id."""
+        return Depthmap(self, self._json("GET", f"/v1/depthmaps/{id}"))
 
     def __repr__(self) -> str:
         return f"Client({self.url!r})"

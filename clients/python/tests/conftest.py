@@ -151,3 +151,35 @@ def cli_table(server, calibration, data) -> Dict[str, object]:
         "csv": (out / "locs.csv").read_bytes(),
         "json": json.loads((out / "locs.json").read_text()),
     }
+
+
+@pytest.fixture(scope="session")
+def cli_table_mle(server, calibration, data) -> Dict[str, object]:
+    """``ckm localize --method spline-mle`` of the movie with the server's profile (CSV and JSON table)."""
+    out = data["dir"] / "cli-mle"
+    out.mkdir(exist_ok=True)
+    prof = str(server.profile_dir(calibration.id))
+    for name in ("locs.csv", "locs.json"):
+        run_ckm("localize", str(data["movie"]), "--calibration", prof, "--method", "spline-mle", "--out", str(out / name))
+    return {
+        "csv_path": out / "locs.csv",
+        "csv": (out / "locs.csv").read_bytes(),
+        "json": json.loads((out / "locs.json").read_text()),
+    }
+
+
+DEMO_CALIBRATION = REPO / "calib" / "demo"
+
+
+@pytest.fixture(scope="session")
+def demo_calibration(client):
+    """calib/demo imported into the server (POST /v1/calibrations:import of a tar of its files)."""
+    return client.import_calibration(DEMO_CALIBRATION)
+
+
+@pytest.fixture(scope="session")
+def scene(data) -> Dict[str, Path]:
+    """A small tilted textured scene (ckm simulate scene, the demo instrument) and its truth images."""
+    d = data["dir"] / "scene"
+    run_ckm("simulate", "scene", "--out", str(d), "--tilt-nm", "4000", "--bump-nm", "0", "--layer-nm", "200")
+    return {"frame": d / "frame.tif", "depth_truth": d / "depth_truth.tif", "texture": d / "texture_truth.tif", "dir": d}
