@@ -2316,13 +2316,15 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
         .send()
         .unwrap();
     problem_detail(r, 415, "not multipart");
-    let big = vec![7u8; 3 << 20];
-    let r = c
-        .post(s.url("/v1/depthmaps"))
-        .multipart(form(&cal, &big, &[]))
-        .send()
-        .unwrap();
-    assert!(problem_detail(r, 413, "oversized").contains("2 MiB"));
+    // Oversized: refused from the Content-Length before the body is read.
+    let (status, ct, body) = raw_request_headers_only(
+        s.port,
+        "/v1/depthmaps",
+        "multipart/form-data; boundary=x",
+        3 << 20,
+    );
+    assert_eq!((status, ct.as_str()), (413, "application/problem+json"));
+    assert!(body.contains("2 MiB"), "{body}");
     let corrupt = b"II*\x00garbage-not-a-tiff".to_vec();
     assert!(!problem_detail(post(form(&cal, &corrupt, &[])), 422, "corrupt").is_empty());
     // Unknown ids and files.
