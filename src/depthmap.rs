@@ -30,20 +30,36 @@
 //! is visible in the cost: with white noise of variance σ² in both channels, `E[f(ρ)] = signal term +
 //! σ²·(g₁(ρ) + g₂(ρ))`, where `g_c(ρ) = mean_u |G_c(u; ρ)|²` is the noise gain of that depth's filter. A
 //! constant NSR gives filters for low-MTF depths a larger gain, which adds a ρ-dependent floor to the cost
-//! and drags the minimum. [`NsrMode::Auto`] (experimental, not the default) removes that floor: every filter gets the NSR
-//! that gives it the *same* noise gain, so the noise term is constant over ρ. The common gain is that of the
-//! image-MSE-optimal constant Wiener NSR `K₀` at each channel's own focus (object power estimated from the
-//! image spectrum above the noise; σ² = mean photons + read noise², the Poisson + read noise of a
-//! photon-calibrated frame). The resulting `NSR_c(ρ)` rises where the MTF drops, like Eq. 4.6,
-//! without a hand-tuned constant; it is reported per depth in [`DepthResult::nsr`].
+//! and drags the minimum. [`NsrMode::Auto`] (the default) removes that floor: every filter gets the NSR
+//! that gives it the *same* noise gain, so the noise term is constant over ρ. The common gain is that of
+//! `M·K₀`, where `K₀` is the image-MSE-optimal constant Wiener NSR at each channel's own focus (object power
+//! estimated from the image spectrum above the noise; σ² = mean photons + read noise², the Poisson + read
+//! noise of a photon-calibrated frame) and `M` = [`MATCH_NSR_FACTOR`]. `K₀` alone (`M = 1`) is too small for
+//! matching: the cost compares two recoveries, whose noise adds and whose high-frequency content is weak
+//! where the two channels' MTFs differ, so the matching optimum is more regularised than the image optimum.
+//! `M` is the one dimensionless constant left; it was measured on the simulated scenes (depth error flat
+//! for `M` = 10 … 40 at 60 and 30 dB, BENCHMARKS.md), and unlike a constant NSR it lets the regularisation
+//! follow the frame's SNR (≈ 1.6e-4 at 60 dB, ≈ 2e-3 at 30 dB on the test scene). The resulting `NSR_c(ρ)`
+//! rises where the MTF drops, like Eq. 4.6; it is reported per depth in [`DepthResult::nsr`].
+//!
+//! # Depth response (optional)
+//! [`DepthResponse`] renders fronto-parallel textured planes at known depths with the calibration's own
+//! PSFs, channel-1 shifts and channel maps (no simulator), at the frame's photon level and noise, runs the
+//! matcher on them and inverts the median estimated-vs-true relation (isotonic, piecewise linear). On the
+//! simulated scenes the planes' response is within ≈ ±50 nm at 60 dB (the scene errors are not a global
+//! depth-scale compression), so the correction is off by default ([`DepthParams::response_correction`]).
 //!
 //! # Confidence
-//! The thesis' suggested future work: a pixel whose cost curve is flat over ρ (no texture) has no reliable
-//! depth. The confidence is `1 − exp(−(Z/Z₀)²)` with the curve contrast in units of its own noise,
-//! `Z = (mean_ρ f − min_ρ f) / min_ρ f · √(N/2)`, where `N = 4πσ²` is the number of pixels in the
+//! The thesis' suggested future work: a pixel whose cost curve is flat over ρ has no reliable depth. Two
+//! factors are multiplied. (1) Curve contrast: `1 − exp(−(Z/Z₀)²)` with the curve contrast in units of its own
+//! noise, `Z = (mean_ρ f − min_ρ f) / min_ρ f · √(N/2)`, where `N = 4πσ²` is the number of pixels in the
 //! aggregation support (the relative noise of a mean of `N` squared Gaussian values is `√(2/N)`) and
-//! `Z₀` = [`CONFIDENCE_Z0`]. Featureless regions give `Z` of order 1 and confidences near 0; textured regions
-//! give `Z ≫ Z₀` and confidences near 1.
+//! `Z₀` = [`CONFIDENCE_Z0`]. (2) Texture: the cost curve of a featureless region is *not* flat at high SNR,
+//! because the surrounding texture rings through the wide cubic-mask PSF into the recoveries, so the curve
+//! alone gives a confident wrong depth there. The second factor is `1 − exp(−(C²/C_t²)²)` with the local
+//! squared contrast of the composed intensity `C² = (var_σ(I) − g·σ²) / mean_σ(I)²` (Gaussian window of the
+//! aggregation σ; `g·σ²` the noise variance the chosen filter passes) and `C_t` = [`TEXTURE_CONTRAST`]:
+//! the ringing floor in a featureless patch is ≈ 11 % RMS, texture of the simulated scenes ≥ 20 %.
 //!
 //! # Optional smoothing
 //! [`guided_filter`] (He et al., thesis §4.3, ref. 105) with the confidence as per-pixel weight: the local
@@ -70,6 +86,12 @@ use crate::register::PiecewiseAffine;
 
 /// Scale `Z₀` of the curve-contrast z-score in the confidence `1 − exp(−(Z/Z₀)²)` (module docs).
 pub const CONFIDENCE_Z0: f64 = 6.0;
+/// Factor between the matching NSR of [`NsrMode::Auto`] and the image-MSE-optimal Wiener NSR `K₀` it is
+/// derived from (module docs; measured on the simulated scenes, flat optimum between 10 and 40).
+pub const MATCH_NSR_FACTOR: f64 = 20.0;
+/// RMS contrast (relative to the local mean) of the recovered intensity above its noise at which the
+/// texture confidence `1 − exp(−(C²/C_t²)²)` is `1 − 1/e` (module docs).
+pub const TEXTURE_CONTRAST: f64 = 0.15;
 /// Spacing (px) of the grid on which the channel maps are evaluated and then bilinearly interpolated.
 const MAP_GRID_PX: usize = 8;
 /// Raised-cosine taper length (px) that blends the frame edges into the padding.
@@ -366,12 +388,12 @@ impl DepthCalibration {
 }
 
 /// How the Wiener noise-to-signal ratio of each depth's filter is chosen. The default of [`DepthParams`] is
-/// `Constant(1e-3)`: on the simulated scenes of `tests/depthmap.rs` it gave lower depth errors than `Auto`
-/// (whose image-MSE-optimal K₀ is too small for matching at high SNR; see BENCHMARKS.md).
+/// `Auto` (module docs); on the simulated scenes of `tests/depthmap.rs` it gives lower depth errors than
+/// any one constant at both 60 and 30 dB (BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind", content = "value")]
 pub enum NsrMode {
-    /// Depth-dependent, derived from the PSFs and the image noise (module docs).
+    /// Depth-dependent, derived from the PSFs and the image noise (module docs), the default.
     Auto,
     /// The automatic profile multiplied by a factor (> 0).
     AutoScaled(f64),
@@ -405,6 +427,10 @@ pub struct DepthParams {
     pub read_noise_e: f64,
     /// Optional confidence-weighted guided-filter smoothing of the depth map.
     pub guided: Option<GuidedParams>,
+    /// Correct the depth scale with the matcher's measured response to synthetic planes (module docs;
+    /// off by default: it did not lower the errors on the simulated scenes, see BENCHMARKS.md).
+    #[serde(default)]
+    pub response_correction: bool,
 }
 
 impl Default for DepthParams {
@@ -413,10 +439,11 @@ impl Default for DepthParams {
             z_min_nm: None,
             z_max_nm: None,
             z_step_nm: None,
-            sigma_px: 5.0,
-            nsr: NsrMode::Constant(1e-3),
+            sigma_px: 6.0,
+            nsr: NsrMode::Auto,
             read_noise_e: 0.0,
             guided: None,
+            response_correction: false,
         }
     }
 }
@@ -444,6 +471,12 @@ pub struct DepthResult {
     pub channel2_gain: f64,
     /// Padded FFT canvas (rows, cols).
     pub canvas_px: (usize, usize),
+    /// The depth response used to correct the depth scale (`None` if the correction was off).
+    pub response: Option<DepthResponse>,
+    /// Aggregated matching cost at the chosen depth (photons², cross-equalised recoveries).
+    pub min_cost: Array2<f32>,
+    /// Local variance of the composed intensity (photons², Gaussian window of σ_px).
+    pub texture_var: Array2<f32>,
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -854,6 +887,38 @@ pub fn depth_map<'a>(
     ch2: ArrayView2<'a, f32>,
     params: &DepthParams,
 ) -> Result<DepthResult, DepthError> {
+    let mut r = sweep(cal, ch1, ch2, params)?;
+    if params.response_correction {
+        let n = ch1.len().max(1) as f64;
+        let means = [
+            ch1.iter().map(|&v| f64::from(v)).sum::<f64>() / n,
+            ch2.iter().map(|&v| f64::from(v)).sum::<f64>() / n,
+        ];
+        let resp = DepthResponse::measure(cal, params, &r.depths_nm, means)?;
+        let (lo, hi) = (r.depths_nm[0], r.depths_nm[r.depths_nm.len() - 1]);
+        r.raw_depth_nm
+            .mapv_inplace(|z| resp.correct(f64::from(z)).clamp(lo, hi) as f32);
+        r.response = Some(resp);
+    }
+    r.depth_nm = match params.guided {
+        Some(g) => guided_filter(
+            r.raw_depth_nm.view(),
+            r.intensity.view(),
+            r.confidence.view(),
+            g,
+        )?,
+        None => r.raw_depth_nm.clone(),
+    };
+    Ok(r)
+}
+
+/// The sweep of [`depth_map`] without the response correction and smoothing (`depth_nm` = `raw_depth_nm`).
+fn sweep<'a>(
+    cal: &DepthCalibration,
+    ch1: ArrayView2<'a, f32>,
+    ch2: ArrayView2<'a, f32>,
+    params: &DepthParams,
+) -> Result<DepthResult, DepthError> {
     let (h, w) = cal.channel_shape;
     for (i, ch) in [ch1, ch2].iter().enumerate() {
         if ch.dim() != (h, w) {
@@ -1003,10 +1068,11 @@ pub fn depth_map<'a>(
             }
             let _ = k0s;
             let target = (targets[0] * targets[1]).sqrt();
-            let scale = match params.nsr {
-                NsrMode::AutoScaled(s) => s,
-                _ => 1.0,
-            };
+            let scale = MATCH_NSR_FACTOR
+                * match params.nsr {
+                    NsrMode::AutoScaled(s) => s,
+                    _ => 1.0,
+                };
             for c in 0..2 {
                 let v: Vec<(f64, f64)> = depths
                     .par_iter()
@@ -1291,6 +1357,7 @@ pub fn depth_map<'a>(
     let mut raw = Array2::<f32>::zeros((h, w));
     let mut inten = Array2::<f32>::zeros((h, w));
     let mut conf = Array2::<f32>::zeros((h, w));
+    let mut min_cost = Array2::<f32>::zeros((h, w));
     for (i, p) in state.iter().enumerate() {
         let (r, c) = (i / w, i % w);
         let mut delta = 0.0f64;
@@ -1303,6 +1370,7 @@ pub fn depth_map<'a>(
         }
         raw[[r, c]] = (depths[p.j as usize] + delta * step) as f32;
         inten[[r, c]] = p.inten;
+        min_cost[[r, c]] = p.best;
         let mean = f64::from(p.sum) / nd as f64;
         let best = f64::from(p.best);
         let z = if best > 0.0 {
@@ -1318,12 +1386,43 @@ pub fn depth_map<'a>(
             conf[[r, c]] = 0.0;
         }
     }
-    let depth = match params.guided {
-        Some(g) => guided_filter(raw.view(), inten.view(), conf.view(), g)?,
-        None => raw.clone(),
+    // Texture confidence: local variance of the composed intensity over the aggregation window, minus the
+    // noise the chosen filter passes, relative to the squared local mean (module docs).
+    let texture_var = {
+        let iv: Vec<f32> = inten
+            .iter()
+            .map(|v| if v.is_finite() { *v } else { 0.0 })
+            .collect();
+        let i2: Vec<f32> = iv.iter().map(|v| v * v).collect();
+        let (mut m1, mut m2, mut tmp) = (vec![0.0; h * w], vec![0.0; h * w], vec![0.0; h * w]);
+        blur(&iv, &mut m1, &mut tmp, h, w, &kern);
+        blur(&i2, &mut m2, &mut tmp, h, w, &kern);
+        let c2 = TEXTURE_CONTRAST * TEXTURE_CONTRAST;
+        Array2::from_shape_fn((h, w), |(r, c)| {
+            let i = r * w + c;
+            let nn = nr[r] * nc[c];
+            let (a, b) = (m1[i] / nn, m2[i] / nn);
+            let var = f64::from((b - a * a).max(0.0));
+            let j = state[i].j as usize;
+            let g = match plans[j].pick {
+                0 => gains[0][j] * noise_var[0],
+                1 => gains[1][j] * noise_var[1],
+                _ => 0.25 * (gains[0][j] * noise_var[0] + gains[1][j] * noise_var[1]),
+            };
+            let signal = (var - g).max(0.0);
+            let mean = f64::from(a);
+            let q = if mean > 0.0 {
+                signal / (mean * mean * c2)
+            } else {
+                0.0
+            };
+            let k = 1.0 - (-q * q).exp();
+            conf[[r, c]] *= k as f32;
+            var as f32
+        })
     };
     Ok(DepthResult {
-        depth_nm: depth,
+        depth_nm: raw.clone(),
         raw_depth_nm: raw,
         intensity: inten,
         confidence: conf,
@@ -1333,7 +1432,282 @@ pub fn depth_map<'a>(
         noise_var,
         channel2_gain: gain2,
         canvas_px: (hp, wp),
+        response: None,
+        min_cost,
+        texture_var,
     })
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Depth response calibration.
+
+/// Side (px) of the square crop on which the synthetic planes of [`DepthResponse::measure`] are matched.
+const RESPONSE_CROP_PX: usize = 64;
+/// Number of synthetic planes spread over the sweep.
+const RESPONSE_PLANES: usize = 25;
+/// Texture of the synthetic planes: blob σ (px) and contrast, as the simulator's extended scenes.
+const RESPONSE_TEXTURE_PX: f64 = 1.2;
+/// Contrast of the synthetic planes' texture (0…1).
+const RESPONSE_CONTRAST: f64 = 0.6;
+/// Half-width (nm) of the restricted sweep around each synthetic plane (at least 3 steps).
+const RESPONSE_HALF_RANGE_NM: f64 = 900.0;
+
+/// Response of the matcher to fronto-parallel textured planes at known depths, rendered with the
+/// calibration's own PSFs, channel-1 shifts and channel maps at the frame's photon level and noise (module
+/// docs). [`DepthResponse::correct`] inverts it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthResponse {
+    /// True depth of each synthetic plane (nm, increasing).
+    pub true_nm: Vec<f64>,
+    /// Median raw estimate of each plane after a monotone (isotonic) fit (nm, non-decreasing).
+    pub est_nm: Vec<f64>,
+    /// Median raw estimate of each plane as measured (nm).
+    pub measured_nm: Vec<f64>,
+}
+
+impl DepthResponse {
+    /// Measures the response for the sweep `depths` (nm, equally spaced) and the parameters of a run, with
+    /// synthetic channels whose mean photons per pixel are `means` (the frame's, for its noise level).
+    ///
+    /// # Errors
+    /// Sweep or parameter errors of the synthetic runs.
+    pub fn measure(
+        cal: &DepthCalibration,
+        params: &DepthParams,
+        depths: &[f64],
+        means: [f64; 2],
+    ) -> Result<DepthResponse, DepthError> {
+        let nd = depths.len();
+        if nd < 3 {
+            return param("depths", format!("need ≥ 3 sweep depths, got {nd}"));
+        }
+        let (h, w) = cal.channel_shape;
+        let mut sub = cal.clone();
+        sub.channel_shape = (h.min(RESPONSE_CROP_PX), w.min(RESPONSE_CROP_PX));
+        let (ch, cw) = sub.channel_shape;
+        let step = depths[1] - depths[0];
+        let (z0, z1) = (depths[0], depths[nd - 1]);
+        let half = RESPONSE_HALF_RANGE_NM.max(3.0 * step);
+        let margin = ((3.0 * params.sigma_px).ceil() as usize).clamp(2, ch.min(cw) / 4);
+        let ext = 2.0 * cal.psf[0][0].dim().0.max(cal.psf[0][0].dim().1) as f64;
+        let field = crate::simulate::BlobField::new(
+            -ext,
+            -ext,
+            cw as f64 + ext,
+            ch as f64 + ext,
+            RESPONSE_TEXTURE_PX,
+            0x5EED_DE97,
+        );
+        let mut true_nm = Vec::with_capacity(RESPONSE_PLANES);
+        let mut measured = Vec::with_capacity(RESPONSE_PLANES);
+        for i in 0..RESPONSE_PLANES {
+            let z = z0 + (z1 - z0) * (i as f64 + 0.5) / RESPONSE_PLANES as f64;
+            let jl = (((z - half - z0) / step).floor().max(0.0) as usize).min(nd - 3);
+            let jh = (((z + half - z0) / step).ceil() as usize).clamp(jl + 2, nd - 1);
+            let [a, b] = synth_plane(&sub, z, &field, means, params.read_noise_e, i as u64)?;
+            let p = DepthParams {
+                z_min_nm: Some(depths[jl]),
+                z_max_nm: Some(depths[jh]),
+                z_step_nm: Some(step),
+                guided: None,
+                response_correction: false,
+                ..params.clone()
+            };
+            let r = sweep(&sub, a.view(), b.view(), &p)?;
+            let mut v: Vec<f32> = Vec::with_capacity((ch - 2 * margin) * (cw - 2 * margin));
+            for y in margin..ch - margin {
+                for x in margin..cw - margin {
+                    v.push(r.raw_depth_nm[[y, x]]);
+                }
+            }
+            v.sort_by(f32::total_cmp);
+            true_nm.push(z);
+            measured.push(f64::from(v[v.len() / 2]));
+        }
+        let est_nm = isotonic(&measured);
+        Ok(DepthResponse {
+            true_nm,
+            est_nm,
+            measured_nm: measured,
+        })
+    }
+
+    /// True depth (nm) for a raw estimate `est_nm`: the inverse of the monotone response, piecewise linear,
+    /// continued with slope 1 beyond the outermost planes.
+    pub fn correct(&self, est_nm: f64) -> f64 {
+        let (e, t) = (&self.est_nm, &self.true_nm);
+        let n = e.len();
+        if n == 0 || !est_nm.is_finite() {
+            return est_nm;
+        }
+        if est_nm <= e[0] {
+            return t[0] + (est_nm - e[0]);
+        }
+        if est_nm >= e[n - 1] {
+            return t[n - 1] + (est_nm - e[n - 1]);
+        }
+        let i = e.partition_point(|&v| v <= est_nm).clamp(1, n - 1) - 1;
+        let d = e[i + 1] - e[i];
+        if d <= 1e-9 {
+            0.5 * (t[i] + t[i + 1])
+        } else {
+            t[i] + (t[i + 1] - t[i]) * (est_nm - e[i]) / d
+        }
+    }
+}
+
+/// Least-squares non-decreasing fit (pool adjacent violators).
+fn isotonic(v: &[f64]) -> Vec<f64> {
+    let mut blocks: Vec<(f64, usize)> = Vec::with_capacity(v.len());
+    for &x in v {
+        blocks.push((x, 1));
+        while blocks.len() > 1 {
+            let (b, nb) = blocks[blocks.len() - 1];
+            let (a, na) = blocks[blocks.len() - 2];
+            if a <= b {
+                break;
+            }
+            blocks.pop();
+            let m = (a * na as f64 + b * nb as f64) / (na + nb) as f64;
+            if let Some(last) = blocks.last_mut() {
+                *last = (m, na + nb);
+            }
+        }
+    }
+    blocks
+        .iter()
+        .flat_map(|&(m, n)| std::iter::repeat_n(m, n))
+        .collect()
+}
+
+/// Point `Q(p; z)` where the channel-2 recovery is sampled for reference px `p` at depth `z` (as the sweep):
+/// planes `lo`, `lo + 1` blended with weight `t`.
+fn map_at(cal: &DepthCalibration, lo: usize, t: f64, x: f64, y: f64) -> (f64, f64) {
+    let (sa, sb) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
+    let a = cal.maps[lo].apply(x + sa.0, y + sa.1);
+    let b = cal.maps[lo + 1].apply(x + sb.0, y + sb.1);
+    (a.x + t * (b.x - a.x), a.y + t * (b.y - a.y))
+}
+
+/// Expected channel images plus Gaussian-approximated shot and read noise (photons, the calibration's channel
+/// size) of a fronto-parallel plane at depth `z` textured by `field`: channel 1 is the object moved by the
+/// interpolated shift `s₁(z)`, channel 2 the object warped by the inverse of the interpolated channel map, each
+/// convolved with the nearest plane's PSF about its origin, scaled to the mean photons `means`.
+fn synth_plane(
+    cal: &DepthCalibration,
+    z: f64,
+    field: &crate::simulate::BlobField,
+    means: [f64; 2],
+    read_noise_e: f64,
+    seed: u64,
+) -> Result<[Array2<f32>; 2], DepthError> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let (h, w) = cal.channel_shape;
+    let (ph, pw) = cal.psf[0][0].dim();
+    let (hp, wp) = (fast_fft_len(h + 2 * ph), fast_fft_len(w + 2 * pw));
+    let plans = Plans::new(hp, wp);
+    let wc = plans.wc();
+    let mut b = plans.buffers();
+    let (lo, t) = cal.bracket(z);
+    let k = if t < 0.5 { lo } else { lo + 1 };
+    let (sa, sb) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
+    let s1 = (sa.0 + t * (sb.0 - sa.0), sa.1 + t * (sb.1 - sa.1));
+    let scale = 1.0 / (hp as f64 * wp as f64);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xC0FF_EE00 ^ seed);
+    let mut out: [Array2<f32>; 2] = [Array2::zeros((h, w)), Array2::zeros((h, w))];
+    let mut obj = vec![0.0f32; hp * wp];
+    for c in 0..2 {
+        let (or, oc) = cal.origin_px[c];
+        let (dr, dc) = (or - 0.5, oc - 0.5);
+        let (nr, nc) = (dr.round(), dc.round());
+        let (fr, fc) = (dr - nr, dc - nc);
+        let (nr, nc) = (nr as i64, nc as i64);
+        obj.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
+            let qy = r as f64 - ph as f64 + 0.5 + fr;
+            let mut p: (f64, f64) = (0.0, 0.0);
+            for (cc, o) in row.iter_mut().enumerate() {
+                let qx = cc as f64 - pw as f64 + 0.5 + fc;
+                let (px, py, area) = if c == 0 {
+                    (qx - s1.0, qy - s1.1, 1.0)
+                } else {
+                    // Newton iterations on Q(p) = q with the Jacobian of the first plane's map.
+                    if cc == 0 || !p.0.is_finite() {
+                        let g = cal.maps[lo].global().inverse();
+                        p = match g {
+                            Some(g) => {
+                                let u = g.apply(qx, qy);
+                                (u.0 - sa.0, u.1 - sa.1)
+                            }
+                            None => (qx, qy),
+                        };
+                    }
+                    let jac = cal.maps[lo].jacobian(p.0 + sa.0, p.1 + sa.1);
+                    let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
+                    if det.abs() > 1e-12 {
+                        for _ in 0..4 {
+                            let m = map_at(cal, lo, t, p.0, p.1);
+                            let (ex, ey) = (qx - m.0, qy - m.1);
+                            p.0 += (jac[1][1] * ex - jac[0][1] * ey) / det;
+                            p.1 += (-jac[1][0] * ex + jac[0][0] * ey) / det;
+                        }
+                    }
+                    (
+                        p.0,
+                        p.1,
+                        if det.abs() > 1e-12 {
+                            1.0 / det.abs()
+                        } else {
+                            1.0
+                        },
+                    )
+                };
+                *o = (area * (1.0 + RESPONSE_CONTRAST * field.eval(px, py).tanh())) as f32;
+            }
+        });
+        plans.forward(&mut b, |r, buf| {
+            buf.copy_from_slice(&obj[r * wp..(r + 1) * wp])
+        })?;
+        let ospec = b.spec.clone();
+        let psf = &cal.psf[c][k];
+        let sum: f32 = psf.iter().sum();
+        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        plans.forward(&mut b, |r, buf| {
+            buf.iter_mut().for_each(|v| *v = 0.0);
+            let i = (r as i64 + nr).rem_euclid(hp as i64) as usize;
+            if i < ph {
+                for jx in 0..pw {
+                    let kk = (jx as i64 - nc).rem_euclid(wp as i64) as usize;
+                    buf[kk] += psf[[i, jx]] * inv;
+                }
+            }
+        })?;
+        debug_assert_eq!(b.spec.len(), hp * wc);
+        for (v, o) in b.spec.iter_mut().zip(&ospec) {
+            *v = *v * *o * scale as f32;
+        }
+        let img = &mut out[c];
+        plans.inverse(&mut b, h + ph, |r, row| {
+            if r >= ph {
+                for (x, v) in img.row_mut(r - ph).iter_mut().enumerate() {
+                    *v = row[x + pw];
+                }
+            }
+        })?;
+        let m = img.iter().map(|&v| f64::from(v)).sum::<f64>() / (h * w) as f64;
+        let level = if means[c].is_finite() && means[c] > 0.0 && m > 0.0 {
+            means[c] / m
+        } else {
+            1.0
+        };
+        let rn2 = read_noise_e * read_noise_e;
+        for v in img.iter_mut() {
+            let e = f64::from(*v) * level;
+            let n: f64 = StandardNormal.sample(&mut rng);
+            *v = (e + n * (e.max(0.0) + rn2).sqrt()) as f32;
+        }
+    }
+    Ok(out)
 }
 
 /// Box sums of radius `r` (window clipped at the borders) of a row-major `h × w` image, via an integral image.

@@ -796,7 +796,7 @@ pub struct SceneExposure {
 }
 
 /// Texture field: random ±1 Gaussian blobs, bucketed for evaluation at arbitrary points (px).
-struct BlobField {
+pub(crate) struct BlobField {
     blobs: Vec<(f64, f64, f64)>,
     cell: f64,
     nx: usize,
@@ -809,7 +809,8 @@ struct BlobField {
 }
 
 impl BlobField {
-    fn new(x0: f64, y0: f64, x1: f64, y1: f64, sigma: f64, seed: u64) -> Self {
+    /// Blobs of σ `sigma` px at density 0.5 px⁻² over `[x0, x1) × [y0, y1)` px, seeded.
+    pub(crate) fn new(x0: f64, y0: f64, x1: f64, y1: f64, sigma: f64, seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let density = 0.5;
         let area = (x1 - x0) * (y1 - y0);
@@ -842,7 +843,8 @@ impl BlobField {
         }
     }
 
-    fn eval(&self, x: f64, y: f64) -> f64 {
+    /// Field value at `(x, y)` px (unit variance).
+    pub(crate) fn eval(&self, x: f64, y: f64) -> f64 {
         let cx = ((x - self.x0) / self.cell).floor() as i64;
         let cy = ((y - self.y0) / self.cell).floor() as i64;
         let inv = 1.0 / (2.0 * self.sigma * self.sigma);

@@ -40,11 +40,11 @@ pub struct DepthmapArgs {
     #[arg(long, value_parser = finite)]
     pub z_step_nm: Option<f64>,
     /// σ of the Gaussian cost aggregation (px, thesis Eq. 2.77).
-    #[arg(long, default_value_t = 5.0, value_parser = finite)]
+    #[arg(long, default_value_t = 6.0, value_parser = finite)]
     pub sigma_px: f64,
-    /// Wiener NSR: a constant for every depth (default 1e-3), or `auto` (depth-dependent, from the PSFs and
-    /// the image noise; experimental) or `auto*C` (the automatic profile scaled by C).
-    #[arg(long, default_value = "1e-3", value_parser = parse_nsr)]
+    /// Wiener NSR: `auto` (default: depth-dependent, from the calibrated PSFs and the frame's noise), `auto*C`
+    /// (the automatic profile scaled by C) or a constant for every depth and channel (e.g. 1e-3).
+    #[arg(long, default_value = "auto", value_parser = parse_nsr)]
     pub nsr: NsrMode,
     /// Guided-filter smoothing of the depth map weighted by confidence: window radius (px); 0 = off.
     #[arg(long, default_value_t = 0)]
@@ -52,6 +52,10 @@ pub struct DepthmapArgs {
     /// Guided-filter ε (in units of the squared 1–99 % intensity range).
     #[arg(long, default_value_t = 0.01, value_parser = finite)]
     pub guided_eps: f64,
+    /// Correct the depth scale by the matcher's response to synthetic planes rendered with the calibration's
+    /// own PSFs and maps (off by default; slower).
+    #[arg(long)]
+    pub response_correction: bool,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -174,6 +178,7 @@ pub fn run(a: DepthmapArgs) -> Result<()> {
             radius_px: a.guided_radius_px,
             eps: a.guided_eps,
         }),
+        response_correction: a.response_correction,
     };
     let t0 = Instant::now();
     let r = depth_map(&cal, c1.view(), c2.view(), &params)?;
