@@ -2030,6 +2030,34 @@ mod tests {
     }
 
     #[test]
+    fn response_inversion_is_monotone_and_exact_at_planes() {
+        assert_eq!(isotonic(&[1.0, 3.0, 2.0, 4.0]), vec![1.0, 2.5, 2.5, 4.0]);
+        // A 5 % compressed response: est = 0.95·true + 20.
+        let true_nm: Vec<f64> = (0..9).map(|i| -4000.0 + 1000.0 * i as f64).collect();
+        let measured: Vec<f64> = true_nm.iter().map(|z| 0.95 * z + 20.0).collect();
+        let r = DepthResponse {
+            est_nm: isotonic(&measured),
+            true_nm: true_nm.clone(),
+            measured_nm: measured,
+        };
+        for &z in &[-3700.0, -250.0, 0.0, 1234.0, 3999.0] {
+            let c = r.correct(0.95 * z + 20.0);
+            assert!((c - z).abs() < 1e-6, "{z} → {c}");
+        }
+        // Beyond the outermost planes: slope 1 from the end point.
+        assert!((r.correct(0.95 * 4000.0 + 20.0 + 100.0) - 4100.0).abs() < 1e-6);
+        // Flat stretch (pooled violators): a depth inside the stretch, and monotone around it.
+        let f = DepthResponse {
+            true_nm: vec![0.0, 100.0, 200.0, 300.0],
+            est_nm: vec![0.0, 50.0, 50.0, 300.0],
+            measured_nm: vec![0.0, 60.0, 40.0, 300.0],
+        };
+        let c = f.correct(50.0);
+        assert!((100.0..=200.0).contains(&c), "{c}");
+        assert!(f.correct(49.0) < c && c < f.correct(51.0));
+    }
+
+    #[test]
     fn nsr_for_gain_inverts_noise_gain() {
         let hs: Vec<(f64, f64)> = (0..200)
             .map(|i| ((-(i as f64) / 30.0).exp(), 1.0 + (i % 2) as f64))
