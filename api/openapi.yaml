@@ -412,10 +412,11 @@ paths:
                 z_min_nm: {type: number, description: 'first sweep depth (nm, calibration z); default the first usable calibration plane'}
                 z_max_nm: {type: number, description: 'last sweep depth (nm); default the last usable plane'}
                 z_step_nm: {type: number, description: 'sweep step (nm, > 0, 3…4096 depths); default the plane spacing'}
-                sigma_px: {type: number, default: 5.0, description: 'σ of the Gaussian cost aggregation (px, 0.3…64)'}
-                nsr: {type: string, default: '1e-3', description: 'Wiener NSR - a number ≥ 0, auto, or auto*C (C > 0)'}
+                sigma_px: {type: number, default: 6.0, description: 'σ of the Gaussian cost aggregation (px, 0.3…64)'}
+                nsr: {type: string, default: 'auto', description: 'Wiener NSR - a number ≥ 0, auto (depth-dependent, from the calibrated PSFs and the frame noise), or auto*C (C > 0)'}
                 guided_radius_px: {type: integer, default: 0, description: 'confidence-weighted guided-filter radius (px, ≤ 256); 0 = off'}
                 guided_eps: {type: number, default: 0.01, description: 'guided-filter ε (> 0; used when guided_radius_px > 0)'}
+                response_correction: {type: boolean, default: false, description: 'correct the depth scale by the matcher response to synthetic planes rendered with the calibration PSFs (slower)'}
       responses:
         '202':
           description: accepted

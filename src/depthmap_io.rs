@@ -93,10 +93,13 @@ pub struct DepthOptions {
     pub nsr: NsrMode,
     /// Confidence-weighted guided-filter smoothing, if any.
     pub guided: Option<GuidedParams>,
+    /// Correct the depth scale by the matcher's response to synthetic planes (see [`DepthParams`]).
+    pub response_correction: bool,
 }
 
 impl Default for DepthOptions {
-    /// The defaults of `ckm depthmap`: full calibrated range at the plane spacing, σ 5 px, NSR 1e-3, no smoothing.
+    /// The defaults of `ckm depthmap` ([`DepthParams::default`]): full calibrated range at the plane spacing,
+    /// automatic NSR, no smoothing, no response correction.
     fn default() -> Self {
         let d = DepthParams::default();
         DepthOptions {
@@ -106,6 +109,7 @@ impl Default for DepthOptions {
             sigma_px: d.sigma_px,
             nsr: d.nsr,
             guided: d.guided,
+            response_correction: d.response_correction,
         }
     }
 }
@@ -121,6 +125,7 @@ impl DepthOptions {
             nsr: self.nsr,
             read_noise_e: prof.setup.camera.read_noise_e,
             guided: self.guided,
+            response_correction: self.response_correction,
         }
     }
 }

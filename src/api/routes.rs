@@ -176,7 +176,7 @@ pub(crate) fn number(name: &str, text: &str) -> ApiResult<f64> {
     Ok(v)
 }
 
-fn boolean(name: &str, text: &str) -> ApiResult<bool> {
+pub(crate) fn boolean(name: &str, text: &str) -> ApiResult<bool> {
     match text.trim() {
         "true" | "1" | "yes" => Ok(true),
         "false" | "0" | "no" | "" => Ok(false),
