@@ -5,8 +5,12 @@
 //! 2. **Beads**: matched filter of the middle plane with the setup's model PSF (a Wiener filter with a large
 //!    NSR), candidates above threshold, **pairing across channels** without prior knowledge
 //!    ([`crate::pair::estimate_affine`]); edge, neighbour (isolation) and aggregate (brightness) filters.
-//! 3. **Empirical PSF**: bead windows registered sub-pixel (Fourier shift), background removed, trimmed mean
-//!    over beads (robust to neighbours' tails), unit sum.
+//! 3. **Empirical PSF**: bead windows registered sub-pixel (Fourier shift), trimmed mean over beads, unit
+//!    sum; then [`NEIGHBOUR_PASSES`] corrections: every bead's image is modelled with the current PSF (its
+//!    amplitude by least squares), the model frame is subtracted, the background is the residual frame's
+//!    robust level, and each bead's window is rebuilt from the residual plus its own model — so the
+//!    neighbours' light inside the window (beads are typically closer than the cubic PSF's extent) and
+//!    the pedestal their tails put on a border-ring estimate no longer enter the PSF.
 //! 4. **Deconvolve** every plane with the current PSF (Wiener), **track** each bead from plane to plane and fit
 //!    an elliptical Gaussian by Levenberg–Marquardt (free θ in the first pass).
 //! 5. Decompose the bead trajectories into a per-bead position and a common per-plane translation `s(z)`;
@@ -1025,37 +1029,18 @@ fn model_template(m: &PsfModel, defocus_nm: f64, window: usize) -> (Array2<f32>,
     (arr, (ye / p, xe / p))
 }
 
-/// Trimmed mean (central 50 %) of sub-pixel registered, background-subtracted bead windows, unit sum: the
-/// bead's reference point lands at `origin` (row, col px).
-fn average_psf(
-    img: &Array2<f32>,
-    pos: &[(f64, f64)],
-    window: usize,
-    origin: (f64, f64),
-) -> Option<Array2<f32>> {
-    // The background is removed after averaging: the frame's robust level, unless the border ring of the
-    // averaged window is lower — with many beads the cubic PSFs' tails cover the whole frame and the frame-level
-    // estimate is far too high, while with sparse beads the ring still holds some of the PSF's own tails.
-    let (frame_bg, _) = detect::estimate_background_noise(img.view());
-    let bg = 0.0;
-    let n = crate::psf::fast_size(window + 2 * REGISTER_PAD);
-    let mut planner = FftPlanner::new();
-    let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
-    let wins: Vec<Array2<f32>> = pos
-        .iter()
-        .filter(|p| p.0.is_finite() && p.1.is_finite())
-        .map(|&(x, y)| extract_registered(img, x, y, window, origin, bg, (&*fwd, &*inv)))
-        .collect();
-    if wins.is_empty() {
-        return None;
-    }
+/// Neighbour-correction passes of [`average_psf`] (0 = plain trimmed mean with a border-ring background).
+pub const NEIGHBOUR_PASSES: usize = 2;
+
+/// Per-pixel trimmed mean (central 50 %, all values for fewer than 4 windows) of `wins`.
+fn trimmed_mean(wins: &[Array2<f32>], window: usize) -> Array2<f32> {
     let n = wins.len();
     let mut out = Array2::<f32>::zeros((window, window));
     let mut vals = vec![0.0f32; n];
     let (lo, hi) = if n >= 4 { (n / 4, n - n / 4) } else { (0, n) };
     for r in 0..window {
         for c in 0..window {
-            for (v, w) in vals.iter_mut().zip(&wins) {
+            for (v, w) in vals.iter_mut().zip(wins) {
                 *v = w[(r, c)];
             }
             vals.sort_by(|a, b| a.total_cmp(b));
@@ -1063,6 +1048,38 @@ fn average_psf(
             out[(r, c)] = sl.iter().sum::<f32>() / sl.len() as f32;
         }
     }
+    out
+}
+
+/// Empirical PSF of one plane: sub-pixel registered bead windows (the bead's reference point lands at
+/// `origin`, row/col px), trimmed mean, unit sum, refined by [`NEIGHBOUR_PASSES`] neighbour corrections
+/// (module docs, step 3). `None` without a usable bead.
+fn average_psf(
+    img: &Array2<f32>,
+    pos: &[(f64, f64)],
+    window: usize,
+    origin: (f64, f64),
+) -> Option<Array2<f32>> {
+    let (frame_bg, _) = detect::estimate_background_noise(img.view());
+    let n = crate::psf::fast_size(window + 2 * REGISTER_PAD);
+    let mut planner = FftPlanner::new();
+    let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
+    let plans = (&*fwd, &*inv);
+    let pos: Vec<(f64, f64)> = pos
+        .iter()
+        .copied()
+        .filter(|p| p.0.is_finite() && p.1.is_finite())
+        .collect();
+    let wins: Vec<Array2<f32>> = pos
+        .iter()
+        .map(|&(x, y)| extract_registered(img, x, y, window, origin, 0.0, plans))
+        .collect();
+    if wins.is_empty() {
+        return None;
+    }
+    let mut out = trimmed_mean(&wins, window);
+    // First background: the border ring of the average (holds the PSF's own tails and neighbours'), or the
+    // frame's robust level when lower.
     let mut ring: Vec<f32> = Vec::with_capacity(4 * window);
     for i in 0..window {
         ring.extend([
@@ -1073,14 +1090,82 @@ fn average_psf(
         ]);
     }
     ring.sort_by(|a, b| a.total_cmp(b));
-    let offset = ring[ring.len() / 2].min(frame_bg);
-    out.mapv_inplace(|v| v - offset);
-    let sum: f32 = out.iter().sum();
-    if !(sum.is_finite() && sum > 0.0) {
+    let mut bg = ring[ring.len() / 2].min(frame_bg);
+    out.mapv_inplace(|v| v - bg);
+    if !normalise(&mut out) {
         return None;
     }
-    out.mapv_inplace(|v| v / sum);
+    let (h, w) = img.dim();
+    for _ in 0..NEIGHBOUR_PASSES {
+        // Amplitudes by least squares against the current PSF.
+        let pp: f64 = out.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+        let amp: Vec<f64> = wins
+            .iter()
+            .map(|win| {
+                let s: f64 = win
+                    .iter()
+                    .zip(out.iter())
+                    .map(|(&d, &m)| (f64::from(d) - f64::from(bg)) * f64::from(m))
+                    .sum();
+                s / pp
+            })
+            .collect();
+        // Model frame: every bead's PSF placed at its position (sub-pixel by the same Fourier shift).
+        let mut model = Array2::<f32>::zeros((h, w));
+        for (&(x, y), &a) in pos.iter().zip(&amp) {
+            if !(a.is_finite() && a > 0.0) {
+                continue;
+            }
+            let c0 = (x - origin.1).floor();
+            let r0 = (y - origin.0).floor();
+            let (gx, gy) = (x - origin.1 - c0, y - origin.0 - r0);
+            let patch = extract_registered(&out, origin.1 - gx, origin.0 - gy, window, origin, 0.0, plans);
+            for r in 0..window {
+                let fr = r0 as i64 + r as i64;
+                if fr < 0 || fr >= h as i64 {
+                    continue;
+                }
+                for c in 0..window {
+                    let fc = c0 as i64 + c as i64;
+                    if fc >= 0 && fc < w as i64 {
+                        model[(fr as usize, fc as usize)] += (a * f64::from(patch[(r, c)])) as f32;
+                    }
+                }
+            }
+        }
+        let resid = img - &model;
+        bg = detect::estimate_background_noise(resid.view()).0;
+        // Each bead's window without its neighbours: residual + its own model, normalised by its amplitude.
+        let cleaned: Vec<Array2<f32>> = pos
+            .iter()
+            .zip(&amp)
+            .filter(|(_, &a)| a.is_finite() && a > 0.0)
+            .map(|(&(x, y), &a)| {
+                let mut r = extract_registered(&resid, x, y, window, origin, bg, plans);
+                r.mapv_inplace(|v| (f64::from(v) / a) as f32);
+                r + &out
+            })
+            .collect();
+        if cleaned.is_empty() {
+            break;
+        }
+        let mut next = trimmed_mean(&cleaned, window);
+        if !normalise(&mut next) {
+            break;
+        }
+        out = next;
+    }
     Some(out)
+}
+
+/// Scale `a` to unit sum; false if its sum is not finite and positive.
+fn normalise(a: &mut Array2<f32>) -> bool {
+    let sum: f32 = a.iter().sum();
+    if !(sum.is_finite() && sum > 0.0) {
+        return false;
+    }
+    a.mapv_inplace(|v| v / sum);
+    true
 }
 
 /// A `window × window` patch of `img − bg` in which image point `(x, y)` (px, centre convention) sits at window

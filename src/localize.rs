@@ -680,24 +680,22 @@ impl Localizer {
             stats.fits_by_status[worst.code() as usize] += 1;
             let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
-            let mut l = self.assemble(frame, &f1, &f2, bkgstd);
+            let l = self.assemble(frame, &f1, &f2, bkgstd);
             if !self.shape_ok(l.z_nm, &f1, &f2) {
                 stats.rejected_shape += 1;
                 continue;
             }
-            if let Some(m) = &self.mle {
-                let zoff = if self.params.z_relative_to_focus {
-                    self.focus_z
-                } else {
-                    0.0
-                };
-                m.refine(&mut l, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
-            }
-            if l.status == 5 {
-                stats.z_clamped += 1;
-            }
             locs.push(l);
         }
+        if let Some(m) = &self.mle {
+            let zoff = if self.params.z_relative_to_focus {
+                self.focus_z
+            } else {
+                0.0
+            };
+            m.refine_frame(&mut locs, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
+        }
+        stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
     }

@@ -148,6 +148,10 @@ pub struct MleOptions {
     pub gof_max_z: f64,
     /// Depths of the coarse z search when the fit from the start fails; default 27.
     pub coarse_z_steps: usize,
+    /// Neighbour-aware refits of a frame ([`JointFitter::refine_frame`]): after the independent fits, each
+    /// emitter is refitted this many times with the other emitters' fitted images as a known term; default 1
+    /// (0 = independent fits only).
+    pub neighbour_passes: usize,
 }
 
 impl Default for MleOptions {
@@ -160,6 +164,7 @@ impl Default for MleOptions {
             excess_noise: 1.0,
             gof_max_z: 4.0,
             coarse_z_steps: 27,
+            neighbour_passes: 1,
         }
     }
 }
@@ -204,6 +209,9 @@ pub struct JointWindows<'a> {
     pub var_map: [Option<&'a [f32]>; 2],
     /// Uniform read-noise variance per channel (e⁻²) when there is no map.
     pub var_e2: [f64; 2],
+    /// Expected photoelectrons per pixel of other, already-fitted emitters (e⁻, `side²` values per channel),
+    /// added to the model as a known term (neighbour-aware refits); `None` = nothing known.
+    pub known: [Option<&'a [f32]>; 2],
     /// Column and row (px, channel region) of each window's first pixel.
     pub corner: [(i64, i64); 2],
     /// Window side (px).
@@ -240,6 +248,11 @@ pub struct MleScratch {
     spline: SplineScratch,
     /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
     pub win: [Vec<f32>; 2],
+    /// Known neighbour images of the current windows ([`JointFitter::refine_frame`]).
+    known: [Vec<f32>; 2],
+    /// Per-frame buffers of [`JointFitter::refine_frame`]: the Gaussian rows and the fits of the last pass.
+    rows: Vec<crate::table::Localization>,
+    fits: Vec<MleFit>,
 }
 
 /// A planned joint fitter: spline model, geometry and options (immutable, shared across threads).
@@ -389,7 +402,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             );
             for i in 0..n {
                 let u = fc * s.psf[c].v[i];
-                let d = f64::from(w.data[c][i]);
+                let d = f64::from(w.data[c][i]) - w.known[c].map_or(0.0, |k| f64::from(k[i]));
                 a[(0, 0)] += u * u;
                 a[(0, 1 + c)] += u;
                 a[(1 + c, 1 + c)] += 1.0;
@@ -461,7 +474,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                     Some(m) => f64::from(m[i]),
                     None => w.var_e2[c],
                 };
-                let mu = (nf * ps.v[i] + b + var).max(1e-9);
+                let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
+                let mu = (nf * ps.v[i] + b + var + known).max(1e-9);
                 let d = (f64::from(w.data[c][i]) + var).max(0.0);
                 ev.nll += mu - if d > 0.0 { d * mu.ln() } else { 0.0 };
                 if with_derivs {
@@ -601,7 +615,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
             return self.failed(start, FitStatus::InvalidInput);
         }
         for c in 0..2 {
-            if w.var_map[c].is_some_and(|m| m.len() != n) {
+            if w.var_map[c].is_some_and(|m| m.len() != n) || w.known[c].is_some_and(|m| m.len() != n)
+            {
                 return self.failed(start, FitStatus::InvalidInput);
             }
         }
@@ -701,7 +716,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                     Some(m) => f64::from(m[i]),
                     None => w.var_e2[c],
                 };
-                let mu = (p[3] * fc * s.psf[c].v[i] + p[4 + c] + var).max(1e-9) * inv_f2;
+                let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
+                let mu = (p[3] * fc * s.psf[c].v[i] + p[4 + c] + var + known).max(1e-9) * inv_f2;
                 let d = (f64::from(w.data[c][i]) + var).max(0.0) * inv_f2;
                 let dl = if d > 0.0 { d * mu.ln() } else { 0.0 };
                 ll += dl - mu - libm::lgamma(d + 1.0);
@@ -762,6 +778,121 @@ impl JointFitter<ProfileGeometry> {
         z_offset_nm: f64,
         s: &mut MleScratch,
     ) -> MleFit {
+        self.refine_with(l, chan, var_e2, z_offset_nm, None, s)
+    }
+
+    /// Refine all localisations of one frame (as [`Self::refine`]), then, `neighbour_passes` times, refit
+    /// each with the fitted images of the others (those whose model window reaches its fit windows) added
+    /// to the model as known expected counts: a neighbour's tails inside the window are then explained
+    /// instead of biasing the fit and inflating its goodness of fit. A refit that fails keeps the previous
+    /// pass's result. Allocation-free once the scratch has grown to the frame's size.
+    pub fn refine_frame(
+        &self,
+        locs: &mut [crate::table::Localization],
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        s: &mut MleScratch,
+    ) {
+        let pix = self.geometry.pixel_nm;
+        let mut rows = std::mem::take(&mut s.rows);
+        let mut fits = std::mem::take(&mut s.fits);
+        rows.clear();
+        rows.extend_from_slice(locs);
+        fits.clear();
+        for l in locs.iter_mut() {
+            let f = self.refine_with(l, chan, var_e2, z_offset_nm, None, s);
+            fits.push(f);
+        }
+        if locs.len() > 1 {
+            for _ in 0..self.opts.neighbour_passes {
+                for i in 0..locs.len() {
+                    let mut l = rows[i].clone();
+                    if fit_ok(&fits[i]) {
+                        let p = fits[i].params;
+                        l.x_nm = p[0] * pix;
+                        l.y_nm = p[1] * pix;
+                        l.z_nm = p[2] - z_offset_nm;
+                    }
+                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some((i, &fits)), s);
+                    if fit_ok(&f) || !fit_ok(&fits[i]) {
+                        locs[i] = l;
+                        fits[i] = f;
+                    }
+                }
+            }
+        }
+        s.rows = rows;
+        s.fits = fits;
+    }
+
+    /// Sum of the fitted images (photons × PSF, no background) of `fits` other than `skip` over the windows
+    /// at `corner` into `out` (`side²` per channel).
+    fn neighbour_images(
+        &self,
+        skip: usize,
+        fits: &[MleFit],
+        corner: [(i64, i64); 2],
+        side: usize,
+        out: &mut [Vec<f32>; 2],
+        s: &mut MleScratch,
+    ) -> bool {
+        let n = side * side;
+        for o in out.iter_mut() {
+            o.clear();
+            o.resize(n, 0.0);
+        }
+        let mut any = false;
+        for (j, f) in fits.iter().enumerate() {
+            if j == skip || !fit_ok(f) {
+                continue;
+            }
+            let p = f.params;
+            let centres = self.geometry.centres(p[0], p[1], p[2]);
+            for c in 0..2 {
+                let ((px, py), _) = centres[c];
+                let (nx, ny) = self.model.psf[c].window_px();
+                // The model is 0 beyond half its sample window from the image centre.
+                let reach_x = (nx / 2 + 1) as f64;
+                let reach_y = (ny / 2 + 1) as f64;
+                let (c0, r0) = (corner[c].0 as f64, corner[c].1 as f64);
+                if px < c0 - reach_x
+                    || px > c0 + side as f64 + reach_x
+                    || py < r0 - reach_y
+                    || py > r0 + side as f64 + reach_y
+                {
+                    continue;
+                }
+                self.model.psf[c].eval_window(
+                    px,
+                    py,
+                    p[2],
+                    corner[c].0,
+                    corner[c].1,
+                    side,
+                    side,
+                    &mut s.psf[c],
+                    &mut s.spline,
+                );
+                let nf = p[3] * self.frac(c);
+                for (o, &v) in out[c].iter_mut().zip(&s.psf[c].v) {
+                    *o += (nf * v) as f32;
+                }
+                any = true;
+            }
+        }
+        any
+    }
+
+    fn refine_with(
+        &self,
+        l: &mut crate::table::Localization,
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        neighbours: Option<(usize, &[MleFit])>,
+        s: &mut MleScratch,
+    ) -> MleFit {
         let pix = self.geometry.pixel_nm;
         let start = (l.x_nm / pix, l.y_nm / pix, l.z_nm + z_offset_nm);
         let side = self.opts.window_px;
@@ -782,17 +913,28 @@ impl JointFitter<ProfileGeometry> {
                 }
             }
         }
+        let mut known = std::mem::take(&mut s.known);
+        let have_known = match neighbours {
+            Some((i, fits)) => self.neighbour_images(i, fits, corner, side, &mut known, s),
+            None => false,
+        };
         let f = {
             let win = JointWindows {
                 data: [&bufs[0], &bufs[1]],
                 var_map: [None, None],
                 var_e2,
+                known: if have_known {
+                    [Some(&known[0][..]), Some(&known[1][..])]
+                } else {
+                    [None, None]
+                },
                 corner,
                 side,
             };
             self.fit(&win, start, s)
         };
         s.win = bufs;
+        s.known = known;
         match f.status {
             FitStatus::Converged | FitStatus::MaxIterations => {
                 let p = f.params;
@@ -821,6 +963,12 @@ impl JointFitter<ProfileGeometry> {
         }
         f
     }
+}
+
+/// Whether a fit produced usable parameters.
+fn fit_ok(f: &MleFit) -> bool {
+    matches!(f.status, FitStatus::Converged | FitStatus::MaxIterations)
+        && f.params.iter().all(|v| v.is_finite())
 }
 
 /// Expectation and variance of one pixel's Poisson deviance term `2[μ − k + k ln(k/μ)]`, `k ~ Poisson(μ)`,

@@ -194,6 +194,10 @@ pub struct SplineInfo {
     /// Rms residual (relative to the peak) of the model against held-out calibration beads, per channel,
     /// when measured at calibration.
     pub held_out_rms_rel: [Option<f64>; 2],
+    /// Gaussian smoothing σ (nm) applied to the stacks along z before interpolation; absent in files written
+    /// before it was recorded (unknown: such profiles used 0 or 250 nm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z_smooth_nm: Option<f64>,
 }
 
 /// A tricubic B-spline PSF of one channel (see the module docs).
@@ -584,6 +588,9 @@ pub struct SplineModel {
     pub channel_fraction: f64,
     /// Held-out residuals (see [`SplineInfo::held_out_rms_rel`]).
     pub held_out_rms_rel: [Option<f64>; 2],
+    /// Gaussian smoothing σ (nm) of the stacks along z before interpolation (see
+    /// [`SplineInfo::z_smooth_nm`]); `None` when unknown (a file that did not record it).
+    pub z_smooth_nm: Option<f64>,
 }
 
 impl SplineModel {
@@ -616,6 +623,7 @@ impl SplineModel {
             ],
             channel_fraction,
             held_out_rms_rel: [None; 2],
+            z_smooth_nm: Some(z_smooth_nm),
         })
     }
 
@@ -633,6 +641,7 @@ impl SplineModel {
             origin_px: [self.psf[0].origin_px, self.psf[1].origin_px],
             channel_fraction: self.channel_fraction,
             held_out_rms_rel: self.held_out_rms_rel,
+            z_smooth_nm: self.z_smooth_nm,
         };
         let err = |p: &Path, e: String| SplineError::File {
             path: p.display().to_string(),
@@ -694,6 +703,7 @@ impl SplineModel {
                 psf: [a, b],
                 channel_fraction: info.channel_fraction,
                 held_out_rms_rel: info.held_out_rms_rel,
+                z_smooth_nm: info.z_smooth_nm,
             })),
             _ => Err(err(&p, "missing channel".into())),
         }

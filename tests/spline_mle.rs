@@ -260,6 +260,7 @@ fn windows<'a>(s: &'a Spot, side: usize, var: Option<&'a [f32]>) -> JointWindows
         data: [&s.data[0], &s.data[1]],
         var_map: [var, var],
         var_e2: [0.0, 0.0],
+        known: [None, None],
         corner: s.corner,
         side,
     }
@@ -494,4 +495,134 @@ fn spline_model_round_trips_through_files() {
     assert!(SplineModel::load(&dir.path().join("nothing"))
         .unwrap()
         .is_none());
+}
+
+/// Diagnostic (run by hand, see BENCHMARKS.md #7): replace a profile's spline by one built from the *exact*
+/// pupil-model PSF, each plane registered to the calibrated stack's plane (Gauss–Newton least squares on the
+/// unit-sum planes), so the spline-MLE can be run on the same data with the calibration's geometry and a
+/// perfect PSF shape. `CKM_DIAG_PROFILE=in CKM_DIAG_OUT=out` (out: a copy of in whose psf_spline* files are
+/// overwritten); `CKM_DIAG_ZSMOOTH_NM` (default 0). Prints the registration residuals per plane.
+#[test]
+#[ignore]
+fn diag_exact_model_spline_for_profile() {
+    let (Ok(inp), Ok(out)) = (
+        std::env::var("CKM_DIAG_PROFILE"),
+        std::env::var("CKM_DIAG_OUT"),
+    ) else {
+        eprintln!("set CKM_DIAG_PROFILE and CKM_DIAG_OUT");
+        return;
+    };
+    let zs: f64 = std::env::var("CKM_DIAG_ZSMOOTH_NM")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    let prof = ckm::profile::Profile::load(std::path::Path::new(&inp)).unwrap();
+    let sp = prof.spline.clone().unwrap();
+    let pupil = ckm::simulate::pupil_from_setup(&prof.setup);
+    let pix = prof.setup.pixel_size_nm;
+    let z = &prof.z_nm;
+    let (zlo, zhi) = (z[0], z[z.len() - 1]);
+    let mut stacks = Vec::new();
+    for c in 0..2 {
+        let off = prof.setup.channels[c].focus_offset_nm;
+        let m = PsfModel::new(&pupil, pix, zlo - off - 500.0, zhi - off + 500.0, 0).unwrap();
+        let mut s = m.scratch();
+        let planes = &prof.psf_stacks[c];
+        let (h, w) = planes[0].dim();
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: w,
+            height: h,
+        };
+        let origin = sp.psf[c].origin_px();
+        let mut e = (origin.1, origin.0);
+        let mut v = vec![0.0; w * h];
+        let mut gx = vec![0.0; w * h];
+        let mut gy = vec![0.0; w * h];
+        let mut out_planes = Vec::new();
+        for (k, st) in planes.iter().enumerate() {
+            let spec = m.spectrum(z[k] - off, false, &mut s);
+            if !st.iter().all(|x| x.is_finite()) {
+                out_planes.push(st.clone());
+                continue;
+            }
+            let sv: Vec<f64> = st.iter().map(|&x| f64::from(x)).collect();
+            let mut rel = f64::NAN;
+            for it in 0..12 {
+                let tot = m
+                    .render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::Value, &mut s, &mut v)
+                    .unwrap();
+                m.render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::X, &mut s, &mut gx)
+                    .unwrap();
+                m.render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::Y, &mut s, &mut gy)
+                    .unwrap();
+                if it == 0 && k == 0 {
+                    // Coarse start from the centroids.
+                    let cen = |a: &[f64]| {
+                        let (mut sx, mut sy, mut s0) = (0.0, 0.0, 0.0);
+                        for r in 0..h {
+                            for q in 0..w {
+                                let t = a[r * w + q].max(0.0);
+                                sx += t * (q as f64 + 0.5);
+                                sy += t * (r as f64 + 0.5);
+                                s0 += t;
+                            }
+                        }
+                        (sx / s0, sy / s0)
+                    };
+                    let (a, b) = (cen(&v), cen(&sv));
+                    e = (e.0 + b.0 - a.0, e.1 + b.1 - a.1);
+                    continue;
+                }
+                // Unit-sum model (the stacks are unit sum): residual r = v/tot − s; GN in (ex, ey).
+                let (mut a11, mut a12, mut a22, mut b1, mut b2, mut ss, mut rr) =
+                    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+                for i in 0..w * h {
+                    let r = v[i] / tot - sv[i];
+                    let (jx, jy) = (gx[i] * pix / tot, gy[i] * pix / tot);
+                    a11 += jx * jx;
+                    a12 += jx * jy;
+                    a22 += jy * jy;
+                    b1 += jx * r;
+                    b2 += jy * r;
+                    ss += sv[i] * sv[i];
+                    rr += r * r;
+                }
+                rel = (rr / ss).sqrt();
+                let det = a11 * a22 - a12 * a12;
+                let dx = -(a22 * b1 - a12 * b2) / det;
+                let dy = -(a11 * b2 - a12 * b1) / det;
+                e = (e.0 + dx.clamp(-2.0, 2.0), e.1 + dy.clamp(-2.0, 2.0));
+            }
+            let tot = m
+                .render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::Value, &mut s, &mut v)
+                .unwrap();
+            if k % 20 == 0 {
+                eprintln!(
+                    "ch{} z {:7.0}: emitter at ({:.3}, {:.3}) px in the window, energy in window {:.3}, rel. rms residual of the calibrated plane {:.4}",
+                    c + 1,
+                    z[k],
+                    e.0,
+                    e.1,
+                    tot,
+                    rel
+                );
+            }
+            out_planes.push(Array2::from_shape_fn((h, w), |(r, q)| {
+                (v[r * w + q] / tot) as f32
+            }));
+        }
+        stacks.push(out_planes);
+    }
+    let model = SplineModel::build(
+        &stacks,
+        z,
+        [sp.psf[0].origin_px(), sp.psf[1].origin_px()],
+        sp.channel_fraction,
+        zs,
+    )
+    .unwrap();
+    model.save(std::path::Path::new(&out)).unwrap();
+    eprintln!("exact-model spline written to {out}");
 }

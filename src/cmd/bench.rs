@@ -135,6 +135,7 @@ fn mle(a: MleBench) -> Result<()> {
                             data: [&d[0], &d[1]],
                             var_map: [None, None],
                             var_e2: [0.0, 0.0],
+                            known: [None, None],
                             corner: *corner,
                             side,
                         };

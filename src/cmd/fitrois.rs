@@ -12,6 +12,19 @@
 //! integrated Gaussian `amplitude · 2π · σx · σy` (e⁻); `background` in e⁻ per pixel; `status` the fit
 //! status code (0 converged, 1 max iterations, 2 singular, 3 out of window, 4 invalid input);
 //! `iterations` the LM steps. The file is written atomically. The fit rate goes to stderr.
+//!
+//! # `--model spline`: joint biplane spline-PSF MLE on ROI pairs
+//! With `--model spline --calibration CALDIR --corners corners.csv` the pages come in pairs: page `2k`
+//! (0-based) is the channel-1 ROI and page `2k + 1` the channel-2 ROI of emitter `k`, both `W × W` px with
+//! `W` odd and at most the profile's spline window. `corners.csv` has one row per pair with the header
+//! `col_1,row_1,col_2,row_2,x_px,y_px,z_nm`: the channel-region pixel (0-based column, row) of each ROI's
+//! first pixel, and the fit's start — reference position in px of the channel-1 region (first pixel centre
+//! 0.5, cubic translation removed as for `ckm localize`) and calibration z (nm; the profile's axial
+//! coordinates, not relative to focus). Each pair is fitted by [`ckm::mle::JointFitter`] with the profile's
+//! spline PSFs, channel map and lateral tables (`--read-noise-e` gives the uniform read noise). Output header
+//! exactly `x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,crlb_z_nm,log_likelihood,
+//! gof_z,status,iterations` (status: 0 converged, 1 max iterations, 2 singular, 3 out of window, 4 invalid
+//! input; `photons` over both channels' PSF windows, backgrounds in e⁻/px, CRLB = reported uncertainty).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -47,6 +60,9 @@ pub enum ModelArg {
     GaussElliptical,
     /// Circular Gaussian: x, y, σ, amplitude, background.
     GaussSymmetric,
+    /// Joint biplane Poisson MLE with the calibrated spline PSFs on ROI pairs (needs --calibration and
+    /// --corners; pages 2k / 2k+1 = channel 1 / 2 of pair k; see `ckm fit-rois --help`).
+    Spline,
 }
 
 /// Objective.
@@ -61,7 +77,9 @@ pub enum ObjectiveArg {
 /// Options of `ckm fit-rois`.
 #[derive(Args, Debug, Clone)]
 pub struct FitRoisArgs {
-    /// Stack of square ROIs, one emitter per page, all pages the same size (TIFF; u8/u16/u32/f32).
+    /// Stack of square ROIs, one emitter per page, all pages the same size (TIFF; u8/u16/u32/f32). With
+    /// `--model spline`: ROI pairs, page 2k (0-based) = channel 1 and page 2k+1 = channel 2 of emitter k,
+    /// odd side.
     #[arg(value_name = "ROIS.tif")]
     pub rois: PathBuf,
     /// Camera offset (ADU).
@@ -82,6 +100,17 @@ pub struct FitRoisArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Calibration profile directory (`ckm calibrate` output) with the spline PSFs, for `--model spline`.
+    #[arg(long, value_name = "CALDIR")]
+    pub calibration: Option<PathBuf>,
+    /// ROI-pair placement and fit starts for `--model spline`: CSV with header
+    /// `col_1,row_1,col_2,row_2,x_px,y_px,z_nm` (0-based channel-region column/row of each ROI's first pixel;
+    /// start x, y in px of the channel-1 region, first pixel centre 0.5; start z in nm, calibration axis).
+    #[arg(long, value_name = "corners.csv")]
+    pub corners: Option<PathBuf>,
+    /// Uniform camera read noise (e⁻ rms) for `--model spline`.
+    #[arg(long, default_value_t = 0.0, value_parser = finite)]
+    pub read_noise_e: f64,
     /// Output CSV.
     #[arg(long, value_name = "fits.csv")]
     pub out: PathBuf,
@@ -175,7 +204,11 @@ pub fn run(a: FitRoisArgs) -> Result<()> {
             EllipticalGaussian::new(a.theta_deg.to_radians()).map_err(|e| anyhow::anyhow!(e))?,
         ),
         ModelArg::GaussSymmetric => Model::Symmetric(SymmetricGaussian::new()),
+        ModelArg::Spline => return run_spline(&a),
     };
+    if a.calibration.is_some() || a.corners.is_some() {
+        bail!("--calibration and --corners are for --model spline");
+    }
     let opts = FitOptions {
         objective: match a.objective {
             ObjectiveArg::Ls => Objective::LeastSquares,
@@ -259,6 +292,248 @@ pub fn run(a: FitRoisArgs) -> Result<()> {
         err,
         "{} ROIs of {side}×{side} px fitted ({converged} converged) in {fit_time:.3} s: {rate:.0} fits/s → {}",
         rows.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// CSV header of the `--model spline` output.
+pub const SPLINE_HEADER: &str = "x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,\
+crlb_z_nm,log_likelihood,gof_z,status,iterations";
+
+/// Header of the `--corners` file.
+const CORNERS_HEADER: [&str; 7] = ["col_1", "row_1", "col_2", "row_2", "x_px", "y_px", "z_nm"];
+
+/// One ROI pair's placement and start.
+#[derive(Debug, Clone, Copy)]
+struct PairSpec {
+    corner: [(i64, i64); 2],
+    start: (f64, f64, f64),
+}
+
+fn read_corners(path: &std::path::Path) -> Result<Vec<PairSpec>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, head)) = lines.next() else {
+        bail!("{}: empty (expected header {})", path.display(), CORNERS_HEADER.join(","));
+    };
+    let cols: Vec<&str> = head
+        .trim_start_matches('\u{feff}')
+        .split(',')
+        .map(|c| c.trim().trim_matches('"'))
+        .collect();
+    if cols != CORNERS_HEADER {
+        bail!(
+            "{}: header must be exactly {} (got {})",
+            path.display(),
+            CORNERS_HEADER.join(","),
+            head.trim()
+        );
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        let v: Vec<&str> = line.split(',').map(str::trim).collect();
+        if v.len() != 7 {
+            bail!("{}:{}: expected 7 fields, found {}", path.display(), i + 1, v.len());
+        }
+        let int = |k: usize| -> Result<i64> {
+            v[k].parse::<i64>().ok().filter(|&x| x >= 0).with_context(|| {
+                format!(
+                    "{}:{}: {} must be a whole number ≥ 0, got {:?}",
+                    path.display(),
+                    i + 1,
+                    CORNERS_HEADER[k],
+                    v[k]
+                )
+            })
+        };
+        let num = |k: usize| -> Result<f64> {
+            v[k].parse::<f64>().ok().filter(|x| x.is_finite()).with_context(|| {
+                format!(
+                    "{}:{}: {} must be a finite number, got {:?}",
+                    path.display(),
+                    i + 1,
+                    CORNERS_HEADER[k],
+                    v[k]
+                )
+            })
+        };
+        out.push(PairSpec {
+            corner: [(int(0)?, int(1)?), (int(2)?, int(3)?)],
+            start: (num(4)?, num(5)?, num(6)?),
+        });
+    }
+    Ok(out)
+}
+
+/// `--model spline`: joint fits of ROI pairs.
+fn run_spline(a: &FitRoisArgs) -> Result<()> {
+    use rayon::prelude::*;
+    let (Some(cal), Some(corners)) = (&a.calibration, &a.corners) else {
+        bail!("--model spline needs --calibration CALDIR and --corners corners.csv");
+    };
+    if a.read_noise_e < 0.0 {
+        bail!("--read-noise-e must be ≥ 0, got {}", a.read_noise_e);
+    }
+    let sens = a.sensitivity_e_per_adu;
+    let profile = ckm::profile::Profile::load(cal)
+        .with_context(|| format!("loading calibration {}", cal.display()))?;
+    let specs = read_corners(corners)?;
+    let mut reader =
+        FrameReader::open(&a.rois).with_context(|| format!("reading {}", a.rois.display()))?;
+    let (w, h) = (reader.width(), reader.height());
+    if w != h || w % 2 == 0 {
+        bail!(
+            "{}: spline ROIs must be square with an odd side, but the pages are {w}×{h} px",
+            a.rois.display()
+        );
+    }
+    let side = w;
+    let opts = ckm::mle::MleOptions {
+        window_px: side,
+        ..ckm::mle::MleOptions::default()
+    };
+    opts.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let fitter = ckm::mle::JointFitter::for_profile(&profile, &opts, None)
+        .map_err(|e| anyhow::anyhow!(e))?;
+    if fitter.options().window_px != side {
+        bail!(
+            "{}: ROI side {side} px is larger than the profile's spline window ({} px)",
+            a.rois.display(),
+            fitter.options().window_px
+        );
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build()?;
+    let n = side * side;
+    let var = a.read_noise_e * a.read_noise_e;
+    let mut frame = Array2::<f32>::zeros((side, side));
+    let mut buf: Vec<f32> = Vec::with_capacity(CHUNK_ROIS.min(specs.len().max(1)) * 2 * n);
+    let mut fits: Vec<ckm::mle::MleFit> = Vec::with_capacity(specs.len());
+    let mut fit_time = 0.0f64;
+    let mut page = 0usize;
+    loop {
+        let more = reader.next_frame_into(&mut frame).with_context(|| {
+            format!(
+                "{}: page {} (all pages must be {side}×{side} px)",
+                a.rois.display(),
+                page + 1
+            )
+        })?;
+        if more {
+            page += 1;
+            buf.extend(
+                frame
+                    .iter()
+                    .map(|&v| ((f64::from(v) - a.offset_adu) * sens) as f32),
+            );
+        }
+        let pairs_in_buf = buf.len() / (2 * n);
+        if pairs_in_buf >= CHUNK_ROIS || (!more && pairs_in_buf > 0) {
+            let first = fits.len();
+            if first + pairs_in_buf > specs.len() {
+                bail!(
+                    "{}: more ROI pairs than rows in {} ({})",
+                    a.rois.display(),
+                    corners.display(),
+                    specs.len()
+                );
+            }
+            let t = Instant::now();
+            let chunk: Vec<ckm::mle::MleFit> = pool.install(|| {
+                buf[..pairs_in_buf * 2 * n]
+                    .par_chunks(2 * n)
+                    .zip(specs[first..first + pairs_in_buf].par_iter())
+                    .map_init(
+                        || fitter.scratch(),
+                        |s, (d, sp)| {
+                            let win = ckm::mle::JointWindows {
+                                data: [&d[..n], &d[n..]],
+                                var_map: [None, None],
+                                var_e2: [var, var],
+                                known: [None, None],
+                                corner: sp.corner,
+                                side,
+                            };
+                            fitter.fit(&win, sp.start, s)
+                        },
+                    )
+                    .collect()
+            });
+            fit_time += t.elapsed().as_secs_f64();
+            fits.extend(chunk);
+            buf.drain(..pairs_in_buf * 2 * n);
+        }
+        if !more {
+            break;
+        }
+    }
+    if page % 2 == 1 {
+        bail!(
+            "{}: {page} pages — spline ROIs come in pairs (channel 1, channel 2)",
+            a.rois.display()
+        );
+    }
+    if fits.is_empty() {
+        bail!("{}: no ROI pairs", a.rois.display());
+    }
+    if fits.len() != specs.len() {
+        bail!(
+            "{}: {} ROI pairs but {} rows in {}",
+            a.rois.display(),
+            fits.len(),
+            specs.len(),
+            corners.display()
+        );
+    }
+    let mut text = String::with_capacity(fits.len() * 160 + SPLINE_HEADER.len() + 1);
+    text.push_str(SPLINE_HEADER);
+    text.push('\n');
+    for f in &fits {
+        use std::fmt::Write as _;
+        let p = f.params;
+        let _ = writeln!(
+            text,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            p[0],
+            p[1],
+            p[2],
+            p[3],
+            p[4],
+            p[5],
+            f.crlb[0],
+            f.crlb[1],
+            f.crlb[2],
+            f.log_likelihood,
+            f.gof_z,
+            f.status.code(),
+            f.iterations
+        );
+    }
+    ckm::util::write_atomic(&a.out, text.as_bytes())
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    let converged = fits
+        .iter()
+        .filter(|f| f.status == ckm::fit::FitStatus::Converged)
+        .count();
+    let rate = if fit_time > 0.0 {
+        fits.len() as f64 / fit_time
+    } else {
+        f64::INFINITY
+    };
+    let threads = pool.current_num_threads();
+    let mut err = std::io::stderr().lock();
+    let _ = writeln!(
+        err,
+        "{} ROI pairs of 2 × {side}×{side} px fitted ({converged} converged) in {fit_time:.3} s on {threads} \
+         threads: {rate:.0} joint fits/s ({:.0} per thread) → {}",
+        fits.len(),
+        rate / threads as f64,
         a.out.display()
     );
     Ok(())
