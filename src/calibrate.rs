@@ -1119,7 +1119,15 @@ fn average_psf(
             let c0 = (x - origin.1).floor();
             let r0 = (y - origin.0).floor();
             let (gx, gy) = (x - origin.1 - c0, y - origin.0 - r0);
-            let patch = extract_registered(&out, origin.1 - gx, origin.0 - gy, window, origin, 0.0, plans);
+            let patch = extract_registered(
+                &out,
+                origin.1 - gx,
+                origin.0 - gy,
+                window,
+                origin,
+                0.0,
+                plans,
+            );
             for r in 0..window {
                 let fr = r0 as i64 + r as i64;
                 if fr < 0 || fr >= h as i64 {

@@ -615,7 +615,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
             return self.failed(start, FitStatus::InvalidInput);
         }
         for c in 0..2 {
-            if w.var_map[c].is_some_and(|m| m.len() != n) || w.known[c].is_some_and(|m| m.len() != n)
+            if w.var_map[c].is_some_and(|m| m.len() != n)
+                || w.known[c].is_some_and(|m| m.len() != n)
             {
                 return self.failed(start, FitStatus::InvalidInput);
             }
@@ -814,7 +815,8 @@ impl JointFitter<ProfileGeometry> {
                         l.y_nm = p[1] * pix;
                         l.z_nm = p[2] - z_offset_nm;
                     }
-                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some((i, &fits)), s);
+                    let f =
+                        self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some((i, &fits)), s);
                     if fit_ok(&f) || !fit_ok(&fits[i]) {
                         locs[i] = l;
                         fits[i] = f;

@@ -42,7 +42,10 @@ fn write_pairs(dir: &Path, depths: &[f64], n: usize, seed: u64) -> Vec<[f64; 3]>
     let mut mu = [Vec::new(), Vec::new()];
     for &z in depths {
         for _ in 0..n {
-            let (x, y) = (60.0 + jitter.sample(&mut rng), 64.0 + jitter.sample(&mut rng));
+            let (x, y) = (
+                60.0 + jitter.sample(&mut rng),
+                64.0 + jitter.sample(&mut rng),
+            );
             let corner = [0, 1].map(|c| fitter.window_corner(c, x, y, z, 128, 128).unwrap());
             // 4,000 photons in the PSF windows, 3 e⁻/px background.
             let p = [x, y, z, 4000.0, 3.0, 3.0];
@@ -132,7 +135,11 @@ fn spline_fit_rois_is_unbiased_and_reports_its_spread() {
                 .filter(|(r, _)| r[11] == 0.0)
                 .map(|(r, t)| r[k] - t[k])
                 .collect();
-            let u: Vec<f64> = sl.iter().filter(|r| r[11] == 0.0).map(|r| r[6 + k]).collect();
+            let u: Vec<f64> = sl
+                .iter()
+                .filter(|r| r[11] == 0.0)
+                .map(|r| r[6 + k])
+                .collect();
             let m = e.len() as f64;
             let mean = e.iter().sum::<f64>() / m;
             let sd = (e.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (m - 1.0)).sqrt();
@@ -149,7 +156,10 @@ fn spline_fit_rois_is_unbiased_and_reports_its_spread() {
         }
         // Photons: the data hold 4,000 in the PSF windows.
         let nbar = sl.iter().map(|r| r[3]).sum::<f64>() / n as f64;
-        assert!((nbar / 4000.0 - 1.0).abs() < 0.03, "z {z}: photons {nbar:.0}");
+        assert!(
+            (nbar / 4000.0 - 1.0).abs() < 0.03,
+            "z {z}: photons {nbar:.0}"
+        );
     }
 }
 

@@ -551,7 +551,15 @@ fn diag_exact_model_spline_for_profile() {
             let mut rel = f64::NAN;
             for it in 0..12 {
                 let tot = m
-                    .render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::Value, &mut s, &mut v)
+                    .render_roi(
+                        &spec,
+                        e.0 * pix,
+                        e.1 * pix,
+                        &roi,
+                        Deriv::Value,
+                        &mut s,
+                        &mut v,
+                    )
                     .unwrap();
                 m.render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::X, &mut s, &mut gx)
                     .unwrap();
@@ -596,7 +604,15 @@ fn diag_exact_model_spline_for_profile() {
                 e = (e.0 + dx.clamp(-2.0, 2.0), e.1 + dy.clamp(-2.0, 2.0));
             }
             let tot = m
-                .render_roi(&spec, e.0 * pix, e.1 * pix, &roi, Deriv::Value, &mut s, &mut v)
+                .render_roi(
+                    &spec,
+                    e.0 * pix,
+                    e.1 * pix,
+                    &roi,
+                    Deriv::Value,
+                    &mut s,
+                    &mut v,
+                )
                 .unwrap();
             if k % 20 == 0 {
                 eprintln!(

@@ -298,7 +298,8 @@ pub fn run(a: FitRoisArgs) -> Result<()> {
 }
 
 /// CSV header of the `--model spline` output.
-pub const SPLINE_HEADER: &str = "x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,\
+pub const SPLINE_HEADER: &str =
+    "x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,\
 crlb_z_nm,log_likelihood,gof_z,status,iterations";
 
 /// Header of the `--corners` file.
@@ -319,7 +320,11 @@ fn read_corners(path: &std::path::Path) -> Result<Vec<PairSpec>> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty());
     let Some((_, head)) = lines.next() else {
-        bail!("{}: empty (expected header {})", path.display(), CORNERS_HEADER.join(","));
+        bail!(
+            "{}: empty (expected header {})",
+            path.display(),
+            CORNERS_HEADER.join(",")
+        );
     };
     let cols: Vec<&str> = head
         .trim_start_matches('\u{feff}')
@@ -338,29 +343,40 @@ fn read_corners(path: &std::path::Path) -> Result<Vec<PairSpec>> {
     for (i, line) in lines {
         let v: Vec<&str> = line.split(',').map(str::trim).collect();
         if v.len() != 7 {
-            bail!("{}:{}: expected 7 fields, found {}", path.display(), i + 1, v.len());
+            bail!(
+                "{}:{}: expected 7 fields, found {}",
+                path.display(),
+                i + 1,
+                v.len()
+            );
         }
         let int = |k: usize| -> Result<i64> {
-            v[k].parse::<i64>().ok().filter(|&x| x >= 0).with_context(|| {
-                format!(
-                    "{}:{}: {} must be a whole number ≥ 0, got {:?}",
-                    path.display(),
-                    i + 1,
-                    CORNERS_HEADER[k],
-                    v[k]
-                )
-            })
+            v[k].parse::<i64>()
+                .ok()
+                .filter(|&x| x >= 0)
+                .with_context(|| {
+                    format!(
+                        "{}:{}: {} must be a whole number ≥ 0, got {:?}",
+                        path.display(),
+                        i + 1,
+                        CORNERS_HEADER[k],
+                        v[k]
+                    )
+                })
         };
         let num = |k: usize| -> Result<f64> {
-            v[k].parse::<f64>().ok().filter(|x| x.is_finite()).with_context(|| {
-                format!(
-                    "{}:{}: {} must be a finite number, got {:?}",
-                    path.display(),
-                    i + 1,
-                    CORNERS_HEADER[k],
-                    v[k]
-                )
-            })
+            v[k].parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .with_context(|| {
+                    format!(
+                        "{}:{}: {} must be a finite number, got {:?}",
+                        path.display(),
+                        i + 1,
+                        CORNERS_HEADER[k],
+                        v[k]
+                    )
+                })
         };
         out.push(PairSpec {
             corner: [(int(0)?, int(1)?), (int(2)?, int(3)?)],
