@@ -39,6 +39,9 @@ pub struct ScoreArgs {
     pub json: bool,
 }
 
+/// The bound on a depth grid: (z in nm, [σx, σy, σz] in nm where the Fisher matrix is regular).
+type BoundTable = (Vec<f64>, Vec<Option<[f64; 3]>>);
+
 /// Ideal scores of `truth` for the biplane CRLB of `setup`: the bound is computed on a grid of photon counts
 /// (log-spaced over the truth's range), each distinct background and depths every 250 nm over the truth's
 /// range, then interpolated bilinearly in (ln photons, z).
@@ -100,7 +103,7 @@ pub fn ideal(
     // Read noise as extra Poisson-like background (the usual shifted-Poisson approximation).
     let read_var = setup.camera.read_noise_e * setup.camera.read_noise_e;
     // tables[b][n] = (z grid, σ per z)
-    let mut tables: Vec<Vec<(Vec<f64>, Vec<Option<[f64; 3]>>)>> = Vec::new();
+    let mut tables: Vec<Vec<BoundTable>> = Vec::new();
     for &b in &backgrounds {
         let mut row = Vec::new();
         for &n in &photon_grid {
@@ -130,7 +133,7 @@ pub fn ideal(
         }
         tables.push(row);
     }
-    let at = |tab: &(Vec<f64>, Vec<Option<[f64; 3]>>), z: f64| -> Option<[f64; 3]> {
+    let at = |tab: &BoundTable, z: f64| -> Option<[f64; 3]> {
         let (zs, s) = tab;
         let i = zs
             .partition_point(|&v| v <= z)
