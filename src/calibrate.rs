@@ -1029,7 +1029,7 @@ fn model_template(m: &PsfModel, defocus_nm: f64, window: usize) -> (Array2<f32>,
     (arr, (ye / p, xe / p))
 }
 
-/// Neighbour-correction passes of [`average_psf`] (0 = plain trimmed mean with a border-ring background).
+/// Neighbour-correction passes of `average_psf` (0 = plain trimmed mean with a border-ring background).
 pub const NEIGHBOUR_PASSES: usize = 2;
 
 /// Per-pixel trimmed mean (central 50 %, all values for fewer than 4 windows) of `wins`.
