@@ -13,49 +13,12 @@
 // `criterion_group!` expands to an undocumented `pub fn`.
 #![allow(missing_docs)]
 
-use ckm::fit::{
-    fit_batch, EllipticalGaussian, FitModel, FitOptions, Fitter, LsErrorModel, Objective,
-};
+use ckm::fit::{fit_batch, EllipticalGaussian, FitOptions, Fitter, LsErrorModel, Objective};
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Poisson};
 use std::time::Duration;
 
 /// Number of pre-generated windows per size.
 const COUNT: usize = 2000;
-
-/// `COUNT` noisy `size × size` windows, back to back.
-fn windows(model: &EllipticalGaussian, size: usize, seed: u64) -> Vec<f32> {
-    let photons = match size {
-        0..=7 => 1000.0,
-        8..=9 => 2000.0,
-        _ => 3000.0,
-    };
-    let (sx, sy) = (1.3, 1.3);
-    let amp = photons / (2.0 * std::f64::consts::PI * sx * sy);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut out = Vec::with_capacity(COUNT * size * size);
-    let mut grad = [0.0; 6];
-    for _ in 0..COUNT {
-        let c = size as f64 * 0.5;
-        let p = [
-            c + rng.gen_range(-0.5..0.5),
-            c + rng.gen_range(-0.5..0.5),
-            sx,
-            sy,
-            amp,
-            10.0,
-        ];
-        for i in 0..size * size {
-            let (x, y) = ((i % size) as f64 + 0.5, (i / size) as f64 + 0.5);
-            let mu = model.value_and_gradient(&p, x, y, &mut grad);
-            let v = Poisson::new(mu).map_or(0.0, |d| d.sample(&mut rng));
-            out.push(v as f32);
-        }
-    }
-    out
-}
 
 /// Mean iterations and converged fraction (printed once per case, outside the timing).
 fn report(label: &str, model: EllipticalGaussian, opts: FitOptions, rois: &[f32], size: usize) {
@@ -99,7 +62,7 @@ fn bench_fit(c: &mut Criterion) {
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(2));
         for size in [7usize, 9, 11] {
-            let rois = windows(&model, size, 42 + size as u64);
+            let (rois, _) = ckm::fit::benchmark_windows(&model, size, COUNT, 42 + size as u64);
             report(label, model, opts, &rois, size);
             group.throughput(Throughput::Elements(COUNT as u64));
             let mut fitter = Fitter::new(model, opts).expect("valid options");

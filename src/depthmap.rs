@@ -912,32 +912,12 @@ pub fn depth_map<'a>(
     Ok(r)
 }
 
-/// The sweep of [`depth_map`] without the response correction and smoothing (`depth_nm` = `raw_depth_nm`).
-fn sweep<'a>(
-    cal: &DepthCalibration,
-    ch1: ArrayView2<'a, f32>,
-    ch2: ArrayView2<'a, f32>,
-    params: &DepthParams,
-) -> Result<DepthResult, DepthError> {
-    let (h, w) = cal.channel_shape;
-    for (i, ch) in [ch1, ch2].iter().enumerate() {
-        if ch.dim() != (h, w) {
-            return Err(DepthError::FrameSize {
-                channel: i + 1,
-                got_rows: ch.nrows(),
-                got_cols: ch.ncols(),
-                rows: h,
-                cols: w,
-            });
-        }
-        if let Some(((r, c), _)) = ch.indexed_iter().find(|(_, v)| !v.is_finite()) {
-            return Err(DepthError::NonFinite {
-                channel: i + 1,
-                row: r,
-                col: c,
-            });
-        }
-    }
+/// Validate the sweep parameters of [`depth_map`] against `cal` and list the sweep depths (nm); the checks
+/// `depth_map` makes before any work (the service runs them before queueing).
+///
+/// # Errors
+/// [`DepthError::Parameter`] or [`DepthError::RangeOutsideCalibration`].
+pub fn sweep_depths(cal: &DepthCalibration, params: &DepthParams) -> Result<Vec<f64>, DepthError> {
     let sigma = params.sigma_px;
     if !(sigma.is_finite() && (0.3..=64.0).contains(&sigma)) {
         return param("sigma_px", format!("must be in 0.3 … 64 px, got {sigma}"));
@@ -993,7 +973,7 @@ fn sweep<'a>(
     }
     let step = params
         .z_step_nm
-        .unwrap_or((hi - lo) / (cal.z_nm.len() - 1) as f64);
+        .unwrap_or((hi - lo) / (cal.z_nm.len().max(2) - 1) as f64);
     if !(step.is_finite() && step > 0.0) {
         return param("z_step_nm", format!("must be finite and > 0, got {step}"));
     }
@@ -1004,7 +984,40 @@ fn sweep<'a>(
             format!("gives {nd} depths over {z0} … {z1} nm; need 3 … {MAX_DEPTHS}"),
         );
     }
-    let depths: Vec<f64> = (0..nd).map(|j| z0 + j as f64 * step).collect();
+    Ok((0..nd).map(|j| z0 + j as f64 * step).collect())
+}
+
+/// The sweep of [`depth_map`] without the response correction and smoothing (`depth_nm` = `raw_depth_nm`).
+fn sweep<'a>(
+    cal: &DepthCalibration,
+    ch1: ArrayView2<'a, f32>,
+    ch2: ArrayView2<'a, f32>,
+    params: &DepthParams,
+) -> Result<DepthResult, DepthError> {
+    let (h, w) = cal.channel_shape;
+    for (i, ch) in [ch1, ch2].iter().enumerate() {
+        if ch.dim() != (h, w) {
+            return Err(DepthError::FrameSize {
+                channel: i + 1,
+                got_rows: ch.nrows(),
+                got_cols: ch.ncols(),
+                rows: h,
+                cols: w,
+            });
+        }
+        if let Some(((r, c), _)) = ch.indexed_iter().find(|(_, v)| !v.is_finite()) {
+            return Err(DepthError::NonFinite {
+                channel: i + 1,
+                row: r,
+                col: c,
+            });
+        }
+    }
+    let depths = sweep_depths(cal, params)?;
+    let nd = depths.len();
+    // nd ≥ 3 (checked by sweep_depths).
+    let step = depths[1] - depths[0];
+    let sigma = params.sigma_px;
 
     // Channel gain match and noise model.
     let n_px = (h * w) as f64;

@@ -19,7 +19,7 @@ use serde_json::json;
 
 use crate::depthmap::{
     channels_photons, depth_map, preview_image, DepthCalibration, DepthError, DepthParams,
-    DepthResult, GuidedParams, NsrMode, MAX_DEPTHS,
+    DepthResult, GuidedParams, NsrMode,
 };
 use crate::profile::Profile;
 
@@ -187,69 +187,7 @@ pub fn check_frame(prof: &Profile, frame: ArrayView2<f32>) -> Result<(), DepthIo
 /// # Errors
 /// [`DepthError::RangeOutsideCalibration`] or [`DepthError::Parameter`].
 pub fn precheck(cal: &DepthCalibration, params: &DepthParams) -> Result<usize, DepthError> {
-    let bad = |name: &'static str, problem: String| DepthError::Parameter { name, problem };
-    let s = params.sigma_px;
-    if !(s.is_finite() && (0.3..=64.0).contains(&s)) {
-        return Err(bad("sigma_px", format!("must be in 0.3 … 64 px, got {s}")));
-    }
-    match params.nsr {
-        NsrMode::Constant(k) if !(k.is_finite() && k >= 0.0) => {
-            return Err(bad("nsr", format!("must be finite and ≥ 0, got {k}")))
-        }
-        NsrMode::AutoScaled(k) if !(k.is_finite() && k > 0.0) => {
-            return Err(bad("nsr", format!("scale must be finite and > 0, got {k}")))
-        }
-        _ => {}
-    }
-    if let Some(g) = params.guided {
-        if g.radius_px == 0 || g.radius_px > 256 {
-            return Err(bad(
-                "guided.radius_px",
-                format!("must be 1 … 256, got {}", g.radius_px),
-            ));
-        }
-        if !(g.eps.is_finite() && g.eps > 0.0) {
-            return Err(bad(
-                "guided.eps",
-                format!("must be finite and > 0, got {}", g.eps),
-            ));
-        }
-    }
-    let (lo, hi) = cal.range_nm();
-    let z0 = params.z_min_nm.unwrap_or(lo);
-    let z1 = params.z_max_nm.unwrap_or(hi);
-    if !(z0.is_finite() && z1.is_finite() && z0 < z1) {
-        return Err(bad(
-            "z_min_nm/z_max_nm",
-            format!("need finite z_min < z_max, got {z0} … {z1}"),
-        ));
-    }
-    let tol = 1e-6 * (hi - lo);
-    if z0 < lo - tol || z1 > hi + tol {
-        return Err(DepthError::RangeOutsideCalibration {
-            z_min_nm: z0,
-            z_max_nm: z1,
-            lo_nm: lo,
-            hi_nm: hi,
-        });
-    }
-    let step = params
-        .z_step_nm
-        .unwrap_or((hi - lo) / (cal.z_nm.len().max(2) - 1) as f64);
-    if !(step.is_finite() && step > 0.0) {
-        return Err(bad(
-            "z_step_nm",
-            format!("must be finite and > 0, got {step}"),
-        ));
-    }
-    let nd = ((z1 - z0) / step + 1e-9).floor() as usize + 1;
-    if !(3..=MAX_DEPTHS).contains(&nd) {
-        return Err(bad(
-            "z_step_nm",
-            format!("gives {nd} depths over {z0} … {z1} nm; need 3 … {MAX_DEPTHS}"),
-        ));
-    }
-    Ok(nd)
+    crate::depthmap::sweep_depths(cal, params).map(|d| d.len())
 }
 
 /// A finished depth-map run: the maps, the parameters used and the sweep's wall time (s).

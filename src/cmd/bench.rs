@@ -85,48 +85,6 @@ pub fn run(c: BenchCommand) -> Result<()> {
     }
 }
 
-/// `count` Poisson windows of one elliptical Gaussian (σ = 1.3 px, background 10 e⁻/px, photons 1000 /
-/// 2000 / 3000 for ≤ 7, 9, ≥ 11 px, random sub-pixel position; as `benches/fit.rs`) and the true positions.
-fn fit_windows(
-    model: &ckm::fit::EllipticalGaussian,
-    size: usize,
-    count: usize,
-) -> (Vec<f32>, Vec<(f64, f64)>) {
-    use ckm::fit::FitModel;
-    use rand::{Rng, SeedableRng};
-    use rand_distr::{Distribution, Poisson};
-    let photons = match size {
-        0..=7 => 1000.0,
-        8..=9 => 2000.0,
-        _ => 3000.0,
-    };
-    let (sx, sy) = (1.3, 1.3);
-    let amp = photons / (2.0 * std::f64::consts::PI * sx * sy);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(size as u64);
-    let mut out = Vec::with_capacity(count * size * size);
-    let mut truth = Vec::with_capacity(count);
-    let mut grad = [0.0; 6];
-    let c = size as f64 * 0.5;
-    for _ in 0..count {
-        let p = [
-            c + rng.gen_range(-0.5..0.5),
-            c + rng.gen_range(-0.5..0.5),
-            sx,
-            sy,
-            amp,
-            10.0,
-        ];
-        for i in 0..size * size {
-            let (x, y) = ((i % size) as f64 + 0.5, (i / size) as f64 + 0.5);
-            let mu = model.value_and_gradient(&p, x, y, &mut grad);
-            let v = Poisson::new(mu).map_or(0.0, |d| d.sample(&mut rng));
-            out.push(v as f32);
-        }
-        truth.push((p[0], p[1]));
-    }
-    (out, truth)
-}
-
 fn fit(a: FitBench) -> Result<()> {
     use ckm::fit::{EllipticalGaussian, FitOptions, Fitter};
     if a.count == 0 || a.repeats == 0 {
@@ -143,7 +101,7 @@ fn fit(a: FitBench) -> Result<()> {
         if size < 3 {
             anyhow::bail!("--window-px must be ≥ 3, got {size}");
         }
-        let (rois, truth) = fit_windows(&model, size, a.count);
+        let (rois, truth) = ckm::fit::benchmark_windows(&model, size, a.count, size as u64);
         let n = size * size;
         let mut reference: Vec<f64> = Vec::new();
         let paths: &[(&str, bool)] = if ckm::fit::simd_available() {

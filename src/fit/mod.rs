@@ -417,6 +417,50 @@ impl PixelGrid {
 /// Largest window side (px) for which the separable Gaussian kernels are used (stack tables).
 pub(crate) const SEPARABLE_MAX: usize = 64;
 
+/// `count` Poisson-noise `size × size` windows of one elliptical Gaussian spot, for benchmarks
+/// (`benches/fit.rs`, `ckm bench fit`): σ = 1.3 px, background 10 e⁻/px, 1000 / 2000 / 3000 photons for sides
+/// ≤ 7, 8–9, ≥ 10 px, centre uniformly within ±0.5 px of the window centre. Returns the windows back to back
+/// (row-major) and the true positions (px, centre of the first pixel at 0.5).
+pub fn benchmark_windows(
+    model: &EllipticalGaussian,
+    size: usize,
+    count: usize,
+    seed: u64,
+) -> (Vec<f32>, Vec<(f64, f64)>) {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Poisson};
+    let photons = match size {
+        0..=7 => 1000.0,
+        8..=9 => 2000.0,
+        _ => 3000.0,
+    };
+    let (sx, sy) = (1.3, 1.3);
+    let amp = photons / (2.0 * std::f64::consts::PI * sx * sy);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(count * size * size);
+    let mut truth = Vec::with_capacity(count);
+    let mut grad = [0.0; 6];
+    let c = size as f64 * 0.5;
+    for _ in 0..count {
+        let p = [
+            c + rng.gen_range(-0.5..0.5),
+            c + rng.gen_range(-0.5..0.5),
+            sx,
+            sy,
+            amp,
+            10.0,
+        ];
+        for i in 0..size * size {
+            let (x, y) = ((i % size) as f64 + 0.5, (i / size) as f64 + 0.5);
+            let mu = model.value_and_gradient(&p, x, y, &mut grad);
+            let v = Poisson::new(mu).map_or(0.0, |d| d.sample(&mut rng));
+            out.push(v as f32);
+        }
+        truth.push((p[0], p[1]));
+    }
+    (out, truth)
+}
+
 /// Whether the AVX2 path may be used: 0 = not yet decided, 1 = yes, 2 = no.
 static SIMD_STATE: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
 
