@@ -197,8 +197,12 @@ def _form_value(v: Any) -> str:
     return str(v)
 
 
-class Calibration:
-    """A calibration on the server: ``id``, ``state`` (queued/running/done/failed), ``summary`` when done."""
+class _Resource:
+    """A server-side resource with ``id``, ``state`` (queued/running/done/failed) and ``summary``, refreshed from
+    ``GET {_PATH}/{id}``; subclasses set ``_PATH`` and ``_LABEL``."""
+
+    _PATH = ""
+    _LABEL = ""
 
     def __init__(self, client: "Client", info: Mapping[str, Any]) -> None:
         self._client = client
@@ -216,28 +220,36 @@ class Calibration:
 
     @property
     def summary(self) -> Dict[str, Any]:
-        """The calibration summary (as ``ckm calibrate --json``) once done, else ``{}``."""
+        """The summary once done, else ``{}``."""
         return dict(self.info.get("summary") or {})
 
-    def refresh(self) -> "Calibration":
+    def refresh(self):
         """Fetch the current state."""
-        self.info = self._client._json("GET", f"/v1/calibrations/{self.id}")
+        self.info = self._client._json("GET", f"{self._PATH}/{self.id}")
         return self
 
-    def wait(self, timeout_s: Optional[float] = None, poll_s: float = 0.2) -> "Calibration":
+    def wait(self, timeout_s: Optional[float] = None, poll_s: float = 0.2):
         """Poll until done; raises :class:`CkmError` if it failed or ``timeout_s`` passed."""
         t0 = time.monotonic()
         while self.refresh().state not in _TERMINAL:
             if timeout_s is not None and time.monotonic() - t0 > timeout_s:
-                raise CkmError(f"calibration {self.id} not done after {timeout_s} s", title="timeout")
+                raise CkmError(f"{self._LABEL} {self.id} not done after {timeout_s} s", title="timeout")
             time.sleep(poll_s)
         if self.state != "done":
             raise CkmError(
-                f"calibration {self.id} {self.state}: {self.info.get('error', '')}",
-                title=f"calibration {self.state}",
+                f"{self._LABEL} {self.id} {self.state}: {self.info.get('error', '')}",
+                title=f"{self._LABEL} {self.state}",
                 problem=self.info,
             )
         return self
+
+
+class Calibration(_Resource):
+    """A calibration on the server: ``id``, ``state`` (queued/running/done/failed), ``summary`` (as ``ckm
+    calibrate --json``) when done."""
+
+    _PATH = "/v1/calibrations"
+    _LABEL = "calibration"
 
     def plot_png(self, name: str) -> bytes:
         """PNG bytes of one of the profile's plots (``GET /v1/calibrations/{id}/plots/{name}.png``)."""
@@ -428,7 +440,7 @@ class Session:
         return f"Session(id={self.id!r})"
 
 
-class Depthmap:
+class Depthmap(_Resource):
     """A depth map on the server (``POST /v1/depthmaps``): the outputs of ``ckm depthmap`` for one frame.
 
     ``depth()`` (nm, calibration z), ``intensity()`` (photons) and ``confidence()`` (0…1) are float32 arrays
@@ -436,44 +448,8 @@ class Depthmap:
     depthmap`` writes); ``summary`` is its ``summary.json``. The accessors wait for the run to finish.
     """
 
-    def __init__(self, client: "Client", info: Mapping[str, Any]) -> None:
-        self._client = client
-        self.info: Dict[str, Any] = dict(info)
-
-    @property
-    def id(self) -> str:
-        """Server id (UUID)."""
-        return str(self.info["id"])
-
-    @property
-    def state(self) -> str:
-        """queued, running, done or failed (as of the last refresh)."""
-        return str(self.info.get("state", ""))
-
-    @property
-    def summary(self) -> Dict[str, Any]:
-        """The run's ``summary.json`` (depths, NSR, confident fraction, parameters, …) once done, else ``{}``."""
-        return dict(self.info.get("summary") or {})
-
-    def refresh(self) -> "Depthmap":
-        """Fetch the current state."""
-        self.info = self._client._json("GET", f"/v1/depthmaps/{self.id}")
-        return self
-
-    def wait(self, timeout_s: Optional[float] = None, poll_s: float = 0.2) -> "Depthmap":
-        """Poll until done; raises :class:`CkmError` if it failed or ``timeout_s`` passed."""
-        t0 = time.monotonic()
-        while self.refresh().state not in _TERMINAL:
-            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
-                raise CkmError(f"depth map {self.id} not done after {timeout_s} s", title="timeout")
-            time.sleep(poll_s)
-        if self.state != "done":
-            raise CkmError(
-                f"depth map {self.id} {self.state}: {self.info.get('error', '')}",
-                title=f"depth map {self.state}",
-                problem=self.info,
-            )
-        return self
+    _PATH = "/v1/depthmaps"
+    _LABEL = "depth map"
 
     def file(self, name: str) -> bytes:
         """The bytes of one output: ``depth.tif``, ``intensity.tif``, ``confidence.tif``, ``preview.png`` or
