@@ -47,6 +47,51 @@ const CHUNK_ROIS: usize = 16_384;
 /// Smallest ROI side (px).
 const MIN_SIDE_PX: usize = 3;
 
+/// Stream the pages of `reader` (square, `side` px) as photoelectrons `(ADU − offset)·sens` and call
+/// `on_chunk` with up to `CHUNK_ROIS` whole units of `unit_pages` pages each (the rest of an incomplete unit
+/// stays unfitted); returns the number of pages read and the seconds spent in `on_chunk`.
+fn stream_roi_chunks(
+    reader: &mut FrameReader<impl std::io::Read + std::io::Seek>,
+    path: &std::path::Path,
+    side: usize,
+    offset: f64,
+    sens: f64,
+    unit_pages: usize,
+    mut on_chunk: impl FnMut(&[f32]) -> Result<()>,
+) -> Result<(usize, f64)> {
+    let unit = unit_pages * side * side;
+    let mut frame = Array2::<f32>::zeros((side, side));
+    let mut buf: Vec<f32> = Vec::with_capacity(CHUNK_ROIS * unit);
+    let (mut page, mut busy) = (0usize, 0.0f64);
+    loop {
+        let more = reader.next_frame_into(&mut frame).with_context(|| {
+            format!(
+                "{}: page {} (all pages must be {side}×{side} px)",
+                path.display(),
+                page + 1
+            )
+        })?;
+        if more {
+            page += 1;
+            buf.extend(
+                frame
+                    .iter()
+                    .map(|&v| ((f64::from(v) - offset) * sens) as f32),
+            );
+        }
+        let units = buf.len() / unit;
+        if units >= CHUNK_ROIS || (!more && units > 0) {
+            let t = Instant::now();
+            on_chunk(&buf[..units * unit])?;
+            busy += t.elapsed().as_secs_f64();
+            buf.drain(..units * unit);
+        }
+        if !more {
+            return Ok((page, busy));
+        }
+    }
+}
+
 /// Largest ROI side (px).
 const MAX_SIDE_PX: usize = 256;
 
@@ -232,39 +277,11 @@ pub fn run(a: FitRoisArgs) -> Result<()> {
         );
     }
     let side = w;
-    let n = side * side;
-    let offset = a.offset_adu;
-    let mut frame = Array2::<f32>::zeros((side, side));
-    let mut buf: Vec<f32> = Vec::with_capacity(CHUNK_ROIS * n);
     let mut rows: Vec<Row> = Vec::new();
-    let mut fit_time = 0.0f64;
-    let mut page = 0usize;
-    loop {
-        let more = reader.next_frame_into(&mut frame).with_context(|| {
-            format!(
-                "{}: page {} (all pages must be {side}×{side} px)",
-                a.rois.display(),
-                page + 1
-            )
+    let (_, fit_time) =
+        stream_roi_chunks(&mut reader, &a.rois, side, a.offset_adu, sens, 1, |chunk| {
+            model.fit(&opts, chunk, side, a.threads, &mut rows)
         })?;
-        if more {
-            page += 1;
-            buf.extend(
-                frame
-                    .iter()
-                    .map(|&v| ((f64::from(v) - offset) * sens) as f32),
-            );
-        }
-        if buf.len() >= CHUNK_ROIS * n || (!more && !buf.is_empty()) {
-            let t = Instant::now();
-            model.fit(&opts, &buf, side, a.threads, &mut rows)?;
-            fit_time += t.elapsed().as_secs_f64();
-            buf.clear();
-        }
-        if !more {
-            break;
-        }
-    }
     if rows.is_empty() {
         bail!("{}: no ROIs", a.rois.display());
     }
@@ -428,29 +445,10 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
         .build()?;
     let n = side * side;
     let var = a.read_noise_e * a.read_noise_e;
-    let mut frame = Array2::<f32>::zeros((side, side));
-    let mut buf: Vec<f32> = Vec::with_capacity(CHUNK_ROIS.min(specs.len().max(1)) * 2 * n);
     let mut fits: Vec<ckm::mle::MleFit> = Vec::with_capacity(specs.len());
-    let mut fit_time = 0.0f64;
-    let mut page = 0usize;
-    loop {
-        let more = reader.next_frame_into(&mut frame).with_context(|| {
-            format!(
-                "{}: page {} (all pages must be {side}×{side} px)",
-                a.rois.display(),
-                page + 1
-            )
-        })?;
-        if more {
-            page += 1;
-            buf.extend(
-                frame
-                    .iter()
-                    .map(|&v| ((f64::from(v) - a.offset_adu) * sens) as f32),
-            );
-        }
-        let pairs_in_buf = buf.len() / (2 * n);
-        if pairs_in_buf >= CHUNK_ROIS || (!more && pairs_in_buf > 0) {
+    let (page, fit_time) =
+        stream_roi_chunks(&mut reader, &a.rois, side, a.offset_adu, sens, 2, |buf| {
+            let pairs_in_buf = buf.len() / (2 * n);
             let first = fits.len();
             if first + pairs_in_buf > specs.len() {
                 bail!(
@@ -460,10 +458,8 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
                     specs.len()
                 );
             }
-            let t = Instant::now();
             let chunk: Vec<ckm::mle::MleFit> = pool.install(|| {
-                buf[..pairs_in_buf * 2 * n]
-                    .par_chunks(2 * n)
+                buf.par_chunks(2 * n)
                     .zip(specs[first..first + pairs_in_buf].par_iter())
                     .map_init(
                         || fitter.scratch(),
@@ -481,14 +477,9 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
                     )
                     .collect()
             });
-            fit_time += t.elapsed().as_secs_f64();
             fits.extend(chunk);
-            buf.drain(..pairs_in_buf * 2 * n);
-        }
-        if !more {
-            break;
-        }
-    }
+            Ok(())
+        })?;
     if page % 2 == 1 {
         bail!(
             "{}: {page} pages — spline ROIs come in pairs (channel 1, channel 2)",
