@@ -6,9 +6,10 @@
 //! removed as CONVENTIONS.md defines the reported x, y), depth (nm, calibration axial coordinates), photons in
 //! both channels' PSF windows (e⁻) and each channel's background (e⁻/px). Channel `c` sees the emitter at the
 //! image centre `p_c(x, y, z)` given by a [`ChannelGeometry`]; for a calibration profile
-//! ([`ProfileGeometry`]) `p₁ = (x, y) + s₁(z)` and `p₂ = F((x, y) + s₁(z_f)) + s₂(z) − s₂(z_f)` with `s_c` the
-//! lateral tables, `F` the piecewise-affine channel map at the focus plane `z_f` (its local Jacobian gives
-//! ∂p₂/∂(x, y)). Pixel `i` of channel `c` has expectation
+//! ([`ProfileGeometry`]) `p₁ = r + s₁(z)` and `p₂ = F(r + s₁(z_f)) + s₂(z) − s₂(z_f)` with `r = (x, y) + o`,
+//! `o` the profile's predicted centring offset (`model_lateral_offset_nm`: the PSF stacks are registered on the
+//! beads' Gaussian-fit positions, which sit `o` from the true ones), `s_c` the lateral tables, `F` the
+//! piecewise-affine channel map at the focus plane `z_f` (its local Jacobian gives ∂p₂/∂(x, y)). Pixel `i` of channel `c` has expectation
 //! `μᵢ = N·f_c·P_c(pixelᵢ − p_c, z) + b_c` with `P_c` the channel's [`crate::spline::SplinePsf`],
 //! `f₁ = f`, `f₂ = 1 − f` the calibrated photon split.
 //!
@@ -80,10 +81,13 @@ pub struct ProfileGeometry {
     map: PiecewiseAffine,
     s1f: (f64, f64),
     s2f: (f64, f64),
+    /// Centring offset (px): the spline's reference point (the calibration beads' Gaussian-fit position)
+    /// minus the true emitter position, i.e. the profile's `model_lateral_offset_nm` in pixels.
+    centring_px: (f64, f64),
 }
 
 impl ProfileGeometry {
-    /// From a profile (its focus map, lateral tables, focus plane).
+    /// From a profile (its focus map, lateral tables, focus plane, predicted centring offset).
     ///
     /// # Errors
     /// Malformed map.
@@ -99,18 +103,25 @@ impl ProfileGeometry {
         let lateral = profile.lateral.clone();
         let s1f = lateral[0].shift_px(zf);
         let s2f = lateral[1].shift_px(zf);
+        let pixel_nm = profile.setup.pixel_size_nm;
+        // The PSF stacks are registered on the beads' Gaussian-fit positions, which sit
+        // `model_lateral_offset_nm` from the true positions; fitting the true position keeps spline-MLE tables
+        // in the same coordinates as the Gaussian method's (which subtracts the same offset).
+        let off = profile.summary.model_lateral_offset_nm.unwrap_or([0.0; 2]);
         Ok(Self {
-            pixel_nm: profile.setup.pixel_size_nm,
+            pixel_nm,
             lateral,
             map,
             s1f,
             s2f,
+            centring_px: (off[0] / pixel_nm, off[1] / pixel_nm),
         })
     }
 }
 
 impl ChannelGeometry for ProfileGeometry {
     fn centres(&self, x: f64, y: f64, z: f64) -> [Centre; 2] {
+        let (x, y) = (x + self.centring_px.0, y + self.centring_px.1);
         let (l1, l2) = (&self.lateral[0], &self.lateral[1]);
         let s1 = l1.shift_px(z);
         let d1 = (l1.x.deriv(z), l1.y.deriv(z));

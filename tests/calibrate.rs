@@ -335,6 +335,17 @@ fn bad_inputs_give_clear_errors() {
 /// bias is ≤ 10 nm and the z bias ≤ 30 nm. Beads at 4,000 photons, background 5 e⁻/px.
 #[test]
 fn uncertainties_calibrated_and_biases_small_against_truth() {
+    check_against_truth(ckm::localize::LocalizeMethod::Gaussian);
+}
+
+/// Issue 7: the same for the joint spline MLE, whose PSF stacks are registered on the beads' Gaussian-fit
+/// positions — without the predicted centring offset its positions were ≈ 1 px off.
+#[test]
+fn spline_mle_uncertainties_calibrated_and_biases_small_against_truth() {
+    check_against_truth(ckm::localize::LocalizeMethod::SplineMle);
+}
+
+fn check_against_truth(method: ckm::localize::LocalizeMethod) {
     let p = profile();
     let off = p
         .summary
@@ -357,7 +368,11 @@ fn uncertainties_calibrated_and_biases_small_against_truth() {
         noise_seed: Some(7),
     };
     let s = simulate_calibration(&Setup::demo(), &sim, None, &|_| {}).expect("simulate");
-    let loc = Localizer::new(p, &LocalizeParams::default()).expect("localizer");
+    let params = LocalizeParams {
+        method,
+        ..LocalizeParams::default()
+    };
+    let loc = Localizer::new(p, &params).expect("localizer");
     let mut scr = loc.scratch().expect("scratch");
     let mut norm: [Vec<f64>; 3] = Default::default();
     let mut err: [Vec<f64>; 3] = Default::default();
@@ -392,7 +407,9 @@ fn uncertainties_calibrated_and_biases_small_against_truth() {
     };
     let ratio: Vec<f64> = norm.iter().map(|v| std(v)).collect();
     let bias: Vec<f64> = err.iter().map(|v| mean(v)).collect();
-    eprintln!("{n} localisations: error/uncertainty std {ratio:.3?}, bias {bias:.1?} nm, offset {off:.1?}");
+    eprintln!(
+        "{method:?}: {n} localisations: error/uncertainty std {ratio:.3?}, bias {bias:.1?} nm, offset {off:.1?}"
+    );
     for (a, r) in ratio.iter().enumerate() {
         assert!(
             (0.8..=1.25).contains(r),
