@@ -192,7 +192,7 @@ paths:
                 frames: {type: string, format: binary, description: multi-page TIFF of camera frames (ADU)}
                 calibration_id: {type: string, format: uuid, description: a calibration in state done}
                 z_relative_to_focus: {type: boolean, default: false, description: report z relative to the calibrated nominal focus}
-                threshold_sigma: {type: number, default: 6.0, description: 'detection threshold (robust sigma), finite, > 0'}
+                threshold_sigma: {type: number, description: 'detection threshold (robust sigma), finite, > 0; default 6 (gaussian) or 5 (spline-mle)'}
                 pair_max_px: {type: number, default: 1.5, description: 'largest distance (px) from the disparity segment, finite, > 0'}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
                 method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag, 8 = MLE failed)'}

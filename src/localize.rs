@@ -121,6 +121,11 @@ pub struct LocalizeParams {
     /// Floor of the per-pixel raw variance (e⁻²) in the noise model, so that the detection threshold of an
     /// empty, noise-free frame (no background, no read noise) is not zero.
     pub min_variance_e2: f64,
+    /// Noise-to-signal ratio of the Wiener filter the *detection* runs on (dimensionless, as the
+    /// calibration's NSR, relative to `|H(0)|² = 1`); `None` detects on the fitting deconvolution. A larger
+    /// NSR moves the filter towards the matched filter `H*` (the SNR-optimal detector for a known PSF).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detect_nsr: Option<f64>,
 }
 
 impl Default for LocalizeParams {
@@ -138,11 +143,27 @@ impl Default for LocalizeParams {
             pair_max_intensity_ratio: 4.0,
             max_width_ratio: 1.6,
             min_variance_e2: 1.0,
+            detect_nsr: None,
         }
     }
 }
 
 impl LocalizeParams {
+    /// The defaults for `method`: the Gaussian pipeline detects at 6σ; the spline MLE at 5σ (its
+    /// significance test and width-or-fit rule, not the detection threshold, reject ghosts and side lobes,
+    /// so fainter true emitters can be let through).
+    pub fn for_method(method: LocalizeMethod) -> Self {
+        let d = Self::default();
+        match method {
+            LocalizeMethod::Gaussian => d,
+            LocalizeMethod::SplineMle => Self {
+                method,
+                threshold_sigma: 5.0,
+                ..d
+            },
+        }
+    }
+
     /// Validate ranges.
     ///
     /// # Errors
@@ -185,6 +206,13 @@ impl LocalizeParams {
         if self.max_iterations == 0 {
             return Err(LocalizeError::Input("--max-iterations must be ≥ 1".into()));
         }
+        if let Some(v) = self.detect_nsr {
+            if !(v.is_finite() && v > 0.0 && v <= 1e6) {
+                return Err(LocalizeError::Input(format!(
+                    "--detect-nsr must be finite, > 0 and ≤ 1e6, got {v}"
+                )));
+            }
+        }
         Ok(())
     }
 }
@@ -206,8 +234,12 @@ pub struct FrameStats {
     pub localizations: usize,
     /// Localisations whose disparity was outside the table (z clamped).
     pub z_clamped: usize,
-    /// Pairs rejected because their fitted widths did not match the calibration at their z.
+    /// Pairs rejected because their fitted widths did not match the calibration at their z (with the
+    /// spline MLE: only pairs whose MLE failed; the others are judged by their significance).
     pub rejected_shape: usize,
+    /// Spline-MLE localisations dropped because their significance was below `mle.min_llr`.
+    #[serde(default)]
+    pub rejected_significance: usize,
 }
 
 impl FrameStats {
@@ -225,6 +257,7 @@ impl FrameStats {
         self.localizations += o.localizations;
         self.z_clamped += o.z_clamped;
         self.rejected_shape += o.rejected_shape;
+        self.rejected_significance += o.rejected_significance;
     }
 }
 
@@ -256,7 +289,11 @@ pub struct Localizer {
     noise_corr: [Vec<f64>; 2],
     /// Per channel: how raw-pixel variance reaches a deconvolved pixel (signal shot noise included).
     noise_kernel: [NoiseKernel; 2],
-    /// Per channel: side-lobe envelope of deconvolved calibration PSFs (for the ghost test).
+    /// NSR of the detection filter (the fitting NSR unless `detect_nsr` is set).
+    det_nsr: f64,
+    /// Per channel: the noise kernel of the detection filter.
+    det_kernel: [NoiseKernel; 2],
+    /// Per channel: side-lobe envelope of calibration PSFs through the detection filter (ghost test).
     ghost_envelope: [GhostEnvelope; 2],
     /// Variance of photoelectron counts per mean (EM excess-noise factor F², 1 without EM gain).
     excess: f64,
@@ -413,6 +450,10 @@ impl NoiseKernel {
 /// Per-thread buffers of a [`Localizer`].
 pub struct LocalizeScratch {
     wiener: Vec<Wiener>,
+    /// Detection filters (only when the detection NSR differs from the fitting one).
+    wiener_det: Vec<Wiener>,
+    /// Detection images (empty unless `wiener_det` is planned).
+    det: [Array2<f32>; 2],
     electrons: Array2<f32>,
     chan: [Array2<f32>; 2],
     decon: [Array2<f32>; 2],
@@ -422,6 +463,8 @@ pub struct LocalizeScratch {
     window: Vec<f32>,
     /// Model Jacobian of the current fit window (coloured-noise errors), reused across fits.
     jac: Vec<[f64; 6]>,
+    /// Width-test outcome of each localisation of the current frame (spline MLE).
+    shape: Vec<bool>,
     mle: crate::mle::MleScratch,
 }
 
@@ -475,18 +518,23 @@ impl Localizer {
                 profile.psf.nsr,
             )?,
         ];
+        let det_nsr = params.detect_nsr.unwrap_or(profile.psf.nsr);
+        let det_kernel = [
+            NoiseKernel::new(&profile.psf_focus[0], profile.psf.origin_px[0], det_nsr)?,
+            NoiseKernel::new(&profile.psf_focus[1], profile.psf.origin_px[1], det_nsr)?,
+        ];
         let ghost_envelope = [
             GhostEnvelope::new(
                 profile.psf_stacks.first().map_or(&[][..], |v| &v[..]),
                 &profile.psf_focus[0],
                 profile.psf.origin_px[0],
-                profile.psf.nsr,
+                det_nsr,
             )?,
             GhostEnvelope::new(
                 profile.psf_stacks.get(1).map_or(&[][..], |v| &v[..]),
                 &profile.psf_focus[1],
                 profile.psf.origin_px[1],
-                profile.psf.nsr,
+                det_nsr,
             )?,
         ];
         let mle = match params.method {
@@ -526,10 +574,17 @@ impl Localizer {
                 ),
             ],
             noise_kernel,
+            det_nsr,
+            det_kernel,
             excess: camera.em_excess_noise().unwrap_or(1.0),
             read_var_e2: camera.read_noise_e().powi(2),
             camera,
         })
+    }
+
+    /// Whether detection runs on its own filter (a detection NSR different from the fitting NSR).
+    fn separate_detection(&self) -> bool {
+        self.det_nsr != self.profile.psf.nsr
     }
 
     /// The profile.
@@ -549,6 +604,7 @@ impl Localizer {
     pub fn scratch(&self) -> Result<LocalizeScratch, LocalizeError> {
         let (fw, fh) = self.frame_size();
         let mut wiener = Vec::new();
+        let mut wiener_det = Vec::new();
         let mut fitters = Vec::new();
         let opts = FitOptions {
             max_iterations: self.params.max_iterations,
@@ -566,6 +622,18 @@ impl Localizer {
                 )
                 .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?,
             );
+            if self.separate_detection() {
+                wiener_det.push(
+                    Wiener::new(
+                        r.height,
+                        r.width,
+                        self.profile.psf_focus[c].view(),
+                        self.profile.psf.origin_px[c],
+                        self.det_nsr,
+                    )
+                    .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?,
+                );
+            }
             let m = EllipticalGaussian::new(self.profile.fit_theta_rad[c])
                 .map_err(|e| LocalizeError::Profile(format!("fit model: {e}")))?;
             fitters.push(
@@ -573,8 +641,17 @@ impl Localizer {
             );
         }
         let z = |r: &Rect| Array2::<f32>::zeros((r.height, r.width));
+        let zd = |r: &Rect| {
+            if self.separate_detection() {
+                z(r)
+            } else {
+                Array2::<f32>::zeros((0, 0))
+            }
+        };
         Ok(LocalizeScratch {
             wiener,
+            wiener_det,
+            det: [zd(&self.rects[0]), zd(&self.rects[1])],
             electrons: Array2::zeros((fh, fw)),
             chan: [z(&self.rects[0]), z(&self.rects[1])],
             decon: [z(&self.rects[0]), z(&self.rects[1])],
@@ -583,6 +660,7 @@ impl Localizer {
             fitters,
             window: Vec::with_capacity(self.fit_window * self.fit_window),
             jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
+            shape: Vec::new(),
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
         })
     }
@@ -631,20 +709,31 @@ impl Localizer {
             s.wiener[c]
                 .apply_into(s.chan[c].view(), s.decon[c].view_mut())
                 .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;
+            let separate = self.separate_detection();
+            if separate {
+                s.wiener_det[c]
+                    .apply_into(s.chan[c].view(), s.det[c].view_mut())
+                    .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;
+            }
             let dp = DetectParams {
                 threshold_sigma: self.params.threshold_sigma,
                 min_separation_px: 3,
                 centroid_radius_px: 2,
                 border_px: border,
-                min_noise: (self.noise_kernel[c].gain
+                min_noise: (self.det_kernel[c].gain
                     * (self.read_var_e2.max(self.params.min_variance_e2)))
                 .sqrt(),
             };
             let mut v = std::mem::take(&mut s.cands[c]);
-            s.detector.candidates_into(s.decon[c].view(), &dp, &mut v);
+            let img = if separate { &s.det[c] } else { &s.decon[c] };
+            s.detector.candidates_into(img.view(), &dp, &mut v);
             self.drop_below_local_noise(c, &s.chan[c], &mut v);
             self.drop_ghosts(c, &mut v);
-            noise[c] = v.first().map_or(0.0, |c| c.noise);
+            noise[c] = if separate {
+                s.detector.background_noise(s.decon[c].view()).1
+            } else {
+                v.first().map_or(0.0, |c| c.noise)
+            };
             stats.detections[c] = v.len();
             s.cands[c] = v;
         }
@@ -684,10 +773,12 @@ impl Localizer {
             let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
             let l = self.assemble(frame, &f1, &f2, bkgstd);
-            if !self.shape_ok(l.z_nm, &f1, &f2) {
+            let shape = self.shape_ok(l.z_nm, &f1, &f2);
+            if self.mle.is_none() && !shape {
                 stats.rejected_shape += 1;
                 continue;
             }
+            s.shape.push(shape);
             locs.push(l);
         }
         if let Some(m) = &self.mle {
@@ -697,7 +788,34 @@ impl Localizer {
                 0.0
             };
             m.refine_frame(&mut locs, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
+            // Every MLE row must be significant (`min_llr`: side lobes and ghosts of bright neighbours, which
+            // the neighbour-aware refit explains, fall below it). The Gaussian width test alone rejects many
+            // faint true emitters whose Gaussian widths are noisy, so a pair failing it is kept when the MLE
+            // explains its windows as a single emitter (`gof_z ≤ shape_gof_z`); a Gaussian row kept because
+            // its MLE failed (status 8) must pass the width test.
+            let fits = s.mle.last_fits();
+            let o = &self.params.mle;
+            let mut k = 0;
+            locs.retain(|l| {
+                let (f, shape) = (&fits[k], s.shape[k]);
+                k += 1;
+                if l.status == 8 {
+                    if !shape {
+                        stats.rejected_shape += 1;
+                    }
+                    shape
+                } else if f.llr < o.min_llr {
+                    stats.rejected_significance += 1;
+                    false
+                } else if !shape && !(f.gof_z <= o.shape_gof_z) {
+                    stats.rejected_shape += 1;
+                    false
+                } else {
+                    true
+                }
+            });
         }
+        s.shape.clear();
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
@@ -730,13 +848,12 @@ impl Localizer {
     /// background, emitters' shot noise, read noise — through the Wiener filter, at least `frame_noise`.
     fn local_noise(
         &self,
-        c: usize,
         raw: &Array2<f32>,
         row: i64,
         col: i64,
         frame_noise: f64,
+        k: &NoiseKernel,
     ) -> f64 {
-        let k = &self.noise_kernel[c];
         let var = (self.excess * k.local_mean(raw, row, col) + self.read_var_e2)
             .max(self.params.min_variance_e2);
         frame_noise.max((k.gain * var).sqrt())
@@ -747,7 +864,13 @@ impl Localizer {
     fn drop_below_local_noise(&self, c: usize, raw: &Array2<f32>, v: &mut Vec<Candidate>) {
         let k = self.params.threshold_sigma;
         v.retain(|d| {
-            let sd = self.local_noise(c, raw, d.row as i64, d.col as i64, f64::from(d.noise));
+            let sd = self.local_noise(
+                raw,
+                d.row as i64,
+                d.col as i64,
+                f64::from(d.noise),
+                &self.det_kernel[c],
+            );
             f64::from(d.peak - d.background) >= k * sd
         });
     }
@@ -877,7 +1000,7 @@ impl Localizer {
         // Noise of the deconvolved window: the frame's robust level, or (if larger) the local raw variance —
         // background, the emitter's own shot noise and read noise — carried through the Wiener filter.
         let (row, col) = (pos.1.floor() as i64, pos.0.floor() as i64);
-        let noise_sd = self.local_noise(c, &s.chan[c], row, col, noise_sd);
+        let noise_sd = self.local_noise(&s.chan[c], row, col, noise_sd, &self.noise_kernel[c]);
         let (ex, ey) = self
             .colored_noise_errors(c, &p, win, noise_sd, &mut s.jac)
             .unwrap_or((r.std_errors[0], r.std_errors[1]));

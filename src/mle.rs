@@ -144,8 +144,9 @@ impl ChannelGeometry for ProfileGeometry {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MleOptions {
-    /// Side of the square fit window in each channel (px, odd); default 31 (the cubic PSF is broad: 17 px hold
-    /// only 27–55 % of its energy).
+    /// Side of the square fit window in each channel (px, odd); default 61 (the cubic PSF is broad: 17 px hold
+    /// only 27–55 % of its energy, 31 px lose ≈ 2× in precision against 61 px; callers cap it at the spline's
+    /// sample window).
     pub window_px: usize,
     /// Iteration limit (accepted + rejected steps); default 40.
     pub max_iterations: u32,
@@ -163,12 +164,19 @@ pub struct MleOptions {
     /// emitter is refitted this many times with the other emitters' fitted images as a known term; default 1
     /// (0 = independent fits only).
     pub neighbour_passes: usize,
+    /// Smallest significance [`MleFit::llr`] of a kept localisation ([`JointFitter::refine_frame`] callers
+    /// drop the others); default 36, a 6σ matched-filter detection (√llr ≈ SNR). Side lobes and ghosts of
+    /// bright neighbours, explained by the neighbour-aware refit, fall below it.
+    pub min_llr: f64,
+    /// A pair failing the Gaussian pipeline's width test is kept when its MLE goodness of fit `gof_z` is at
+    /// most this (the model explains its windows as one emitter); default 2.
+    pub shape_gof_z: f64,
 }
 
 impl Default for MleOptions {
     fn default() -> Self {
         Self {
-            window_px: 31,
+            window_px: 61,
             max_iterations: 40,
             tolerance: 1e-4,
             lambda_init: 1e-3,
@@ -176,6 +184,8 @@ impl Default for MleOptions {
             gof_max_z: 4.0,
             coarse_z_steps: 27,
             neighbour_passes: 1,
+            min_llr: 36.0,
+            shape_gof_z: 2.0,
         }
     }
 }
@@ -200,6 +210,15 @@ impl MleOptions {
             return Err(MleError::Options(
                 "tolerance, lambda_init and gof_max_z must be finite and > 0".into(),
             ));
+        }
+        if self.shape_gof_z.is_nan() {
+            return Err(MleError::Options("shape_gof_z must not be NaN".into()));
+        }
+        if !(self.min_llr.is_finite() && self.min_llr >= 0.0) {
+            return Err(MleError::Options(format!(
+                "min_llr must be finite and ≥ 0, got {}",
+                self.min_llr
+            )));
         }
         if !(self.excess_noise.is_finite() && self.excess_noise >= 1.0) {
             return Err(MleError::Options(format!(
@@ -250,6 +269,9 @@ pub struct MleFit {
     pub gof_flag: bool,
     /// Whether the coarse z search was used.
     pub searched: bool,
+    /// Significance of the emitter: `2·(ln L − ln L₀)` against the same windows without it (each channel's
+    /// background refitted as its mean excess over the known neighbours); ≈ SNR² of a matched filter.
+    pub llr: f64,
 }
 
 /// Per-thread buffers of a [`JointFitter`].
@@ -264,6 +286,13 @@ pub struct MleScratch {
     /// Per-frame buffers of [`JointFitter::refine_frame`]: the Gaussian rows and the fits of the last pass.
     rows: Vec<crate::table::Localization>,
     fits: Vec<MleFit>,
+}
+
+impl MleScratch {
+    /// The fits of the last [`JointFitter::refine_frame`] call, one per localisation, in order.
+    pub fn last_fits(&self) -> &[MleFit] {
+        &self.fits
+    }
 }
 
 /// A planned joint fitter: spline model, geometry and options (immutable, shared across threads).
@@ -614,6 +643,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             gof_z: f64::NAN,
             gof_flag: false,
             searched: false,
+            llr: f64::NAN,
         };
         (fit, cur)
     }
@@ -690,6 +720,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             gof_z: f64::NAN,
             gof_flag: false,
             searched: false,
+            llr: f64::NAN,
         }
     }
 
@@ -708,9 +739,17 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         let (mut ll, mut dev, mut e_dev, mut v_dev) = (0.0, 0.0, 0.0, 0.0);
+        // ln L₀ − ln L without the lgamma terms (they cancel).
+        let mut dll0 = 0.0;
         let table = deviance_table();
         for c in 0..2 {
             let fc = self.frac(c);
+            let known_at = |i: usize| w.known[c].map_or(0.0, |k| f64::from(k[i]));
+            let b0 = ((0..n)
+                .map(|i| f64::from(w.data[c][i]) - known_at(i))
+                .sum::<f64>()
+                / n as f64)
+                .max(1e-6);
             let ((px, py), _) = centres[c];
             self.model.psf[c].eval_window(
                 px,
@@ -733,6 +772,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let d = (f64::from(w.data[c][i]) + var).max(0.0) * inv_f2;
                 let dl = if d > 0.0 { d * mu.ln() } else { 0.0 };
                 ll += dl - mu - libm::lgamma(d + 1.0);
+                let mu0 = (b0 + var + known).max(1e-9) * inv_f2;
+                dll0 += (if d > 0.0 { d * mu0.ln() } else { 0.0 }) - mu0 - (dl - mu);
                 dev += 2.0 * (mu - d + if d > 0.0 { d * (d / mu).ln() } else { 0.0 });
                 let (e, v) = table.at(mu);
                 e_dev += e;
@@ -740,6 +781,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             }
         }
         f.log_likelihood = ll;
+        f.llr = -2.0 * dll0;
         f.deviance = dev;
         f.gof_z = (dev - (e_dev - N_PARAMS as f64)) / v_dev.max(1e-12).sqrt();
         f.gof_flag = f.gof_z > self.opts.gof_max_z;

@@ -426,6 +426,7 @@ async fn post_job(
     let mut tmp = TempFile(None);
     let mut cal = None;
     let mut params = LocalizeParams::default();
+    let mut threshold = None;
     let mut range = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
         let name = f.name().unwrap_or("").to_string();
@@ -441,9 +442,7 @@ async fn post_job(
             "z_relative_to_focus" => {
                 params.z_relative_to_focus = boolean(&name, &field_text(f, limit).await?)?
             }
-            "threshold_sigma" => {
-                params.threshold_sigma = number(&name, &field_text(f, limit).await?)?
-            }
+            "threshold_sigma" => threshold = Some(number(&name, &field_text(f, limit).await?)?),
             "pair_max_px" => params.pair_max_perp_px = number(&name, &field_text(f, limit).await?)?,
             "lateral" => params.lateral = lateral(&field_text(f, limit).await?)?,
             "method" => params.method = method(&field_text(f, limit).await?)?,
@@ -456,6 +455,8 @@ async fn post_job(
             }
         }
     }
+    params.threshold_sigma =
+        threshold.unwrap_or(LocalizeParams::for_method(params.method).threshold_sigma);
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {
         return Err(ApiError::BadRequest(
@@ -733,7 +734,7 @@ struct SessionRequest {
 impl TryFrom<SessionOptions> for LocalizeParams {
     type Error = ApiError;
     fn try_from(o: SessionOptions) -> ApiResult<Self> {
-        let d = LocalizeParams::default();
+        let d = LocalizeParams::for_method(o.method.unwrap_or_default());
         let p = LocalizeParams {
             z_relative_to_focus: o.z_relative_to_focus.unwrap_or(d.z_relative_to_focus),
             threshold_sigma: o.threshold_sigma.unwrap_or(d.threshold_sigma),

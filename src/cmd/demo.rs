@@ -112,14 +112,15 @@ pub fn run(a: DemoArgs) -> Result<()> {
         frames: None,
         threads: None,
         z_relative_to_focus: false,
-        threshold_sigma: 6.0,
+        threshold_sigma: None,
         pair_max_px: 1.5,
         lateral: LateralArg::Weighted,
         max_width_ratio: 1.6,
         ghost_margin: 1.5,
         min_variance_e2: 1.0,
         method: super::localize::MethodArg::Gaussian,
-        mle_window_px: 31,
+        mle_window_px: ckm::mle::MleOptions::default().window_px,
+        detect_nsr: None,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

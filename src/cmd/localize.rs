@@ -73,9 +73,9 @@ pub struct LocalizeArgs {
     /// Report z relative to the calibrated nominal focus.
     #[arg(long)]
     pub z_relative_to_focus: bool,
-    /// Detection threshold on deconvolved frames (robust σ).
-    #[arg(long, default_value_t = 6.0, value_parser = finite)]
-    pub threshold_sigma: f64,
+    /// Detection threshold on deconvolved frames (robust σ); default 6 (gaussian) or 5 (spline-mle).
+    #[arg(long, value_parser = finite)]
+    pub threshold_sigma: Option<f64>,
     /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
     #[arg(long, default_value_t = 1.5, value_parser = finite)]
     pub pair_max_px: f64,
@@ -85,9 +85,13 @@ pub struct LocalizeArgs {
     /// Localisation method.
     #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
     pub method: MethodArg,
-    /// Fit window side (px, odd) of the spline MLE in each channel.
-    #[arg(long, default_value_t = 31)]
+    /// Fit window side (px, odd) of the spline MLE in each channel (capped at the spline model's window).
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().window_px)]
     pub mle_window_px: usize,
+    /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
+    /// the fitting deconvolution.
+    #[arg(long, value_parser = finite)]
+    pub detect_nsr: Option<f64>,
     /// Reject pairs whose fitted widths differ from the calibrated widths at their z by more than this
     /// factor (either way): overlapping emitters and artefacts.
     #[arg(long, default_value_t = 1.6, value_parser = finite)]
@@ -274,8 +278,13 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             .build_global();
     }
     let profile = Profile::load(&a.calibration)?;
+    let method = match a.method {
+        MethodArg::Gaussian => LocalizeMethod::Gaussian,
+        MethodArg::SplineMle => LocalizeMethod::SplineMle,
+    };
+    let base = LocalizeParams::for_method(method);
     let params = LocalizeParams {
-        threshold_sigma: a.threshold_sigma,
+        threshold_sigma: a.threshold_sigma.unwrap_or(base.threshold_sigma),
         pair_max_perp_px: a.pair_max_px,
         z_relative_to_focus: a.z_relative_to_focus,
         lateral: match a.lateral {
@@ -286,15 +295,13 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         max_width_ratio: a.max_width_ratio,
         ghost_margin: a.ghost_margin,
         min_variance_e2: a.min_variance_e2,
+        detect_nsr: a.detect_nsr,
         mle: ckm::mle::MleOptions {
             window_px: a.mle_window_px,
             ..ckm::mle::MleOptions::default()
         },
-        method: match a.method {
-            MethodArg::Gaussian => LocalizeMethod::Gaussian,
-            MethodArg::SplineMle => LocalizeMethod::SplineMle,
-        },
-        ..LocalizeParams::default()
+        method,
+        ..base
     };
     let loc = Localizer::new(&profile, &params)?;
     let mut source = MultiFileReader::open(&a.movie)?;
