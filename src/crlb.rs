@@ -81,6 +81,10 @@ pub struct ChannelOptics {
 }
 
 /// Build the channels of a configuration from the instrument's cubic pupil and the two channel focus offsets.
+///
+/// `base` is the setup's pupil ([`crate::simulate::pupil_from_setup`]); the objective's own aberrations in it
+/// (`spherical_waves`, from `optics.spherical_aberration_nm`) are kept in every configuration, including the
+/// clear-aperture and astigmatic comparisons, which only change the mask.
 pub fn channels_for(
     config: CrlbConfig,
     base: &PupilParams,

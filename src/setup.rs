@@ -40,6 +40,7 @@
 //! | `optics.wavelength_nm` | yes | – | emission wavelength in vacuum, nm, finite, > 0 |
 //! | `optics.cubic_alpha_waves` | yes | – | waves at the pupil edge, finite, ≥ 0 |
 //! | `optics.cubic_angle_deg` | no | `0.0` | degrees, finite |
+//! | `optics.spherical_aberration_nm` | no | `0.0` | nm of wavefront, finite, \|value\| ≤ `wavelength_nm` |
 //! | `channels` | yes | – | exactly 2 entries |
 //! | `channels[i].name` | yes | – | non-empty, unique |
 //! | `channels[i].region` | yes | – | `"left"`, `"right"`, `"top"`, `"bottom"` or `{"x","y","width","height"}` (px) |
@@ -221,12 +222,27 @@ pub struct Optics {
     /// Rotation of the cubic mask about the optical axis (degrees); default 0.
     #[serde(default)]
     pub cubic_angle_deg: f64,
+    /// Primary spherical aberration of the objective (nm of wavefront, i.e. optical path difference); default 0.
+    ///
+    /// The coefficient `S` of the *un-normalised* Zernike polynomial `6ρ⁴ − 6ρ² + 1` (ρ = pupil radius
+    /// normalised to the aperture): wavefront `W(ρ) = S·(6ρ⁴ − 6ρ² + 1)`, pupil phase `2π·W/λ`. Its rms over the
+    /// pupil is `|S|/√5` (the Noll-normalised Z₁₁ coefficient is `S/√5`), its peak-to-valley `1.5·|S|`. A constant
+    /// pupil aberration (the same at every depth; no depth-dependent index-mismatch model). Bounded by
+    /// `|S| ≤ wavelength_nm`. Omitted from the JSON output when 0, so setups without it round-trip unchanged.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub spherical_aberration_nm: f64,
 }
 
 impl Optics {
     /// Rotation of the cubic mask about the optical axis (radians).
     pub fn cubic_angle_rad(&self) -> f64 {
         self.cubic_angle_deg.to_radians()
+    }
+
+    /// Primary spherical aberration in waves of the emission wavelength (`spherical_aberration_nm / wavelength_nm`),
+    /// the Zernike `6ρ⁴ − 6ρ² + 1` coefficient [`crate::psf::PupilParams::spherical_waves`] takes.
+    pub fn spherical_aberration_waves(&self) -> f64 {
+        self.spherical_aberration_nm / self.wavelength_nm
     }
 }
 
@@ -428,6 +444,11 @@ fn default_quantum_efficiency() -> f64 {
     1.0
 }
 
+/// `skip_serializing_if` for optional numeric keys whose default is 0.
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
 /// Serialise an optional path as a string (lossy for non-UTF-8 paths, so serialisation never fails).
 fn serialize_opt_path<S: Serializer>(p: &Option<PathBuf>, s: S) -> Result<S::Ok, S::Error> {
     match p {
@@ -531,6 +552,18 @@ impl Optics {
         check(v.is_finite(), "optics.cubic_angle_deg", || {
             format!("must be a finite angle in degrees, got {v}")
         })?;
+        let v = self.spherical_aberration_nm;
+        let lambda = self.wavelength_nm;
+        check(
+            v.is_finite() && v.abs() <= lambda,
+            "optics.spherical_aberration_nm",
+            || {
+                format!(
+                    "must be a finite Zernike (6ρ⁴ − 6ρ² + 1) coefficient in nm of wavefront with \
+                     |value| ≤ optics.wavelength_nm ({lambda}), got {v}"
+                )
+            },
+        )?;
         Ok(())
     }
 }
@@ -721,6 +754,7 @@ impl Setup {
                 wavelength_nm: 532.0,
                 cubic_alpha_waves: 3.0,
                 cubic_angle_deg: 0.0,
+                spherical_aberration_nm: 0.0,
             },
             channels: vec![
                 ChannelSpec {
@@ -1044,7 +1078,10 @@ mod tests {
         set(&mut v, &["camera", "variance_map"], "var.tif".into());
         set(&mut v, &["camera", "offset_map"], "off.tif".into());
         set(&mut v, &["camera", "em_excess_noise"], 2.0.into());
+        set(&mut v, &["optics", "spherical_aberration_nm"], (-50.0).into());
         let s = Setup::from_json_str(&v.to_string()).unwrap();
+        assert_eq!(s.optics.spherical_aberration_nm, -50.0);
+        assert!((s.optics.spherical_aberration_waves() + 50.0 / 532.0).abs() < 1e-15);
         assert_eq!(
             s.channels[1].region,
             RegionSpec::Rect(Rect {
@@ -1089,6 +1126,9 @@ mod tests {
         assert_eq!(s.camera.offset_map, None);
         assert_eq!(s.camera.em_excess_noise, None);
         assert_eq!(s.optics.cubic_angle_deg, 0.0);
+        assert_eq!(s.optics.spherical_aberration_nm, 0.0);
+        // Written back without the key (old readers of the file see the document they know).
+        assert!(!s.to_json_pretty().contains("spherical"));
     }
 
     #[test]
@@ -1159,6 +1199,10 @@ mod tests {
         for (path, full) in [
             (&["camera", "ofset_adu"][..], "camera.ofset_adu"),
             (&["optics", "na"][..], "optics.na"),
+            (
+                &["optics", "spherical_aberation_nm"][..],
+                "optics.spherical_aberation_nm",
+            ),
             (&["extra"][..], "extra"),
             (&["channels", "1", "focus"][..], "channels[1].focus"),
         ] {
@@ -1198,6 +1242,11 @@ mod tests {
             ),
             (&["camera"][..], serde_json::json!([100.0, 0.5]), "camera"),
             (&["camera"][..], serde_json::json!(7), "camera"),
+            (
+                &["optics", "spherical_aberration_nm"][..],
+                serde_json::json!("50 nm"),
+                "optics.spherical_aberration_nm",
+            ),
             (
                 &["channels", "1"][..],
                 serde_json::json!(["plus", "right", 3850.0]),
@@ -1359,6 +1408,18 @@ mod tests {
                 "≥ 0",
             ),
             (
+                &["optics", "spherical_aberration_nm"],
+                json!(532.5),
+                "optics.spherical_aberration_nm",
+                "|value| ≤ optics.wavelength_nm (532), got 532.5",
+            ),
+            (
+                &["optics", "spherical_aberration_nm"],
+                json!(-600.0),
+                "optics.spherical_aberration_nm",
+                "6ρ⁴ − 6ρ² + 1",
+            ),
+            (
                 &["channels", "1", "name"],
                 json!("minus"),
                 "channels[1].name",
@@ -1448,6 +1509,10 @@ mod tests {
             (
                 |s| s.optics.cubic_angle_deg = f64::NAN,
                 "optics.cubic_angle_deg",
+            ),
+            (
+                |s| s.optics.spherical_aberration_nm = f64::NAN,
+                "optics.spherical_aberration_nm",
             ),
             (
                 |s| s.channels[0].focus_offset_nm = f64::NAN,

@@ -170,16 +170,20 @@ pub struct RenderScratch {
     chan: [Vec<f64>; 2],
 }
 
-/// Pupil parameters of a setup.
+/// Pupil parameters of a setup: the cubic mask plus the objective's primary spherical aberration
+/// (`optics.spherical_aberration_nm` → [`PupilParams::spherical_waves`]). Every PSF model CKM builds from a setup
+/// (simulator, calibration's model PSF, CRLB, depth maps, benchmarks) goes through this function.
 pub fn pupil_from_setup(setup: &Setup) -> PupilParams {
     let o = &setup.optics;
-    PupilParams::cubic(
+    let mut p = PupilParams::cubic(
         o.numerical_aperture,
         o.immersion_index,
         o.wavelength_nm,
         o.cubic_alpha_waves,
         o.cubic_angle_deg.to_radians(),
-    )
+    );
+    p.spherical_waves = o.spherical_aberration_waves();
+    p
 }
 
 impl BiplaneRenderer {
