@@ -1078,7 +1078,11 @@ mod tests {
         set(&mut v, &["camera", "variance_map"], "var.tif".into());
         set(&mut v, &["camera", "offset_map"], "off.tif".into());
         set(&mut v, &["camera", "em_excess_noise"], 2.0.into());
-        set(&mut v, &["optics", "spherical_aberration_nm"], (-50.0).into());
+        set(
+            &mut v,
+            &["optics", "spherical_aberration_nm"],
+            (-50.0).into(),
+        );
         let s = Setup::from_json_str(&v.to_string()).unwrap();
         assert_eq!(s.optics.spherical_aberration_nm, -50.0);
         assert!((s.optics.spherical_aberration_waves() + 50.0 / 532.0).abs() < 1e-15);
