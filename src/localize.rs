@@ -465,6 +465,8 @@ pub struct LocalizeScratch {
     jac: Vec<[f64; 6]>,
     /// Width-test outcome of each localisation of the current frame (spline MLE).
     shape: Vec<bool>,
+    /// The same for the localisations the spline MLE kept after its first pass.
+    kept_shape: Vec<bool>,
     mle: crate::mle::MleScratch,
 }
 
@@ -661,6 +663,7 @@ impl Localizer {
             window: Vec::with_capacity(self.fit_window * self.fit_window),
             jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
             shape: Vec::new(),
+            kept_shape: Vec::new(),
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
         })
     }
@@ -787,33 +790,57 @@ impl Localizer {
             } else {
                 0.0
             };
-            m.refine_frame(&mut locs, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
-            // Every MLE row must be significant (`min_llr`: side lobes and ghosts of bright neighbours, which
-            // the neighbour-aware refit explains, fall below it). The Gaussian width test alone rejects many
-            // faint true emitters whose Gaussian widths are noisy, so a pair failing it is kept when the MLE
-            // explains its windows as a single emitter (`gof_z ≤ shape_gof_z`); a Gaussian row kept because
-            // its MLE failed (status 8) must pass the width test.
-            let fits = s.mle.last_fits();
+            // The Gaussian width test alone rejects many faint true emitters whose Gaussian widths are noisy,
+            // so a pair failing it is kept when the MLE explains its windows as a single emitter: before the
+            // neighbour-aware refits (a spurious neighbour corrupts them) a failing pair must be significant
+            // (`min_llr`; its goodness of fit is not judged yet, unmodelled neighbours inflate it), after
+            // them `gof_z ≤ shape_gof_z`. A Gaussian row kept because its MLE failed (status 8) must pass
+            // the width test.
             let o = &self.params.mle;
+            let shapes = std::mem::take(&mut s.shape);
+            let mut kept_shape = std::mem::take(&mut s.kept_shape);
+            kept_shape.clear();
+            let (mut bad_shape, mut bad_llr) = (0, 0);
+            m.refine_frame(
+                &mut locs,
+                &s.chan,
+                [self.read_var_e2; 2],
+                zoff,
+                |i, l, f| {
+                    let ok = shapes[i] || (l.status != 8 && f.llr >= o.min_llr);
+                    if ok {
+                        kept_shape.push(shapes[i]);
+                    } else {
+                        bad_shape += 1;
+                    }
+                    ok
+                },
+                &mut s.mle,
+            );
+            // Then every MLE row must be significant (`min_llr`: side lobes and ghosts of bright neighbours,
+            // which the neighbour-aware refit explains, fall below it), and a pair failing the width test
+            // must fit well.
+            let fits = s.mle.last_fits();
             let mut k = 0;
             locs.retain(|l| {
-                let (f, shape) = (&fits[k], s.shape[k]);
+                let (f, shape) = (&fits[k], kept_shape[k]);
                 k += 1;
                 if l.status == 8 {
-                    if !shape {
-                        stats.rejected_shape += 1;
-                    }
-                    shape
+                    true
                 } else if f.llr < o.min_llr {
-                    stats.rejected_significance += 1;
+                    bad_llr += 1;
                     false
-                } else if !shape && !(f.gof_z <= o.shape_gof_z) {
-                    stats.rejected_shape += 1;
+                } else if !shape && (f.gof_z.is_nan() || f.gof_z > o.shape_gof_z) {
+                    bad_shape += 1;
                     false
                 } else {
                     true
                 }
             });
+            s.shape = shapes;
+            s.kept_shape = kept_shape;
+            stats.rejected_shape += bad_shape;
+            stats.rejected_significance += bad_llr;
         }
         s.shape.clear();
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();

@@ -835,17 +835,20 @@ impl JointFitter<ProfileGeometry> {
         self.refine_with(l, chan, var_e2, z_offset_nm, None, s)
     }
 
-    /// Refine all localisations of one frame (as [`Self::refine`]), then, `neighbour_passes` times, refit
-    /// each with the fitted images of the others (those whose model window reaches its fit windows) added
-    /// to the model as known expected counts: a neighbour's tails inside the window are then explained
-    /// instead of biasing the fit and inflating its goodness of fit. A refit that fails keeps the previous
-    /// pass's result. Allocation-free once the scratch has grown to the frame's size.
+    /// Refine all localisations of one frame (as [`Self::refine`]); keep those for which
+    /// `keep(index, refined row, fit)` is true (the others are removed from `locs` and are not neighbours
+    /// below); then, `neighbour_passes` times, refit each with the fitted images of the others (those whose
+    /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
+    /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
+    /// fit. A refit that fails keeps the previous pass's result. [`MleScratch::last_fits`] then holds one fit
+    /// per remaining row. Allocation-free once the scratch has grown to the frame's size.
     pub fn refine_frame(
         &self,
-        locs: &mut [crate::table::Localization],
+        locs: &mut Vec<crate::table::Localization>,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
+        mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> bool,
         s: &mut MleScratch,
     ) {
         let pix = self.geometry.pixel_nm;
@@ -858,6 +861,19 @@ impl JointFitter<ProfileGeometry> {
             let f = self.refine_with(l, chan, var_e2, z_offset_nm, None, s);
             fits.push(f);
         }
+        // Drop rejected rows (order kept) before they can act as neighbours.
+        let mut kept = 0;
+        for i in 0..locs.len() {
+            if keep(i, &locs[i], &fits[i]) {
+                locs.swap(kept, i);
+                rows.swap(kept, i);
+                fits.swap(kept, i);
+                kept += 1;
+            }
+        }
+        locs.truncate(kept);
+        rows.truncate(kept);
+        fits.truncate(kept);
         if locs.len() > 1 {
             for _ in 0..self.opts.neighbour_passes {
                 for i in 0..locs.len() {

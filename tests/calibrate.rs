@@ -472,7 +472,7 @@ fn spline_mle_localises_the_second_stack() {
         "spline MLE on the second stack: {} localisations, rms {rms:.1} nm",
         pts.len()
     );
-    // Measured 63.6 nm (the Gaussian path reaches ≤ 50 nm on this crowded 50,000-photon stack: see BENCHMARKS.md
-    // for where the spline model still falls short); a wrong geometry or z derivative gives hundreds of nm.
-    assert!(rms <= 80.0, "rms {rms} nm");
+    // Measured 47.9 nm with 61 px windows (63.6 nm at 31 px before the significance rule); a wrong geometry or
+    // z derivative gives hundreds of nm, and so did keeping insignificant rows as neighbours (352 nm).
+    assert!(rms <= 60.0, "rms {rms} nm");
 }

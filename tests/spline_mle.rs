@@ -183,6 +183,8 @@ fn spline_matches_the_analytic_psf_between_samples() {
 /// One simulated spot: windows, truth.
 struct Spot {
     data: [Vec<f32>; 2],
+    /// Noise-free expectation of `data` (e⁻).
+    mu: [Vec<f64>; 2],
     corner: [(i64, i64); 2],
     truth: [f64; N_PARAMS],
 }
@@ -201,6 +203,7 @@ fn simulate_spot(
     let w = fitter.options().window_px;
     let g = Affine;
     let mut data: [Vec<f32>; 2] = [vec![], vec![]];
+    let mut mus: [Vec<f64>; 2] = [vec![], vec![]];
     let mut corner = [(0, 0); 2];
     let mut pn = 0.0;
     for c in 0..2 {
@@ -247,9 +250,11 @@ fn simulate_spot(
                 (k + r) as f32
             })
             .collect();
+        mus[c] = mu;
     }
     Spot {
         data,
+        mu: mus,
         corner,
         truth: [truth.0, truth.1, truth.2, pn, bg, bg],
     }
@@ -438,6 +443,62 @@ fn goodness_of_fit_flags_overlapping_emitters_and_search_recovers_bad_starts() {
         t.2
     );
     assert!((f.params[0] - t.0).abs() < 4.0 * f.crlb[0]);
+}
+
+/// The significance `llr` (likelihood ratio against no emitter) follows Wilks: on emitter-free windows it
+/// stays at the χ² level of the 4 emitter parameters, far below the default `min_llr` (36); with an emitter
+/// its mean is the noise-free (Asimov) value `2Σ[μ ln(μ/b₀) − (μ − b₀)]` (b₀ the null's background fitted to
+/// the expectation μ) plus the 4 degrees of freedom.
+#[test]
+fn significance_follows_the_likelihood_ratio_law() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let min_llr = opts.min_llr;
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let n = 40;
+    let t = (40.3, 40.6, 200.0);
+    let (mut empty, mut bright) = (vec![], vec![]);
+    let mut asimov = 0.0;
+    for _ in 0..n {
+        let none = simulate_spot(&mut o, &fitter, t, 0.0, 3.0, &mut rng, None, None);
+        let f = fitter.fit(&windows(&none, 19, None), (t.0, t.1, t.2), &mut s);
+        if f.llr.is_finite() {
+            empty.push(f.llr);
+        }
+        let one = simulate_spot(&mut o, &fitter, t, 600.0, 3.0, &mut rng, None, None);
+        let f = fitter.fit(&windows(&one, 19, None), (t.0, t.1, t.2), &mut s);
+        bright.push(f.llr);
+        // The null's background is its MLE on the expected data: the window mean.
+        asimov = (0..2)
+            .map(|c| {
+                let mu = &one.mu[c];
+                let b0 = mu.iter().sum::<f64>() / mu.len() as f64;
+                mu.iter()
+                    .map(|&m| 2.0 * (m * (m / b0).ln() - (m - b0)))
+                    .sum::<f64>()
+            })
+            .sum();
+    }
+    let (me, se) = std_mean(&empty);
+    let (mb, sb) = std_mean(&bright);
+    eprintln!(
+        "llr empty {me:.1} ± {se:.1} ({} fits), emitter {mb:.1} ± {sb:.1}, Asimov {asimov:.1}",
+        empty.len()
+    );
+    assert!(empty.len() >= n / 2, "{} empty-window fits", empty.len());
+    assert!(empty.iter().all(|&v| v < min_llr), "{empty:?}");
+    assert!(me < 12.0, "mean llr on empty windows {me}");
+    assert!(
+        (mb - (asimov + 4.0)).abs() < 0.1 * asimov + 4.0,
+        "mean llr {mb} vs Asimov {asimov} + 4"
+    );
+    assert!(bright.iter().all(|&v| v > min_llr), "{bright:?}");
 }
 
 #[test]
