@@ -10,9 +10,24 @@
 //!
 //! Where the scene is at depth ρ both recovered images agree (β ≈ noise); elsewhere the cubic mask's
 //! depth-dependent translation leaves a disparity. Per pixel the depth is `argmin_ρ f` (Eq. 2.83), refined
-//! below the sweep step by the vertex of the parabola through the minimum and its two neighbours. The
-//! intensity image takes, at each pixel, the recovered value of the channel whose focal plane (calibrated
-//! turning point) is nearer to the recovered depth, the mean of both where they are equally far (Eq. 2.84).
+//! below the sweep step by the vertex of the least-squares parabola through the costs within
+//! ±[`FIT_HALF_WIDTH_NM`] of the minimum (rounded to 1 … 8 steps per side, fewer at the sweep ends; the
+//! vertex is kept within one step of the minimum). On the tilted test scenes the cost valley is skewed near
+//! its bottom, so the three-point parabola of the thesis pulls the depths towards the middle of the range
+//! (bias +255 nm at −3.3 µm, −306 nm at +3.9 µm at 60 dB); the ±900 nm fit integrates the valley and lowered
+//! the 60 dB rms from 168 to 148 nm (BENCHMARKS.md).
+//!
+//! # Intensity
+//! By default ([`IntensityMode::Fused`]) the intensity at each pixel is the two-channel Wiener estimate at
+//! that pixel's depth ρ, `X = (H₁*·Y₁ + H₂*·Y₂) / (|H₁|² + |H₂|² + K)`, which uses each channel where its
+//! MTF carries signal instead of one channel at a time: channel 1's share `H₁*·Y₁/D` is recovered in its
+//! reference frame, channel 2's share `H₂*·Y₂/D` in its own frame and resampled with the depth's channel map
+//! (the denominator assumes the map is locally a translation, so that `|H₂|²` is the same in both frames;
+//! the calibrated maps rotate by < 1°). `K = M·√(K₀,₁·K₀,₂)`, the image-optimal constant NSRs of both
+//! channels (next section) times the same factor `M` as the matching filters, for the PSF uncertainty of an
+//! estimated depth; it is reported in [`DepthResult::intensity_nsr`]. [`IntensityMode::InFocusChannel`]
+//! is the thesis' rule (Eq. 2.84): the recovery of the channel whose focal plane (calibrated turning point) is
+//! nearer to the recovered depth, the mean of both where they are equally far.
 //!
 //! # Geometry
 //! The calibrated PSF of plane k (`psf_stack_c.tif`) is centred on where a bead at that plane appears on the
@@ -71,8 +86,9 @@
 //! The two frames are padded and transformed once. Per depth and channel: one forward FFT of the (padded)
 //! PSF, one filter product and one inverse FFT; then one resampling, one squared difference and one separable
 //! Gaussian. Depths are processed in parallel (rayon), a few at a time, into per-worker buffers allocated
-//! once; a streaming per-pixel reduction keeps the minimum, its neighbours, the running mean and the chosen
-//! intensity, so memory does not grow with the number of depths.
+//! once; a streaming per-pixel reduction keeps the minimum, up to 8 costs on either side of it, the running
+//! mean and the chosen intensity, so memory does not grow with the number of depths. The fused intensity
+//! costs no extra transform (its two shares replace the plain recoveries).
 
 use ndarray::{Array2, ArrayView2};
 use rayon::prelude::*;
@@ -92,6 +108,10 @@ pub const MATCH_NSR_FACTOR: f64 = 20.0;
 /// RMS contrast (relative to the local mean) of the recovered intensity above its noise at which the
 /// texture confidence `1 − exp(−(C²/C_t²)²)` is `1 − 1/e` (module docs).
 pub const TEXTURE_CONTRAST: f64 = 0.15;
+/// Default half-width (nm) of the sub-step parabola fit around the cost minimum (module docs, BENCHMARKS.md:
+/// ±900 nm, three steps of the 300 nm calibration spacing, gave 148 … 151 nm depth rms at 60 dB on three noise
+/// seeds of the test scene where the three-point parabola gave 167 … 169 nm).
+pub const FIT_HALF_WIDTH_NM: f64 = 900.0;
 /// Spacing (px) of the grid on which the channel maps are evaluated and then bilinearly interpolated.
 const MAP_GRID_PX: usize = 8;
 /// Raised-cosine taper length (px) that blends the frame edges into the padding.
@@ -431,6 +451,31 @@ pub struct DepthParams {
     /// off by default: it did not lower the errors on the simulated scenes, see BENCHMARKS.md).
     #[serde(default)]
     pub response_correction: bool,
+    /// How the intensity image is composed (default: two-channel Wiener fusion).
+    #[serde(default)]
+    pub intensity: IntensityMode,
+    /// Half-width (nm) of the least-squares parabola fitted to the cost curve around its minimum for the
+    /// sub-step depth (module docs); rounded to whole sweep steps, 1 … 8 steps on each side.
+    #[serde(default = "default_fit_half_width_nm")]
+    pub fit_half_width_nm: f64,
+}
+
+/// Default of [`DepthParams::fit_half_width_nm`]: [`FIT_HALF_WIDTH_NM`].
+fn default_fit_half_width_nm() -> f64 {
+    FIT_HALF_WIDTH_NM
+}
+
+/// How the extended-depth-of-field intensity is composed from the two channels at each pixel's depth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IntensityMode {
+    /// Two-channel Wiener fusion `X = Σ_c H_c*·Y_c / (Σ_c |H_c|² + K)` with the PSFs of the pixel's depth
+    /// (module docs), the default.
+    #[default]
+    Fused,
+    /// The Wiener recovery of the channel whose focal plane is nearer to the pixel's depth, the mean of both
+    /// where they are equally far (thesis Eq. 2.84).
+    InFocusChannel,
 }
 
 impl Default for DepthParams {
@@ -444,6 +489,8 @@ impl Default for DepthParams {
             read_noise_e: 0.0,
             guided: None,
             response_correction: false,
+            intensity: IntensityMode::Fused,
+            fit_half_width_nm: FIT_HALF_WIDTH_NM,
         }
     }
 }
@@ -477,6 +524,8 @@ pub struct DepthResult {
     pub min_cost: Array2<f32>,
     /// Local variance of the composed intensity (photons², Gaussian window of σ_px).
     pub texture_var: Array2<f32>,
+    /// Constant NSR of the two-channel Wiener fusion of the intensity ([`IntensityMode::Fused`]).
+    pub intensity_nsr: f64,
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -727,7 +776,7 @@ struct DepthPlan {
     z: f64,
     shift1: (f64, f64),
     nsr: [f64; 2],
-    /// Which channel composes the intensity: 0, 1, or 2 = mean.
+    /// Which channel composes the intensity: 0, 1, 2 = mean of both, 3 = two-channel Wiener fusion.
     pick: u8,
 }
 
@@ -746,23 +795,33 @@ struct Slot {
     grid: Vec<(f32, f32)>,
     /// Wiener filter `G_c / (hp·wp)` and effective transfer `W_c = |H_c|² / (|H_c|² + K_c)` per channel.
     g: [Vec<Complex<f32>>; 2],
+    /// Fused-intensity filter `H_c* / (|H₁|² + |H₂|² + K) / (hp·wp)` per channel (empty unless fusing).
+    gf: [Vec<Complex<f32>>; 2],
     wt: [Vec<f32>; 2],
     /// Cross-equalised recoveries used for the cost.
     x1: Vec<f32>,
     x2: Vec<f32>,
 }
 
-/// Streaming per-pixel reduction over depths.
+/// Most costs kept on each side of the running minimum for the sub-step fit.
+const SIDE: usize = 8;
+
+/// Streaming per-pixel reduction over depths: the minimum, the [`SIDE`] costs on either side of it (NaN past
+/// the sweep ends), the running sum and the intensity candidate at the minimum.
 #[derive(Clone, Copy)]
 struct Px {
     best: f32,
     j: u32,
-    prev: f32,
-    fm: f32,
-    fp: f32,
+    /// Costs at `j − SIDE … j − 1`.
+    lo: [f32; SIDE],
+    /// Costs at `j + 1 … j + SIDE`.
+    hi: [f32; SIDE],
+    /// Ring of the last `SIDE` costs seen: the cost of depth `j'` at `j' mod SIDE`.
+    prev: [f32; SIDE],
     sum: f32,
     inten: f32,
-    need_next: bool,
+    /// How many costs after the minimum are still to be recorded.
+    need: u8,
 }
 
 impl Px {
@@ -770,31 +829,77 @@ impl Px {
         Px {
             best: f32::INFINITY,
             j: 0,
-            prev: f32::NAN,
-            fm: f32::NAN,
-            fp: f32::NAN,
+            lo: [f32::NAN; SIDE],
+            hi: [f32::NAN; SIDE],
+            prev: [f32::NAN; SIDE],
             sum: 0.0,
             inten: f32::NAN,
-            need_next: false,
+            need: 0,
         }
     }
 
     #[inline]
     fn update(&mut self, j: u32, f: f32, comp: f32) {
-        if self.need_next {
-            self.fp = f;
-            self.need_next = false;
+        if self.need > 0 {
+            self.hi[SIDE - self.need as usize] = f;
+            self.need -= 1;
         }
         if f < self.best {
             self.best = f;
             self.j = j;
-            self.fm = if j > 0 { self.prev } else { f32::NAN };
-            self.fp = f32::NAN;
-            self.need_next = true;
+            // Unwritten ring slots (j < SIDE) are still NaN.
+            for (i, v) in self.lo.iter_mut().enumerate() {
+                *v = self.prev[(j as usize + i) % SIDE];
+            }
+            self.hi = [f32::NAN; SIDE];
+            self.need = SIDE as u8;
             self.inten = comp;
         }
         self.sum += f;
-        self.prev = f;
+        self.prev[j as usize % SIDE] = f;
+    }
+
+    /// Sub-step offset of the minimum (in sweep steps): vertex of the least-squares parabola through the
+    /// minimum and up to `n` (≤ [`SIDE`]) costs on each side (fewer at the sweep ends, at least one); 0 if
+    /// there is no neighbour on one side or the fitted curvature is not positive. Clamped to ±`limit`.
+    fn vertex(&self, n: usize, limit: f64) -> f64 {
+        let mut k = 0;
+        while k < n.min(SIDE)
+            && self.lo[SIDE - 1 - k].is_finite()
+            && self.hi[k].is_finite()
+            && self.lo[SIDE - 1 - k] < f32::MAX
+            && self.hi[k] < f32::MAX
+        {
+            k += 1;
+        }
+        if k == 0 {
+            return 0.0;
+        }
+        // f ≈ c + b·x + a·x² on x = −k … k.
+        let (mut s0, mut s2, mut s4, mut sf, mut sxf, mut sx2f) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for i in 0..=2 * k {
+            let x = i as f64 - k as f64;
+            let f = f64::from(if i < k {
+                self.lo[SIDE - k + i]
+            } else if i == k {
+                self.best
+            } else {
+                self.hi[i - k - 1]
+            });
+            s0 += 1.0;
+            s2 += x * x;
+            s4 += x * x * x * x;
+            sf += f;
+            sxf += x * f;
+            sx2f += x * x * f;
+        }
+        let a = (s0 * sx2f - s2 * sf) / (s0 * s4 - s2 * s2);
+        let b = sxf / s2;
+        if a > 0.0 {
+            (-b / (2.0 * a)).clamp(-limit, limit)
+        } else {
+            0.0
+        }
     }
 }
 
@@ -837,6 +942,69 @@ fn sample_cubic(img: &[f32], h: usize, w: usize, x: f32, y: f32) -> Option<f32> 
         acc += ay * s;
     }
     Some(acc)
+}
+
+/// Normalised Gaussian kernel of standard deviation `sigma` px, radius ⌈3σ⌉.
+fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let rad = (3.0 * sigma).ceil() as usize;
+    let v: Vec<f64> = (0..=2 * rad)
+        .map(|i| {
+            let d = i as f64 - rad as f64;
+            (-0.5 * d * d / (sigma * sigma)).exp()
+        })
+        .collect();
+    let s: f64 = v.iter().sum();
+    v.iter().map(|x| (x / s) as f32).collect()
+}
+
+/// Channel 1's cubic-mask translation (x, y px) at depth `z`, interpolated between planes.
+fn shift1_at(cal: &DepthCalibration, z: f64) -> (f64, f64) {
+    let (lo, t) = cal.bracket(z);
+    let (a, b) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
+    (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
+}
+
+/// Transfer function `H` (transposed half spectrum, `hp × wc`) of the unit-sum `psf` placed on the canvas
+/// with its zero-shift point at `origin` (row, col px, centre of first pixel 0.5): integer part by the canvas
+/// placement, sub-pixel part by a phase ramp.
+fn shifted_otf(
+    fplans: &Plans,
+    fft: &mut FftBuf,
+    psf: &Array2<f32>,
+    origin: (f64, f64),
+    out: &mut [Complex<f32>],
+) -> Result<(), DepthError> {
+    let (ph, pw) = psf.dim();
+    let (hp, wp, wc) = (fplans.hp, fplans.wp, fplans.wc());
+    let (dr, dc) = (origin.0 - 0.5, origin.1 - 0.5);
+    let (nrr, ncc) = (dr.round(), dc.round());
+    let (fr, fc) = (dr - nrr, dc - ncc);
+    let (nrr, ncc) = (nrr as i64, ncc as i64);
+    // Canvas row r holds PSF row i = (r + nrr) mod hp (if < ph); column k holds (k + ncc) mod wp.
+    fplans.forward(fft, |r, buf| {
+        buf.iter_mut().for_each(|v| *v = 0.0);
+        let i = (r as i64 + nrr).rem_euclid(hp as i64) as usize;
+        if i < ph {
+            for jx in 0..pw {
+                let k = (jx as i64 - ncc).rem_euclid(wp as i64) as usize;
+                buf[k] += psf[[i, jx]];
+            }
+        }
+    })?;
+    for k in 0..wc {
+        let rc = ramp(k, wp, fc);
+        for r in 0..hp {
+            let idx = k * hp + r;
+            out[idx] = fft.spec[idx] * rc * ramp(r, hp, fr);
+        }
+    }
+    Ok(())
+}
+
+/// Texture factor `1 − exp(−(C²/C_t²)²)` of a local squared contrast `C²` (module docs).
+fn texture_factor(c2: f64) -> f64 {
+    let q = c2 / (TEXTURE_CONTRAST * TEXTURE_CONTRAST);
+    1.0 - (-q * q).exp()
 }
 
 /// Separable Gaussian blur with zero padding: `out = G ∗ inp` (row-major `h × w`).
@@ -936,6 +1104,13 @@ pub fn sweep_depths(cal: &DepthCalibration, params: &DepthParams) -> Result<Vec<
             return param("nsr", format!("scale must be finite and > 0, got {k}"))
         }
         _ => {}
+    }
+    let fw = params.fit_half_width_nm;
+    if !(fw.is_finite() && fw >= 0.0) {
+        return param(
+            "fit_half_width_nm",
+            format!("must be finite and ≥ 0, got {fw}"),
+        );
     }
     if let Some(g) = params.guided {
         if g.radius_px == 0 || g.radius_px > 256 {
@@ -1044,42 +1219,46 @@ fn sweep<'a>(
         frame_spectrum(&fplans, &mut fb, frames[1])?,
     ];
 
-    // NSR per channel per depth.
+    // NSR per channel per depth and the image-optimal NSR K₀ of each channel (for the fused intensity).
     let ns = fast_fft_len(2 * ph.max(pw));
     let hs_at = |c: usize, z: f64| {
         let mut p = Array2::<f32>::zeros((ph, pw));
         psf_at(cal, c, z, &mut p);
         otf_power(p.view(), ns)
     };
+    let hs: [Vec<Vec<(f64, f64)>>; 2] = [
+        depths.par_iter().map(|&z| hs_at(0, z)).collect(),
+        depths.par_iter().map(|&z| hs_at(1, z)).collect(),
+    ];
     let mut nsr: [Vec<f64>; 2] = [vec![0.0; nd], vec![0.0; nd]];
     let mut gains: [Vec<f64>; 2] = [vec![0.0; nd], vec![0.0; nd]];
-    match params.nsr {
+    let mut k0s = [0.0f64; 2];
+    for c in 0..2 {
+        let kf = cal.nearest(cal.focus_nm[c]);
+        k0s[c] = optimal_constant_nsr(
+            &fplans,
+            &mut fb,
+            cal.psf[c][kf].view(),
+            &spectra[c],
+            noise_var[c] * n_px,
+        )?;
+    }
+    // Fused-intensity NSR (one per sweep): the object's noise-to-signal ratio as both channels estimate it,
+    // regularised by the same factor as the matching filters (module docs).
+    let nsr_fused = match params.nsr {
         NsrMode::Constant(k) => {
             for c in 0..2 {
-                let g: Vec<f64> = depths
-                    .par_iter()
-                    .map(|&z| noise_gain(&hs_at(c, z), k))
-                    .collect();
                 nsr[c] = vec![k; nd];
-                gains[c] = g;
+                gains[c] = hs[c].par_iter().map(|h| noise_gain(h, k)).collect();
             }
+            k
         }
         NsrMode::Auto | NsrMode::AutoScaled(_) => {
             let mut targets = [0.0; 2];
-            let mut k0s = [0.0; 2];
             for c in 0..2 {
                 let kf = cal.nearest(cal.focus_nm[c]);
-                let k0 = optimal_constant_nsr(
-                    &fplans,
-                    &mut fb,
-                    cal.psf[c][kf].view(),
-                    &spectra[c],
-                    noise_var[c] * n_px,
-                )?;
-                k0s[c] = k0;
-                targets[c] = noise_gain(&hs_at(c, cal.z_nm[kf]), k0);
+                targets[c] = noise_gain(&hs_at(c, cal.z_nm[kf]), k0s[c]);
             }
-            let _ = k0s;
             let target = (targets[0] * targets[1]).sqrt();
             let scale = MATCH_NSR_FACTOR
                 * match params.nsr {
@@ -1087,29 +1266,46 @@ fn sweep<'a>(
                     _ => 1.0,
                 };
             for c in 0..2 {
-                let v: Vec<(f64, f64)> = depths
+                let v: Vec<(f64, f64)> = hs[c]
                     .par_iter()
-                    .map(|&z| {
-                        let hs = hs_at(c, z);
-                        let k = nsr_for_gain(&hs, target) * scale;
-                        (k, noise_gain(&hs, k))
+                    .map(|h| {
+                        let k = nsr_for_gain(h, target) * scale;
+                        (k, noise_gain(h, k))
                     })
                     .collect();
                 nsr[c] = v.iter().map(|p| p.0).collect();
                 gains[c] = v.iter().map(|p| p.1).collect();
             }
+            scale * (k0s[0] * k0s[1]).sqrt()
         }
-    }
+    };
+    let fuse_all = params.intensity == IntensityMode::Fused;
+    // Noise variance of the fused recovery per depth: mean_u Σ_c |H_c|² σ_c² / (|H₁|² + |H₂|² + K)².
+    let fused_var: Vec<f64> = hs[0]
+        .par_iter()
+        .zip(hs[1].par_iter())
+        .map(|(a, b)| {
+            let (mut s, mut m) = (0.0, 0.0);
+            for (&(h1, mult), &(h2, _)) in a.iter().zip(b) {
+                let d = h1 + h2 + nsr_fused;
+                if d > 0.0 {
+                    s += mult * (h1 * noise_var[0] + h2 * noise_var[1]) / (d * d);
+                }
+                m += mult;
+            }
+            s / m
+        })
+        .collect();
+    drop(hs);
 
     let plans: Vec<DepthPlan> = depths
         .iter()
         .enumerate()
         .map(|(j, &z)| {
-            let (lo, t) = cal.bracket(z);
-            let (a, b) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
-            let shift1 = (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
             let (d1, d2) = ((z - cal.focus_nm[0]).abs(), (z - cal.focus_nm[1]).abs());
-            let pick = if (d1 - d2).abs() <= 0.5 * step {
+            let pick = if fuse_all {
+                3
+            } else if (d1 - d2).abs() <= 0.5 * step {
                 2
             } else if d1 < d2 {
                 0
@@ -1118,7 +1314,7 @@ fn sweep<'a>(
             };
             DepthPlan {
                 z,
-                shift1,
+                shift1: shift1_at(cal, z),
                 nsr: [nsr[0][j], nsr[1][j]],
                 pick,
             }
@@ -1145,32 +1341,16 @@ fn sweep<'a>(
         })
         .collect();
 
-    // Gaussian kernel and the border normalisation of the all-valid case.
-    let rad = (3.0 * sigma).ceil() as usize;
-    let kern: Vec<f32> = {
-        let v: Vec<f64> = (0..=2 * rad)
-            .map(|i| {
-                let d = i as f64 - rad as f64;
-                (-0.5 * d * d / (sigma * sigma)).exp()
-            })
-            .collect();
-        let s: f64 = v.iter().sum();
-        v.iter().map(|x| (x / s) as f32).collect()
+    // Gaussian kernel of the aggregation.
+    let kern = gaussian_kernel(sigma);
+    let scale = 1.0 / (hp as f64 * wp as f64);
+
+    // Normaliser G ∗ 1 of the cost where every pixel of the window is valid (zero-padded borders).
+    let wnorm: Vec<f32> = {
+        let (mut o, mut t) = (vec![0.0; h * w], vec![0.0; h * w]);
+        blur(&vec![1.0; h * w], &mut o, &mut t, h, w, &kern);
+        o
     };
-    let norm_axis = |n: usize| -> Vec<f32> {
-        (0..n)
-            .map(|i| {
-                (0..kern.len())
-                    .filter(|&t| {
-                        let j = i as isize + t as isize - rad as isize;
-                        j >= 0 && j < n as isize
-                    })
-                    .map(|t| kern[t])
-                    .sum()
-            })
-            .collect()
-    };
-    let (nr, nc) = (norm_axis(h), norm_axis(w));
 
     let nthreads = rayon::current_num_threads().max(1);
     let nslots = nthreads.min(nd);
@@ -1191,19 +1371,27 @@ fn sweep<'a>(
                 vec![Complex::new(0.0, 0.0); hp * wc],
                 vec![Complex::new(0.0, 0.0); hp * wc],
             ],
+            gf: if fuse_all {
+                [
+                    vec![Complex::new(0.0, 0.0); hp * wc],
+                    vec![Complex::new(0.0, 0.0); hp * wc],
+                ]
+            } else {
+                [Vec::new(), Vec::new()]
+            },
             wt: [vec![0.0; hp * wc], vec![0.0; hp * wc]],
             x1: vec![0.0; h * w],
             x2: vec![0.0; h * w],
         })
         .collect();
     let mut state = vec![Px::new(); h * w];
-    let scale = 1.0 / (hp as f64 * wp as f64);
 
     let process = |j: usize, s: &mut Slot| -> Result<(), DepthError> {
         let dp = &plans[j];
+        let fuse = dp.pick == 3;
         for c in 0..2 {
             psf_at(cal, c, dp.z, &mut s.psf);
-            let (or, oc) = if c == 0 {
+            let origin = if c == 0 {
                 (
                     cal.origin_px[0].0 - dp.shift1.1,
                     cal.origin_px[0].1 - dp.shift1.0,
@@ -1211,45 +1399,46 @@ fn sweep<'a>(
             } else {
                 cal.origin_px[1]
             };
-            let (dr, dc) = (or - 0.5, oc - 0.5);
-            let (nrr, ncc) = (dr.round(), dc.round());
-            let (fr, fc) = (dr - nrr, dc - ncc);
-            let (nrr, ncc) = (nrr as i64, ncc as i64);
-            let psf = &s.psf;
-            // Canvas row r holds PSF row i = (r + nrr) mod hp (if < ph); column k holds (k + ncc) mod wp.
-            fplans.forward(&mut s.fft, |r, buf| {
-                buf.iter_mut().for_each(|v| *v = 0.0);
-                let i = (r as i64 + nrr).rem_euclid(hp as i64) as usize;
-                if i < ph {
-                    for jx in 0..pw {
-                        let k = (jx as i64 - ncc).rem_euclid(wp as i64) as usize;
-                        buf[k] += psf[[i, jx]];
-                    }
-                }
-            })?;
-            let kk = dp.nsr[c] as f32;
-            for k in 0..wc {
-                let rc = ramp(k, wp, fc);
-                for r in 0..hp {
-                    let idx = k * hp + r;
-                    let hh = s.fft.spec[idx] * rc * ramp(r, hp, fr);
-                    let p2 = hh.norm_sqr();
-                    let den = p2 + kk;
-                    if den > 0.0 {
-                        s.g[c][idx] = hh.conj() * (scale as f32 / den);
-                        s.wt[c][idx] = p2 / den;
-                    } else {
-                        s.g[c][idx] = Complex::new(0.0, 0.0);
-                        s.wt[c][idx] = 0.0;
-                    }
-                }
+            shifted_otf(&fplans, &mut s.fft, &s.psf, origin, &mut s.g[c])?;
+        }
+        // Filters from the transfers H_c held in g: Wiener G_c, effective transfer W_c and, for the fused
+        // intensity, H_c* / (|H₁|² + |H₂|² + K).
+        let (k1, k2, kf) = (dp.nsr[0] as f32, dp.nsr[1] as f32, nsr_fused as f32);
+        let sc = scale as f32;
+        let [g1, g2] = &mut s.g;
+        let [w1, w2] = &mut s.wt;
+        let [f1, f2] = &mut s.gf;
+        for idx in 0..hp * wc {
+            let (a, b) = (g1[idx], g2[idx]);
+            let (p1, p2) = (a.norm_sqr(), b.norm_sqr());
+            let (d1, d2) = (p1 + k1, p2 + k2);
+            if d1 > 0.0 {
+                g1[idx] = a.conj() * (sc / d1);
+                w1[idx] = p1 / d1;
+            } else {
+                g1[idx] = Complex::new(0.0, 0.0);
+                w1[idx] = 0.0;
+            }
+            if d2 > 0.0 {
+                g2[idx] = b.conj() * (sc / d2);
+                w2[idx] = p2 / d2;
+            } else {
+                g2[idx] = Complex::new(0.0, 0.0);
+                w2[idx] = 0.0;
+            }
+            if fuse {
+                let df = p1 + p2 + kf;
+                let inv = if df > 0.0 { sc / df } else { 0.0 };
+                f1[idx] = a.conj() * inv;
+                f2[idx] = b.conj() * inv;
             }
         }
-        // Recoveries: plain Wiener (intensity) and cross-equalised (cost): channel c's recovery low-passed by
-        // the other channel's effective transfer, so that both have the transfer W₁·W₂ at the true depth.
+        // Recoveries: intensity parts (plain Wiener or the fused filter's share of each channel) and
+        // cross-equalised (cost): channel c's recovery low-passed by the other channel's effective transfer, so
+        // that both have the transfer W₁·W₂ at the true depth.
         for (c, cross) in [(0usize, false), (1, false), (0, true), (1, true)] {
             let spec = &spectra[c];
-            let g = &s.g[c];
+            let g = if fuse && !cross { &s.gf[c] } else { &s.g[c] };
             let wo = &s.wt[1 - c];
             for (idx, v) in s.fft.spec.iter_mut().enumerate() {
                 let mut x = spec[idx] * g[idx];
@@ -1314,7 +1503,8 @@ fn sweep<'a>(
                         s.comp[i] = match dp.pick {
                             0 => v1,
                             1 => v2,
-                            _ => 0.5 * (v1 + v2),
+                            2 => 0.5 * (v1 + v2),
+                            _ => v1 + v2,
                         };
                     }
                     _ => {
@@ -1326,18 +1516,30 @@ fn sweep<'a>(
                 }
             }
         }
-        blur(&s.beta, &mut s.cost, &mut s.tmp, h, w, &kern);
-        if any_invalid {
-            blur(&s.wgt, &mut s.tmp2, &mut s.tmp, h, w, &kern);
-            for (f, &n) in s.cost.iter_mut().zip(&s.tmp2) {
-                *f = if n > 1e-3 { *f / n } else { f32::INFINITY };
+        if any_invalid && fuse {
+            // Channel 2 is not available here: channel 1's own Wiener recovery instead of its fused share.
+            let spec = &spectra[0];
+            for (idx, v) in s.fft.spec.iter_mut().enumerate() {
+                *v = spec[idx] * s.g[0][idx];
             }
-        } else {
-            for (row, &a) in s.cost.chunks_mut(w).zip(&nr) {
-                for (f, &b) in row.iter_mut().zip(&nc) {
-                    *f /= a * b;
+            let (comp, wgt) = (&mut s.comp, &s.wgt);
+            fplans.inverse(&mut s.fft, h, |r, row| {
+                for x in 0..w {
+                    if wgt[r * w + x] == 0.0 {
+                        comp[r * w + x] = row[x];
+                    }
                 }
-            }
+            })?;
+        }
+        blur(&s.beta, &mut s.cost, &mut s.tmp, h, w, &kern);
+        let norm: &[f32] = if any_invalid {
+            blur(&s.wgt, &mut s.tmp2, &mut s.tmp, h, w, &kern);
+            &s.tmp2
+        } else {
+            &wnorm
+        };
+        for (f, &n) in s.cost.iter_mut().zip(norm) {
+            *f = if n > 1e-3 { *f / n } else { f32::INFINITY };
         }
         Ok(())
     };
@@ -1365,6 +1567,7 @@ fn sweep<'a>(
     }
 
     // Final: parabola refinement and confidence.
+    let fit_n = ((params.fit_half_width_nm / step).round() as usize).clamp(1, SIDE);
     let n_eff = 4.0 * std::f64::consts::PI * sigma * sigma;
     let zscale = (n_eff / 2.0).sqrt();
     let mut raw = Array2::<f32>::zeros((h, w));
@@ -1373,14 +1576,7 @@ fn sweep<'a>(
     let mut min_cost = Array2::<f32>::zeros((h, w));
     for (i, p) in state.iter().enumerate() {
         let (r, c) = (i / w, i % w);
-        let mut delta = 0.0f64;
-        if p.fm.is_finite() && p.fp.is_finite() {
-            let (fm, f0, fp) = (f64::from(p.fm), f64::from(p.best), f64::from(p.fp));
-            let den = fm - 2.0 * f0 + fp;
-            if den > 0.0 {
-                delta = (0.5 * (fm - fp) / den).clamp(-0.5, 0.5);
-            }
-        }
+        let delta = p.vertex(fit_n, 1.0);
         raw[[r, c]] = (depths[p.j as usize] + delta * step) as f32;
         inten[[r, c]] = p.inten;
         min_cost[[r, c]] = p.best;
@@ -1407,30 +1603,34 @@ fn sweep<'a>(
             .map(|v| if v.is_finite() { *v } else { 0.0 })
             .collect();
         let i2: Vec<f32> = iv.iter().map(|v| v * v).collect();
-        let (mut m1, mut m2, mut tmp) = (vec![0.0; h * w], vec![0.0; h * w], vec![0.0; h * w]);
+        let ones = vec![1.0f32; h * w];
+        let (mut m1, mut m2, mut nn, mut tmp) = (
+            vec![0.0; h * w],
+            vec![0.0; h * w],
+            vec![0.0; h * w],
+            vec![0.0; h * w],
+        );
         blur(&iv, &mut m1, &mut tmp, h, w, &kern);
         blur(&i2, &mut m2, &mut tmp, h, w, &kern);
-        let c2 = TEXTURE_CONTRAST * TEXTURE_CONTRAST;
+        blur(&ones, &mut nn, &mut tmp, h, w, &kern);
         Array2::from_shape_fn((h, w), |(r, c)| {
             let i = r * w + c;
-            let nn = nr[r] * nc[c];
-            let (a, b) = (m1[i] / nn, m2[i] / nn);
+            let (a, b) = (m1[i] / nn[i], m2[i] / nn[i]);
             let var = f64::from((b - a * a).max(0.0));
             let j = state[i].j as usize;
             let g = match plans[j].pick {
                 0 => gains[0][j] * noise_var[0],
                 1 => gains[1][j] * noise_var[1],
-                _ => 0.25 * (gains[0][j] * noise_var[0] + gains[1][j] * noise_var[1]),
+                2 => 0.25 * (gains[0][j] * noise_var[0] + gains[1][j] * noise_var[1]),
+                _ => fused_var[j],
             };
-            let signal = (var - g).max(0.0);
             let mean = f64::from(a);
-            let q = if mean > 0.0 {
-                signal / (mean * mean * c2)
+            let c2 = if mean > 0.0 {
+                (var - g).max(0.0) / (mean * mean)
             } else {
                 0.0
             };
-            let k = 1.0 - (-q * q).exp();
-            conf[[r, c]] *= k as f32;
+            conf[[r, c]] *= texture_factor(c2) as f32;
             var as f32
         })
     };
@@ -1448,6 +1648,7 @@ fn sweep<'a>(
         response: None,
         min_cost,
         texture_var,
+        intensity_nsr: nsr_fused,
     })
 }
 
@@ -2030,16 +2231,38 @@ mod tests {
     }
 
     #[test]
-    fn streaming_minimum_keeps_neighbours() {
+    fn streaming_minimum_keeps_neighbours_and_fits_the_vertex() {
         let curve = [5.0f32, 4.0, 2.0, 1.0, 3.0, 6.0];
         let mut p = Px::new();
         for (j, &f) in curve.iter().enumerate() {
             p.update(j as u32, f, j as f32 * 10.0);
         }
         assert_eq!(p.j, 3);
-        assert_eq!((p.fm, p.best, p.fp), (2.0, 1.0, 3.0));
+        assert_eq!(p.best, 1.0);
+        assert_eq!(&p.lo[SIDE - 3..], &[5.0, 4.0, 2.0]);
+        assert!(p.lo[..SIDE - 3].iter().all(|v| v.is_nan()));
+        assert_eq!(&p.hi[..2], &[3.0, 6.0]);
+        assert!(p.hi[2].is_nan());
         assert_eq!(p.inten, 30.0);
         assert!((p.sum - 21.0).abs() < 1e-6);
+        // A sampled parabola: every fit width recovers its vertex exactly, also with more depths after the
+        // minimum than the ring holds and with a window cut by the sweep end.
+        for (n, len) in [(1usize, 30usize), (3, 30), (SIDE, 30), (SIDE, 9)] {
+            let mut p = Px::new();
+            for j in 0..len {
+                let x = j as f32 - 5.3;
+                p.update(j as u32, 2.0 + 0.5 * x * x, 0.0);
+            }
+            assert_eq!(p.j, 5);
+            let d = p.vertex(n, 1.0);
+            assert!((d - 0.3).abs() < 1e-3, "n = {n}, len = {len}: {d}");
+        }
+        // No neighbour on one side: no refinement.
+        let mut p = Px::new();
+        for (j, f) in [1.0f32, 2.0, 3.0].iter().enumerate() {
+            p.update(j as u32, *f, 0.0);
+        }
+        assert_eq!(p.vertex(3, 1.0), 0.0);
     }
 
     #[test]

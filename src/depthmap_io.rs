@@ -19,7 +19,7 @@ use serde_json::json;
 
 use crate::depthmap::{
     channels_photons, depth_map, preview_image, DepthCalibration, DepthError, DepthParams,
-    DepthResult, GuidedParams, NsrMode,
+    DepthResult, GuidedParams, IntensityMode, NsrMode,
 };
 use crate::profile::Profile;
 
@@ -95,6 +95,8 @@ pub struct DepthOptions {
     pub guided: Option<GuidedParams>,
     /// Correct the depth scale by the matcher's response to synthetic planes (see [`DepthParams`]).
     pub response_correction: bool,
+    /// How the intensity image is composed (see [`IntensityMode`]).
+    pub intensity: IntensityMode,
 }
 
 impl Default for DepthOptions {
@@ -110,6 +112,7 @@ impl Default for DepthOptions {
             nsr: d.nsr,
             guided: d.guided,
             response_correction: d.response_correction,
+            intensity: d.intensity,
         }
     }
 }
@@ -126,6 +129,8 @@ impl DepthOptions {
             read_noise_e: prof.setup.camera.read_noise_e,
             guided: self.guided,
             response_correction: self.response_correction,
+            intensity: self.intensity,
+            ..DepthParams::default()
         }
     }
 }
@@ -254,6 +259,7 @@ pub fn summary_json(r: &DepthResult, params: &DepthParams, seconds: f64) -> serd
         "noise_gain": {"channel1": r.noise_gain[0], "channel2": r.noise_gain[1]},
         "noise_var_photons2": r.noise_var,
         "channel2_gain": r.channel2_gain,
+        "intensity_nsr": r.intensity_nsr,
         "fft_canvas_px": [r.canvas_px.1, r.canvas_px.0],
         "confident_fraction": confident_fraction(r),
         "confident_depth_nm": {"p05": q(0.05), "median": q(0.5), "p95": q(0.95)},

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use ckm::depthmap::{DepthCalibration, GuidedParams, NsrMode};
+use ckm::depthmap::{DepthCalibration, GuidedParams, IntensityMode, NsrMode};
 use ckm::depthmap_io::{self, DepthOptions};
 use ckm::profile::Profile;
 
@@ -52,6 +52,10 @@ pub struct DepthmapArgs {
     /// own PSFs and maps (off by default; slower).
     #[arg(long)]
     pub response_correction: bool,
+    /// Intensity image: `fused` (default: two-channel Wiener fusion at each pixel's depth) or `in-focus`
+    /// (the recovery of the channel whose focal plane is nearer, thesis Eq. 2.84).
+    #[arg(long, default_value = "fused", value_parser = parse_intensity)]
+    pub intensity: IntensityMode,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -60,6 +64,15 @@ pub struct DepthmapArgs {
 /// Parse `auto`, `auto*C` or a number (the library's parser, shared with the service).
 fn parse_nsr(s: &str) -> Result<NsrMode, String> {
     depthmap_io::parse_nsr(s)
+}
+
+/// Parse `fused` or `in-focus`.
+fn parse_intensity(s: &str) -> Result<IntensityMode, String> {
+    match s.trim() {
+        "fused" => Ok(IntensityMode::Fused),
+        "in-focus" => Ok(IntensityMode::InFocusChannel),
+        other => Err(format!("expected `fused` or `in-focus`, got {other:?}")),
+    }
 }
 
 /// Run `ckm depthmap`.
@@ -99,6 +112,7 @@ pub fn run(a: DepthmapArgs) -> Result<()> {
             eps: a.guided_eps,
         }),
         response_correction: a.response_correction,
+        intensity: a.intensity,
     };
     let run = depthmap_io::run(&prof, &cal, frame.view(), &opts)?;
     let (r, secs) = (&run.result, run.seconds);
