@@ -77,7 +77,9 @@ public class CKM_Localize implements PlugIn {
         p.calibration = Macro.getValue(o, "calibration", "");
         p.file = Macro.getValue(o, "file", "");
         p.method = Macro.getValue(o, "method", "gaussian");
-        p.thresholdSigma = number(Macro.getValue(o, "threshold_sigma", "6"), "threshold_sigma");
+        // Default as the server's and ckm localize's: 6 sigma for gaussian, 5 for spline-mle.
+        String thr = "spline-mle".equals(p.method) ? "5" : "6";
+        p.thresholdSigma = number(Macro.getValue(o, "threshold_sigma", thr), "threshold_sigma");
         p.lateral = Macro.getValue(o, "lateral", "weighted");
         p.zRelative = (" " + o + " ").contains(" z_relative_to_focus ");
         p.renderPixelNm = number(Macro.getValue(o, "render_pixel_nm", "20"), "render_pixel_nm");
