@@ -792,10 +792,10 @@ impl Localizer {
             };
             // The Gaussian width test alone rejects many faint true emitters whose Gaussian widths are noisy,
             // so a pair failing it is kept when the MLE explains its windows as a single emitter: before the
-            // neighbour-aware refits (a spurious neighbour corrupts them) a failing pair must be significant
-            // (`min_llr`; its goodness of fit is not judged yet, unmodelled neighbours inflate it), after
-            // them `gof_z ≤ shape_gof_z`. A Gaussian row kept because its MLE failed (status 8) must pass
-            // the width test.
+            // neighbour-aware refits it must be significant (`min_llr`; its goodness of fit is not judged
+            // yet, unmodelled neighbours inflate it) and is refitted tentatively — never a neighbour of the
+            // others, which a spurious row would corrupt — and after them `gof_z ≤ shape_gof_z`. A Gaussian
+            // row kept because its MLE failed (status 8) must pass the width test.
             let o = &self.params.mle;
             let shapes = std::mem::take(&mut s.shape);
             let mut kept_shape = std::mem::take(&mut s.kept_shape);
@@ -807,13 +807,16 @@ impl Localizer {
                 [self.read_var_e2; 2],
                 zoff,
                 |i, l, f| {
-                    let ok = shapes[i] || (l.status != 8 && f.llr >= o.min_llr);
-                    if ok {
-                        kept_shape.push(shapes[i]);
+                    if shapes[i] {
+                        kept_shape.push(true);
+                        Some(true)
+                    } else if l.status != 8 && f.llr >= o.min_llr {
+                        kept_shape.push(false);
+                        Some(false)
                     } else {
                         bad_shape += 1;
+                        None
                     }
-                    ok
                 },
                 &mut s.mle,
             );

@@ -286,6 +286,8 @@ pub struct MleScratch {
     /// Per-frame buffers of [`JointFitter::refine_frame`]: the Gaussian rows and the fits of the last pass.
     rows: Vec<crate::table::Localization>,
     fits: Vec<MleFit>,
+    /// Which rows of the frame may act as neighbours.
+    trusted: Vec<bool>,
 }
 
 impl MleScratch {
@@ -835,9 +837,9 @@ impl JointFitter<ProfileGeometry> {
         self.refine_with(l, chan, var_e2, z_offset_nm, None, s)
     }
 
-    /// Refine all localisations of one frame (as [`Self::refine`]); keep those for which
-    /// `keep(index, refined row, fit)` is true (the others are removed from `locs` and are not neighbours
-    /// below); then, `neighbour_passes` times, refit each with the fitted images of the others (those whose
+    /// Refine all localisations of one frame (as [`Self::refine`]); `keep(index, refined row, fit)` then
+    /// removes a row (`None`; it is not a neighbour below), keeps it (`Some(true)`) or keeps it tentatively
+    /// (`Some(false)`: refitted below, but never a neighbour of the others); then, `neighbour_passes` times, refit each with the fitted images of the others (those whose
     /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
     /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
     /// fit. A refit that fails keeps the previous pass's result. [`MleScratch::last_fits`] then holds one fit
@@ -848,12 +850,14 @@ impl JointFitter<ProfileGeometry> {
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> bool,
+        mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
     ) {
         let pix = self.geometry.pixel_nm;
         let mut rows = std::mem::take(&mut s.rows);
         let mut fits = std::mem::take(&mut s.fits);
+        let mut trusted = std::mem::take(&mut s.trusted);
+        trusted.clear();
         rows.clear();
         rows.extend_from_slice(locs);
         fits.clear();
@@ -864,7 +868,8 @@ impl JointFitter<ProfileGeometry> {
         // Drop rejected rows (order kept) before they can act as neighbours.
         let mut kept = 0;
         for i in 0..locs.len() {
-            if keep(i, &locs[i], &fits[i]) {
+            if let Some(t) = keep(i, &locs[i], &fits[i]) {
+                trusted.push(t);
                 locs.swap(kept, i);
                 rows.swap(kept, i);
                 fits.swap(kept, i);
@@ -884,8 +889,8 @@ impl JointFitter<ProfileGeometry> {
                         l.y_nm = p[1] * pix;
                         l.z_nm = p[2] - z_offset_nm;
                     }
-                    let f =
-                        self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some((i, &fits)), s);
+                    let nb = Some((i, &fits[..], &trusted[..]));
+                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, nb, s);
                     if fit_ok(&f) || !fit_ok(&fits[i]) {
                         locs[i] = l;
                         fits[i] = f;
@@ -895,14 +900,17 @@ impl JointFitter<ProfileGeometry> {
         }
         s.rows = rows;
         s.fits = fits;
+        s.trusted = trusted;
     }
 
-    /// Sum of the fitted images (photons × PSF, no background) of `fits` other than `skip` over the windows
-    /// at `corner` into `out` (`side²` per channel).
+    /// Sum of the fitted images (photons × PSF, no background) of the `trusted` `fits` other than `skip` over
+    /// the windows at `corner` into `out` (`side²` per channel).
+    #[allow(clippy::too_many_arguments)]
     fn neighbour_images(
         &self,
         skip: usize,
         fits: &[MleFit],
+        trusted: &[bool],
         corner: [(i64, i64); 2],
         side: usize,
         out: &mut [Vec<f32>; 2],
@@ -915,7 +923,7 @@ impl JointFitter<ProfileGeometry> {
         }
         let mut any = false;
         for (j, f) in fits.iter().enumerate() {
-            if j == skip || !fit_ok(f) {
+            if j == skip || !fit_ok(f) || !trusted[j] {
                 continue;
             }
             let p = f.params;
@@ -961,7 +969,7 @@ impl JointFitter<ProfileGeometry> {
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        neighbours: Option<(usize, &[MleFit])>,
+        neighbours: Option<(usize, &[MleFit], &[bool])>,
         s: &mut MleScratch,
     ) -> MleFit {
         let pix = self.geometry.pixel_nm;
@@ -986,7 +994,9 @@ impl JointFitter<ProfileGeometry> {
         }
         let mut known = std::mem::take(&mut s.known);
         let have_known = match neighbours {
-            Some((i, fits)) => self.neighbour_images(i, fits, corner, side, &mut known, s),
+            Some((i, fits, trusted)) => {
+                self.neighbour_images(i, fits, trusted, corner, side, &mut known, s)
+            }
             None => false,
         };
         let f = {
