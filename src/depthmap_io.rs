@@ -135,6 +135,18 @@ impl DepthOptions {
     }
 }
 
+/// Parse an intensity-composition option (CLI `--intensity`, API field `intensity`): `fused` or `in-focus`.
+///
+/// # Errors
+/// Anything else, with a message naming the problem.
+pub fn parse_intensity(s: &str) -> Result<IntensityMode, String> {
+    match s.trim() {
+        "fused" => Ok(IntensityMode::Fused),
+        "in-focus" => Ok(IntensityMode::InFocusChannel),
+        other => Err(format!("expected `fused` or `in-focus`, got {other:?}")),
+    }
+}
+
 /// Parse an NSR option: `auto`, `auto*C` (C > 0) or a number ≥ 0.
 ///
 /// # Errors

@@ -2158,6 +2158,8 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
         ("z_step_nm", "500"),
         ("sigma_px", "4"),
         ("nsr", "2e-3"),
+        // Not the default, so that the route must pass it on for the outputs to match the CLI's.
+        ("intensity", "in-focus"),
     ];
     let form = |cal: &str, tif: &[u8], extra: &[(&str, &str)]| {
         let mut f = multipart::Form::new()
@@ -2302,6 +2304,12 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
         ("guided_radius_px", "300", 422, "guided.radius_px"),
         ("page", "2", 422, "page 2 out of range"),
         ("page", "0", 400, "1-based"),
+        (
+            "intensity",
+            "sharp",
+            400,
+            "intensity: expected `fused` or `in-focus`",
+        ),
         ("colour", "blue", 400, "unknown field \"colour\""),
     ] {
         let d = problem_detail(post(form(&cal, &frame_tif, &[(k, v)])), status, k);

@@ -3,7 +3,7 @@
 //!
 //! - `POST /v1/depthmaps` (multipart, like `POST /v1/jobs`): `calibration_id`, `frame` (TIFF; page `page`,
 //!   1-based, default 1) and the options of `ckm depthmap` (`z_min_nm`, `z_max_nm`, `z_step_nm`, `sigma_px`,
-//!   `nsr` = number | `auto` | `auto*C`, `guided_radius_px`, `guided_eps`, `response_correction` = true | false). The frame is decoded with the
+//!   `nsr` = number | `auto` | `auto*C`, `guided_radius_px`, `guided_eps`, `response_correction` = true | false, `intensity` = fused | in-focus). The frame is decoded with the
 //!   server's read limits and checked against the calibration (frame size, sweep range, parameters) before
 //!   anything is queued, so bad requests get 4xx at once; then `202` with the id.
 //! - The sweep runs on a worker ([`crate::depthmap_io::run`], the same code as the CLI) behind the worker
@@ -39,7 +39,7 @@ use crate::profile::Profile;
 use crate::tiff_io::FrameReader;
 
 const FIELDS: &str = "frame, calibration_id, page, z_min_nm, z_max_nm, z_step_nm, sigma_px, nsr, \
-    guided_radius_px, guided_eps, response_correction";
+    guided_radius_px, guided_eps, response_correction, intensity";
 
 fn integer(name: &str, text: &str) -> ApiResult<usize> {
     text.trim().parse::<usize>().map_err(|_| {
@@ -117,6 +117,10 @@ pub(crate) async fn post_depthmap(
             "response_correction" => {
                 opts.response_correction =
                     super::routes::boolean(&name, &field_text(f, limit).await?)?
+            }
+            "intensity" => {
+                opts.intensity = depthmap_io::parse_intensity(&field_text(f, limit).await?)
+                    .map_err(|e| ApiError::BadRequest(format!("intensity: {e}")))?
             }
             other => {
                 return Err(ApiError::BadRequest(format!(

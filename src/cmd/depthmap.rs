@@ -68,11 +68,7 @@ fn parse_nsr(s: &str) -> Result<NsrMode, String> {
 
 /// Parse `fused` or `in-focus`.
 fn parse_intensity(s: &str) -> Result<IntensityMode, String> {
-    match s.trim() {
-        "fused" => Ok(IntensityMode::Fused),
-        "in-focus" => Ok(IntensityMode::InFocusChannel),
-        other => Err(format!("expected `fused` or `in-focus`, got {other:?}")),
-    }
+    depthmap_io::parse_intensity(s)
 }
 
 /// Run `ckm depthmap`.
