@@ -564,8 +564,9 @@ class Client:
 
         ``options`` as for ``ckm localize``: ``method`` (``"gaussian"``, the thesis pipeline, or
         ``"spline-mle"``, the joint biplane Poisson MLE with the calibrated spline PSFs, as ``--method``),
-        ``z_relative_to_focus`` (bool), ``threshold_sigma``, ``pair_max_px``, ``lateral``
-        (weighted/average/reference), ``frame_range`` (1-based inclusive ``"A:B"`` or a tuple). Returns the
+        ``z_relative_to_focus`` (bool), ``threshold_sigma`` (default 6 for gaussian, 5 for spline-mle),
+        ``pair_max_px``, ``lateral`` (weighted/average/reference), ``frame_range`` (1-based inclusive
+        ``"A:B"`` or a tuple). Returns the
         queued :class:`Job`; call ``job.wait()``.
         """
         cal_id = calibration.id if isinstance(calibration, Calibration) else str(calibration)
