@@ -130,6 +130,9 @@ impl ZAxis {
     }
 }
 
+/// Per-channel PSF stacks (one plane per calibration depth).
+type PsfStacks = Vec<Vec<Array2<f32>>>;
+
 /// Options of the calibration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrateParams {
@@ -137,6 +140,11 @@ pub struct CalibrateParams {
     pub nsr: f64,
     /// PSF window side (px, odd); `None`: from the model PSF's extent, at most half the channel.
     pub psf_window_px: Option<usize>,
+    /// Window side (px, odd, ≥ the PSF window) of the stacks the spline PSF of the joint MLE is built from;
+    /// `None`: the PSF window. Larger windows capture more of the cubic PSF's tails (only the spline uses
+    /// them; the Gaussian pipeline keeps the PSF window).
+    #[serde(default)]
+    pub spline_window_px: Option<usize>,
     /// Fit window side on deconvolved images (px, odd).
     pub fit_window_px: usize,
     /// Detection threshold of the matched filter (robust σ).
@@ -160,6 +168,7 @@ impl Default for CalibrateParams {
         Self {
             nsr: 0.02,
             psf_window_px: None,
+            spline_window_px: None,
             fit_window_px: 11,
             threshold_sigma: 6.0,
             isolation_px: 8.0,
@@ -280,6 +289,17 @@ pub fn calibrate(
                 .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))?;
             let w = model_extent_px(&m).min(cw.min(ch) / 2);
             w | 1
+        }
+    };
+    let spline_window = match params.spline_window_px {
+        None => window,
+        Some(w) if w % 2 == 1 && w >= window && w <= cw.min(ch) => w,
+        Some(w) => {
+            return input(format!(
+                "--spline-window-px must be odd, ≥ the PSF window ({window} px) and ≤ the channel \
+                 ({} px), got {w}",
+                cw.min(ch)
+            ))
         }
     };
     let mut templates = Vec::new();
@@ -530,10 +550,35 @@ pub fn calibrate(
             }
         }
         let frac = crate::spline::channel_fraction_from_sums(&sums).unwrap_or(0.5);
+        // Stacks of a larger window for the spline only, if asked for.
+        let wide: Option<(PsfStacks, (f64, f64))> = (spline_window > window).then(|| {
+            let o = (spline_window as f64 / 2.0, spline_window as f64 / 2.0);
+            let st = (0..2)
+                .map(|c| {
+                    (0..np)
+                        .into_par_iter()
+                        .map(|k| {
+                            let pos: Vec<(f64, f64)> = fc[c]
+                                .iter()
+                                .filter_map(|f| f[k].map(|b| (b.x, b.y)))
+                                .collect();
+                            average_psf(&chans[c][k], &pos, spline_window, o).unwrap_or_else(|| {
+                                Array2::<f32>::from_elem((spline_window, spline_window), f32::NAN)
+                            })
+                        })
+                        .collect()
+                })
+                .collect();
+            (st, o)
+        });
+        let (stacks, so) = match &wide {
+            Some((st, o)) => (st, *o),
+            None => (&psf_stacks, origin),
+        };
         crate::spline::SplineModel::build(
-            &psf_stacks,
+            stacks,
             &z,
-            [origin, origin],
+            [so, so],
             frac,
             crate::spline::DEFAULT_Z_SMOOTH_NM,
         )

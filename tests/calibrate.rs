@@ -328,6 +328,51 @@ fn bad_inputs_give_clear_errors() {
     let mut nan = f.clone();
     nan[2][(3, 3)] = f32::NAN;
     assert!(run(&nan, &z).contains("non-finite"));
+    // Spline windows: even, smaller than the PSF window, larger than the channel.
+    for (w, want) in [(64, "odd"), (9, "≥ the PSF window"), (301, "≤ the channel")] {
+        let p = CalibrateParams {
+            psf_window_px: Some(31),
+            spline_window_px: Some(w),
+            ..CalibrateParams::default()
+        };
+        let e = calibrate(&setup, &f, &z, &p, (None, None), &|_, _, _| {})
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            e.contains("--spline-window-px") && e.contains(want),
+            "{w}: {e}"
+        );
+    }
+}
+
+/// A spline window larger than the PSF window gives the spline model that window (centred origin) and
+/// leaves the Gaussian pipeline's PSFs alone.
+#[test]
+fn spline_window_is_independent_of_the_psf_window() {
+    let s = stack(12, 12, 250.0, 33);
+    let z = ZAxis::Uniform {
+        start_nm: Z0,
+        step_nm: 250.0,
+    };
+    let p = CalibrateParams {
+        psf_window_px: Some(41),
+        spline_window_px: Some(61),
+        ..CalibrateParams::default()
+    };
+    let prof = calibrate(
+        &Setup::demo(),
+        &frames(&s),
+        &z,
+        &p,
+        (None, None),
+        &|_, _, _| {},
+    )
+    .expect("calibrate");
+    assert_eq!(prof.psf_focus[0].dim(), (41, 41));
+    let sp = prof.spline.as_ref().expect("spline");
+    assert_eq!(sp.psf[0].window_px(), (61, 61));
+    assert_eq!(sp.psf[1].origin_px(), (30.5, 30.5));
 }
 
 /// Issue 4: reported uncertainties are calibrated (error / uncertainty has a standard deviation of 0.8–1.25

@@ -44,6 +44,10 @@ pub struct CalibrateArgs {
     /// PSF window side (px, odd). Default: from the model PSF's extent.
     #[arg(long)]
     pub psf_window_px: Option<usize>,
+    /// Window side (px, odd, ≥ the PSF window) of the spline PSF of `--method spline-mle`. Default: the PSF
+    /// window; e.g. 95 captures more of the cubic PSF's tails (better MLE precision, larger profile).
+    #[arg(long)]
+    pub spline_window_px: Option<usize>,
     /// Fit window side on deconvolved images (px, odd).
     #[arg(long, default_value_t = 11)]
     pub fit_window_px: usize,
@@ -184,6 +188,7 @@ pub fn run(a: CalibrateArgs) -> Result<Profile> {
     let params = CalibrateParams {
         nsr: a.nsr,
         psf_window_px: a.psf_window_px,
+        spline_window_px: a.spline_window_px,
         fit_window_px: a.fit_window_px,
         sections: a.sections,
         ..CalibrateParams::default()

@@ -80,6 +80,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         json: false,
         nsr: 0.02,
         psf_window_px: None,
+        spline_window_px: None,
         fit_window_px: 11,
         sections: (3, 3),
     })?;
