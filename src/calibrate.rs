@@ -510,21 +510,23 @@ pub fn calibrate(
     let z_nom = 0.5 * (tp[0] + tp[1]);
     let k_f = nearest_index(&z, z_nom);
 
-    // PSF stacks.
-    let mut psf_stacks: Vec<Vec<Array2<f32>>> = Vec::new();
-    for c in 0..2 {
-        let stack: Vec<Array2<f32>> = (0..np)
+    // PSF stacks: channel c's beads averaged at every plane in `w × w` windows with origin `o`.
+    let stack_of = |c: usize, w: usize, o: (f64, f64)| -> Vec<Array2<f32>> {
+        (0..np)
             .into_par_iter()
             .map(|k| {
                 let pos: Vec<(f64, f64)> = fc[c]
                     .iter()
                     .filter_map(|f| f[k].map(|b| (b.x, b.y)))
                     .collect();
-                average_psf(&chans[c][k], &pos, window, origin)
-                    .unwrap_or_else(|| Array2::<f32>::from_elem((window, window), f32::NAN))
+                average_psf(&chans[c][k], &pos, w, o)
+                    .unwrap_or_else(|| Array2::<f32>::from_elem((w, w), f32::NAN))
             })
-            .collect();
-        psf_stacks.push(stack);
+            .collect()
+    };
+    let mut psf_stacks: PsfStacks = Vec::new();
+    for c in 0..2 {
+        psf_stacks.push(stack_of(c, window, origin));
         progress(Stage::PsfStacks, c + 1, 2);
     }
 
@@ -553,23 +555,7 @@ pub fn calibrate(
         // Stacks of a larger window for the spline only, if asked for.
         let wide: Option<(PsfStacks, (f64, f64))> = (spline_window > window).then(|| {
             let o = (spline_window as f64 / 2.0, spline_window as f64 / 2.0);
-            let st = (0..2)
-                .map(|c| {
-                    (0..np)
-                        .into_par_iter()
-                        .map(|k| {
-                            let pos: Vec<(f64, f64)> = fc[c]
-                                .iter()
-                                .filter_map(|f| f[k].map(|b| (b.x, b.y)))
-                                .collect();
-                            average_psf(&chans[c][k], &pos, spline_window, o).unwrap_or_else(|| {
-                                Array2::<f32>::from_elem((spline_window, spline_window), f32::NAN)
-                            })
-                        })
-                        .collect()
-                })
-                .collect();
-            (st, o)
+            ((0..2).map(|c| stack_of(c, spline_window, o)).collect(), o)
         });
         let (stacks, so) = match &wide {
             Some((st, o)) => (st, *o),
