@@ -521,10 +521,14 @@ impl Localizer {
             )?,
         ];
         let det_nsr = params.detect_nsr.unwrap_or(profile.psf.nsr);
-        let det_kernel = [
-            NoiseKernel::new(&profile.psf_focus[0], profile.psf.origin_px[0], det_nsr)?,
-            NoiseKernel::new(&profile.psf_focus[1], profile.psf.origin_px[1], det_nsr)?,
-        ];
+        let det_kernel = if det_nsr == profile.psf.nsr {
+            noise_kernel.clone()
+        } else {
+            [
+                NoiseKernel::new(&profile.psf_focus[0], profile.psf.origin_px[0], det_nsr)?,
+                NoiseKernel::new(&profile.psf_focus[1], profile.psf.origin_px[1], det_nsr)?,
+            ]
+        };
         let ghost_envelope = [
             GhostEnvelope::new(
                 profile.psf_stacks.first().map_or(&[][..], |v| &v[..]),
