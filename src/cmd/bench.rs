@@ -86,17 +86,17 @@ pub fn run(c: BenchCommand) -> Result<()> {
 }
 
 fn fit(a: FitBench) -> Result<()> {
-    use ckm::fit::{EllipticalGaussian, FitOptions, Fitter};
+    use ckm::fit::{EllipticalGaussian, FitOptions, FitPrecision, Fitter};
     if a.count == 0 || a.repeats == 0 {
         anyhow::bail!("--count and --repeats must be ≥ 1");
     }
     let model = EllipticalGaussian::new(a.theta_rad)?;
-    let opts = FitOptions::default();
     println!(
         "elliptical Gaussian, θ = {} rad, least squares, sandwich errors, {} windows per size, best of {}",
         a.theta_rad, a.count, a.repeats
     );
-    println!("window  path      fits/s (wall)  fits/s (thread CPU)  mean iter  x error std (px)  max |Δx| vs portable");
+    println!("paths: f64 = double-precision kernel (reference); portable / avx2 = the default single-precision kernel");
+    println!("window  path      fits/s (wall)  fits/s (thread CPU)  mean iter  x error std (px)  max |Δx| vs f64 (px)");
     for &size in &a.window_px {
         if size < 3 {
             anyhow::bail!("--window-px must be ≥ 3, got {size}");
@@ -104,13 +104,25 @@ fn fit(a: FitBench) -> Result<()> {
         let (rois, truth) = ckm::fit::benchmark_windows(&model, size, a.count, size as u64);
         let n = size * size;
         let mut reference: Vec<f64> = Vec::new();
-        let paths: &[(&str, bool)] = if ckm::fit::simd_available() {
-            &[("portable", false), ("avx2", true)]
+        let simd = ckm::fit::simd_available();
+        let paths: &[(&str, bool, FitPrecision)] = if simd {
+            &[
+                ("f64", true, FitPrecision::Double),
+                ("portable", false, FitPrecision::Auto),
+                ("avx2", true, FitPrecision::Auto),
+            ]
         } else {
-            &[("portable", false)]
+            &[
+                ("f64", false, FitPrecision::Double),
+                ("portable", false, FitPrecision::Auto),
+            ]
         };
-        for &(name, simd) in paths {
+        for &(name, simd, precision) in paths {
             ckm::fit::set_simd_enabled(simd);
+            let opts = FitOptions {
+                precision,
+                ..FitOptions::default()
+            };
             let mut f = Fitter::new(model, opts)?;
             let (mut best_wall, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
             let mut xs = Vec::with_capacity(a.count);

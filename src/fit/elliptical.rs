@@ -18,8 +18,8 @@
 //! only `width + height` exponentials instead of `width·height` (for sides up to 64 px).
 
 use super::{
-    constrain_gaussian, fastmath, planes, separable_exps, FitError, FitModel, Objective, PixelGrid,
-    SpotMoments, SEPARABLE_MAX,
+    constrain_gaussian, fastmath, planes, separable_exps, single, FitError, FitModel, FitOptions,
+    FitResult, Objective, PixelGrid, SingleScratch, SpotMoments, SEPARABLE_MAX,
 };
 
 /// Elliptical Gaussian spot with fixed orientation `theta_rad`; parameters
@@ -64,6 +64,34 @@ impl EllipticalGaussian {
     /// The fixed orientation (radians).
     pub fn theta_rad(&self) -> f64 {
         self.theta_rad
+    }
+
+    /// The initial guess of [`FitModel::initial_guess`] from the window's moments: centroid,
+    /// `σx·σy` from the signal mass, their ratio from the second moments along u and v.
+    #[inline(always)]
+    pub(crate) fn guess_from_moments(
+        &self,
+        m: &SpotMoments,
+        width: usize,
+        height: usize,
+    ) -> [f64; 6] {
+        let (s, c) = (self.sin, self.cos);
+        let muu = c * c * m.mxx + 2.0 * c * s * m.mxy + s * s * m.myy;
+        let mvv = s * s * m.mxx - 2.0 * c * s * m.mxy + c * c * m.myy;
+        let ratio = (muu / mvv).sqrt();
+        let ratio = if ratio.is_finite() {
+            ratio.clamp(0.5, 2.0)
+        } else {
+            1.0
+        };
+        let sg = m.sigma_from_mass(width, height);
+        let q = ratio.sqrt();
+        [m.x, m.y, sg * q, sg / q, m.amplitude, m.background]
+    }
+
+    /// `(sin θ, cos θ)`.
+    pub(crate) fn sin_cos(&self) -> (f64, f64) {
+        (self.sin, self.cos)
     }
 
     /// Total signal `2π·A·σx·σy` of the (continuous) Gaussian, in intensity units.
@@ -148,19 +176,7 @@ impl FitModel<6> for EllipticalGaussian {
     /// Centroid of the background-subtracted window; background = mean of the border pixels; amplitude =
     /// peak − background; `σx·σy` from the signal mass, their ratio from the second moments along u and v.
     fn initial_guess(&self, window: &[f32], width: usize, height: usize) -> [f64; 6] {
-        let m = SpotMoments::of(window, width, height);
-        let (s, c) = (self.sin, self.cos);
-        let muu = c * c * m.mxx + 2.0 * c * s * m.mxy + s * s * m.myy;
-        let mvv = s * s * m.mxx - 2.0 * c * s * m.mxy + c * c * m.myy;
-        let ratio = (muu / mvv).sqrt();
-        let ratio = if ratio.is_finite() {
-            ratio.clamp(0.5, 2.0)
-        } else {
-            1.0
-        };
-        let sg = m.sigma_from_mass(width, height);
-        let q = ratio.sqrt();
-        [m.x, m.y, sg * q, sg / q, m.amplitude, m.background]
+        self.guess_from_moments(&SpotMoments::of(window, width, height), width, height)
     }
 
     /// `sigma_x, sigma_y ∈ [0.3, 2·max(w, h)]` px, `amplitude ≥ 1e-10`, MLE: `background ≥ 1e-3`.
@@ -173,6 +189,20 @@ impl FitModel<6> for EllipticalGaussian {
 
     fn position(&self, p: &[f64; 6]) -> (f64, f64) {
         (p[0], p[1])
+    }
+
+    /// Least squares in single precision (`src/fit/single.rs`) unless `opts` ask for `f64`.
+    #[inline(always)]
+    fn fit_single_precision(
+        &self,
+        opts: &FitOptions,
+        scratch: &mut SingleScratch,
+        window: &[f32],
+        width: usize,
+        height: usize,
+        init: Option<&[f64; 6]>,
+    ) -> Option<FitResult<6>> {
+        single::fit_elliptical(self, opts, scratch, window, width, height, init)
     }
 }
 

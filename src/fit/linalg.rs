@@ -10,69 +10,68 @@ const PIVOT_RTOL: f64 = 1e-13;
 
 /// Lower-triangular Cholesky factor `L` with `A = L·Lᵀ`, or `None` if `A` is not (numerically) positive
 /// definite. Only the lower triangle of `a` is read.
-#[inline]
+#[inline(always)]
 pub(crate) fn cholesky<const N: usize>(a: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
     let mut l = [[0.0; N]; N];
-    for i in 0..N {
-        for j in 0..=i {
-            let mut s = a[i][j];
-            for k in 0..j {
-                s -= l[i][k] * l[j][k];
-            }
-            if i == j {
-                if !(s.is_finite() && s > PIVOT_RTOL * a[i][i].abs()) {
-                    return None;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
-        }
-    }
-    Some(l)
+    cholesky_damped(a, 0.0, &mut l).then_some(l)
 }
 
 /// Cholesky factor of `A + λ·diag(A)` (Marquardt damping) into `l`; false if that matrix is not
 /// (numerically) positive definite. Only the lower triangle of `a` is read.
-#[inline]
+///
+/// Column by column, each column scaled by the reciprocal of its pivot: one division per column instead
+/// of one per entry (divisions are the long-latency part of a 6×6 factorisation).
+#[inline(always)]
 pub(crate) fn cholesky_damped<const N: usize>(
     a: &[[f64; N]; N],
     lambda: f64,
     l: &mut [[f64; N]; N],
 ) -> bool {
-    for i in 0..N {
-        for j in 0..=i {
-            let mut s = if i == j {
-                a[i][i] * (1.0 + lambda)
-            } else {
-                a[i][j]
-            };
+    for j in 0..N {
+        let mut d = a[j][j] * (1.0 + lambda);
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if !(d.is_finite() && d > PIVOT_RTOL * a[j][j].abs()) {
+            return false;
+        }
+        let ljj = d.sqrt();
+        l[j][j] = ljj;
+        let r = 1.0 / ljj;
+        for i in j + 1..N {
+            let mut s = a[i][j];
             for k in 0..j {
                 s -= l[i][k] * l[j][k];
             }
-            if i == j {
-                if !(s.is_finite() && s > PIVOT_RTOL * a[i][i].abs()) {
-                    return false;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
+            l[i][j] = s * r;
+        }
+        for i in 0..j {
+            l[i][j] = 0.0;
         }
     }
     true
 }
 
-/// Solve `L·Lᵀ·x = b` given the Cholesky factor `L`.
-#[inline]
-pub(crate) fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], b: &[f64; N]) -> [f64; N] {
+/// Reciprocals of the diagonal of a Cholesky factor.
+#[inline(always)]
+fn recip_diag<const N: usize>(l: &[[f64; N]; N]) -> [f64; N] {
+    let mut r = [0.0; N];
+    for i in 0..N {
+        r[i] = 1.0 / l[i][i];
+    }
+    r
+}
+
+/// Solve `L·Lᵀ·x = b` given `L` and the reciprocals `rd` of its diagonal.
+#[inline(always)]
+fn solve_recip<const N: usize>(l: &[[f64; N]; N], rd: &[f64; N], b: &[f64; N]) -> [f64; N] {
     let mut y = [0.0; N];
     for i in 0..N {
         let mut s = b[i];
         for k in 0..i {
             s -= l[i][k] * y[k];
         }
-        y[i] = s / l[i][i];
+        y[i] = s * rd[i];
     }
     let mut x = [0.0; N];
     for i in (0..N).rev() {
@@ -80,9 +79,15 @@ pub(crate) fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], b: &[f64; N]) ->
         for k in i + 1..N {
             s -= l[k][i] * x[k];
         }
-        x[i] = s / l[i][i];
+        x[i] = s * rd[i];
     }
     x
+}
+
+/// Solve `L·Lᵀ·x = b` given the Cholesky factor `L`.
+#[inline(always)]
+pub(crate) fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], b: &[f64; N]) -> [f64; N] {
+    solve_recip(l, &recip_diag(l), b)
 }
 
 /// Diagonal of `A⁻¹` for a symmetric positive-definite `A`, or `None` if `A` is singular.
@@ -106,13 +111,15 @@ pub(crate) fn inverse_diagonal<const N: usize>(a: &[[f64; N]; N]) -> Option<[f64
 
 /// Full inverse of a symmetric positive-definite `A` (column by column from the Cholesky factor), or
 /// `None` if `A` is singular.
+#[inline(always)]
 pub(crate) fn inverse<const N: usize>(a: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
     let l = cholesky(a)?;
+    let rd = recip_diag(&l);
     let mut inv = [[0.0; N]; N];
     for j in 0..N {
         let mut e = [0.0; N];
         e[j] = 1.0;
-        let col = cholesky_solve(&l, &e);
+        let col = solve_recip(&l, &rd, &e);
         for i in 0..N {
             inv[i][j] = col[i];
         }

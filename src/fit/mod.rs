@@ -62,10 +62,16 @@
 //! the Jacobian stored as one zero-padded plane per parameter) sized on the first window and reused. The
 //! models evaluate a whole window at once ([`FitModel::evaluate_window`]) with an inlinable `exp` (and,
 //! for MLE, `ln`) so the per-pixel loops vectorise, and use row/column separability when θ = 0. `H` and
-//! `g` are dot products of the Jacobian planes. [`fit_batch`] runs many square ROIs in parallel with one
-//! fitter per rayon worker. Per evaluation of a 9×9 window the cost is about half the model kernel
-//! (exponential and derivatives) and half the 28 dot products; a fit takes ~3.6 evaluations, and the
-//! sandwich errors cost about one more. Measured rates: `benches/fit.rs`.
+//! `g` are dot products of the Jacobian planes, computed only at accepted points (a rejected trial
+//! costs one model evaluation). [`fit_batch`] runs many square ROIs in parallel with one fitter per
+//! rayon worker.
+//!
+//! The least-squares fit of [`EllipticalGaussian`] — the localisation pipeline's fit — runs a
+//! hand-written single-precision kernel (`single.rs`, [`FitPrecision::Auto`]): `f32` planes (eight
+//! pixels per AVX2 instruction), an `f32` exponential, no stored background column, and the initial
+//! moments vectorised; the LM iteration stays in `f64`. Its fits agree with the `f64` path to
+//! < 0.01 standard errors (tests) and it is ≈ 2.5× faster (≈ 3 × 10⁵ fits/s per thread on 9×9
+//! windows, `ckm bench fit`). Measured rates: `benches/fit.rs`, BENCHMARKS.md.
 //!
 //! ```
 //! use ckm::fit::{EllipticalGaussian, FitModel, FitOptions, FitStatus, Fitter};
@@ -94,10 +100,12 @@ mod fastmath;
 mod linalg;
 #[cfg(target_arch = "x86_64")]
 mod simd;
+mod single;
 mod symmetric;
 
 pub use elliptical::EllipticalGaussian;
 pub use elliptical_free::EllipticalGaussianFreeTheta;
+pub use single::SingleScratch;
 pub use symmetric::SymmetricGaussian;
 
 use rayon::prelude::*;
@@ -183,7 +191,30 @@ pub struct FitOptions {
     /// How least-squares standard errors are estimated; default [`LsErrorModel::Sandwich`]. Ignored for
     /// [`Objective::PoissonMle`] (which reports the Fisher-information CRLB).
     pub ls_errors: LsErrorModel,
+    /// Floating-point precision of the model kernel; default [`FitPrecision::Auto`].
+    pub precision: FitPrecision,
 }
+
+/// Arithmetic of the per-pixel model kernel and the sums over the window.
+///
+/// The LM iteration itself (damping, the linear solves, the convergence tests) is always in `f64`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitPrecision {
+    /// Single precision (8 lanes per AVX2 instruction) where the model has such a kernel
+    /// ([`EllipticalGaussian`] with least squares), the tolerance is at least
+    /// [`SINGLE_PRECISION_MIN_TOLERANCE`] and the window's values are below 1e15 in magnitude; `f64`
+    /// otherwise. The default: the fitted parameters differ from the `f64` path by < 1e-4 of their
+    /// standard error (tests), far below any statistical effect.
+    #[default]
+    Auto,
+    /// Always `f64` (reference path, e.g. for tolerances below 1e-6).
+    Double,
+}
+
+/// Smallest relative tolerance [`FitPrecision::Auto`] runs in single precision: objective sums in `f32`
+/// carry relative rounding errors of ≈ 1e-7, so tighter tolerances need `f64`.
+pub const SINGLE_PRECISION_MIN_TOLERANCE: f64 = 1e-6;
 
 /// Noise model behind the standard errors of a least-squares fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -210,6 +241,7 @@ impl Default for FitOptions {
             tolerance: 1e-6,
             lambda_init: 1e-3,
             ls_errors: LsErrorModel::Sandwich,
+            precision: FitPrecision::Auto,
         }
     }
 }
@@ -585,6 +617,23 @@ pub trait FitModel<const N: usize>: Sync {
 
     /// Emitter position `(x, y)` in px within the window.
     fn position(&self, params: &[f64; N]) -> (f64, f64);
+
+    /// The whole fit with this model's single-precision kernel, if it has one and `opts` allow it (see
+    /// [`FitPrecision`]); `None` makes [`Fitter`] run the double-precision path. Called with a window
+    /// already checked (length `width·height > N`, finite values). The default has no such kernel.
+    #[inline(always)]
+    fn fit_single_precision(
+        &self,
+        opts: &FitOptions,
+        scratch: &mut SingleScratch,
+        window: &[f32],
+        width: usize,
+        height: usize,
+        init: Option<&[f64; N]>,
+    ) -> Option<FitResult<N>> {
+        let _ = (opts, scratch, window, width, height, init);
+        None
+    }
 }
 
 /// Reusable buffers of a [`Fitter`]: pixel grid, data, model values, weights, residuals, the Jacobian
@@ -599,6 +648,8 @@ pub struct FitScratch {
     resid: Vec<f64>,
     jac: Vec<f64>,
     aux: Vec<f64>,
+    /// Buffers of the single-precision kernels.
+    single: SingleScratch,
 }
 
 impl FitScratch {
@@ -628,13 +679,13 @@ impl FitScratch {
 
 /// Objective, gradient and Gauss–Newton/Fisher Hessian at one parameter vector.
 #[derive(Debug, Clone, Copy)]
-struct Eval<const N: usize> {
+pub(crate) struct Eval<const N: usize> {
     /// χ² (LS) or deviance (MLE).
-    obj: f64,
+    pub(crate) obj: f64,
     /// Gradient `J̃ᵀr̃` (half the gradient of the objective).
-    g: [f64; N],
+    pub(crate) g: [f64; N],
     /// `J̃ᵀJ̃`.
-    h: [[f64; N]; N],
+    pub(crate) h: [[f64; N]; N],
 }
 
 impl<const N: usize> Eval<N> {
@@ -681,88 +732,120 @@ fn hessian_row<const N: usize>(
     }
 }
 
-/// Evaluate the model at `p` into `out` (objective, gradient, Hessian); false if the objective is not
-/// finite (or, for MLE, some `μ ≤ 0`). `const_term = Σ_{d>0} (d ln d − d)` turns the MLE sum into the
-/// deviance. Leaves `s.jac` (weighted for MLE) and `s.resid` at `p` for the standard errors.
-#[inline(always)]
-fn evaluate<M: FitModel<N>, const N: usize>(
-    model: &M,
-    s: &mut FitScratch,
+/// Model evaluation and buffers behind the LM iteration ([`lm_loop`]): the double-precision path of any
+/// [`FitModel`] ([`F64Backend`]) or a model's single-precision kernel ([`single`]).
+pub(crate) trait Backend<const N: usize> {
+    /// Model values, residuals and Jacobian at `p` into the backend's buffers; the objective (χ² or
+    /// deviance), or `None` if it is not finite (or, for MLE, some `μ ≤ 0`).
+    fn evaluate(&mut self, p: &[f64; N]) -> Option<f64>;
+    /// `g = J̃ᵀr̃` and `H = J̃ᵀJ̃` of the last [`Backend::evaluate`] into `out` (not `out.obj`); false if
+    /// not finite.
+    fn normal_equations(&mut self, out: &mut Eval<N>) -> bool;
+    /// HC2 sandwich standard errors from the buffers of the last evaluation (which must be at the
+    /// result) and `h = JᵀJ` there.
+    fn sandwich_std_errors(&mut self, h: &[[f64; N]; N]) -> Option<[f64; N]>;
+}
+
+/// The double-precision backend of any [`FitModel`]: Jacobian planes in [`FitScratch`]. `const_term =
+/// Σ_{d>0} (d ln d − d)` turns the MLE sum into the deviance.
+struct F64Backend<'a, M> {
+    model: &'a M,
+    s: &'a mut FitScratch,
     objective: Objective,
     const_term: f64,
-    p: &[f64; N],
-    out: &mut Eval<N>,
-) -> bool {
-    let n = s.grid.len();
-    let stride = s.grid.stride();
-    model.evaluate_window(p, &s.grid, &mut s.values, &mut s.jac);
-    for plane in s.jac.chunks_exact_mut(stride) {
-        plane[n..].fill(0.0);
-    }
-    let obj = match objective {
-        Objective::LeastSquares => {
-            for ((r, &mu), &d) in s.resid[..n]
-                .iter_mut()
-                .zip(&s.values[..n])
-                .zip(&s.data[..n])
-            {
-                *r = mu - d;
-            }
-            dot(&s.resid, &s.resid)
+}
+
+impl<M: FitModel<N>, const N: usize> Backend<N> for F64Backend<'_, M> {
+    /// Leaves `s.jac` (weighted for MLE) and `s.resid` at `p`.
+    #[inline(always)]
+    fn evaluate(&mut self, p: &[f64; N]) -> Option<f64> {
+        let s = &mut *self.s;
+        let n = s.grid.len();
+        let stride = s.grid.stride();
+        self.model
+            .evaluate_window(p, &s.grid, &mut s.values, &mut s.jac);
+        for plane in s.jac.chunks_exact_mut(stride) {
+            plane[n..].fill(0.0);
         }
-        Objective::PoissonMle => {
-            // Over the padded length with μ = 1, d = 0 in the padding (corrected below), so the loops
-            // have no remainder and vectorise, with the inlined ln.
-            s.values[n..].fill(1.0);
-            const L: usize = 4;
-            let vc = s.values.as_chunks::<L>().0;
-            let dc = &s.data.as_chunks::<L>().0[..vc.len()];
-            // Separate simple loops: each vectorises on its own, a fused one does not.
-            let (mut bad, mut sum_mu) = ([0.0f64; L], [0.0f64; L]);
-            for v in vc {
-                for t in 0..L {
-                    sum_mu[t] += v[t];
-                    bad[t] += if v[t] > 0.0 { 0.0 } else { 1.0 };
+        let obj = match self.objective {
+            Objective::LeastSquares => {
+                for ((r, &mu), &d) in s.resid[..n]
+                    .iter_mut()
+                    .zip(&s.values[..n])
+                    .zip(&s.data[..n])
+                {
+                    *r = mu - d;
                 }
+                dot(&s.resid, &s.resid)
             }
-            if bad.iter().sum::<f64>() > 0.0 {
-                return false;
-            }
-            let mut sum_dlnmu = [0.0f64; L];
-            for (v, d) in vc.iter().zip(dc) {
-                for t in 0..L {
-                    sum_dlnmu[t] += d[t] * fastmath::ln(v[t]);
+            Objective::PoissonMle => {
+                // Over the padded length with μ = 1, d = 0 in the padding (corrected below), so the loops
+                // have no remainder and vectorise, with the inlined ln.
+                s.values[n..].fill(1.0);
+                const L: usize = 4;
+                let vc = s.values.as_chunks::<L>().0;
+                let dc = &s.data.as_chunks::<L>().0[..vc.len()];
+                // Separate simple loops: each vectorises on its own, a fused one does not.
+                let (mut bad, mut sum_mu) = ([0.0f64; L], [0.0f64; L]);
+                for v in vc {
+                    for t in 0..L {
+                        sum_mu[t] += v[t];
+                        bad[t] += if v[t] > 0.0 { 0.0 } else { 1.0 };
+                    }
                 }
-            }
-            for (((w, r), &mu), &d) in s
-                .weight
-                .iter_mut()
-                .zip(s.resid.iter_mut())
-                .zip(&s.values)
-                .zip(&s.data)
-            {
-                let wi = 1.0 / mu.sqrt();
-                *w = wi;
-                *r = (mu - d) * wi;
-            }
-            s.resid[n..].fill(0.0);
-            for plane in s.jac.chunks_exact_mut(stride) {
-                for (j, &w) in plane.iter_mut().zip(&s.weight) {
-                    *j *= w;
+                if bad.iter().sum::<f64>() > 0.0 {
+                    return None;
                 }
+                let mut sum_dlnmu = [0.0f64; L];
+                for (v, d) in vc.iter().zip(dc) {
+                    for t in 0..L {
+                        sum_dlnmu[t] += d[t] * fastmath::ln(v[t]);
+                    }
+                }
+                for (((w, r), &mu), &d) in s
+                    .weight
+                    .iter_mut()
+                    .zip(s.resid.iter_mut())
+                    .zip(&s.values)
+                    .zip(&s.data)
+                {
+                    let wi = 1.0 / mu.sqrt();
+                    *w = wi;
+                    *r = (mu - d) * wi;
+                }
+                s.resid[n..].fill(0.0);
+                for plane in s.jac.chunks_exact_mut(stride) {
+                    for (j, &w) in plane.iter_mut().zip(&s.weight) {
+                        *j *= w;
+                    }
+                }
+                let sum_mu: f64 = sum_mu.iter().sum::<f64>() - (stride - n) as f64;
+                2.0 * (sum_mu - sum_dlnmu.iter().sum::<f64>() + self.const_term)
             }
-            let sum_mu: f64 = sum_mu.iter().sum::<f64>() - (stride - n) as f64;
-            2.0 * (sum_mu - sum_dlnmu.iter().sum::<f64>() + const_term)
+        };
+        obj.is_finite().then_some(obj)
+    }
+
+    #[inline(always)]
+    fn normal_equations(&mut self, out: &mut Eval<N>) -> bool {
+        let stride = self.s.grid.stride();
+        for k in 0..N {
+            hessian_row(
+                &self.s.jac,
+                &self.s.resid,
+                stride,
+                k,
+                &mut out.g,
+                &mut out.h,
+            );
         }
-    };
-    if !obj.is_finite() {
-        return false;
+        out.g.iter().all(|v| v.is_finite()) && out.h.iter().flatten().all(|v| v.is_finite())
     }
-    for k in 0..N {
-        hessian_row(&s.jac, &s.resid, stride, k, &mut out.g, &mut out.h);
+
+    #[inline(always)]
+    fn sandwich_std_errors(&mut self, h: &[[f64; N]; N]) -> Option<[f64; N]> {
+        sandwich_std_errors(self.s, h)
     }
-    out.obj = obj;
-    out.g.iter().all(|v| v.is_finite()) && out.h.iter().flatten().all(|v| v.is_finite())
 }
 
 /// Sandwich (HC2) standard errors of a least-squares fit from the scratch buffers at the result: `h` is
@@ -781,10 +864,23 @@ fn sandwich_std_errors<const N: usize>(s: &mut FitScratch, h: &[[f64; N]; N]) ->
     let js: [&[f64]; N] = std::array::from_fn(|k| &jac[k * stride..k * stride + n]);
     let resid = &s.resid[..n];
     let mut outs = planes::<N>(&mut s.aux, stride, n);
+    // Explicit loops: `array::from_fn` closures are not always inlined here, which made this loop
+    // scalar function calls (measured 2× slower).
     for i in 0..n {
-        let j: [f64; N] = std::array::from_fn(|k| js[k][i]);
-        let t: [f64; N] = std::array::from_fn(|k| (0..N).map(|m| inv[k][m] * j[m]).sum());
-        let lev: f64 = (0..N).map(|k| j[k] * t[k]).sum();
+        let mut j = [0.0; N];
+        for k in 0..N {
+            j[k] = js[k][i];
+        }
+        let mut t = [0.0; N];
+        let mut lev = 0.0;
+        for k in 0..N {
+            let mut v = 0.0;
+            for m in 0..N {
+                v += inv[k][m] * j[m];
+            }
+            t[k] = v;
+            lev += j[k] * v;
+        }
         let w = resid[i] * resid[i] / (1.0 - lev).max(1e-9);
         for k in 0..N {
             outs[k][i] = w * t[k] * t[k];
@@ -893,8 +989,17 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
         if !window.iter().all(|v| v.is_finite()) {
             return FitResult::invalid();
         }
+        if let Some(r) = self.model.fit_single_precision(
+            &self.opts,
+            &mut self.scratch.single,
+            window,
+            width,
+            height,
+            init,
+        ) {
+            return r;
+        }
         let objective = self.opts.objective;
-        let tol = self.opts.tolerance;
         let model = &self.model;
         let s = &mut self.scratch;
         s.prepare(width, height, N);
@@ -916,138 +1021,188 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
                 }
             }
         }
-
-        let mut p = match init {
-            Some(p0) => *p0,
-            None => model.initial_guess(window, width, height),
+        let guess = || model.initial_guess(window, width, height);
+        let Some(p) = start_point(model, init, guess, width, height, objective) else {
+            return FitResult::invalid();
         };
-        if !p.iter().all(|v| v.is_finite()) {
-            return FitResult::invalid();
-        }
-        model.constrain(&mut p, width, height, objective);
-        // Two evaluation slots: `evals[cur]` is at `p`, the other receives trials (no copies).
-        let mut evals = [Eval::<N>::ZERO; 2];
-        let mut cur = 0;
-        if !evaluate(model, s, objective, const_term, &p, &mut evals[0]) {
-            return FitResult::invalid();
-        }
-        // True while the scratch buffers (Jacobian, residuals) hold the evaluation at `p`.
-        let mut scratch_at_p = true;
+        let mut backend = F64Backend {
+            model,
+            s,
+            objective,
+            const_term,
+        };
+        lm_loop(model, &self.opts, &mut backend, p, width, height, n)
+    }
+}
 
-        let runaway = width.max(height) as f64;
-        let mut lambda = self.opts.lambda_init;
-        let mut status = FitStatus::MaxIterations;
-        let mut iterations = 0;
-        let mut chol = [[0.0; N]; N];
-        while iterations < self.opts.max_iterations {
-            iterations += 1;
-            let (lo, hi) = evals.split_at_mut(1);
-            let (at_p, trial_eval) = if cur == 0 {
-                (&lo[0], &mut hi[0])
-            } else {
-                (&hi[0], &mut lo[0])
-            };
-            if !linalg::cholesky_damped(&at_p.h, lambda, &mut chol) {
-                status = FitStatus::Singular;
-                break;
+/// The constrained starting point of a fit: `init` or `guess()`; `None` if not finite.
+#[inline(always)]
+pub(crate) fn start_point<M: FitModel<N>, const N: usize>(
+    model: &M,
+    init: Option<&[f64; N]>,
+    guess: impl FnOnce() -> [f64; N],
+    width: usize,
+    height: usize,
+    objective: Objective,
+) -> Option<[f64; N]> {
+    let mut p = match init {
+        Some(p0) => *p0,
+        None => guess(),
+    };
+    if !p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    model.constrain(&mut p, width, height, objective);
+    Some(p)
+}
+
+/// The Levenberg–Marquardt iteration (module docs) from the constrained start `p` on a `width × height`
+/// window of `n` pixels whose data the backend holds; standard errors and status as documented on
+/// [`Fitter::fit`]. `g` and `H` are computed only at accepted points.
+#[inline(always)]
+pub(crate) fn lm_loop<M: FitModel<N>, B: Backend<N>, const N: usize>(
+    model: &M,
+    opts: &FitOptions,
+    backend: &mut B,
+    mut p: [f64; N],
+    width: usize,
+    height: usize,
+    n: usize,
+) -> FitResult<N> {
+    let objective = opts.objective;
+    let tol = opts.tolerance;
+    // Two evaluation slots: `evals[cur]` is at `p`, the other receives trials (no copies).
+    let mut evals = [Eval::<N>::ZERO; 2];
+    let mut cur = 0;
+    match backend.evaluate(&p) {
+        Some(obj) => evals[0].obj = obj,
+        None => return FitResult::invalid(),
+    }
+    if !backend.normal_equations(&mut evals[0]) {
+        return FitResult::invalid();
+    }
+    // True while the backend's buffers (Jacobian, residuals) hold the evaluation at `p`.
+    let mut scratch_at_p = true;
+
+    let runaway = width.max(height) as f64;
+    let mut lambda = opts.lambda_init;
+    let mut status = FitStatus::MaxIterations;
+    let mut iterations = 0;
+    let mut chol = [[0.0; N]; N];
+    while iterations < opts.max_iterations {
+        iterations += 1;
+        let (lo, hi) = evals.split_at_mut(1);
+        let (at_p, trial_eval) = if cur == 0 {
+            (&lo[0], &mut hi[0])
+        } else {
+            (&hi[0], &mut lo[0])
+        };
+        if !linalg::cholesky_damped(&at_p.h, lambda, &mut chol) {
+            status = FitStatus::Singular;
+            break;
+        }
+        let delta = linalg::cholesky_solve(&chol, &at_p.g.map(|v| -v));
+        let mut trial = p;
+        for (t, d) in trial.iter_mut().zip(&delta) {
+            *t += d;
+        }
+        model.constrain(&mut trial, width, height, objective);
+        if !trial.iter().all(|v| v.is_finite()) {
+            status = FitStatus::Singular;
+            break;
+        }
+        let step: [f64; N] = std::array::from_fn(|k| trial[k] - p[k]);
+        if step
+            .iter()
+            .zip(&p)
+            .all(|(d, q)| d.abs() <= tol * (q.abs() + tol))
+        {
+            // Negligible step: p is the minimum to within the tolerance.
+            status = FitStatus::Converged;
+            break;
+        }
+        if lambda <= PREDICT_LAMBDA_MAX {
+            // Decrease predicted by the quadratic model, obj(p + d) ≈ obj + 2gᵀd + dᵀHd (LS: χ² with
+            // g = Jᵀr, H = JᵀJ; MLE: the deviance's Fisher-scoring model). Below the tolerance, the
+            // step is not worth evaluating.
+            let mut pred = 0.0;
+            for k in 0..N {
+                let hd: f64 = (0..N).map(|l| at_p.h[k][l] * step[l]).sum();
+                pred -= step[k] * (2.0 * at_p.g[k] + hd);
             }
-            let delta = linalg::cholesky_solve(&chol, &at_p.g.map(|v| -v));
-            let mut trial = p;
-            for (t, d) in trial.iter_mut().zip(&delta) {
-                *t += d;
-            }
-            model.constrain(&mut trial, width, height, objective);
-            if !trial.iter().all(|v| v.is_finite()) {
-                status = FitStatus::Singular;
-                break;
-            }
-            let step: [f64; N] = std::array::from_fn(|k| trial[k] - p[k]);
-            if step
-                .iter()
-                .zip(&p)
-                .all(|(d, q)| d.abs() <= tol * (q.abs() + tol))
-            {
-                // Negligible step: p is the minimum to within the tolerance.
+            if pred >= 0.0 && pred <= tol * at_p.obj {
                 status = FitStatus::Converged;
                 break;
             }
-            if lambda <= PREDICT_LAMBDA_MAX {
-                // Decrease predicted by the quadratic model, obj(p + d) ≈ obj + 2gᵀd + dᵀHd (LS: χ² with
-                // g = Jᵀr, H = JᵀJ; MLE: the deviance's Fisher-scoring model). Below the tolerance, the
-                // step is not worth evaluating.
-                let mut pred = 0.0;
-                for k in 0..N {
-                    let hd: f64 = (0..N).map(|l| at_p.h[k][l] * step[l]).sum();
-                    pred -= step[k] * (2.0 * at_p.g[k] + hd);
-                }
-                if pred >= 0.0 && pred <= tol * at_p.obj {
-                    status = FitStatus::Converged;
-                    break;
-                }
+        }
+        let trial_obj = backend.evaluate(&trial);
+        scratch_at_p = false;
+        let accepted = match trial_obj {
+            Some(obj) if obj <= at_p.obj => {
+                trial_eval.obj = obj;
+                backend.normal_equations(trial_eval)
             }
-            let ok = evaluate(model, s, objective, const_term, &trial, trial_eval);
-            if ok && trial_eval.obj <= at_p.obj {
-                let small_change = at_p.obj - trial_eval.obj <= tol * trial_eval.obj;
-                p = trial;
-                cur = 1 - cur;
-                scratch_at_p = true;
-                lambda = (lambda * 0.1).max(LAMBDA_MIN);
-                if small_change {
-                    status = FitStatus::Converged;
-                    break;
-                }
-                if outside(model.position(&p), width, height, runaway) {
-                    status = FitStatus::OutOfWindow;
-                    break;
-                }
-            } else {
-                scratch_at_p = false;
-                lambda = (lambda * 10.0).min(LAMBDA_MAX);
-                if ok && trial_eval.obj - at_p.obj <= tol * at_p.obj {
+            _ => false,
+        };
+        if accepted {
+            let small_change = at_p.obj - trial_eval.obj <= tol * trial_eval.obj;
+            p = trial;
+            cur = 1 - cur;
+            scratch_at_p = true;
+            lambda = (lambda * 0.1).max(LAMBDA_MIN);
+            if small_change {
+                status = FitStatus::Converged;
+                break;
+            }
+            if outside(model.position(&p), width, height, runaway) {
+                status = FitStatus::OutOfWindow;
+                break;
+            }
+        } else {
+            lambda = (lambda * 10.0).min(LAMBDA_MAX);
+            if let Some(obj) = trial_obj {
+                if obj > at_p.obj && obj - at_p.obj <= tol * at_p.obj {
                     // The objective is flat to within the tolerance around p.
                     status = FitStatus::Converged;
                     break;
                 }
             }
         }
+    }
 
-        let mut std_errors = [f64::NAN; N];
-        if matches!(status, FitStatus::Converged | FitStatus::MaxIterations) {
-            let errors = match (objective, self.opts.ls_errors) {
-                (Objective::PoissonMle, _) => {
-                    linalg::inverse_diagonal(&evals[cur].h).map(|d| d.map(f64::sqrt))
-                }
-                (Objective::LeastSquares, LsErrorModel::Homoscedastic) => {
-                    let var = evals[cur].obj / (n - N) as f64;
-                    linalg::inverse_diagonal(&evals[cur].h).map(|d| d.map(|v| (v * var).sqrt()))
-                }
-                (Objective::LeastSquares, LsErrorModel::Sandwich) => {
-                    if !scratch_at_p {
-                        // The buffers hold the last (rejected) trial: re-evaluate at the result.
-                        let (lo, hi) = evals.split_at_mut(1);
-                        let other = if cur == 0 { &mut hi[0] } else { &mut lo[0] };
-                        if evaluate(model, s, objective, const_term, &p, other) {
-                            cur = 1 - cur;
-                        }
-                    }
-                    sandwich_std_errors(s, &evals[cur].h)
-                }
-            };
-            match errors {
-                Some(e) => std_errors = e,
-                None => status = FitStatus::Singular,
+    let mut std_errors = [f64::NAN; N];
+    if matches!(status, FitStatus::Converged | FitStatus::MaxIterations) {
+        let h = &evals[cur].h;
+        let errors = match (objective, opts.ls_errors) {
+            (Objective::PoissonMle, _) => linalg::inverse_diagonal(h).map(|d| d.map(f64::sqrt)),
+            (Objective::LeastSquares, LsErrorModel::Homoscedastic) => {
+                let var = evals[cur].obj / (n - N) as f64;
+                linalg::inverse_diagonal(h).map(|d| d.map(|v| (v * var).sqrt()))
             }
+            (Objective::LeastSquares, LsErrorModel::Sandwich) => {
+                // The buffers may hold the last (rejected) trial: re-evaluate at the result (it was
+                // evaluated before, so this succeeds).
+                if scratch_at_p || backend.evaluate(&p).is_some() {
+                    backend.sandwich_std_errors(h)
+                } else {
+                    None
+                }
+            }
+        };
+        match errors {
+            Some(e) => std_errors = e,
+            None => status = FitStatus::Singular,
         }
-        if outside(model.position(&p), width, height, OUT_OF_WINDOW_MARGIN_PX) {
-            status = FitStatus::OutOfWindow;
-        }
-        FitResult {
-            params: p,
-            std_errors,
-            status,
-            chi2: evals[cur].obj,
-            iterations,
-        }
+    }
+    if outside(model.position(&p), width, height, OUT_OF_WINDOW_MARGIN_PX) {
+        status = FitStatus::OutOfWindow;
+    }
+    FitResult {
+        params: p,
+        std_errors,
+        status,
+        chi2: evals[cur].obj,
+        iterations,
     }
 }
 

@@ -1,10 +1,12 @@
 //! Instruction-set dispatch for the fitter's hot loop.
 //!
-//! The default build targets baseline x86-64 (SSE2), which processes two `f64` lanes per instruction. On CPUs
-//! with AVX2 and FMA, [`Fitter::fit`] runs the same code compiled for those features (four lanes): the model
-//! kernel, the `JᵀJ` dot products and the standard errors are inlined into [`fit_avx2`], so the compiler
-//! vectorises them for AVX2. Results are identical up to rounding (no fused multiply–add is introduced: Rust
-//! does not contract `a·b + c`). The feature test is cached by the standard library (one atomic load).
+//! The default build targets baseline x86-64 (SSE2), which processes two `f64` (four `f32`) lanes per
+//! instruction. On CPUs with AVX2 and FMA, [`Fitter::fit`] runs the same code compiled for those features
+//! (four `f64` / eight `f32` lanes): the model kernels, the `JᵀJ` dot products, the standard errors and the
+//! small linear solves are inlined into [`fit_avx2`], so the compiler vectorises them for AVX2. Results
+//! are identical (no fused multiply–add is introduced: Rust does not contract `a·b + c`, and the lane
+//! sums are written with explicit lanes). The feature test is cached by the standard library (one atomic
+//! load).
 //!
 //! This is the only `unsafe` in the crate: calling a `#[target_feature]` function is unsafe because running
 //! AVX2 instructions on a CPU without them is undefined behaviour; the call is guarded by the runtime check.

@@ -402,8 +402,13 @@ fn reported_chi2_and_std_errors_are_consistent() {
                 }
             }
         }
+        // Least squares runs the single-precision kernel (sums of f32 terms, ≈ 1e-7 relative).
+        let (tol_chi2, tol_se) = match objective {
+            Objective::LeastSquares => (1e-6, 1e-4),
+            Objective::PoissonMle => (1e-9, 1e-6),
+        };
         assert!(
-            (r.chi2 - chi2).abs() < 1e-9 * chi2,
+            (r.chi2 - chi2).abs() < tol_chi2 * chi2,
             "{objective:?}: {} vs {chi2}",
             r.chi2
         );
@@ -424,8 +429,9 @@ fn reported_chi2_and_std_errors_are_consistent() {
         for k in 0..6 {
             let want = cov[(k, k)].sqrt();
             assert!(
-                (r.std_errors[k] - want).abs() < 1e-6 * want,
-                "{objective:?} {ls_errors:?} se[{k}]"
+                (r.std_errors[k] - want).abs() < tol_se * want,
+                "{objective:?} {ls_errors:?} se[{k}]: {} vs {want}",
+                r.std_errors[k]
             );
         }
     }
