@@ -303,7 +303,7 @@ fn moments(img: ArrayView2<f32>, lo: f64, hi: f64) -> (f64, f64) {
             .find(|v| v.is_finite())
             .map_or(0.0, f64::from)
     };
-    for &v in img.iter() {
+    let mut add = |v: f32| {
         let v = f64::from(v);
         if v.is_finite() && v >= lo && v <= hi {
             let d = v - shift;
@@ -311,6 +311,33 @@ fn moments(img: ArrayView2<f32>, lo: f64, hi: f64) -> (f64, f64) {
             s += d;
             s2 += d * d;
         }
+    };
+    match img.as_slice() {
+        Some(sl) => {
+            // Branch-free over chunks with per-lane sums, so the loop vectorises (this runs ~10× per
+            // frame and channel inside the sigma clipping).
+            const L: usize = 4;
+            let (chunks, rest) = sl.as_chunks::<L>();
+            let (mut cn, mut cs, mut cs2) = ([0.0f64; L], [0.0f64; L], [0.0f64; L]);
+            for ch in chunks {
+                for t in 0..L {
+                    let v = f64::from(ch[t]);
+                    // `&`, not `&&`: no branches in the loop body.
+                    let keep = (v.abs() < f64::INFINITY) & (v >= lo) & (v <= hi);
+                    let d = if keep { v } else { shift } - shift;
+                    cn[t] += f64::from(u8::from(keep));
+                    cs[t] += d;
+                    cs2[t] += d * d;
+                }
+            }
+            for &v in rest {
+                add(v);
+            }
+            n += cn.iter().sum::<f64>() as usize;
+            s += cs.iter().sum::<f64>();
+            s2 += cs2.iter().sum::<f64>();
+        }
+        None => img.iter().for_each(|&v| add(v)),
     }
     if n == 0 {
         return (shift, 0.0);

@@ -1087,34 +1087,49 @@ impl Localizer {
                 ];
             }
         }
-        let rho = &self.noise_corr[c];
-        let side = 2 * win - 1;
         let mut a = nalgebra::Matrix6::<f64>::zeros();
-        let mut b = nalgebra::Matrix6::<f64>::zeros();
-        for i in 0..n {
-            let (ri, qi) = ((i / win) as i64, (i % win) as i64);
-            let mut rj = [0.0f64; 6];
-            for j in 0..n {
-                let (rr, qq) = ((j / win) as i64, (j % win) as i64);
-                let k = ((rr - ri + win as i64 - 1) as usize) * side
-                    + (qq - qi + win as i64 - 1) as usize;
-                let w = rho[k];
-                if w != 0.0 {
-                    for m in 0..6 {
-                        rj[m] += w * jac[j][m];
-                    }
-                }
-            }
+        for ji in jac.iter() {
             for m in 0..6 {
                 for l in 0..6 {
-                    a[(m, l)] += jac[i][m] * jac[i][l];
-                    b[(m, l)] += jac[i][m] * rj[l];
+                    a[(m, l)] += ji[m] * ji[l];
                 }
             }
         }
         let ai = a.try_inverse()?;
-        let cov = ai * b * ai * (noise_sd * noise_sd);
-        let (vx, vy) = (cov[(0, 0)], cov[(1, 1)]);
+        // Only the x and y variances are needed: (A⁻¹BA⁻¹)₀₀ = t₀ᵀ R t₀ with t₀ = J·(A⁻¹)₍:,₀₎ (and t₁
+        // for y), B = JᵀRJ. Store t₀, t₁ in the first two Jacobian columns (row i of J is not needed
+        // again once its t entries are computed).
+        for ji in jac.iter_mut() {
+            let (mut t0, mut t1) = (0.0, 0.0);
+            for m in 0..6 {
+                t0 += ji[m] * ai[(m, 0)];
+                t1 += ji[m] * ai[(m, 1)];
+            }
+            ji[0] = t0;
+            ji[1] = t1;
+        }
+        // tᵀRt with R[i, j] = ρ(Δrow, Δcol) (2win−1)² table: for pixel i and row rr of j, the ρ
+        // entries of that row are contiguous, starting at column offset win − 1 − qᵢ.
+        let rho = &self.noise_corr[c];
+        let side = 2 * win - 1;
+        let (mut vx, mut vy) = (0.0, 0.0);
+        for i in 0..n {
+            let (ri, qi) = (i / win, i % win);
+            let (mut ux, mut uy) = (0.0, 0.0);
+            for rr in 0..win {
+                let base = (rr + win - 1 - ri) * side + (win - 1 - qi);
+                let rho_row = &rho[base..base + win];
+                let jrow = &jac[rr * win..(rr + 1) * win];
+                for (w, jj) in rho_row.iter().zip(jrow) {
+                    ux += w * jj[0];
+                    uy += w * jj[1];
+                }
+            }
+            vx += jac[i][0] * ux;
+            vy += jac[i][1] * uy;
+        }
+        let var = noise_sd * noise_sd;
+        let (vx, vy) = (vx * var, vy * var);
         (vx > 0.0 && vy > 0.0).then(|| (vx.sqrt(), vy.sqrt()))
     }
 
