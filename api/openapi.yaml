@@ -417,6 +417,7 @@ paths:
                 guided_radius_px: {type: integer, default: 0, description: 'confidence-weighted guided-filter radius (px, ≤ 256); 0 = off'}
                 guided_eps: {type: number, default: 0.01, description: 'guided-filter ε (> 0; used when guided_radius_px > 0)'}
                 response_correction: {type: boolean, default: false, description: 'correct the depth scale by the matcher response to synthetic planes rendered with the calibration PSFs (slower)'}
+                adaptive_smoothing: {type: boolean, default: true, description: 'noise-adaptive smoothing of the depth map (depth-guided filter with each pixel''s predicted depth noise as ε); false = raw per-pixel depths'}
                 intensity: {type: string, enum: [fused, in-focus], default: fused, description: 'intensity composition: two-channel Wiener fusion at each pixel''s depth, or the nearer-focus channel (thesis Eq. 2.84)'}
       responses:
         '202':

@@ -76,11 +76,30 @@
 //! aggregation σ; `g·σ²` the noise variance the chosen filter passes) and `C_t` = [`TEXTURE_CONTRAST`]:
 //! the ringing floor in a featureless patch is ≈ 11 % RMS, texture of the simulated scenes ≥ 20 %.
 //!
-//! # Optional smoothing
+//! # Depth noise and noise-adaptive smoothing (default)
+//! Each pixel's raw depth has a predicted standard deviation [`DepthResult::depth_sd_nm`] from its cost
+//! curve: the least-squares parabola `f ≈ c + b·x + a·x²` over `x = −k … k` steps gives the vertex
+//! `−b/(2a)` with `sd ≈ σ_f / (2a·√Σx²)` steps, where `σ_f` is the noise of the aggregated cost. At the
+//! minimum the cost is noise, and `G_σ ∗ e²` of a correlated Gaussian noise `e` has the relative standard
+//! deviation `√(2·A/(4πσ²))`, with `A = N·Σ_u P(u)² / (Σ_u P(u))²` the correlation area (px²) of `e²` for
+//! the noise power spectrum `P = σ₁²|G₁W₂|² + σ₂²|G₂W₁|²` of the cost's difference image at that depth
+//! (A ≈ 5 px² at 60 dB, ≈ 9 px² at 30 dB on the test scene). On the test scene the prediction's rms
+//! (≈ 260 nm at 30 dB) is close to the measured noise part of the error, but it ranks individual pixels
+//! poorly (BENCHMARKS.md), so it is used for smoothing, not for the confidence.
+//!
+//! [`DepthParams::adaptive_smoothing`] (on by default) is the guided filter of thesis §4.3 with the depth as
+//! its own guide and the per-pixel noise as its ε — i.e. the local linear minimum-mean-square-error
+//! estimate (Lee's filter): in a `(2r + 1)²` window (r = the aggregation σ, rounded) with confidence
+//! weights, `d̂ = m + s²/(s² + n_i)·(d_i − m)`, where `m` and `V` are the window's weighted mean and variance
+//! of the depth, `s² = max(V − n̄, 0)` the depth variation not explained by the noise `n̄` (mean predicted
+//! variance in the window) and `n_i` the pixel's own predicted variance. Where the noise is small against
+//! the depth relief (60 dB) the depth is left almost unchanged; at 30 dB the noisy part is averaged out.
+//!
+//! # Optional guided filter
 //! [`guided_filter`] (He et al., thesis §4.3, ref. 105) with the confidence as per-pixel weight: the local
 //! linear model `depth ≈ a·I + b` of the guided filter is fitted by confidence-weighted least squares in each
 //! window, so confident pixels carry the fit and low-confidence pixels take the depth their textured
-//! neighbours imply.
+//! neighbours imply. Off by default (it smooths the relief at 60 dB: BENCHMARKS.md).
 //!
 //! # Cost and memory
 //! The two frames are padded and transformed once. Per depth and channel: one forward FFT of the (padded)
@@ -458,6 +477,15 @@ pub struct DepthParams {
     /// sub-step depth (module docs); rounded to whole sweep steps, 1 … 8 steps on each side.
     #[serde(default = "default_fit_half_width_nm")]
     pub fit_half_width_nm: f64,
+    /// Noise-adaptive smoothing of the depth map (module docs: the depth-guided filter with the predicted
+    /// per-pixel depth noise as ε); on by default. `raw_depth_nm` is always the unsmoothed depth.
+    #[serde(default = "default_adaptive_smoothing")]
+    pub adaptive_smoothing: bool,
+}
+
+/// Default of [`DepthParams::adaptive_smoothing`]: on.
+fn default_adaptive_smoothing() -> bool {
+    true
 }
 
 /// Default of [`DepthParams::fit_half_width_nm`]: [`FIT_HALF_WIDTH_NM`].
@@ -491,6 +519,7 @@ impl Default for DepthParams {
             response_correction: false,
             intensity: IntensityMode::Fused,
             fit_half_width_nm: FIT_HALF_WIDTH_NM,
+            adaptive_smoothing: true,
         }
     }
 }
@@ -498,9 +527,10 @@ impl Default for DepthParams {
 /// Output of [`depth_map`]: maps in the first channel's reference frame, plus what was used.
 #[derive(Debug, Clone)]
 pub struct DepthResult {
-    /// Depth per pixel (nm, calibration z); smoothed if guided filtering was asked for.
+    /// Depth per pixel (nm, calibration z); after the noise-adaptive smoothing and the guided filter if
+    /// they are on.
     pub depth_nm: Array2<f32>,
-    /// Depth before smoothing (nm).
+    /// Depth before any smoothing (nm).
     pub raw_depth_nm: Array2<f32>,
     /// Composed extended-depth-of-field intensity (photons per pixel, channel-1 scale).
     pub intensity: Array2<f32>,
@@ -526,6 +556,9 @@ pub struct DepthResult {
     pub texture_var: Array2<f32>,
     /// Constant NSR of the two-channel Wiener fusion of the intensity ([`IntensityMode::Fused`]).
     pub intensity_nsr: f64,
+    /// Predicted standard deviation of the raw depth (nm) from the curvature of the cost curve and the
+    /// cost's noise (module docs); infinite where no parabola could be fitted.
+    pub depth_sd_nm: Array2<f32>,
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -862,7 +895,8 @@ impl Px {
     /// Sub-step offset of the minimum (in sweep steps): vertex of the least-squares parabola through the
     /// minimum and up to `n` (≤ [`SIDE`]) costs on each side (fewer at the sweep ends, at least one); 0 if
     /// there is no neighbour on one side or the fitted curvature is not positive. Clamped to ±`limit`.
-    fn vertex(&self, n: usize, limit: f64) -> f64 {
+    /// Also returns the fitted curvature `a` (cost per step²) and the number `k` of costs used per side.
+    fn vertex(&self, n: usize, limit: f64) -> (f64, f64, usize) {
         let mut k = 0;
         while k < n.min(SIDE)
             && self.lo[SIDE - 1 - k].is_finite()
@@ -873,7 +907,7 @@ impl Px {
             k += 1;
         }
         if k == 0 {
-            return 0.0;
+            return (0.0, 0.0, 0);
         }
         // f ≈ c + b·x + a·x² on x = −k … k.
         let (mut s0, mut s2, mut s4, mut sf, mut sxf, mut sx2f) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
@@ -896,9 +930,9 @@ impl Px {
         let a = (s0 * sx2f - s2 * sf) / (s0 * s4 - s2 * s2);
         let b = sxf / s2;
         if a > 0.0 {
-            (-b / (2.0 * a)).clamp(-limit, limit)
+            ((-b / (2.0 * a)).clamp(-limit, limit), a, k)
         } else {
-            0.0
+            (0.0, a, k)
         }
     }
 }
@@ -1068,14 +1102,20 @@ pub fn depth_map<'a>(
             .mapv_inplace(|z| resp.correct(f64::from(z)).clamp(lo, hi) as f32);
         r.response = Some(resp);
     }
-    r.depth_nm = match params.guided {
-        Some(g) => guided_filter(
+    let smoothed = if params.adaptive_smoothing {
+        let radius = (params.sigma_px.round() as usize).max(1);
+        noise_adaptive_filter(
             r.raw_depth_nm.view(),
-            r.intensity.view(),
+            r.depth_sd_nm.view(),
             r.confidence.view(),
-            g,
-        )?,
-        None => r.raw_depth_nm.clone(),
+            radius,
+        )?
+    } else {
+        r.raw_depth_nm.clone()
+    };
+    r.depth_nm = match params.guided {
+        Some(g) => guided_filter(smoothed.view(), r.intensity.view(), r.confidence.view(), g)?,
+        None => smoothed,
     };
     Ok(r)
 }
@@ -1294,6 +1334,31 @@ fn sweep<'a>(
                 m += mult;
             }
             s / m
+        })
+        .collect();
+    // Correlation area (px²) of the cost integrand e² for the noise e of the difference image of each depth
+    // (module docs): noise power P = σ₁²|G₁W₂|² + σ₂²|G₂W₁|² = |H₁|²|H₂|²(σ₁²|H₂|² + σ₂²|H₁|²)/(D₁D₂)².
+    let corr_area: Vec<f64> = (0..nd)
+        .into_par_iter()
+        .map(|j| {
+            let (k1, k2) = (nsr[0][j], nsr[1][j]);
+            let (mut s1, mut s2, mut m) = (0.0, 0.0, 0.0);
+            for (&(h1, mult), &(h2, _)) in hs[0][j].iter().zip(&hs[1][j]) {
+                let (d1, d2) = (h1 + k1, h2 + k2);
+                let pw = if d1 > 0.0 && d2 > 0.0 {
+                    h1 * h2 * (noise_var[0] * h2 + noise_var[1] * h1) / (d1 * d1 * d2 * d2)
+                } else {
+                    0.0
+                };
+                s1 += mult * pw;
+                s2 += mult * pw * pw;
+                m += mult;
+            }
+            if s1 > 0.0 {
+                (m * s2 / (s1 * s1)).max(1.0)
+            } else {
+                1.0
+            }
         })
         .collect();
     drop(hs);
@@ -1574,9 +1639,18 @@ fn sweep<'a>(
     let mut inten = Array2::<f32>::zeros((h, w));
     let mut conf = Array2::<f32>::zeros((h, w));
     let mut min_cost = Array2::<f32>::zeros((h, w));
+    let mut depth_sd = Array2::<f32>::zeros((h, w));
     for (i, p) in state.iter().enumerate() {
         let (r, c) = (i / w, i % w);
-        let delta = p.vertex(fit_n, 1.0);
+        let (delta, curv, k) = p.vertex(fit_n, 1.0);
+        // Vertex noise of the least-squares parabola: sd(b) = σ_f/√Σx², sd(−b/2a) ≈ sd(b)/(2a) (module docs).
+        let sf = f64::from(p.best).max(0.0) * (2.0 * corr_area[p.j as usize] / n_eff).sqrt();
+        let sx2 = (k * (k + 1) * (2 * k + 1)) as f64 / 3.0;
+        depth_sd[[r, c]] = if curv > 0.0 && k > 0 && p.best < f32::MAX {
+            (sf / sx2.sqrt() / (2.0 * curv) * step) as f32
+        } else {
+            f32::INFINITY
+        };
         raw[[r, c]] = (depths[p.j as usize] + delta * step) as f32;
         inten[[r, c]] = p.inten;
         min_cost[[r, c]] = p.best;
@@ -1649,6 +1723,7 @@ fn sweep<'a>(
         min_cost,
         texture_var,
         intensity_nsr: nsr_fused,
+        depth_sd_nm: depth_sd,
     })
 }
 
@@ -1944,6 +2019,73 @@ fn box_sum(a: &[f64], h: usize, w: usize, r: usize) -> Vec<f64> {
         }
     }
     out
+}
+
+/// Noise-adaptive smoothing of `depth` (module docs): the confidence-weighted guided filter with the depth
+/// as its own guide and the per-pixel noise variance `sd_nm²` as ε (local linear MMSE, Lee's filter), window
+/// `(2·radius + 1)²`.
+///
+/// All arrays `rows × cols`; `sd_nm` ≥ 0 (nm, infinite = no information: such pixels take the window mean),
+/// `weight` ≥ 0. Pixels whose whole window has zero weight keep their input depth.
+///
+/// # Errors
+/// Shape mismatch or zero radius.
+pub fn noise_adaptive_filter(
+    depth: ArrayView2<f32>,
+    sd_nm: ArrayView2<f32>,
+    weight: ArrayView2<f32>,
+    radius: usize,
+) -> Result<Array2<f32>, DepthError> {
+    let (h, w) = depth.dim();
+    if sd_nm.dim() != (h, w) || weight.dim() != (h, w) {
+        return param(
+            "adaptive_smoothing",
+            "depth, sd and weight must have one shape".into(),
+        );
+    }
+    if radius == 0 {
+        return param("adaptive_smoothing", "radius must be ≥ 1".into());
+    }
+    let d: Vec<f64> = depth.iter().map(|&v| f64::from(v)).collect();
+    // Noise variance (nm²); unknown noise counts as the square of a range far beyond any calibration.
+    let nv: Vec<f64> = sd_nm
+        .iter()
+        .map(|&v| {
+            let v = f64::from(v);
+            if v.is_finite() {
+                (v * v).min(1e12)
+            } else {
+                1e12
+            }
+        })
+        .collect();
+    // Pixels without a noise estimate do not vote for the window's statistics.
+    let wt: Vec<f64> = weight
+        .iter()
+        .zip(&nv)
+        .map(|(&c, &n)| if n < 1e12 { f64::from(c).max(0.0) } else { 0.0 })
+        .collect();
+    let prod = |a: &[f64], b: &[f64]| -> Vec<f64> { a.iter().zip(b).map(|(x, y)| x * y).collect() };
+    let wd = prod(&wt, &d);
+    let sw = box_sum(&wt, h, w, radius);
+    let swd = box_sum(&wd, h, w, radius);
+    let swdd = box_sum(&prod(&wd, &d), h, w, radius);
+    let swn = box_sum(&prod(&wt, &nv), h, w, radius);
+    Ok(Array2::from_shape_fn((h, w), |(y, x)| {
+        let k = y * w + x;
+        if sw[k] <= 1e-9 {
+            return depth[[y, x]];
+        }
+        let m = swd[k] / sw[k];
+        let var = (swdd[k] / sw[k] - m * m).max(0.0);
+        let s2 = (var - swn[k] / sw[k]).max(0.0);
+        let g = if s2 + nv[k] > 0.0 {
+            s2 / (s2 + nv[k])
+        } else {
+            1.0
+        };
+        (m + g * (d[k] - m)) as f32
+    }))
 }
 
 /// Confidence-weighted guided filter (He et al. 2013) of `depth` guided by `guide` (module docs).
@@ -2254,15 +2396,69 @@ mod tests {
                 p.update(j as u32, 2.0 + 0.5 * x * x, 0.0);
             }
             assert_eq!(p.j, 5);
-            let d = p.vertex(n, 1.0);
+            let (d, a, k) = p.vertex(n, 1.0);
             assert!((d - 0.3).abs() < 1e-3, "n = {n}, len = {len}: {d}");
+            assert!(
+                (a - 0.5).abs() < 1e-4,
+                "n = {n}, len = {len}: curvature {a}"
+            );
+            assert_eq!(k, n.min(len - 6), "n = {n}, len = {len}");
         }
         // No neighbour on one side: no refinement.
         let mut p = Px::new();
         for (j, f) in [1.0f32, 2.0, 3.0].iter().enumerate() {
             p.update(j as u32, *f, 0.0);
         }
-        assert_eq!(p.vertex(3, 1.0), 0.0);
+        assert_eq!(p.vertex(3, 1.0), (0.0, 0.0, 0));
+    }
+
+    /// The noise-adaptive filter leaves noise-free depths alone, averages pure noise down by about the window
+    /// size and keeps a depth step that is large against the noise.
+    #[test]
+    fn noise_adaptive_filter_follows_the_noise() {
+        let (h, w) = (64usize, 64usize);
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let truth =
+            Array2::from_shape_fn((h, w), |(_, x)| if x < 32 { -1000.0f32 } else { 1000.0 });
+        let noisy = truth.mapv(|v| {
+            let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+            v + 100.0 * z as f32
+        });
+        let one = Array2::from_elem((h, w), 1.0f32);
+        // No noise: unchanged.
+        let zero = Array2::zeros((h, w));
+        let out = noise_adaptive_filter(noisy.view(), zero.view(), one.view(), 3).expect("filter");
+        let dmax = out
+            .iter()
+            .zip(noisy.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(dmax < 1e-2, "changed by {dmax} nm without noise");
+        // The true noise level: the error falls well below 100 nm away from the step, the step survives.
+        let sd = Array2::from_elem((h, w), 100.0f32);
+        let out = noise_adaptive_filter(noisy.view(), sd.view(), one.view(), 3).expect("filter");
+        let rms = |x0: usize, x1: usize| {
+            let (mut s, mut n) = (0.0f64, 0usize);
+            for y in 0..h {
+                for x in x0..x1 {
+                    s += f64::from(out[[y, x]] - truth[[y, x]]).powi(2);
+                    n += 1;
+                }
+            }
+            (s / n as f64).sqrt()
+        };
+        let (flat, edge) = (rms(0, 26).max(rms(38, 64)), rms(30, 34));
+        assert!(
+            flat < 30.0,
+            "rms {flat:.1} nm away from the step (noise 100 nm, 7×7 window)"
+        );
+        assert!(edge < 120.0, "rms {edge:.1} nm at the step");
+        // Shape errors are reported.
+        let small = Array2::zeros((h, w - 1));
+        assert!(noise_adaptive_filter(noisy.view(), small.view(), one.view(), 3).is_err());
+        assert!(noise_adaptive_filter(noisy.view(), sd.view(), one.view(), 0).is_err());
     }
 
     #[test]

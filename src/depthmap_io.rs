@@ -97,11 +97,13 @@ pub struct DepthOptions {
     pub response_correction: bool,
     /// How the intensity image is composed (see [`IntensityMode`]).
     pub intensity: IntensityMode,
+    /// Noise-adaptive smoothing of the depth map (see [`DepthParams::adaptive_smoothing`]; on by default).
+    pub adaptive_smoothing: bool,
 }
 
 impl Default for DepthOptions {
     /// The defaults of `ckm depthmap` ([`DepthParams::default`]): full calibrated range at the plane spacing,
-    /// automatic NSR, no smoothing, no response correction.
+    /// automatic NSR, noise-adaptive smoothing on, no guided filter, no response correction.
     fn default() -> Self {
         let d = DepthParams::default();
         DepthOptions {
@@ -113,6 +115,7 @@ impl Default for DepthOptions {
             guided: d.guided,
             response_correction: d.response_correction,
             intensity: d.intensity,
+            adaptive_smoothing: d.adaptive_smoothing,
         }
     }
 }
@@ -130,6 +133,7 @@ impl DepthOptions {
             guided: self.guided,
             response_correction: self.response_correction,
             intensity: self.intensity,
+            adaptive_smoothing: self.adaptive_smoothing,
             ..DepthParams::default()
         }
     }

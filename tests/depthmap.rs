@@ -163,10 +163,12 @@ fn flat_interior() -> Array2<bool> {
 }
 
 /// Issue 8's acceptance on the tilted plane + bump (−3.5 … +3.9 µm) with the default parameters (automatic
-/// depth-dependent NSR, σ = 6 px): depth rms over confident textured pixels ≤ 150 nm at 60 dB and ≤ 310 nm at
-/// 30 dB (issue: 300; open, see below), the featureless patch low-confidence and nearly all textured pixels confident, and the composed
-/// (two-channel Wiener fused) intensity closer to the true scene (PSNR and SSIM after a gain/offset fit) than
-/// single-PSF recovery of either channel and than picking the more in-focus channel (Eq. 2.84).
+/// depth-dependent NSR, σ = 6 px, noise-adaptive smoothing): depth rms of the product's depth map over
+/// confident textured pixels ≤ 150 nm at 60 dB and ≤ 300 nm at 30 dB (noise seed 3), the featureless patch
+/// low-confidence and ≥ 90 % of the textured pixels confident, and the composed (two-channel Wiener fused)
+/// intensity closer to the true scene (PSNR and SSIM after a gain/offset fit) than single-PSF recovery of
+/// either channel and than picking the more in-focus channel (Eq. 2.84). Other seeds: see
+/// `depth_error_over_noise_seeds`.
 #[test]
 fn depth_intensity_and_confidence_on_a_tilted_scene() {
     let truth = &scene().depth_nm;
@@ -174,16 +176,14 @@ fn depth_intensity_and_confidence_on_a_tilted_scene() {
     let flat = flat_interior();
     let nflat = flat.iter().filter(|&&b| b).count();
     assert!(nflat >= 20, "{nflat} featureless pixels");
-    // Open gap (issue 8): at 30 dB the ±900 nm sub-step fit gives 301 nm on this noise seed (287 nm with the
-    // three-point parabola, which gives 168 nm at 60 dB); across seeds 3, 4, 5 the 30 dB rms is 301 … 375 nm
-    // (BENCHMARKS.md), so the bound checked at 30 dB is 310 nm, not the issue's 300.
-    for &(snr, max_rms) in &[(60.0, 150.0), (30.0, 310.0)] {
+    for &(snr, max_rms) in &[(60.0, 150.0), (30.0, 300.0)] {
         let [c1, c2] = channels(snr, 3);
         let r = depth_map(cal(), c1.view(), c2.view(), &params()).expect("depth map");
         let n_tex = m.iter().filter(|&&b| b).count();
         let confident = Array2::from_shape_fn(m.dim(), |ij| m[ij] && r.confidence[ij] >= 0.5);
-        let (rms, n) = rms_error(&r.raw_depth_nm, truth, &confident);
-        let (rms_all, _) = rms_error(&r.raw_depth_nm, truth, &m);
+        let (rms, n) = rms_error(&r.depth_nm, truth, &confident);
+        let (rms_all, _) = rms_error(&r.depth_nm, truth, &m);
+        let (rms_raw, _) = rms_error(&r.raw_depth_nm, truth, &confident);
         let mean_over = |mask: &Array2<bool>| {
             let (s, k) = r
                 .confidence
@@ -210,7 +210,7 @@ fn depth_intensity_and_confidence_on_a_tilted_scene() {
             .collect();
         eprintln!(
             "{snr} dB: depth rms {rms:.0} nm over {n} of {n_tex} textured px with confidence ≥ 0.5 \
-             ({rms_all:.0} nm over all); confidence textured {conf_tex:.2}, featureless {conf_flat:.2} \
+             ({rms_all:.0} nm over all; unsmoothed {rms_raw:.0} nm); confidence textured {conf_tex:.2}, featureless {conf_flat:.2} \
              ({nflat} px); composed PSNR {ps:.2} dB SSIM {ss:.3} (Eq. 2.84: {ps84:.2} dB / {ss84:.3}); \
              single-PSF ch1 {:.2} dB / {:.3}, ch2 {:.2} dB / {:.3}; NSR ch1 {:.1e} … {:.1e}",
             single[0].0,
@@ -246,6 +246,56 @@ fn depth_intensity_and_confidence_on_a_tilted_scene() {
                 "{snr} dB: composed {ps:.2} dB / {ss:.3} not better than single-PSF ch{} {sp:.2} dB / {sss:.3}",
                 ch + 1
             );
+        }
+    }
+}
+
+/// Depth rms (confident textured pixels) over noise seeds 3 … 7 with the defaults, with and without the
+/// noise-adaptive smoothing. Measured (BENCHMARKS.md): 60 dB 148 … 151 nm either way; 30 dB 274 / 346 /
+/// 291 / 335 / 298 nm smoothed, 301 / 375 / 326 / 376 / 335 nm raw. The issue's 300 nm at 30 dB holds on
+/// three of the five seeds; seeds 4 and 6 miss it (open gap, issue 8), so the worst seed is bounded at 360 nm.
+#[test]
+fn depth_error_over_noise_seeds() {
+    let truth = &scene().depth_nm;
+    let m = textured_mask(16, 6);
+    let n_tex = m.iter().filter(|&&b| b).count();
+    for &snr in &[60.0, 30.0] {
+        let mut smoothed = Vec::new();
+        for seed in 3..=7u64 {
+            let [c1, c2] = channels(snr, seed);
+            let r = depth_map(cal(), c1.view(), c2.view(), &params()).expect("depth map");
+            let confident = Array2::from_shape_fn(m.dim(), |ij| m[ij] && r.confidence[ij] >= 0.5);
+            let (rms, n) = rms_error(&r.depth_nm, truth, &confident);
+            let (raw, _) = rms_error(&r.raw_depth_nm, truth, &confident);
+            eprintln!(
+                "{snr} dB seed {seed}: depth rms {rms:.0} nm (unsmoothed {raw:.0} nm) over {n} of {n_tex} px"
+            );
+            assert!(
+                n as f64 >= 0.9 * n_tex as f64,
+                "{snr} dB seed {seed}: only {n} of {n_tex} textured pixels confident"
+            );
+            if snr >= 60.0 {
+                // Little noise: the smoothing must not blur the relief.
+                assert!(
+                    rms <= 152.0 && rms <= raw + 2.0,
+                    "60 dB seed {seed}: {rms:.0} nm (raw {raw:.0})"
+                );
+            } else {
+                assert!(
+                    rms < raw - 15.0,
+                    "30 dB seed {seed}: smoothing {raw:.0} → {rms:.0} nm"
+                );
+            }
+            smoothed.push(rms);
+        }
+        if snr < 60.0 {
+            let met = smoothed.iter().filter(|&&v| v <= 300.0).count();
+            let worst = smoothed.iter().copied().fold(0.0, f64::max);
+            assert!(
+                met >= 3,
+                "30 dB: ≤ 300 nm on {met} of 5 seeds: {smoothed:.0?}"
+            );
+            assert!(worst <= 360.0, "30 dB: worst seed {worst:.0} nm");
         }
     }
 }

@@ -56,6 +56,10 @@ pub struct DepthmapArgs {
     /// (the recovery of the channel whose focal plane is nearer, thesis Eq. 2.84).
     #[arg(long, default_value = "fused", value_parser = parse_intensity)]
     pub intensity: IntensityMode,
+    /// Switch off the noise-adaptive smoothing of the depth map (on by default: the depth-guided filter with
+    /// each pixel's predicted depth noise as ε; `depth.tif` is then the raw per-pixel depth).
+    #[arg(long)]
+    pub no_adaptive_smoothing: bool,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -109,6 +113,7 @@ pub fn run(a: DepthmapArgs) -> Result<()> {
         }),
         response_correction: a.response_correction,
         intensity: a.intensity,
+        adaptive_smoothing: !a.no_adaptive_smoothing,
     };
     let run = depthmap_io::run(&prof, &cal, frame.view(), &opts)?;
     let (r, secs) = (&run.result, run.seconds);
