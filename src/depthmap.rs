@@ -2402,7 +2402,8 @@ mod tests {
                 (a - 0.5).abs() < 1e-4,
                 "n = {n}, len = {len}: curvature {a}"
             );
-            assert_eq!(k, n.min(len - 6), "n = {n}, len = {len}");
+            // Five costs before the minimum at j = 5, len − 6 after it.
+            assert_eq!(k, n.min(5).min(len - 6), "n = {n}, len = {len}");
         }
         // No neighbour on one side: no refinement.
         let mut p = Px::new();
