@@ -143,18 +143,6 @@ fn dot(a: &[f32], b: &[f32]) -> f64 {
     hsum(acc)
 }
 
-/// Sum of a plane whose length is a multiple of [`L`] (lanes in `f32`, summed in `f64`).
-#[inline(always)]
-fn sum(a: &[f32]) -> f64 {
-    let mut acc = [0.0f32; L];
-    for c in a.as_chunks::<L>().0 {
-        for t in 0..L {
-            acc[t] += c[t];
-        }
-    }
-    hsum(acc)
-}
-
 /// The moments of the initial guess ([`SpotMoments::of`], same definitions) from the data in `s`
 /// (single-precision sums, vectorised).
 #[inline(always)]
@@ -283,27 +271,89 @@ impl Backend<6> for EllipticalLs<'_> {
         obj.is_finite().then_some(obj)
     }
 
+    /// Two passes over the window, each accumulating 13 of the 26 distinct sums (`JᵀJ` of the five
+    /// stored planes, their plane sums and `Jᵀr`) in registers: far fewer loads and loop iterations than
+    /// 26 separate dot products.
     #[inline(always)]
     fn normal_equations(&mut self, out: &mut Eval<6>) -> bool {
         let sc = &*self.s;
         let m = sc.stride;
-        let r = &sc.resid[..m];
-        let plane = |k: usize| &sc.jac[k * m..(k + 1) * m];
-        for k in 0..5 {
-            let pk = plane(k);
-            out.g[k] = dot(pk, r);
-            let sk = sum(pk);
-            out.h[k][5] = sk;
-            out.h[5][k] = sk;
-            for l in k..5 {
-                let v = dot(pk, plane(l));
-                out.h[k][l] = v;
-                out.h[l][k] = v;
+        let chunks = |k: usize| sc.jac[k * m..(k + 1) * m].as_chunks::<L>().0;
+        let (jx, jy, jsx, jsy, ja) = (chunks(0), chunks(1), chunks(2), chunks(3), chunks(4));
+        let r = sc.resid[..m].as_chunks::<L>().0;
+        let nch = r.len();
+        let (jx, jy, jsx, jsy, ja) = (&jx[..nch], &jy[..nch], &jsx[..nch], &jsy[..nch], &ja[..nch]);
+        let mut p = [[0.0f32; L]; 13];
+        for k in 0..nch {
+            let (x, y, sx, sy, a, rr) = (&jx[k], &jy[k], &jsx[k], &jsy[k], &ja[k], &r[k]);
+            for t in 0..L {
+                p[0][t] += x[t] * x[t];
+                p[1][t] += x[t] * y[t];
+                p[2][t] += x[t] * sx[t];
+                p[3][t] += x[t] * sy[t];
+                p[4][t] += x[t] * a[t];
+                p[5][t] += x[t];
+                p[6][t] += x[t] * rr[t];
+                p[7][t] += y[t] * y[t];
+                p[8][t] += y[t] * sx[t];
+                p[9][t] += y[t] * sy[t];
+                p[10][t] += y[t] * a[t];
+                p[11][t] += y[t];
+                p[12][t] += y[t] * rr[t];
             }
         }
-        out.g[5] = sum(r);
-        out.h[5][5] = self.n as f64;
-        out.g.iter().all(|v| v.is_finite()) && out.h.iter().flatten().all(|v| v.is_finite())
+        let mut q = [[0.0f32; L]; 13];
+        for k in 0..nch {
+            let (sx, sy, a, rr) = (&jsx[k], &jsy[k], &ja[k], &r[k]);
+            for t in 0..L {
+                q[0][t] += sx[t] * sx[t];
+                q[1][t] += sx[t] * sy[t];
+                q[2][t] += sx[t] * a[t];
+                q[3][t] += sx[t];
+                q[4][t] += sx[t] * rr[t];
+                q[5][t] += sy[t] * sy[t];
+                q[6][t] += sy[t] * a[t];
+                q[7][t] += sy[t];
+                q[8][t] += sy[t] * rr[t];
+                q[9][t] += a[t] * a[t];
+                q[10][t] += a[t];
+                q[11][t] += a[t] * rr[t];
+                q[12][t] += rr[t];
+            }
+        }
+        let p = std::hint::black_box(p).map(hsum);
+        let q = std::hint::black_box(q).map(hsum);
+        let (h, g) = (&mut out.h, &mut out.g);
+        // Rows of H in parameter order x0, y0, σx, σy, A, b; the b column holds the plane sums.
+        let upper = [
+            (0, 0, p[0]),
+            (0, 1, p[1]),
+            (0, 2, p[2]),
+            (0, 3, p[3]),
+            (0, 4, p[4]),
+            (0, 5, p[5]),
+            (1, 1, p[7]),
+            (1, 2, p[8]),
+            (1, 3, p[9]),
+            (1, 4, p[10]),
+            (1, 5, p[11]),
+            (2, 2, q[0]),
+            (2, 3, q[1]),
+            (2, 4, q[2]),
+            (2, 5, q[3]),
+            (3, 3, q[5]),
+            (3, 4, q[6]),
+            (3, 5, q[7]),
+            (4, 4, q[9]),
+            (4, 5, q[10]),
+            (5, 5, self.n as f64),
+        ];
+        for (k, l, v) in upper {
+            h[k][l] = v;
+            h[l][k] = v;
+        }
+        *g = [p[6], p[12], q[4], q[8], q[11], q[12]];
+        g.iter().all(|v| v.is_finite()) && h.iter().flatten().all(|v| v.is_finite())
     }
 
     /// As [`super::sandwich_std_errors`]: `se_k² = Σᵢ rᵢ²/(1 − hᵢ)·tₖᵢ²`, `tᵢ = (JᵀJ)⁻¹Jᵢ`, `hᵢ = Jᵢᵀtᵢ`.
