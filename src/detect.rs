@@ -182,7 +182,9 @@ impl Detector {
             let (lo, hi) = (loc - CLIP_SIGMA * scale, loc + CLIP_SIGMA * scale);
             let (m, s) = moments(img, lo, hi);
             let s = s / CLIP_STD_FACTOR;
-            let converged = (m - loc).abs() <= 1e-6 * scale && (s - scale).abs() <= 1e-6 * scale;
+            // Converged to 1e-4 of σ: far below any effect on a k·σ threshold (< 1e-3 σ), in fewer passes
+            // than 1e-6 (each pass reads the whole frame).
+            let converged = (m - loc).abs() <= 1e-4 * scale && (s - scale).abs() <= 1e-4 * scale;
             loc = m;
             scale = s;
             if converged || scale <= 0.0 {
