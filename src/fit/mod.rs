@@ -204,7 +204,7 @@ pub enum FitPrecision {
     /// Single precision (8 lanes per AVX2 instruction) where the model has such a kernel
     /// ([`EllipticalGaussian`] with least squares), the tolerance is at least
     /// [`SINGLE_PRECISION_MIN_TOLERANCE`] and the window's values are below 1e15 in magnitude; `f64`
-    /// otherwise. The default: the fitted parameters differ from the `f64` path by < 1e-4 of their
+    /// otherwise. The default: the fitted parameters differ from the `f64` path by < 0.01 of their
     /// standard error (tests), far below any statistical effect.
     #[default]
     Auto,
