@@ -41,7 +41,7 @@ use std::sync::{Arc, OnceLock};
 use nalgebra::{Matrix6, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::fit::FitStatus;
+use crate::fit::{fastmath, FitStatus};
 use crate::profile::Profile;
 use crate::register::PiecewiseAffine;
 use crate::spline::{PsfWindow, SplineModel, SplineScratch};
@@ -519,7 +519,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
                 let mu = (nf * ps.v[i] + b + var + known).max(1e-9);
                 let d = (f64::from(w.data[c][i]) + var).max(0.0);
-                ev.nll += mu - if d > 0.0 { d * mu.ln() } else { 0.0 };
+                // d ≥ 0 and μ ≥ 1e-9, so d·ln μ is 0 for d = 0: no branch; the inlined ln (not libm's)
+                // was a third of the fit time.
+                ev.nll += mu - d * fastmath::ln(mu);
                 if with_derivs {
                     let (vx, vy, vz) = (ps.dx[i], ps.dy[i], ps.dz[i]);
                     let j = [
@@ -772,11 +774,17 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
                 let mu = (p[3] * fc * s.psf[c].v[i] + p[4 + c] + var + known).max(1e-9) * inv_f2;
                 let d = (f64::from(w.data[c][i]) + var).max(0.0) * inv_f2;
-                let dl = if d > 0.0 { d * mu.ln() } else { 0.0 };
-                ll += dl - mu - libm::lgamma(d + 1.0);
+                let lmu = fastmath::ln(mu);
+                let dl = d * lmu;
+                ll += dl - mu - ln_factorial(d);
                 let mu0 = (b0 + var + known).max(1e-9) * inv_f2;
-                dll0 += (if d > 0.0 { d * mu0.ln() } else { 0.0 }) - mu0 - (dl - mu);
-                dev += 2.0 * (mu - d + if d > 0.0 { d * (d / mu).ln() } else { 0.0 });
+                dll0 += d * fastmath::ln(mu0) - mu0 - (dl - mu);
+                let dld = if d > 0.0 {
+                    d * (fastmath::ln(d) - lmu)
+                } else {
+                    0.0
+                };
+                dev += 2.0 * (mu - d + dld);
                 let (e, v) = table.at(mu);
                 e_dev += e;
                 v_dev += v;
@@ -1080,7 +1088,7 @@ impl DevianceTable {
     }
 
     fn at(&self, mu: f64) -> (f64, f64) {
-        let x = (mu.max(1e-12).ln() - self.log_mu0) / self.step;
+        let x = (fastmath::ln(mu.max(1e-12)) - self.log_mu0) / self.step;
         let last = self.e.len() - 1;
         if x >= last as f64 {
             // Asymptotics: E = 1 + 1/(6μ), Var = 2.
@@ -1095,6 +1103,20 @@ impl DevianceTable {
             self.e[i] * (1.0 - t) + self.e[i + 1] * t,
             self.v[i] * (1.0 - t) + self.v[i + 1] * t,
         )
+    }
+}
+
+/// `ln Γ(d + 1)` (= `ln d!` for counts): a table for the integers below 4096 (photon counts of raw frames),
+/// `libm::lgamma` otherwise (camera variance or EM scaling make `d` fractional). The table holds the
+/// same `lgamma` values, so results do not depend on which branch is taken.
+fn ln_factorial(d: f64) -> f64 {
+    const N: usize = 4096;
+    static T: OnceLock<Vec<f64>> = OnceLock::new();
+    if d >= 0.0 && d < N as f64 && d.fract() == 0.0 {
+        let t = T.get_or_init(|| (0..N).map(|k| libm::lgamma(k as f64 + 1.0)).collect());
+        t[d as usize]
+    } else {
+        libm::lgamma(d + 1.0)
     }
 }
 

@@ -96,7 +96,7 @@
 
 mod elliptical;
 mod elliptical_free;
-mod fastmath;
+pub(crate) mod fastmath;
 mod linalg;
 #[cfg(target_arch = "x86_64")]
 mod simd;
