@@ -126,7 +126,7 @@ impl FitModel<6> for EllipticalGaussian {
     #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 6], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
-        let [jx, jy, jsx, jsy, ja, jb] = planes::<6>(jac, grid.stride(), n);
+        let [jx, jy, jsx, jsy, ja, jb] = planes::<_, 6>(jac, grid.stride(), n);
         let values = &mut values[..n];
         let [x0, y0, sx, sy, a, b] = *p;
         let (ix2, iy2) = (1.0 / (sx * sx), 1.0 / (sy * sy));

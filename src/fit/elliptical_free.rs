@@ -77,7 +77,7 @@ impl FitModel<7> for EllipticalGaussianFreeTheta {
     #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 7], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
-        let [jx, jy, jsx, jsy, ja, jb, jt] = planes::<7>(jac, grid.stride(), n);
+        let [jx, jy, jsx, jsy, ja, jb, jt] = planes::<_, 7>(jac, grid.stride(), n);
         let values = &mut values[..n];
         let [x0, y0, sx, sy, a, b, th] = *p;
         let (s, c) = th.sin_cos();

@@ -863,7 +863,7 @@ fn sandwich_std_errors<const N: usize>(s: &mut FitScratch, h: &[[f64; N]; N]) ->
     let jac = &s.jac[..N * stride];
     let js: [&[f64]; N] = std::array::from_fn(|k| &jac[k * stride..k * stride + n]);
     let resid = &s.resid[..n];
-    let mut outs = planes::<N>(&mut s.aux, stride, n);
+    let mut outs = planes::<_, N>(&mut s.aux, stride, n);
     // Explicit loops: `array::from_fn` closures are not always inlined here, which made this loop
     // scalar function calls (measured 2× slower).
     for i in 0..n {
@@ -1363,14 +1363,14 @@ pub fn crlb<const N: usize>(fisher: &[[f64; N]; N]) -> Result<[f64; N], FitError
 /// # Panics
 /// If `jac.len() < K · stride` or `n > stride`.
 #[inline(always)]
-pub(crate) fn planes<const K: usize>(jac: &mut [f64], stride: usize, n: usize) -> [&mut [f64]; K] {
+pub(crate) fn planes<T, const K: usize>(jac: &mut [T], stride: usize, n: usize) -> [&mut [T]; K] {
     assert!(
         jac.len() >= K * stride && n <= stride,
         "Jacobian buffer too short"
     );
     let mut it = jac.chunks_exact_mut(stride);
     std::array::from_fn(|_| {
-        let plane: &mut [f64] = it.next().unwrap_or_default();
+        let plane: &mut [T] = it.next().unwrap_or_default();
         &mut plane[..n]
     })
 }

@@ -22,8 +22,8 @@
 //! portable one give bit-identical results.
 
 use super::{
-    lm_loop, start_point, Backend, EllipticalGaussian, Eval, FitOptions, FitPrecision, FitResult,
-    Objective, SpotMoments, SINGLE_PRECISION_MIN_TOLERANCE,
+    lm_loop, planes, start_point, Backend, EllipticalGaussian, Eval, FitOptions, FitPrecision,
+    FitResult, Objective, SpotMoments, SINGLE_PRECISION_MIN_TOLERANCE,
 };
 
 /// Pixels per chunk (one AVX2 register of `f32`).
@@ -209,13 +209,6 @@ fn moments(s: &SingleScratch) -> SpotMoments {
     }
 }
 
-/// Split `buf` into `K` planes of `stride` values.
-#[inline(always)]
-fn planes<const K: usize>(buf: &mut [f32], stride: usize) -> [&mut [f32]; K] {
-    let mut it = buf.chunks_exact_mut(stride);
-    std::array::from_fn(|_| it.next().unwrap_or_default())
-}
-
 /// The single-precision backend of [`EllipticalGaussian`] under least squares.
 struct EllipticalLs<'a> {
     s: &'a mut SingleScratch,
@@ -243,7 +236,7 @@ impl Backend<6> for EllipticalLs<'_> {
         let m = sc.stride;
         let (xs, ys, ms, ds) = (&sc.x[..m], &sc.y[..m], &sc.mask[..m], &sc.data[..m]);
         let rs = &mut sc.resid[..m];
-        let [jx, jy, jsx, jsy, ja] = planes::<5>(&mut sc.jac, m);
+        let [jx, jy, jsx, jsy, ja] = planes::<_, 5>(&mut sc.jac, m, m);
         let (jx, jy, jsx, jsy, ja) = (
             &mut jx[..m],
             &mut jy[..m],
@@ -367,7 +360,7 @@ impl Backend<6> for EllipticalLs<'_> {
         let (jac, ms) = (&sc.jac[..5 * m], &sc.mask[..m]);
         let (j0, j1, j2) = (&jac[..m], &jac[m..2 * m], &jac[2 * m..3 * m]);
         let (j3, j4) = (&jac[3 * m..4 * m], &jac[4 * m..5 * m]);
-        let [t0, t1, t2, t3, t4, t5] = planes::<6>(&mut sc.aux, m);
+        let [t0, t1, t2, t3, t4, t5] = planes::<_, 6>(&mut sc.aux, m, m);
         let mut ts: [&mut [f32]; 6] = [t0, t1, t2, t3, t4, t5];
         for (row, tk) in inv.iter().zip(ts.iter_mut()) {
             let c = [

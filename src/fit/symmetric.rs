@@ -57,7 +57,7 @@ impl FitModel<5> for SymmetricGaussian {
     #[inline(always)]
     fn evaluate_window(&self, p: &[f64; 5], grid: &PixelGrid, values: &mut [f64], jac: &mut [f64]) {
         let n = grid.len();
-        let [jx, jy, js, ja, jb] = planes::<5>(jac, grid.stride(), n);
+        let [jx, jy, js, ja, jb] = planes::<_, 5>(jac, grid.stride(), n);
         let values = &mut values[..n];
         let [x0, y0, sg, a, b] = *p;
         let is2 = 1.0 / (sg * sg);
