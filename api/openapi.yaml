@@ -418,6 +418,7 @@ paths:
                 guided_eps: {type: number, default: 0.01, description: 'guided-filter ε (> 0; used when guided_radius_px > 0)'}
                 response_correction: {type: boolean, default: false, description: 'correct the depth scale by the matcher response to synthetic planes rendered with the calibration PSFs (slower)'}
                 adaptive_smoothing: {type: boolean, default: true, description: 'noise-adaptive smoothing of the depth map (depth-guided filter with each pixel''s predicted depth noise as ε); false = raw per-pixel depths'}
+                aligned_sigma_px: {type: number, minimum: 0, maximum: 64, default: 10, description: 'σ (px) of the prior-aligned second aggregation pass (each neighbour''s cost re-aggregated at its own first-pass depth); 0 = off'}
                 intensity: {type: string, enum: [fused, in-focus], default: fused, description: 'intensity composition: two-channel Wiener fusion at each pixel''s depth, or the nearer-focus channel (thesis Eq. 2.84)'}
       responses:
         '202':

@@ -95,6 +95,23 @@
 //! variance in the window) and `n_i` the pixel's own predicted variance. Where the noise is small against
 //! the depth relief (60 dB) the depth is left almost unchanged; at 30 dB the noisy part is averaged out.
 //!
+//! # Prior-aligned aggregation (second pass, default)
+//! The Gaussian aggregation of the first pass sums the cost curves of all neighbours *at the same ρ*. On a
+//! sloped or curved surface each neighbour's valley sits at its own depth, and valleys are sharper in the
+//! middle of the range than at its ends (the MTF loses contrast there), so the sum is pulled towards the
+//! middle: that was most of the 60 dB error (≈ 150 nm on the tilted test scene), and it grows with σ, which
+//! kept σ small and the 30 dB noise high. The second pass removes it: a smooth prior `d₀` (the first pass's
+//! depth after the noise-adaptive filter, confidence-weighted Gaussian of σ_a) is subtracted from every
+//! neighbour before aggregating, i.e. the cost of a residual `r` at pixel p is
+//! `f₂(p, r) = G_σa ∗ β(·, d₀(·) + r)` (β, the unaggregated per-pixel cost, linearly interpolated between
+//! sweep depths, kept from the first pass), minimised over `r` within ±[`ALIGNED_RANGE_NM`] with the same
+//! parabola fit, and the depth is `d₀(p) + r̂(p)`. Each neighbour now votes at its own depth, so the
+//! aggregation window can be wider ([`DepthParams::aligned_sigma_px`], default [`ALIGNED_SIGMA_PX`]) for
+//! lower noise without the slope bias. On the test scenes: 60 dB 148 … 151 → 120 … 123 nm, 30 dB
+//! 274 … 346 → 199 … 276 nm over five noise seeds (BENCHMARKS.md). The pass keeps the sweep's per-pixel
+//! cost volume (4 bytes per pixel and depth) and costs one interpolation and two separable Gaussians per
+//! residual step; the confidence stays that of the first pass.
+//!
 //! # Optional guided filter
 //! [`guided_filter`] (He et al., thesis §4.3, ref. 105) with the confidence as per-pixel weight: the local
 //! linear model `depth ≈ a·I + b` of the guided filter is fitted by confidence-weighted least squares in each
@@ -106,7 +123,7 @@
 //! PSF, one filter product and one inverse FFT; then one resampling, one squared difference and one separable
 //! Gaussian. Depths are processed in parallel (rayon), a few at a time, into per-worker buffers allocated
 //! once; a streaming per-pixel reduction keeps the minimum, up to 8 costs on either side of it, the running
-//! mean and the chosen intensity, so memory does not grow with the number of depths. The fused intensity
+//! mean and the chosen intensity; only the prior-aligned pass keeps the unaggregated cost of every depth. The fused intensity
 //! costs no extra transform (its two shares replace the plain recoveries).
 
 use ndarray::{Array2, ArrayView2};
@@ -131,6 +148,11 @@ pub const TEXTURE_CONTRAST: f64 = 0.15;
 /// ±900 nm, three steps of the 300 nm calibration spacing, gave 148 … 151 nm depth rms at 60 dB on three noise
 /// seeds of the test scene where the three-point parabola gave 167 … 169 nm).
 pub const FIT_HALF_WIDTH_NM: f64 = 900.0;
+/// Default σ (px) of the prior-aligned aggregation pass (module docs; BENCHMARKS.md: on the test scenes
+/// 8 px gave the lowest 60 dB error, 12 px the lowest 30 dB error, 10 px meets both targets with margin).
+pub const ALIGNED_SIGMA_PX: f64 = 10.0;
+/// Half-range (nm) of the residual depths the prior-aligned pass searches around its prior.
+pub const ALIGNED_RANGE_NM: f64 = 1800.0;
 /// Spacing (px) of the grid on which the channel maps are evaluated and then bilinearly interpolated.
 const MAP_GRID_PX: usize = 8;
 /// Raised-cosine taper length (px) that blends the frame edges into the padding.
@@ -481,6 +503,15 @@ pub struct DepthParams {
     /// per-pixel depth noise as ε); on by default. `raw_depth_nm` is always the unsmoothed depth.
     #[serde(default = "default_adaptive_smoothing")]
     pub adaptive_smoothing: bool,
+    /// σ (px) of the prior-aligned second aggregation pass (module docs), also the smoothing of its prior;
+    /// 0 = off (the depth of the first pass). Default [`ALIGNED_SIGMA_PX`].
+    #[serde(default = "default_aligned_sigma_px")]
+    pub aligned_sigma_px: f64,
+}
+
+/// Default of [`DepthParams::aligned_sigma_px`]: [`ALIGNED_SIGMA_PX`].
+fn default_aligned_sigma_px() -> f64 {
+    ALIGNED_SIGMA_PX
 }
 
 /// Default of [`DepthParams::adaptive_smoothing`]: on.
@@ -520,6 +551,7 @@ impl Default for DepthParams {
             intensity: IntensityMode::Fused,
             fit_half_width_nm: FIT_HALF_WIDTH_NM,
             adaptive_smoothing: true,
+            aligned_sigma_px: ALIGNED_SIGMA_PX,
         }
     }
 }
@@ -530,7 +562,8 @@ pub struct DepthResult {
     /// Depth per pixel (nm, calibration z); after the noise-adaptive smoothing and the guided filter if
     /// they are on.
     pub depth_nm: Array2<f32>,
-    /// Depth before any smoothing (nm).
+    /// Depth before the noise-adaptive and guided smoothing (nm): the prior-aligned pass's per-pixel depth
+    /// when it is on, else the first pass's.
     pub raw_depth_nm: Array2<f32>,
     /// Composed extended-depth-of-field intensity (photons per pixel, channel-1 scale).
     pub intensity: Array2<f32>,
@@ -1041,20 +1074,28 @@ fn texture_factor(c2: f64) -> f64 {
     1.0 - (-q * q).exp()
 }
 
-/// Separable Gaussian blur with zero padding: `out = G ∗ inp` (row-major `h × w`).
+/// Separable Gaussian blur with zero padding: `out = G ∗ inp` (row-major `h × w`). Both passes are
+/// tap-by-tap AXPYs over whole rows (vectorised), not per-pixel dot products.
 fn blur(inp: &[f32], out: &mut [f32], tmp: &mut [f32], h: usize, w: usize, k: &[f32]) {
     let r = (k.len() / 2) as isize;
     for y in 0..h {
         let row = &inp[y * w..(y + 1) * w];
         let o = &mut tmp[y * w..(y + 1) * w];
-        for (x, ov) in o.iter_mut().enumerate() {
-            let lo = (x as isize - r).max(0) as usize;
-            let hi = (x as isize + r).min(w as isize - 1) as usize;
-            let mut s = 0.0f32;
-            for (xx, &v) in row.iter().enumerate().take(hi + 1).skip(lo) {
-                s += v * k[(xx as isize - x as isize + r) as usize];
+        o.iter_mut().for_each(|v| *v = 0.0);
+        for (t, &kv) in k.iter().enumerate() {
+            // o[x] += kv · row[x + d] for the x where x + d is inside the row.
+            let d = t as isize - r;
+            let (x0, x1) = (
+                (-d).max(0) as usize,
+                (w as isize - d).clamp(0, w as isize) as usize,
+            );
+            if x0 >= x1 {
+                continue;
             }
-            *ov = s;
+            let src = &row[(x0 as isize + d) as usize..(x1 as isize + d) as usize];
+            for (ov, &v) in o[x0..x1].iter_mut().zip(src) {
+                *ov += kv * v;
+            }
         }
     }
     out.iter_mut().for_each(|v| *v = 0.0);
@@ -1089,7 +1130,7 @@ pub fn depth_map<'a>(
     ch2: ArrayView2<'a, f32>,
     params: &DepthParams,
 ) -> Result<DepthResult, DepthError> {
-    let mut r = sweep(cal, ch1, ch2, params)?;
+    let (mut r, vol) = sweep(cal, ch1, ch2, params, params.aligned_sigma_px > 0.0)?;
     if params.response_correction {
         let n = ch1.len().max(1) as f64;
         let means = [
@@ -1102,8 +1143,8 @@ pub fn depth_map<'a>(
             .mapv_inplace(|z| resp.correct(f64::from(z)).clamp(lo, hi) as f32);
         r.response = Some(resp);
     }
-    let smoothed = if params.adaptive_smoothing {
-        let radius = (params.sigma_px.round() as usize).max(1);
+    let radius = (params.sigma_px.round() as usize).max(1);
+    let mut smoothed = if params.adaptive_smoothing {
         noise_adaptive_filter(
             r.raw_depth_nm.view(),
             r.depth_sd_nm.view(),
@@ -1113,6 +1154,27 @@ pub fn depth_map<'a>(
     } else {
         r.raw_depth_nm.clone()
     };
+    if let Some(vol) = vol {
+        // Second pass (module docs): aggregate each neighbour's cost at its own prior depth.
+        let step = vol.step;
+        let fit_n = ((params.fit_half_width_nm / step).round() as usize).clamp(1, SIDE);
+        let sa = params.aligned_sigma_px;
+        let max_steps = ((ALIGNED_RANGE_NM / step).round() as usize).clamp(2, 64);
+        let prior = weighted_gaussian(smoothed.view(), r.confidence.view(), sa);
+        let (d2, sd2) = aligned_pass(&vol, prior.view(), sa, fit_n, max_steps);
+        r.raw_depth_nm = d2;
+        r.depth_sd_nm = sd2;
+        smoothed = if params.adaptive_smoothing {
+            noise_adaptive_filter(
+                r.raw_depth_nm.view(),
+                r.depth_sd_nm.view(),
+                r.confidence.view(),
+                radius,
+            )?
+        } else {
+            r.raw_depth_nm.clone()
+        };
+    }
     r.depth_nm = match params.guided {
         Some(g) => guided_filter(smoothed.view(), r.intensity.view(), r.confidence.view(), g)?,
         None => smoothed,
@@ -1144,6 +1206,13 @@ pub fn sweep_depths(cal: &DepthCalibration, params: &DepthParams) -> Result<Vec<
             return param("nsr", format!("scale must be finite and > 0, got {k}"))
         }
         _ => {}
+    }
+    let sa = params.aligned_sigma_px;
+    if !(sa == 0.0 || (sa.is_finite() && (0.3..=64.0).contains(&sa))) {
+        return param(
+            "aligned_sigma_px",
+            format!("must be 0 (off) or in 0.3 … 64 px, got {sa}"),
+        );
     }
     let fw = params.fit_half_width_nm;
     if !(fw.is_finite() && fw >= 0.0) {
@@ -1208,7 +1277,8 @@ fn sweep<'a>(
     ch1: ArrayView2<'a, f32>,
     ch2: ArrayView2<'a, f32>,
     params: &DepthParams,
-) -> Result<DepthResult, DepthError> {
+    keep_volume: bool,
+) -> Result<(DepthResult, Option<CostVolume>), DepthError> {
     let (h, w) = cal.channel_shape;
     for (i, ch) in [ch1, ch2].iter().enumerate() {
         if ch.dim() != (h, w) {
@@ -1450,6 +1520,11 @@ fn sweep<'a>(
         })
         .collect();
     let mut state = vec![Px::new(); h * w];
+    let mut volume = if keep_volume {
+        vec![f32::NAN; nd * h * w]
+    } else {
+        Vec::new()
+    };
 
     let process = |j: usize, s: &mut Slot| -> Result<(), DepthError> {
         let dp = &plans[j];
@@ -1618,6 +1693,12 @@ fn sweep<'a>(
             .try_for_each(|(i, s)| process(j0 + i, s))?;
         for (i, s) in slots[..n].iter().enumerate() {
             let j = (j0 + i) as u32;
+            if keep_volume {
+                let dst = &mut volume[j as usize * h * w..(j as usize + 1) * h * w];
+                for ((d, &b), &wv) in dst.iter_mut().zip(&s.beta).zip(&s.wgt) {
+                    *d = if wv > 0.0 { b } else { f32::NAN };
+                }
+            }
             state
                 .par_chunks_mut(w)
                 .zip(s.cost.par_chunks(w).zip(s.comp.par_chunks(w)))
@@ -1708,7 +1789,16 @@ fn sweep<'a>(
             var as f32
         })
     };
-    Ok(DepthResult {
+    let vol = keep_volume.then(|| CostVolume {
+        beta: volume,
+        nd,
+        h,
+        w,
+        z0: depths[0],
+        step,
+        corr_area: corr_area.clone(),
+    });
+    let res = DepthResult {
         depth_nm: raw.clone(),
         raw_depth_nm: raw,
         intensity: inten,
@@ -1724,6 +1814,160 @@ fn sweep<'a>(
         texture_var,
         intensity_nsr: nsr_fused,
         depth_sd_nm: depth_sd,
+    };
+    Ok((res, vol))
+}
+
+/// Unaggregated per-pixel matching cost β of every sweep depth (NaN where channel 2 is not available), kept
+/// for the prior-aligned aggregation pass.
+struct CostVolume {
+    /// β, depth-major: `beta[j·h·w + r·w + c]` (photons²).
+    beta: Vec<f32>,
+    nd: usize,
+    h: usize,
+    w: usize,
+    /// First sweep depth and step (nm).
+    z0: f64,
+    step: f64,
+    /// Correlation area (px²) of the cost's noise per sweep depth (module docs).
+    corr_area: Vec<f64>,
+}
+
+/// Prior-aligned aggregation (module docs): the cost of a residual depth `r` at pixel p is the Gaussian
+/// (σ `sigma` px) average over neighbours p′ of `β(p′, prior(p′) + r)`, so that every neighbour votes at
+/// its own depth, not at p's. Returns (depth nm = prior + argmin r refined by the parabola fit, predicted sd
+/// nm). `max_steps`: residuals −max_steps … +max_steps sweep steps.
+fn aligned_pass(
+    vol: &CostVolume,
+    prior: ArrayView2<f32>,
+    sigma: f64,
+    fit_n: usize,
+    max_steps: usize,
+) -> (Array2<f32>, Array2<f32>) {
+    let (h, w, nd) = (vol.h, vol.w, vol.nd);
+    let nk = 2 * max_steps + 1;
+    let kern = gaussian_kernel(sigma);
+    let ones_blur = {
+        let (mut o, mut t) = (vec![0.0; h * w], vec![0.0; h * w]);
+        blur(&vec![1.0; h * w], &mut o, &mut t, h, w, &kern);
+        o
+    };
+    // Fractional sweep index of the prior per pixel.
+    let t0: Vec<f32> = prior
+        .iter()
+        .map(|&z| ((f64::from(z) - vol.z0) / vol.step) as f32)
+        .collect();
+    let nthreads = rayon::current_num_threads().max(1);
+    let nslots = nthreads.min(nk);
+    struct Buf {
+        v: Vec<f32>,
+        wt: Vec<f32>,
+        cost: Vec<f32>,
+        nb: Vec<f32>,
+        tmp: Vec<f32>,
+    }
+    let mut bufs: Vec<Buf> = (0..nslots)
+        .map(|_| Buf {
+            v: vec![0.0; h * w],
+            wt: vec![0.0; h * w],
+            cost: vec![0.0; h * w],
+            nb: vec![0.0; h * w],
+            tmp: vec![0.0; h * w],
+        })
+        .collect();
+    let mut state = vec![Px::new(); h * w];
+    let slice = |k: usize, b: &mut Buf| {
+        let off = k as f32 - max_steps as f32;
+        for (i, &tp) in t0.iter().enumerate() {
+            let t = tp + off;
+            let (mut v, mut wt) = (0.0, 0.0);
+            if t >= 0.0 && t <= (nd - 1) as f32 {
+                let i0 = (t as usize).min(nd - 2);
+                let f = t - i0 as f32;
+                let (a, c) = (vol.beta[i0 * h * w + i], vol.beta[(i0 + 1) * h * w + i]);
+                if a.is_finite() && c.is_finite() {
+                    v = a + f * (c - a);
+                    wt = 1.0;
+                }
+            }
+            b.v[i] = v * wt;
+            b.wt[i] = wt;
+        }
+        blur(&b.v, &mut b.cost, &mut b.tmp, h, w, &kern);
+        // Normalise by the valid part of each window; windows less than half valid get no cost.
+        let norm: &[f32] = if b.wt.iter().all(|&v| v > 0.0) {
+            &ones_blur
+        } else {
+            blur(&b.wt, &mut b.nb, &mut b.tmp, h, w, &kern);
+            &b.nb
+        };
+        for ((c, &n), &o) in b.cost.iter_mut().zip(norm).zip(&ones_blur) {
+            *c = if n > 0.5 * o { *c / n } else { f32::MAX };
+        }
+    };
+    let mut k0 = 0;
+    while k0 < nk {
+        let n = (nk - k0).min(nslots);
+        bufs[..n]
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(i, b)| slice(k0 + i, b));
+        for (i, b) in bufs[..n].iter().enumerate() {
+            let k = (k0 + i) as u32;
+            state
+                .par_chunks_mut(w)
+                .zip(b.cost.par_chunks(w))
+                .for_each(|(st, f)| {
+                    for (p, &fv) in st.iter_mut().zip(f) {
+                        p.update(k, fv, 0.0);
+                    }
+                });
+        }
+        k0 += n;
+    }
+    let n_eff = 4.0 * std::f64::consts::PI * sigma * sigma;
+    let mut depth = Array2::<f32>::zeros((h, w));
+    let mut sd = Array2::<f32>::zeros((h, w));
+    for (i, p) in state.iter().enumerate() {
+        let (r, c) = (i / w, i % w);
+        if p.best >= f32::MAX {
+            depth[[r, c]] = prior[[r, c]];
+            sd[[r, c]] = f32::INFINITY;
+            continue;
+        }
+        let (delta, curv, kk) = p.vertex(fit_n, 1.0);
+        let resid = (f64::from(p.j) - max_steps as f64 + delta) * vol.step;
+        let z = f64::from(prior[[r, c]]) + resid;
+        let jz = (((z - vol.z0) / vol.step).round().max(0.0) as usize).min(nd - 1);
+        let sf = f64::from(p.best).max(0.0) * (2.0 * vol.corr_area[jz] / n_eff).sqrt();
+        let sx2 = (kk * (kk + 1) * (2 * kk + 1)) as f64 / 3.0;
+        sd[[r, c]] = if curv > 0.0 && kk > 0 {
+            (sf / sx2.sqrt() / (2.0 * curv) * vol.step) as f32
+        } else {
+            f32::INFINITY
+        };
+        let (lo, hi) = (vol.z0, vol.z0 + (nd - 1) as f64 * vol.step);
+        depth[[r, c]] = z.clamp(lo, hi) as f32;
+    }
+    (depth, sd)
+}
+
+/// Confidence-weighted Gaussian smoothing (σ px) of a depth map; pixels without weight in reach keep theirs.
+fn weighted_gaussian(d: ArrayView2<f32>, wgt: ArrayView2<f32>, sigma: f64) -> Array2<f32> {
+    let (h, w) = d.dim();
+    let kern = gaussian_kernel(sigma);
+    let wv: Vec<f32> = wgt.iter().map(|&v| v.max(0.0)).collect();
+    let dw: Vec<f32> = d.iter().zip(&wv).map(|(&a, &b)| a * b).collect();
+    let (mut s, mut n, mut t) = (vec![0.0; h * w], vec![0.0; h * w], vec![0.0; h * w]);
+    blur(&dw, &mut s, &mut t, h, w, &kern);
+    blur(&wv, &mut n, &mut t, h, w, &kern);
+    Array2::from_shape_fn((h, w), |(r, c)| {
+        let i = r * w + c;
+        if n[i] > 1e-6 {
+            s[i] / n[i]
+        } else {
+            d[[r, c]]
+        }
     })
 }
 
@@ -1802,7 +2046,7 @@ impl DepthResponse {
                 response_correction: false,
                 ..params.clone()
             };
-            let r = sweep(&sub, a.view(), b.view(), &p)?;
+            let (r, _) = sweep(&sub, a.view(), b.view(), &p, false)?;
             let mut v: Vec<f32> = Vec::with_capacity((ch - 2 * margin) * (cw - 2 * margin));
             for y in margin..ch - margin {
                 for x in margin..cw - margin {
@@ -2415,6 +2659,57 @@ mod tests {
 
     /// The noise-adaptive filter leaves noise-free depths alone, averages pure noise down by about the window
     /// size and keeps a depth step that is large against the noise.
+    #[test]
+    fn aligned_pass_removes_the_slope_bias_of_plain_aggregation() {
+        // Per-pixel cost valleys at a curved, sloped surface t(p), sharper at larger depths (as the MTF makes
+        // them sharper towards the middle of the range): plain aggregation (a constant prior) is pulled
+        // towards the sharper side, the prior-aligned pass is not, even with a prior 250 nm off.
+        let (h, w, nd) = (48usize, 48usize, 61usize);
+        let (z0, step) = (-3000.0f64, 100.0f64);
+        let t = Array2::from_shape_fn((h, w), |(y, x)| {
+            (1500.0 * (x as f64 - 24.0) / 24.0 + 300.0 * (y as f64 / 9.0).sin()) as f32
+        });
+        let mut beta = vec![0.0f32; nd * h * w];
+        for j in 0..nd {
+            let z = z0 + step * j as f64;
+            let a = (z / 3000.0).exp();
+            for (i, &tv) in t.iter().enumerate() {
+                beta[j * h * w + i] = (a * ((z - f64::from(tv)) / 1000.0).powi(2)) as f32;
+            }
+        }
+        let vol = CostVolume {
+            beta,
+            nd,
+            h,
+            w,
+            z0,
+            step,
+            corr_area: vec![5.0; nd],
+        };
+        let rms = |d: &Array2<f32>| {
+            let (mut s, mut n) = (0.0f64, 0usize);
+            for y in 12..h - 12 {
+                for x in 12..w - 12 {
+                    s += f64::from(d[[y, x]] - t[[y, x]]).powi(2);
+                    n += 1;
+                }
+            }
+            (s / n as f64).sqrt()
+        };
+        let flat = Array2::from_elem((h, w), 0.0f32);
+        let (plain, _) = aligned_pass(&vol, flat.view(), 4.0, 9, 30);
+        let prior = t.mapv(|v| v + 250.0);
+        let (aligned, sd) = aligned_pass(&vol, prior.view(), 4.0, 9, 6);
+        let (e_plain, e_aligned) = (rms(&plain), rms(&aligned));
+        // Measured: plain 91.6 nm, aligned 11.7 nm (the rest is the parabola fit of the skewed valleys).
+        assert!(e_plain > 60.0, "plain aggregation rms {e_plain:.1} nm");
+        assert!(
+            e_aligned < 15.0,
+            "aligned rms {e_aligned:.1} nm (plain {e_plain:.1} nm)"
+        );
+        assert!(sd.iter().all(|v| v.is_finite() && *v >= 0.0));
+    }
+
     #[test]
     fn noise_adaptive_filter_follows_the_noise() {
         let (h, w) = (64usize, 64usize);

@@ -99,11 +99,13 @@ pub struct DepthOptions {
     pub intensity: IntensityMode,
     /// Noise-adaptive smoothing of the depth map (see [`DepthParams::adaptive_smoothing`]; on by default).
     pub adaptive_smoothing: bool,
+    /// σ (px) of the prior-aligned second aggregation pass, 0 = off (see [`DepthParams::aligned_sigma_px`]).
+    pub aligned_sigma_px: f64,
 }
 
 impl Default for DepthOptions {
     /// The defaults of `ckm depthmap` ([`DepthParams::default`]): full calibrated range at the plane spacing,
-    /// automatic NSR, noise-adaptive smoothing on, no guided filter, no response correction.
+    /// automatic NSR, prior-aligned second pass and noise-adaptive smoothing on, no guided filter, no response correction.
     fn default() -> Self {
         let d = DepthParams::default();
         DepthOptions {
@@ -116,6 +118,7 @@ impl Default for DepthOptions {
             response_correction: d.response_correction,
             intensity: d.intensity,
             adaptive_smoothing: d.adaptive_smoothing,
+            aligned_sigma_px: d.aligned_sigma_px,
         }
     }
 }
@@ -134,6 +137,7 @@ impl DepthOptions {
             response_correction: self.response_correction,
             intensity: self.intensity,
             adaptive_smoothing: self.adaptive_smoothing,
+            aligned_sigma_px: self.aligned_sigma_px,
             ..DepthParams::default()
         }
     }

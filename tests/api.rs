@@ -2158,8 +2158,9 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
         ("z_step_nm", "500"),
         ("sigma_px", "4"),
         ("nsr", "2e-3"),
-        // Not the default, so that the route must pass it on for the outputs to match the CLI's.
+        // Not the defaults, so that the route must pass them on for the outputs to match the CLI's.
         ("intensity", "in-focus"),
+        ("aligned_sigma_px", "7"),
     ];
     let form = |cal: &str, tif: &[u8], extra: &[(&str, &str)]| {
         let mut f = multipart::Form::new()

@@ -250,52 +250,46 @@ fn depth_intensity_and_confidence_on_a_tilted_scene() {
     }
 }
 
-/// Depth rms (confident textured pixels) over noise seeds 3 … 7 with the defaults, with and without the
-/// noise-adaptive smoothing. Measured (BENCHMARKS.md): 60 dB 148 … 151 nm either way; 30 dB 274 / 346 /
-/// 291 / 335 / 298 nm smoothed, 301 / 375 / 326 / 376 / 335 nm raw. The issue's 300 nm at 30 dB holds on
-/// three of the five seeds; seeds 4 and 6 miss it (open gap, issue 8), so the worst seed is bounded at 360 nm.
+/// Depth rms (confident textured pixels) over noise seeds 3 … 7 with the defaults and with the prior-aligned
+/// second pass switched off. Measured (BENCHMARKS.md): defaults 60 dB 120 … 123 nm, 30 dB 199 / 276 / 215 /
+/// 248 / 213 nm; first pass only 148 … 151 nm and 274 / 346 / 291 / 335 / 298 nm. The issue's targets
+/// (≤ 150 nm at 60 dB, ≤ 300 nm at 30 dB) must hold on every seed, and the second pass must lower the error
+/// clearly on every seed.
 #[test]
 fn depth_error_over_noise_seeds() {
     let truth = &scene().depth_nm;
     let m = textured_mask(16, 6);
     let n_tex = m.iter().filter(|&&b| b).count();
+    let first_pass = DepthParams {
+        aligned_sigma_px: 0.0,
+        ..params()
+    };
     for &snr in &[60.0, 30.0] {
-        let mut smoothed = Vec::new();
         for seed in 3..=7u64 {
             let [c1, c2] = channels(snr, seed);
             let r = depth_map(cal(), c1.view(), c2.view(), &params()).expect("depth map");
             let confident = Array2::from_shape_fn(m.dim(), |ij| m[ij] && r.confidence[ij] >= 0.5);
             let (rms, n) = rms_error(&r.depth_nm, truth, &confident);
             let (raw, _) = rms_error(&r.raw_depth_nm, truth, &confident);
+            let r1 = depth_map(cal(), c1.view(), c2.view(), &first_pass).expect("depth map");
+            let (rms1, _) = rms_error(&r1.depth_nm, truth, &confident);
             eprintln!(
-                "{snr} dB seed {seed}: depth rms {rms:.0} nm (unsmoothed {raw:.0} nm) over {n} of {n_tex} px"
+                "{snr} dB seed {seed}: depth rms {rms:.0} nm (unsmoothed {raw:.0} nm; first pass only \
+                 {rms1:.0} nm) over {n} of {n_tex} px"
             );
             assert!(
                 n as f64 >= 0.9 * n_tex as f64,
                 "{snr} dB seed {seed}: only {n} of {n_tex} textured pixels confident"
             );
-            if snr >= 60.0 {
-                // Little noise: the smoothing must not blur the relief.
-                assert!(
-                    rms <= 152.0 && rms <= raw + 2.0,
-                    "60 dB seed {seed}: {rms:.0} nm (raw {raw:.0})"
-                );
-            } else {
-                assert!(
-                    rms < raw - 15.0,
-                    "30 dB seed {seed}: smoothing {raw:.0} → {rms:.0} nm"
-                );
-            }
-            smoothed.push(rms);
-        }
-        if snr < 60.0 {
-            let met = smoothed.iter().filter(|&&v| v <= 300.0).count();
-            let worst = smoothed.iter().copied().fold(0.0, f64::max);
+            let target = if snr >= 60.0 { 150.0 } else { 300.0 };
             assert!(
-                met >= 3,
-                "30 dB: ≤ 300 nm on {met} of 5 seeds: {smoothed:.0?}"
+                rms <= target,
+                "{snr} dB seed {seed}: depth rms {rms:.0} nm > {target} nm"
             );
-            assert!(worst <= 360.0, "30 dB: worst seed {worst:.0} nm");
+            assert!(
+                rms <= rms1 - 20.0,
+                "{snr} dB seed {seed}: second pass {rms:.0} nm vs first pass {rms1:.0} nm"
+            );
         }
     }
 }

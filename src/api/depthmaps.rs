@@ -3,7 +3,7 @@
 //!
 //! - `POST /v1/depthmaps` (multipart, like `POST /v1/jobs`): `calibration_id`, `frame` (TIFF; page `page`,
 //!   1-based, default 1) and the options of `ckm depthmap` (`z_min_nm`, `z_max_nm`, `z_step_nm`, `sigma_px`,
-//!   `nsr` = number | `auto` | `auto*C`, `guided_radius_px`, `guided_eps`, `response_correction` = true | false, `intensity` = fused | in-focus, `adaptive_smoothing` = true | false, default true). The frame is decoded with the
+//!   `nsr` = number | `auto` | `auto*C`, `guided_radius_px`, `guided_eps`, `response_correction` = true | false, `intensity` = fused | in-focus, `adaptive_smoothing` = true | false, default true, `aligned_sigma_px` = px, 0 = off, default 10). The frame is decoded with the
 //!   server's read limits and checked against the calibration (frame size, sweep range, parameters) before
 //!   anything is queued, so bad requests get 4xx at once; then `202` with the id.
 //! - The sweep runs on a worker ([`crate::depthmap_io::run`], the same code as the CLI) behind the worker
@@ -39,7 +39,7 @@ use crate::profile::Profile;
 use crate::tiff_io::FrameReader;
 
 const FIELDS: &str = "frame, calibration_id, page, z_min_nm, z_max_nm, z_step_nm, sigma_px, nsr, \
-    guided_radius_px, guided_eps, response_correction, intensity, adaptive_smoothing";
+    guided_radius_px, guided_eps, response_correction, intensity, adaptive_smoothing, aligned_sigma_px";
 
 fn integer(name: &str, text: &str) -> ApiResult<usize> {
     text.trim().parse::<usize>().map_err(|_| {
@@ -121,6 +121,9 @@ pub(crate) async fn post_depthmap(
             "adaptive_smoothing" => {
                 opts.adaptive_smoothing =
                     super::routes::boolean(&name, &field_text(f, limit).await?)?
+            }
+            "aligned_sigma_px" => {
+                opts.aligned_sigma_px = number(&name, &field_text(f, limit).await?)?
             }
             "intensity" => {
                 opts.intensity = depthmap_io::parse_intensity(&field_text(f, limit).await?)

@@ -60,6 +60,10 @@ pub struct DepthmapArgs {
     /// each pixel's predicted depth noise as ε; `depth.tif` is then the raw per-pixel depth).
     #[arg(long)]
     pub no_adaptive_smoothing: bool,
+    /// σ (px) of the prior-aligned second aggregation pass, which re-aggregates every neighbour's cost at its
+    /// own first-pass depth (removes the slope bias of the first pass); 0 = off.
+    #[arg(long, default_value_t = ckm::depthmap::ALIGNED_SIGMA_PX, value_parser = finite)]
+    pub aligned_sigma_px: f64,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -114,6 +118,7 @@ pub fn run(a: DepthmapArgs) -> Result<()> {
         response_correction: a.response_correction,
         intensity: a.intensity,
         adaptive_smoothing: !a.no_adaptive_smoothing,
+        aligned_sigma_px: a.aligned_sigma_px,
     };
     let run = depthmap_io::run(&prof, &cal, frame.view(), &opts)?;
     let (r, secs) = (&run.result, run.seconds);

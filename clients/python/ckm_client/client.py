@@ -596,7 +596,8 @@ class Client:
         ``params`` as for ``ckm depthmap``: ``z_min_nm``, ``z_max_nm``, ``z_step_nm`` (nm, calibration z),
         ``sigma_px``, ``nsr`` (a number, ``"auto"`` or ``"auto*C"``), ``guided_radius_px``, ``guided_eps``,
         ``intensity`` (``"fused"`` | ``"in-focus"``), ``adaptive_smoothing`` (bool, default true: noise-adaptive
-        smoothing of ``depth.tif``), ``page`` (1-based page of a multi-page TIFF). Returns the queued
+        smoothing of ``depth.tif``), ``aligned_sigma_px`` (px, default 10, 0 = off: σ of the prior-aligned
+        second aggregation pass), ``page`` (1-based page of a multi-page TIFF). Returns the queued
         :class:`Depthmap` (done if ``wait``).
         """
         if isinstance(frame, np.ndarray) and np.asarray(frame).ndim != 2:
