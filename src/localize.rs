@@ -218,7 +218,7 @@ impl LocalizeParams {
 }
 
 /// Counts of one frame (or, summed, of a run).
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct FrameStats {
     /// Frames processed.
     pub frames: usize,
@@ -240,6 +240,34 @@ pub struct FrameStats {
     /// Spline-MLE localisations dropped because their significance was below `mle.min_llr`.
     #[serde(default)]
     pub rejected_significance: usize,
+    /// Spline-MLE rows with a finite goodness-of-fit z-score `gof_z` (the dataset-level model check).
+    #[serde(default)]
+    pub gof_n: usize,
+    /// Sum of those rows' `gof_z`.
+    #[serde(default)]
+    pub gof_sum: f64,
+    /// Sum of their `gof_z²`.
+    #[serde(default)]
+    pub gof_sum_sq: f64,
+}
+
+/// Dataset-level check of the spline PSF model (issue 7): per-localisation goodness of fit is limited by
+/// each spot's shot noise, but a model error (optics or calibration not matching the data) shifts the
+/// *mean* of the deviance z-scores `gof_z`, which are ≈ N(0, 1) when the model is right; `t` is that mean
+/// in units of its standard error. The mean also carries the calibration's own imperfection (PSF tails
+/// beyond the spline window, neighbours in a crowded stack): measured +0.97 on a sparse movie with the
+/// 30-bead 1e6-photon calibration and matched optics, −0.13 with an isolated 1e7-photon one (BENCHMARKS.md),
+/// so it is a relative measure — compare data against a reference acquisition with the same calibration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ModelCheck {
+    /// Spline-MLE localisations with a goodness-of-fit z-score.
+    pub localizations: usize,
+    /// Mean `gof_z` (dimensionless; ≈ 0 when the PSF model is right).
+    pub mean_gof_z: f64,
+    /// Standard deviation of `gof_z` (≈ 1 when the model is right).
+    pub sd_gof_z: f64,
+    /// `mean / (sd / √n)`: the mean's significance.
+    pub t: f64,
 }
 
 impl FrameStats {
@@ -258,6 +286,32 @@ impl FrameStats {
         self.z_clamped += o.z_clamped;
         self.rejected_shape += o.rejected_shape;
         self.rejected_significance += o.rejected_significance;
+        self.gof_n += o.gof_n;
+        self.gof_sum += o.gof_sum;
+        self.gof_sum_sq += o.gof_sum_sq;
+    }
+
+    /// The dataset-level model check of the spline-MLE rows, `None` without at least 3 of them.
+    pub fn model_check(&self) -> Option<ModelCheck> {
+        if self.gof_n < 3 {
+            return None;
+        }
+        let n = self.gof_n as f64;
+        let mean = self.gof_sum / n;
+        let sd = ((self.gof_sum_sq - n * mean * mean) / (n - 1.0))
+            .max(0.0)
+            .sqrt();
+        let t = if sd > 0.0 {
+            mean / (sd / n.sqrt())
+        } else {
+            0.0
+        };
+        Some(ModelCheck {
+            localizations: self.gof_n,
+            mean_gof_z: mean,
+            sd_gof_z: sd,
+            t,
+        })
     }
 }
 
@@ -829,6 +883,7 @@ impl Localizer {
             // must fit well.
             let fits = s.mle.last_fits();
             let mut k = 0;
+            let (mut gn, mut gs, mut gq) = (0usize, 0.0f64, 0.0f64);
             locs.retain(|l| {
                 let (f, shape) = (&fits[k], kept_shape[k]);
                 k += 1;
@@ -841,9 +896,19 @@ impl Localizer {
                     bad_shape += 1;
                     false
                 } else {
+                    // Rows failing the width test are kept only with a small gof_z: they would bias the
+                    // dataset's mean downwards, so only the others enter the model check.
+                    if f.gof_z.is_finite() && shape {
+                        gn += 1;
+                        gs += f.gof_z;
+                        gq += f.gof_z * f.gof_z;
+                    }
                     true
                 }
             });
+            stats.gof_n += gn;
+            stats.gof_sum += gs;
+            stats.gof_sum_sq += gq;
             s.shape = shapes;
             s.kept_shape = kept_shape;
             stats.rejected_shape += bad_shape;
@@ -1487,4 +1552,43 @@ pub fn run(
     }
     stats.seconds = t0.elapsed().as_secs_f64();
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_check_is_the_significance_of_the_mean_gof_z() {
+        // Two frames' sums combine; z-scores 0, 1, 2, 3, 4 → mean 2, sd √2.5, t = 2 / (√2.5 / √5) = 2√2.
+        let mut a = FrameStats::default();
+        let mut b = FrameStats::default();
+        for (s, v) in [(&mut a, [0.0, 1.0]), (&mut b, [2.0, 3.0])] {
+            for z in v {
+                s.gof_n += 1;
+                s.gof_sum += z;
+                s.gof_sum_sq += z * z;
+            }
+        }
+        assert!(a.model_check().is_none(), "fewer than 3 rows");
+        a.add(&b);
+        a.gof_n += 1;
+        a.gof_sum += 4.0;
+        a.gof_sum_sq += 16.0;
+        let m = a.model_check().expect("5 rows");
+        assert_eq!(m.localizations, 5);
+        assert!((m.mean_gof_z - 2.0).abs() < 1e-12);
+        assert!((m.sd_gof_z - 2.5f64.sqrt()).abs() < 1e-12);
+        assert!((m.t - 2.0 * 2.0f64.sqrt()).abs() < 1e-12);
+        // 1000 rows with mean 0.3 and unit spread: t = 0.3·√1000.
+        let n = 1000usize;
+        let s = FrameStats {
+            gof_n: n,
+            gof_sum: 0.3 * n as f64,
+            gof_sum_sq: (0.3 * 0.3 * n as f64) + (n as f64 - 1.0),
+            ..FrameStats::default()
+        };
+        let m = s.model_check().expect("rows");
+        assert!((m.sd_gof_z - 1.0).abs() < 1e-9 && (m.t - 0.3 * (n as f64).sqrt()).abs() < 1e-6);
+    }
 }

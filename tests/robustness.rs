@@ -222,6 +222,8 @@ struct Stats {
     per_depth: Vec<(f64, usize, f64)>,
     /// `chi2` of each matched bead image, by (frame, bead index).
     chi2: std::collections::BTreeMap<(usize, usize), f64>,
+    /// Dataset-level model check of the run (spline MLE only).
+    check: Option<ckm::localize::ModelCheck>,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -250,8 +252,10 @@ fn localise(cal: &ckm::profile::Profile, data: &Simulated, method: LocalizeMetho
     let (mut matched, mut beads, mut flagged) = (0, 0, 0);
     let mut chi2 = std::collections::BTreeMap::new();
     let mut per_depth = vec![];
+    let mut totals = ckm::localize::FrameStats::default();
     for (k, f) in frames(data).iter().enumerate() {
         let r = loc.frame(k as u32, f.view(), &mut scr).expect("frame");
+        totals.add(&r.stats);
         let truth = &data.truth[k];
         beads += truth.len();
         let mut err: [Vec<f64>; 3] = Default::default();
@@ -306,6 +310,7 @@ fn localise(cal: &ckm::profile::Profile, data: &Simulated, method: LocalizeMetho
         mean_chi2: mean(&chi2.values().copied().collect::<Vec<_>>()),
         per_depth,
         chi2,
+        check: totals.model_check(),
     }
 }
 
@@ -442,6 +447,14 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
             .map(|(z, n, e)| format!("{:.0}:{n}:{e:.0}", z / 1000.0))
             .collect();
         eprintln!("    per depth (µm:matched:mean z err nm) {}", pd.join(" "));
+        if let Some(m) = st.check {
+            eprintln!(
+                "    model check: mean gof_z {:+.2} ± {:.2} (t = {:.1})",
+                m.mean_gof_z,
+                m.sd_gof_z / (m.localizations as f64).sqrt(),
+                m.t,
+            );
+        }
     }
     eprintln!("total {:.1} s", t0.elapsed().as_secs_f64());
     let nom = get("nominal", LocalizeMethod::SplineMle);
@@ -545,5 +558,18 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
     assert!(
         dsph > 10.0 * ssph,
         "SA 40k: deviance change {dsph:.1} ± {ssph:.1}"
+    );
+    // The dataset-level model check reports it (measured mean gof_z: nominal +1.04 ± 0.07 — this crowded
+    // calibration does not explain even matched-optics data to their noise —, SA +1.35 ± 0.06 at 4k).
+    let c = |name: &str| {
+        get(name, LocalizeMethod::SplineMle)
+            .check
+            .expect("model check")
+    };
+    let (n4, s4) = (c("nominal"), c("SA +50 nm"));
+    let se = |m: &ckm::localize::ModelCheck| m.sd_gof_z / (m.localizations as f64).sqrt();
+    assert!(
+        s4.mean_gof_z > n4.mean_gof_z + 2.0 * se(&n4).hypot(se(&s4)),
+        "model check SA {s4:?} vs nominal {n4:?}"
     );
 }

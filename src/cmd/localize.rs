@@ -153,7 +153,8 @@ pub fn metadata(
         "unpaired_per_frame": stats.unpaired_per_frame,
         "seconds": stats.seconds,
         "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
-        "status_codes": {"0": "converged", "1": "a fit hit the iteration limit", "5": "z clamped to the calibrated range", "6": "outside the channel map triangulation (affine used)"},
+        "status_codes": {"0": "converged", "1": "a fit hit the iteration limit", "5": "z clamped to the calibrated range", "6": "outside the channel map triangulation (affine used)", "7": "spline-MLE goodness-of-fit flag", "8": "spline-MLE failed (Gaussian estimate kept)"},
+        "model_check": stats.totals.model_check(),
         "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
         "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
     })
@@ -362,5 +363,15 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         t.z_clamped,
         a.out.display()
     );
+    if let Some(m) = t.model_check() {
+        eprintln!(
+            "model check (spline MLE): mean goodness-of-fit z {:+.2} ± {:.2} over {} localisations (t = {:.1}; \
+             ≈ 0 when the calibrated PSF explains the data to their noise; compare with a reference acquisition)",
+            m.mean_gof_z,
+            m.sd_gof_z / (m.localizations as f64).sqrt(),
+            m.localizations,
+            m.t,
+        );
+    }
     Ok(stats)
 }
