@@ -8,6 +8,13 @@
 //! `sqrt((I⁻¹)_ii)`; where `I` is singular (e.g. σz of a z-symmetric PSF at focus) the bound is `None`.
 //!
 //! Derivatives are analytic ([`crate::psf::Deriv`]); a test checks them against central differences.
+//!
+//! Window: by default the PSF model's whole periodic domain, which contains the PSF over the whole depth range
+//! (the infinite-plane bound). With [`CrlbParams::roi_px`] `= Some(w)` the sum runs over a `w × w` window
+//! centred, at each depth and in each channel, on the brightest pixel of the emitter's image — the main lobe,
+//! where the Gaussian fit of the calibration and the lateral tables put the image centre, and hence where the
+//! spline MLE centres its fit windows (`mle::JointFitter::window_corner`). This is the like-for-like bound of
+//! a `w × w` spline-MLE fit (with `nuisance` for its fitted photons and backgrounds).
 
 use nalgebra::DMatrix;
 use rayon::prelude::*;
@@ -31,6 +38,9 @@ pub enum CrlbError {
     #[error(transparent)]
     Psf(#[from] PsfError),
 }
+
+/// Largest window side accepted by [`compute`] (px); larger windows only add pixels outside the PSF's domain.
+pub const MAX_ROI_PX: usize = 1024;
 
 /// Which optical configuration to bound.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,7 +156,9 @@ pub struct CrlbParams {
     pub z_max_nm: f64,
     /// Depth step (nm).
     pub z_step_nm: f64,
-    /// Square window side (px); `None` = the PSF model's domain, which contains the PSF over the whole range.
+    /// Square window side (px, at most [`MAX_ROI_PX`]) centred on the brightest pixel of the emitter's image
+    /// at each depth, as the spline MLE centres its fit windows; `None` = the PSF model's whole domain, which
+    /// contains the PSF over the whole range (the infinite-plane bound).
     pub roi_px: Option<usize>,
     /// Treat photons and per-channel backgrounds as unknown nuisance parameters.
     pub nuisance: bool,
@@ -266,17 +278,64 @@ pub fn bounds_from_fisher(fisher: &DMatrix<f64>) -> Vec<Option<f64>> {
     out
 }
 
+/// Where the window of [`bound_at`] sits: the model's whole domain, or a `side × side` window centred on the
+/// brightest pixel of the emitter's image at its depth.
+#[derive(Debug, Clone, Copy)]
+enum Window {
+    /// A window of the given side (the largest channel domain) centred on the channel's periodic domain,
+    /// which contains the PSF over the whole range (the infinite-plane bound).
+    Domain(usize),
+    /// Centred on the image's brightest pixel (the main lobe, where the Gaussian fit and hence the spline MLE
+    /// centre their windows: `mle::JointFitter::window_corner`).
+    OnImage(usize),
+}
+
+/// Window of channel pixels for an emitter whose image over the model's domain (first pixel `origin`,
+/// `n × n` row-major) is `image` (unused for [`Window::Domain`]).
+fn place_window(window: Window, origin: (i64, i64), n: usize, image: &[f64]) -> Rect {
+    let (x0, y0, side) = match window {
+        // Centred on this channel's domain; `side` may exceed `n` (the other channel's domain is larger).
+        Window::Domain(side) => {
+            let lo = (side as i64 - n as i64) / 2;
+            (origin.0 - lo, origin.1 - lo, side)
+        }
+        Window::OnImage(side) => {
+            // First brightest pixel in row-major order (deterministic on ties).
+            let mut best = (0usize, f64::NEG_INFINITY);
+            for (i, &v) in image.iter().enumerate() {
+                if v > best.1 {
+                    best = (i, v);
+                }
+            }
+            let (col, row) = ((best.0 % n) as i64, (best.0 / n) as i64);
+            let half = (side / 2) as i64;
+            (origin.0 + col - half, origin.1 + row - half, side)
+        }
+    };
+    // The emitter is placed far enough from the channel origin (see `bound_at`) that these are ≥ 0.
+    Rect {
+        x: x0.max(0) as usize,
+        y: y0.max(0) as usize,
+        width: side,
+        height: side,
+    }
+}
+
 /// Bound (σx, σy, σz in nm) of one emitter at depth `z_nm` seen by `channels`, with models planned beforehand.
 fn bound_at(
     models: &[PsfModel],
     channels: &[ChannelOptics],
     params: &CrlbParams,
-    roi: usize,
+    window: Window,
     z_nm: f64,
 ) -> [Option<f64>; 3] {
     let nch = channels.len();
     let npar = if params.nuisance { 4 + nch } else { 3 };
     let mut fisher = DMatrix::zeros(npar, npar);
+    let dom = models.iter().map(|m| m.domain_px()).max().unwrap_or(1);
+    let roi = match window {
+        Window::Domain(side) | Window::OnImage(side) => side,
+    };
     let npx = roi * roi;
     let mut val = vec![0.0; npx];
     let mut dx = vec![0.0; npx];
@@ -288,20 +347,26 @@ fn bound_at(
         let mut s = model.scratch();
         let d = z_nm - ch.focus_offset_nm;
         let spec = model.spectrum(d, true, &mut s);
-        // Emitter at a pixel centre near the middle of the window; window centred on the PSF's box.
+        // Emitter at a pixel centre, far enough from the channel origin that every window lies at x, y ≥ 0.
         let p = params.pixel_nm;
-        let (cx, cy) = model.centre_offset_nm();
-        let half = (roi / 2) as f64;
-        let base = 4.0 * roi as f64;
+        let base = 4.0 * (roi.max(dom)) as f64;
         let xe = (base + 0.5) * p;
         let ye = (base + 0.5) * p;
-        let x0 = ((xe + cx) / p - half).floor().max(0.0) as usize;
-        let y0 = ((ye + cy) / p - half).floor().max(0.0) as usize;
-        let rect = Rect {
-            x: x0,
-            y: y0,
-            width: roi,
-            height: roi,
+        let n = model.domain_px();
+        let origin = model.domain_origin(xe, ye);
+        let rect = match window {
+            Window::Domain(_) => place_window(window, origin, n, &[]),
+            Window::OnImage(_) => {
+                let whole = Rect {
+                    x: origin.0.max(0) as usize,
+                    y: origin.1.max(0) as usize,
+                    width: n,
+                    height: n,
+                };
+                let mut image = vec![0.0; n * n];
+                let _ = model.render_roi(&spec, xe, ye, &whole, Deriv::Value, &mut s, &mut image);
+                place_window(window, origin, n, &image)
+            }
         };
         let n_c = params.photons * ch.photon_share;
         // The PSF calls cannot fail: buffers have the window's size.
@@ -381,7 +446,6 @@ pub fn compute(
     let zs: Vec<f64> = (0..count)
         .map(|i| params.z_min_nm + i as f64 * params.z_step_nm)
         .collect();
-    let min_dom = params.roi_px.unwrap_or(0);
     let models = channels
         .iter()
         .map(|ch| {
@@ -390,19 +454,24 @@ pub fn compute(
                 params.pixel_nm,
                 params.z_min_nm - ch.focus_offset_nm,
                 params.z_max_nm - ch.focus_offset_nm,
-                min_dom,
+                0,
             )
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let roi = params
-        .roi_px
-        .unwrap_or_else(|| models.iter().map(|m| m.domain_px()).max().unwrap_or(64));
-    if roi == 0 {
-        return bad("--roi-px", "must be > 0".into());
-    }
+    let (window, roi) = match params.roi_px {
+        None => {
+            let n = models.iter().map(|m| m.domain_px()).max().unwrap_or(64);
+            (Window::Domain(n), n)
+        }
+        Some(0) => return bad("--roi-px", "must be > 0".into()),
+        Some(side) if side > MAX_ROI_PX => {
+            return bad("--roi-px", format!("must be ≤ {MAX_ROI_PX}, got {side}"))
+        }
+        Some(side) => (Window::OnImage(side), side),
+    };
     let rows: Vec<[Option<f64>; 3]> = zs
         .par_iter()
-        .map(|&z| bound_at(&models, channels, params, roi, z))
+        .map(|&z| bound_at(&models, channels, params, window, z))
         .collect();
     let col = |i: usize| rows.iter().map(|r| r[i]).collect::<Vec<_>>();
     let mean = |v: &[Option<f64>]| {
@@ -522,6 +591,119 @@ mod tests {
         let f = DMatrix::from_row_slice(2, 2, &[4.0, 0.0, 0.0, 0.0]);
         let b = bounds_from_fisher(&f);
         assert!(b[1].is_none());
+    }
+
+    /// The thesis instrument (demo setup optics: 0.5 NA, air, 532 nm, α = 3 waves, channels at ∓3850 nm).
+    fn thesis_biplane() -> Vec<ChannelOptics> {
+        let base = PupilParams::cubic(0.5, 1.0, 532.0, 3.0, 0.0);
+        channels_for(CrlbConfig::Biplane, &base, [-3850.0, 3850.0])
+    }
+
+    fn thesis_params(z_min_nm: f64, z_max_nm: f64, roi_px: Option<usize>) -> CrlbParams {
+        CrlbParams {
+            pixel_nm: 162.5,
+            photons: 4000.0,
+            background: 1.0,
+            z_min_nm,
+            z_max_nm,
+            z_step_nm: 6000.0,
+            roi_px,
+            nuisance: false,
+        }
+    }
+
+    fn axes(r: &CrlbReport, i: usize) -> [f64; 3] {
+        [r.sigma_x_nm[i], r.sigma_y_nm[i], r.sigma_z_nm[i]].map(|v| v.expect("finite bound"))
+    }
+
+    #[test]
+    fn window_bound_grows_with_smaller_windows_and_reaches_the_infinite_plane() {
+        // Depths −12, −6, 0, +6, +12 µm: the range ends put one channel 16 µm out of focus.
+        let ch = thesis_biplane();
+        let inf = compute("biplane", &ch, &thesis_params(-12000.0, 12000.0, None)).unwrap();
+        let run = |w| compute("biplane", &ch, &thesis_params(-12000.0, 12000.0, Some(w))).unwrap();
+        // A window larger than the model's domain holds every pixel with signal: the infinite-plane bound.
+        assert!(inf.roi_px < 1000, "domain {} px", inf.roi_px);
+        let huge = run(1001);
+        let sides = [15, 31, 61, 127];
+        let nested: Vec<CrlbReport> = sides.iter().map(|&w| run(w)).collect();
+        for i in 0..inf.z_nm.len() {
+            let a = axes(&inf, i);
+            let h = axes(&huge, i);
+            for k in 0..3 {
+                assert!(
+                    (h[k] / a[k] - 1.0).abs() < 0.01,
+                    "z {} axis {k}: {h:?} vs {a:?}",
+                    inf.z_nm[i]
+                );
+            }
+            // Windows with the same centre pixel are nested: each larger one has strictly more information, and
+            // none more than the infinite plane (127 px is within 0.1 % of it at z = 0).
+            let mut prev = [f64::INFINITY; 3];
+            for (w, r) in sides.iter().zip(&nested) {
+                let b = axes(r, i);
+                for k in 0..3 {
+                    assert!(
+                        b[k] < prev[k] && b[k] > a[k] * (1.0 - 1e-9),
+                        "z {} w {w} axis {k}: {b:?}, {prev:?}, inf {a:?}",
+                        inf.z_nm[i]
+                    );
+                }
+                prev = b;
+            }
+            // A window centred on the image keeps the main lobe: a 31 px window is within 3.5× the
+            // infinite-plane bound (a window on the ray box of the whole range gave ≈ 100× at the ends).
+            let b31 = axes(&nested[1], i);
+            for k in 0..3 {
+                assert!(
+                    b31[k] < 3.5 * a[k],
+                    "z {} axis {k}: {b31:?} vs {a:?}",
+                    inf.z_nm[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn window_bound_does_not_depend_on_the_requested_depth_range() {
+        // The window follows the image at each depth, so the bound at +6 µm is the same whether the range is
+        // that one depth or −18 … +18 µm (the PSF's ray box, and hence the model domain, differ a lot; the
+        // domain's period changes the pupil sampling, which moves the bound by ≈ 0.5 %).
+        let ch = thesis_biplane();
+        let one = compute("biplane", &ch, &thesis_params(6000.0, 6000.0, Some(45))).unwrap();
+        let wide = compute("biplane", &ch, &thesis_params(-18000.0, 18000.0, Some(45))).unwrap();
+        let i = wide.z_nm.iter().position(|&z| z == 6000.0).unwrap();
+        let (a, b) = (axes(&one, 0), axes(&wide, i));
+        for k in 0..3 {
+            assert!((a[k] / b[k] - 1.0).abs() < 0.02, "axis {k}: {a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn window_bound_is_symmetric_for_symmetric_channels() {
+        // The cubic PSF at defocus −d equals the one at +d (the pupil phase is odd under k → −k, d → −d), so with
+        // channels at ∓3850 nm the biplane bound at −z equals the one at +z; σx = σy by the mask's symmetry.
+        let ch = thesis_biplane();
+        let r = compute("biplane", &ch, &thesis_params(-12000.0, 12000.0, Some(61))).unwrap();
+        let n = r.z_nm.len();
+        for i in 0..n {
+            let (a, b) = (axes(&r, i), axes(&r, n - 1 - i));
+            for k in 0..3 {
+                assert!(
+                    (a[k] / b[k] - 1.0).abs() < 1e-6,
+                    "z {}: {a:?} vs {b:?}",
+                    r.z_nm[i]
+                );
+            }
+            assert!((a[0] / a[1] - 1.0).abs() < 1e-6, "{a:?}");
+        }
+        assert!(compute("biplane", &ch, &thesis_params(0.0, 0.0, Some(0))).is_err());
+        assert!(compute(
+            "biplane",
+            &ch,
+            &thesis_params(0.0, 0.0, Some(MAX_ROI_PX + 1))
+        )
+        .is_err());
     }
 
     #[test]

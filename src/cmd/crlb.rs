@@ -56,7 +56,9 @@ pub struct CrlbArgs {
     /// Direction of the decentre in the mask's axes (degrees; 45 = the diagonal that compensates defocus).
     #[arg(long, default_value_t = 45.0, value_parser = finite, allow_negative_numbers = true)]
     pub aperture_shift_angle_deg: f64,
-    /// Square window (px). Default: the PSF model's domain, which contains the PSF over the whole range.
+    /// Square window (px, ≤ 1024) centred on the brightest pixel (main lobe) of the image at each depth, where
+    /// `ckm localize --method spline-mle --mle-window-px` centres its fit windows: the bound of that window.
+    /// Default: the PSF model's domain, which contains the PSF over the whole range (the infinite plane).
     #[arg(long)]
     pub roi_px: Option<usize>,
     /// Treat photons and per-channel backgrounds as unknown nuisance parameters.
