@@ -800,8 +800,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
 }
 
 impl JointFitter<ProfileGeometry> {
-    /// The fitter of a calibration profile with options `opts` (the window is capped at the spline's
-    /// sample window); `excess_noise` = the camera's EM excess-noise factor F² (None without EM gain).
+    /// The fitter of a calibration profile with options `opts` (the window is capped 2 px below the spline's
+    /// sample window, see the body); `excess_noise` = the camera's EM excess-noise factor F² (None without EM gain).
     ///
     /// # Errors
     /// No spline PSF in the profile; malformed map; invalid options.
@@ -819,7 +819,16 @@ impl JointFitter<ProfileGeometry> {
         let (nx, ny) = model.psf[0].window_px();
         let d = *opts;
         let m = nx.min(ny);
-        let side = d.window_px.min(if m.is_multiple_of(2) { m - 1 } else { m });
+        // The largest odd side whose pixels all lie inside the model's sample box when the window is centred
+        // on the pixel holding the image centre (whose fractional offset takes up to one pixel): a window as
+        // wide as the box puts an edge column outside it, where the model is 0 and the data are not (with
+        // background 0 a 159 px window on a 159 px spline left 6 % of the fits at max-iterations and biased
+        // the range ends; 157 px: 0.6 %; the default 61 px on the 63 px spline is this cap).
+        let side = d.window_px.min(if m.is_multiple_of(2) {
+            m - 1
+        } else {
+            m.saturating_sub(2)
+        });
         let opts = MleOptions {
             window_px: side,
             excess_noise: excess_noise.unwrap_or(1.0),

@@ -85,7 +85,7 @@ pub struct LocalizeArgs {
     /// Localisation method.
     #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
     pub method: MethodArg,
-    /// Fit window side (px, odd) of the spline MLE in each channel (capped at the spline model's window).
+    /// Fit window side (px, odd) of the spline MLE in each channel (capped 2 px below the spline model's window).
     #[arg(long, default_value_t = ckm::mle::MleOptions::default().window_px)]
     pub mle_window_px: usize,
     /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
