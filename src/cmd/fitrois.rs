@@ -16,7 +16,7 @@
 //! # `--model spline`: joint biplane spline-PSF MLE on ROI pairs
 //! With `--model spline --calibration CALDIR --corners corners.csv` the pages come in pairs: page `2k`
 //! (0-based) is the channel-1 ROI and page `2k + 1` the channel-2 ROI of emitter `k`, both `W × W` px with
-//! `W` odd and at most the profile's spline window. `corners.csv` has one row per pair with the header
+//! `W` odd and at most 2 px below the profile's spline window. `corners.csv` has one row per pair with the header
 //! `col_1,row_1,col_2,row_2,x_px,y_px,z_nm`: the channel-region pixel (0-based column, row) of each ROI's
 //! first pixel, and the fit's start — reference position in px of the channel-1 region (first pixel centre
 //! 0.5, cubic translation removed as for `ckm localize`) and calibration z (nm; the profile's axial
@@ -435,7 +435,8 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
         .map_err(|e| anyhow::anyhow!(e))?;
     if fitter.options().window_px != side {
         bail!(
-            "{}: ROI side {side} px is larger than the profile's spline window ({} px)",
+            "{}: ROI side {side} px is too large for the profile's spline PSF: at most {} px (2 px below its \
+             sample window)",
             a.rois.display(),
             fitter.options().window_px
         );
