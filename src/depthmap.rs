@@ -1144,16 +1144,19 @@ pub fn depth_map<'a>(
         r.response = Some(resp);
     }
     let radius = (params.sigma_px.round() as usize).max(1);
-    let mut smoothed = if params.adaptive_smoothing {
-        noise_adaptive_filter(
-            r.raw_depth_nm.view(),
-            r.depth_sd_nm.view(),
-            r.confidence.view(),
-            radius,
-        )?
-    } else {
-        r.raw_depth_nm.clone()
+    let smooth = |r: &DepthResult| -> Result<Array2<f32>, DepthError> {
+        if params.adaptive_smoothing {
+            noise_adaptive_filter(
+                r.raw_depth_nm.view(),
+                r.depth_sd_nm.view(),
+                r.confidence.view(),
+                radius,
+            )
+        } else {
+            Ok(r.raw_depth_nm.clone())
+        }
     };
+    let mut smoothed = smooth(&r)?;
     if let Some(vol) = vol {
         // Second pass (module docs): aggregate each neighbour's cost at its own prior depth.
         let step = vol.step;
@@ -1164,16 +1167,7 @@ pub fn depth_map<'a>(
         let (d2, sd2) = aligned_pass(&vol, prior.view(), sa, fit_n, max_steps);
         r.raw_depth_nm = d2;
         r.depth_sd_nm = sd2;
-        smoothed = if params.adaptive_smoothing {
-            noise_adaptive_filter(
-                r.raw_depth_nm.view(),
-                r.depth_sd_nm.view(),
-                r.confidence.view(),
-                radius,
-            )?
-        } else {
-            r.raw_depth_nm.clone()
-        };
+        smoothed = smooth(&r)?;
     }
     r.depth_nm = match params.guided {
         Some(g) => guided_filter(smoothed.view(), r.intensity.view(), r.confidence.view(), g)?,
