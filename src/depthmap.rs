@@ -1475,11 +1475,7 @@ fn sweep<'a>(
     let scale = 1.0 / (hp as f64 * wp as f64);
 
     // Normaliser G ∗ 1 of the cost where every pixel of the window is valid (zero-padded borders).
-    let wnorm: Vec<f32> = {
-        let (mut o, mut t) = (vec![0.0; h * w], vec![0.0; h * w]);
-        blur(&vec![1.0; h * w], &mut o, &mut t, h, w, &kern);
-        o
-    };
+    let wnorm = blurred_ones(h, w, &kern);
 
     let nthreads = rayon::current_num_threads().max(1);
     let nslots = nthreads.min(nd);
@@ -1718,11 +1714,8 @@ fn sweep<'a>(
     for (i, p) in state.iter().enumerate() {
         let (r, c) = (i / w, i % w);
         let (delta, curv, k) = p.vertex(fit_n, 1.0);
-        // Vertex noise of the least-squares parabola: sd(b) = σ_f/√Σx², sd(−b/2a) ≈ sd(b)/(2a) (module docs).
-        let sf = f64::from(p.best).max(0.0) * (2.0 * corr_area[p.j as usize] / n_eff).sqrt();
-        let sx2 = (k * (k + 1) * (2 * k + 1)) as f64 / 3.0;
-        depth_sd[[r, c]] = if curv > 0.0 && k > 0 && p.best < f32::MAX {
-            (sf / sx2.sqrt() / (2.0 * curv) * step) as f32
+        depth_sd[[r, c]] = if p.best < f32::MAX {
+            vertex_sd(p.best, corr_area[p.j as usize], n_eff, curv, k, step)
         } else {
             f32::INFINITY
         };
@@ -1790,7 +1783,7 @@ fn sweep<'a>(
         w,
         z0: depths[0],
         step,
-        corr_area: corr_area.clone(),
+        corr_area,
     });
     let res = DepthResult {
         depth_nm: raw.clone(),
@@ -1841,11 +1834,7 @@ fn aligned_pass(
     let (h, w, nd) = (vol.h, vol.w, vol.nd);
     let nk = 2 * max_steps + 1;
     let kern = gaussian_kernel(sigma);
-    let ones_blur = {
-        let (mut o, mut t) = (vec![0.0; h * w], vec![0.0; h * w]);
-        blur(&vec![1.0; h * w], &mut o, &mut t, h, w, &kern);
-        o
-    };
+    let ones_blur = blurred_ones(h, w, &kern);
     // Fractional sweep index of the prior per pixel.
     let t0: Vec<f32> = prior
         .iter()
@@ -1933,17 +1922,31 @@ fn aligned_pass(
         let resid = (f64::from(p.j) - max_steps as f64 + delta) * vol.step;
         let z = f64::from(prior[[r, c]]) + resid;
         let jz = (((z - vol.z0) / vol.step).round().max(0.0) as usize).min(nd - 1);
-        let sf = f64::from(p.best).max(0.0) * (2.0 * vol.corr_area[jz] / n_eff).sqrt();
-        let sx2 = (kk * (kk + 1) * (2 * kk + 1)) as f64 / 3.0;
-        sd[[r, c]] = if curv > 0.0 && kk > 0 {
-            (sf / sx2.sqrt() / (2.0 * curv) * vol.step) as f32
-        } else {
-            f32::INFINITY
-        };
+        sd[[r, c]] = vertex_sd(p.best, vol.corr_area[jz], n_eff, curv, kk, vol.step);
         let (lo, hi) = (vol.z0, vol.z0 + (nd - 1) as f64 * vol.step);
         depth[[r, c]] = z.clamp(lo, hi) as f32;
     }
     (depth, sd)
+}
+
+/// Predicted sd (nm) of a cost-curve vertex (module docs): the least-squares parabola over ±`k` steps with
+/// curvature `curv` (cost per step²) through a minimum cost `best` whose noise has the correlation area
+/// `corr_area` (px²) in an aggregation support of `n_eff` px: sd(b) = σ_f/√Σx², sd(−b/2a) ≈ sd(b)/(2a).
+/// Infinite without a parabola.
+fn vertex_sd(best: f32, corr_area: f64, n_eff: f64, curv: f64, k: usize, step_nm: f64) -> f32 {
+    if !(curv > 0.0 && k > 0) {
+        return f32::INFINITY;
+    }
+    let sf = f64::from(best).max(0.0) * (2.0 * corr_area / n_eff).sqrt();
+    let sx2 = (k * (k + 1) * (2 * k + 1)) as f64 / 3.0;
+    (sf / sx2.sqrt() / (2.0 * curv) * step_nm) as f32
+}
+
+/// `G ∗ 1` with zero padding (row-major `h × w`): the normaliser of a blur where every pixel is valid.
+fn blurred_ones(h: usize, w: usize, kern: &[f32]) -> Vec<f32> {
+    let (mut o, mut t) = (vec![0.0; h * w], vec![0.0; h * w]);
+    blur(&vec![1.0; h * w], &mut o, &mut t, h, w, kern);
+    o
 }
 
 /// Confidence-weighted Gaussian smoothing (σ px) of a depth map; pixels without weight in reach keep theirs.

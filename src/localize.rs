@@ -251,6 +251,18 @@ pub struct FrameStats {
     pub gof_sum_sq: f64,
 }
 
+/// The `status` column's codes and their meaning (module docs), as the tables' JSON metadata lists them.
+pub fn status_codes_json() -> serde_json::Value {
+    serde_json::json!({
+        "0": "converged",
+        "1": "a fit hit the iteration limit",
+        "5": "z clamped to the calibrated range",
+        "6": "outside the channel map triangulation (affine used)",
+        "7": "spline-MLE goodness-of-fit flag",
+        "8": "spline-MLE failed (Gaussian estimate kept)",
+    })
+}
+
 /// Dataset-level check of the spline PSF model (issue 7): per-localisation goodness of fit is limited by
 /// each spot's shot noise, but a model error (optics or calibration not matching the data) shifts the
 /// *mean* of the deviance z-scores `gof_z`, which are ≈ N(0, 1) when the model is right; `t` is that mean

@@ -173,7 +173,7 @@ pub(crate) fn metadata(
         "unpaired_per_frame": stats.unpaired_per_frame,
         "seconds": stats.seconds,
         "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
-        "status_codes": {"0": "converged", "1": "a fit hit the iteration limit", "5": "z clamped to the calibrated range", "6": "outside the channel map triangulation (affine used)", "7": "spline-MLE goodness-of-fit flag", "8": "spline-MLE failed (Gaussian estimate kept)"},
+        "status_codes": crate::localize::status_codes_json(),
         "model_check": stats.totals.model_check(),
         "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
         "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
