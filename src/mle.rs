@@ -279,6 +279,11 @@ pub struct MleFit {
 pub struct MleScratch {
     psf: [PsfWindow; 2],
     spline: SplineScratch,
+    /// Per fit: effective counts `d' = max(d + v, 0)` and the model's fixed term `v + known` per channel.
+    dd: [Vec<f64>; 2],
+    add: [Vec<f64>; 2],
+    /// Logarithms of the final statistics ([`JointFitter::finish`]).
+    logs: Vec<f64>,
     /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
     pub win: [Vec<f32>; 2],
     /// Known neighbour images of the current windows ([`JointFitter::refine_frame`]).
@@ -397,7 +402,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         for c in 0..2 {
             let ((px, py), _) = centres[c];
-            self.model.psf[c].eval_window(
+            self.model.psf[c].eval_values(
                 px,
                 py,
                 p[2],
@@ -415,6 +420,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// Photons and backgrounds by linear least squares at fixed position `(x, y, z)`.
+    #[inline(always)]
     fn linear_init(
         &self,
         w: &JointWindows,
@@ -431,7 +437,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         for c in 0..2 {
             let fc = self.frac(c);
             let (p, _) = centres[c];
-            self.model.psf[c].eval_window(
+            self.model.psf[c].eval_window_inline::<false>(
                 p.0,
                 p.1,
                 z,
@@ -442,15 +448,38 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 &mut s.psf[c],
                 &mut s.spline,
             );
-            for i in 0..n {
-                let u = fc * s.psf[c].v[i];
-                let d = f64::from(w.data[c][i]) - w.known[c].map_or(0.0, |k| f64::from(k[i]));
-                a[(0, 0)] += u * u;
-                a[(0, 1 + c)] += u;
-                a[(1 + c, 1 + c)] += 1.0;
-                r[0] += u * d;
-                r[1 + c] += d;
+            // d − known = d' − add when d + v ≥ 0 (the data of the fit); sums in 4 lanes.
+            let v = &s.psf[c].v[..n];
+            let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
+            let var = self.uniform_var(w, c);
+            let (mut suu, mut su, mut sud, mut sd) = ([0.0; 4], [0.0; 4], [0.0; 4], [0.0; 4]);
+            let (vc, vt) = v.as_chunks::<4>();
+            let (dc, dt) = dd.as_chunks::<4>();
+            let (ac, at) = add.as_chunks::<4>();
+            for ((v, d), a) in vc.iter().zip(dc).zip(ac) {
+                for l in 0..4 {
+                    let u = fc * v[l];
+                    let d = d[l] - a[l] + var;
+                    suu[l] += u * u;
+                    su[l] += u;
+                    sud[l] += u * d;
+                    sd[l] += d;
+                }
             }
+            for ((v, d), a) in vt.iter().zip(dt).zip(at) {
+                let u = fc * v;
+                let d = d - a + var;
+                suu[0] += u * u;
+                su[0] += u;
+                sud[0] += u * d;
+                sd[0] += d;
+            }
+            let sum = |x: [f64; 4]| (x[0] + x[2]) + (x[1] + x[3]);
+            a[(0, 0)] += sum(suu);
+            a[(0, 1 + c)] += sum(su);
+            a[(1 + c, 1 + c)] += n as f64;
+            r[0] += sum(sud);
+            r[1 + c] += sum(sd);
         }
         a[(1, 0)] = a[(0, 1)];
         a[(2, 0)] = a[(0, 2)];
@@ -463,6 +492,49 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
     }
 
+    /// The uniform part of channel `c`'s read-noise variance inside `add` (0 with a map: then the map's
+    /// pixel is in `add` and `d'` alike, and `d' − add` is `d − known` up to the clamp at 0).
+    #[inline(always)]
+    fn uniform_var(&self, w: &JointWindows, c: usize) -> f64 {
+        if w.var_map[c].is_some() {
+            0.0
+        } else {
+            w.var_e2[c]
+        }
+    }
+
+    /// Fill the per-fit arrays `d'` and `v + known` of both channels (see [`MleScratch`]).
+    #[inline(always)]
+    fn prepare(&self, w: &JointWindows, s: &mut MleScratch) {
+        let n = w.side * w.side;
+        for c in 0..2 {
+            let (dd, add) = (&mut s.dd[c], &mut s.add[c]);
+            dd.clear();
+            add.clear();
+            match w.var_map[c] {
+                Some(m) => {
+                    dd.extend(
+                        w.data[c][..n]
+                            .iter()
+                            .zip(&m[..n])
+                            .map(|(&d, &v)| (f64::from(d) + f64::from(v)).max(0.0)),
+                    );
+                    add.extend(m[..n].iter().map(|&v| f64::from(v)));
+                }
+                None => {
+                    let v = w.var_e2[c];
+                    dd.extend(w.data[c][..n].iter().map(|&d| (f64::from(d) + v).max(0.0)));
+                    add.resize(n, v);
+                }
+            }
+            if let Some(k) = w.known[c] {
+                for (a, &k) in add.iter_mut().zip(&k[..n]) {
+                    *a += f64::from(k);
+                }
+            }
+        }
+    }
+
     fn frac(&self, c: usize) -> f64 {
         if c == 0 {
             self.model.channel_fraction
@@ -472,7 +544,13 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// Negative log-likelihood (without the constant), gradient and Fisher matrix at `p`; `with_derivs`
-    /// false computes only the objective.
+    /// false computes only the objective. Needs [`Self::prepare`] for these windows.
+    ///
+    /// Per channel the sums are taken in the basis of the spline's own derivatives `r = (∂P/∂x_img,
+    /// ∂P/∂y_img, ∂P/∂z, P, 1)` — `G = Σ (1 − d'/μ) r`, `S = Σ r rᵀ/μ` — and mapped to the parameters
+    /// afterwards by the 5 × 5 matrix `T` of the chain rule (image centre Jacobian, photons, split):
+    /// `g = T G`, `H = T S Tᵀ`; the per-pixel work is then 20 multiply–adds on loaded values.
+    #[inline(always)]
     fn evaluate(
         &self,
         w: &JointWindows,
@@ -488,70 +566,74 @@ impl<G: ChannelGeometry> JointFitter<G> {
             g: Vector6::zeros(),
             h: Matrix6::zeros(),
         };
-        let mut hh = [[0.0f64; 5]; 5];
         for c in 0..2 {
             let fc = self.frac(c);
             let ((px, py), jac) = centres[c];
-            self.model.psf[c].eval_window(
-                px,
-                py,
-                p[2],
-                w.corner[c].0,
-                w.corner[c].1,
-                w.side,
-                w.side,
-                &mut s.psf[c],
-                &mut s.spline,
-            );
-            let ps = &s.psf[c];
+            let psf = &self.model.psf[c];
+            let (cx, cy) = w.corner[c];
+            let ps = &mut s.psf[c];
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // Per channel: the 5 free directions (x, y, z, N, b_c); accumulated in a 5×5 then scattered.
-            let mut g5 = [0.0f64; 5];
-            for h in hh.iter_mut() {
-                *h = [0.0; 5];
+            let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
+            if !with_derivs {
+                psf.eval_window_inline::<false>(
+                    px,
+                    py,
+                    p[2],
+                    cx,
+                    cy,
+                    w.side,
+                    w.side,
+                    ps,
+                    &mut s.spline,
+                );
+                ev.nll += nll_sum(&ps.v[..n], dd, add, nf, b);
+                continue;
             }
-            for i in 0..n {
-                let var = match w.var_map[c] {
-                    Some(m) => f64::from(m[i]),
-                    None => w.var_e2[c],
-                };
-                let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
-                let mu = (nf * ps.v[i] + b + var + known).max(1e-9);
-                let d = (f64::from(w.data[c][i]) + var).max(0.0);
-                // d ≥ 0 and μ ≥ 1e-9, so d·ln μ is 0 for d = 0: no branch; the inlined ln (not libm's)
-                // was a third of the fit time.
-                ev.nll += mu - d * fastmath::ln(mu);
-                if with_derivs {
-                    let (vx, vy, vz) = (ps.dx[i], ps.dy[i], ps.dz[i]);
-                    let j = [
-                        nf * (vx * jac[0][0] + vy * jac[1][0]),
-                        nf * (vx * jac[0][1] + vy * jac[1][1]),
-                        nf * (vz + vx * jac[0][2] + vy * jac[1][2]),
-                        fc * ps.v[i],
-                        1.0,
-                    ];
-                    let wi = 1.0 / mu;
-                    let gi = 1.0 - d * wi;
-                    for a in 0..5 {
-                        g5[a] += gi * j[a];
-                        let ja = j[a] * wi;
-                        for bb in 0..=a {
-                            hh[a][bb] += ja * j[bb];
-                        }
-                    }
+            psf.eval_window_inline::<true>(px, py, p[2], cx, cy, w.side, w.side, ps, &mut s.spline);
+            let (nll, gr, sr) = fisher_sums(ps, dd, add, nf, b, n);
+            ev.nll += nll;
+            let t = [
+                [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
+                [nf * jac[0][1], nf * jac[1][1], 0.0, 0.0, 0.0],
+                [nf * jac[0][2], nf * jac[1][2], nf, 0.0, 0.0],
+                [0.0, 0.0, 0.0, fc, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 1.0],
+            ];
+            // S is stored as its upper triangle, row by row.
+            let mut sm = [[0.0f64; 5]; 5];
+            let mut k = 0;
+            for i in 0..5 {
+                for j in i..5 {
+                    sm[i][j] = sr[k];
+                    sm[j][i] = sr[k];
+                    k += 1;
                 }
             }
-            if with_derivs {
-                let idx = [0, 1, 2, 3, 4 + c];
-                for a in 0..5 {
-                    ev.g[idx[a]] += g5[a] * inv_f2;
-                    for bb in 0..=a {
-                        let v = hh[a][bb] * inv_f2;
-                        ev.h[(idx[a], idx[bb])] += v;
-                        if a != bb {
-                            ev.h[(idx[bb], idx[a])] += v;
-                        }
+            let idx = [0, 1, 2, 3, 4 + c];
+            let mut ts = [[0.0f64; 5]; 5];
+            for i in 0..5 {
+                let mut gi = 0.0;
+                for j in 0..5 {
+                    gi += t[i][j] * gr[j];
+                    let mut v = 0.0;
+                    for q in 0..5 {
+                        v += t[i][q] * sm[q][j];
+                    }
+                    ts[i][j] = v;
+                }
+                ev.g[idx[i]] += gi * inv_f2;
+            }
+            for i in 0..5 {
+                for j in 0..=i {
+                    let mut v = 0.0;
+                    for q in 0..5 {
+                        v += ts[i][q] * t[j][q];
+                    }
+                    let v = v * inv_f2;
+                    ev.h[(idx[i], idx[j])] += v;
+                    if i != j {
+                        ev.h[(idx[j], idx[i])] += v;
                     }
                 }
             }
@@ -576,6 +658,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// LM from `p` (photons and backgrounds already set).
+    #[inline(always)]
     fn lm(&self, w: &JointWindows, mut p: [f64; N_PARAMS], s: &mut MleScratch) -> (MleFit, Eval) {
         let mut cur = self.evaluate(w, &p, true, s);
         let mut lambda = self.opts.lambda_init;
@@ -655,6 +738,21 @@ impl<G: ChannelGeometry> JointFitter<G> {
     /// Fit from a start `(x px, y px, z nm)` (photons and backgrounds are solved linearly there); falls
     /// back to a coarse z search when that fit does not converge or ends at the end of the z range.
     pub fn fit(&self, w: &JointWindows, start: (f64, f64, f64), s: &mut MleScratch) -> MleFit {
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd_active() {
+            return crate::fit::simd::joint_fit_avx2(self, w, start, s);
+        }
+        self.fit_impl(w, start, s)
+    }
+
+    /// The body of [`Self::fit`], inlined into each instruction-set variant (see `crate::fit`'s `simd`).
+    #[inline(always)]
+    pub(crate) fn fit_impl(
+        &self,
+        w: &JointWindows,
+        start: (f64, f64, f64),
+        s: &mut MleScratch,
+    ) -> MleFit {
         let n = w.side * w.side;
         if w.data[0].len() != n || w.data[1].len() != n {
             return self.failed(start, FitStatus::InvalidInput);
@@ -671,6 +769,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
         let (zlo, zhi) = self.z_range();
         let z0 = start.2.clamp(zlo, zhi);
+        self.prepare(w, s);
         let nb = self.linear_init(w, start.0, start.1, z0, s);
         let p0 = [start.0, start.1, z0, nb[0], nb[1], nb[2]];
         let (mut best, mut best_ev) = self.lm(w, p0, s);
@@ -729,6 +828,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// CRLB, log-likelihood, deviance and goodness of fit at the final parameters.
+    #[inline(always)]
     fn finish(&self, w: &JointWindows, mut f: MleFit, ev: &Eval, s: &mut MleScratch) -> MleFit {
         if let Some(inv) = ev.h.try_inverse() {
             for k in 0..N_PARAMS {
@@ -748,14 +848,13 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let table = deviance_table();
         for c in 0..2 {
             let fc = self.frac(c);
-            let known_at = |i: usize| w.known[c].map_or(0.0, |k| f64::from(k[i]));
-            let b0 = ((0..n)
-                .map(|i| f64::from(w.data[c][i]) - known_at(i))
-                .sum::<f64>()
-                / n as f64)
-                .max(1e-6);
+            let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
+            // Mean excess over the known neighbours (d − known, as d' − add).
+            let var = self.uniform_var(w, c);
+            let b0 =
+                (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
             let ((px, py), _) = centres[c];
-            self.model.psf[c].eval_window(
+            self.model.psf[c].eval_window_inline::<false>(
                 px,
                 py,
                 p[2],
@@ -766,28 +865,37 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 &mut s.psf[c],
                 &mut s.spline,
             );
-            for i in 0..n {
-                let var = match w.var_map[c] {
-                    Some(m) => f64::from(m[i]),
-                    None => w.var_e2[c],
-                };
-                let known = w.known[c].map_or(0.0, |k| f64::from(k[i]));
-                let mu = (p[3] * fc * s.psf[c].v[i] + p[4 + c] + var + known).max(1e-9) * inv_f2;
-                let d = (f64::from(w.data[c][i]) + var).max(0.0) * inv_f2;
-                let lmu = fastmath::ln(mu);
-                let dl = d * lmu;
+            let nf = p[3] * fc;
+            let b = p[4 + c];
+            // Per-pixel terms first, in loops without reductions (they vectorise), then the sums.
+            let lg = &mut s.logs;
+            lg.clear();
+            lg.resize(5 * n, 0.0);
+            let (lmu, rest) = lg.split_at_mut(n);
+            let (lmu0, rest) = rest.split_at_mut(n);
+            let (ld, rest) = rest.split_at_mut(n);
+            let (ed, vd) = rest.split_at_mut(n);
+            let v = &s.psf[c].v[..n];
+            for k in 0..n {
+                let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
+                let d = dd[k] * inv_f2;
+                lmu[k] = fastmath::ln(mu);
+                lmu0[k] = fastmath::ln(mu0);
+                // d' = 0 gives a meaningless finite value, multiplied by 0 below.
+                ld[k] = fastmath::ln(d.max(1e-300));
+            }
+            table.fill(v, lmu, nf, b, add, inv_f2, ed, vd);
+            for k in 0..n {
+                let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
+                let d = dd[k] * inv_f2;
+                let dl = d * lmu[k];
                 ll += dl - mu - ln_factorial(d);
-                let mu0 = (b0 + var + known).max(1e-9) * inv_f2;
-                dll0 += d * fastmath::ln(mu0) - mu0 - (dl - mu);
-                let dld = if d > 0.0 {
-                    d * (fastmath::ln(d) - lmu)
-                } else {
-                    0.0
-                };
-                dev += 2.0 * (mu - d + dld);
-                let (e, v) = table.at(mu);
-                e_dev += e;
-                v_dev += v;
+                dll0 += d * lmu0[k] - mu0 - (dl - mu);
+                dev += 2.0 * (mu - d + d * (ld[k] - lmu[k]));
+                e_dev += ed[k];
+                v_dev += vd[k];
             }
         }
         f.log_likelihood = ll;
@@ -1063,6 +1171,158 @@ impl JointFitter<ProfileGeometry> {
     }
 }
 
+/// Four lanes of `f64`: the per-pixel sums below are written as operations on these (each a 4-wide
+/// vector instruction after inlining), because LLVM's loop vectoriser does not reorder floating-point
+/// reductions and its SLP vectoriser only packs small, fully unrolled bodies (a fused per-pixel loop with
+/// lane arrays stayed scalar, measured).
+type F4 = [f64; 4];
+
+/// Lane-wise `a·b`.
+#[inline(always)]
+fn mul4(a: F4, b: F4) -> F4 {
+    [a[0] * b[0], a[1] * b[1], a[2] * b[2], a[3] * b[3]]
+}
+
+/// Lane-wise `acc += a·b`.
+#[inline(always)]
+fn mac4(acc: &mut F4, a: F4, b: F4) {
+    for l in 0..4 {
+        acc[l] += a[l] * b[l];
+    }
+}
+
+/// Lane-wise `acc += a`.
+#[inline(always)]
+fn add4(acc: &mut F4, a: F4) {
+    for l in 0..4 {
+        acc[l] += a[l];
+    }
+}
+
+/// Sum of the lanes (fixed order).
+#[inline(always)]
+fn hsum4(x: F4) -> f64 {
+    (x[0] + x[2]) + (x[1] + x[3])
+}
+
+/// `μ = max(nf·v + b + add, 1e-9)` and `mu − d' ln μ` of four pixels.
+#[inline(always)]
+fn mu_nll4(v: F4, d: F4, a: F4, nf: f64, b: f64) -> (F4, F4) {
+    let mut mu = [0.0; 4];
+    for l in 0..4 {
+        mu[l] = (nf * v[l] + b + a[l]).max(1e-9);
+    }
+    let mut q = [0.0; 4];
+    for l in 0..4 {
+        // d ≥ 0 and μ ≥ 1e-9, so d·ln μ is 0 for d = 0: no branch; the inlined ln (not libm's)
+        // vectorises.
+        q[l] = mu[l] - d[l] * fastmath::ln(mu[l]);
+    }
+    (mu, q)
+}
+
+/// `Σ μ − d' ln μ` of one channel, `μ = max(nf·v + b + add, 1e-9)`.
+#[inline(always)]
+fn nll_sum(v: &[f64], dd: &[f64], add: &[f64], nf: f64, b: f64) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (vc, vt) = v.as_chunks::<4>();
+    let (dc, dt) = dd.as_chunks::<4>();
+    let (ac, at) = add.as_chunks::<4>();
+    for ((v, d), a) in vc.iter().zip(dc).zip(ac) {
+        add4(&mut acc, mu_nll4(*v, *d, *a, nf, b).1);
+    }
+    for ((v, d), a) in vt.iter().zip(dt).zip(at) {
+        let mu = (nf * v + b + a).max(1e-9);
+        acc[0] += mu - d * fastmath::ln(mu);
+    }
+    hsum4(acc)
+}
+
+/// One channel's `Σ μ − d' ln μ`, `G = Σ (1 − d'/μ) r` and the upper triangle (row by row) of
+/// `S = Σ r rᵀ/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)` over the first `n` pixels (see
+/// [`JointFitter::evaluate`]): 4-pixel chunks of [`F4`] operations, then the tail (< 4 pixels) in lane 0.
+#[inline(always)]
+fn fisher_sums(
+    ps: &PsfWindow,
+    dd: &[f64],
+    add: &[f64],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> (f64, [f64; 5], [f64; 15]) {
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    let (dd, add) = (&dd[..n], &add[..n]);
+    let mut nll = [0.0f64; 4];
+    let mut g = [[0.0f64; 4]; 5];
+    let mut h = [[0.0f64; 4]; 15];
+    let (vc, vt) = v.as_chunks::<4>();
+    let m = vc.len();
+    let (xc, yc, zc) = (
+        &vx.as_chunks::<4>().0[..m],
+        &vy.as_chunks::<4>().0[..m],
+        &vz.as_chunks::<4>().0[..m],
+    );
+    let (dc, ac) = (&dd.as_chunks::<4>().0[..m], &add.as_chunks::<4>().0[..m]);
+    for j in 0..m {
+        let (v, x, y, z, d) = (vc[j], xc[j], yc[j], zc[j], dc[j]);
+        let (mu, q) = mu_nll4(v, d, ac[j], nf, b);
+        add4(&mut nll, q);
+        let mut w = [0.0; 4];
+        let mut gi = [0.0; 4];
+        for l in 0..4 {
+            w[l] = 1.0 / mu[l];
+            gi[l] = 1.0 - d[l] * w[l];
+        }
+        mac4(&mut g[0], gi, x);
+        mac4(&mut g[1], gi, y);
+        mac4(&mut g[2], gi, z);
+        mac4(&mut g[3], gi, v);
+        add4(&mut g[4], gi);
+        let (wx, wy, wz, wv) = (mul4(w, x), mul4(w, y), mul4(w, z), mul4(w, v));
+        mac4(&mut h[0], wx, x);
+        mac4(&mut h[1], wx, y);
+        mac4(&mut h[2], wx, z);
+        mac4(&mut h[3], wx, v);
+        add4(&mut h[4], wx);
+        mac4(&mut h[5], wy, y);
+        mac4(&mut h[6], wy, z);
+        mac4(&mut h[7], wy, v);
+        add4(&mut h[8], wy);
+        mac4(&mut h[9], wz, z);
+        mac4(&mut h[10], wz, v);
+        add4(&mut h[11], wz);
+        mac4(&mut h[12], wv, v);
+        add4(&mut h[13], wv);
+        add4(&mut h[14], w);
+    }
+    for k in 4 * m..4 * m + vt.len() {
+        let mu = (nf * v[k] + b + add[k]).max(1e-9);
+        let d = dd[k];
+        nll[0] += mu - d * fastmath::ln(mu);
+        let w = 1.0 / mu;
+        let gi = 1.0 - d * w;
+        let r = [vx[k], vy[k], vz[k], v[k], 1.0];
+        let mut q = 0;
+        for i in 0..5 {
+            g[i][0] += gi * r[i];
+            let wi = w * r[i];
+            for j in i..5 {
+                h[q][0] += wi * r[j];
+                q += 1;
+            }
+        }
+    }
+    let mut sr = [0.0f64; 15];
+    for (o, x) in sr.iter_mut().zip(&h) {
+        *o = hsum4(*x);
+    }
+    let mut gr = [0.0f64; 5];
+    for (o, x) in gr.iter_mut().zip(&g) {
+        *o = hsum4(*x);
+    }
+    (hsum4(nll), gr, sr)
+}
+
 /// Whether a fit produced usable parameters.
 fn fit_ok(f: &MleFit) -> bool {
     matches!(f.status, FitStatus::Converged | FitStatus::MaxIterations)
@@ -1096,8 +1356,16 @@ impl DevianceTable {
         (e, (e2 - e * e).max(0.0))
     }
 
+    #[cfg(test)]
     fn at(&self, mu: f64) -> (f64, f64) {
-        let x = (fastmath::ln(mu.max(1e-12)) - self.log_mu0) / self.step;
+        self.at_ln(mu, fastmath::ln(mu.max(1e-12)))
+    }
+
+    /// Expectation and variance at `mu` whose logarithm `ln_mu` the caller has (the scalar reference of
+    /// [`Self::fill`]).
+    #[cfg(test)]
+    fn at_ln(&self, mu: f64, ln_mu: f64) -> (f64, f64) {
+        let x = (ln_mu.max(-27.631) - self.log_mu0) / self.step;
         let last = self.e.len() - 1;
         if x >= last as f64 {
             // Asymptotics: E = 1 + 1/(6μ), Var = 2.
@@ -1113,11 +1381,57 @@ impl DevianceTable {
             self.v[i] * (1.0 - t) + self.v[i + 1] * t,
         )
     }
+
+    /// [`Self::at_ln`] for every pixel of a window (`μ = max(nf·v + b + add, 1e-9)·inv_f2`, `lmu = ln μ`)
+    /// into `e`, `var`: a branch-free loop over the table (clamped index, the asymptotic values selected
+    /// above the table), then the rare pixels below the table (μ < 1e-4) exactly.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn fill(
+        &self,
+        v: &[f64],
+        lmu: &[f64],
+        nf: f64,
+        b: f64,
+        add: &[f64],
+        inv_f2: f64,
+        e: &mut [f64],
+        var: &mut [f64],
+    ) {
+        let n = v.len();
+        let (lmu, add, e, var) = (&lmu[..n], &add[..n], &mut e[..n], &mut var[..n]);
+        let last = self.e.len() - 1;
+        let (te, tv) = (&self.e[..=last], &self.v[..=last]);
+        let mut below = false;
+        for k in 0..n {
+            let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+            let x = (lmu[k] - self.log_mu0) / self.step;
+            below |= x <= 0.0;
+            let xc = x.clamp(0.0, last as f64);
+            let i = (xc as usize).min(last - 1);
+            let t = xc - i as f64;
+            let (ei, vi) = (
+                te[i] * (1.0 - t) + te[i + 1] * t,
+                tv[i] * (1.0 - t) + tv[i + 1] * t,
+            );
+            let hi = x >= last as f64;
+            e[k] = if hi { 1.0 + 1.0 / (6.0 * mu) } else { ei };
+            var[k] = if hi { 2.0 } else { vi };
+        }
+        if below {
+            for k in 0..n {
+                if (lmu[k] - self.log_mu0) / self.step <= 0.0 {
+                    let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                    (e[k], var[k]) = Self::exact(mu);
+                }
+            }
+        }
+    }
 }
 
 /// `ln Γ(d + 1)` (= `ln d!` for counts): a table for the integers below 4096 (photon counts of raw frames),
-/// `libm::lgamma` otherwise (camera variance or EM scaling make `d` fractional). The table holds the
-/// same `lgamma` values, so results do not depend on which branch is taken.
+/// [`fastmath::ln_gamma`] otherwise (camera variance or EM scaling make `d` fractional).
+#[inline(always)]
 fn ln_factorial(d: f64) -> f64 {
     const N: usize = 4096;
     static T: OnceLock<Vec<f64>> = OnceLock::new();
@@ -1125,7 +1439,7 @@ fn ln_factorial(d: f64) -> f64 {
         let t = T.get_or_init(|| (0..N).map(|k| libm::lgamma(k as f64 + 1.0)).collect());
         t[d as usize]
     } else {
-        libm::lgamma(d + 1.0)
+        fastmath::ln_gamma(d.max(0.0) + 1.0)
     }
 }
 
@@ -1152,6 +1466,85 @@ fn deviance_table() -> &'static DevianceTable {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vectorised sums equal a plain per-pixel loop (any window length: chunks and tail), and the
+    /// table fill equals the scalar lookup, including pixels below and above the table.
+    #[test]
+    fn vectorised_sums_match_plain_loops() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [1usize, 3, 4, 37, 361] {
+            let mut ps = PsfWindow::default();
+            ps.resize(n);
+            for i in 0..n {
+                ps.v[i] = rng.gen_range(0.0..0.02);
+                ps.dx[i] = rng.gen_range(-0.01..0.01);
+                ps.dy[i] = rng.gen_range(-0.01..0.01);
+                ps.dz[i] = rng.gen_range(-1e-5..1e-5);
+            }
+            let dd: Vec<f64> = (0..n).map(|_| f64::from(rng.gen_range(0u8..30))).collect();
+            let add: Vec<f64> = (0..n).map(|_| rng.gen_range(0.0..2.0)).collect();
+            let (nf, b) = (2000.0, 3.5);
+            let (nll, g, h) = fisher_sums(&ps, &dd, &add, nf, b, n);
+            let (mut rn, mut rg, mut rh) = (0.0, [0.0; 5], [[0.0; 5]; 5]);
+            for i in 0..n {
+                let mu = (nf * ps.v[i] + b + add[i]).max(1e-9);
+                rn += mu - dd[i] * mu.ln();
+                let r = [ps.dx[i], ps.dy[i], ps.dz[i], ps.v[i], 1.0];
+                for a in 0..5 {
+                    rg[a] += (1.0 - dd[i] / mu) * r[a];
+                    for c in 0..5 {
+                        rh[a][c] += r[a] * r[c] / mu;
+                    }
+                }
+            }
+            assert!(
+                (nll - rn).abs() < 1e-9 * rn.abs().max(1.0),
+                "n {n}: {nll} vs {rn}"
+            );
+            let mut k = 0;
+            for a in 0..5 {
+                let tol = 1e-9 * rg.iter().map(|v: &f64| v.abs()).fold(1e-12, f64::max);
+                assert!(
+                    (g[a] - rg[a]).abs() < tol,
+                    "n {n} g{a}: {} vs {}",
+                    g[a],
+                    rg[a]
+                );
+                for c in a..5 {
+                    assert!(
+                        (h[k] - rh[a][c]).abs() < 1e-9 * rh[a][c].abs().max(1e-300),
+                        "n {n} S{a}{c}: {} vs {}",
+                        h[k],
+                        rh[a][c]
+                    );
+                    k += 1;
+                }
+            }
+            // Deviance table: μ from 1e-9 (below the table) to 1e5 (above it).
+            let t = deviance_table();
+            let v: Vec<f64> = (0..n)
+                .map(|i| 10f64.powf(-9.0 + 14.0 * i as f64 / n as f64))
+                .collect();
+            let zeros = vec![0.0; n];
+            let lmu: Vec<f64> = v.iter().map(|&m| fastmath::ln(m.max(1e-9))).collect();
+            let (mut e, mut var) = (vec![0.0; n], vec![0.0; n]);
+            t.fill(&v, &lmu, 1.0, 0.0, &zeros, 1.0, &mut e, &mut var);
+            for i in 0..n {
+                let (re, rv) = t.at_ln(v[i].max(1e-9), lmu[i]);
+                assert!(
+                    (e[i] - re).abs() <= 1e-12 * re.abs().max(1e-12),
+                    "E at {}",
+                    v[i]
+                );
+                assert!(
+                    (var[i] - rv).abs() <= 1e-12 * rv.abs().max(1e-12),
+                    "Var at {}",
+                    v[i]
+                );
+            }
+        }
+    }
 
     #[test]
     fn deviance_table_matches_exact_and_asymptotics() {

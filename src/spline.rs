@@ -53,6 +53,20 @@ pub enum SplineError {
     },
 }
 
+/// Four views of length `n` of `t` shifted by 0 … 3 (`[c + a]` for `c < n`): equal-length slices, so the
+/// loops over them have no bounds checks and vectorise.
+#[inline(always)]
+fn shifted4(t: &[f64], n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
+    (&t[..n], &t[1..n + 1], &t[2..n + 2], &t[3..n + 3])
+}
+
+/// Rows `rr … rr + 3` (each `ncol` long) of a row-major plane.
+#[inline(always)]
+fn rows4(a: &[f64], rr: usize, ncol: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
+    let r = |k: usize| &a[(rr + k) * ncol..(rr + k + 1) * ncol];
+    (r(0), r(1), r(2), r(3))
+}
+
 /// The uniform cubic B-spline basis at local coordinate `t ∈ [0, 1]`: weights of control points
 /// `i − 1 … i + 2` of cell `i`, and their derivatives d/dt.
 #[inline]
@@ -210,8 +224,10 @@ pub struct SplinePsf {
     dz_nm: f64,
     /// (row, col) px of the reference point in the sample window.
     origin_px: (f64, f64),
-    /// Control coefficients `(nz + 2) × (ny + 2) × (nx + 2)`, x fastest.
-    coef: Vec<f64>,
+    /// Control coefficients `(nz + 2) × (ny + 2) × (nx + 2)`, x fastest; single precision, as stored in the
+    /// profile (a model built at calibration and the same model read back are then identical, and the
+    /// evaluation reads half the memory: the 4 planes of one depth cell are ≈ 70 kB for a 63 px window).
+    coef: Vec<f32>,
 }
 
 /// Buffers of [`SplinePsf::eval_window`]; grows once, then reused.
@@ -349,7 +365,7 @@ impl SplinePsf {
             }
         }
         // Along z: b (nz, ey, ex) → coef (ez, ey, ex).
-        let mut coef = vec![0.0; ez * ey * ex];
+        let mut coef = vec![0.0f32; ez * ey * ex];
         let pe = ey * ex;
         for i in 0..pe {
             for k in 0..nz {
@@ -357,7 +373,7 @@ impl SplinePsf {
             }
             interpolate_line(&line[..nz], &mut outl[..ez], &mut work);
             for k in 0..ez {
-                coef[k * pe + i] = outl[k];
+                coef[k * pe + i] = outl[k] as f32;
             }
         }
         Ok(Self {
@@ -416,13 +432,61 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
+        self.eval_window_inline::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+    }
+
+    /// As [`Self::eval_window`] but only the values `out.v` (the derivative planes are left as they were):
+    /// a third of the work.
+    #[allow(clippy::too_many_arguments)]
+    pub fn eval_values(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        self.eval_window_inline::<false>(x, y, z_nm, col0, row0, w, h, out, s);
+    }
+
+    /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`], inlined into the joint
+    /// fitter's instruction-set variants (see [`crate::fit`]'s `simd` module). The loops are written so
+    /// that each vectorises across pixel columns: no branches (the clamp of negative values is a select),
+    /// the output is only zero-filled when part of the window lies outside the sampled box.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(crate) fn eval_window_inline<const DERIVS: bool>(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
         let n = w * h;
-        out.resize(n);
-        out.v.fill(0.0);
-        out.dx.fill(0.0);
-        out.dy.fill(0.0);
-        out.dz.fill(0.0);
+        if DERIVS {
+            out.resize(n);
+        } else {
+            out.v.resize(n, 0.0);
+        }
+        let zero_all = |out: &mut PsfWindow| {
+            out.v.fill(0.0);
+            if DERIVS {
+                out.dx.fill(0.0);
+                out.dy.fill(0.0);
+                out.dz.fill(0.0);
+            }
+        };
         if !(x.is_finite() && y.is_finite() && z_nm.is_finite()) {
+            zero_all(out);
             return;
         }
         let (ex, ey) = (self.nx + 2, self.ny + 2);
@@ -448,7 +512,11 @@ impl SplinePsf {
         let r_lo = (-iv0).max(0);
         let r_hi = (rmax - iv0).min(h as i64 - 1);
         if c_lo > c_hi || r_lo > r_hi {
+            zero_all(out);
             return;
+        }
+        if c_lo > 0 || r_lo > 0 || c_hi < w as i64 - 1 || r_hi < h as i64 - 1 {
+            zero_all(out);
         }
         // Control columns / rows needed (extended indices): iu0 + c … iu0 + c + 3.
         let xc0 = (iu0 + c_lo) as usize;
@@ -460,20 +528,26 @@ impl SplinePsf {
         let m = nry * ncx;
         s.t.clear();
         s.t.resize(m, 0.0);
-        s.tz.clear();
-        s.tz.resize(m, 0.0);
+        if DERIVS {
+            s.tz.clear();
+            s.tz.resize(m, 0.0);
+        }
         let pe = ex * ey;
         for a in 0..4 {
             let base = (kz + a) * pe;
             let (wa, da) = (bz[a], dbz[a]);
             for r in 0..nry {
-                let src =
-                    &self.coef[base + (yr0 + r) * ex + xc0..base + (yr0 + r) * ex + xc0 + ncx];
+                let o = base + (yr0 + r) * ex + xc0;
+                let src = &self.coef[o..o + ncx];
                 let t = &mut s.t[r * ncx..(r + 1) * ncx];
-                let tz = &mut s.tz[r * ncx..(r + 1) * ncx];
-                for i in 0..ncx {
-                    t[i] += wa * src[i];
-                    tz[i] += da * src[i];
+                for (t, &c) in t.iter_mut().zip(src) {
+                    *t += wa * f64::from(c);
+                }
+                if DERIVS {
+                    let tz = &mut s.tz[r * ncx..(r + 1) * ncx];
+                    for (t, &c) in tz.iter_mut().zip(src) {
+                        *t += da * f64::from(c);
+                    }
                 }
             }
         }
@@ -481,44 +555,61 @@ impl SplinePsf {
         let ncol = (c_hi - c_lo + 1) as usize;
         let mm = nry * ncol;
         s.ux.resize(mm, 0.0);
-        s.udx.resize(mm, 0.0);
-        s.uz.resize(mm, 0.0);
+        if DERIVS {
+            s.udx.resize(mm, 0.0);
+            s.uz.resize(mm, 0.0);
+        }
+        let sh = |t| shifted4(t, ncol);
         for r in 0..nry {
-            let t = &s.t[r * ncx..(r + 1) * ncx];
-            let tz = &s.tz[r * ncx..(r + 1) * ncx];
+            let (t0, t1, t2, t3) = sh(&s.t[r * ncx..(r + 1) * ncx]);
+            let ux = &mut s.ux[r * ncol..(r + 1) * ncol];
             for c in 0..ncol {
-                let (mut v, mut d, mut z) = (0.0, 0.0, 0.0);
-                for a in 0..4 {
-                    v += bx[a] * t[c + a];
-                    d += dbx[a] * t[c + a];
-                    z += bx[a] * tz[c + a];
+                ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+            }
+            if DERIVS {
+                let udx = &mut s.udx[r * ncol..(r + 1) * ncol];
+                for c in 0..ncol {
+                    udx[c] = dbx[0] * t0[c] + dbx[1] * t1[c] + dbx[2] * t2[c] + dbx[3] * t3[c];
                 }
-                s.ux[r * ncol + c] = v;
-                s.udx[r * ncol + c] = d;
-                s.uz[r * ncol + c] = z;
+                let (t0, t1, t2, t3) = sh(&s.tz[r * ncx..(r + 1) * ncx]);
+                let uz = &mut s.uz[r * ncol..(r + 1) * ncol];
+                for c in 0..ncol {
+                    uz[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+                }
             }
         }
         // 3. Contract y into the output pixels. Emitter derivatives are −∂/∂u, −∂/∂v.
+        // A PSF is not negative: undershoot of the interpolant (or of a noisy, background-subtracted stack)
+        // is clamped to 0, with zero derivatives, so that no pixel has a spuriously tiny expectation with a
+        // finite slope (which would dominate Poisson weights 1/μ).
         let nrow = (r_hi - r_lo + 1) as usize;
+        let rows = |a, rr| rows4(a, rr, ncol);
         for rr in 0..nrow {
-            let orow = (r_lo as usize + rr) * w + c_lo as usize;
+            let o = (r_lo as usize + rr) * w + c_lo as usize;
+            let (a0, a1, a2, a3) = rows(&s.ux, rr);
+            let ov = &mut out.v[o..o + ncol];
             for c in 0..ncol {
-                let (mut v, mut ddx, mut ddy, mut ddz) = (0.0, 0.0, 0.0, 0.0);
-                for b in 0..4 {
-                    let k = (rr + b) * ncol + c;
-                    v += by[b] * s.ux[k];
-                    ddx += by[b] * s.udx[k];
-                    ddy += dby[b] * s.ux[k];
-                    ddz += by[b] * s.uz[k];
+                let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
+                ov[c] = if v > 0.0 { v } else { 0.0 };
+            }
+            if DERIVS {
+                let ov = &out.v[o..o + ncol];
+                let odx = &mut out.dx[o..o + ncol];
+                let (b0, b1, b2, b3) = rows(&s.udx, rr);
+                for c in 0..ncol {
+                    let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
+                    odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
                 }
-                // A PSF is not negative: undershoot of the interpolant (or of a noisy, background-subtracted
-                // stack) is clamped to 0, with zero derivatives, so that no pixel has a spuriously tiny
-                // expectation with a finite slope (which would dominate Poisson weights 1/μ).
-                if v > 0.0 {
-                    out.v[orow + c] = v;
-                    out.dx[orow + c] = -ddx;
-                    out.dy[orow + c] = -ddy;
-                    out.dz[orow + c] = ddz;
+                let ody = &mut out.dy[o..o + ncol];
+                for c in 0..ncol {
+                    let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
+                    ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
+                }
+                let odz = &mut out.dz[o..o + ncol];
+                let (b0, b1, b2, b3) = rows(&s.uz, rr);
+                for c in 0..ncol {
+                    let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
+                    odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
                 }
             }
         }
@@ -528,9 +619,7 @@ impl SplinePsf {
     pub fn to_planes(&self) -> Vec<Array2<f32>> {
         let (ex, ey) = (self.nx + 2, self.ny + 2);
         (0..self.nz + 2)
-            .map(|k| {
-                Array2::from_shape_fn((ey, ex), |(r, c)| self.coef[(k * ey + r) * ex + c] as f32)
-            })
+            .map(|k| Array2::from_shape_fn((ey, ex), |(r, c)| self.coef[(k * ey + r) * ex + c]))
             .collect()
     }
 
@@ -564,7 +653,7 @@ impl SplinePsf {
                 if !v.is_finite() {
                     return Err(SplineError::Input("non-finite control coefficient".into()));
                 }
-                coef.push(f64::from(v));
+                coef.push(v);
             }
         }
         Ok(Self {

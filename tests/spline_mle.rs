@@ -703,3 +703,64 @@ fn diag_exact_model_spline_for_profile() {
     model.save(std::path::Path::new(&out)).unwrap();
     eprintln!("exact-model spline written to {out}");
 }
+
+/// The AVX2 instance of the joint fit (runtime dispatch, `ckm::fit::set_simd_enabled`) returns exactly the
+/// portable instance's fits — parameters, CRLB, iterations, deviance, significance — with and without an
+/// sCMOS variance map and known neighbour counts (every branch of the per-pixel terms).
+#[test]
+fn avx2_and_portable_joint_fits_are_identical() {
+    if !ckm::fit::simd_available() {
+        eprintln!("CPU without AVX2/FMA: only the portable path exists");
+        return;
+    }
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let var: Vec<f32> = (0..19 * 19).map(|i| 1.0 + (i % 7) as f32 * 0.5).collect();
+    let known: Vec<f32> = (0..19 * 19).map(|i| 0.2 * (i % 5) as f32).collect();
+    let mut compared = 0;
+    for k in 0..12 {
+        let t = (40.2 + 0.1 * k as f64, 41.3, -800.0 + 150.0 * k as f64);
+        let with_var = k % 2 == 1;
+        let spot = simulate_spot(
+            &mut o,
+            &fitter,
+            t,
+            2500.0,
+            2.0,
+            &mut rng,
+            None,
+            with_var.then_some(&var[..]),
+        );
+        let mut win = windows(&spot, 19, with_var.then_some(&var[..]));
+        if k % 3 == 2 {
+            win.known = [Some(&known[..]), Some(&known[..])];
+        }
+        let start = (t.0 + 0.3, t.1 - 0.2, t.2 + 120.0);
+        ckm::fit::set_simd_enabled(false);
+        let a = fitter.fit(&win, start, &mut s);
+        ckm::fit::set_simd_enabled(true);
+        let b = fitter.fit(&win, start, &mut s);
+        assert_eq!(a.status, b.status);
+        assert_eq!(a.iterations, b.iterations);
+        for i in 0..N_PARAMS {
+            assert_eq!(
+                a.params[i].to_bits(),
+                b.params[i].to_bits(),
+                "param {i}: {a:?} vs {b:?}"
+            );
+            assert!(a.crlb[i] == b.crlb[i] || (a.crlb[i].is_nan() && b.crlb[i].is_nan()));
+        }
+        assert_eq!(a.deviance.to_bits(), b.deviance.to_bits());
+        assert_eq!(a.llr.to_bits(), b.llr.to_bits());
+        assert_eq!(a.log_likelihood.to_bits(), b.log_likelihood.to_bits());
+        compared += usize::from(a.status == FitStatus::Converged);
+    }
+    assert!(compared >= 10, "only {compared} converged fits compared");
+}

@@ -223,12 +223,13 @@ fn mle(a: MleBench) -> Result<()> {
         // Start as the Gaussian pipeline would: 0.2 px, 100 nm off.
         spots.push((data, corner, (x + 0.2, y - 0.2, z + 100.0), z));
     }
-    let fit_all = |threads: usize| -> Result<(f64, usize, f64)> {
+    let fit_all = |threads: usize| -> Result<(f64, usize, f64, f64, f64)> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()?;
         let t = Instant::now();
-        let res: Vec<(bool, f64)> = pool.install(|| {
+        let cpu = cpu_time::ProcessTime::now();
+        let res: Vec<(bool, f64, u32)> = pool.install(|| {
             spots
                 .par_iter()
                 .map_init(
@@ -243,15 +244,27 @@ fn mle(a: MleBench) -> Result<()> {
                             side,
                         };
                         let f = fitter.fit(&win, *start, s);
-                        (f.status == ckm::fit::FitStatus::Converged, f.params[2] - z)
+                        (
+                            f.status == ckm::fit::FitStatus::Converged,
+                            f.params[2] - z,
+                            f.iterations,
+                        )
                     },
                 )
                 .collect()
         });
         let dt = t.elapsed().as_secs_f64();
+        let dcpu = cpu.elapsed().as_secs_f64();
         let ok = res.iter().filter(|r| r.0).count();
         let rms = (res.iter().map(|r| r.1 * r.1).sum::<f64>() / res.len().max(1) as f64).sqrt();
-        Ok((res.len() as f64 / dt, ok, rms))
+        let iters = res.iter().map(|r| f64::from(r.2)).sum::<f64>() / res.len().max(1) as f64;
+        Ok((
+            res.len() as f64 / dt,
+            ok,
+            rms,
+            iters,
+            res.len() as f64 / dcpu,
+        ))
     };
     let one = fit_all(1)?;
     let all = fit_all(rayon::current_num_threads())?;
@@ -260,13 +273,16 @@ fn mle(a: MleBench) -> Result<()> {
         a.photons, a.background, zlo + 500.0, zhi - 500.0
     );
     println!(
-        "  1 thread: {:.0} fits/s; {} threads: {:.0} fits/s; converged {}/{}; rms z error {:.1} nm",
+        "  1 thread: {:.0} fits/s ({:.0} per CPU-second); {} threads: {:.0} fits/s; converged {}/{}; \
+         rms z error {:.1} nm; {:.1} LM iterations per fit",
         one.0,
+        one.4,
         rayon::current_num_threads(),
         all.0,
         all.1,
         a.spots,
-        all.2
+        all.2,
+        all.3
     );
     Ok(())
 }

@@ -87,11 +87,57 @@ pub(crate) fn ln(x: f64) -> f64 {
     e * LN2_HI + (lnm + e * LN2_LO)
 }
 
+/// `ln Γ(x)` for `x ≥ 1` (relative error < 1e-13, absolute < 1e-14 near the zeros at 1 and 2): shifted up
+/// by the recurrence `Γ(x) = Γ(x + k)/(x(x + 1)…(x + k − 1))` to `x + k ≥ 12`, then Stirling's series to
+/// `x⁻⁹`; branch-free apart from the shift count, and no libm call (libm's `lgamma` of every pixel's
+/// fractional count was 15 % of a spline-MLE run with read noise).
+#[inline(always)]
+pub(crate) fn ln_gamma(x: f64) -> f64 {
+    // Shift: product of x … x + k − 1 (k ≤ 11 for x ≥ 1), one ln at the end.
+    let mut prod = 1.0;
+    let mut y = x;
+    while y < 12.0 {
+        prod *= y;
+        y += 1.0;
+    }
+    const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
+    let r = 1.0 / y;
+    let r2 = r * r;
+    // 1/(12y) − 1/(360y³) + 1/(1260y⁵) − 1/(1680y⁷) + 1/(1188y⁹).
+    let series = r
+        * (1.0 / 12.0
+            + r2 * (-1.0 / 360.0
+                + r2 * (1.0 / 1260.0 + r2 * (-1.0 / 1680.0 + r2 * (1.0 / 1188.0)))));
+    (y - 0.5) * ln(y) - y + HALF_LN_2PI + series - ln(prod)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn ln_gamma_matches_libm() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut worst: f64 = 0.0;
+        for i in 0..100_000 {
+            let x: f64 = match i % 3 {
+                0 => rng.gen_range(1.0..3.0),
+                1 => rng.gen_range(1.0..50.0),
+                _ => rng.gen_range(1.0..1e6),
+            };
+            let want = libm::lgamma(x);
+            let got = ln_gamma(x);
+            worst = worst.max((got - want).abs() / want.abs().max(1.0));
+        }
+        for k in 1..200 {
+            let x = k as f64;
+            let want = libm::lgamma(x);
+            worst = worst.max((ln_gamma(x) - want).abs() / want.abs().max(1.0));
+        }
+        assert!(worst < 1e-13, "worst relative error {worst:e}");
+    }
 
     #[test]
     fn exp_matches_std_exp() {

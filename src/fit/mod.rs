@@ -99,7 +99,7 @@ mod elliptical_free;
 pub(crate) mod fastmath;
 mod linalg;
 #[cfg(target_arch = "x86_64")]
-mod simd;
+pub(crate) mod simd;
 mod single;
 mod symmetric;
 

@@ -8,10 +8,12 @@
 //! sums are written with explicit lanes). The feature test is cached by the standard library (one atomic
 //! load).
 //!
-//! This is the only `unsafe` in the crate: calling a `#[target_feature]` function is unsafe because running
+//! The joint spline MLE ([`JointFitter::fit`]) has the same two instances. These are the only `unsafe` in
+//! the crate: calling a `#[target_feature]` function is unsafe because running
 //! AVX2 instructions on a CPU without them is undefined behaviour; the call is guarded by the runtime check.
 
 use super::{FitModel, FitResult, Fitter};
+use crate::mle::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch};
 
 /// True if this CPU supports AVX2 and FMA (cached after the first call).
 #[inline]
@@ -47,6 +49,35 @@ fn fit_avx2_impl<M: FitModel<N>, const N: usize>(
     init: Option<&[f64; N]>,
 ) -> FitResult<N> {
     f.fit_impl(window, width, height, init)
+}
+
+/// [`JointFitter::fit`] compiled for AVX2 + FMA (the spline evaluation, the Fisher sums and the deviance
+/// are inlined into it). Callers must have checked [`avx2_fma`].
+#[inline]
+pub(crate) fn joint_fit_avx2<G: ChannelGeometry>(
+    f: &JointFitter<G>,
+    w: &JointWindows,
+    start: (f64, f64, f64),
+    s: &mut MleScratch,
+) -> MleFit {
+    debug_assert!(avx2_fma());
+    #[allow(unsafe_code)]
+    // SAFETY: only reached when `avx2_fma()` returned true (see `JointFitter::fit`), so the CPU executes
+    // the AVX2/FMA instructions of `joint_fit_avx2_impl`.
+    unsafe {
+        joint_fit_avx2_impl(f, w, start, s)
+    }
+}
+
+/// The AVX2 + FMA instance of the joint fit body.
+#[target_feature(enable = "avx2,fma")]
+fn joint_fit_avx2_impl<G: ChannelGeometry>(
+    f: &JointFitter<G>,
+    w: &JointWindows,
+    start: (f64, f64, f64),
+    s: &mut MleScratch,
+) -> MleFit {
+    f.fit_impl(w, start, s)
 }
 
 #[cfg(test)]
