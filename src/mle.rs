@@ -1067,7 +1067,7 @@ impl JointFitter<ProfileGeometry> {
                 {
                     continue;
                 }
-                self.model.psf[c].eval_window(
+                self.model.psf[c].eval_values(
                     px,
                     py,
                     p[2],
