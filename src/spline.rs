@@ -905,6 +905,19 @@ mod tests {
         let mut sc = SplineScratch::default();
         let (x, y, zz) = (3.37, 4.81, 270.0);
         s.eval_window(x, y, zz, 0, 0, 7, 7, &mut out, &mut sc);
+        // The value-only evaluation gives the same values, also on a window reaching outside the box.
+        let mut vo = PsfWindow::default();
+        s.eval_values(x, y, zz, 0, 0, 7, 7, &mut vo, &mut sc);
+        assert_eq!(vo.v, out.v);
+        // Columns 0 and 1 of this window lie left of the sampled box (u = c − 1.87): zero even in a buffer
+        // that held other values.
+        let (mut a, mut b) = (PsfWindow::default(), PsfWindow::default());
+        b.v = vec![7.0; 81];
+        s.eval_window(x, y, zz, -3, 2, 9, 9, &mut a, &mut sc);
+        s.eval_values(x, y, zz, -3, 2, 9, 9, &mut b, &mut sc);
+        assert_eq!(a.v, b.v);
+        assert!((0..9).all(|r| a.v[9 * r] == 0.0 && a.v[9 * r + 1] == 0.0));
+        assert!(a.v.iter().any(|&v| v > 0.0));
         let val = |x: f64, y: f64, z: f64, i: usize| {
             let mut o = PsfWindow::default();
             let mut sc = SplineScratch::default();
