@@ -144,6 +144,7 @@ pub struct Detector {
     values: Vec<f32>,
     maxima: Vec<(f32, usize)>,
     suppressed: Vec<bool>,
+    peaks: Vec<(usize, usize, f32)>,
 }
 
 impl Detector {
@@ -221,6 +222,40 @@ impl Detector {
             return;
         }
 
+        let mut peaks = std::mem::take(&mut self.peaks);
+        self.peaks_into(
+            img,
+            threshold,
+            params.min_separation_px,
+            params.border_px,
+            &mut peaks,
+        );
+        let rad = params.centroid_radius_px.min(MAX_WINDOW_PX);
+        out.extend(
+            peaks
+                .iter()
+                .map(|&(r, c, peak)| centroid(img, r, c, rad, peak, bg, noise)),
+        );
+        self.peaks = peaks;
+    }
+
+    /// Local maxima of `img` above `threshold` (frame units) after non-maximum suppression, brightest
+    /// first: steps 2–4 of the module docs with `min_separation_px` and `border_px` as in
+    /// [`DetectParams`]; `out` (cleared first) receives `(row, col, value)`. Allocation-free once the
+    /// scratch buffers and `out` have grown.
+    pub fn peaks_into(
+        &mut self,
+        img: ArrayView2<f32>,
+        threshold: f64,
+        min_separation_px: usize,
+        border_px: usize,
+        out: &mut Vec<(usize, usize, f32)>,
+    ) {
+        out.clear();
+        let (h, w) = img.dim();
+        if h == 0 || w == 0 || threshold.is_nan() {
+            return;
+        }
         // 1. Local maxima above threshold (raster-order tie break).
         self.maxima.clear();
         for r in 0..h {
@@ -261,9 +296,8 @@ impl Detector {
         // 2. Greedy non-maximum suppression, border exclusion, centroid.
         self.suppressed.clear();
         self.suppressed.resize(h * w, false);
-        let sep = params.min_separation_px.min(MAX_WINDOW_PX);
-        let rad = params.centroid_radius_px.min(MAX_WINDOW_PX);
-        let border = params.border_px;
+        let sep = min_separation_px.min(MAX_WINDOW_PX);
+        let border = border_px;
         let sep2 = (sep * sep) as isize;
         for &(peak, idx) in &self.maxima {
             if self.suppressed[idx] {
@@ -288,7 +322,7 @@ impl Detector {
             if r < border || c < border || r + border >= h || c + border >= w {
                 continue;
             }
-            out.push(centroid(img, r, c, rad, peak, bg, noise));
+            out.push((r, c, peak));
         }
     }
 }
@@ -398,6 +432,109 @@ pub fn estimate_background_noise(img: ArrayView2<f32>) -> (f32, f32) {
     Detector::new().background_noise(img)
 }
 
+/// The candidate at peak pixel `(r, c)` of `img`: weighted centroid of the background-subtracted pixels
+/// in the `(2·rad + 1)²` window (step 5 of the module docs); `bg`, `noise` as in [`Candidate`].
+pub fn candidate_at(
+    img: ArrayView2<f32>,
+    r: usize,
+    c: usize,
+    rad: usize,
+    bg: f32,
+    noise: f32,
+) -> Candidate {
+    let peak = img.get([r, c]).copied().unwrap_or(f32::NAN);
+    centroid(img, r, c, rad.min(MAX_WINDOW_PX), peak, bg, noise)
+}
+
+/// Joint biplane detection statistic: for every pixel `p` of channel 1 (row-major index `i`), the largest
+/// over the depths `k` of `(n1(p) + n2(map[i] + offsets[k])) / √2`, where `n1`, `n2` are the two
+/// channels' noise-normalised detection images (dimensionless, unit noise σ, zero background),
+/// `map[i]` the channel-2 position (px, pixel centres at `c + 0.5`) of pixel `i`'s centre and
+/// `offsets[k]` the channel-2 displacement (px) of an emitter at depth `k`; `n2` is sampled bilinearly.
+/// An emitter whose photons are split between the channels adds its two normalised peaks, so it is
+/// `√2` times more significant than in either channel when both get the same share. A depth counts only
+/// where both channels reach `min_channel` (σ) — a bright spot in one channel alone then does not
+/// raise every channel-1 pixel whose disparity segment crosses it — and only where the channel-2 sample
+/// lies inside `n2`. `stat` (channel-1 shape) receives the statistic (`−∞` where no depth counts or
+/// within `border` px of the edge), `best` the index of the best depth (`u16::MAX` where none).
+/// Allocation-free once `best` has grown.
+///
+/// # Errors
+/// [`DetectError::InvalidParameter`] when `map` or `stat` does not match the shape of `n1`, or there are
+/// more than 65,535 depths.
+#[allow(clippy::too_many_arguments)]
+pub fn joint_statistic_into(
+    n1: ArrayView2<f32>,
+    n2: ArrayView2<f32>,
+    map: &[(f32, f32)],
+    offsets: &[(f32, f32)],
+    min_channel: f32,
+    border: usize,
+    stat: &mut ndarray::Array2<f32>,
+    best: &mut Vec<u16>,
+) -> Result<(), DetectError> {
+    let (h, w) = n1.dim();
+    if map.len() != h * w {
+        return Err(DetectError::InvalidParameter {
+            name: "map length",
+            value: map.len() as f64,
+        });
+    }
+    if stat.dim() != (h, w) {
+        return Err(DetectError::InvalidParameter {
+            name: "stat rows",
+            value: stat.nrows() as f64,
+        });
+    }
+    if offsets.len() >= usize::from(u16::MAX) {
+        return Err(DetectError::InvalidParameter {
+            name: "depths",
+            value: offsets.len() as f64,
+        });
+    }
+    best.clear();
+    best.resize(h * w, u16::MAX);
+    stat.fill(f32::NEG_INFINITY);
+    let (h2, w2) = n2.dim();
+    if h2 < 2 || w2 < 2 {
+        return Ok(());
+    }
+    let inv_sqrt2 = std::f32::consts::FRAC_1_SQRT_2;
+    for r in border..h.saturating_sub(border) {
+        for c in border..w.saturating_sub(border) {
+            let a = n1[[r, c]];
+            if a.is_nan() || a < min_channel {
+                continue;
+            }
+            let (mx, my) = map[r * w + c];
+            let (mut top, mut kbest) = (f32::NEG_INFINITY, u16::MAX);
+            for (k, &(ox, oy)) in offsets.iter().enumerate() {
+                // Bilinear sample at pixel-index coordinates (centre of pixel (r, c) at (c + 0.5, r + 0.5)).
+                let (fx, fy) = (mx + ox - 0.5, my + oy - 0.5);
+                if !(fx >= 0.0 && fy >= 0.0) {
+                    continue;
+                }
+                let (c0, r0) = (fx as usize, fy as usize);
+                if c0 + 1 >= w2 || r0 + 1 >= h2 {
+                    continue;
+                }
+                let (tx, ty) = (fx - c0 as f32, fy - r0 as f32);
+                let v = (1.0 - ty) * ((1.0 - tx) * n2[[r0, c0]] + tx * n2[[r0, c0 + 1]])
+                    + ty * ((1.0 - tx) * n2[[r0 + 1, c0]] + tx * n2[[r0 + 1, c0 + 1]]);
+                if v >= min_channel && v > top {
+                    top = v;
+                    kbest = k as u16;
+                }
+            }
+            if kbest != u16::MAX {
+                stat[[r, c]] = (a + top) * inv_sqrt2;
+                best[r * w + c] = kbest;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Convenience wrapper: detects candidates in `img` with a fresh [`Detector`].
 pub fn candidates(img: ArrayView2<f32>, params: &DetectParams) -> Vec<Candidate> {
     Detector::new().candidates(img, params)
@@ -437,6 +574,182 @@ mod tests {
                 0.0
             }
         })
+    }
+
+    /// Φ̄(x) = P(N(0, 1) > x).
+    fn upper_tail(x: f64) -> f64 {
+        0.5 * libm::erfc(x / std::f64::consts::SQRT_2)
+    }
+
+    fn white_noise(h: usize, w: usize, rng: &mut ChaCha8Rng) -> Array2<f32> {
+        let n = Normal::new(0.0, 1.0).expect("normal");
+        Array2::from_shape_fn((h, w), |_| n.sample(rng) as f32)
+    }
+
+    /// Add a Gaussian spot of peak height `amp` at (x, y) px (pixel-centre convention) to `img`.
+    fn add_peak(img: &mut Array2<f32>, x: f64, y: f64, sigma: f64, amp: f64) {
+        for ((r, c), v) in img.indexed_iter_mut() {
+            let d2 = (c as f64 + 0.5 - x).powi(2) + (r as f64 + 0.5 - y).powi(2);
+            *v += (amp * (-0.5 * d2 / (sigma * sigma)).exp()) as f32;
+        }
+    }
+
+    #[test]
+    fn joint_statistic_finds_a_pair_below_both_channel_thresholds() {
+        // Channel 2 is channel 1 shifted by (7.3, −2.1) px; depth k displaces it by k·(0.5, 0.2) px. An
+        // emitter at depth 12 has a normalised peak of 3.8 in each channel: below a 5σ per-channel threshold,
+        // (3.8 + 3.8)/√2 = 5.37 jointly (unit noise on the sum).
+        let (h, w) = (96, 96);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut n1 = white_noise(h, w, &mut rng);
+        let mut n2 = white_noise(h, w, &mut rng);
+        // Deconvolved noise is smooth: average 2×2 blocks (then rescale to unit σ) so the spot is not a
+        // single-pixel event.
+        for img in [&mut n1, &mut n2] {
+            let src = img.clone();
+            for r in 0..h {
+                for c in 0..w {
+                    let (r1, c1) = ((r + 1).min(h - 1), (c + 1).min(w - 1));
+                    img[[r, c]] = 0.5 * (src[[r, c]] + src[[r1, c]] + src[[r, c1]] + src[[r1, c1]]);
+                }
+            }
+        }
+        let shift = (7.3f32, -2.1f32);
+        let map: Vec<(f32, f32)> = (0..h * w)
+            .map(|i| {
+                (
+                    (i % w) as f32 + 0.5 + shift.0,
+                    (i / w) as f32 + 0.5 + shift.1,
+                )
+            })
+            .collect();
+        let offsets: Vec<(f32, f32)> = (0..25).map(|k| (0.5 * k as f32, 0.2 * k as f32)).collect();
+        let (x1, y1, k_true) = (40.5, 50.5, 12usize);
+        let (x2, y2) = (
+            x1 + f64::from(shift.0 + offsets[k_true].0),
+            y1 + f64::from(shift.1 + offsets[k_true].1),
+        );
+        add_peak(&mut n1, x1, y1, 1.5, 3.8);
+        add_peak(&mut n2, x2, y2, 1.5, 3.8);
+        let mut det = Detector::new();
+        let mut peaks = Vec::new();
+        for (img, (x, y)) in [(&n1, (x1, y1)), (&n2, (x2, y2))] {
+            det.peaks_into(img.view(), 5.0, 3, 2, &mut peaks);
+            assert!(
+                !peaks
+                    .iter()
+                    .any(|&(r, c, _)| (c as f64 + 0.5 - x).hypot(r as f64 + 0.5 - y) < 3.0),
+                "the spot is above the per-channel threshold: {peaks:?}"
+            );
+        }
+        let mut stat = Array2::<f32>::zeros((h, w));
+        let mut best = Vec::new();
+        joint_statistic_into(
+            n1.view(),
+            n2.view(),
+            &map,
+            &offsets,
+            1.5,
+            4,
+            &mut stat,
+            &mut best,
+        )
+        .expect("shapes match");
+        det.peaks_into(stat.view(), 4.8, 3, 4, &mut peaks);
+        let hit = peaks
+            .iter()
+            .find(|&&(r, c, _)| (c as f64 + 0.5 - x1).hypot(r as f64 + 0.5 - y1) < 1.5)
+            .copied();
+        let (r, c, v) = hit.unwrap_or_else(|| panic!("joint peak missing: {peaks:?}"));
+        let k = usize::from(best[r * w + c]);
+        // The depth's channel-2 position is within the spot's width of the true one (steps are 0.54 px).
+        let dk = f64::from(offsets[k].0 - offsets[k_true].0)
+            .hypot(f64::from(offsets[k].1 - offsets[k_true].1));
+        assert!(dk <= 2.0, "depth {k}, want {k_true}");
+        assert!((4.8..7.0).contains(&v), "joint value {v}");
+        // Noise alone rarely reaches 4.8σ jointly on this small frame (the spot is the only strong peak).
+        assert!(peaks.len() <= 2, "{} joint peaks", peaks.len());
+        // Shape errors are errors, not panics.
+        let mut small = Array2::<f32>::zeros((h - 1, w));
+        assert!(joint_statistic_into(
+            n1.view(),
+            n2.view(),
+            &map,
+            &offsets,
+            1.5,
+            4,
+            &mut small,
+            &mut best
+        )
+        .is_err());
+        assert!(joint_statistic_into(
+            n1.view(),
+            n2.view(),
+            &map[1..],
+            &offsets,
+            1.5,
+            4,
+            &mut stat,
+            &mut best
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn joint_statistic_false_alarm_rate_matches_the_closed_form() {
+        // White unit noise, depths 2 px apart along x at pixel centres (no interpolation): for a pixel with
+        // n1 = a the K channel-2 samples are independent, so
+        //   P(stat > T) = ∫_{a ≥ m} φ(a) [1 − (1 − Φ̄(max(m, √2·T − a)))^K] da.
+        let (h, w, k_depths, m) = (220usize, 220usize, 16usize, 1.5f64);
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let n1 = white_noise(h, w, &mut rng);
+        let n2 = white_noise(h, w + 2 * k_depths, &mut rng);
+        let map: Vec<(f32, f32)> = (0..h * w)
+            .map(|i| ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5))
+            .collect();
+        let offsets: Vec<(f32, f32)> = (0..k_depths).map(|k| (2.0 * k as f32, 0.0)).collect();
+        let mut stat = Array2::<f32>::zeros((h, w));
+        let mut best = Vec::new();
+        joint_statistic_into(
+            n1.view(),
+            n2.view(),
+            &map,
+            &offsets,
+            m as f32,
+            0,
+            &mut stat,
+            &mut best,
+        )
+        .expect("shapes match");
+        let expected = |t: f64| {
+            // Simpson's rule over a ∈ [m, 9].
+            let (lo, hi, n) = (m, 9.0, 2000usize);
+            let dx = (hi - lo) / n as f64;
+            let f = |a: f64| {
+                let phi = (-0.5 * a * a).exp() / (2.0 * std::f64::consts::PI).sqrt();
+                let b = (std::f64::consts::SQRT_2 * t - a).max(m);
+                phi * (1.0 - (1.0 - upper_tail(b)).powi(k_depths as i32))
+            };
+            let mut s = f(lo) + f(hi);
+            for i in 1..n {
+                s += f(lo + i as f64 * dx) * if i % 2 == 1 { 4.0 } else { 2.0 };
+            }
+            s * dx / 3.0
+        };
+        let total = (h * w) as f64;
+        for t in [2.5, 3.0, 3.5] {
+            let got = stat.iter().filter(|&&v| f64::from(v) > t).count() as f64 / total;
+            let want = expected(t);
+            eprintln!("T = {t}: rate {got:.5}, closed form {want:.5}");
+            // Counts are ≥ 400 here; neighbouring pixels share channel-2 samples, so allow 10 %.
+            assert!(
+                (got / want - 1.0).abs() < 0.10,
+                "T = {t}: rate {got}, closed form {want}"
+            );
+        }
+        // Without the depth search the rate would be the single-sum tail, far lower: the test can tell.
+        let single = upper_tail(3.0);
+        assert!(expected(3.0) > 3.0 * single);
     }
 
     #[test]

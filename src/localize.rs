@@ -5,7 +5,14 @@
 //! **detection** (robust background/noise, threshold, local maxima, weighted centroid); **pairing**: a
 //! channel-1 detection `q₁` and a channel-2 detection `q₂` are candidates when `q₂ − F(q₁)` (F the focus
 //! channel map) lies within `pair_max_perp_px` of the calibrated disparity segment (direction `u`, extent the
-//! usable z range), then mutual-best assignment; **fit**: elliptical Gaussian with the calibrated orientation
+//! usable z range), then mutual-best assignment; **joint biplane detection** (`joint_detection`, default with
+//! the spline MLE): both channels' detection images normalised by their noise σ are summed along the disparity
+//! segment — channel 2 sampled at `F(q₁) + o(z_k)` for depths `z_k` 0.5 px of disparity apart, `o` the
+//! calibrated disparity along `u` and the lateral tables' offset across it — and the best depth per pixel is
+//! thresholded at `joint_threshold_sigma` ([`crate::detect::joint_statistic_into`]); its peaks not already
+//! paired become pairs (channel-2 peak within 1.5 px of the prediction, side-lobe test with a 3× margin, the
+//! threshold met with each channel's local noise), so emitters too faint for the per-channel threshold in one
+//! or both channels are found; **fit**: elliptical Gaussian with the calibrated orientation
 //! by Levenberg–Marquardt on each deconvolved channel (unweighted least squares, thesis Eq. 2.87);
 //! **z** from the signed disparity `u·(p₂ − F(p₁))` through the per-section tables; **x, y** from each channel
 //! with the cubic translation removed (lateral tables, referred to the reference channel at its turning point)
@@ -126,7 +133,33 @@ pub struct LocalizeParams {
     /// NSR moves the filter towards the matched filter `H*` (the SNR-optimal detector for a known PSF).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub detect_nsr: Option<f64>,
+    /// Joint biplane detection: candidates also come from the sum of both channels' noise-normalised
+    /// detection images along the calibrated disparity segment (module docs), so that emitters below
+    /// `threshold_sigma` in one or both channels are found; pairs already formed are kept.
+    #[serde(default)]
+    pub joint_detection: bool,
+    /// Threshold (σ of the joint statistic, dimensionless) of joint detection.
+    #[serde(default = "default_joint_threshold")]
+    pub joint_threshold_sigma: f64,
 }
+
+/// Default [`LocalizeParams::joint_threshold_sigma`].
+fn default_joint_threshold() -> f64 {
+    JOINT_THRESHOLD_SIGMA
+}
+
+/// Default threshold (σ) of joint detection.
+pub const JOINT_THRESHOLD_SIGMA: f64 = 6.5;
+/// Factor on `ghost_margin` in the side-lobe test of joint candidates.
+const JOINT_GHOST_FACTOR: f64 = 3.0;
+/// Each channel's least normalised peak (σ) for joint detection.
+const JOINT_MIN_CHANNEL_SIGMA: f32 = 1.5;
+/// Disparity step (px along the disparity direction) between the depths of joint detection.
+const JOINT_STEP_PX: f64 = 0.5;
+/// Radius (px) around the predicted channel-2 position searched for its peak.
+const JOINT_SEARCH_PX: f64 = 1.5;
+/// A joint candidate closer than this (px, in either channel) to a paired detection is the same emitter.
+const JOINT_DEDUP_PX: f64 = 3.0;
 
 impl Default for LocalizeParams {
     fn default() -> Self {
@@ -144,6 +177,8 @@ impl Default for LocalizeParams {
             max_width_ratio: 1.6,
             min_variance_e2: 1.0,
             detect_nsr: None,
+            joint_detection: false,
+            joint_threshold_sigma: JOINT_THRESHOLD_SIGMA,
         }
     }
 }
@@ -151,7 +186,7 @@ impl Default for LocalizeParams {
 impl LocalizeParams {
     /// The defaults for `method`: the Gaussian pipeline detects at 6σ; the spline MLE at 5σ (its
     /// significance test and width-or-fit rule, not the detection threshold, reject ghosts and side lobes,
-    /// so fainter true emitters can be let through).
+    /// so fainter true emitters can be let through) and with joint biplane detection.
     pub fn for_method(method: LocalizeMethod) -> Self {
         let d = Self::default();
         match method {
@@ -159,6 +194,7 @@ impl LocalizeParams {
             LocalizeMethod::SplineMle => Self {
                 method,
                 threshold_sigma: 5.0,
+                joint_detection: true,
                 ..d
             },
         }
@@ -206,6 +242,9 @@ impl LocalizeParams {
         if self.max_iterations == 0 {
             return Err(LocalizeError::Input("--max-iterations must be ≥ 1".into()));
         }
+        if !(self.joint_threshold_sigma.is_finite() && self.joint_threshold_sigma > 0.0) {
+            return bad("--joint-threshold-sigma", self.joint_threshold_sigma);
+        }
         if let Some(v) = self.detect_nsr {
             if !(v.is_finite() && v > 0.0 && v <= 1e6) {
                 return Err(LocalizeError::Input(format!(
@@ -240,6 +279,12 @@ pub struct FrameStats {
     /// Spline-MLE localisations dropped because their significance was below `mle.min_llr`.
     #[serde(default)]
     pub rejected_significance: usize,
+    /// Pairs added by joint detection (not among `pairs`).
+    #[serde(default)]
+    pub joint_pairs: usize,
+    /// Joint pairs whose Gaussian fits failed, started from the joint detection's estimate instead.
+    #[serde(default)]
+    pub joint_unfitted: usize,
     /// Spline-MLE rows with a finite goodness-of-fit z-score `gof_z` (the dataset-level model check).
     #[serde(default)]
     pub gof_n: usize,
@@ -291,6 +336,8 @@ impl FrameStats {
             self.unpaired[c] += o.unpaired[c];
         }
         self.pairs += o.pairs;
+        self.joint_pairs += o.joint_pairs;
+        self.joint_unfitted += o.joint_unfitted;
         for i in 0..5 {
             self.fits_by_status[i] += o.fits_by_status[i];
         }
@@ -367,6 +414,75 @@ pub struct Localizer {
     read_var_e2: f64,
     /// The joint spline MLE (method `SplineMle`).
     mle: Option<crate::mle::JointFitter<crate::mle::ProfileGeometry>>,
+    /// Joint biplane detection (`joint_detection`).
+    joint: Option<JointDetection>,
+}
+
+/// The planned geometry of joint biplane detection.
+#[derive(Debug, Clone)]
+struct JointDetection {
+    /// Channel-2 position (px) of the centre of every channel-1 pixel (row-major) through the focus map.
+    map: Vec<(f32, f32)>,
+    /// Per depth: the channel-2 displacement (px) of an emitter's image from `map`.
+    offsets: Vec<(f32, f32)>,
+    /// The depths (nm, calibration frame).
+    z_nm: Vec<f64>,
+}
+
+impl JointDetection {
+    /// Depths at [`JOINT_STEP_PX`] of disparity over the table's range; the displacement of channel 2 at
+    /// each: along the disparity direction `u` the calibrated disparity, across it the lateral tables'
+    /// prediction (an emitter at reference position `a` is imaged at `p₁ = a + s₁(z)` and
+    /// `p₂ = F(a + s₁(z_f)) + s₂(z) − s₂(z_f)`, so `p₂ − F(p₁) ≈ A·(s₁(z_f) − s₁(z)) + s₂(z) − s₂(z_f)` with
+    /// `A` the map's linear part, as the pairing chain inverts it).
+    fn new(profile: &Profile, map: &PiecewiseAffine) -> Self {
+        let pix = profile.setup.pixel_size_nm;
+        let t = &profile.z_table;
+        let (zlo, zhi) = t.z_range_nm;
+        let span_px = ((t.curve.eval(zhi) - t.curve.eval(zlo)).abs() / pix).max(JOINT_STEP_PX);
+        let n = ((span_px / JOINT_STEP_PX).ceil() as usize + 1).max(2);
+        let (u0, u1) = profile.maps.disparity_dir;
+        let l1 = &profile.lateral[0];
+        let l2 = &profile.lateral[1];
+        let zf = profile
+            .z_nm
+            .get(profile.maps.focus_plane)
+            .copied()
+            .unwrap_or(0.5 * (zlo + zhi));
+        let (s1f, s2f) = (l1.shift_px(zf), l2.shift_px(zf));
+        let g = map.global();
+        let mut offsets = Vec::with_capacity(n);
+        let mut z_nm = Vec::with_capacity(n);
+        for k in 0..n {
+            let z = zlo + (zhi - zlo) * k as f64 / (n - 1) as f64;
+            let along = t.curve.eval(z) / pix;
+            let (s1, s2) = (l1.shift_px(z), l2.shift_px(z));
+            let a = g.apply_linear(s1f.0 - s1.0, s1f.1 - s1.1);
+            let full = (a.0 + s2.0 - s2f.0, a.1 + s2.1 - s2f.1);
+            let perp = full.0 * u1 - full.1 * u0;
+            let o = (along * u0 + perp * u1, along * u1 - perp * u0);
+            let ok = o.0.is_finite() && o.1.is_finite();
+            offsets.push(if ok {
+                (o.0 as f32, o.1 as f32)
+            } else {
+                ((along * u0) as f32, (along * u1) as f32)
+            });
+            z_nm.push(z);
+        }
+        let r = profile.rects[0];
+        let mut m = Vec::with_capacity(r.width * r.height);
+        for i in 0..r.height {
+            for j in 0..r.width {
+                let q = map.apply(j as f64 + 0.5, i as f64 + 0.5);
+                m.push((q.x as f32, q.y as f32));
+            }
+        }
+        Self {
+            map: m,
+            offsets,
+            z_nm,
+        }
+    }
 }
 
 /// Largest value, over all calibration planes, of the deconvolved PSF relative to its peak, on a grid of
@@ -534,6 +650,12 @@ pub struct LocalizeScratch {
     /// The same for the localisations the spline MLE kept after its first pass.
     kept_shape: Vec<bool>,
     mle: crate::mle::MleScratch,
+    /// Joint detection: the channels' noise-normalised detection images (empty without joint detection).
+    norm: [Array2<f32>; 2],
+    /// Joint detection statistic on the channel-1 grid, its best depth per pixel and its peaks.
+    jstat: Array2<f32>,
+    jbest: Vec<u16>,
+    jpeaks: Vec<(usize, usize, f32)>,
 }
 
 /// One channel's fit of an emitter (px in its region).
@@ -620,8 +742,12 @@ impl Localizer {
                 .map_err(|e| LocalizeError::Profile(e.to_string()))?,
             ),
         };
+        let joint = params
+            .joint_detection
+            .then(|| JointDetection::new(profile, &map));
         Ok(Self {
             mle,
+            joint,
             ghost_envelope,
             profile: profile.clone(),
             params: params.clone(),
@@ -735,6 +861,18 @@ impl Localizer {
             shape: Vec::new(),
             kept_shape: Vec::new(),
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
+            norm: if self.joint.is_some() {
+                [z(&self.rects[0]), z(&self.rects[1])]
+            } else {
+                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
+            },
+            jstat: if self.joint.is_some() {
+                z(&self.rects[0])
+            } else {
+                Array2::zeros((0, 0))
+            },
+            jbest: Vec::new(),
+            jpeaks: Vec::new(),
         })
     }
 
@@ -771,6 +909,8 @@ impl Localizer {
             ..FrameStats::default()
         };
         let mut noise = [0.0f32; 2];
+        // Background and noise σ of each channel's detection image (joint detection).
+        let mut det_bg_noise = [(0.0f32, 0.0f32); 2];
         let border = self.fit_window / 2 + 1;
         for c in 0..2 {
             let r = self.rects[c];
@@ -800,6 +940,15 @@ impl Localizer {
             let mut v = std::mem::take(&mut s.cands[c]);
             let img = if separate { &s.det[c] } else { &s.decon[c] };
             s.detector.candidates_into(img.view(), &dp, &mut v);
+            if self.joint.is_some() {
+                det_bg_noise[c] = match v.first() {
+                    Some(d) => (d.background, d.noise),
+                    None => {
+                        let (b, n) = s.detector.background_noise(img.view());
+                        (b, n.max(dp.min_noise as f32))
+                    }
+                };
+            }
             self.drop_below_local_noise(c, &s.chan[c], &mut v);
             self.drop_ghosts(c, &mut v);
             noise[c] = if separate {
@@ -811,14 +960,23 @@ impl Localizer {
             s.cands[c] = v;
         }
         // Pairing along the disparity segment.
-        let pairs = self.pair(&s.cands[0], &s.cands[1]);
+        let mut pairs: Vec<(usize, usize, Option<usize>)> = self
+            .pair(&s.cands[0], &s.cands[1])
+            .into_iter()
+            .map(|(a, b)| (a, b, None))
+            .collect();
         stats.pairs = pairs.len();
         stats.unpaired = [
             s.cands[0].len() - pairs.len(),
             s.cands[1].len() - pairs.len(),
         ];
+        if let Some(j) = &self.joint {
+            let before = pairs.len();
+            self.joint_pairs(j, det_bg_noise, border, &mut pairs, s)?;
+            stats.joint_pairs = pairs.len() - before;
+        }
         let mut locs = Vec::with_capacity(pairs.len());
-        for &(a, b) in &pairs {
+        for &(a, b, joint) in &pairs {
             let f1 = self.fit(
                 0,
                 (s.cands[0][a].x_px, s.cands[0][a].y_px),
@@ -843,10 +1001,22 @@ impl Localizer {
                 (Err(e), _) | (_, Err(e)) => e,
             };
             stats.fits_by_status[worst.code() as usize] += 1;
-            let (Ok(f1), Ok(f2)) = (f1, f2) else { continue };
+            // A joint pair whose Gaussian fits fail still goes to the spline MLE, from the detection's
+            // positions (its widths judged by the MLE's significance and fit, not by the width test).
+            let (f1, f2, fitted) = match (f1, f2, joint, &self.mle) {
+                (Ok(f1), Ok(f2), _, _) => (f1, f2, true),
+                (f1, f2, Some(k), Some(_)) => {
+                    stats.joint_unfitted += 1;
+                    let z = self.joint.as_ref().map_or(0.0, |j| j.z_nm[k]);
+                    let f1 = f1.unwrap_or_else(|_| self.unfitted(0, &s.cands[0][a], z));
+                    let f2 = f2.unwrap_or_else(|_| self.unfitted(1, &s.cands[1][b], z));
+                    (f1, f2, false)
+                }
+                _ => continue,
+            };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
             let l = self.assemble(frame, &f1, &f2, bkgstd);
-            let shape = self.shape_ok(l.z_nm, &f1, &f2);
+            let shape = fitted && self.shape_ok(l.z_nm, &f1, &f2);
             if self.mle.is_none() && !shape {
                 stats.rejected_shape += 1;
                 continue;
@@ -870,6 +1040,7 @@ impl Localizer {
             let shapes = std::mem::take(&mut s.shape);
             let mut kept_shape = std::mem::take(&mut s.kept_shape);
             kept_shape.clear();
+
             let (mut bad_shape, mut bad_llr) = (0, 0);
             m.refine_frame(
                 &mut locs,
@@ -930,6 +1101,167 @@ impl Localizer {
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
+    }
+
+    /// A stand-in for a failed Gaussian fit of channel `c` at detection `d` of an emitter at depth `z_nm`
+    /// (calibration frame): the centroid, the calibrated widths at `z_nm`, the peak above background.
+    fn unfitted(&self, c: usize, d: &Candidate, z_nm: f64) -> SpotFit {
+        let zs = &self.profile.z_nm;
+        let w = (0..zs.len())
+            .min_by(|&a, &b| (zs[a] - z_nm).abs().total_cmp(&(zs[b] - z_nm).abs()))
+            .and_then(|k| self.profile.widths_px[c].get(k).copied())
+            .filter(|w| w.0.is_finite() && w.1.is_finite() && w.0 > 0.0 && w.1 > 0.0)
+            .unwrap_or((1.5, 1.5));
+        SpotFit {
+            x: d.x_px,
+            y: d.y_px,
+            sx: w.0,
+            sy: w.1,
+            amp: f64::from(d.peak - d.background).max(0.0),
+            bg: f64::from(d.background),
+            ex: f64::NAN,
+            ey: f64::NAN,
+            chi2: f64::NAN,
+            status: FitStatus::Converged,
+        }
+    }
+
+    /// Joint biplane detection (module docs): pairs `(channel-1 index, channel-2 index, Some(depth))` of
+    /// emitters found by the joint statistic and not already among `pairs` are appended to `pairs`, their
+    /// detections to `s.cands`. `bg_noise` = each channel's detection-image background and noise σ.
+    fn joint_pairs(
+        &self,
+        j: &JointDetection,
+        bg_noise: [(f32, f32); 2],
+        border: usize,
+        pairs: &mut Vec<(usize, usize, Option<usize>)>,
+        s: &mut LocalizeScratch,
+    ) -> Result<(), LocalizeError> {
+        if bg_noise.iter().any(|&(b, n)| !(b.is_finite() && n > 0.0)) {
+            return Ok(());
+        }
+        let separate = self.separate_detection();
+        for c in 0..2 {
+            let img = if separate { &s.det[c] } else { &s.decon[c] };
+            let (b, n) = bg_noise[c];
+            let inv = 1.0 / n;
+            ndarray::Zip::from(&mut s.norm[c])
+                .and(img)
+                .for_each(|o, &v| *o = (v - b) * inv);
+        }
+        crate::detect::joint_statistic_into(
+            s.norm[0].view(),
+            s.norm[1].view(),
+            &j.map,
+            &j.offsets,
+            JOINT_MIN_CHANNEL_SIGMA,
+            border,
+            &mut s.jstat,
+            &mut s.jbest,
+        )
+        .map_err(|e| LocalizeError::Input(format!("joint detection: {e}")))?;
+        let t = self.params.joint_threshold_sigma;
+        let mut peaks = std::mem::take(&mut s.jpeaks);
+        s.detector
+            .peaks_into(s.jstat.view(), t, 3, border, &mut peaks);
+        let (h2, w2) = s.norm[1].dim();
+        let w1 = s.norm[0].ncols();
+        let dd2 = JOINT_DEDUP_PX * JOINT_DEDUP_PX;
+        let near =
+            |a: &Candidate, x: f64, y: f64| (a.x_px - x).powi(2) + (a.y_px - y).powi(2) <= dd2;
+        let rad = JOINT_SEARCH_PX.ceil() as i64;
+        for &(r, c, _) in &peaks {
+            let Some(&k) = s.jbest.get(r * w1 + c) else {
+                continue;
+            };
+            let k = usize::from(k);
+            if k >= j.offsets.len() {
+                continue;
+            }
+            let (mx, my) = j.map[r * w1 + c];
+            let (px, py) = (
+                f64::from(mx + j.offsets[k].0),
+                f64::from(my + j.offsets[k].1),
+            );
+            // The channel-2 peak: the brightest pixel whose centre lies within the search radius.
+            let mut top: Option<(f32, usize, usize)> = None;
+            let (pr, pc) = (py.floor() as i64, px.floor() as i64);
+            for rr in pr - rad..=pr + rad {
+                for cc in pc - rad..=pc + rad {
+                    let d2 = (cc as f64 + 0.5 - px).powi(2) + (rr as f64 + 0.5 - py).powi(2);
+                    if d2 > JOINT_SEARCH_PX * JOINT_SEARCH_PX
+                        || rr < border as i64
+                        || cc < border as i64
+                        || rr + border as i64 >= h2 as i64
+                        || cc + border as i64 >= w2 as i64
+                    {
+                        continue;
+                    }
+                    let v = s.norm[1][(rr as usize, cc as usize)];
+                    if v.is_finite() && top.is_none_or(|t| v > t.0) {
+                        top = Some((v, rr as usize, cc as usize));
+                    }
+                }
+            }
+            let Some((_, r2, c2)) = top else { continue };
+            // Cheapest tests first (at background 0 the deconvolution's structure gives many peaks).
+            let img = |c: usize| if separate { &s.det[c] } else { &s.decon[c] };
+            let d1 =
+                crate::detect::candidate_at(img(0).view(), r, c, 2, bg_noise[0].0, bg_noise[0].1);
+            let d2 =
+                crate::detect::candidate_at(img(1).view(), r2, c2, 2, bg_noise[1].0, bg_noise[1].1);
+            // Already paired (per channel or by a brighter joint peak)?
+            if pairs.iter().any(|&(a, b, _)| {
+                near(&s.cands[0][a], d1.x_px, d1.y_px) || near(&s.cands[1][b], d2.x_px, d2.y_px)
+            }) {
+                continue;
+            }
+            // Side lobes of bright emitters in both channels can line up along the segment at some depth:
+            // a joint candidate must clear a wider margin than a per-channel detection.
+            let gm = JOINT_GHOST_FACTOR;
+            if self.is_ghost(0, &d1, &s.cands[0], gm) || self.is_ghost(1, &d2, &s.cands[1], gm) {
+                continue;
+            }
+            // Significance with the local noise of each channel (emitters' own shot noise included).
+            let mut zs = [0.0f64; 2];
+            for (ch, (rr, cc)) in [(r, c), (r2, c2)].into_iter().enumerate() {
+                let (b, n) = bg_noise[ch];
+                let sd = self.local_noise(
+                    &s.chan[ch],
+                    rr as i64,
+                    cc as i64,
+                    f64::from(n),
+                    &self.det_kernel[ch],
+                );
+                zs[ch] = f64::from(img(ch)[(rr, cc)] - b) / sd;
+            }
+            let min = f64::from(JOINT_MIN_CHANNEL_SIGMA);
+            if zs[0] < min || zs[1] < min || (zs[0] + zs[1]) * std::f64::consts::FRAC_1_SQRT_2 < t {
+                continue;
+            }
+            s.cands[0].push(d1);
+            s.cands[1].push(d2);
+            pairs.push((s.cands[0].len() - 1, s.cands[1].len() - 1, Some(k)));
+        }
+        s.jpeaks = peaks;
+        Ok(())
+    }
+
+    /// Whether detection `d` of channel `c` is a side lobe of a brighter detection in `others` (the test
+    /// of [`Self::drop_ghosts`] with `factor` × `ghost_margin`).
+    fn is_ghost(&self, c: usize, d: &Candidate, others: &[Candidate], factor: f64) -> bool {
+        let m = self.params.ghost_margin * factor;
+        if m <= 0.0 {
+            return false;
+        }
+        let env = &self.ghost_envelope[c];
+        let hi = f64::from(d.peak - d.background);
+        others.iter().any(|o| {
+            let ho = f64::from(o.peak - o.background);
+            (o.row != d.row || o.col != d.col)
+                && ho > hi
+                && hi <= m * env.at(d.row as i64 - o.row as i64, d.col as i64 - o.col as i64) * ho
+        })
     }
 
     /// Widths of both fits within `max_width_ratio` of the calibrated widths at the plane nearest `z`.

@@ -122,6 +122,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
         method: super::localize::MethodArg::Gaussian,
         mle_window_px: ckm::mle::MleOptions::default().window_px,
         detect_nsr: None,
+        joint_detection: None,
+        joint_threshold_sigma: ckm::localize::JOINT_THRESHOLD_SIGMA,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

@@ -103,6 +103,14 @@ pub struct LocalizeArgs {
     /// Floor of the per-pixel raw variance (e⁻²) in the noise model (empty, noise-free frames).
     #[arg(long, default_value_t = 1.0, value_parser = finite)]
     pub min_variance_e2: f64,
+    /// Joint biplane detection (`true`/`false`): also detect emitters from both channels' evidence summed
+    /// along the calibrated disparity segment, which finds emitters too faint for the per-channel
+    /// threshold in one or both channels; default: off (gaussian), on (spline-mle).
+    #[arg(long, value_name = "BOOL")]
+    pub joint_detection: Option<bool>,
+    /// Threshold of joint detection (σ of the summed, noise-normalised channels).
+    #[arg(long, default_value_t = ckm::localize::JOINT_THRESHOLD_SIGMA, value_parser = finite)]
+    pub joint_threshold_sigma: f64,
 }
 
 /// Parse `A:B` (1-based inclusive) into a 0-based half-open range.
@@ -297,6 +305,8 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         ghost_margin: a.ghost_margin,
         min_variance_e2: a.min_variance_e2,
         detect_nsr: a.detect_nsr,
+        joint_detection: a.joint_detection.unwrap_or(base.joint_detection),
+        joint_threshold_sigma: a.joint_threshold_sigma,
         mle: ckm::mle::MleOptions {
             window_px: a.mle_window_px,
             ..ckm::mle::MleOptions::default()
@@ -347,7 +357,7 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
     let t = &stats.totals;
     eprintln!(
         "{} localisations from {} frames in {:.2} s ({:.1} frames/s); detections {}/{}, pairs {}, unpaired {}/{}, \
-         fits converged {} (max-iter {}, failed {}), z clamped {} → {}",
+         joint pairs {} ({} unfitted), rejected shape {} / significance {}, fits converged {} (max-iter {}, failed {}), z clamped {} → {}",
         t.localizations,
         t.frames,
         stats.seconds,
@@ -357,6 +367,10 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         t.pairs,
         t.unpaired[0],
         t.unpaired[1],
+        t.joint_pairs,
+        t.joint_unfitted,
+        t.rejected_shape,
+        t.rejected_significance,
         t.fits_by_status[0],
         t.fits_by_status[1],
         t.fits_by_status[2] + t.fits_by_status[3] + t.fits_by_status[4],
