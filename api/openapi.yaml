@@ -193,6 +193,7 @@ paths:
                 calibration_id: {type: string, format: uuid, description: a calibration in state done}
                 z_relative_to_focus: {type: boolean, default: false, description: report z relative to the calibrated nominal focus}
                 threshold_sigma: {type: number, description: 'detection threshold (robust sigma), finite, > 0; default 6 (gaussian) or 5 (spline-mle)'}
+                joint_detection: {type: boolean, description: 'also detect emitters from both channels'' evidence summed along the disparity segment (finds faint emitters below the per-channel threshold); default false (gaussian) or true (spline-mle)'}
                 pair_max_px: {type: number, default: 1.5, description: 'largest distance (px) from the disparity segment, finite, > 0'}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
                 method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag, 8 = MLE failed)'}
@@ -294,6 +295,7 @@ paths:
                   properties:
                     z_relative_to_focus: {type: boolean}
                     threshold_sigma: {type: number}
+                    joint_detection: {type: boolean, description: 'default false (gaussian) or true (spline-mle)'}
                     pair_max_px: {type: number}
                     lateral: {type: string, enum: [weighted, average, reference]}
                     method: {type: string, enum: [gaussian, spline-mle]}

@@ -1340,7 +1340,13 @@ struct DevianceTable {
 
 impl DevianceTable {
     fn exact(mu: f64) -> (f64, f64) {
-        let kmax = (mu + 12.0 * mu.sqrt() + 15.0).ceil() as u64;
+        // Terms beyond k_max carry < 1e-15 of the probability: below the table (μ < 1e-4, the far pixels
+        // of background-free data, where this is called per pixel) k ≤ 3 suffices (P(4) ≈ μ⁴/24).
+        let kmax = if mu < 1e-4 {
+            3
+        } else {
+            (mu + 12.0 * mu.sqrt() + 15.0).ceil() as u64
+        };
         let (mut e, mut e2) = (0.0, 0.0);
         let mut lp = -mu; // ln P(k) for k = 0
         for k in 0..=kmax {
@@ -1548,6 +1554,22 @@ mod tests {
 
     #[test]
     fn deviance_table_matches_exact_and_asymptotics() {
+        // The truncated sum below the table equals a long one.
+        for &mu in &[1e-9, 3e-6, 9e-5] {
+            let (e, v) = DevianceTable::exact(mu);
+            let (mut le, mut le2, mut lp) = (0.0, 0.0, -mu);
+            for k in 0..40u32 {
+                let kf = f64::from(k);
+                if k > 0 {
+                    lp += mu.ln() - kf.ln();
+                }
+                let t = 2.0 * (mu - kf + if k > 0 { kf * (kf / mu).ln() } else { 0.0 });
+                le += lp.exp() * t;
+                le2 += lp.exp() * t * t;
+            }
+            assert!((e - le).abs() < 1e-12 * le, "E at {mu}: {e} vs {le}");
+            assert!((v - (le2 - le * le)).abs() < 1e-10 * v, "Var at {mu}");
+        }
         let t = deviance_table();
         for &mu in &[3e-4, 0.01, 0.3, 1.0, 4.7, 30.0, 500.0] {
             let (e, v) = t.at(mu);

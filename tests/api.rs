@@ -789,6 +789,11 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
         "unknown lateral mode",
     );
     case(
+        post_job(jf(&movie).text("joint_detection", "maybe")),
+        400,
+        "non-boolean joint_detection",
+    );
+    case(
         post_job(jf(&movie).text("frame_range", "5:2")),
         400,
         "reversed frame range",

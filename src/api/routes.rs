@@ -427,6 +427,7 @@ async fn post_job(
     let mut cal = None;
     let mut params = LocalizeParams::default();
     let mut threshold = None;
+    let mut joint = None;
     let mut range = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
         let name = f.name().unwrap_or("").to_string();
@@ -443,6 +444,7 @@ async fn post_job(
                 params.z_relative_to_focus = boolean(&name, &field_text(f, limit).await?)?
             }
             "threshold_sigma" => threshold = Some(number(&name, &field_text(f, limit).await?)?),
+            "joint_detection" => joint = Some(boolean(&name, &field_text(f, limit).await?)?),
             "pair_max_px" => params.pair_max_perp_px = number(&name, &field_text(f, limit).await?)?,
             "lateral" => params.lateral = lateral(&field_text(f, limit).await?)?,
             "method" => params.method = method(&field_text(f, limit).await?)?,
@@ -450,13 +452,14 @@ async fn post_job(
             other => {
                 return Err(ApiError::BadRequest(format!(
                 "unknown field {other:?} (expected frames, calibration_id, z_relative_to_focus, \
-                     threshold_sigma, pair_max_px, lateral, method, frame_range)"
+                     threshold_sigma, joint_detection, pair_max_px, lateral, method, frame_range)"
             )))
             }
         }
     }
-    params.threshold_sigma =
-        threshold.unwrap_or(LocalizeParams::for_method(params.method).threshold_sigma);
+    let defaults = LocalizeParams::for_method(params.method);
+    params.threshold_sigma = threshold.unwrap_or(defaults.threshold_sigma);
+    params.joint_detection = joint.unwrap_or(defaults.joint_detection);
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {
         return Err(ApiError::BadRequest(
@@ -718,6 +721,7 @@ async fn job_render(
 struct SessionOptions {
     z_relative_to_focus: Option<bool>,
     threshold_sigma: Option<f64>,
+    joint_detection: Option<bool>,
     pair_max_px: Option<f64>,
     lateral: Option<LateralMode>,
     method: Option<crate::localize::LocalizeMethod>,
@@ -738,6 +742,7 @@ impl TryFrom<SessionOptions> for LocalizeParams {
         let p = LocalizeParams {
             z_relative_to_focus: o.z_relative_to_focus.unwrap_or(d.z_relative_to_focus),
             threshold_sigma: o.threshold_sigma.unwrap_or(d.threshold_sigma),
+            joint_detection: o.joint_detection.unwrap_or(d.joint_detection),
             pair_max_perp_px: o.pair_max_px.unwrap_or(d.pair_max_perp_px),
             lateral: o.lateral.unwrap_or(d.lateral),
             method: o.method.unwrap_or(d.method),
