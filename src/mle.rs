@@ -44,7 +44,7 @@ use serde::{Deserialize, Serialize};
 use crate::fit::{fastmath, FitStatus};
 use crate::profile::Profile;
 use crate::register::PiecewiseAffine;
-use crate::spline::{PsfWindow, SplineModel, SplineScratch};
+use crate::spline::{full_runs, PsfWindow, Run, SplineModel, SplineScratch};
 use crate::zcal::LateralTable;
 
 /// Number of fitted parameters (`[x, y, z, N, b₁, b₂]`).
@@ -144,9 +144,10 @@ impl ChannelGeometry for ProfileGeometry {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MleOptions {
-    /// Side of the square fit window in each channel (px, odd); default 61 (the cubic PSF is broad: 17 px hold
-    /// only 27–55 % of its energy, 31 px lose ≈ 2× in precision against 61 px; callers cap it at the spline's
-    /// sample window).
+    /// Side of the square fit window in each channel (px, odd); default 95 (the cubic PSF is broad: 17 px hold
+    /// only 27–55 % of its energy, 31 px lose ≈ 2× in precision against 61 px;
+    /// [`JointFitter::for_profile`] caps it at the spline's sample window, e.g. 61 px for the default 63 px
+    /// one, and at the channel regions). With `mask_pixels` the cost depends on that, not on the window.
     pub window_px: usize,
     /// Iteration limit (accepted + rejected steps); default 40.
     pub max_iterations: u32,
@@ -171,12 +172,18 @@ pub struct MleOptions {
     /// A pair failing the Gaussian pipeline's width test is kept when its MLE goodness of fit `gof_z` is at
     /// most this (the model explains its windows as one emitter); default 2.
     pub shape_gof_z: f64,
+    /// Pixels per channel that the fit uses (0 = the whole window): the most informative ones for an emitter
+    /// at the start position, depth and signal-to-background ratio, from masks of the spline model's Fisher
+    /// information precomputed when the fitter is planned. The cubic PSF's information lies along its two
+    /// arms, so ≈ 1,600 pixels keep almost all of a 95² window's (`crlb` module, `diag_pixel_mask_information`);
+    /// default 1,600.
+    pub mask_pixels: usize,
 }
 
 impl Default for MleOptions {
     fn default() -> Self {
         Self {
-            window_px: 61,
+            window_px: 95,
             max_iterations: 40,
             tolerance: 1e-4,
             lambda_init: 1e-3,
@@ -186,6 +193,7 @@ impl Default for MleOptions {
             neighbour_passes: 1,
             min_llr: 36.0,
             shape_gof_z: 2.0,
+            mask_pixels: 1600,
         }
     }
 }
@@ -278,6 +286,9 @@ pub struct MleFit {
 #[derive(Debug, Clone, Default)]
 pub struct MleScratch {
     psf: [PsfWindow; 2],
+    /// Pixels of the current fit per channel (window coordinates) and their count.
+    runs: [Vec<Run>; 2],
+    npx: [usize; 2],
     spline: SplineScratch,
     /// Per fit: effective counts `d' = max(d + v, 0)` and the model's fixed term `v + known` per channel.
     dd: [Vec<f64>; 2],
@@ -307,6 +318,116 @@ pub struct JointFitter<G: ChannelGeometry> {
     model: Arc<SplineModel>,
     geometry: G,
     opts: MleOptions,
+    masks: Option<MaskTemplates>,
+}
+
+/// Signal-to-background levels `β = b / N_c` (background per pixel over the channel's photons) of the
+/// pixel masks; a fit takes the level nearest (in log) to its window's estimate.
+const MASK_BETAS: [f64; 5] = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1];
+
+/// Gaps of at most this many pixels between two selected runs of a row are filled (one run is cheaper
+/// than two short ones).
+const MASK_GAP_PX: i32 = 3;
+
+/// Most template planes per channel.
+const MASK_PLANES: usize = 64;
+
+/// Precomputed pixel masks: per channel, template depth and β level, the `mask_pixels` pixels of the
+/// spline's sample box with the largest Fisher information about (x, y, z) for an emitter at the box's
+/// reference point, as row runs `(row, c0, c1)` in sample coordinates.
+#[derive(Debug, Clone)]
+struct MaskTemplates {
+    z0_nm: f64,
+    dz_nm: f64,
+    planes: usize,
+    runs: [Vec<Vec<(i32, i32, i32)>>; 2],
+}
+
+impl MaskTemplates {
+    /// Build the masks of `k` pixels per channel.
+    fn build(model: &SplineModel, k: usize) -> Self {
+        let (za, zb) = {
+            let (a0, a1) = model.psf[0].z_range_nm();
+            let (b0, b1) = model.psf[1].z_range_nm();
+            (a0.max(b0), a1.min(b1))
+        };
+        let nz = model.psf[0].planes().clamp(2, MASK_PLANES);
+        let dz = ((zb - za) / (nz - 1) as f64).max(1e-9);
+        let mut runs: [Vec<Vec<(i32, i32, i32)>>; 2] = [Vec::new(), Vec::new()];
+        let mut win = PsfWindow::default();
+        let mut sc = SplineScratch::default();
+        let mut score: Vec<(f64, u32)> = Vec::new();
+        let mut sel: Vec<u32> = Vec::new();
+        for (c, out) in runs.iter_mut().enumerate() {
+            let psf = &model.psf[c];
+            let (nx, ny) = psf.window_px();
+            let (oy, ox) = psf.origin_px();
+            for i in 0..nz {
+                let z = za + i as f64 * dz;
+                // Pixel (r, q) of this window sits at sample (r, q).
+                psf.eval_window(ox, oy, z, 0, 0, nx, ny, &mut win, &mut sc);
+                for &beta in &MASK_BETAS {
+                    let w = |i: usize| 1.0 / (win.v[i] + beta);
+                    let norm = |d: &[f64]| {
+                        let t: f64 = (0..d.len()).map(|i| d[i] * d[i] * w(i)).sum();
+                        if t > 0.0 {
+                            1.0 / t
+                        } else {
+                            0.0
+                        }
+                    };
+                    let (nx_, ny_, nz_) = (norm(&win.dx), norm(&win.dy), norm(&win.dz));
+                    score.clear();
+                    score.extend((0..nx * ny).map(|i| {
+                        let g = nx_ * win.dx[i] * win.dx[i]
+                            + ny_ * win.dy[i] * win.dy[i]
+                            + nz_ * win.dz[i] * win.dz[i];
+                        (g * w(i), i as u32)
+                    }));
+                    let kk = k.min(score.len());
+                    if kk < score.len() {
+                        score.select_nth_unstable_by(kk, |a, b| b.0.total_cmp(&a.0));
+                    }
+                    sel.clear();
+                    sel.extend(score[..kk].iter().map(|t| t.1));
+                    sel.sort_unstable();
+                    let mut rr: Vec<(i32, i32, i32)> = Vec::new();
+                    for &p in &sel {
+                        let (r, q) = ((p as usize / nx) as i32, (p as usize % nx) as i32);
+                        match rr.last_mut() {
+                            Some(last) if last.0 == r && q - last.2 <= MASK_GAP_PX => {
+                                last.2 = q + 1
+                            }
+                            _ => rr.push((r, q, q + 1)),
+                        }
+                    }
+                    out.push(rr);
+                }
+            }
+        }
+        Self {
+            z0_nm: za,
+            dz_nm: dz,
+            planes: nz,
+            runs,
+        }
+    }
+
+    /// Runs of channel `c` at depth `z` and level `beta`.
+    fn at(&self, c: usize, z: f64, beta: f64) -> &[(i32, i32, i32)] {
+        let k = ((z - self.z0_nm) / self.dz_nm)
+            .round()
+            .clamp(0.0, (self.planes - 1) as f64) as usize;
+        let lb = beta.max(1e-12).log10();
+        let mut best = (0, f64::INFINITY);
+        for (j, &b) in MASK_BETAS.iter().enumerate() {
+            let d = (lb - b.log10()).abs();
+            if d < best.1 {
+                best = (j, d);
+            }
+        }
+        &self.runs[c][k * MASK_BETAS.len() + best.0]
+    }
 }
 
 /// Objective state at one parameter vector.
@@ -332,10 +453,12 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 )));
             }
         }
+        let masks = (opts.mask_pixels > 0).then(|| MaskTemplates::build(&model, opts.mask_pixels));
         Ok(Self {
             model,
             geometry,
             opts,
+            masks,
         })
     }
 
@@ -429,7 +552,6 @@ impl<G: ChannelGeometry> JointFitter<G> {
         z: f64,
         s: &mut MleScratch,
     ) -> [f64; 3] {
-        let n = w.side * w.side;
         let centres = self.geometry.centres(x, y, z);
         // Normal equations of d = N·f_c·v + b_c: unknowns (N, b1, b2).
         let mut a = nalgebra::Matrix3::<f64>::zeros();
@@ -437,7 +559,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
         for c in 0..2 {
             let fc = self.frac(c);
             let (p, _) = centres[c];
-            self.model.psf[c].eval_window_inline::<false>(
+            let n = s.npx[c];
+            self.model.psf[c].eval_runs_inline::<false>(
                 p.0,
                 p.1,
                 z,
@@ -445,6 +568,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 w.corner[c].1,
                 w.side,
                 w.side,
+                &s.runs[c],
                 &mut s.psf[c],
                 &mut s.spline,
             );
@@ -503,34 +627,105 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
     }
 
-    /// Fill the per-fit arrays `d'` and `v + known` of both channels (see [`MleScratch`]).
+    /// Fill the per-fit arrays `d'` and `v + known` of both channels (see [`MleScratch`]) on the pixels of
+    /// the current runs, in run order.
     #[inline(always)]
     fn prepare(&self, w: &JointWindows, s: &mut MleScratch) {
-        let n = w.side * w.side;
+        let side = w.side;
         for c in 0..2 {
             let (dd, add) = (&mut s.dd[c], &mut s.add[c]);
             dd.clear();
             add.clear();
-            match w.var_map[c] {
-                Some(m) => {
-                    dd.extend(
-                        w.data[c][..n]
-                            .iter()
-                            .zip(&m[..n])
-                            .map(|(&d, &v)| (f64::from(d) + f64::from(v)).max(0.0)),
-                    );
-                    add.extend(m[..n].iter().map(|&v| f64::from(v)));
+            for r in &s.runs[c] {
+                let o = r.row as usize * side;
+                let (a, b) = (o + r.c0 as usize, o + r.c1 as usize);
+                match w.var_map[c] {
+                    Some(m) => {
+                        dd.extend(
+                            w.data[c][a..b]
+                                .iter()
+                                .zip(&m[a..b])
+                                .map(|(&d, &v)| (f64::from(d) + f64::from(v)).max(0.0)),
+                        );
+                        add.extend(m[a..b].iter().map(|&v| f64::from(v)));
+                    }
+                    None => {
+                        let v = w.var_e2[c];
+                        dd.extend(w.data[c][a..b].iter().map(|&d| (f64::from(d) + v).max(0.0)));
+                        add.resize(add.len() + (b - a), v);
+                    }
                 }
-                None => {
-                    let v = w.var_e2[c];
-                    dd.extend(w.data[c][..n].iter().map(|&d| (f64::from(d) + v).max(0.0)));
-                    add.resize(n, v);
+                if let Some(k) = w.known[c] {
+                    let n0 = add.len() - (b - a);
+                    for (a, &k) in add[n0..].iter_mut().zip(&k[a..b]) {
+                        *a += f64::from(k);
+                    }
                 }
             }
-            if let Some(k) = w.known[c] {
-                for (a, &k) in add.iter_mut().zip(&k[..n]) {
-                    *a += f64::from(k);
+            s.npx[c] = dd.len();
+        }
+    }
+
+    /// Choose the pixels of the fit for an emitter starting at `(x, y, z)`: the whole windows without
+    /// masks; otherwise per channel the template mask of the nearest depth and signal-to-background level
+    /// (background from the window's border, photons from its excess), moved onto the predicted image.
+    #[inline(always)]
+    fn select_mask(&self, w: &JointWindows, x: f64, y: f64, z: f64, s: &mut MleScratch) {
+        let side = w.side;
+        let Some(masks) = &self.masks else {
+            for c in 0..2 {
+                if s.runs[c].len() != side
+                    || s.runs[c].first().is_some_and(|r| r.c1 as usize != side)
+                {
+                    full_runs(side, side, &mut s.runs[c]);
                 }
+            }
+            return;
+        };
+        let centres = self.geometry.centres(x, y, z);
+        for c in 0..2 {
+            let d = w.data[c];
+            let known = |i: usize| w.known[c].map_or(0.0, |k| f64::from(k[i]));
+            let (mut sum, mut ring, mut nring) = (0.0f64, 0.0f64, 0usize);
+            for r in 0..side {
+                let row = &d[r * side..(r + 1) * side];
+                for (q, &v) in row.iter().enumerate() {
+                    let e = f64::from(v) - known(r * side + q);
+                    sum += e;
+                    if r == 0 || r + 1 == side || q == 0 || q + 1 == side {
+                        ring += e;
+                        nring += 1;
+                    }
+                }
+            }
+            let b = (ring / nring.max(1) as f64).max(0.0);
+            let nc = (sum - b * (side * side) as f64).max(1.0);
+            let ((px, py), _) = centres[c];
+            let (oy, ox) = self.model.psf[c].origin_px();
+            // Window pixel q sits at sample coordinate q + u0 (see `SplinePsf::eval_window_inline`).
+            let du = (w.corner[c].0 as f64 + ox - px).round();
+            let dv = (w.corner[c].1 as f64 + oy - py).round();
+            let (du, dv) = if du.is_finite() && dv.is_finite() {
+                (du as i32, dv as i32)
+            } else {
+                (0, 0)
+            };
+            let out = &mut s.runs[c];
+            out.clear();
+            for &(r, a, b2) in masks.at(c, z, b / nc) {
+                let row = r - dv;
+                let (a, b2) = ((a - du).max(0), (b2 - du).min(side as i32));
+                if row < 0 || row >= side as i32 || a >= b2 {
+                    continue;
+                }
+                out.push(Run {
+                    row: row as u32,
+                    c0: a as u32,
+                    c1: b2 as u32,
+                });
+            }
+            if out.is_empty() {
+                full_runs(side, side, out);
             }
         }
     }
@@ -558,7 +753,6 @@ impl<G: ChannelGeometry> JointFitter<G> {
         with_derivs: bool,
         s: &mut MleScratch,
     ) -> Eval {
-        let n = w.side * w.side;
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         let mut ev = Eval {
@@ -574,9 +768,10 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let ps = &mut s.psf[c];
             let nf = p[3] * fc;
             let b = p[4 + c];
-            let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
+            let n = s.npx[c];
+            let (dd, add, runs) = (&s.dd[c][..n], &s.add[c][..n], &s.runs[c]);
             if !with_derivs {
-                psf.eval_window_inline::<false>(
+                psf.eval_runs_inline::<false>(
                     px,
                     py,
                     p[2],
@@ -584,13 +779,25 @@ impl<G: ChannelGeometry> JointFitter<G> {
                     cy,
                     w.side,
                     w.side,
+                    runs,
                     ps,
                     &mut s.spline,
                 );
                 ev.nll += nll_sum(&ps.v[..n], dd, add, nf, b);
                 continue;
             }
-            psf.eval_window_inline::<true>(px, py, p[2], cx, cy, w.side, w.side, ps, &mut s.spline);
+            psf.eval_runs_inline::<true>(
+                px,
+                py,
+                p[2],
+                cx,
+                cy,
+                w.side,
+                w.side,
+                runs,
+                ps,
+                &mut s.spline,
+            );
             let (nll, gr, sr) = fisher_sums(ps, dd, add, nf, b, n);
             ev.nll += nll;
             let t = [
@@ -769,17 +976,26 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
         let (zlo, zhi) = self.z_range();
         let z0 = start.2.clamp(zlo, zhi);
+        self.select_mask(w, start.0, start.1, z0, s);
         self.prepare(w, s);
         let nb = self.linear_init(w, start.0, start.1, z0, s);
         let p0 = [start.0, start.1, z0, nb[0], nb[1], nb[2]];
         let (mut best, mut best_ev) = self.lm(w, p0, s);
+        let masked = self.masks.is_some();
         let at_edge = |f: &MleFit| {
             let m = 0.25 * self.model.psf[0].dz_nm();
             f.params[2] <= zlo + m || f.params[2] >= zhi - m
         };
         if (best.status != FitStatus::Converged || at_edge(&best)) && self.opts.coarse_z_steps >= 2
         {
-            // Keep the channel-1 image where the start put it; scan z.
+            // Keep the channel-1 image where the start put it; scan z (on the whole windows: the masks
+            // differ between depths).
+            if masked {
+                for c in 0..2 {
+                    full_runs(w.side, w.side, &mut s.runs[c]);
+                }
+                self.prepare(w, s);
+            }
             let (p1, _) = self.geometry.centres(start.0, start.1, z0)[0];
             let k = self.opts.coarse_z_steps;
             let mut top: Option<(f64, [f64; N_PARAMS])> = None;
@@ -795,13 +1011,36 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
             }
             if let Some((_, p)) = top {
-                let (f, e) = self.lm(w, p, s);
+                // Likelihoods of both candidates on the same pixels: the whole windows when masked.
+                let (e_first, f, e) = if masked {
+                    let e_first = self.evaluate(w, &best.params, false, s).nll;
+                    self.select_mask(w, p[0], p[1], p[2], s);
+                    self.prepare(w, s);
+                    let (f, e) = self.lm(w, p, s);
+                    for c in 0..2 {
+                        full_runs(w.side, w.side, &mut s.runs[c]);
+                    }
+                    self.prepare(w, s);
+                    let mut e_all = self.evaluate(w, &f.params, false, s);
+                    e_all.g = e.g;
+                    e_all.h = e.h;
+                    (e_first, f, e_all)
+                } else {
+                    let (f, e) = self.lm(w, p, s);
+                    (best_ev.nll, f, e)
+                };
                 let better = match (f.status, best.status) {
-                    (FitStatus::Converged, FitStatus::Converged) => e.nll < best_ev.nll,
+                    (FitStatus::Converged, FitStatus::Converged) => e.nll < e_first,
                     (FitStatus::Converged, _) => true,
                     (_, FitStatus::Converged) => false,
-                    _ => e.nll < best_ev.nll,
+                    _ => e.nll < e_first,
                 };
+                if masked {
+                    // Back to the pixels of the chosen fit for its statistics.
+                    let q = if better { p } else { p0 };
+                    self.select_mask(w, q[0], q[1], q[2], s);
+                    self.prepare(w, s);
+                }
                 if better {
                     best = f;
                     best_ev = e;
@@ -839,7 +1078,6 @@ impl<G: ChannelGeometry> JointFitter<G> {
         // Model values at the fit for the deviance (the psf windows hold the last evaluation, which may be a
         // rejected step: re-evaluate).
         let p = f.params;
-        let n = w.side * w.side;
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         let (mut ll, mut dev, mut e_dev, mut v_dev) = (0.0, 0.0, 0.0, 0.0);
@@ -848,13 +1086,14 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let table = deviance_table();
         for c in 0..2 {
             let fc = self.frac(c);
+            let n = s.npx[c];
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             // Mean excess over the known neighbours (d − known, as d' − add).
             let var = self.uniform_var(w, c);
             let b0 =
                 (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
             let ((px, py), _) = centres[c];
-            self.model.psf[c].eval_window_inline::<false>(
+            self.model.psf[c].eval_runs_inline::<false>(
                 px,
                 py,
                 p[2],
@@ -862,6 +1101,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 w.corner[c].1,
                 w.side,
                 w.side,
+                &s.runs[c],
                 &mut s.psf[c],
                 &mut s.spline,
             );
@@ -932,11 +1172,25 @@ impl JointFitter<ProfileGeometry> {
         // wide as the box puts an edge column outside it, where the model is 0 and the data are not (with
         // background 0 a 159 px window on a 159 px spline left 6 % of the fits at max-iterations and biased
         // the range ends; 157 px: 0.6 %; the default 61 px on the 63 px spline is this cap).
-        let side = d.window_px.min(if m.is_multiple_of(2) {
+        let mut side = d.window_px.min(if m.is_multiple_of(2) {
             m - 1
         } else {
             m.saturating_sub(2)
         });
+        // Nor larger than a channel region (an odd side that fits both).
+        let region = profile
+            .rects
+            .iter()
+            .map(|r| r.width.min(r.height))
+            .min()
+            .unwrap_or(side);
+        if side > region {
+            side = if region.is_multiple_of(2) {
+                region.saturating_sub(1)
+            } else {
+                region
+            };
+        }
         let opts = MleOptions {
             window_px: side,
             excess_noise: excess_noise.unwrap_or(1.0),

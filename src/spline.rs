@@ -67,6 +67,54 @@ fn rows4(a: &[f64], rr: usize, ncol: usize) -> (&[f64], &[f64], &[f64], &[f64]) 
     (r(0), r(1), r(2), r(3))
 }
 
+/// Four rows `stride` apart of `n` values from `base`.
+#[inline(always)]
+fn strided4(p: &[f64], base: usize, stride: usize, n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
+    let g = |k: usize| &p[base + k * stride..base + k * stride + n];
+    (g(0), g(1), g(2), g(3))
+}
+
+/// `n` coefficients from `o` (a slice the z loops can zip without bounds checks).
+#[inline(always)]
+fn src_plane(coef: &[f32], o: usize, n: usize) -> &[f32] {
+    &coef[o..o + n]
+}
+
+/// Pixels `c0 … c1 − 1` of row `row` of a fit window (window coordinates, px): the unit of
+/// [`SplinePsf::eval_runs_inline`]'s pixel masks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Run {
+    /// Window row.
+    pub row: u32,
+    /// First column.
+    pub c0: u32,
+    /// One past the last column.
+    pub c1: u32,
+}
+
+impl Run {
+    /// Pixels in the run.
+    #[inline(always)]
+    pub fn len(&self) -> usize {
+        (self.c1 - self.c0) as usize
+    }
+
+    /// Whether the run holds no pixel.
+    pub fn is_empty(&self) -> bool {
+        self.c1 <= self.c0
+    }
+}
+
+/// Runs covering a whole `w × h` window, row by row.
+pub fn full_runs(w: usize, h: usize, out: &mut Vec<Run>) {
+    out.clear();
+    out.extend((0..h as u32).map(|row| Run {
+        row,
+        c0: 0,
+        c1: w as u32,
+    }));
+}
+
 /// The uniform cubic B-spline basis at local coordinate `t ∈ [0, 1]`: weights of control points
 /// `i − 1 … i + 2` of cell `i`, and their derivatives d/dt.
 #[inline]
@@ -233,6 +281,8 @@ pub struct SplinePsf {
 /// Buffers of [`SplinePsf::eval_window`]; grows once, then reused.
 #[derive(Debug, Clone, Default)]
 pub struct SplineScratch {
+    /// Column range `[lo, hi)` of the pixels that use each control row ([`SplinePsf::eval_runs_inline`]).
+    crange: Vec<(usize, usize)>,
     t: Vec<f64>,
     tz: Vec<f64>,
     ux: Vec<f64>,
@@ -400,6 +450,11 @@ impl SplinePsf {
     /// Plane spacing (nm).
     pub fn dz_nm(&self) -> f64 {
         self.dz_nm
+    }
+
+    /// Depth samples (planes) of the model.
+    pub fn planes(&self) -> usize {
+        self.nz
     }
 
     /// Reference point (row, col) px in the sample window.
@@ -607,6 +662,199 @@ impl SplinePsf {
                 }
                 let odz = &mut out.dz[o..o + ncol];
                 let (b0, b1, b2, b3) = rows(&s.uz, rr);
+                for c in 0..ncol {
+                    let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
+                    odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
+                }
+            }
+        }
+    }
+
+    /// As [`Self::eval_window_inline`] but only on the pixels of `runs` (row-sorted, non-overlapping runs of
+    /// a `w × h` window whose first pixel is `(col0, row0)`): the outputs are compact, run after run, `Σ
+    /// (c1 − c0)` values. The z and x contractions are done once per control row, over the columns that the
+    /// runs of the four pixel rows using it need; a run list that covers the window gives the same values
+    /// as [`Self::eval_window_inline`].
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(crate) fn eval_runs_inline<const DERIVS: bool>(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        runs: &[Run],
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        let n: usize = runs.iter().map(|r| r.len()).sum();
+        if DERIVS {
+            out.resize(n);
+        } else {
+            out.v.resize(n, 0.0);
+        }
+        let zero_all = |out: &mut PsfWindow| {
+            out.v[..n].fill(0.0);
+            if DERIVS {
+                out.dx[..n].fill(0.0);
+                out.dy[..n].fill(0.0);
+                out.dz[..n].fill(0.0);
+            }
+        };
+        if !(x.is_finite() && y.is_finite() && z_nm.is_finite()) {
+            zero_all(out);
+            return;
+        }
+        let ex = self.nx + 2;
+        let wz = ((z_nm - self.z0_nm) / self.dz_nm).clamp(0.0, (self.nz - 1) as f64);
+        let kz = (wz.floor() as usize).min(self.nz - 2);
+        let (bz, mut dbz) = basis(wz - kz as f64);
+        for d in &mut dbz {
+            *d /= self.dz_nm;
+        }
+        let u0 = col0 as f64 + self.origin_px.1 - x;
+        let v0 = row0 as f64 + self.origin_px.0 - y;
+        let (fu, fv) = (u0.floor(), v0.floor());
+        let (bx, dbx) = basis(u0 - fu);
+        let (by, dby) = basis(v0 - fv);
+        let (iu0, iv0) = (fu as i64, fv as i64);
+        // Valid pixel columns / rows of the window (see `eval_window_inline`).
+        let c_lo = (-iu0).max(0);
+        let c_hi = (self.nx as i64 - 2 - iu0).min(w as i64 - 1);
+        let r_lo = (-iv0).max(0);
+        let r_hi = (self.ny as i64 - 2 - iv0).min(h as i64 - 1);
+        if c_lo > c_hi || r_lo > r_hi {
+            zero_all(out);
+            return;
+        }
+        let (c_lo, c_hi1) = (c_lo as usize, (c_hi + 1) as usize);
+        let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
+        // Control rows 0 … h + 2 (relative; extended index iv0 + q): the column range their pixels need.
+        s.crange.clear();
+        s.crange.resize(h + 3, (usize::MAX, 0));
+        let mut clipped = false;
+        for r in runs {
+            let (row, a, b) = (
+                r.row as usize,
+                (r.c0 as usize).max(c_lo),
+                (r.c1 as usize).min(c_hi1),
+            );
+            if row < r_lo || row > r_hi || a >= b {
+                clipped = true;
+                continue;
+            }
+            clipped |= a > r.c0 as usize || b < r.c1 as usize;
+            for q in &mut s.crange[row..row + 4] {
+                q.0 = q.0.min(a);
+                q.1 = q.1.max(b);
+            }
+        }
+        if clipped {
+            zero_all(out);
+        }
+        let stride = w + 3;
+        let m = (h + 3) * stride;
+        for b in [&mut s.t, &mut s.ux] {
+            b.resize(m, 0.0);
+        }
+        if DERIVS {
+            for b in [&mut s.tz, &mut s.udx, &mut s.uz] {
+                b.resize(m, 0.0);
+            }
+        }
+        let pe = ex * (self.ny + 2);
+        for (q, &(lo, hi)) in s.crange.iter().enumerate() {
+            if lo >= hi {
+                continue;
+            }
+            // 1. Contract z over control columns lo … hi + 2 of this control row.
+            let ncx = hi - lo + 3;
+            let o = (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize;
+            let t = &mut s.t[q * stride + lo..q * stride + lo + ncx];
+            let src = &self.coef[kz * pe + o..kz * pe + o + ncx];
+            for (t, &c) in t.iter_mut().zip(src) {
+                *t = bz[0] * f64::from(c);
+            }
+            for (a, &wa) in bz.iter().enumerate().skip(1) {
+                let src = src_plane(&self.coef, (kz + a) * pe + o, ncx);
+                for (t, &c) in t.iter_mut().zip(src) {
+                    *t += wa * f64::from(c);
+                }
+            }
+            if DERIVS {
+                let tz = &mut s.tz[q * stride + lo..q * stride + lo + ncx];
+                for (t, &c) in tz.iter_mut().zip(src_plane(&self.coef, kz * pe + o, ncx)) {
+                    *t = dbz[0] * f64::from(c);
+                }
+                for (a, &da) in dbz.iter().enumerate().skip(1) {
+                    let src = src_plane(&self.coef, (kz + a) * pe + o, ncx);
+                    for (t, &c) in tz.iter_mut().zip(src) {
+                        *t += da * f64::from(c);
+                    }
+                }
+            }
+            // 2. Contract x for pixel columns lo … hi − 1.
+            let ncol = hi - lo;
+            let base = q * stride + lo;
+            let (t0, t1, t2, t3) = shifted4(&s.t[base..base + ncx], ncol);
+            let ux = &mut s.ux[base..base + ncol];
+            for c in 0..ncol {
+                ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+            }
+            if DERIVS {
+                let udx = &mut s.udx[base..base + ncol];
+                for c in 0..ncol {
+                    udx[c] = dbx[0] * t0[c] + dbx[1] * t1[c] + dbx[2] * t2[c] + dbx[3] * t3[c];
+                }
+                let (t0, t1, t2, t3) = shifted4(&s.tz[base..base + ncx], ncol);
+                let uz = &mut s.uz[base..base + ncol];
+                for c in 0..ncol {
+                    uz[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+                }
+            }
+        }
+        // 3. Contract y into the run pixels (clamp of negative values as in `eval_window_inline`).
+        let mut k0 = 0;
+        for r in runs {
+            let len = r.len();
+            let (row, a, b) = (
+                r.row as usize,
+                (r.c0 as usize).max(c_lo),
+                (r.c1 as usize).min(c_hi1),
+            );
+            if row < r_lo || row > r_hi || a >= b {
+                k0 += len;
+                continue;
+            }
+            let o = k0 + (a - r.c0 as usize);
+            k0 += len;
+            let ncol = b - a;
+            let base = row * stride + a;
+            let rows = |p| strided4(p, base, stride, ncol);
+            let (a0, a1, a2, a3) = rows(&s.ux);
+            let ov = &mut out.v[o..o + ncol];
+            for c in 0..ncol {
+                let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
+                ov[c] = if v > 0.0 { v } else { 0.0 };
+            }
+            if DERIVS {
+                let ov = &out.v[o..o + ncol];
+                let odx = &mut out.dx[o..o + ncol];
+                let (b0, b1, b2, b3) = rows(&s.udx);
+                for c in 0..ncol {
+                    let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
+                    odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
+                }
+                let ody = &mut out.dy[o..o + ncol];
+                for c in 0..ncol {
+                    let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
+                    ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
+                }
+                let odz = &mut out.dz[o..o + ncol];
+                let (b0, b1, b2, b3) = rows(&s.uz);
                 for c in 0..ncol {
                     let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
                     odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
@@ -886,6 +1134,93 @@ mod tests {
         remove_pedestal(&mut p);
         assert!(p[100].abs() < 1e-12 && (p.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         assert!((p[0] - 0.025).abs() < 1e-9, "{}", p[0]);
+    }
+
+    #[test]
+    fn run_masks_give_the_window_values_of_their_pixels() {
+        let (nx, ny, nz) = (11, 9, 6);
+        let planes: Vec<Array2<f32>> = (0..nz)
+            .map(|k| {
+                Array2::from_shape_fn((ny, nx), |(r, c)| {
+                    let (dx, dy) = (c as f64 - 5.0 - 0.3 * k as f64, r as f64 - 4.0);
+                    (-(dx * dx + 0.7 * dy * dy) / (2.0 * (1.2 + 0.1 * k as f64))).exp() as f32
+                })
+            })
+            .collect();
+        let z: Vec<f64> = (0..nz).map(|k| 100.0 * k as f64).collect();
+        let s = SplinePsf::build(&planes, &z, (4.5, 5.5), 0.0).unwrap();
+        let mut sc = SplineScratch::default();
+        let (x, y, zz) = (5.37, 4.21, 230.0);
+        for (col0, row0, w, h) in [(0i64, 0i64, 9usize, 7usize), (-3, 2, 10, 9)] {
+            let mut full = PsfWindow::default();
+            s.eval_window(x, y, zz, col0, row0, w, h, &mut full, &mut sc);
+            // Runs covering the window: identical values.
+            let mut runs = Vec::new();
+            full_runs(w, h, &mut runs);
+            let mut o = PsfWindow::default();
+            s.eval_runs_inline::<true>(x, y, zz, col0, row0, w, h, &runs, &mut o, &mut sc);
+            assert_eq!(
+                (&o.v, &o.dx, &o.dy, &o.dz),
+                (&full.v, &full.dx, &full.dy, &full.dz)
+            );
+            // A sparse mask (several runs per row, rows skipped), into buffers holding other values.
+            let runs = vec![
+                Run {
+                    row: 0,
+                    c0: 1,
+                    c1: 3,
+                },
+                Run {
+                    row: 0,
+                    c0: 6,
+                    c1: 7,
+                },
+                Run {
+                    row: 2,
+                    c0: 0,
+                    c1: w as u32,
+                },
+                Run {
+                    row: 3,
+                    c0: 2,
+                    c1: 5,
+                },
+                Run {
+                    row: (h - 1) as u32,
+                    c0: 4,
+                    c1: w as u32,
+                },
+            ];
+            let n: usize = runs.iter().map(|r| r.len()).sum();
+            for derivs in [true, false] {
+                let mut o = PsfWindow {
+                    v: vec![9.0; n],
+                    dx: vec![9.0; n],
+                    dy: vec![9.0; n],
+                    dz: vec![9.0; n],
+                };
+                if derivs {
+                    s.eval_runs_inline::<true>(x, y, zz, col0, row0, w, h, &runs, &mut o, &mut sc);
+                } else {
+                    s.eval_runs_inline::<false>(x, y, zz, col0, row0, w, h, &runs, &mut o, &mut sc);
+                }
+                let mut k = 0;
+                for r in &runs {
+                    for c in r.c0..r.c1 {
+                        let i = r.row as usize * w + c as usize;
+                        assert_eq!(o.v[k], full.v[i], "{col0} {row0}: pixel ({}, {c})", r.row);
+                        if derivs {
+                            assert_eq!(
+                                (o.dx[k], o.dy[k], o.dz[k]),
+                                (full.dx[i], full.dy[i], full.dz[i])
+                            );
+                        }
+                        k += 1;
+                    }
+                }
+                assert_eq!(o.v.len(), n);
+            }
+        }
     }
 
     #[test]

@@ -386,6 +386,116 @@ fn joint_mle_is_unbiased_efficient_and_reports_the_crlb() {
     }
 }
 
+/// Fits on a pixel mask (`mask_pixels`: the most informative pixels of the window) stay unbiased and
+/// calibrated, lose little information against the whole window (reported CRLB), and a bad start is still
+/// recovered.
+#[test]
+fn masked_fits_are_unbiased_calibrated_and_nearly_as_precise() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let full = JointFitter::new(
+        model.clone(),
+        Affine,
+        MleOptions {
+            window_px: 19,
+            ..MleOptions::default()
+        },
+    )
+    .unwrap();
+    let masked = JointFitter::new(
+        model,
+        Affine,
+        MleOptions {
+            window_px: 19,
+            mask_pixels: 220,
+            ..MleOptions::default()
+        },
+    )
+    .unwrap();
+    let (mut sf, mut sm) = (full.scratch(), masked.scratch());
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for &z in &[-700.0, 400.0] {
+        let (mut ex, mut ey, mut ez) = (vec![], vec![], vec![]);
+        let (mut rep_f, mut rep_m) = ([0.0; 3], [0.0; 3]);
+        let n = 150;
+        for k in 0..n {
+            let t = (
+                40.0 + 0.37 * (k % 7) as f64 / 7.0,
+                41.0 + 0.61 * (k % 5) as f64 / 5.0,
+                z,
+            );
+            let spot = simulate_spot(&mut o, &masked, t, 3000.0, 3.0, &mut rng, None, None);
+            let w = windows(&spot, 19, None);
+            let start = (t.0 + 0.3, t.1 - 0.3, z + 150.0);
+            let fm = masked.fit(&w, start, &mut sm);
+            let ff = full.fit(&w, start, &mut sf);
+            assert_eq!(fm.status, FitStatus::Converged, "{fm:?}");
+            ex.push((fm.params[0] - t.0) / fm.crlb[0]);
+            ey.push((fm.params[1] - t.1) / fm.crlb[1]);
+            ez.push((fm.params[2] - t.2) / fm.crlb[2]);
+            for i in 0..3 {
+                rep_m[i] += fm.crlb[i] / n as f64;
+                rep_f[i] += ff.crlb[i] / n as f64;
+            }
+        }
+        for i in 0..3 {
+            let r = rep_m[i] / rep_f[i];
+            assert!(
+                (1.0..1.15).contains(&r),
+                "z {z}: masked / whole-window CRLB {r:.3} (axis {i}: {rep_m:?} vs {rep_f:?})"
+            );
+        }
+        for (name, e) in [("x", &ex), ("y", &ey), ("z", &ez)] {
+            let (m, sd) = std_mean(e);
+            assert!(m.abs() < 0.3, "z {z}: masked {name} bias {m:.3} σ");
+            assert!(
+                (0.85..1.18).contains(&sd),
+                "z {z}: masked {name} error/crlb std {sd:.3}"
+            );
+        }
+    }
+    // A start 1.2 µm off in z: the search runs on the whole windows, the final fit on the mask.
+    let t = (40.4, 40.3, 700.0);
+    let spot = simulate_spot(&mut o, &masked, t, 4000.0, 2.0, &mut rng, None, None);
+    let f = masked.fit(&windows(&spot, 19, None), (t.0, t.1, -1400.0), &mut sm);
+    assert_eq!(f.status, FitStatus::Converged);
+    assert!(
+        (f.params[2] - t.2).abs() < 4.0 * f.crlb[2],
+        "z {} vs {}",
+        f.params[2],
+        t.2
+    );
+    assert!((f.params[0] - t.0).abs() < 4.0 * f.crlb[0]);
+    // The coarse z search path on masks (scan on the whole windows, then the fit on the mask of the best
+    // depth): with a small iteration budget a start 2.5 µm off does not converge, the search does.
+    let short = JointFitter::new(
+        masked.model().clone().into(),
+        Affine,
+        MleOptions {
+            window_px: 19,
+            mask_pixels: 220,
+            max_iterations: 5,
+            ..MleOptions::default()
+        },
+    )
+    .unwrap();
+    let mut searched = 0;
+    for (k, &z) in [-1100.0, -900.0, 1000.0].iter().enumerate() {
+        let t = (40.1 + 0.1 * k as f64, 40.6, z);
+        let spot = simulate_spot(&mut o, &short, t, 4000.0, 2.0, &mut rng, None, None);
+        let zs = if z < 0.0 { 1500.0 } else { -1500.0 };
+        let f = short.fit(&windows(&spot, 19, None), (t.0, t.1, zs), &mut sm);
+        searched += usize::from(f.searched);
+        assert!(
+            (f.params[2] - t.2).abs() < 4.0 * f.crlb[2],
+            "z {} vs {} ({f:?})",
+            f.params[2],
+            t.2
+        );
+    }
+    assert_eq!(searched, 3, "the search was not used");
+}
+
 #[test]
 fn goodness_of_fit_flags_overlapping_emitters_and_search_recovers_bad_starts() {
     let mut o = Optics::new(3.0);

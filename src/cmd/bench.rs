@@ -58,6 +58,9 @@ pub struct MleBench {
     /// Fit window side (px, odd).
     #[arg(long, default_value_t = 31)]
     pub window_px: usize,
+    /// Pixels per channel the fit uses (the most informative of the window; 0 = all).
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().mask_pixels)]
+    pub mask_pixels: usize,
 }
 
 /// Options of `ckm bench psf`.
@@ -179,6 +182,7 @@ fn mle(a: MleBench) -> Result<()> {
         .ok_or_else(|| anyhow::anyhow!("the profile has no spline PSF"))?;
     let opts = MleOptions {
         window_px: a.window_px,
+        mask_pixels: a.mask_pixels,
         ..MleOptions::default()
     };
     let fitter = JointFitter::new(model, ProfileGeometry::new(&prof)?, opts)?;
@@ -223,13 +227,14 @@ fn mle(a: MleBench) -> Result<()> {
         // Start as the Gaussian pipeline would: 0.2 px, 100 nm off.
         spots.push((data, corner, (x + 0.2, y - 0.2, z + 100.0), z));
     }
-    let fit_all = |threads: usize| -> Result<(f64, usize, f64, f64, f64)> {
+    type Rates = (f64, usize, f64, f64, f64, f64, f64);
+    let fit_all = |threads: usize| -> Result<Rates> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()?;
         let t = Instant::now();
         let cpu = cpu_time::ProcessTime::now();
-        let res: Vec<(bool, f64, u32)> = pool.install(|| {
+        let res: Vec<(bool, f64, u32, f64, f64)> = pool.install(|| {
             spots
                 .par_iter()
                 .map_init(
@@ -248,6 +253,8 @@ fn mle(a: MleBench) -> Result<()> {
                             f.status == ckm::fit::FitStatus::Converged,
                             f.params[2] - z,
                             f.iterations,
+                            f.params[0] - (start.0 - 0.2),
+                            f.crlb[2],
                         )
                     },
                 )
@@ -258,30 +265,49 @@ fn mle(a: MleBench) -> Result<()> {
         let ok = res.iter().filter(|r| r.0).count();
         let rms = (res.iter().map(|r| r.1 * r.1).sum::<f64>() / res.len().max(1) as f64).sqrt();
         let iters = res.iter().map(|r| f64::from(r.2)).sum::<f64>() / res.len().max(1) as f64;
+        let rms_x = (res.iter().map(|r| r.3 * r.3).sum::<f64>() / res.len().max(1) as f64).sqrt();
+        let crlb_z = res
+            .iter()
+            .map(|r| r.4)
+            .filter(|v| v.is_finite())
+            .sum::<f64>()
+            / res.iter().filter(|r| r.4.is_finite()).count().max(1) as f64;
         Ok((
             res.len() as f64 / dt,
             ok,
             rms,
             iters,
             res.len() as f64 / dcpu,
+            rms_x,
+            crlb_z,
         ))
     };
     let one = fit_all(1)?;
     let all = fit_all(rayon::current_num_threads())?;
+    let pixels = if a.mask_pixels > 0 {
+        format!(
+            ", {} pixels per channel (mask)",
+            a.mask_pixels.min(side * side)
+        )
+    } else {
+        String::new()
+    };
     println!(
-        "joint spline MLE, 2×{side}×{side} px windows, {} photons, background {} e⁻/px, z {:.0}…{:.0} nm:",
+        "joint spline MLE, 2×{side}×{side} px windows{pixels}, {} photons, background {} e⁻/px, z {:.0}…{:.0} nm:",
         a.photons, a.background, zlo + 500.0, zhi - 500.0
     );
     println!(
         "  1 thread: {:.0} fits/s ({:.0} per CPU-second); {} threads: {:.0} fits/s; converged {}/{}; \
-         rms z error {:.1} nm; {:.1} LM iterations per fit",
+         rms error x {:.3} px, z {:.1} nm (mean CRLB z {:.1} nm); {:.1} LM iterations per fit",
         one.0,
         one.4,
         rayon::current_num_threads(),
         all.0,
         all.1,
         a.spots,
+        all.5,
         all.2,
+        all.6,
         all.3
     );
     Ok(())

@@ -121,6 +121,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         min_variance_e2: 1.0,
         method: super::localize::MethodArg::Gaussian,
         mle_window_px: ckm::mle::MleOptions::default().window_px,
+        mle_mask_pixels: ckm::mle::MleOptions::default().mask_pixels,
         detect_nsr: None,
         joint_detection: None,
         joint_threshold_sigma: ckm::localize::JOINT_THRESHOLD_SIGMA,

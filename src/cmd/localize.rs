@@ -88,6 +88,10 @@ pub struct LocalizeArgs {
     /// Fit window side (px, odd) of the spline MLE in each channel (capped 2 px below the spline model's window).
     #[arg(long, default_value_t = ckm::mle::MleOptions::default().window_px)]
     pub mle_window_px: usize,
+    /// Pixels per channel that each spline-MLE fit uses: the most informative of its window for the
+    /// emitter's start (precomputed Fisher-information masks of the spline); 0 = the whole window.
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().mask_pixels)]
+    pub mle_mask_pixels: usize,
     /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
     /// the fitting deconvolution.
     #[arg(long, value_parser = finite)]
@@ -309,6 +313,7 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         joint_threshold_sigma: a.joint_threshold_sigma,
         mle: ckm::mle::MleOptions {
             window_px: a.mle_window_px,
+            mask_pixels: a.mle_mask_pixels,
             ..ckm::mle::MleOptions::default()
         },
         method,
