@@ -81,7 +81,7 @@ fn src_plane(coef: &[f32], o: usize, n: usize) -> &[f32] {
 }
 
 /// Pixels `c0 … c1 − 1` of row `row` of a fit window (window coordinates, px): the unit of
-/// [`SplinePsf::eval_runs_inline`]'s pixel masks.
+/// the spline MLE's pixel masks (`SplinePsf::eval_runs_inline`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Run {
     /// Window row.
