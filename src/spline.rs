@@ -60,13 +60,6 @@ fn shifted4(t: &[f64], n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
     (&t[..n], &t[1..n + 1], &t[2..n + 2], &t[3..n + 3])
 }
 
-/// Rows `rr … rr + 3` (each `ncol` long) of a row-major plane.
-#[inline(always)]
-fn rows4(a: &[f64], rr: usize, ncol: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
-    let r = |k: usize| &a[(rr + k) * ncol..(rr + k + 1) * ncol];
-    (r(0), r(1), r(2), r(3))
-}
-
 /// Four rows `stride` apart of `n` values from `base`.
 #[inline(always)]
 fn strided4(p: &[f64], base: usize, stride: usize, n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
@@ -283,6 +276,8 @@ pub struct SplinePsf {
 pub struct SplineScratch {
     /// Column range `[lo, hi)` of the pixels that use each control row ([`SplinePsf::eval_runs_inline`]).
     crange: Vec<(usize, usize)>,
+    /// Runs covering the last whole window ([`SplinePsf::eval_window_inline`]).
+    full: Vec<Run>,
     t: Vec<f64>,
     tz: Vec<f64>,
     ux: Vec<f64>,
@@ -508,10 +503,8 @@ impl SplinePsf {
         self.eval_window_inline::<false>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
-    /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`], inlined into the joint
-    /// fitter's instruction-set variants (see [`crate::fit`]'s `simd` module). The loops are written so
-    /// that each vectorises across pixel columns: no branches (the clamp of negative values is a select),
-    /// the output is only zero-filled when part of the window lies outside the sampled box.
+    /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`]: [`Self::eval_runs_inline`]
+    /// on runs covering the window (kept in the scratch), whose output is then row-major.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     pub(crate) fn eval_window_inline<const DERIVS: bool>(
@@ -526,155 +519,20 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        let n = w * h;
-        if DERIVS {
-            out.resize(n);
-        } else {
-            out.v.resize(n, 0.0);
+        let mut runs = std::mem::take(&mut s.full);
+        if runs.len() != h || runs.first().is_some_and(|r| r.c1 as usize != w) {
+            full_runs(w, h, &mut runs);
         }
-        let zero_all = |out: &mut PsfWindow| {
-            out.v.fill(0.0);
-            if DERIVS {
-                out.dx.fill(0.0);
-                out.dy.fill(0.0);
-                out.dz.fill(0.0);
-            }
-        };
-        if !(x.is_finite() && y.is_finite() && z_nm.is_finite()) {
-            zero_all(out);
-            return;
-        }
-        let (ex, ey) = (self.nx + 2, self.ny + 2);
-        // z cell and weights (per nm for the derivative).
-        let wz = ((z_nm - self.z0_nm) / self.dz_nm).clamp(0.0, (self.nz - 1) as f64);
-        let kz = (wz.floor() as usize).min(self.nz - 2);
-        let (bz, mut dbz) = basis(wz - kz as f64);
-        for d in &mut dbz {
-            *d /= self.dz_nm;
-        }
-        // x, y: sample coordinate of pixel c is u = u0 + c with a common fraction.
-        let u0 = col0 as f64 + self.origin_px.1 - x;
-        let v0 = row0 as f64 + self.origin_px.0 - y;
-        let (fu, fv) = (u0.floor(), v0.floor());
-        let (bx, dbx) = basis(u0 - fu);
-        let (by, dby) = basis(v0 - fv);
-        let (iu0, iv0) = (fu as i64, fv as i64);
-        // Valid pixel columns: 0 ≤ iu0 + c ≤ nx − 2; rows likewise.
-        let cmax = self.nx as i64 - 2;
-        let rmax = self.ny as i64 - 2;
-        let c_lo = (-iu0).max(0);
-        let c_hi = (cmax - iu0).min(w as i64 - 1);
-        let r_lo = (-iv0).max(0);
-        let r_hi = (rmax - iv0).min(h as i64 - 1);
-        if c_lo > c_hi || r_lo > r_hi {
-            zero_all(out);
-            return;
-        }
-        if c_lo > 0 || r_lo > 0 || c_hi < w as i64 - 1 || r_hi < h as i64 - 1 {
-            zero_all(out);
-        }
-        // Control columns / rows needed (extended indices): iu0 + c … iu0 + c + 3.
-        let xc0 = (iu0 + c_lo) as usize;
-        let ncx = (c_hi - c_lo + 4) as usize;
-        let yr0 = (iv0 + r_lo) as usize;
-        let nry = (r_hi - r_lo + 4) as usize;
-        debug_assert!(xc0 + ncx <= ex && yr0 + nry <= ey);
-        // 1. Contract z: T, Tz on (nry × ncx).
-        let m = nry * ncx;
-        s.t.clear();
-        s.t.resize(m, 0.0);
-        if DERIVS {
-            s.tz.clear();
-            s.tz.resize(m, 0.0);
-        }
-        let pe = ex * ey;
-        for a in 0..4 {
-            let base = (kz + a) * pe;
-            let (wa, da) = (bz[a], dbz[a]);
-            for r in 0..nry {
-                let o = base + (yr0 + r) * ex + xc0;
-                let src = &self.coef[o..o + ncx];
-                let t = &mut s.t[r * ncx..(r + 1) * ncx];
-                for (t, &c) in t.iter_mut().zip(src) {
-                    *t += wa * f64::from(c);
-                }
-                if DERIVS {
-                    let tz = &mut s.tz[r * ncx..(r + 1) * ncx];
-                    for (t, &c) in tz.iter_mut().zip(src) {
-                        *t += da * f64::from(c);
-                    }
-                }
-            }
-        }
-        // 2. Contract x: for each control row, each valid pixel column.
-        let ncol = (c_hi - c_lo + 1) as usize;
-        let mm = nry * ncol;
-        s.ux.resize(mm, 0.0);
-        if DERIVS {
-            s.udx.resize(mm, 0.0);
-            s.uz.resize(mm, 0.0);
-        }
-        let sh = |t| shifted4(t, ncol);
-        for r in 0..nry {
-            let (t0, t1, t2, t3) = sh(&s.t[r * ncx..(r + 1) * ncx]);
-            let ux = &mut s.ux[r * ncol..(r + 1) * ncol];
-            for c in 0..ncol {
-                ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
-            }
-            if DERIVS {
-                let udx = &mut s.udx[r * ncol..(r + 1) * ncol];
-                for c in 0..ncol {
-                    udx[c] = dbx[0] * t0[c] + dbx[1] * t1[c] + dbx[2] * t2[c] + dbx[3] * t3[c];
-                }
-                let (t0, t1, t2, t3) = sh(&s.tz[r * ncx..(r + 1) * ncx]);
-                let uz = &mut s.uz[r * ncol..(r + 1) * ncol];
-                for c in 0..ncol {
-                    uz[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
-                }
-            }
-        }
-        // 3. Contract y into the output pixels. Emitter derivatives are −∂/∂u, −∂/∂v.
-        // A PSF is not negative: undershoot of the interpolant (or of a noisy, background-subtracted stack)
-        // is clamped to 0, with zero derivatives, so that no pixel has a spuriously tiny expectation with a
-        // finite slope (which would dominate Poisson weights 1/μ).
-        let nrow = (r_hi - r_lo + 1) as usize;
-        let rows = |a, rr| rows4(a, rr, ncol);
-        for rr in 0..nrow {
-            let o = (r_lo as usize + rr) * w + c_lo as usize;
-            let (a0, a1, a2, a3) = rows(&s.ux, rr);
-            let ov = &mut out.v[o..o + ncol];
-            for c in 0..ncol {
-                let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
-                ov[c] = if v > 0.0 { v } else { 0.0 };
-            }
-            if DERIVS {
-                let ov = &out.v[o..o + ncol];
-                let odx = &mut out.dx[o..o + ncol];
-                let (b0, b1, b2, b3) = rows(&s.udx, rr);
-                for c in 0..ncol {
-                    let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
-                    odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
-                let ody = &mut out.dy[o..o + ncol];
-                for c in 0..ncol {
-                    let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
-                    ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
-                let odz = &mut out.dz[o..o + ncol];
-                let (b0, b1, b2, b3) = rows(&s.uz, rr);
-                for c in 0..ncol {
-                    let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
-                    odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
-            }
-        }
+        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, &runs, out, s);
+        s.full = runs;
     }
 
-    /// As [`Self::eval_window_inline`] but only on the pixels of `runs` (row-sorted, non-overlapping runs of
+    /// As [`Self::eval_window`] (values only unless `DERIVS`) but only on the pixels of `runs` (row-sorted, non-overlapping runs of
     /// a `w × h` window whose first pixel is `(col0, row0)`): the outputs are compact, run after run, `Σ
     /// (c1 − c0)` values. The z and x contractions are done once per control row, over the columns that the
-    /// runs of the four pixel rows using it need; a run list that covers the window gives the same values
-    /// as [`Self::eval_window_inline`].
+    /// runs of the four pixel rows using it need. The loops are written so that each vectorises across
+    /// pixel columns: no branches (the clamp of negative values is a select); the output is only
+    /// zero-filled when part of a run lies outside the sampled box.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     pub(crate) fn eval_runs_inline<const DERIVS: bool>(
@@ -721,7 +579,7 @@ impl SplinePsf {
         let (bx, dbx) = basis(u0 - fu);
         let (by, dby) = basis(v0 - fv);
         let (iu0, iv0) = (fu as i64, fv as i64);
-        // Valid pixel columns / rows of the window (see `eval_window_inline`).
+        // Valid pixel columns: 0 ≤ iu0 + c ≤ nx − 2 (control columns iu0 + c … iu0 + c + 3); rows likewise.
         let c_lo = (-iu0).max(0);
         let c_hi = (self.nx as i64 - 2 - iu0).min(w as i64 - 1);
         let r_lo = (-iv0).max(0);
@@ -816,7 +674,10 @@ impl SplinePsf {
                 }
             }
         }
-        // 3. Contract y into the run pixels (clamp of negative values as in `eval_window_inline`).
+        // 3. Contract y into the run pixels. Emitter derivatives are −∂/∂u, −∂/∂v. A PSF is not negative:
+        // undershoot of the interpolant (or of a noisy, background-subtracted stack) is clamped to 0, with
+        // zero derivatives, so that no pixel has a spuriously tiny expectation with a finite slope (which
+        // would dominate Poisson weights 1/μ).
         let mut k0 = 0;
         for r in runs {
             let len = r.len();
