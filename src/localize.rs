@@ -245,6 +245,11 @@ impl LocalizeParams {
         if !(self.joint_threshold_sigma.is_finite() && self.joint_threshold_sigma > 0.0) {
             return bad("--joint-threshold-sigma", self.joint_threshold_sigma);
         }
+        if self.method == LocalizeMethod::SplineMle {
+            self.mle
+                .validate()
+                .map_err(|e| LocalizeError::Input(e.to_string()))?;
+        }
         if let Some(v) = self.detect_nsr {
             if !(v.is_finite() && v > 0.0 && v <= 1e6) {
                 return Err(LocalizeError::Input(format!(
@@ -1901,6 +1906,32 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The spline-MLE options are checked with the other options (a clear input error, before any
+    /// calibration is loaded); the Gaussian method ignores them.
+    #[test]
+    fn spline_mle_options_are_validated_with_the_params() {
+        let mut p = LocalizeParams::for_method(LocalizeMethod::SplineMle);
+        assert!(p.validate().is_ok());
+        p.mle.min_llr = -1.0;
+        let e = p.validate().unwrap_err();
+        assert!(
+            matches!(&e, LocalizeError::Input(m) if m.contains("min_llr")),
+            "{e}"
+        );
+        p.mle.min_llr = 36.0;
+        p.mle.shape_gof_z = f64::NAN;
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("shape_gof_z"));
+        let g = LocalizeParams {
+            mle: p.mle.clone(),
+            ..LocalizeParams::default()
+        };
+        assert!(g.validate().is_ok());
+    }
 
     #[test]
     fn model_check_is_the_significance_of_the_mean_gof_z() {

@@ -460,6 +460,7 @@ async fn post_job(
     let defaults = LocalizeParams::for_method(params.method);
     params.threshold_sigma = threshold.unwrap_or(defaults.threshold_sigma);
     params.joint_detection = joint.unwrap_or(defaults.joint_detection);
+    params.joint_threshold_sigma = defaults.joint_threshold_sigma;
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {
         return Err(ApiError::BadRequest(

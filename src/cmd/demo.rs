@@ -122,9 +122,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
         method: super::localize::MethodArg::Gaussian,
         mle_window_px: ckm::mle::MleOptions::default().window_px,
         mle_mask_pixels: ckm::mle::MleOptions::default().mask_pixels,
+        mle_min_llr: ckm::mle::MleOptions::default().min_llr,
+        mle_shape_gof_z: ckm::mle::MleOptions::default().shape_gof_z,
         detect_nsr: None,
         joint_detection: None,
-        joint_threshold_sigma: ckm::localize::JOINT_THRESHOLD_SIGMA,
+        joint_threshold_sigma: None,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

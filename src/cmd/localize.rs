@@ -92,6 +92,14 @@ pub struct LocalizeArgs {
     /// emitter's start (precomputed Fisher-information masks of the spline); 0 = the whole window.
     #[arg(long, default_value_t = ckm::mle::MleOptions::default().mask_pixels)]
     pub mle_mask_pixels: usize,
+    /// Smallest significance (likelihood-ratio statistic, ≈ matched-filter SNR²) of a kept spline-MLE
+    /// localisation.
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().min_llr, value_parser = finite)]
+    pub mle_min_llr: f64,
+    /// A pair failing the Gaussian width test is kept when its spline-MLE goodness of fit (z-score) is at
+    /// most this.
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().shape_gof_z, value_parser = finite)]
+    pub mle_shape_gof_z: f64,
     /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
     /// the fitting deconvolution.
     #[arg(long, value_parser = finite)]
@@ -112,9 +120,9 @@ pub struct LocalizeArgs {
     /// threshold in one or both channels; default: off (gaussian), on (spline-mle).
     #[arg(long, value_name = "BOOL")]
     pub joint_detection: Option<bool>,
-    /// Threshold of joint detection (σ of the summed, noise-normalised channels).
-    #[arg(long, default_value_t = ckm::localize::JOINT_THRESHOLD_SIGMA, value_parser = finite)]
-    pub joint_threshold_sigma: f64,
+    /// Threshold of joint detection (σ of the summed, noise-normalised channels); default 6.5.
+    #[arg(long, value_parser = finite)]
+    pub joint_threshold_sigma: Option<f64>,
 }
 
 /// Parse `A:B` (1-based inclusive) into a 0-based half-open range.
@@ -310,10 +318,14 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         min_variance_e2: a.min_variance_e2,
         detect_nsr: a.detect_nsr,
         joint_detection: a.joint_detection.unwrap_or(base.joint_detection),
-        joint_threshold_sigma: a.joint_threshold_sigma,
+        joint_threshold_sigma: a
+            .joint_threshold_sigma
+            .unwrap_or(base.joint_threshold_sigma),
         mle: ckm::mle::MleOptions {
             window_px: a.mle_window_px,
             mask_pixels: a.mle_mask_pixels,
+            min_llr: a.mle_min_llr,
+            shape_gof_z: a.mle_shape_gof_z,
             ..ckm::mle::MleOptions::default()
         },
         method,
