@@ -1927,7 +1927,7 @@ mod tests {
             .to_string()
             .contains("shape_gof_z"));
         let g = LocalizeParams {
-            mle: p.mle.clone(),
+            mle: p.mle,
             ..LocalizeParams::default()
         };
         assert!(g.validate().is_ok());
