@@ -425,9 +425,8 @@ async fn post_job(
     let tmp_path = st.tmp_dir().join(format!("{id}.upload"));
     let mut tmp = TempFile(None);
     let mut cal = None;
-    let mut params = LocalizeParams::default();
-    let mut threshold = None;
-    let mut joint = None;
+    // The same options as a live session's, with the method's defaults for those not given.
+    let mut opts = SessionOptions::default();
     let mut range = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
         let name = f.name().unwrap_or("").to_string();
@@ -441,13 +440,17 @@ async fn post_job(
             }
             "calibration_id" => cal = Some(field_text(f, limit).await?),
             "z_relative_to_focus" => {
-                params.z_relative_to_focus = boolean(&name, &field_text(f, limit).await?)?
+                opts.z_relative_to_focus = Some(boolean(&name, &field_text(f, limit).await?)?)
             }
-            "threshold_sigma" => threshold = Some(number(&name, &field_text(f, limit).await?)?),
-            "joint_detection" => joint = Some(boolean(&name, &field_text(f, limit).await?)?),
-            "pair_max_px" => params.pair_max_perp_px = number(&name, &field_text(f, limit).await?)?,
-            "lateral" => params.lateral = lateral(&field_text(f, limit).await?)?,
-            "method" => params.method = method(&field_text(f, limit).await?)?,
+            "threshold_sigma" => {
+                opts.threshold_sigma = Some(number(&name, &field_text(f, limit).await?)?)
+            }
+            "joint_detection" => {
+                opts.joint_detection = Some(boolean(&name, &field_text(f, limit).await?)?)
+            }
+            "pair_max_px" => opts.pair_max_px = Some(number(&name, &field_text(f, limit).await?)?),
+            "lateral" => opts.lateral = Some(lateral(&field_text(f, limit).await?)?),
+            "method" => opts.method = Some(method(&field_text(f, limit).await?)?),
             "frame_range" => range = Some(frame_range(&name, &field_text(f, limit).await?)?),
             other => {
                 return Err(ApiError::BadRequest(format!(
@@ -457,19 +460,13 @@ async fn post_job(
             }
         }
     }
-    let defaults = LocalizeParams::for_method(params.method);
-    params.threshold_sigma = threshold.unwrap_or(defaults.threshold_sigma);
-    params.joint_detection = joint.unwrap_or(defaults.joint_detection);
-    params.joint_threshold_sigma = defaults.joint_threshold_sigma;
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {
         return Err(ApiError::BadRequest(
             "missing field frames (the movie TIFF)".into(),
         ));
     }
-    params
-        .validate()
-        .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+    let params = LocalizeParams::try_from(opts)?;
     let cal = done_calibration(&st, &cal)?;
     check_queue(&st)?;
     let (w, h, n) = probe_tiff(tmp_path.clone(), st.cfg.limits).await?;
