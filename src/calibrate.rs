@@ -141,7 +141,8 @@ pub struct CalibrateParams {
     /// PSF window side (px, odd); `None`: from the model PSF's extent, at most half the channel.
     pub psf_window_px: Option<usize>,
     /// Window side (px, odd, ≥ the PSF window) of the stacks the spline PSF of the joint MLE is built from;
-    /// `None`: the PSF window. Larger windows capture more of the cubic PSF's tails (only the spline uses
+    /// `None`: 2.5 × the PSF window, at most 2.4 × the smallest bead spacing and the channel side (see
+    /// `default_spline_window`). Larger windows capture more of the cubic PSF's halo (only the spline uses
     /// them; the Gaussian pipeline keeps the PSF window).
     #[serde(default)]
     pub spline_window_px: Option<usize>,
@@ -291,17 +292,17 @@ pub fn calibrate(
             w | 1
         }
     };
-    let spline_window = match params.spline_window_px {
-        None => window,
-        Some(w) if w % 2 == 1 && w >= window && w <= cw.min(ch) => w,
-        Some(w) => {
+    // The spline window asked for (checked here, before any work); the default is chosen from the beads'
+    // spacing once they are found.
+    if let Some(w) = params.spline_window_px {
+        if !(w % 2 == 1 && w >= window && w <= cw.min(ch)) {
             return input(format!(
                 "--spline-window-px must be odd, ≥ the PSF window ({window} px) and ≤ the channel \
                  ({} px), got {w}",
                 cw.min(ch)
-            ))
+            ));
         }
-    };
+    }
     let mut templates = Vec::new();
     for c in 0..2 {
         let m = PsfModel::new(&base, pix, z_lo - offsets[c], z_hi - offsets[c], 0)
@@ -393,6 +394,9 @@ pub fn calibrate(
             beads_paired
         ));
     }
+    let spline_window = params
+        .spline_window_px
+        .unwrap_or_else(|| default_spline_window(window, min_bead_spacing_px(&beads), cw.min(ch)));
 
     // 3.–4. Pass 1: PSF from the middle plane at the candidate positions, deconvolve, track and fit (free θ).
     let start: Vec<Vec<(f64, f64)>> = (0..2)
@@ -1001,6 +1005,53 @@ fn to_channel(
 }
 
 /// Side (px) of the square containing the model PSF's ray bounds at focus plus margin.
+/// Default spline window per PSF window: 2.5 × holds the cubic PSF's halo over the whole depth range
+/// (a 95 px spline of a 63 px PSF window leaves light outside the model that a bright emitter's faint
+/// "neighbours" are then fitted to: BENCHMARKS.md, session 10).
+const SPLINE_WINDOW_PER_PSF_WINDOW: f64 = 2.5;
+/// Largest default spline window per nearest-bead spacing: beyond ≈ 2.4 × the spacing the neighbours inside
+/// each bead's window corrupt the averaged stacks (127 and 159 px on beads 40 px apart: BENCHMARKS.md).
+const SPLINE_WINDOW_PER_BEAD_SPACING: f64 = 2.4;
+
+/// Default side (px, odd) of the spline PSF's stacks: `SPLINE_WINDOW_PER_PSF_WINDOW` × the PSF window
+/// `window`, at most `SPLINE_WINDOW_PER_BEAD_SPACING` × the smallest spacing of the calibration beads
+/// `spacing_px` and the channel side `channel_px`, never below the PSF window.
+fn default_spline_window(window: usize, spacing_px: f64, channel_px: usize) -> usize {
+    let odd_floor = |v: f64| {
+        let w = v.floor().max(1.0) as usize;
+        if w % 2 == 1 {
+            w
+        } else {
+            w - 1
+        }
+    };
+    let want = {
+        let w = (SPLINE_WINDOW_PER_PSF_WINDOW * window as f64).ceil() as usize;
+        w | 1
+    };
+    let by_spacing = if spacing_px.is_finite() {
+        odd_floor(SPLINE_WINDOW_PER_BEAD_SPACING * spacing_px)
+    } else {
+        want
+    };
+    want.min(by_spacing)
+        .min(odd_floor(channel_px as f64))
+        .max(window)
+}
+
+/// Smallest distance (px) between two beads in either channel (∞ for fewer than two beads).
+fn min_bead_spacing_px(beads: &[[(f64, f64); 2]]) -> f64 {
+    let mut d = f64::INFINITY;
+    for (i, a) in beads.iter().enumerate() {
+        for b in &beads[i + 1..] {
+            for c in 0..2 {
+                d = d.min((a[c].0 - b[c].0).hypot(a[c].1 - b[c].1));
+            }
+        }
+    }
+    d
+}
+
 fn model_extent_px(m: &PsfModel) -> usize {
     let mut s = m.scratch();
     let spec = m.spectrum(0.0, false, &mut s);
@@ -1239,21 +1290,24 @@ fn extract_registered(
     }
     let (fwd, inv) = plans;
     fft2_square(&mut buf, n, fwd);
-    for r in 0..n {
-        let my = if r <= n / 2 {
-            r as f64
+    // Sample at +f: multiply by exp(+2πi f·δ), separable into a column and a row factor (n + n complex
+    // exponentials instead of n², which dominated the calibration's time at 159 px windows).
+    let freq = |k: usize| {
+        if k <= n / 2 {
+            k as f64
         } else {
-            r as f64 - n as f64
-        };
-        for c in 0..n {
-            let mx = if c <= n / 2 {
-                c as f64
-            } else {
-                c as f64 - n as f64
-            };
-            // Sample at +f: multiply by exp(+2πi f·δ).
-            let ph = 2.0 * PI * (mx * fx + my * fy) / n as f64;
-            buf[r * n + c] *= Complex64::from_polar(1.0 / (n * n) as f64, ph);
+            k as f64 - n as f64
+        }
+    };
+    let ramp_x: Vec<Complex64> = (0..n)
+        .map(|c| Complex64::from_polar(1.0 / (n * n) as f64, 2.0 * PI * freq(c) * fx / n as f64))
+        .collect();
+    let ramp_y: Vec<Complex64> = (0..n)
+        .map(|r| Complex64::from_polar(1.0, 2.0 * PI * freq(r) * fy / n as f64))
+        .collect();
+    for (row, ey) in buf.chunks_exact_mut(n).zip(&ramp_y) {
+        for (v, ex) in row.iter_mut().zip(&ramp_x) {
+            *v *= ex * ey;
         }
     }
     fft2_square(&mut buf, n, inv);
@@ -1613,4 +1667,34 @@ pub fn table_depth(profile: &Profile, x_nm: f64, y_nm: f64, disparity_nm: f64) -
         .sections
         .z_of(&profile.z_table, x_nm, y_nm, disparity_nm)
         .z_nm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_spline_window_follows_the_psf_window_and_the_bead_spacing() {
+        // Isolated beads: 2.5 × a 63 px PSF window, rounded up to odd.
+        assert_eq!(default_spline_window(63, 104.0, 256), 159);
+        assert_eq!(default_spline_window(63, f64::INFINITY, 256), 159);
+        // Beads 40 px apart: 2.4 × 40 = 96 → 95 (the measured safe size there).
+        assert_eq!(default_spline_window(63, 40.0, 256), 95);
+        // Never below the PSF window, never beyond the channel (odd).
+        assert_eq!(default_spline_window(63, 10.0, 256), 63);
+        assert_eq!(default_spline_window(63, 500.0, 128), 127);
+        assert_eq!(default_spline_window(31, 500.0, 64), 63);
+    }
+
+    #[test]
+    fn min_bead_spacing_is_the_closest_pair_in_either_channel() {
+        let beads = [
+            [(0.0, 0.0), (100.0, 0.0)],
+            [(50.0, 0.0), (150.0, 30.0)],
+            [(0.0, 80.0), (100.0, 80.0)],
+        ];
+        // Channel 1: 50, 80, 94.3; channel 2: 58.3, 80, 71.6.
+        assert!((min_bead_spacing_px(&beads) - 50.0).abs() < 1e-12);
+        assert!(min_bead_spacing_px(&beads[..1]).is_infinite());
+    }
 }

@@ -150,6 +150,9 @@ fn default_joint_threshold() -> f64 {
 
 /// Default threshold (σ) of joint detection.
 pub const JOINT_THRESHOLD_SIGMA: f64 = 6.5;
+/// Default threshold (σ) of joint detection with the spline MLE: its significance test rejects the
+/// extra noise candidates (movie study in BENCHMARKS.md, session 10).
+pub const SPLINE_MLE_JOINT_THRESHOLD_SIGMA: f64 = 5.5;
 /// Factor on `ghost_margin` in the side-lobe test of joint candidates.
 const JOINT_GHOST_FACTOR: f64 = 3.0;
 /// Each channel's least normalised peak (σ) for joint detection.
@@ -184,9 +187,10 @@ impl Default for LocalizeParams {
 }
 
 impl LocalizeParams {
-    /// The defaults for `method`: the Gaussian pipeline detects at 6σ; the spline MLE at 5σ (its
-    /// significance test and width-or-fit rule, not the detection threshold, reject ghosts and side lobes,
-    /// so fainter true emitters can be let through) and with joint biplane detection.
+    /// The defaults for `method`: the Gaussian pipeline detects at 6σ; the spline MLE at 5σ per channel
+    /// and with joint biplane detection at [`SPLINE_MLE_JOINT_THRESHOLD_SIGMA`] (its significance test and
+    /// width-or-fit rule, not the detection thresholds, reject ghosts and side lobes, so fainter true
+    /// emitters can be let through).
     pub fn for_method(method: LocalizeMethod) -> Self {
         let d = Self::default();
         match method {
@@ -195,6 +199,7 @@ impl LocalizeParams {
                 method,
                 threshold_sigma: 5.0,
                 joint_detection: true,
+                joint_threshold_sigma: SPLINE_MLE_JOINT_THRESHOLD_SIGMA,
                 ..d
             },
         }

@@ -170,7 +170,7 @@ pub struct MleOptions {
     /// bright neighbours, explained by the neighbour-aware refit, fall below it.
     pub min_llr: f64,
     /// A pair failing the Gaussian pipeline's width test is kept when its MLE goodness of fit `gof_z` is at
-    /// most this (the model explains its windows as one emitter); default 2.
+    /// most this (the model explains its windows as one emitter); default 4.
     pub shape_gof_z: f64,
     /// Pixels per channel that the fit uses (0 = the whole window): the most informative ones for an emitter
     /// at the start position, depth and signal-to-background ratio, from masks of the spline model's Fisher
@@ -192,7 +192,7 @@ impl Default for MleOptions {
             coarse_z_steps: 27,
             neighbour_passes: 1,
             min_llr: 36.0,
-            shape_gof_z: 2.0,
+            shape_gof_z: 4.0,
             mask_pixels: 1600,
         }
     }

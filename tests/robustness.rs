@@ -472,9 +472,12 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
                 nom.sigma[a]
             );
         }
-        // Lateral biases stay small (measured ≤ 12 nm overall, ≤ 24 nm rms over depths).
+        // Lateral biases stay small. Measured with the default 95 px spline of this 40 px bead layout:
+        // α × 1.03 −33.5 / −32.6 nm, a uniform shift (wobble 2.8 / 3.5 nm: the 3 % larger PSF moves its bulk,
+        // which sits ≈ 17 px from the emitter, by ≈ 80 nm, and the fit follows it part-way; with a 63 px
+        // spline −12 nm); SA ±50 nm ≤ 6 nm; ≤ 34 nm rms over depths.
         assert!(
-            s.bias[0].abs() <= 30.0 && s.bias[1].abs() <= 30.0,
+            s.bias[0].abs() <= 45.0 && s.bias[1].abs() <= 45.0,
             "{name}: lateral bias {:?}",
             s.bias
         );
@@ -518,10 +521,19 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
         );
         eprintln!("{method:?}: z error slope nominal {n:+.4}, α × 1.03 {a:+.4} (predicted {predicted:+.4})");
         assert!(n.abs() < 0.01, "{method:?}: nominal z scale error {n}");
-        assert!(
-            (a - predicted).abs() < 0.015,
-            "{method:?}: α × 1.03 z scale error {a}, predicted {predicted}"
-        );
+        match method {
+            LocalizeMethod::Gaussian => assert!(
+                (a - predicted).abs() < 0.015,
+                "{method:?}: α × 1.03 z scale error {a}, predicted {predicted}"
+            ),
+            // The spline MLE also reads the PSF's shape (the arms' length ∝ α), which pulls z back towards
+            // the truth the more of the PSF its spline holds: −3.7 % with a 63 px spline, −0.66 % with the
+            // default 95 px one. It must lie between the disparity-only value and no error.
+            LocalizeMethod::SplineMle => assert!(
+                (predicted - 0.015..0.005).contains(&a),
+                "{method:?}: α × 1.03 z scale error {a}, disparity-only {predicted}"
+            ),
+        }
     }
 
     // Spherical aberration shifts the apparent focus: a z offset of ≈ +0.26 µm for S = +50 nm (spline MLE with
@@ -550,7 +562,7 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
     }
 
     // With 40,000 photons the model error, not the shot noise, dominates: the deviance of the same bead images
-    // rises significantly (measured α: +38 ± 11, SA: +464 ± 20). (The flag itself is saturated there: the
+    // rises significantly (measured with the 95 px spline α: +187 ± 11, SA: +1,165 ± 18; 63 px: +38 / +464). (The flag itself is saturated there: the
     // calibrated spline of this crowded stack already flags 98 % of the matched-optics bright beads.)
     let (da, sa) = chi2_excess(&get("alpha x1.03 40k", LocalizeMethod::SplineMle), &nom40);
     let (dsph, ssph) = chi2_excess(&get("SA +50 nm 40k", LocalizeMethod::SplineMle), &nom40);
@@ -559,8 +571,8 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
         dsph > 10.0 * ssph,
         "SA 40k: deviance change {dsph:.1} ± {ssph:.1}"
     );
-    // The dataset-level model check reports it (measured mean gof_z: nominal +1.04 ± 0.07 — this crowded
-    // calibration does not explain even matched-optics data to their noise —, SA +1.35 ± 0.06 at 4k).
+    // The dataset-level model check reports it (measured mean gof_z with the default 95 px spline: nominal
+    // +0.25 ± 0.07, SA +0.68 ± 0.06 at 4k; with a 63 px spline of this crowded stack +1.04 / +1.35).
     let c = |name: &str| {
         get(name, LocalizeMethod::SplineMle)
             .check

@@ -44,8 +44,9 @@ pub struct CalibrateArgs {
     /// PSF window side (px, odd). Default: from the model PSF's extent.
     #[arg(long)]
     pub psf_window_px: Option<usize>,
-    /// Window side (px, odd, ≥ the PSF window) of the spline PSF of `--method spline-mle`. Default: the PSF
-    /// window; e.g. 95 captures more of the cubic PSF's tails (better MLE precision, larger profile).
+    /// Window side (px, odd, ≥ the PSF window) of the spline PSF of `--method spline-mle`. Default: 2.5 ×
+    /// the PSF window (the cubic PSF's halo over the whole depth range), at most 2.4 × the smallest bead
+    /// spacing (closer neighbours corrupt larger stacks) and the channel side.
     #[arg(long)]
     pub spline_window_px: Option<usize>,
     /// Fit window side on deconvolved images (px, odd).
@@ -168,6 +169,12 @@ pub fn summary_text(p: &Profile) -> String {
              ckm localize\n"
         ),
         None => "absolute centring: not predicted (older profile); positions keep the PSF's centring\n".into(),
+    } + &match &p.spline {
+        Some(sp) => {
+            let (w, h) = sp.psf[0].window_px();
+            format!("spline PSF (--method spline-mle): {w}×{h} px window\n")
+        }
+        None => String::new(),
     }
 }
 

@@ -120,7 +120,8 @@ pub struct LocalizeArgs {
     /// threshold in one or both channels; default: off (gaussian), on (spline-mle).
     #[arg(long, value_name = "BOOL")]
     pub joint_detection: Option<bool>,
-    /// Threshold of joint detection (σ of the summed, noise-normalised channels); default 6.5.
+    /// Threshold of joint detection (σ of the summed, noise-normalised channels); default 5.5 with
+    /// `--method spline-mle`, 6.5 otherwise.
     #[arg(long, value_parser = finite)]
     pub joint_threshold_sigma: Option<f64>,
 }
