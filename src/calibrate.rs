@@ -1004,7 +1004,6 @@ fn to_channel(
     }))
 }
 
-/// Side (px) of the square containing the model PSF's ray bounds at focus plus margin.
 /// Default spline window per PSF window: 2.5 × holds the cubic PSF's halo over the whole depth range
 /// (a 95 px spline of a 63 px PSF window leaves light outside the model that a bright emitter's faint
 /// "neighbours" are then fitted to: BENCHMARKS.md, session 10).
@@ -1025,10 +1024,7 @@ fn default_spline_window(window: usize, spacing_px: f64, channel_px: usize) -> u
             w - 1
         }
     };
-    let want = {
-        let w = (SPLINE_WINDOW_PER_PSF_WINDOW * window as f64).ceil() as usize;
-        w | 1
-    };
+    let want = (SPLINE_WINDOW_PER_PSF_WINDOW * window as f64).ceil() as usize | 1;
     let by_spacing = if spacing_px.is_finite() {
         odd_floor(SPLINE_WINDOW_PER_BEAD_SPACING * spacing_px)
     } else {
@@ -1052,6 +1048,7 @@ fn min_bead_spacing_px(beads: &[[(f64, f64); 2]]) -> f64 {
     d
 }
 
+/// Side (px) of the square containing the model PSF's ray bounds at focus plus margin.
 fn model_extent_px(m: &PsfModel) -> usize {
     let mut s = m.scratch();
     let spec = m.spectrum(0.0, false, &mut s);

@@ -562,8 +562,9 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
     }
 
     // With 40,000 photons the model error, not the shot noise, dominates: the deviance of the same bead images
-    // rises significantly (measured with the 95 px spline α: +187 ± 11, SA: +1,165 ± 18; 63 px: +38 / +464). (The flag itself is saturated there: the
-    // calibrated spline of this crowded stack already flags 98 % of the matched-optics bright beads.)
+    // rises significantly (measured with the 95 px spline α: +187 ± 11, SA: +1,165 ± 18; 63 px: +38 / +464).
+    // (The flag itself is saturated there: the calibrated spline of this crowded stack already flags 98 % of
+    // the matched-optics bright beads.)
     let (da, sa) = chi2_excess(&get("alpha x1.03 40k", LocalizeMethod::SplineMle), &nom40);
     let (dsph, ssph) = chi2_excess(&get("SA +50 nm 40k", LocalizeMethod::SplineMle), &nom40);
     assert!(da > 2.0 * sa, "α 40k: deviance change {da:.1} ± {sa:.1}");
