@@ -56,13 +56,13 @@ pub enum SplineError {
 /// Four views of length `n` of `t` shifted by 0 … 3 (`[c + a]` for `c < n`): equal-length slices, so the
 /// loops over them have no bounds checks and vectorise.
 #[inline(always)]
-fn shifted4(t: &[f64], n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
+fn shifted4(t: &[f32], n: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
     (&t[..n], &t[1..n + 1], &t[2..n + 2], &t[3..n + 3])
 }
 
 /// Four rows `stride` apart of `n` values from `base`.
 #[inline(always)]
-fn strided4(p: &[f64], base: usize, stride: usize, n: usize) -> (&[f64], &[f64], &[f64], &[f64]) {
+fn strided4(p: &[f32], base: usize, stride: usize, n: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
     let g = |k: usize| &p[base + k * stride..base + k * stride + n];
     (g(0), g(1), g(2), g(3))
 }
@@ -278,11 +278,12 @@ pub struct SplineScratch {
     crange: Vec<(usize, usize)>,
     /// Runs covering the last whole window ([`SplinePsf::eval_window_inline`]).
     full: Vec<Run>,
-    t: Vec<f64>,
-    tz: Vec<f64>,
-    ux: Vec<f64>,
-    udx: Vec<f64>,
-    uz: Vec<f64>,
+    /// z-contracted control rows (value, ∂/∂z) and their x contractions (value, ∂/∂x, ∂/∂z), in `f32`.
+    t: Vec<f32>,
+    tz: Vec<f32>,
+    ux: Vec<f32>,
+    udx: Vec<f32>,
+    uz: Vec<f32>,
 }
 
 /// Values and derivatives of the PSF on a window (row-major, pixel `r·w + c`).
@@ -624,53 +625,58 @@ impl SplinePsf {
             }
         }
         let pe = ex * (self.ny + 2);
+        // The contractions run in `f32` (the precision of the stored coefficients; 8 lanes per AVX2
+        // instruction instead of 4): the model's rounding, ≈ 1e-7 of the peak, is far below any photon
+        // noise, and the likelihood sums of the fit stay in `f64`.
+        let f = |w: [f64; 4]| w.map(|v| v as f32);
+        let (bz, dbz, bx, dbx, by, dby) = (f(bz), f(dbz), f(bx), f(dbx), f(by), f(dby));
         for (q, &(lo, hi)) in s.crange.iter().enumerate() {
             if lo >= hi {
                 continue;
             }
-            // 1. Contract z over control columns lo … hi + 2 of this control row.
+            // 1. Contract z over control columns lo … hi + 2 of this control row: value and ∂/∂z in one
+            // pass over the 4 planes.
             let ncx = hi - lo + 3;
             let o = (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize;
-            let t = &mut s.t[q * stride + lo..q * stride + lo + ncx];
-            let src = &self.coef[kz * pe + o..kz * pe + o + ncx];
-            for (t, &c) in t.iter_mut().zip(src) {
-                *t = bz[0] * f64::from(c);
-            }
-            for (a, &wa) in bz.iter().enumerate().skip(1) {
-                let src = src_plane(&self.coef, (kz + a) * pe + o, ncx);
-                for (t, &c) in t.iter_mut().zip(src) {
-                    *t += wa * f64::from(c);
-                }
-            }
+            let base = q * stride + lo;
+            let (c0, c1, c2, c3) = (
+                src_plane(&self.coef, kz * pe + o, ncx),
+                src_plane(&self.coef, (kz + 1) * pe + o, ncx),
+                src_plane(&self.coef, (kz + 2) * pe + o, ncx),
+                src_plane(&self.coef, (kz + 3) * pe + o, ncx),
+            );
+            let t = &mut s.t[base..base + ncx];
             if DERIVS {
-                let tz = &mut s.tz[q * stride + lo..q * stride + lo + ncx];
-                for (t, &c) in tz.iter_mut().zip(src_plane(&self.coef, kz * pe + o, ncx)) {
-                    *t = dbz[0] * f64::from(c);
+                let tz = &mut s.tz[base..base + ncx];
+                for c in 0..ncx {
+                    let (a0, a1, a2, a3) = (c0[c], c1[c], c2[c], c3[c]);
+                    t[c] = bz[0] * a0 + bz[1] * a1 + bz[2] * a2 + bz[3] * a3;
+                    tz[c] = dbz[0] * a0 + dbz[1] * a1 + dbz[2] * a2 + dbz[3] * a3;
                 }
-                for (a, &da) in dbz.iter().enumerate().skip(1) {
-                    let src = src_plane(&self.coef, (kz + a) * pe + o, ncx);
-                    for (t, &c) in tz.iter_mut().zip(src) {
-                        *t += da * f64::from(c);
-                    }
+            } else {
+                for c in 0..ncx {
+                    t[c] = bz[0] * c0[c] + bz[1] * c1[c] + bz[2] * c2[c] + bz[3] * c3[c];
                 }
             }
             // 2. Contract x for pixel columns lo … hi − 1.
             let ncol = hi - lo;
-            let base = q * stride + lo;
             let (t0, t1, t2, t3) = shifted4(&s.t[base..base + ncx], ncol);
             let ux = &mut s.ux[base..base + ncol];
-            for c in 0..ncol {
-                ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
-            }
             if DERIVS {
                 let udx = &mut s.udx[base..base + ncol];
                 for c in 0..ncol {
-                    udx[c] = dbx[0] * t0[c] + dbx[1] * t1[c] + dbx[2] * t2[c] + dbx[3] * t3[c];
+                    let (a0, a1, a2, a3) = (t0[c], t1[c], t2[c], t3[c]);
+                    ux[c] = bx[0] * a0 + bx[1] * a1 + bx[2] * a2 + bx[3] * a3;
+                    udx[c] = dbx[0] * a0 + dbx[1] * a1 + dbx[2] * a2 + dbx[3] * a3;
                 }
                 let (t0, t1, t2, t3) = shifted4(&s.tz[base..base + ncx], ncol);
                 let uz = &mut s.uz[base..base + ncol];
                 for c in 0..ncol {
                     uz[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+                }
+            } else {
+                for c in 0..ncol {
+                    ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
                 }
             }
         }
@@ -697,29 +703,36 @@ impl SplinePsf {
             let rows = |p| strided4(p, base, stride, ncol);
             let (a0, a1, a2, a3) = rows(&s.ux);
             let ov = &mut out.v[o..o + ncol];
+            if !DERIVS {
+                for c in 0..ncol {
+                    let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
+                    ov[c] = f64::from(if v > 0.0 { v } else { 0.0 });
+                }
+                continue;
+            }
+            // Separate loops, each a select (a fused loop with four selects on one condition
+            // compiles to a branch and stays scalar).
             for c in 0..ncol {
                 let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
-                ov[c] = if v > 0.0 { v } else { 0.0 };
+                ov[c] = f64::from(if v > 0.0 { v } else { 0.0 });
             }
-            if DERIVS {
-                let ov = &out.v[o..o + ncol];
-                let odx = &mut out.dx[o..o + ncol];
-                let (b0, b1, b2, b3) = rows(&s.udx);
-                for c in 0..ncol {
-                    let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
-                    odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
-                let ody = &mut out.dy[o..o + ncol];
-                for c in 0..ncol {
-                    let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
-                    ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
-                let odz = &mut out.dz[o..o + ncol];
-                let (b0, b1, b2, b3) = rows(&s.uz);
-                for c in 0..ncol {
-                    let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
-                    odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
-                }
+            let ov = &out.v[o..o + ncol];
+            let odx = &mut out.dx[o..o + ncol];
+            let (b0, b1, b2, b3) = rows(&s.udx);
+            for c in 0..ncol {
+                let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
+                odx[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
+            }
+            let ody = &mut out.dy[o..o + ncol];
+            for c in 0..ncol {
+                let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
+                ody[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
+            }
+            let odz = &mut out.dz[o..o + ncol];
+            let (b0, b1, b2, b3) = rows(&s.uz);
+            for c in 0..ncol {
+                let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
+                odz[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
             }
         }
     }
@@ -1120,24 +1133,27 @@ mod tests {
             s.eval_window(x, y, z, 0, 0, 7, 7, &mut o, &mut sc);
             o.v[i]
         };
+        // The evaluation rounds to f32 (≈ 6e-8 of values ≤ 1): steps of 3e-3 px and 1 nm keep the
+        // difference quotients' rounding error below 2e-5 and 6e-8 and their truncation error below 2e-6
+        // (a wrong sign or scale of a derivative misses by orders of magnitude more).
         let mut checked = 0;
         for i in 0..49 {
-            let h = 1e-5;
+            let h = 3e-3;
             let fx = (val(x + h, y, zz, i) - val(x - h, y, zz, i)) / (2.0 * h);
             let fy = (val(x, y + h, zz, i) - val(x, y - h, zz, i)) / (2.0 * h);
-            let fz = (val(x, y, zz + 1e-3, i) - val(x, y, zz - 1e-3, i)) / 2e-3;
+            let fz = (val(x, y, zz + 1.0, i) - val(x, y, zz - 1.0, i)) / 2.0;
             assert!(
-                (fx - out.dx[i]).abs() < 1e-6,
+                (fx - out.dx[i]).abs() < 5e-5,
                 "dx {i}: {fx} vs {}",
                 out.dx[i]
             );
             assert!(
-                (fy - out.dy[i]).abs() < 1e-6,
+                (fy - out.dy[i]).abs() < 5e-5,
                 "dy {i}: {fy} vs {}",
                 out.dy[i]
             );
             assert!(
-                (fz - out.dz[i]).abs() < 1e-7,
+                (fz - out.dz[i]).abs() < 3e-7,
                 "dz {i}: {fz} vs {}",
                 out.dz[i]
             );

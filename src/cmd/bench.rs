@@ -61,6 +61,10 @@ pub struct MleBench {
     /// Pixels per channel the fit uses (the most informative of the window; 0 = all).
     #[arg(long, default_value_t = ckm::mle::MleOptions::default().mask_pixels)]
     pub mask_pixels: usize,
+    /// Timed passes over the spots per thread count; the fastest is reported (robust to a shared,
+    /// noisy machine).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
 }
 
 /// Options of `ckm bench psf`.
@@ -282,8 +286,18 @@ fn mle(a: MleBench) -> Result<()> {
             crlb_z,
         ))
     };
-    let one = fit_all(1)?;
-    let all = fit_all(rayon::current_num_threads())?;
+    let best = |threads: usize| -> Result<Rates> {
+        let mut best = fit_all(threads)?;
+        for _ in 1..a.repeats.max(1) {
+            let r = fit_all(threads)?;
+            if r.0 > best.0 {
+                best = r;
+            }
+        }
+        Ok(best)
+    };
+    let one = best(1)?;
+    let all = best(rayon::current_num_threads())?;
     let pixels = if a.mask_pixels > 0 {
         format!(
             ", {} pixels per channel (mask)",
@@ -297,8 +311,9 @@ fn mle(a: MleBench) -> Result<()> {
         a.photons, a.background, zlo + 500.0, zhi - 500.0
     );
     println!(
-        "  1 thread: {:.0} fits/s ({:.0} per CPU-second); {} threads: {:.0} fits/s; converged {}/{}; \
+        "  (fastest of {} passes) 1 thread: {:.0} fits/s ({:.0} per CPU-second); {} threads: {:.0} fits/s; converged {}/{}; \
          rms error x {:.3} px, z {:.1} nm (mean CRLB z {:.1} nm); {:.1} LM iterations per fit",
+        a.repeats.max(1),
         one.0,
         one.4,
         rayon::current_num_threads(),
