@@ -500,6 +500,11 @@ pub fn joint_statistic_into(
         return Ok(());
     }
     let inv_sqrt2 = std::f32::consts::FRAC_1_SQRT_2;
+    // Channel 2 as one row-major slice (no per-sample bounds checks of 2D indexing in the depth loop).
+    let n2c = n2.as_standard_layout();
+    let Some(n2s) = n2c.as_slice() else {
+        return Ok(());
+    };
     for r in border..h.saturating_sub(border) {
         for c in border..w.saturating_sub(border) {
             let a = n1[[r, c]];
@@ -519,8 +524,11 @@ pub fn joint_statistic_into(
                     continue;
                 }
                 let (tx, ty) = (fx - c0 as f32, fy - r0 as f32);
-                let v = (1.0 - ty) * ((1.0 - tx) * n2[[r0, c0]] + tx * n2[[r0, c0 + 1]])
-                    + ty * ((1.0 - tx) * n2[[r0 + 1, c0]] + tx * n2[[r0 + 1, c0 + 1]]);
+                let i = r0 * w2 + c0;
+                let (p00, p01) = (n2s[i], n2s[i + 1]);
+                let (p10, p11) = (n2s[i + w2], n2s[i + w2 + 1]);
+                let v =
+                    (1.0 - ty) * ((1.0 - tx) * p00 + tx * p01) + ty * ((1.0 - tx) * p10 + tx * p11);
                 if v >= min_channel && v > top {
                     top = v;
                     kbest = k as u16;

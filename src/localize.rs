@@ -304,6 +304,10 @@ pub struct FrameStats {
     /// Sum of their `gof_z²`.
     #[serde(default)]
     pub gof_sum_sq: f64,
+    /// Spline-MLE neighbour-aware refits done, and skipped because the neighbours' counts in the windows
+    /// could not move the fit.
+    #[serde(default)]
+    pub neighbour_refits: [usize; 2],
 }
 
 /// The `status` column's codes and their meaning (module docs), as the tables' JSON metadata lists them.
@@ -355,6 +359,8 @@ impl FrameStats {
         self.z_clamped += o.z_clamped;
         self.rejected_shape += o.rejected_shape;
         self.rejected_significance += o.rejected_significance;
+        self.neighbour_refits[0] += o.neighbour_refits[0];
+        self.neighbour_refits[1] += o.neighbour_refits[1];
         self.gof_n += o.gof_n;
         self.gof_sum += o.gof_sum;
         self.gof_sum_sq += o.gof_sum_sq;
@@ -1052,7 +1058,7 @@ impl Localizer {
             kept_shape.clear();
 
             let (mut bad_shape, mut bad_llr) = (0, 0);
-            m.refine_frame(
+            let refits = m.refine_frame(
                 &mut locs,
                 &s.chan,
                 [self.read_var_e2; 2],
@@ -1106,6 +1112,8 @@ impl Localizer {
             s.kept_shape = kept_shape;
             stats.rejected_shape += bad_shape;
             stats.rejected_significance += bad_llr;
+            stats.neighbour_refits[0] += refits[0];
+            stats.neighbour_refits[1] += refits[1];
         }
         s.shape.clear();
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();

@@ -304,6 +304,40 @@ pub struct MleScratch {
     fits: Vec<MleFit>,
     /// Which rows of the frame may act as neighbours.
     trusted: Vec<bool>,
+    /// Neighbour-aware refits: the sum of the trusted fits' images over each whole channel region (e⁻,
+    /// row-major), the fit being refitted taken out, and each fit's image where the model reaches.
+    canvas: [Vec<f64>; 2],
+    images: Vec<FitImage>,
+    /// Rectangles of the canvas written in this frame (cleared at its end).
+    touched: Vec<[(usize, usize, usize, usize); 2]>,
+}
+
+/// One fit's expected photoelectrons (no background) over the part of each channel region its model
+/// reaches ([`JointFitter::refine_frame`]).
+#[derive(Debug, Clone, Default)]
+struct FitImage {
+    /// Per channel: first column, first row, width, height (px, channel region; width 0 = nothing).
+    rect: [(usize, usize, usize, usize); 2],
+    v: [Vec<f32>; 2],
+}
+
+impl FitImage {
+    /// `canvas += sign · image` (canvas row length: the width of `chan[c]`).
+    fn add_to(&self, canvas: &mut [Vec<f64>; 2], chan: &[ndarray::Array2<f32>; 2], sign: f64) {
+        for c in 0..2 {
+            let (c0, r0, bw, bh) = self.rect[c];
+            let w = chan[c].dim().1;
+            for r in 0..bh {
+                let o = (r0 + r) * w + c0;
+                for (d, &v) in canvas[c][o..o + bw]
+                    .iter_mut()
+                    .zip(&self.v[c][r * bw..(r + 1) * bw])
+                {
+                    *d += sign * f64::from(v);
+                }
+            }
+        }
+    }
 }
 
 impl MleScratch {
@@ -320,6 +354,11 @@ pub struct JointFitter<G: ChannelGeometry> {
     opts: MleOptions,
     masks: Option<MaskTemplates>,
 }
+
+/// A neighbour-aware refit is skipped when the neighbours' known counts `k` in the fit's windows have
+/// `Σ k²/μ` below this ([`JointFitter::refine_frame`]): they could move no parameter by more than
+/// `√0.001` ≈ 0.03 of its CRLB.
+const NEGLIGIBLE_KNOWN: f64 = 1e-3;
 
 /// Signal-to-background levels `β = b / N_c` (background per pixel over the channel's photons) of the
 /// pixel masks; a fit takes the level nearest (in log) to its window's estimate.
@@ -1221,7 +1260,9 @@ impl JointFitter<ProfileGeometry> {
     /// (`Some(false)`: refitted below, but never a neighbour of the others); then, `neighbour_passes` times, refit each with the fitted images of the others (those whose
     /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
     /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
-    /// fit. A refit that fails keeps the previous pass's result. [`MleScratch::last_fits`] then holds one fit
+    /// fit. A refit that fails keeps the previous pass's result; a refit whose neighbours' counts could not
+    /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. Returns the
+    /// refits done and skipped. [`MleScratch::last_fits`] then holds one fit
     /// per remaining row. Allocation-free once the scratch has grown to the frame's size.
     pub fn refine_frame(
         &self,
@@ -1231,7 +1272,8 @@ impl JointFitter<ProfileGeometry> {
         z_offset_nm: f64,
         mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
-    ) {
+    ) -> [usize; 2] {
+        let mut refits = [0usize; 2];
         let pix = self.geometry.pixel_nm;
         let mut rows = std::mem::take(&mut s.rows);
         let mut fits = std::mem::take(&mut s.fits);
@@ -1258,9 +1300,43 @@ impl JointFitter<ProfileGeometry> {
         locs.truncate(kept);
         rows.truncate(kept);
         fits.truncate(kept);
-        if locs.len() > 1 {
+        if locs.len() > 1 && self.opts.neighbour_passes > 0 {
+            // The known term of a refit is the sum of the other trusted fits' images: kept as one canvas
+            // per channel region (each fit's image evaluated once, then only after its own refit) instead
+            // of evaluating every neighbour on every window (quadratic in the emitters per frame).
+            // The canvas is all zeros between frames: only the rectangles images were added to are cleared
+            // at the end (not the whole region, which can be much larger than the emitters' boxes).
+            let mut canvas = std::mem::take(&mut s.canvas);
+            let mut images = std::mem::take(&mut s.images);
+            let mut touched = std::mem::take(&mut s.touched);
+            touched.clear();
+            for c in 0..2 {
+                let (h, w) = chan[c].dim();
+                if canvas[c].len() != h * w {
+                    canvas[c].clear();
+                    canvas[c].resize(h * w, 0.0);
+                }
+            }
+            images.resize_with(locs.len().max(images.len()), FitImage::default);
+            for i in 0..locs.len() {
+                if trusted[i] && fit_ok(&fits[i]) {
+                    self.fit_image(&fits[i], chan, &mut images[i], s);
+                    images[i].add_to(&mut canvas, chan, 1.0);
+                    touched.push(images[i].rect);
+                }
+            }
             for _ in 0..self.opts.neighbour_passes {
                 for i in 0..locs.len() {
+                    let own = trusted[i] && fit_ok(&fits[i]);
+                    if own {
+                        images[i].add_to(&mut canvas, chan, -1.0);
+                    }
+                    if own && self.known_is_negligible(&fits[i], &images[i], &canvas, chan) {
+                        // The neighbours cannot move this fit: keep it (its image is unchanged).
+                        images[i].add_to(&mut canvas, chan, 1.0);
+                        refits[1] += 1;
+                        continue;
+                    }
                     let mut l = rows[i].clone();
                     if fit_ok(&fits[i]) {
                         let p = fits[i].params;
@@ -1268,78 +1344,136 @@ impl JointFitter<ProfileGeometry> {
                         l.y_nm = p[1] * pix;
                         l.z_nm = p[2] - z_offset_nm;
                     }
-                    let nb = Some((i, &fits[..], &trusted[..]));
-                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, nb, s);
-                    if fit_ok(&f) || !fit_ok(&fits[i]) {
+                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some(&canvas), s);
+                    refits[0] += 1;
+                    let accepted = fit_ok(&f) || !fit_ok(&fits[i]);
+                    if accepted {
                         locs[i] = l;
                         fits[i] = f;
                     }
+                    if trusted[i] && fit_ok(&fits[i]) {
+                        if accepted || !own {
+                            self.fit_image(&fits[i], chan, &mut images[i], s);
+                            touched.push(images[i].rect);
+                        }
+                        images[i].add_to(&mut canvas, chan, 1.0);
+                    }
                 }
             }
+            for rect in &touched {
+                for c in 0..2 {
+                    let (c0, r0, bw, bh) = rect[c];
+                    let w = chan[c].dim().1;
+                    for r in r0..r0 + bh {
+                        canvas[c][r * w + c0..r * w + c0 + bw].fill(0.0);
+                    }
+                }
+            }
+            s.canvas = canvas;
+            s.images = images;
+            s.touched = touched;
         }
         s.rows = rows;
         s.fits = fits;
         s.trusted = trusted;
+        refits
     }
 
-    /// Sum of the fitted images (photons × PSF, no background) of the `trusted` `fits` other than `skip` over
-    /// the windows at `corner` into `out` (`side²` per channel).
-    #[allow(clippy::too_many_arguments)]
-    fn neighbour_images(
+    /// Whether the other fits' images `canvas` (the refitted one taken out) are too faint in fit `f`'s windows
+    /// to move it: `Σ k²/μ` over both windows (k the known counts, μ = the fit's own image `own` +
+    /// background + k) below [`NEGLIGIBLE_KNOWN`]. That sum bounds the Fisher-metric length of the shift
+    /// of the estimate caused by adding the known term (the projection of `k/√μ` onto the span of the
+    /// model's derivatives `∂μ/√μ` is no longer than `k/√μ`), so the refit would move no parameter by
+    /// more than `√NEGLIGIBLE_KNOWN` ≈ 0.03 of its CRLB.
+    fn known_is_negligible(
         &self,
-        skip: usize,
-        fits: &[MleFit],
-        trusted: &[bool],
-        corner: [(i64, i64); 2],
-        side: usize,
-        out: &mut [Vec<f32>; 2],
-        s: &mut MleScratch,
+        f: &MleFit,
+        own: &FitImage,
+        canvas: &[Vec<f64>; 2],
+        chan: &[ndarray::Array2<f32>; 2],
     ) -> bool {
-        let n = side * side;
-        for o in out.iter_mut() {
-            o.clear();
-            o.resize(n, 0.0);
+        let side = self.opts.window_px;
+        let p = f.params;
+        let mut q = 0.0;
+        for c in 0..2 {
+            let (h, w) = chan[c].dim();
+            let Some((wc, wr)) = self.window_corner(c, p[0], p[1], p[2], w, h) else {
+                return false;
+            };
+            let (wc, wr) = (wc as usize, wr as usize);
+            let (oc, or, bw, bh) = own.rect[c];
+            let b = p[4 + c].max(1e-6);
+            for r in wr..wr + side {
+                let row = &canvas[c][r * w + wc..r * w + wc + side];
+                let inside = r >= or && r < or + bh;
+                for (j, &k) in row.iter().enumerate() {
+                    let k = k.max(0.0);
+                    if k == 0.0 {
+                        continue;
+                    }
+                    let col = wc + j;
+                    let m = if inside && col >= oc && col < oc + bw {
+                        f64::from(own.v[c][(r - or) * bw + col - oc])
+                    } else {
+                        0.0
+                    };
+                    q += k * k / (m + b + k);
+                }
+            }
+            if q >= NEGLIGIBLE_KNOWN {
+                return false;
+            }
         }
-        let mut any = false;
-        for (j, f) in fits.iter().enumerate() {
-            if j == skip || !fit_ok(f) || !trusted[j] {
+        true
+    }
+
+    /// The image (photons × PSF, no background) of fit `f` over the part of each channel region of `chan`
+    /// that its model reaches (the spline's sample box around the predicted image centre), into `out`.
+    fn fit_image(
+        &self,
+        f: &MleFit,
+        chan: &[ndarray::Array2<f32>; 2],
+        out: &mut FitImage,
+        s: &mut MleScratch,
+    ) {
+        let p = f.params;
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        for c in 0..2 {
+            out.rect[c] = (0, 0, 0, 0);
+            out.v[c].clear();
+            let ((px, py), _) = centres[c];
+            let (nx, ny) = self.model.psf[c].window_px();
+            let (oy, ox) = self.model.psf[c].origin_px();
+            let (h, w) = chan[c].dim();
+            // Pixel q has sample coordinate q − px + ox − ½ (see `SplinePsf::eval_window_inline`): the model
+            // is 0 outside 0 … n − 1; one pixel of margin on each side.
+            let lo = |p: f64, o: f64| (p - o).floor() - 1.0;
+            let (x0, y0) = (lo(px, ox), lo(py, oy));
+            if !(x0.is_finite() && y0.is_finite()) {
                 continue;
             }
-            let p = f.params;
-            let centres = self.geometry.centres(p[0], p[1], p[2]);
-            for c in 0..2 {
-                let ((px, py), _) = centres[c];
-                let (nx, ny) = self.model.psf[c].window_px();
-                // The model is 0 beyond half its sample window from the image centre.
-                let reach_x = (nx / 2 + 1) as f64;
-                let reach_y = (ny / 2 + 1) as f64;
-                let (c0, r0) = (corner[c].0 as f64, corner[c].1 as f64);
-                if px < c0 - reach_x
-                    || px > c0 + side as f64 + reach_x
-                    || py < r0 - reach_y
-                    || py > r0 + side as f64 + reach_y
-                {
-                    continue;
-                }
-                self.model.psf[c].eval_values(
-                    px,
-                    py,
-                    p[2],
-                    corner[c].0,
-                    corner[c].1,
-                    side,
-                    side,
-                    &mut s.psf[c],
-                    &mut s.spline,
-                );
-                let nf = p[3] * self.frac(c);
-                for (o, &v) in out[c].iter_mut().zip(&s.psf[c].v) {
-                    *o += (nf * v) as f32;
-                }
-                any = true;
+            let (x1, y1) = (x0 + nx as f64 + 3.0, y0 + ny as f64 + 3.0);
+            let clip = |a: f64, n: usize| a.clamp(0.0, n as f64) as usize;
+            let (c0, c1, r0, r1) = (clip(x0, w), clip(x1, w), clip(y0, h), clip(y1, h));
+            if c0 >= c1 || r0 >= r1 {
+                continue;
             }
+            let (bw, bh) = (c1 - c0, r1 - r0);
+            self.model.psf[c].eval_values(
+                px,
+                py,
+                p[2],
+                c0 as i64,
+                r0 as i64,
+                bw,
+                bh,
+                &mut s.psf[c],
+                &mut s.spline,
+            );
+            let nf = p[3] * self.frac(c);
+            out.v[c].extend(s.psf[c].v[..bw * bh].iter().map(|&v| (nf * v) as f32));
+            out.rect[c] = (c0, r0, bw, bh);
         }
-        any
     }
 
     fn refine_with(
@@ -1348,7 +1482,7 @@ impl JointFitter<ProfileGeometry> {
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        neighbours: Option<(usize, &[MleFit], &[bool])>,
+        canvas: Option<&[Vec<f64>; 2]>,
         s: &mut MleScratch,
     ) -> MleFit {
         let pix = self.geometry.pixel_nm;
@@ -1365,19 +1499,30 @@ impl JointFitter<ProfileGeometry> {
             };
             corner[c] = cr;
             bufs[c].clear();
-            for r in 0..side {
-                for q in 0..side {
-                    bufs[c].push(chan[c][(cr.1 as usize + r, cr.0 as usize + q)]);
+            let (c0, r0) = (cr.0 as usize, cr.1 as usize);
+            for r in r0..r0 + side {
+                let row = chan[c].row(r);
+                match row.as_slice() {
+                    Some(px) => bufs[c].extend_from_slice(&px[c0..c0 + side]),
+                    None => bufs[c].extend((c0..c0 + side).map(|q| row[q])),
                 }
             }
         }
         let mut known = std::mem::take(&mut s.known);
-        let have_known = match neighbours {
-            Some((i, fits, trusted)) => {
-                self.neighbour_images(i, fits, trusted, corner, side, &mut known, s)
+        let mut have_known = false;
+        if let Some(cv) = canvas {
+            for c in 0..2 {
+                let w = chan[c].dim().1;
+                let (c0, r0) = (corner[c].0 as usize, corner[c].1 as usize);
+                known[c].clear();
+                for r in 0..side {
+                    let o = (r0 + r) * w + c0;
+                    // The canvas minus the refitted emitter's own image can round below 0.
+                    known[c].extend(cv[c][o..o + side].iter().map(|&v| v.max(0.0) as f32));
+                }
+                have_known |= known[c].iter().any(|&v| v > 0.0);
             }
-            None => false,
-        };
+        }
         let f = {
             let win = JointWindows {
                 data: [&bufs[0], &bufs[1]],

@@ -395,6 +395,12 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         t.z_clamped,
         a.out.display()
     );
+    let [done, skipped] = t.neighbour_refits;
+    if done + skipped > 0 {
+        eprintln!(
+            "neighbour-aware refits (spline MLE): {done} done, {skipped} skipped (neighbours too faint in the windows to move the fit)"
+        );
+    }
     if let Some(m) = t.model_check() {
         eprintln!(
             "model check (spline MLE): mean goodness-of-fit z {:+.2} ± {:.2} over {} localisations (t = {:.1}; \
