@@ -1445,7 +1445,7 @@ impl JointFitter<ProfileGeometry> {
             let (nx, ny) = self.model.psf[c].window_px();
             let (oy, ox) = self.model.psf[c].origin_px();
             let (h, w) = chan[c].dim();
-            // Pixel q has sample coordinate q − px + ox − ½ (see `SplinePsf::eval_window_inline`): the model
+            // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`): the model
             // is 0 outside 0 … n − 1; one pixel of margin on each side.
             let lo = |p: f64, o: f64| (p - o).floor() - 1.0;
             let (x0, y0) = (lo(px, ox), lo(py, oy));

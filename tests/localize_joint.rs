@@ -116,4 +116,25 @@ fn joint_detection_finds_faint_beads_without_false_ones() {
         "false rows rose by {extra_false} for {} more true",
         tp1 - tp0
     );
+    // The neighbour-aware refits keep the other fits' images in per-thread canvases that must be empty again
+    // after each frame: a frame gives the same rows with a fresh scratch as after other frames.
+    let f = frames(&faint);
+    let rows = |r: &ckm::localize::FrameResult| -> Vec<[f64; 3]> {
+        r.locs.iter().map(|l| [l.x_nm, l.y_nm, l.z_nm]).collect()
+    };
+    let mut used = on.scratch().expect("scratch");
+    for k in [3usize, 7] {
+        for (j, g) in f.iter().enumerate().filter(|&(j, _)| j != k) {
+            on.frame(j as u32, g.view(), &mut used).expect("frame");
+        }
+        let mut fresh = on.scratch().expect("scratch");
+        let a = on.frame(k as u32, f[k].view(), &mut fresh).expect("frame");
+        let b = on.frame(k as u32, f[k].view(), &mut used).expect("frame");
+        assert!(a.locs.len() > 5, "frame {k}: {} rows", a.locs.len());
+        assert_eq!(
+            rows(&a),
+            rows(&b),
+            "frame {k}: rows depend on earlier frames"
+        );
+    }
 }
