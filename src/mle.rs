@@ -286,6 +286,9 @@ pub struct MleFit {
 #[derive(Debug, Clone, Default)]
 pub struct MleScratch {
     psf: [PsfWindow; 2],
+    /// Whether `psf` holds the model at the parameters the last [`JointFitter::lm`] returned, on the current
+    /// runs (its last evaluation was an accepted step): the final statistics then need no re-evaluation.
+    psf_at_fit: bool,
     /// Pixels of the current fit per channel (window coordinates) and their count.
     runs: [Vec<Run>; 2],
     npx: [usize; 2],
@@ -907,6 +910,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
     #[inline(always)]
     fn lm(&self, w: &JointWindows, mut p: [f64; N_PARAMS], s: &mut MleScratch) -> (MleFit, Eval) {
         let mut cur = self.evaluate(w, &p, true, s);
+        s.psf_at_fit = true;
         let mut lambda = self.opts.lambda_init;
         let mut status = FitStatus::MaxIterations;
         let mut it = 0u32;
@@ -942,7 +946,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 break;
             }
             let next = self.evaluate(w, &q, true, s);
-            if next.nll.is_finite() && next.nll <= cur.nll {
+            let accept = next.nll.is_finite() && next.nll <= cur.nll;
+            s.psf_at_fit = accept;
+            if accept {
                 let dec = cur.nll - next.nll;
                 p = q;
                 cur = next;
@@ -1086,6 +1092,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
                 best.searched = true;
             }
+            // The search overwrote the model windows (and may have changed the pixels).
+            s.psf_at_fit = false;
         }
         self.finish(w, best, &best_ev, s)
     }
@@ -1114,8 +1122,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 f.crlb[k] = if v > 0.0 { v.sqrt() } else { f64::NAN };
             }
         }
-        // Model values at the fit for the deviance (the psf windows hold the last evaluation, which may be a
-        // rejected step: re-evaluate).
+        // Model values at the fit for the deviance: the psf windows hold the last evaluation; unless that
+        // was the accepted step of the fit (on these pixels), re-evaluate.
         let p = f.params;
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
@@ -1132,18 +1140,20 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let b0 =
                 (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
             let ((px, py), _) = centres[c];
-            self.model.psf[c].eval_runs_inline::<false>(
-                px,
-                py,
-                p[2],
-                w.corner[c].0,
-                w.corner[c].1,
-                w.side,
-                w.side,
-                &s.runs[c],
-                &mut s.psf[c],
-                &mut s.spline,
-            );
+            if !s.psf_at_fit {
+                self.model.psf[c].eval_runs_inline::<false>(
+                    px,
+                    py,
+                    p[2],
+                    w.corner[c].0,
+                    w.corner[c].1,
+                    w.side,
+                    w.side,
+                    &s.runs[c],
+                    &mut s.psf[c],
+                    &mut s.spline,
+                );
+            }
             let nf = p[3] * fc;
             let b = p[4 + c];
             // Per-pixel terms first, in loops without reductions (they vectorise), then the sums.
