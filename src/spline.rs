@@ -16,7 +16,8 @@
 //! # Evaluation
 //! For one emitter on a `w × h` window every pixel shares the same fractional offset, so the 64-term
 //! tensor sum is done separably: contract the 4 control planes in z (value and ∂/∂z), then rows in x, then
-//! columns in y — about 40 multiply–adds per pixel for value + 3 derivatives, nothing allocated after the
+//! columns in y — about 40 multiply–adds per pixel for value + 3 derivatives, in `f32` (the stored
+//! coefficients' precision, 8 lanes per AVX2 instruction; the outputs are `f64`), nothing allocated after the
 //! [`SplineScratch`] has grown once.
 //!
 //! # Storage
