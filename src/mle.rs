@@ -584,6 +584,31 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
     }
 
+    /// The model of channel `c` (image centre `(px, py)`, depth `z`) on the current fit pixels (`s.runs[c]`
+    /// of window `w`) into `s.psf[c]`, with derivatives if `DERIVS`.
+    #[inline(always)]
+    fn eval_fit_pixels<const DERIVS: bool>(
+        &self,
+        c: usize,
+        w: &JointWindows,
+        (px, py): (f64, f64),
+        z: f64,
+        s: &mut MleScratch,
+    ) {
+        self.model.psf[c].eval_runs_inline::<DERIVS>(
+            px,
+            py,
+            z,
+            w.corner[c].0,
+            w.corner[c].1,
+            w.side,
+            w.side,
+            &s.runs[c],
+            &mut s.psf[c],
+            &mut s.spline,
+        );
+    }
+
     /// Photons and backgrounds by linear least squares at fixed position `(x, y, z)`.
     #[inline(always)]
     fn linear_init(
@@ -602,18 +627,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let fc = self.frac(c);
             let (p, _) = centres[c];
             let n = s.npx[c];
-            self.model.psf[c].eval_runs_inline::<false>(
-                p.0,
-                p.1,
-                z,
-                w.corner[c].0,
-                w.corner[c].1,
-                w.side,
-                w.side,
-                &s.runs[c],
-                &mut s.psf[c],
-                &mut s.spline,
-            );
+            self.eval_fit_pixels::<false>(c, w, p, z, s);
             // d − known = d' − add when d + v ≥ 0 (the data of the fit); sums in 4 lanes.
             let v = &s.psf[c].v[..n];
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
@@ -804,43 +818,18 @@ impl<G: ChannelGeometry> JointFitter<G> {
         };
         for c in 0..2 {
             let fc = self.frac(c);
-            let ((px, py), jac) = centres[c];
-            let psf = &self.model.psf[c];
-            let (cx, cy) = w.corner[c];
-            let ps = &mut s.psf[c];
+            let (centre, jac) = centres[c];
             let nf = p[3] * fc;
             let b = p[4 + c];
             let n = s.npx[c];
-            let (dd, add, runs) = (&s.dd[c][..n], &s.add[c][..n], &s.runs[c]);
             if !with_derivs {
-                psf.eval_runs_inline::<false>(
-                    px,
-                    py,
-                    p[2],
-                    cx,
-                    cy,
-                    w.side,
-                    w.side,
-                    runs,
-                    ps,
-                    &mut s.spline,
-                );
-                ev.nll += nll_sum(&ps.v[..n], dd, add, nf, b);
+                self.eval_fit_pixels::<false>(c, w, centre, p[2], s);
+                ev.nll += nll_sum(&s.psf[c].v[..n], &s.dd[c][..n], &s.add[c][..n], nf, b);
                 continue;
             }
-            psf.eval_runs_inline::<true>(
-                px,
-                py,
-                p[2],
-                cx,
-                cy,
-                w.side,
-                w.side,
-                runs,
-                ps,
-                &mut s.spline,
-            );
-            let (nll, gr, sr) = fisher_sums(ps, dd, add, nf, b, n);
+            self.eval_fit_pixels::<true>(c, w, centre, p[2], s);
+            let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
+            let (nll, gr, sr) = fisher_sums(&s.psf[c], dd, add, nf, b, n);
             ev.nll += nll;
             let t = [
                 [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
@@ -1134,26 +1123,14 @@ impl<G: ChannelGeometry> JointFitter<G> {
         for c in 0..2 {
             let fc = self.frac(c);
             let n = s.npx[c];
+            if !s.psf_at_fit {
+                self.eval_fit_pixels::<false>(c, w, centres[c].0, p[2], s);
+            }
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             // Mean excess over the known neighbours (d − known, as d' − add).
             let var = self.uniform_var(w, c);
             let b0 =
                 (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
-            let ((px, py), _) = centres[c];
-            if !s.psf_at_fit {
-                self.model.psf[c].eval_runs_inline::<false>(
-                    px,
-                    py,
-                    p[2],
-                    w.corner[c].0,
-                    w.corner[c].1,
-                    w.side,
-                    w.side,
-                    &s.runs[c],
-                    &mut s.psf[c],
-                    &mut s.spline,
-                );
-            }
             let nf = p[3] * fc;
             let b = p[4 + c];
             // Per-pixel terms first, in loops without reductions (they vectorise), then the sums.

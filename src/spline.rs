@@ -704,19 +704,15 @@ impl SplinePsf {
             let rows = |p| strided4(p, base, stride, ncol);
             let (a0, a1, a2, a3) = rows(&s.ux);
             let ov = &mut out.v[o..o + ncol];
-            if !DERIVS {
-                for c in 0..ncol {
-                    let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
-                    ov[c] = f64::from(if v > 0.0 { v } else { 0.0 });
-                }
-                continue;
-            }
-            // Separate loops, each a select (a fused loop with four selects on one condition
-            // compiles to a branch and stays scalar).
             for c in 0..ncol {
                 let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
                 ov[c] = f64::from(if v > 0.0 { v } else { 0.0 });
             }
+            if !DERIVS {
+                continue;
+            }
+            // Separate loops, each a select (a fused loop with four selects on one condition
+            // compiles to a branch and stays scalar).
             let ov = &out.v[o..o + ncol];
             let odx = &mut out.dx[o..o + ncol];
             let (b0, b1, b2, b3) = rows(&s.udx);
