@@ -23,8 +23,11 @@
 //! Levenberg–Marquardt with the Fisher information as the Hessian (Fisher scoring, as Gpufit's MLE):
 //! `g = Σ (1 − d'/μ') ∂μ`, `H = Σ ∂μ ∂μᵀ/μ'`, step `(H + λ·diag H) δ = −g`, `λ ÷ 10` on an accepted step and
 //! `× 10` on a rejected one; steps are limited to 1 px laterally and 250 nm in z; z is clamped to the spline's
-//! range, `N ≥ 1`, `b ≥ 1e-6`. Converged when an accepted step lowers `−ln L` by less than
-//! `tolerance` (absolute, log-likelihood units). The reported uncertainties are the CRLB `√diag(H⁻¹)` at the
+//! range, `N ≥ 1`, `b ≥ 1e-6`. Converged when the Newton decrement `gᵀH⁻¹g/2` (the decrease of `−ln L` a
+//! full Newton step predicts; half the squared Fisher-metric distance to the optimum) or the decrease of an
+//! accepted step falls below `tolerance` (absolute, log-likelihood units): the default 1e-3 leaves every
+//! parameter within `√(2·1e-3)` ≈ 0.045 of its CRLB from the optimum, and saves the evaluation of steps that
+//! could only move it by less. The reported uncertainties are the CRLB `√diag(H⁻¹)` at the
 //! fitted parameters. Photons and backgrounds are first solved linearly at the starting position; if the fit
 //! from the caller's start does not converge, a coarse search over z (channel-1 image fixed) restarts it.
 //!
@@ -151,7 +154,8 @@ pub struct MleOptions {
     pub window_px: usize,
     /// Iteration limit (accepted + rejected steps); default 40.
     pub max_iterations: u32,
-    /// Convergence: decrease of `−ln L` below this (log-likelihood units); default 1e-4.
+    /// Convergence: the Newton decrement `gᵀH⁻¹g/2` or an accepted step's decrease of `−ln L` below this
+    /// (log-likelihood units); default 1e-3 (parameters within ≈ 0.045 CRLB of the optimum).
     pub tolerance: f64,
     /// Initial Marquardt λ; default 1e-3.
     pub lambda_init: f64,
@@ -185,7 +189,7 @@ impl Default for MleOptions {
         Self {
             window_px: 95,
             max_iterations: 40,
-            tolerance: 1e-4,
+            tolerance: 1e-3,
             lambda_init: 1e-3,
             excess_noise: 1.0,
             gof_max_z: 4.0,
@@ -609,9 +613,10 @@ impl<G: ChannelGeometry> JointFitter<G> {
         );
     }
 
-    /// Photons and backgrounds by linear least squares at fixed position `(x, y, z)`.
+    /// Photons and backgrounds by linear least squares at fixed position `(x, y, z)`; with `DERIVS` the
+    /// model windows keep the derivatives there too (for an [`Self::lm`] starting at this position).
     #[inline(always)]
-    fn linear_init(
+    fn linear_init<const DERIVS: bool>(
         &self,
         w: &JointWindows,
         x: f64,
@@ -627,7 +632,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let fc = self.frac(c);
             let (p, _) = centres[c];
             let n = s.npx[c];
-            self.eval_fit_pixels::<false>(c, w, p, z, s);
+            self.eval_fit_pixels::<DERIVS>(c, w, p, z, s);
             // d − known = d' − add when d + v ≥ 0 (the data of the fit); sums in 4 lanes.
             let v = &s.psf[c].v[..n];
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
@@ -795,7 +800,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// Negative log-likelihood (without the constant), gradient and Fisher matrix at `p`; `with_derivs`
-    /// false computes only the objective. Needs [`Self::prepare`] for these windows.
+    /// false computes only the objective; `fresh` says that the model windows already hold the model (and,
+    /// with `with_derivs`, its derivatives) at `p`'s position on these pixels. Needs [`Self::prepare`] for
+    /// these windows.
     ///
     /// Per channel the sums are taken in the basis of the spline's own derivatives `r = (∂P/∂x_img,
     /// ∂P/∂y_img, ∂P/∂z, P, 1)` — `G = Σ (1 − d'/μ) r`, `S = Σ r rᵀ/μ` — and mapped to the parameters
@@ -807,6 +814,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         w: &JointWindows,
         p: &[f64; N_PARAMS],
         with_derivs: bool,
+        fresh: bool,
         s: &mut MleScratch,
     ) -> Eval {
         let inv_f2 = 1.0 / self.opts.excess_noise;
@@ -823,11 +831,15 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let b = p[4 + c];
             let n = s.npx[c];
             if !with_derivs {
-                self.eval_fit_pixels::<false>(c, w, centre, p[2], s);
+                if !fresh {
+                    self.eval_fit_pixels::<false>(c, w, centre, p[2], s);
+                }
                 ev.nll += nll_sum(&s.psf[c].v[..n], &s.dd[c][..n], &s.add[c][..n], nf, b);
                 continue;
             }
-            self.eval_fit_pixels::<true>(c, w, centre, p[2], s);
+            if !fresh {
+                self.eval_fit_pixels::<true>(c, w, centre, p[2], s);
+            }
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             let (nll, gr, sr) = fisher_sums(&s.psf[c], dd, add, nf, b, n);
             ev.nll += nll;
@@ -895,15 +907,38 @@ impl<G: ChannelGeometry> JointFitter<G> {
         (a0.max(b0), a1.min(b1))
     }
 
-    /// LM from `p` (photons and backgrounds already set).
+    /// LM from `p` (photons and backgrounds already set); `fresh`: the model windows hold the model and its
+    /// derivatives at `p`'s position (from [`Self::linear_init`]).
     #[inline(always)]
-    fn lm(&self, w: &JointWindows, mut p: [f64; N_PARAMS], s: &mut MleScratch) -> (MleFit, Eval) {
-        let mut cur = self.evaluate(w, &p, true, s);
+    fn lm(
+        &self,
+        w: &JointWindows,
+        mut p: [f64; N_PARAMS],
+        fresh: bool,
+        s: &mut MleScratch,
+    ) -> (MleFit, Eval) {
+        let mut cur = self.evaluate(w, &p, true, fresh, s);
         s.psf_at_fit = true;
         let mut lambda = self.opts.lambda_init;
         let mut status = FitStatus::MaxIterations;
         let mut it = 0u32;
+        // Whether `cur` changed since its Newton decrement was tested.
+        let mut new_point = true;
         while it < self.opts.max_iterations {
+            if new_point {
+                new_point = false;
+                // Newton decrement gᵀH⁻¹g/2: the decrease of −ln L that the quadratic model predicts for
+                // a full Newton step, and the squared Fisher-metric distance to its optimum over 2. Below
+                // the tolerance, a further step would move every parameter by less than √(2·tol) of its
+                // CRLB (0.045 σ at 1e-3): stop without evaluating it.
+                if let Some(ch) = cur.h.cholesky() {
+                    let nd = cur.g.dot(&ch.solve(&cur.g));
+                    if nd.is_finite() && 0.5 * nd < self.opts.tolerance {
+                        status = FitStatus::Converged;
+                        break;
+                    }
+                }
+            }
             it += 1;
             let mut a = cur.h;
             for k in 0..N_PARAMS {
@@ -934,13 +969,14 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 status = FitStatus::InvalidInput;
                 break;
             }
-            let next = self.evaluate(w, &q, true, s);
+            let next = self.evaluate(w, &q, true, false, s);
             let accept = next.nll.is_finite() && next.nll <= cur.nll;
             s.psf_at_fit = accept;
             if accept {
                 let dec = cur.nll - next.nll;
                 p = q;
                 cur = next;
+                new_point = true;
                 lambda = (lambda * 0.1).max(1e-9);
                 if dec < self.opts.tolerance {
                     status = FitStatus::Converged;
@@ -1012,9 +1048,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let z0 = start.2.clamp(zlo, zhi);
         self.select_mask(w, start.0, start.1, z0, s);
         self.prepare(w, s);
-        let nb = self.linear_init(w, start.0, start.1, z0, s);
+        let nb = self.linear_init::<true>(w, start.0, start.1, z0, s);
         let p0 = [start.0, start.1, z0, nb[0], nb[1], nb[2]];
-        let (mut best, mut best_ev) = self.lm(w, p0, s);
+        let (mut best, mut best_ev) = self.lm(w, p0, true, s);
         let masked = self.masks.is_some();
         let at_edge = |f: &MleFit| {
             let m = 0.25 * self.model.psf[0].dz_nm();
@@ -1037,9 +1073,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let z = zlo + (zhi - zlo) * i as f64 / (k - 1) as f64;
                 let (q1, _) = self.geometry.centres(start.0, start.1, z)[0];
                 let (x, y) = (start.0 + p1.0 - q1.0, start.1 + p1.1 - q1.1);
-                let nb = self.linear_init(w, x, y, z, s);
+                let nb = self.linear_init::<false>(w, x, y, z, s);
                 let p = [x, y, z, nb[0], nb[1], nb[2]];
-                let e = self.evaluate(w, &p, false, s).nll;
+                let e = self.evaluate(w, &p, false, false, s).nll;
                 if e.is_finite() && top.is_none_or(|t| e < t.0) {
                     top = Some((e, p));
                 }
@@ -1047,20 +1083,20 @@ impl<G: ChannelGeometry> JointFitter<G> {
             if let Some((_, p)) = top {
                 // Likelihoods of both candidates on the same pixels: the whole windows when masked.
                 let (e_first, f, e) = if masked {
-                    let e_first = self.evaluate(w, &best.params, false, s).nll;
+                    let e_first = self.evaluate(w, &best.params, false, false, s).nll;
                     self.select_mask(w, p[0], p[1], p[2], s);
                     self.prepare(w, s);
-                    let (f, e) = self.lm(w, p, s);
+                    let (f, e) = self.lm(w, p, false, s);
                     for c in 0..2 {
                         full_runs(w.side, w.side, &mut s.runs[c]);
                     }
                     self.prepare(w, s);
-                    let mut e_all = self.evaluate(w, &f.params, false, s);
+                    let mut e_all = self.evaluate(w, &f.params, false, false, s);
                     e_all.g = e.g;
                     e_all.h = e.h;
                     (e_first, f, e_all)
                 } else {
-                    let (f, e) = self.lm(w, p, s);
+                    let (f, e) = self.lm(w, p, false, s);
                     (best_ev.nll, f, e)
                 };
                 let better = match (f.status, best.status) {
