@@ -300,6 +300,9 @@ pub struct MleScratch {
     /// Per fit: effective counts `d' = max(d + v, 0)` and the model's fixed term `v + known` per channel.
     dd: [Vec<f64>; 2],
     add: [Vec<f64>; 2],
+    /// The same in `f32`, for the gradient and Fisher sums ([`fisher_sums`]).
+    dd32: [Vec<f32>; 2],
+    add32: [Vec<f32>; 2],
     /// Logarithms of the final statistics ([`JointFitter::finish`]).
     logs: Vec<f64>,
     /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
@@ -413,9 +416,11 @@ impl MaskTemplates {
                 // Pixel (r, q) of this window sits at sample (r, q).
                 psf.eval_window(ox, oy, z, 0, 0, nx, ny, &mut win, &mut sc);
                 for &beta in &MASK_BETAS {
-                    let w = |i: usize| 1.0 / (win.v[i] + beta);
-                    let norm = |d: &[f64]| {
-                        let t: f64 = (0..d.len()).map(|i| d[i] * d[i] * w(i)).sum();
+                    let w = |i: usize| 1.0 / (f64::from(win.v[i]) + beta);
+                    let norm = |d: &[f32]| {
+                        let t: f64 = (0..d.len())
+                            .map(|i| f64::from(d[i]) * f64::from(d[i]) * w(i))
+                            .sum();
                         if t > 0.0 {
                             1.0 / t
                         } else {
@@ -425,9 +430,8 @@ impl MaskTemplates {
                     let (nx_, ny_, nz_) = (norm(&win.dx), norm(&win.dy), norm(&win.dz));
                     score.clear();
                     score.extend((0..nx * ny).map(|i| {
-                        let g = nx_ * win.dx[i] * win.dx[i]
-                            + ny_ * win.dy[i] * win.dy[i]
-                            + nz_ * win.dz[i] * win.dz[i];
+                        let sq = |d: &[f32]| f64::from(d[i]) * f64::from(d[i]);
+                        let g = nx_ * sq(&win.dx) + ny_ * sq(&win.dy) + nz_ * sq(&win.dz);
                         (g * w(i), i as u32)
                     }));
                     let kk = k.min(score.len());
@@ -584,7 +588,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             );
             let nf = p[3] * self.frac(c);
             out[c].clear();
-            out[c].extend(s.psf[c].v.iter().map(|&v| nf * v + p[4 + c]));
+            out[c].extend(s.psf[c].v.iter().map(|&v| nf * f64::from(v) + p[4 + c]));
         }
     }
 
@@ -643,7 +647,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let (ac, at) = add.as_chunks::<4>();
             for ((v, d), a) in vc.iter().zip(dc).zip(ac) {
                 for l in 0..4 {
-                    let u = fc * v[l];
+                    let u = fc * f64::from(v[l]);
                     let d = d[l] - a[l] + var;
                     suu[l] += u * u;
                     su[l] += u;
@@ -652,7 +656,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
             }
             for ((v, d), a) in vt.iter().zip(dt).zip(at) {
-                let u = fc * v;
+                let u = fc * f64::from(*v);
                 let d = d - a + var;
                 suu[0] += u * u;
                 su[0] += u;
@@ -724,6 +728,10 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
             }
             s.npx[c] = dd.len();
+            s.dd32[c].clear();
+            s.dd32[c].extend(dd.iter().map(|&v| v as f32));
+            s.add32[c].clear();
+            s.add32[c].extend(add.iter().map(|&v| v as f32));
         }
     }
 
@@ -841,7 +849,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 self.eval_fit_pixels::<true>(c, w, centre, p[2], s);
             }
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
-            let (nll, gr, sr) = fisher_sums(&s.psf[c], dd, add, nf, b, n);
+            let (nll, gr, sr) =
+                fisher_sums(&s.psf[c], [dd, add], [&s.dd32[c], &s.add32[c]], nf, b, n);
             ev.nll += nll;
             let t = [
                 [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
@@ -1179,7 +1188,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let (ed, vd) = rest.split_at_mut(n);
             let v = &s.psf[c].v[..n];
             for k in 0..n {
-                let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
                 let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
                 let d = dd[k] * inv_f2;
                 lmu[k] = fastmath::ln(mu);
@@ -1189,7 +1198,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             }
             table.fill(v, lmu, nf, b, add, inv_f2, ed, vd);
             for k in 0..n {
-                let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
                 let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
                 let d = dd[k] * inv_f2;
                 let dl = d * lmu[k];
@@ -1494,7 +1503,11 @@ impl JointFitter<ProfileGeometry> {
                 &mut s.spline,
             );
             let nf = p[3] * self.frac(c);
-            out.v[c].extend(s.psf[c].v[..bw * bh].iter().map(|&v| (nf * v) as f32));
+            out.v[c].extend(
+                s.psf[c].v[..bw * bh]
+                    .iter()
+                    .map(|&v| (nf * f64::from(v)) as f32),
+            );
             out.rect[c] = (c0, r0, bw, bh);
         }
     }
@@ -1599,20 +1612,6 @@ impl JointFitter<ProfileGeometry> {
 /// lane arrays stayed scalar, measured).
 type F4 = [f64; 4];
 
-/// Lane-wise `a·b`.
-#[inline(always)]
-fn mul4(a: F4, b: F4) -> F4 {
-    [a[0] * b[0], a[1] * b[1], a[2] * b[2], a[3] * b[3]]
-}
-
-/// Lane-wise `acc += a·b`.
-#[inline(always)]
-fn mac4(acc: &mut F4, a: F4, b: F4) {
-    for l in 0..4 {
-        acc[l] += a[l] * b[l];
-    }
-}
-
 /// Lane-wise `acc += a`.
 #[inline(always)]
 fn add4(acc: &mut F4, a: F4) {
@@ -1645,102 +1644,305 @@ fn mu_nll4(v: F4, d: F4, a: F4, nf: f64, b: f64) -> (F4, F4) {
 
 /// `Σ μ − d' ln μ` of one channel, `μ = max(nf·v + b + add, 1e-9)`.
 #[inline(always)]
-fn nll_sum(v: &[f64], dd: &[f64], add: &[f64], nf: f64, b: f64) -> f64 {
+fn nll_sum(v: &[f32], dd: &[f64], add: &[f64], nf: f64, b: f64) -> f64 {
     let mut acc = [0.0f64; 4];
     let (vc, vt) = v.as_chunks::<4>();
     let (dc, dt) = dd.as_chunks::<4>();
     let (ac, at) = add.as_chunks::<4>();
     for ((v, d), a) in vc.iter().zip(dc).zip(ac) {
-        add4(&mut acc, mu_nll4(*v, *d, *a, nf, b).1);
+        add4(&mut acc, mu_nll4(v.map(f64::from), *d, *a, nf, b).1);
     }
     for ((v, d), a) in vt.iter().zip(dt).zip(at) {
-        let mu = (nf * v + b + a).max(1e-9);
+        let mu = (nf * f64::from(*v) + b + a).max(1e-9);
         acc[0] += mu - d * fastmath::ln(mu);
     }
     hsum4(acc)
 }
 
+/// Eight lanes of `f32` (one AVX2 register): the gradient and Fisher sums of [`fisher_sums`].
+type F8 = [f32; 8];
+
+/// Lane-wise `a·b`.
+#[inline(always)]
+fn mul8(a: F8, b: F8) -> F8 {
+    let mut o = [0.0; 8];
+    for l in 0..8 {
+        o[l] = a[l] * b[l];
+    }
+    o
+}
+
+/// Lane-wise `acc += a·b`.
+#[inline(always)]
+fn mac8(acc: &mut F8, a: F8, b: F8) {
+    for l in 0..8 {
+        acc[l] += a[l] * b[l];
+    }
+}
+
+/// Lane-wise `acc += a`.
+#[inline(always)]
+fn add8(acc: &mut F8, a: F8) {
+    for l in 0..8 {
+        acc[l] += a[l];
+    }
+}
+
+/// Sum of the lanes in `f64` (fixed order).
+#[inline(always)]
+fn hsum8(x: F8) -> f64 {
+    let x = x.map(f64::from);
+    ((x[0] + x[4]) + (x[2] + x[6])) + ((x[1] + x[5]) + (x[3] + x[7]))
+}
+
 /// One channel's `Σ μ − d' ln μ`, `G = Σ (1 − d'/μ) r` and the upper triangle (row by row) of
 /// `S = Σ r rᵀ/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)` over the first `n` pixels (see
-/// [`JointFitter::evaluate`]): 4-pixel chunks of [`F4`] operations, then the tail (< 4 pixels) in lane 0.
+/// [`JointFitter::evaluate`]), in 8-pixel chunks, then the tail (< 8 pixels) in `f64`; the AVX2 kernel
+/// ([`fisher_chunks_avx2`]) when the CPU has it, with bit-identical results.
+///
+/// The objective is summed in `f64` (the fit compares values that differ by 1e-3 on totals of 1e4–1e5);
+/// `G` and `S` in `f32` lanes (8 per AVX2 instruction): each lane sums ≈ n/8 terms, so the relative
+/// rounding of `S` is ≈ 1e-6 and that of `G` ≈ 1e-7·√n of its noise scale `√S`, below 1e-4 σ for the
+/// step and the CRLB.
 #[inline(always)]
 fn fisher_sums(
     ps: &PsfWindow,
-    dd: &[f64],
-    add: &[f64],
+    dd: [&[f64]; 2],
+    dd32: [&[f32]; 2],
     nf: f64,
     b: f64,
     n: usize,
 ) -> (f64, [f64; 5], [f64; 15]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::fit::simd_active() {
+        #[allow(unsafe_code)]
+        // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
+        let lanes = unsafe { fisher_chunks_avx2(ps, dd, dd32, nf, b, n) };
+        return fisher_tail(ps, dd, nf, b, n, lanes);
+    }
+    let lanes = fisher_chunks(ps, dd, dd32, nf, b, n);
+    fisher_tail(ps, dd, nf, b, n, lanes)
+}
+
+/// Lane accumulators of [`fisher_sums`] over its whole 8-pixel chunks: `Σ μ − d' ln μ` (4 × f64), `G`
+/// (5 × 8 f32) and `S` (15 × 8 f32).
+type FisherLanes = ([f64; 4], [F8; 5], [F8; 15]);
+
+/// The chunks of [`fisher_sums`], portable (the lane arrays vectorise partly).
+#[inline(always)]
+fn fisher_chunks(
+    ps: &PsfWindow,
+    [dd, add]: [&[f64]; 2],
+    [dd32, add32]: [&[f32]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> FisherLanes {
     let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
     let (dd, add) = (&dd[..n], &add[..n]);
+    let (dd32, add32) = (&dd32[..n], &add32[..n]);
     let mut nll = [0.0f64; 4];
-    let mut g = [[0.0f64; 4]; 5];
-    let mut h = [[0.0f64; 4]; 15];
-    let (vc, vt) = v.as_chunks::<4>();
+    let mut g = [[0.0f32; 8]; 5];
+    let mut h = [[0.0f32; 8]; 15];
+    let (vc, _) = v.as_chunks::<8>();
     let m = vc.len();
     let (xc, yc, zc) = (
-        &vx.as_chunks::<4>().0[..m],
-        &vy.as_chunks::<4>().0[..m],
-        &vz.as_chunks::<4>().0[..m],
+        &vx.as_chunks::<8>().0[..m],
+        &vy.as_chunks::<8>().0[..m],
+        &vz.as_chunks::<8>().0[..m],
     );
-    let (dc, ac) = (&dd.as_chunks::<4>().0[..m], &add.as_chunks::<4>().0[..m]);
+    let (dc, ac) = (
+        &dd.as_chunks::<4>().0[..2 * m],
+        &add.as_chunks::<4>().0[..2 * m],
+    );
+    let (dc32, ac32) = (
+        &dd32.as_chunks::<8>().0[..m],
+        &add32.as_chunks::<8>().0[..m],
+    );
+    let (nf32, b32) = (nf as f32, b as f32);
     for j in 0..m {
-        let (v, x, y, z, d) = (vc[j], xc[j], yc[j], zc[j], dc[j]);
-        let (mu, q) = mu_nll4(v, d, ac[j], nf, b);
-        add4(&mut nll, q);
-        let mut w = [0.0; 4];
-        let mut gi = [0.0; 4];
-        for l in 0..4 {
-            w[l] = 1.0 / mu[l];
-            gi[l] = 1.0 - d[l] * w[l];
+        let (v, x, y, z) = (vc[j], xc[j], yc[j], zc[j]);
+        for half in 0..2 {
+            let o = 4 * half;
+            let v4 = [v[o], v[o + 1], v[o + 2], v[o + 3]].map(f64::from);
+            add4(
+                &mut nll,
+                mu_nll4(v4, dc[2 * j + half], ac[2 * j + half], nf, b).1,
+            );
         }
-        mac4(&mut g[0], gi, x);
-        mac4(&mut g[1], gi, y);
-        mac4(&mut g[2], gi, z);
-        mac4(&mut g[3], gi, v);
-        add4(&mut g[4], gi);
-        let (wx, wy, wz, wv) = (mul4(w, x), mul4(w, y), mul4(w, z), mul4(w, v));
-        mac4(&mut h[0], wx, x);
-        mac4(&mut h[1], wx, y);
-        mac4(&mut h[2], wx, z);
-        mac4(&mut h[3], wx, v);
-        add4(&mut h[4], wx);
-        mac4(&mut h[5], wy, y);
-        mac4(&mut h[6], wy, z);
-        mac4(&mut h[7], wy, v);
-        add4(&mut h[8], wy);
-        mac4(&mut h[9], wz, z);
-        mac4(&mut h[10], wz, v);
-        add4(&mut h[11], wz);
-        mac4(&mut h[12], wv, v);
-        add4(&mut h[13], wv);
-        add4(&mut h[14], w);
+        // μ again in f32 for the weights (their rounding is far below that of the sums).
+        let (d32, a32) = (dc32[j], ac32[j]);
+        let mut w = [0.0f32; 8];
+        let mut gi = [0.0f32; 8];
+        for l in 0..8 {
+            w[l] = 1.0 / (nf32 * v[l] + b32 + a32[l]).max(1e-9);
+            gi[l] = 1.0 - d32[l] * w[l];
+        }
+        mac8(&mut g[0], gi, x);
+        mac8(&mut g[1], gi, y);
+        mac8(&mut g[2], gi, z);
+        mac8(&mut g[3], gi, v);
+        add8(&mut g[4], gi);
+        let (wx, wy, wz, wv) = (mul8(w, x), mul8(w, y), mul8(w, z), mul8(w, v));
+        mac8(&mut h[0], wx, x);
+        mac8(&mut h[1], wx, y);
+        mac8(&mut h[2], wx, z);
+        mac8(&mut h[3], wx, v);
+        add8(&mut h[4], wx);
+        mac8(&mut h[5], wy, y);
+        mac8(&mut h[6], wy, z);
+        mac8(&mut h[7], wy, v);
+        add8(&mut h[8], wy);
+        mac8(&mut h[9], wz, z);
+        mac8(&mut h[10], wz, v);
+        add8(&mut h[11], wz);
+        mac8(&mut h[12], wv, v);
+        add8(&mut h[13], wv);
+        add8(&mut h[14], w);
     }
-    for k in 4 * m..4 * m + vt.len() {
-        let mu = (nf * v[k] + b + add[k]).max(1e-9);
+    (nll, g, h)
+}
+
+/// [`fisher_chunks`] with AVX2 intrinsics, written by hand because the compiler's vectorisation of the
+/// portable lane arrays (mixed `f64`/`f32`, the inlined `ln`) came out as 2-lane and scalar code with
+/// shuffles (≈ 20 cycles per pixel, a third of a fit). The same operations in the same order on the same
+/// lanes, without fused multiply–adds: the lanes equal the portable ones bit for bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn fisher_chunks_avx2(
+    ps: &PsfWindow,
+    [dd, add]: [&[f64]; 2],
+    [dd32, add32]: [&[f32]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> FisherLanes {
+    use std::arch::x86_64::*;
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    let (dd, add) = (&dd[..n], &add[..n]);
+    let (dd32, add32) = (&dd32[..n], &add32[..n]);
+    let m = n / 8;
+    let mut nll = _mm256_setzero_pd();
+    let mut g = [_mm256_setzero_ps(); 5];
+    let mut h = [_mm256_setzero_ps(); 15];
+    let (nf4, b4, eps4) = (_mm256_set1_pd(nf), _mm256_set1_pd(b), _mm256_set1_pd(1e-9));
+    let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
+    let (eps8, one8) = (_mm256_set1_ps(1e-9), _mm256_set1_ps(1.0));
+    let mac =
+        |acc: &mut __m256, a: __m256, b: __m256| *acc = _mm256_add_ps(*acc, _mm256_mul_ps(a, b));
+    for j in 0..m {
+        let o = 8 * j;
+        // SAFETY: o + 8 ≤ 8·m ≤ n, and every slice has length n (sliced above).
+        let (v8, x8, y8, z8, d8, a8, dlo, dhi, alo, ahi) = unsafe {
+            (
+                _mm256_loadu_ps(v.as_ptr().add(o)),
+                _mm256_loadu_ps(vx.as_ptr().add(o)),
+                _mm256_loadu_ps(vy.as_ptr().add(o)),
+                _mm256_loadu_ps(vz.as_ptr().add(o)),
+                _mm256_loadu_ps(dd32.as_ptr().add(o)),
+                _mm256_loadu_ps(add32.as_ptr().add(o)),
+                _mm256_loadu_pd(dd.as_ptr().add(o)),
+                _mm256_loadu_pd(dd.as_ptr().add(o + 4)),
+                _mm256_loadu_pd(add.as_ptr().add(o)),
+                _mm256_loadu_pd(add.as_ptr().add(o + 4)),
+            )
+        };
+        let halves = [
+            (_mm256_castps256_ps128(v8), dlo, alo),
+            (_mm256_extractf128_ps::<1>(v8), dhi, ahi),
+        ];
+        for (vh, d4, a4) in halves {
+            let v4 = _mm256_cvtps_pd(vh);
+            let mu = _mm256_max_pd(
+                _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(nf4, v4), b4), a4),
+                eps4,
+            );
+            let q = _mm256_sub_pd(mu, _mm256_mul_pd(d4, fastmath::ln_avx2(mu)));
+            nll = _mm256_add_pd(nll, q);
+        }
+        let mu8 = _mm256_max_ps(
+            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
+            eps8,
+        );
+        let w = _mm256_div_ps(one8, mu8);
+        let gi = _mm256_sub_ps(one8, _mm256_mul_ps(d8, w));
+        mac(&mut g[0], gi, x8);
+        mac(&mut g[1], gi, y8);
+        mac(&mut g[2], gi, z8);
+        mac(&mut g[3], gi, v8);
+        g[4] = _mm256_add_ps(g[4], gi);
+        let (wx, wy, wz, wv) = (
+            _mm256_mul_ps(w, x8),
+            _mm256_mul_ps(w, y8),
+            _mm256_mul_ps(w, z8),
+            _mm256_mul_ps(w, v8),
+        );
+        mac(&mut h[0], wx, x8);
+        mac(&mut h[1], wx, y8);
+        mac(&mut h[2], wx, z8);
+        mac(&mut h[3], wx, v8);
+        h[4] = _mm256_add_ps(h[4], wx);
+        mac(&mut h[5], wy, y8);
+        mac(&mut h[6], wy, z8);
+        mac(&mut h[7], wy, v8);
+        h[8] = _mm256_add_ps(h[8], wy);
+        mac(&mut h[9], wz, z8);
+        mac(&mut h[10], wz, v8);
+        h[11] = _mm256_add_ps(h[11], wz);
+        mac(&mut h[12], wv, v8);
+        h[13] = _mm256_add_ps(h[13], wv);
+        h[14] = _mm256_add_ps(h[14], w);
+    }
+    let mut out: FisherLanes = ([0.0; 4], [[0.0; 8]; 5], [[0.0; 8]; 15]);
+    // SAFETY: each destination is an array of exactly the stored lanes (4 f64, 8 f32).
+    unsafe {
+        _mm256_storeu_pd(out.0.as_mut_ptr(), nll);
+        for (o, x) in out.1.iter_mut().zip(&g) {
+            _mm256_storeu_ps(o.as_mut_ptr(), *x);
+        }
+        for (o, x) in out.2.iter_mut().zip(&h) {
+            _mm256_storeu_ps(o.as_mut_ptr(), *x);
+        }
+    }
+    out
+}
+
+/// The end of [`fisher_sums`]: the lane sums, plus the last `n mod 8` pixels in `f64`.
+#[inline(always)]
+fn fisher_tail(
+    ps: &PsfWindow,
+    [dd, add]: [&[f64]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+    (mut nll, g, h): FisherLanes,
+) -> (f64, [f64; 5], [f64; 15]) {
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    let mut sr = [0.0f64; 15];
+    for (o, x) in sr.iter_mut().zip(&h) {
+        *o = hsum8(*x);
+    }
+    let mut gr = [0.0f64; 5];
+    for (o, x) in gr.iter_mut().zip(&g) {
+        *o = hsum8(*x);
+    }
+    for k in n - n % 8..n {
+        let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9);
         let d = dd[k];
         nll[0] += mu - d * fastmath::ln(mu);
         let w = 1.0 / mu;
         let gi = 1.0 - d * w;
-        let r = [vx[k], vy[k], vz[k], v[k], 1.0];
+        let r = [vx[k], vy[k], vz[k], v[k], 1.0].map(f64::from);
         let mut q = 0;
         for i in 0..5 {
-            g[i][0] += gi * r[i];
+            gr[i] += gi * r[i];
             let wi = w * r[i];
             for j in i..5 {
-                h[q][0] += wi * r[j];
+                sr[q] += wi * r[j];
                 q += 1;
             }
         }
-    }
-    let mut sr = [0.0f64; 15];
-    for (o, x) in sr.iter_mut().zip(&h) {
-        *o = hsum4(*x);
-    }
-    let mut gr = [0.0f64; 5];
-    for (o, x) in gr.iter_mut().zip(&g) {
-        *o = hsum4(*x);
     }
     (hsum4(nll), gr, sr)
 }
@@ -1817,7 +2019,7 @@ impl DevianceTable {
     #[inline(always)]
     fn fill(
         &self,
-        v: &[f64],
+        v: &[f32],
         lmu: &[f64],
         nf: f64,
         b: f64,
@@ -1832,7 +2034,7 @@ impl DevianceTable {
         let (te, tv) = (&self.e[..=last], &self.v[..=last]);
         let mut below = false;
         for k in 0..n {
-            let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+            let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
             let x = (lmu[k] - self.log_mu0) / self.step;
             below |= x <= 0.0;
             let xc = x.clamp(0.0, last as f64);
@@ -1849,7 +2051,7 @@ impl DevianceTable {
         if below {
             for k in 0..n {
                 if (lmu[k] - self.log_mu0) / self.step <= 0.0 {
-                    let mu = (nf * v[k] + b + add[k]).max(1e-9) * inv_f2;
+                    let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
                     (e[k], var[k]) = Self::exact(mu);
                 }
             }
@@ -1901,7 +2103,7 @@ mod tests {
     fn vectorised_sums_match_plain_loops() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        for n in [1usize, 3, 4, 37, 361] {
+        for n in [1usize, 3, 4, 8, 37, 361, 1603] {
             let mut ps = PsfWindow::default();
             ps.resize(n);
             for i in 0..n {
@@ -1913,16 +2115,38 @@ mod tests {
             let dd: Vec<f64> = (0..n).map(|_| f64::from(rng.gen_range(0u8..30))).collect();
             let add: Vec<f64> = (0..n).map(|_| rng.gen_range(0.0..2.0)).collect();
             let (nf, b) = (2000.0, 3.5);
-            let (nll, g, h) = fisher_sums(&ps, &dd, &add, nf, b, n);
+            let (dd32, add32): (Vec<f32>, Vec<f32>) = (
+                dd.iter().map(|&v| v as f32).collect(),
+                add.iter().map(|&v| v as f32).collect(),
+            );
+            let (nll, g, h) = fisher_sums(&ps, [&dd, &add], [&dd32, &add32], nf, b, n);
+            // The dispatching call (AVX2 kernel on this CPU when it has it) equals the portable chunks
+            // bit for bit.
+            let lanes = fisher_chunks(&ps, [&dd, &add], [&dd32, &add32], nf, b, n);
+            let (pn, pg, ph) = fisher_tail(&ps, [&dd, &add], nf, b, n, lanes);
+            assert_eq!(nll.to_bits(), pn.to_bits(), "n {n}: nll");
+            assert!(
+                g.iter().zip(&pg).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "n {n}: G"
+            );
+            assert!(
+                h.iter().zip(&ph).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "n {n}: S"
+            );
+            // Against plain f64 loops; G and S are summed in f32 lanes (≈ n/8 terms each): within 1e-5 of
+            // the sum of the terms' magnitudes (a wrong term or pairing misses by orders of magnitude).
             let (mut rn, mut rg, mut rh) = (0.0, [0.0; 5], [[0.0; 5]; 5]);
+            let (mut ag, mut ah) = ([0.0f64; 5], [[0.0f64; 5]; 5]);
             for i in 0..n {
-                let mu = (nf * ps.v[i] + b + add[i]).max(1e-9);
+                let mu = (nf * f64::from(ps.v[i]) + b + add[i]).max(1e-9);
                 rn += mu - dd[i] * mu.ln();
-                let r = [ps.dx[i], ps.dy[i], ps.dz[i], ps.v[i], 1.0];
+                let r = [ps.dx[i], ps.dy[i], ps.dz[i], ps.v[i], 1.0].map(f64::from);
                 for a in 0..5 {
                     rg[a] += (1.0 - dd[i] / mu) * r[a];
+                    ag[a] += ((1.0 - dd[i] / mu) * r[a]).abs();
                     for c in 0..5 {
                         rh[a][c] += r[a] * r[c] / mu;
+                        ah[a][c] += (r[a] * r[c] / mu).abs();
                     }
                 }
             }
@@ -1932,16 +2156,15 @@ mod tests {
             );
             let mut k = 0;
             for a in 0..5 {
-                let tol = 1e-9 * rg.iter().map(|v: &f64| v.abs()).fold(1e-12, f64::max);
                 assert!(
-                    (g[a] - rg[a]).abs() < tol,
+                    (g[a] - rg[a]).abs() <= 1e-5 * ag[a],
                     "n {n} g{a}: {} vs {}",
                     g[a],
                     rg[a]
                 );
                 for c in a..5 {
                     assert!(
-                        (h[k] - rh[a][c]).abs() < 1e-9 * rh[a][c].abs().max(1e-300),
+                        (h[k] - rh[a][c]).abs() <= 1e-5 * ah[a][c],
                         "n {n} S{a}{c}: {} vs {}",
                         h[k],
                         rh[a][c]
@@ -1951,15 +2174,18 @@ mod tests {
             }
             // Deviance table: μ from 1e-9 (below the table) to 1e5 (above it).
             let t = deviance_table();
-            let v: Vec<f64> = (0..n)
-                .map(|i| 10f64.powf(-9.0 + 14.0 * i as f64 / n as f64))
+            let v: Vec<f32> = (0..n)
+                .map(|i| 10f32.powf(-9.0 + 14.0 * i as f32 / n as f32))
                 .collect();
             let zeros = vec![0.0; n];
-            let lmu: Vec<f64> = v.iter().map(|&m| fastmath::ln(m.max(1e-9))).collect();
+            let lmu: Vec<f64> = v
+                .iter()
+                .map(|&m| fastmath::ln(f64::from(m).max(1e-9)))
+                .collect();
             let (mut e, mut var) = (vec![0.0; n], vec![0.0; n]);
             t.fill(&v, &lmu, 1.0, 0.0, &zeros, 1.0, &mut e, &mut var);
             for i in 0..n {
-                let (re, rv) = t.at_ln(v[i].max(1e-9), lmu[i]);
+                let (re, rv) = t.at_ln(f64::from(v[i]).max(1e-9), lmu[i]);
                 assert!(
                     (e[i] - re).abs() <= 1e-12 * re.abs().max(1e-12),
                     "E at {}",

@@ -287,17 +287,18 @@ pub struct SplineScratch {
     uz: Vec<f32>,
 }
 
-/// Values and derivatives of the PSF on a window (row-major, pixel `r·w + c`).
+/// Values and derivatives of the PSF on a window (row-major, pixel `r·w + c`), in `f32` (the precision
+/// of the stored coefficients and of the contractions).
 #[derive(Debug, Clone, Default)]
 pub struct PsfWindow {
     /// PSF value (fraction of the photons in the stack window landing in the pixel).
-    pub v: Vec<f64>,
+    pub v: Vec<f32>,
     /// ∂v/∂x of the emitter (per px).
-    pub dx: Vec<f64>,
+    pub dx: Vec<f32>,
     /// ∂v/∂y of the emitter (per px).
-    pub dy: Vec<f64>,
+    pub dy: Vec<f32>,
     /// ∂v/∂z of the emitter (per nm).
-    pub dz: Vec<f64>,
+    pub dz: Vec<f32>,
 }
 
 impl PsfWindow {
@@ -465,7 +466,7 @@ impl SplinePsf {
         let mut out = PsfWindow::default();
         // A 1×1 window whose pixel centre is at (0.5, 0.5) with the emitter at (0.5 − dx, 0.5 − dy).
         self.eval_window(0.5 - dx, 0.5 - dy, z, 0, 0, 1, 1, &mut out, &mut s);
-        out.v[0]
+        f64::from(out.v[0])
     }
 
     /// Evaluate the PSF and its derivatives on a `w × h` window whose pixel `(r, c)` has its centre at
@@ -706,7 +707,7 @@ impl SplinePsf {
             let ov = &mut out.v[o..o + ncol];
             for c in 0..ncol {
                 let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
-                ov[c] = f64::from(if v > 0.0 { v } else { 0.0 });
+                ov[c] = if v > 0.0 { v } else { 0.0 };
             }
             if !DERIVS {
                 continue;
@@ -718,18 +719,18 @@ impl SplinePsf {
             let (b0, b1, b2, b3) = rows(&s.udx);
             for c in 0..ncol {
                 let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
-                odx[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
+                odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
             }
             let ody = &mut out.dy[o..o + ncol];
             for c in 0..ncol {
                 let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
-                ody[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
+                ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
             }
             let odz = &mut out.dz[o..o + ncol];
             let (b0, b1, b2, b3) = rows(&s.uz);
             for c in 0..ncol {
                 let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
-                odz[c] = if ov[c] > 0.0 { f64::from(d) } else { 0.0 };
+                odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
             }
         }
     }
@@ -1128,7 +1129,7 @@ mod tests {
             let mut o = PsfWindow::default();
             let mut sc = SplineScratch::default();
             s.eval_window(x, y, z, 0, 0, 7, 7, &mut o, &mut sc);
-            o.v[i]
+            f64::from(o.v[i])
         };
         // The evaluation rounds to f32 (≈ 6e-8 of values ≤ 1): steps of 3e-3 px and 1 nm keep the
         // difference quotients' rounding error below 2e-5 and 6e-8 and their truncation error below 2e-6
@@ -1140,17 +1141,17 @@ mod tests {
             let fy = (val(x, y + h, zz, i) - val(x, y - h, zz, i)) / (2.0 * h);
             let fz = (val(x, y, zz + 1.0, i) - val(x, y, zz - 1.0, i)) / 2.0;
             assert!(
-                (fx - out.dx[i]).abs() < 5e-5,
+                (fx - f64::from(out.dx[i])).abs() < 5e-5,
                 "dx {i}: {fx} vs {}",
                 out.dx[i]
             );
             assert!(
-                (fy - out.dy[i]).abs() < 5e-5,
+                (fy - f64::from(out.dy[i])).abs() < 5e-5,
                 "dy {i}: {fy} vs {}",
                 out.dy[i]
             );
             assert!(
-                (fz - out.dz[i]).abs() < 3e-7,
+                (fz - f64::from(out.dz[i])).abs() < 3e-7,
                 "dz {i}: {fz} vs {}",
                 out.dz[i]
             );

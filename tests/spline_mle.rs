@@ -167,9 +167,9 @@ fn spline_matches_the_analytic_psf_between_samples() {
         for r in 5..26 {
             for q in 5..26 {
                 let i = r * STACK_W + q;
-                worst = worst.max((out.v[i] - truth[i] / norm).abs() / peak);
+                worst = worst.max((f64::from(out.v[i]) - truth[i] / norm).abs() / peak);
                 // Analytic ∂/∂z of the unnormalised PSF; the normalisation changes far less over 100 nm.
-                worst_dz = worst_dz.max((out.dz[i] - dz[i] / norm).abs() / dzmax);
+                worst_dz = worst_dz.max((f64::from(out.dz[i]) - dz[i] / norm).abs() / dzmax);
             }
         }
     }

@@ -8,9 +8,12 @@
 //! sums are written with explicit lanes). The feature test is cached by the standard library (one atomic
 //! load).
 //!
-//! The joint spline MLE ([`JointFitter::fit`]) has the same two instances. These are the only `unsafe` in
-//! the crate: calling a `#[target_feature]` function is unsafe because running
-//! AVX2 instructions on a CPU without them is undefined behaviour; the call is guarded by the runtime check.
+//! The joint spline MLE ([`JointFitter::fit`]) has the same two instances; its per-pixel gradient and
+//! Fisher sums have, in addition, a hand-written AVX2 kernel (`mle::fisher_chunks_avx2`, bit-identical to
+//! the portable lanes), because the compiler's vectorisation of them stayed 2-lane. These are the only
+//! `unsafe` in the crate: calling a `#[target_feature]` function is unsafe because running AVX2
+//! instructions on a CPU without them is undefined behaviour; each call is guarded by the runtime check
+//! (and the kernel's unaligned loads/stores stay inside slices of checked length).
 
 use super::{FitModel, FitResult, Fitter};
 use crate::mle::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch};
