@@ -754,19 +754,49 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let centres = self.geometry.centres(x, y, z);
         for c in 0..2 {
             let d = w.data[c];
-            let known = |i: usize| w.known[c].map_or(0.0, |k| f64::from(k[i]));
-            let (mut sum, mut ring, mut nring) = (0.0f64, 0.0f64, 0usize);
-            for r in 0..side {
+            // Row sums of the excess `d − known` (f32 lanes within a row, f64 across rows: a row holds
+            // < 200 counts of ≤ 1e5), the ring = the first and last rows and columns.
+            let row_excess = |r: usize| -> f32 {
                 let row = &d[r * side..(r + 1) * side];
-                for (q, &v) in row.iter().enumerate() {
-                    let e = f64::from(v) - known(r * side + q);
-                    sum += e;
-                    if r == 0 || r + 1 == side || q == 0 || q + 1 == side {
-                        ring += e;
-                        nring += 1;
+                let mut acc = [0.0f32; 8];
+                let (rc, rt) = row.as_chunks::<8>();
+                match w.known[c] {
+                    Some(k) => {
+                        let (kc, kt) = k[r * side..(r + 1) * side].as_chunks::<8>();
+                        for (x, y) in rc.iter().zip(kc) {
+                            for l in 0..8 {
+                                acc[l] += x[l] - y[l];
+                            }
+                        }
+                        for (x, y) in rt.iter().zip(kt) {
+                            acc[0] += x - y;
+                        }
+                    }
+                    None => {
+                        for x in rc {
+                            for l in 0..8 {
+                                acc[l] += x[l];
+                            }
+                        }
+                        for x in rt {
+                            acc[0] += x;
+                        }
                     }
                 }
+                acc.iter().sum()
+            };
+            let excess = |i: usize| f64::from(d[i]) - w.known[c].map_or(0.0, |k| f64::from(k[i]));
+            let (mut sum, mut ring) = (0.0f64, 0.0f64);
+            for r in 0..side {
+                let e = f64::from(row_excess(r));
+                sum += e;
+                if r == 0 || r + 1 == side {
+                    ring += e;
+                } else {
+                    ring += excess(r * side) + excess(r * side + side - 1);
+                }
             }
+            let nring = if side > 1 { 4 * side - 4 } else { 1 };
             let b = (ring / nring.max(1) as f64).max(0.0);
             let nc = (sum - b * (side * side) as f64).max(1.0);
             let ((px, py), _) = centres[c];
@@ -1178,36 +1208,54 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // Per-pixel terms first, in loops without reductions (they vectorise), then the sums.
+            // Per-pixel terms first, in loops without reductions (they vectorise), then lane sums.
             let lg = &mut s.logs;
             lg.clear();
-            lg.resize(5 * n, 0.0);
+            lg.resize(6 * n, 0.0);
             let (lmu, rest) = lg.split_at_mut(n);
             let (lmu0, rest) = rest.split_at_mut(n);
             let (ld, rest) = rest.split_at_mut(n);
-            let (ed, vd) = rest.split_at_mut(n);
+            let (ed, rest) = rest.split_at_mut(n);
+            let (vd, lf) = rest.split_at_mut(n);
             let v = &s.psf[c].v[..n];
+            // Without known neighbours or a variance map `add` is one value: so is the null model's ln μ₀.
+            let uniform = w.known[c].is_none() && w.var_map[c].is_none();
+            let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
+            let lmu0_uniform = fastmath::ln(mu0_of(0));
             for k in 0..n {
                 let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-                let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
                 let d = dd[k] * inv_f2;
                 lmu[k] = fastmath::ln(mu);
-                lmu0[k] = fastmath::ln(mu0);
                 // d' = 0 gives a meaningless finite value, multiplied by 0 below.
                 ld[k] = fastmath::ln(d.max(1e-300));
             }
+            if uniform {
+                lmu0.fill(lmu0_uniform);
+            } else {
+                for k in 0..n {
+                    lmu0[k] = fastmath::ln(mu0_of(k));
+                }
+            }
+            for k in 0..n {
+                lf[k] = ln_factorial(dd[k] * inv_f2);
+            }
             table.fill(v, lmu, nf, b, add, inv_f2, ed, vd);
+            e_dev += lane_sum(ed);
+            v_dev += lane_sum(vd);
+            // The three sums' terms, in place of the logarithms they use.
             for k in 0..n {
                 let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-                let mu0 = (b0 + add[k]).max(1e-9) * inv_f2;
+                let mu0 = mu0_of(k);
                 let d = dd[k] * inv_f2;
                 let dl = d * lmu[k];
-                ll += dl - mu - ln_factorial(d);
-                dll0 += d * lmu0[k] - mu0 - (dl - mu);
-                dev += 2.0 * (mu - d + d * (ld[k] - lmu[k]));
-                e_dev += ed[k];
-                v_dev += vd[k];
+                let t_ll = dl - mu - lf[k];
+                let t_l0 = d * lmu0[k] - mu0 - (dl - mu);
+                let t_dev = 2.0 * (mu - d + d * (ld[k] - lmu[k]));
+                (lf[k], lmu0[k], ld[k]) = (t_ll, t_l0, t_dev);
             }
+            ll += lane_sum(lf);
+            dll0 += lane_sum(lmu0);
+            dev += lane_sum(ld);
         }
         f.log_likelihood = ll;
         f.llr = -2.0 * dll0;
@@ -1947,6 +1995,20 @@ fn fisher_tail(
     (hsum4(nll), gr, sr)
 }
 
+/// `Σ x` in four lanes (vectorises; fixed order), the tail in lane 0.
+#[inline(always)]
+fn lane_sum(x: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (xc, xt) = x.as_chunks::<4>();
+    for q in xc {
+        add4(&mut acc, *q);
+    }
+    for &q in xt {
+        acc[0] += q;
+    }
+    hsum4(acc)
+}
+
 /// Whether a fit produced usable parameters.
 fn fit_ok(f: &MleFit) -> bool {
     matches!(f.status, FitStatus::Converged | FitStatus::MaxIterations)
@@ -1957,7 +2019,8 @@ fn fit_ok(f: &MleFit) -> bool {
 /// tabulated on a log grid of μ.
 struct DevianceTable {
     log_mu0: f64,
-    step: f64,
+    /// Reciprocal of the grid step in ln μ.
+    inv_step: f64,
     e: Vec<f64>,
     v: Vec<f64>,
 }
@@ -1995,7 +2058,7 @@ impl DevianceTable {
     /// [`Self::fill`]).
     #[cfg(test)]
     fn at_ln(&self, mu: f64, ln_mu: f64) -> (f64, f64) {
-        let x = (ln_mu.max(-27.631) - self.log_mu0) / self.step;
+        let x = (ln_mu.max(-27.631) - self.log_mu0) * self.inv_step;
         let last = self.e.len() - 1;
         if x >= last as f64 {
             // Asymptotics: E = 1 + 1/(6μ), Var = 2.
@@ -2035,7 +2098,7 @@ impl DevianceTable {
         let mut below = false;
         for k in 0..n {
             let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-            let x = (lmu[k] - self.log_mu0) / self.step;
+            let x = (lmu[k] - self.log_mu0) * self.inv_step;
             below |= x <= 0.0;
             let xc = x.clamp(0.0, last as f64);
             let i = (xc as usize).min(last - 1);
@@ -2050,7 +2113,7 @@ impl DevianceTable {
         }
         if below {
             for k in 0..n {
-                if (lmu[k] - self.log_mu0) / self.step <= 0.0 {
+                if (lmu[k] - self.log_mu0) * self.inv_step <= 0.0 {
                     let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
                     (e[k], var[k]) = Self::exact(mu);
                 }
@@ -2086,7 +2149,7 @@ fn deviance_table() -> &'static DevianceTable {
         }
         DevianceTable {
             log_mu0: lo,
-            step,
+            inv_step: 1.0 / step,
             e,
             v,
         }
