@@ -505,6 +505,7 @@ pub fn joint_statistic_into(
     let Some(n2s) = n2c.as_slice() else {
         return Ok(());
     };
+    let simd = crate::fit::simd_active();
     for r in border..h.saturating_sub(border) {
         for c in border..w.saturating_sub(border) {
             let a = n1[[r, c]];
@@ -513,7 +514,18 @@ pub fn joint_statistic_into(
             }
             let (mx, my) = map[r * w + c];
             let (mut top, mut kbest) = (f32::NEG_INFINITY, u16::MAX);
-            for (k, &(ox, oy)) in offsets.iter().enumerate() {
+            // Depths 0 … k0 − 1 by the AVX2 kernel (same samples bit for bit, same first-maximum rule),
+            // the rest (or all) below.
+            let mut k0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                #[allow(unsafe_code)]
+                // SAFETY: `simd` is `simd_active()`: the CPU has AVX2 and FMA.
+                let (t, kb, done) =
+                    unsafe { depth_scan_avx2(n2s, w2, h2, mx, my, offsets, min_channel) };
+                (top, kbest, k0) = (t, kb, done);
+            }
+            for (k, &(ox, oy)) in offsets.iter().enumerate().skip(k0) {
                 // Bilinear sample at pixel-index coordinates (centre of pixel (r, c) at (c + 0.5, r + 0.5)).
                 let (fx, fy) = (mx + ox - 0.5, my + oy - 0.5);
                 if !(fx >= 0.0 && fy >= 0.0) {
@@ -541,6 +553,120 @@ pub fn joint_statistic_into(
         }
     }
     Ok(())
+}
+
+/// The depth scan of [`joint_statistic_into`] for one channel-1 pixel whose channel-2 position is
+/// `(mx, my)`, over the first `8·⌊K/8⌋` depths, eight at a time with AVX2 gathers: returns the largest sample
+/// `≥ min_channel` (−∞ if none), its first depth index (`u16::MAX` if none) and the number of depths done.
+/// Written by hand because the scalar scan (a bilinear sample per depth, a branchy running maximum) does not
+/// vectorise and was ≈ 12 % of a spline-MLE run; the samples are the scalar code's operations in its
+/// order (no fused multiply–add), and lanes keep the first maximum, so the result equals the scalar scan's.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn depth_scan_avx2(
+    n2: &[f32],
+    w2: usize,
+    h2: usize,
+    mx: f32,
+    my: f32,
+    offsets: &[(f32, f32)],
+    min_channel: f32,
+) -> (f32, u16, usize) {
+    use std::arch::x86_64::*;
+    let m = offsets.len() / 8;
+    if m == 0 || n2.len() < w2 * h2 || w2 * h2 >= i32::MAX as usize {
+        return (f32::NEG_INFINITY, u16::MAX, 0);
+    }
+    let (mx8, my8, half) = (_mm256_set1_ps(mx), _mm256_set1_ps(my), _mm256_set1_ps(0.5));
+    let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+    // `c0 + 1 < w2` ⟺ `fx < w2 − 1` for fx ≥ 0 (exact in f32 below 2^24 px).
+    let (xmax, ymax) = (
+        _mm256_set1_ps(w2 as f32 - 1.0),
+        _mm256_set1_ps(h2 as f32 - 1.0),
+    );
+    let (minc, w2i) = (_mm256_set1_ps(min_channel), _mm256_set1_epi32(w2 as i32));
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mut best_v = _mm256_set1_ps(f32::NEG_INFINITY);
+    let mut best_k = _mm256_set1_epi32(-1);
+    let base = n2.as_ptr();
+    for j in 0..m {
+        // SAFETY: 8·j + 8 ≤ offsets.len(): 16 f32 of (x, y) pairs.
+        let (a, b) = unsafe {
+            let p = offsets.as_ptr().add(8 * j).cast::<f32>();
+            (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8)))
+        };
+        // De-interleave: lanes 0…7 = depths 8j … 8j + 7.
+        let ox = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+            _mm256_shuffle_ps::<0b10_00_10_00>(a, b),
+        )));
+        let oy = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+            _mm256_shuffle_ps::<0b11_01_11_01>(a, b),
+        )));
+        let fx = _mm256_sub_ps(_mm256_add_ps(mx8, ox), half);
+        let fy = _mm256_sub_ps(_mm256_add_ps(my8, oy), half);
+        let valid = _mm256_and_ps(
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(fx, zero),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(fy, zero),
+            ),
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_LT_OQ>(fx, xmax),
+                _mm256_cmp_ps::<_CMP_LT_OQ>(fy, ymax),
+            ),
+        );
+        if _mm256_movemask_ps(valid) == 0 {
+            continue;
+        }
+        // Invalid lanes get index 0 and are not gathered (masked).
+        let c0 = _mm256_and_si256(_mm256_cvttps_epi32(fx), _mm256_castps_si256(valid));
+        let r0 = _mm256_and_si256(_mm256_cvttps_epi32(fy), _mm256_castps_si256(valid));
+        let tx = _mm256_sub_ps(fx, _mm256_cvtepi32_ps(c0));
+        let ty = _mm256_sub_ps(fy, _mm256_cvtepi32_ps(r0));
+        let i = _mm256_add_epi32(_mm256_mullo_epi32(r0, w2i), c0);
+        // SAFETY: for valid lanes r0 + 1 < h2 and c0 + 1 < w2, so i, i + 1, i + w2, i + w2 + 1 < w2·h2 ≤
+        // n2.len(); other lanes are masked off (not read).
+        let (p00, p01, p10, p11) = unsafe {
+            let g = |idx: __m256i| _mm256_mask_i32gather_ps::<4>(zero, base, idx, valid);
+            let i1 = _mm256_add_epi32(i, _mm256_set1_epi32(1));
+            let iw = _mm256_add_epi32(i, w2i);
+            let iw1 = _mm256_add_epi32(iw, _mm256_set1_epi32(1));
+            (g(i), g(i1), g(iw), g(iw1))
+        };
+        let (ux, uy) = (_mm256_sub_ps(one, tx), _mm256_sub_ps(one, ty));
+        let top_row = _mm256_add_ps(_mm256_mul_ps(ux, p00), _mm256_mul_ps(tx, p01));
+        let bot_row = _mm256_add_ps(_mm256_mul_ps(ux, p10), _mm256_mul_ps(tx, p11));
+        let v = _mm256_add_ps(_mm256_mul_ps(uy, top_row), _mm256_mul_ps(ty, bot_row));
+        let take = _mm256_and_ps(
+            valid,
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(v, minc),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(v, best_v),
+            ),
+        );
+        best_v = _mm256_blendv_ps(best_v, v, take);
+        let k = _mm256_add_epi32(_mm256_set1_epi32(8 * j as i32), lane);
+        best_k = _mm256_blendv_epi8(best_k, k, _mm256_castps_si256(take));
+    }
+    let (mut vs, mut ks) = ([0.0f32; 8], [0i32; 8]);
+    // SAFETY: 8 lanes into arrays of 8.
+    unsafe {
+        _mm256_storeu_ps(vs.as_mut_ptr(), best_v);
+        _mm256_storeu_si256(ks.as_mut_ptr().cast(), best_k);
+    }
+    // The largest value, and among lanes holding it the smallest depth (each lane kept its first).
+    let (mut top, mut kb) = (f32::NEG_INFINITY, u16::MAX);
+    for l in 0..8 {
+        if ks[l] < 0 {
+            continue;
+        }
+        let k = ks[l] as u16;
+        if vs[l] > top || (vs[l] == top && k < kb) {
+            top = vs[l];
+            kb = k;
+        }
+    }
+    (top, kb, 8 * m)
 }
 
 /// Convenience wrapper: detects candidates in `img` with a fresh [`Detector`].
@@ -701,6 +827,62 @@ mod tests {
             &mut best
         )
         .is_err());
+    }
+
+    #[test]
+    fn joint_statistic_avx2_scan_equals_the_scalar_one() {
+        if !crate::fit::simd_available() {
+            eprintln!("CPU without AVX2/FMA: only the scalar scan exists");
+            return;
+        }
+        // Interpolated samples (fractional map and offsets, a slight rotation), depths running off every
+        // edge of channel 2, a depth count that is not a multiple of 8, NaN pixels, and ties (a flat
+        // plateau in channel 2).
+        let (h, w) = (48usize, 52usize);
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let n1 = white_noise(h, w, &mut rng).mapv(|v| v + 1.0);
+        let mut n2 = white_noise(h + 6, w + 9, &mut rng).mapv(|v| 2.0 * v);
+        n2[[7, 9]] = f32::NAN;
+        for r in 20..24 {
+            for c in 30..36 {
+                n2[[r, c]] = 4.0;
+            }
+        }
+        let map: Vec<(f32, f32)> = (0..h * w)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
+                (1.3 + 0.999 * x - 0.01 * y, -0.7 + 0.01 * x + 0.999 * y)
+            })
+            .collect();
+        let offsets: Vec<(f32, f32)> = (0..43)
+            .map(|k| (-9.0 + 0.53 * k as f32, 6.0 - 0.37 * k as f32))
+            .collect();
+        let run = |simd: bool| {
+            crate::fit::set_simd_enabled(simd);
+            let mut stat = Array2::<f32>::zeros((h, w));
+            let mut best = Vec::new();
+            joint_statistic_into(
+                n1.view(),
+                n2.view(),
+                &map,
+                &offsets,
+                1.5,
+                1,
+                &mut stat,
+                &mut best,
+            )
+            .expect("shapes match");
+            crate::fit::set_simd_enabled(true);
+            (stat, best)
+        };
+        let (sa, ba) = run(false);
+        let (sb, bb) = run(true);
+        assert_eq!(ba, bb, "best depths differ");
+        assert!(sa.iter().zip(&sb).all(|(a, b)| a.to_bits() == b.to_bits()));
+        // Not vacuous: many pixels have a depth, some of them past the first 8·⌊43/8⌋ = 40 depths.
+        let found = ba.iter().filter(|&&k| k != u16::MAX).count();
+        assert!(found > h * w / 4, "{found} pixels with a depth");
+        assert!(ba.iter().any(|&k| k != u16::MAX && k >= 40));
     }
 
     #[test]

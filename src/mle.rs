@@ -316,7 +316,7 @@ pub struct MleScratch {
     trusted: Vec<bool>,
     /// Neighbour-aware refits: the sum of the trusted fits' images over each whole channel region (e⁻,
     /// row-major), the fit being refitted taken out, and each fit's image where the model reaches.
-    canvas: [Vec<f64>; 2],
+    canvas: [Vec<f32>; 2],
     images: Vec<FitImage>,
     /// Rectangles of the canvas written in this frame (cleared at its end).
     touched: Vec<[(usize, usize, usize, usize); 2]>,
@@ -332,8 +332,9 @@ struct FitImage {
 }
 
 impl FitImage {
-    /// `canvas += sign · image` (canvas row length: the width of `chan[c]`).
-    fn add_to(&self, canvas: &mut [Vec<f64>; 2], chan: &[ndarray::Array2<f32>; 2], sign: f64) {
+    /// `canvas += sign · image` (canvas row length: the width of `chan[c]`). In `f32` like the images: the
+    /// residue a subtraction leaves (≈ 1e-7 of the sum) is far below a photon.
+    fn add_to(&self, canvas: &mut [Vec<f32>; 2], chan: &[ndarray::Array2<f32>; 2], sign: f32) {
         for c in 0..2 {
             let (c0, r0, bw, bh) = self.rect[c];
             let w = chan[c].dim().1;
@@ -343,7 +344,7 @@ impl FitImage {
                     .iter_mut()
                     .zip(&self.v[c][r * bw..(r + 1) * bw])
                 {
-                    *d += sign * f64::from(v);
+                    *d += sign * v;
                 }
             }
         }
@@ -1469,7 +1470,7 @@ impl JointFitter<ProfileGeometry> {
         &self,
         f: &MleFit,
         own: &FitImage,
-        canvas: &[Vec<f64>; 2],
+        canvas: &[Vec<f32>; 2],
         chan: &[ndarray::Array2<f32>; 2],
     ) -> bool {
         let side = self.opts.window_px;
@@ -1487,7 +1488,7 @@ impl JointFitter<ProfileGeometry> {
                 let row = &canvas[c][r * w + wc..r * w + wc + side];
                 let inside = r >= or && r < or + bh;
                 for (j, &k) in row.iter().enumerate() {
-                    let k = k.max(0.0);
+                    let k = f64::from(k.max(0.0));
                     if k == 0.0 {
                         continue;
                     }
@@ -1566,7 +1567,7 @@ impl JointFitter<ProfileGeometry> {
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        canvas: Option<&[Vec<f64>; 2]>,
+        canvas: Option<&[Vec<f32>; 2]>,
         s: &mut MleScratch,
     ) -> MleFit {
         let pix = self.geometry.pixel_nm;
@@ -1602,7 +1603,7 @@ impl JointFitter<ProfileGeometry> {
                 for r in 0..side {
                     let o = (r0 + r) * w + c0;
                     // The canvas minus the refitted emitter's own image can round below 0.
-                    known[c].extend(cv[c][o..o + side].iter().map(|&v| v.max(0.0) as f32));
+                    known[c].extend(cv[c][o..o + side].iter().map(|&v| v.max(0.0)));
                 }
                 have_known |= known[c].iter().any(|&v| v > 0.0);
             }
