@@ -755,8 +755,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let centres = self.geometry.centres(x, y, z);
         for c in 0..2 {
             let d = w.data[c];
-            // Row sums of the excess `d − known` (f32 lanes within a row, f64 across rows: a row holds
-            // < 200 counts of ≤ 1e5), the ring = the first and last rows and columns.
+            // Row sums of the excess `d − known` (f32 lanes within a row, f64 across rows: they only pick
+            // one of the masks' five signal-to-background levels), the ring = the first and last rows and
+            // columns.
             let row_excess = |r: usize| -> f32 {
                 let row = &d[r * side..(r + 1) * side];
                 let mut acc = [0.0f32; 8];
