@@ -1223,7 +1223,11 @@ impl<G: ChannelGeometry> JointFitter<G> {
             // Without known neighbours or a variance map `add` is one value: so is the null model's ln μ₀.
             let uniform = w.known[c].is_none() && w.var_map[c].is_none();
             let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
-            let lmu0_uniform = fastmath::ln(mu0_of(0));
+            let lmu0_uniform = if uniform && n > 0 {
+                fastmath::ln(mu0_of(0))
+            } else {
+                0.0
+            };
             for k in 0..n {
                 let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
                 let d = dd[k] * inv_f2;
