@@ -2389,3 +2389,85 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
     let r = c.get(s.url(&format!("/v1/depthmaps/{id}"))).send().unwrap();
     problem_detail(r, 404, "deleted");
 }
+
+/// Read one HTTP/1.1 response (status, body) from a keep-alive socket: the head, then `Content-Length` bytes.
+fn read_response(sock: &mut std::net::TcpStream) -> Option<(u16, String)> {
+    let mut buf = Vec::new();
+    let mut byte = [0u8; 1];
+    while !buf.ends_with(b"\r\n\r\n") {
+        if sock.read(&mut byte).ok()? == 0 {
+            return None;
+        }
+        buf.push(byte[0]);
+    }
+    let head = String::from_utf8_lossy(&buf).to_string();
+    let status = head.split_whitespace().nth(1)?.parse().ok()?;
+    let len: usize = head
+        .lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("content-length:")
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or(0);
+    let mut body = vec![0u8; len];
+    sock.read_exact(&mut body).ok()?;
+    Some((status, String::from_utf8_lossy(&body).to_string()))
+}
+
+#[test]
+fn a_bad_first_field_is_answered_after_the_whole_body_and_the_connection_stays_usable() {
+    use std::io::Write;
+    let s = Server::start(&[]);
+    // A bad option first, then a 600 kB file field that the handler has no use for any more: the server must
+    // still read it, answer 400, and keep the connection for the next request (a client that writes the
+    // whole body before reading otherwise sees a reset; the Python client did once, under load).
+    let cases = [
+        ("/v1/depthmaps", "nsr", "sometimes", "frame", "nsr"),
+        (
+            "/v1/jobs",
+            "threshold_sigma",
+            "high",
+            "frames",
+            "threshold_sigma",
+        ),
+        (
+            "/v1/calibrations",
+            "z_step_nm",
+            "fine",
+            "stack",
+            "z_step_nm",
+        ),
+    ];
+    let mut sock = std::net::TcpStream::connect(("127.0.0.1", s.port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let file = vec![7u8; 600 * 1024];
+    for (path, field, value, file_field, needle) in cases {
+        let b = "ckmboundary7";
+        let mut body = format!(
+            "--{b}\r\nContent-Disposition: form-data; name=\"{field}\"\r\n\r\n{value}\r\n--{b}\r\n\
+             Content-Disposition: form-data; name=\"{file_field}\"; filename=\"x.tif\"\r\n\
+             Content-Type: image/tiff\r\n\r\n"
+        )
+        .into_bytes();
+        body.extend_from_slice(&file);
+        body.extend_from_slice(format!("\r\n--{b}--\r\n").as_bytes());
+        write!(
+            sock,
+            "POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary={b}\r\n\
+             Content-Length: {}\r\n\r\n",
+            body.len()
+        )
+        .unwrap();
+        sock.write_all(&body).unwrap();
+        let (status, text) =
+            read_response(&mut sock).unwrap_or_else(|| panic!("{path}: no response"));
+        assert_eq!(status, 400, "{path}: {text}");
+        assert!(text.contains(needle), "{path}: {text}");
+    }
+    // The same connection still serves.
+    write!(sock, "GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n").unwrap();
+    let (status, _) = read_response(&mut sock).expect("the connection was closed");
+    assert_eq!(status, 200);
+}

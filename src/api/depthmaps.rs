@@ -30,7 +30,8 @@ use uuid::Uuid;
 
 use super::db::state;
 use super::routes::{
-    check_queue, done_calibration, field_text, mp_err, mp_rejection, number, save_field, TempFile,
+    check_queue, done_calibration, drain_field, field_text, mp_err, mp_rejection, number,
+    save_field, TempFile,
 };
 use super::{json_response, parse_id, ApiError, ApiResult, AppState};
 use crate::depthmap::{DepthCalibration, GuidedParams};
@@ -92,49 +93,62 @@ pub(crate) async fn post_depthmap(
     let mut page = 1usize;
     let mut opts = DepthOptions::default();
     let (mut radius, mut eps) = (0usize, 0.01f64);
+    let mut problem: Option<ApiError> = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
-        let name = f.name().unwrap_or("").to_string();
-        match name.as_str() {
-            "frame" => {
-                if tmp.0.is_some() {
-                    return Err(ApiError::BadRequest("field frame given twice".into()));
-                }
-                tmp.0 = Some(tmp_path.clone());
-                save_field(f, &tmp_path, limit).await?;
-            }
-            "calibration_id" => cal = Some(field_text(f, limit).await?),
-            "page" => page = integer(&name, &field_text(f, limit).await?)?,
-            "z_min_nm" => opts.z_min_nm = Some(number(&name, &field_text(f, limit).await?)?),
-            "z_max_nm" => opts.z_max_nm = Some(number(&name, &field_text(f, limit).await?)?),
-            "z_step_nm" => opts.z_step_nm = Some(number(&name, &field_text(f, limit).await?)?),
-            "sigma_px" => opts.sigma_px = number(&name, &field_text(f, limit).await?)?,
-            "nsr" => {
-                opts.nsr = depthmap_io::parse_nsr(&field_text(f, limit).await?)
-                    .map_err(|e| ApiError::BadRequest(format!("nsr: {e}")))?
-            }
-            "guided_radius_px" => radius = integer(&name, &field_text(f, limit).await?)?,
-            "guided_eps" => eps = number(&name, &field_text(f, limit).await?)?,
-            "response_correction" => {
-                opts.response_correction =
-                    super::routes::boolean(&name, &field_text(f, limit).await?)?
-            }
-            "adaptive_smoothing" => {
-                opts.adaptive_smoothing =
-                    super::routes::boolean(&name, &field_text(f, limit).await?)?
-            }
-            "aligned_sigma_px" => {
-                opts.aligned_sigma_px = number(&name, &field_text(f, limit).await?)?
-            }
-            "intensity" => {
-                opts.intensity = depthmap_io::parse_intensity(&field_text(f, limit).await?)
-                    .map_err(|e| ApiError::BadRequest(format!("intensity: {e}")))?
-            }
-            other => {
-                return Err(ApiError::BadRequest(format!(
-                    "unknown field {other:?} (expected {FIELDS})"
-                )))
-            }
+        if problem.is_some() {
+            drain_field(f, limit).await?;
+            continue;
         }
+        let r: ApiResult<()> = async {
+            let name = f.name().unwrap_or("").to_string();
+            match name.as_str() {
+                "frame" => {
+                    if tmp.0.is_some() {
+                        return Err(ApiError::BadRequest("field frame given twice".into()));
+                    }
+                    tmp.0 = Some(tmp_path.clone());
+                    save_field(f, &tmp_path, limit).await?;
+                }
+                "calibration_id" => cal = Some(field_text(f, limit).await?),
+                "page" => page = integer(&name, &field_text(f, limit).await?)?,
+                "z_min_nm" => opts.z_min_nm = Some(number(&name, &field_text(f, limit).await?)?),
+                "z_max_nm" => opts.z_max_nm = Some(number(&name, &field_text(f, limit).await?)?),
+                "z_step_nm" => opts.z_step_nm = Some(number(&name, &field_text(f, limit).await?)?),
+                "sigma_px" => opts.sigma_px = number(&name, &field_text(f, limit).await?)?,
+                "nsr" => {
+                    opts.nsr = depthmap_io::parse_nsr(&field_text(f, limit).await?)
+                        .map_err(|e| ApiError::BadRequest(format!("nsr: {e}")))?
+                }
+                "guided_radius_px" => radius = integer(&name, &field_text(f, limit).await?)?,
+                "guided_eps" => eps = number(&name, &field_text(f, limit).await?)?,
+                "response_correction" => {
+                    opts.response_correction =
+                        super::routes::boolean(&name, &field_text(f, limit).await?)?
+                }
+                "adaptive_smoothing" => {
+                    opts.adaptive_smoothing =
+                        super::routes::boolean(&name, &field_text(f, limit).await?)?
+                }
+                "aligned_sigma_px" => {
+                    opts.aligned_sigma_px = number(&name, &field_text(f, limit).await?)?
+                }
+                "intensity" => {
+                    opts.intensity = depthmap_io::parse_intensity(&field_text(f, limit).await?)
+                        .map_err(|e| ApiError::BadRequest(format!("intensity: {e}")))?
+                }
+                other => {
+                    return Err(ApiError::BadRequest(format!(
+                        "unknown field {other:?} (expected {FIELDS})"
+                    )))
+                }
+            }
+            Ok(())
+        }
+        .await;
+        problem = r.err();
+    }
+    if let Some(e) = problem {
+        return Err(e);
     }
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {

@@ -92,18 +92,13 @@ pub(crate) async fn import_calibration(
             // The first problem; the rest of the body is still read so that clients that send the whole
             // body before reading the response see it.
             let mut problem: Option<ApiError> = None;
-            while let Some(mut f) = mp
+            while let Some(f) = mp
                 .next_field()
                 .await
                 .map_err(|e| super::routes::mp_err(e, limit))?
             {
                 if problem.is_some() {
-                    while f
-                        .chunk()
-                        .await
-                        .map_err(|e| super::routes::mp_err(e, limit))?
-                        .is_some()
-                    {}
+                    super::routes::drain_field(f, limit).await?;
                     continue;
                 }
                 // The file name (without any directory a browser may send), else the field name.
@@ -129,12 +124,7 @@ pub(crate) async fn import_calibration(
                         continue;
                     }
                 }
-                while f
-                    .chunk()
-                    .await
-                    .map_err(|e| super::routes::mp_err(e, limit))?
-                    .is_some()
-                {}
+                super::routes::drain_field(f, limit).await?;
             }
             if let Some(e) = problem {
                 return Err(e);

@@ -139,6 +139,13 @@ pub(crate) async fn field_text(f: Field<'_>, limit: usize) -> ApiResult<String> 
     Ok(t)
 }
 
+/// Read the rest of a field and discard it: after a bad field the body is still consumed, so that clients
+/// that send the whole body before reading the reply see the error instead of a reset connection.
+pub(crate) async fn drain_field(mut f: Field<'_>, limit: usize) -> ApiResult<()> {
+    while f.chunk().await.map_err(|e| mp_err(e, limit))?.is_some() {}
+    Ok(())
+}
+
 /// Stream a file field to `path` chunk by chunk (never whole in memory); returns the bytes written.
 pub(crate) async fn save_field(mut f: Field<'_>, path: &Path, limit: usize) -> ApiResult<u64> {
     let mut file = tokio::fs::File::create(path).await?;
@@ -274,27 +281,40 @@ async fn post_calibration(
     let tmp_path = st.tmp_dir().join(format!("{id}.upload"));
     let mut tmp = TempFile(None);
     let (mut name, mut setup_text, mut z_start, mut z_step) = (None, None, None, None);
+    let mut problem: Option<ApiError> = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
-        match f.name().unwrap_or("") {
-            "stack" => {
-                if tmp.0.is_some() {
-                    return Err(ApiError::BadRequest("field stack given twice".into()));
-                }
-                name = f
-                    .file_name()
-                    .map(|s| s.chars().take(200).collect::<String>());
-                tmp.0 = Some(tmp_path.clone());
-                save_field(f, &tmp_path, limit).await?;
-            }
-            "setup" => setup_text = Some(field_text(f, limit).await?),
-            "z_start_nm" => z_start = Some(number("z_start_nm", &field_text(f, limit).await?)?),
-            "z_step_nm" => z_step = Some(number("z_step_nm", &field_text(f, limit).await?)?),
-            other => {
-                return Err(ApiError::BadRequest(format!(
-                    "unknown field {other:?} (expected stack, setup, z_start_nm, z_step_nm)"
-                )))
-            }
+        if problem.is_some() {
+            drain_field(f, limit).await?;
+            continue;
         }
+        let r: ApiResult<()> = async {
+            match f.name().unwrap_or("") {
+                "stack" => {
+                    if tmp.0.is_some() {
+                        return Err(ApiError::BadRequest("field stack given twice".into()));
+                    }
+                    name = f
+                        .file_name()
+                        .map(|s| s.chars().take(200).collect::<String>());
+                    tmp.0 = Some(tmp_path.clone());
+                    save_field(f, &tmp_path, limit).await?;
+                }
+                "setup" => setup_text = Some(field_text(f, limit).await?),
+                "z_start_nm" => z_start = Some(number("z_start_nm", &field_text(f, limit).await?)?),
+                "z_step_nm" => z_step = Some(number("z_step_nm", &field_text(f, limit).await?)?),
+                other => {
+                    return Err(ApiError::BadRequest(format!(
+                        "unknown field {other:?} (expected stack, setup, z_start_nm, z_step_nm)"
+                    )))
+                }
+            }
+            Ok(())
+        }
+        .await;
+        problem = r.err();
+    }
+    if let Some(e) = problem {
+        return Err(e);
     }
     if tmp.0.is_none() {
         return Err(ApiError::BadRequest(
@@ -428,37 +448,52 @@ async fn post_job(
     // The same options as a live session's, with the method's defaults for those not given.
     let mut opts = SessionOptions::default();
     let mut range = None;
+    let mut problem: Option<ApiError> = None;
     while let Some(f) = mp.next_field().await.map_err(|e| mp_err(e, limit))? {
-        let name = f.name().unwrap_or("").to_string();
-        match name.as_str() {
-            "frames" => {
-                if tmp.0.is_some() {
-                    return Err(ApiError::BadRequest("field frames given twice".into()));
+        if problem.is_some() {
+            drain_field(f, limit).await?;
+            continue;
+        }
+        let r: ApiResult<()> = async {
+            let name = f.name().unwrap_or("").to_string();
+            match name.as_str() {
+                "frames" => {
+                    if tmp.0.is_some() {
+                        return Err(ApiError::BadRequest("field frames given twice".into()));
+                    }
+                    tmp.0 = Some(tmp_path.clone());
+                    save_field(f, &tmp_path, limit).await?;
                 }
-                tmp.0 = Some(tmp_path.clone());
-                save_field(f, &tmp_path, limit).await?;
-            }
-            "calibration_id" => cal = Some(field_text(f, limit).await?),
-            "z_relative_to_focus" => {
-                opts.z_relative_to_focus = Some(boolean(&name, &field_text(f, limit).await?)?)
-            }
-            "threshold_sigma" => {
-                opts.threshold_sigma = Some(number(&name, &field_text(f, limit).await?)?)
-            }
-            "joint_detection" => {
-                opts.joint_detection = Some(boolean(&name, &field_text(f, limit).await?)?)
-            }
-            "pair_max_px" => opts.pair_max_px = Some(number(&name, &field_text(f, limit).await?)?),
-            "lateral" => opts.lateral = Some(lateral(&field_text(f, limit).await?)?),
-            "method" => opts.method = Some(method(&field_text(f, limit).await?)?),
-            "frame_range" => range = Some(frame_range(&name, &field_text(f, limit).await?)?),
-            other => {
-                return Err(ApiError::BadRequest(format!(
+                "calibration_id" => cal = Some(field_text(f, limit).await?),
+                "z_relative_to_focus" => {
+                    opts.z_relative_to_focus = Some(boolean(&name, &field_text(f, limit).await?)?)
+                }
+                "threshold_sigma" => {
+                    opts.threshold_sigma = Some(number(&name, &field_text(f, limit).await?)?)
+                }
+                "joint_detection" => {
+                    opts.joint_detection = Some(boolean(&name, &field_text(f, limit).await?)?)
+                }
+                "pair_max_px" => {
+                    opts.pair_max_px = Some(number(&name, &field_text(f, limit).await?)?)
+                }
+                "lateral" => opts.lateral = Some(lateral(&field_text(f, limit).await?)?),
+                "method" => opts.method = Some(method(&field_text(f, limit).await?)?),
+                "frame_range" => range = Some(frame_range(&name, &field_text(f, limit).await?)?),
+                other => {
+                    return Err(ApiError::BadRequest(format!(
                 "unknown field {other:?} (expected frames, calibration_id, z_relative_to_focus, \
                      threshold_sigma, joint_detection, pair_max_px, lateral, method, frame_range)"
             )))
+                }
             }
+            Ok(())
         }
+        .await;
+        problem = r.err();
+    }
+    if let Some(e) = problem {
+        return Err(e);
     }
     let cal = cal.ok_or_else(|| ApiError::BadRequest("missing field calibration_id".into()))?;
     if tmp.0.is_none() {
