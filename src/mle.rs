@@ -1210,58 +1210,48 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // Per-pixel terms first, in loops without reductions (they vectorise), then lane sums.
+            // Per-pixel μ and ln μ in loops without reductions (they vectorise), the deviance moments from the
+            // table, then lane sums. With A = Σ d ln μ, M = Σ μ and the data's own Σ d, Σ d ln d, Σ ln d!:
+            // ln L = A − M − Σ ln d!, deviance = 2 (M − Σ d + Σ d ln d − A), ln L₀ − ln L = L₀ − (A − M).
             let lg = &mut s.logs;
             lg.clear();
-            lg.resize(6 * n, 0.0);
-            let (lmu, rest) = lg.split_at_mut(n);
-            let (lmu0, rest) = rest.split_at_mut(n);
-            let (ld, rest) = rest.split_at_mut(n);
-            let (ed, rest) = rest.split_at_mut(n);
-            let (vd, lf) = rest.split_at_mut(n);
+            lg.resize(4 * n, 0.0);
+            let (mu, rest) = lg.split_at_mut(n);
+            let (lmu, rest) = rest.split_at_mut(n);
+            let (ed, vd) = rest.split_at_mut(n);
             let v = &s.psf[c].v[..n];
-            // Without known neighbours or a variance map `add` is one value: so is the null model's ln μ₀.
-            let uniform = w.known[c].is_none() && w.var_map[c].is_none();
-            let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
-            let lmu0_uniform = if uniform && n > 0 {
-                fastmath::ln(mu0_of(0))
-            } else {
-                0.0
-            };
             for k in 0..n {
-                let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-                let d = dd[k] * inv_f2;
-                lmu[k] = fastmath::ln(mu);
-                // d' = 0 gives a meaningless finite value, multiplied by 0 below.
-                ld[k] = fastmath::ln(d.max(1e-300));
-            }
-            if uniform {
-                lmu0.fill(lmu0_uniform);
-            } else {
-                for k in 0..n {
-                    lmu0[k] = fastmath::ln(mu0_of(k));
-                }
+                mu[k] = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
             }
             for k in 0..n {
-                lf[k] = ln_factorial(dd[k] * inv_f2);
+                lmu[k] = fastmath::ln(mu[k]);
             }
-            table.fill(v, lmu, nf, b, add, inv_f2, ed, vd);
+            table.fill(mu, lmu, ed, vd);
             e_dev += lane_sum(ed);
             v_dev += lane_sum(vd);
-            // The three sums' terms, in place of the logarithms they use.
             for k in 0..n {
-                let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-                let mu0 = mu0_of(k);
-                let d = dd[k] * inv_f2;
-                let dl = d * lmu[k];
-                let t_ll = dl - mu - lf[k];
-                let t_l0 = d * lmu0[k] - mu0 - (dl - mu);
-                let t_dev = 2.0 * (mu - d + d * (ld[k] - lmu[k]));
-                (lf[k], lmu0[k], ld[k]) = (t_ll, t_l0, t_dev);
+                ed[k] = dd[k] * inv_f2 * lmu[k];
             }
-            ll += lane_sum(lf);
-            dll0 += lane_sum(lmu0);
-            dev += lane_sum(ld);
+            let (a, m) = (lane_sum(ed), lane_sum(mu));
+            let (sd, sdl, slf) = data_sums(dd, inv_f2);
+            // The null model: a uniform background b₀ over the known neighbours (and camera variance).
+            let uniform = w.known[c].is_none() && w.var_map[c].is_none();
+            let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
+            let l0 = if n == 0 {
+                0.0
+            } else if uniform {
+                let mu0 = mu0_of(0);
+                fastmath::ln(mu0) * sd - n as f64 * mu0
+            } else {
+                for k in 0..n {
+                    let mu0 = mu0_of(k);
+                    vd[k] = dd[k] * inv_f2 * fastmath::ln(mu0) - mu0;
+                }
+                lane_sum(vd)
+            };
+            ll += a - m - slf;
+            dll0 += l0 - (a - m);
+            dev += 2.0 * (m - sd + sdl - a);
         }
         f.log_likelihood = ll;
         f.llr = -2.0 * dll0;
@@ -2027,8 +2017,9 @@ struct DevianceTable {
     log_mu0: f64,
     /// Reciprocal of the grid step in ln μ.
     inv_step: f64,
-    e: Vec<f64>,
-    v: Vec<f64>,
+    /// Per grid cell `i` the values that interpolation in it reads, `[e_i, e_i+1, v_i, v_i+1]` (one 32-byte
+    /// load per pixel in [`Self::fill_avx2`]).
+    cells: Vec<[f64; 4]>,
 }
 
 impl DevianceTable {
@@ -2065,7 +2056,7 @@ impl DevianceTable {
     #[cfg(test)]
     fn at_ln(&self, mu: f64, ln_mu: f64) -> (f64, f64) {
         let x = (ln_mu.max(-27.631) - self.log_mu0) * self.inv_step;
-        let last = self.e.len() - 1;
+        let last = self.cells.len();
         if x >= last as f64 {
             // Asymptotics: E = 1 + 1/(6μ), Var = 2.
             return (1.0 + 1.0 / (6.0 * mu), 2.0);
@@ -2075,68 +2066,168 @@ impl DevianceTable {
         }
         let i = x.floor() as usize;
         let t = x - i as f64;
-        (
-            self.e[i] * (1.0 - t) + self.e[i + 1] * t,
-            self.v[i] * (1.0 - t) + self.v[i + 1] * t,
-        )
+        let q = self.cells[i];
+        (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t)
     }
 
-    /// [`Self::at_ln`] for every pixel of a window (`μ = max(nf·v + b + add, 1e-9)·inv_f2`, `lmu = ln μ`)
-    /// into `e`, `var`: a branch-free loop over the table (clamped index, the asymptotic values selected
-    /// above the table), then the rare pixels below the table (μ < 1e-4) exactly.
-    #[allow(clippy::too_many_arguments)]
+    /// [`Self::at_ln`] for every pixel of a window (`mu` = μ > 0, `lmu` = ln μ) into `e`, `var`: a
+    /// branch-free loop over the table (clamped index, the asymptotic values selected above the table; with
+    /// AVX2 when the CPU has it, bit-identical), then the rare pixels below the table (μ < 1e-4) exactly.
     #[inline(always)]
-    fn fill(
-        &self,
-        v: &[f32],
-        lmu: &[f64],
-        nf: f64,
-        b: f64,
-        add: &[f64],
-        inv_f2: f64,
-        e: &mut [f64],
-        var: &mut [f64],
-    ) {
-        let n = v.len();
-        let (lmu, add, e, var) = (&lmu[..n], &add[..n], &mut e[..n], &mut var[..n]);
-        let last = self.e.len() - 1;
-        let (te, tv) = (&self.e[..=last], &self.v[..=last]);
-        let mut below = false;
-        for k in 0..n {
-            let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
+    fn fill(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64]) {
+        self.fill_with(mu, lmu, e, var, crate::fit::simd_active());
+    }
+
+    /// [`Self::fill`], with the AVX2 kernel if `simd` (which needs a CPU with AVX2 and FMA).
+    #[inline(always)]
+    fn fill_with(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64], simd: bool) {
+        let n = mu.len();
+        let (lmu, e, var) = (&lmu[..n], &mut e[..n], &mut var[..n]);
+        let last = self.cells.len();
+        let cells = &self.cells[..];
+        #[cfg(target_arch = "x86_64")]
+        let (start, mut below) = if simd && crate::fit::simd_active() {
+            #[allow(unsafe_code)]
+            // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
+            unsafe {
+                self.fill_avx2(mu, lmu, e, var)
+            }
+        } else {
+            (0, false)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (start, mut below) = {
+            let _ = simd;
+            (0, false)
+        };
+        for k in start..n {
             let x = (lmu[k] - self.log_mu0) * self.inv_step;
             below |= x <= 0.0;
             let xc = x.clamp(0.0, last as f64);
             let i = (xc as usize).min(last - 1);
             let t = xc - i as f64;
-            let (ei, vi) = (
-                te[i] * (1.0 - t) + te[i + 1] * t,
-                tv[i] * (1.0 - t) + tv[i + 1] * t,
-            );
+            let q = cells[i];
+            let (ei, vi) = (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t);
             let hi = x >= last as f64;
-            e[k] = if hi { 1.0 + 1.0 / (6.0 * mu) } else { ei };
+            e[k] = if hi { 1.0 + 1.0 / (6.0 * mu[k]) } else { ei };
             var[k] = if hi { 2.0 } else { vi };
         }
         if below {
             for k in 0..n {
                 if (lmu[k] - self.log_mu0) * self.inv_step <= 0.0 {
-                    let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-                    (e[k], var[k]) = Self::exact(mu);
+                    (e[k], var[k]) = Self::exact(mu[k]);
                 }
             }
         }
     }
+
+    /// The whole 4-pixel chunks of [`Self::fill`] with AVX2 (each pixel's cell one 32-byte load, the
+    /// four transposed): the scalar loop's operations in its order, without fused multiply–adds, so the
+    /// values are the same bit for bit. Returns the pixels done and whether any lies below the table.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(unsafe_code)]
+    fn fill_avx2(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64]) -> (usize, bool) {
+        use std::arch::x86_64::*;
+        let n = mu.len().min(lmu.len()).min(e.len()).min(var.len());
+        let last = self.cells.len();
+        if last < 1 || last > i32::MAX as usize {
+            return (0, false);
+        }
+        let c = _mm256_set1_pd;
+        let (lo, step, lastf, top) = (
+            c(self.log_mu0),
+            c(self.inv_step),
+            c(last as f64),
+            c((last - 1) as f64),
+        );
+        let (zero, one, two, six) = (_mm256_setzero_pd(), c(1.0), c(2.0), c(6.0));
+        let cells = self.cells.as_ptr().cast::<f64>();
+        let mut below = zero;
+        let m = n / 4 * 4;
+        let mut ix = [0i32; 4];
+        for k in (0..m).step_by(4) {
+            // SAFETY: k + 3 < n ≤ every slice's length; each cell index is in 0 … last − 1 (the clamp and
+            // the min), so its 4 values lie inside `cells`.
+            unsafe {
+                let x = _mm256_mul_pd(
+                    _mm256_sub_pd(_mm256_loadu_pd(lmu.as_ptr().add(k)), lo),
+                    step,
+                );
+                below = _mm256_or_pd(below, _mm256_cmp_pd::<_CMP_LE_OQ>(x, zero));
+                let xc = _mm256_min_pd(_mm256_max_pd(x, zero), lastf);
+                let fi = _mm256_min_pd(
+                    _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(xc),
+                    top,
+                );
+                let t = _mm256_sub_pd(xc, fi);
+                let u = _mm256_sub_pd(one, t);
+                _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(fi));
+                let row = |j: usize| _mm256_loadu_pd(cells.add(4 * ix[j] as usize));
+                let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+                // [e_i, e_i+1, v_i, v_i+1] of 4 pixels → e_i, e_i+1, v_i, v_i+1 across the pixels.
+                let (a0, a1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
+                let (a2, a3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
+                let e0 = _mm256_permute2f128_pd::<0x20>(a0, a2);
+                let v0 = _mm256_permute2f128_pd::<0x31>(a0, a2);
+                let e1 = _mm256_permute2f128_pd::<0x20>(a1, a3);
+                let v1 = _mm256_permute2f128_pd::<0x31>(a1, a3);
+                let ei = _mm256_add_pd(_mm256_mul_pd(e0, u), _mm256_mul_pd(e1, t));
+                let vi = _mm256_add_pd(_mm256_mul_pd(v0, u), _mm256_mul_pd(v1, t));
+                let hi = _mm256_cmp_pd::<_CMP_GE_OQ>(x, lastf);
+                let mk = _mm256_loadu_pd(mu.as_ptr().add(k));
+                let easy = _mm256_add_pd(one, _mm256_div_pd(one, _mm256_mul_pd(six, mk)));
+                _mm256_storeu_pd(e.as_mut_ptr().add(k), _mm256_blendv_pd(ei, easy, hi));
+                _mm256_storeu_pd(var.as_mut_ptr().add(k), _mm256_blendv_pd(vi, two, hi));
+            }
+        }
+        (m, _mm256_movemask_pd(below) != 0)
+    }
+}
+
+/// `Σ d`, `Σ d ln d` and `Σ ln d!` of a window's data `d = dd · inv_f2`: a table lookup for the counts
+/// below 4096 (raw frames), else `ln` and [`ln_factorial`] (fractional data: camera variance, EM scaling).
+#[inline(always)]
+fn data_sums(dd: &[f64], inv_f2: f64) -> (f64, f64, f64) {
+    let t = count_table();
+    let (mut s0, mut s1, mut s2) = ([0.0f64; 4], [0.0f64; 4], [0.0f64; 4]);
+    for (k, &x) in dd.iter().enumerate() {
+        let d = x * inv_f2;
+        let (dl, lf) = if (0.0..COUNT_TABLE as f64).contains(&d) && d.fract() == 0.0 {
+            t[d as usize]
+        } else {
+            // Fractional (camera variance, EM scaling) or beyond the table; d ≥ 0 (`prepare` clamps).
+            (d * fastmath::ln(d.max(1e-300)), ln_factorial(d))
+        };
+        s0[k % 4] += d;
+        s1[k % 4] += dl;
+        s2[k % 4] += lf;
+    }
+    (hsum4(s0), hsum4(s1), hsum4(s2))
+}
+
+/// Counts with tabulated `k ln k` and `ln k!` ([`count_table`], [`ln_factorial`]).
+const COUNT_TABLE: usize = 4096;
+
+/// `(k ln k, ln k!)` for the counts `k < COUNT_TABLE` (`k ln k` as [`data_sums`] computes it otherwise).
+fn count_table() -> &'static [(f64, f64)] {
+    static T: OnceLock<Vec<(f64, f64)>> = OnceLock::new();
+    T.get_or_init(|| {
+        (0..COUNT_TABLE)
+            .map(|k| {
+                let d = k as f64;
+                (d * fastmath::ln(d.max(1e-300)), libm::lgamma(d + 1.0))
+            })
+            .collect()
+    })
 }
 
 /// `ln Γ(d + 1)` (= `ln d!` for counts): a table for the integers below 4096 (photon counts of raw frames),
 /// [`fastmath::ln_gamma`] otherwise (camera variance or EM scaling make `d` fractional).
 #[inline(always)]
 fn ln_factorial(d: f64) -> f64 {
-    const N: usize = 4096;
-    static T: OnceLock<Vec<f64>> = OnceLock::new();
-    if d >= 0.0 && d < N as f64 && d.fract() == 0.0 {
-        let t = T.get_or_init(|| (0..N).map(|k| libm::lgamma(k as f64 + 1.0)).collect());
-        t[d as usize]
+    if (0.0..COUNT_TABLE as f64).contains(&d) && d.fract() == 0.0 {
+        count_table()[d as usize].1
     } else {
         fastmath::ln_gamma(d.max(0.0) + 1.0)
     }
@@ -2153,11 +2244,13 @@ fn deviance_table() -> &'static DevianceTable {
             e.push(a);
             v.push(b);
         }
+        let cells = (0..n - 1)
+            .map(|i| [e[i], e[i + 1], v[i], v[i + 1]])
+            .collect();
         DevianceTable {
             log_mu0: lo,
             inv_step: 1.0 / step,
-            e,
-            v,
+            cells,
         }
     })
 }
@@ -2246,13 +2339,20 @@ mod tests {
             let v: Vec<f32> = (0..n)
                 .map(|i| 10f32.powf(-9.0 + 14.0 * i as f32 / n as f32))
                 .collect();
-            let zeros = vec![0.0; n];
             let lmu: Vec<f64> = v
                 .iter()
                 .map(|&m| fastmath::ln(f64::from(m).max(1e-9)))
                 .collect();
             let (mut e, mut var) = (vec![0.0; n], vec![0.0; n]);
-            t.fill(&v, &lmu, 1.0, 0.0, &zeros, 1.0, &mut e, &mut var);
+            let mu: Vec<f64> = v.iter().map(|&m| f64::from(m).max(1e-9)).collect();
+            t.fill(&mu, &lmu, &mut e, &mut var);
+            // The AVX2 kernel (when this CPU runs it) equals the scalar loop bit for bit.
+            let (mut e2, mut var2) = (vec![0.0; n], vec![0.0; n]);
+            t.fill_with(&mu, &lmu, &mut e2, &mut var2, false);
+            for i in 0..n {
+                assert_eq!(e[i].to_bits(), e2[i].to_bits(), "E at {}", mu[i]);
+                assert_eq!(var[i].to_bits(), var2[i].to_bits(), "Var at {}", mu[i]);
+            }
             for i in 0..n {
                 let (re, rv) = t.at_ln(f64::from(v[i]).max(1e-9), lmu[i]);
                 assert!(

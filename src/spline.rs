@@ -68,6 +68,29 @@ fn strided4(p: &[f32], base: usize, stride: usize, n: usize) -> (&[f32], &[f32],
     (g(0), g(1), g(2), g(3))
 }
 
+/// Control rows whose coefficients [`SplinePsf::eval_runs_inline`] requests ahead of their use.
+const PREFETCH_ROWS: usize = 4;
+
+/// Ask the CPU to bring every cache line of `p` into its caches (a hint: no effect on any value).
+#[inline(always)]
+fn prefetch(p: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // 16 f32 per 64-byte line; the last element too, as the slice need not start on a line.
+        let ptrs = (0..p.len()).step_by(16).map(|i| &p[i]).chain(p.last());
+        for r in ptrs {
+            // SAFETY: a prefetch of a valid address (an element of `p`) reads nothing and cannot fault.
+            #[allow(unsafe_code, unused_unsafe)]
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>((r as *const f32).cast::<i8>())
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
 /// `n` coefficients from `o` (a slice the z loops can zip without bounds checks).
 #[inline(always)]
 fn src_plane(coef: &[f32], o: usize, n: usize) -> &[f32] {
@@ -632,7 +655,32 @@ impl SplinePsf {
         // noise, and the likelihood sums of the fit stay in `f64`.
         let f = |w: [f64; 4]| w.map(|v| v as f32);
         let (bz, dbz, bx, dbx, by, dby) = (f(bz), f(dbz), f(bx), f(dbx), f(by), f(dby));
-        for (q, &(lo, hi)) in s.crange.iter().enumerate() {
+        // The coefficients of one depth cell are four planes of ≈ 100 kB, and consecutive fits are at
+        // unrelated depths: the first evaluation of a fit reads them from memory. Each control row's four
+        // short segments are requested `PREFETCH_ROWS` rows ahead, so that those misses overlap the
+        // contractions of the rows before (no effect on the values).
+        let segment = |q: usize| -> Option<(usize, usize)> {
+            let &(lo, hi) = s.crange.get(q)?;
+            (lo < hi).then(|| {
+                (
+                    (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize,
+                    hi - lo + 3,
+                )
+            })
+        };
+        let prefetch_row = |q: usize| {
+            if let Some((o, ncx)) = segment(q) {
+                for j in 0..4 {
+                    prefetch(src_plane(&self.coef, (kz + j) * pe + o, ncx));
+                }
+            }
+        };
+        for q in 0..PREFETCH_ROWS {
+            prefetch_row(q);
+        }
+        for q in 0..s.crange.len() {
+            prefetch_row(q + PREFETCH_ROWS);
+            let (lo, hi) = s.crange[q];
             if lo >= hi {
                 continue;
             }
