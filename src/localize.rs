@@ -1855,7 +1855,9 @@ pub fn run(
     }
     let (first, end) = range.unwrap_or((0, usize::MAX));
     let threads = rayon::current_num_threads().max(1);
-    let batch = 4 * threads;
+    // Batches of 16 frames per thread: frames differ in cost (their emitters), and a batch ends when its
+    // slowest thread does; at 4 frames per thread that idle tail cost ≈ 10 % of the rate on 2 threads.
+    let batch = 16 * threads;
     let mut bufs: Vec<Array2<f32>> = (0..batch).map(|_| Array2::zeros((fh, fw))).collect();
     let scratch: Vec<std::sync::Mutex<LocalizeScratch>> = (0..threads)
         .map(|_| loc.scratch().map(std::sync::Mutex::new))

@@ -71,6 +71,9 @@ fn strided4(p: &[f32], base: usize, stride: usize, n: usize) -> (&[f32], &[f32],
 /// Control rows whose coefficients [`SplinePsf::eval_runs_inline`] requests ahead of their use.
 const PREFETCH_ROWS: usize = 4;
 
+/// Longest control-row segment (coefficients) that [`SplinePsf::eval_runs_inline`] prefetches.
+const PREFETCH_MAX_COLS: usize = 64;
+
 /// Ask the CPU to bring every cache line of `p` into its caches (a hint: no effect on any value).
 #[inline(always)]
 fn prefetch(p: &[f32]) {
@@ -668,8 +671,10 @@ impl SplinePsf {
                 )
             })
         };
+        // Long rows (whole windows: the neighbour canvas) are left to the hardware prefetcher, which
+        // follows them well; there the hints only cost issue slots and fill buffers.
         let prefetch_row = |q: usize| {
-            if let Some((o, ncx)) = segment(q) {
+            if let Some((o, ncx)) = segment(q).filter(|&(_, ncx)| ncx <= PREFETCH_MAX_COLS) {
                 for j in 0..4 {
                     prefetch(src_plane(&self.coef, (kz + j) * pe + o, ncx));
                 }
