@@ -2075,10 +2075,10 @@ impl DevianceTable {
     /// AVX2 when the CPU has it, bit-identical), then the rare pixels below the table (μ < 1e-4) exactly.
     #[inline(always)]
     fn fill(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64]) {
-        self.fill_with(mu, lmu, e, var, crate::fit::simd_active());
+        self.fill_with(mu, lmu, e, var, true);
     }
 
-    /// [`Self::fill`], with the AVX2 kernel if `simd` (which needs a CPU with AVX2 and FMA).
+    /// [`Self::fill`]; `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA).
     #[inline(always)]
     fn fill_with(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64], simd: bool) {
         let n = mu.len();

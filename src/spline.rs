@@ -685,14 +685,12 @@ impl SplinePsf {
         }
         for q in 0..s.crange.len() {
             prefetch_row(q + PREFETCH_ROWS);
-            let (lo, hi) = s.crange[q];
-            if lo >= hi {
+            let Some((o, ncx)) = segment(q) else {
                 continue;
-            }
-            // 1. Contract z over control columns lo … hi + 2 of this control row: value and ∂/∂z in one
-            // pass over the 4 planes.
-            let ncx = hi - lo + 3;
-            let o = (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize;
+            };
+            // 1. Contract z over control columns lo … hi + 2 of this control row (the `ncx` from `o`):
+            // value and ∂/∂z in one pass over the 4 planes.
+            let (lo, hi) = s.crange[q];
             let base = q * stride + lo;
             let (c0, c1, c2, c3) = (
                 src_plane(&self.coef, kz * pe + o, ncx),
