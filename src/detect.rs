@@ -4,7 +4,8 @@
 //! and the noise is band-limited, which makes plain intensity thresholding viable (§2.6.2). The steps:
 //!
 //! 1. **Background and noise** ([`estimate_background_noise`]): a robust location/scale estimate of all
-//!    finite pixels. Start from the median and `1.4826 · MAD`, then iterate a 3σ-clipped mean and
+//!    finite pixels. Start from the median and `1.4826 · MAD` (of every k-th pixel on frames larger than
+//!    2 × 16,384 px: only the start depends on them), then iterate a 3σ-clipped mean and
 //!    standard deviation (divided by 0.98658, the standard deviation of a unit Gaussian truncated at
 //!    ±3σ) until it settles. The clipped mean is unbiased on low, integer-valued (Poisson) counts,
 //!    where a median is quantised. Spots cover a small part of a sparse frame and are clipped. On a
@@ -58,6 +59,9 @@ const CLIP_SIGMA: f64 = 3.0;
 const CLIP_STD_FACTOR: f64 = 0.986_580;
 /// MAD → σ for a Gaussian.
 const MAD_TO_SIGMA: f64 = 1.482_602;
+/// Frames with more pixels start the sigma clipping from the median and MAD of a regular subsample of
+/// about this many pixels (every `⌊n / START_SAMPLE_PX⌋`-th one).
+const START_SAMPLE_PX: usize = 16_384;
 
 /// Detection parameters (see the module docs for their exact meaning).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -155,9 +159,14 @@ impl Detector {
 
     /// Robust `(background, noise σ)` of the finite pixels of `img` (frame units); `(0, 0)` if none.
     pub fn background_noise(&mut self, img: ArrayView2<f32>) -> (f32, f32) {
-        self.values.clear();
-        self.values
-            .extend(img.iter().copied().filter(|v| v.is_finite()));
+        // The median and MAD only start the clipping (its fixed point does not depend on them beyond the
+        // 1e-4 σ convergence test), so on large frames they come from a regular subsample: selecting among
+        // all pixels cost more than the clipping passes.
+        let step = (img.len() / START_SAMPLE_PX).max(1);
+        self.fill_finite(img, step);
+        if self.values.is_empty() && step > 1 {
+            self.fill_finite(img, 1);
+        }
         let n = self.values.len();
         if n == 0 {
             return (0.0, 0.0);
@@ -193,6 +202,19 @@ impl Detector {
             }
         }
         (loc as f32, scale.max(0.0) as f32)
+    }
+
+    /// Fills `values` with every `step`-th pixel of `img` (raster order) that is finite.
+    fn fill_finite(&mut self, img: ArrayView2<f32>, step: usize) {
+        self.values.clear();
+        match img.as_slice() {
+            Some(sl) => self
+                .values
+                .extend(sl.iter().step_by(step).copied().filter(|v| v.is_finite())),
+            None => self
+                .values
+                .extend(img.iter().step_by(step).copied().filter(|v| v.is_finite())),
+        }
     }
 
     /// Detects candidates in `img` (rows = y, cols = x); allocates only the returned vector.
@@ -350,28 +372,16 @@ fn moments(img: ArrayView2<f32>, lo: f64, hi: f64) -> (f64, f64) {
     };
     match img.as_slice() {
         Some(sl) => {
-            // Branch-free over chunks with per-lane sums, so the loop vectorises (this runs ~10× per
-            // frame and channel inside the sigma clipping).
-            const L: usize = 4;
-            let (chunks, rest) = sl.as_chunks::<L>();
-            let (mut cn, mut cs, mut cs2) = ([0.0f64; L], [0.0f64; L], [0.0f64; L]);
-            for ch in chunks {
-                for t in 0..L {
-                    let v = f64::from(ch[t]);
-                    // `&`, not `&&`: no branches in the loop body.
-                    let keep = (v.abs() < f64::INFINITY) & (v >= lo) & (v <= hi);
-                    let d = if keep { v } else { shift } - shift;
-                    cn[t] += f64::from(u8::from(keep));
-                    cs[t] += d;
-                    cs2[t] += d * d;
-                }
-            }
+            // Branch-free lane sums over chunks (this runs ≈ 5× per frame and channel inside the sigma
+            // clipping), then the remainder.
+            let (chunks, rest) = sl.as_chunks::<MOMENT_LANES>();
+            let sums = clipped_lane_sums(chunks, lo, hi, shift);
             for &v in rest {
                 add(v);
             }
-            n += cn.iter().sum::<f64>() as usize;
-            s += cs.iter().sum::<f64>();
-            s2 += cs2.iter().sum::<f64>();
+            n += sums[0].iter().sum::<f64>() as usize;
+            s += sums[1].iter().sum::<f64>();
+            s2 += sums[2].iter().sum::<f64>();
         }
         None => img.iter().for_each(|&v| add(v)),
     }
@@ -381,6 +391,98 @@ fn moments(img: ArrayView2<f32>, lo: f64, hi: f64) -> (f64, f64) {
     let mean = s / n as f64;
     let var = (s2 / n as f64 - mean * mean).max(0.0);
     (shift + mean, var.sqrt())
+}
+
+/// Lanes of [`clipped_lane_sums`]: lane `t` sums the elements `t`, `t + 8`, … .
+const MOMENT_LANES: usize = 8;
+
+/// Per-lane count, `Σ (v − shift)` and `Σ (v − shift)²` over the finite values `v ∈ [lo, hi]` of `chunks`
+/// (values and sums in f64): the AVX2 kernel when the CPU has it, else the portable lanes; bit-identical.
+fn clipped_lane_sums(
+    chunks: &[[f32; MOMENT_LANES]],
+    lo: f64,
+    hi: f64,
+    shift: f64,
+) -> [[f64; MOMENT_LANES]; 3] {
+    #[cfg(target_arch = "x86_64")]
+    if crate::fit::simd_active() {
+        #[allow(unsafe_code)]
+        // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
+        return unsafe { clipped_lane_sums_avx2(chunks, lo, hi, shift) };
+    }
+    clipped_lane_sums_portable(chunks, lo, hi, shift)
+}
+
+/// Portable [`clipped_lane_sums`].
+fn clipped_lane_sums_portable(
+    chunks: &[[f32; MOMENT_LANES]],
+    lo: f64,
+    hi: f64,
+    shift: f64,
+) -> [[f64; MOMENT_LANES]; 3] {
+    let mut out = [[0.0f64; MOMENT_LANES]; 3];
+    for ch in chunks {
+        for t in 0..MOMENT_LANES {
+            let v = f64::from(ch[t]);
+            // `&`, not `&&`: no branches in the loop body.
+            let keep = (v.abs() < f64::INFINITY) & (v >= lo) & (v <= hi);
+            let d = if keep { v - shift } else { 0.0 };
+            out[0][t] += f64::from(u8::from(keep));
+            out[1][t] += d;
+            out[2][t] += d * d;
+        }
+    }
+    out
+}
+
+/// [`clipped_lane_sums`] with AVX2 (two sets of four `f64` lanes). Written by hand because the compiler
+/// turned the portable lanes' select into a branch per lane (≈ 1 ns per pixel); the same operations in
+/// the same order as the portable lanes (a rejected value adds `+0`, no fused multiply–add).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn clipped_lane_sums_avx2(
+    chunks: &[[f32; MOMENT_LANES]],
+    lo: f64,
+    hi: f64,
+    shift: f64,
+) -> [[f64; MOMENT_LANES]; 3] {
+    use std::arch::x86_64::*;
+    let (lo4, hi4, sh4) = (
+        _mm256_set1_pd(lo),
+        _mm256_set1_pd(hi),
+        _mm256_set1_pd(shift),
+    );
+    let (inf4, one4) = (_mm256_set1_pd(f64::INFINITY), _mm256_set1_pd(1.0));
+    let abs_mask = _mm256_castsi256_pd(_mm256_set1_epi64x(i64::MAX));
+    let zero = _mm256_setzero_pd();
+    let (mut n, mut s, mut s2) = ([zero; 2], [zero; 2], [zero; 2]);
+    for ch in chunks {
+        for h in 0..2 {
+            // SAFETY: `ch` holds 8 f32; `4·h + 4 ≤ 8`.
+            let v = _mm256_cvtps_pd(unsafe { _mm_loadu_ps(ch.as_ptr().add(4 * h)) });
+            let finite = _mm256_cmp_pd::<_CMP_LT_OQ>(_mm256_and_pd(v, abs_mask), inf4);
+            let keep = _mm256_and_pd(
+                finite,
+                _mm256_and_pd(
+                    _mm256_cmp_pd::<_CMP_GE_OQ>(v, lo4),
+                    _mm256_cmp_pd::<_CMP_LE_OQ>(v, hi4),
+                ),
+            );
+            let d = _mm256_and_pd(keep, _mm256_sub_pd(v, sh4));
+            n[h] = _mm256_add_pd(n[h], _mm256_and_pd(keep, one4));
+            s[h] = _mm256_add_pd(s[h], d);
+            s2[h] = _mm256_add_pd(s2[h], _mm256_mul_pd(d, d));
+        }
+    }
+    let mut out = [[0.0f64; MOMENT_LANES]; 3];
+    for h in 0..2 {
+        for (k, acc) in [n[h], s[h], s2[h]].into_iter().enumerate() {
+            // SAFETY: `out[k]` holds 8 f64; `4·h + 4 ≤ 8`.
+            unsafe { _mm256_storeu_pd(out[k].as_mut_ptr().add(4 * h), acc) };
+        }
+    }
+    out
 }
 
 /// Weighted centroid of background-subtracted pixels in the window of half-width `rad` around (r, c).
@@ -827,6 +929,70 @@ mod tests {
             &mut best
         )
         .is_err());
+    }
+
+    /// The clipped lane sums of the AVX2 kernel equal the portable lanes bit for bit, and both match a plain
+    /// f64 loop: values on the clip bounds, outside them, NaN and ±∞ among noise.
+    #[test]
+    fn clipped_lane_sums_avx2_equals_portable() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut v: Vec<f32> = (0..8 * 517).map(|_| rng.gen_range(-4.0f32..9.0)).collect();
+        for (i, x) in v.iter_mut().enumerate() {
+            match i % 97 {
+                0 => *x = f32::NAN,
+                1 => *x = f32::INFINITY,
+                2 => *x = f32::NEG_INFINITY,
+                3 => *x = -1.5,
+                4 => *x = 6.25,
+                _ => {}
+            }
+        }
+        let (chunks, rest) = v.as_chunks::<MOMENT_LANES>();
+        assert!(rest.is_empty());
+        for (lo, hi) in [
+            (-1.5, 6.25),
+            (f64::NEG_INFINITY, f64::INFINITY),
+            (2.0, 2.5),
+            (9.5, 10.0),
+        ] {
+            let shift = if lo.is_finite() { 0.5 * (lo + hi) } else { 1.0 };
+            let p = clipped_lane_sums_portable(chunks, lo, hi, shift);
+            let kept: Vec<f64> = v
+                .iter()
+                .map(|&x| f64::from(x))
+                .filter(|x| x.is_finite() && *x >= lo && *x <= hi)
+                .collect();
+            let n: f64 = p[0].iter().sum();
+            let s: f64 = p[1].iter().sum();
+            let s2: f64 = p[2].iter().sum();
+            assert_eq!(n as usize, kept.len(), "[{lo}, {hi}]");
+            let (es, es2) = kept.iter().fold((0.0, 0.0), |(a, b), x| {
+                (a + (x - shift), b + (x - shift) * (x - shift))
+            });
+            assert!(
+                (s - es).abs() <= 1e-9 * (1.0 + es2),
+                "[{lo}, {hi}]: {s} vs {es}"
+            );
+            assert!(
+                (s2 - es2).abs() <= 1e-9 * (1.0 + es2),
+                "[{lo}, {hi}]: {s2} vs {es2}"
+            );
+            #[cfg(target_arch = "x86_64")]
+            if crate::fit::simd_available() {
+                #[allow(unsafe_code)]
+                // SAFETY: checked above that the CPU has AVX2 and FMA.
+                let a = unsafe { clipped_lane_sums_avx2(chunks, lo, hi, shift) };
+                for k in 0..3 {
+                    for t in 0..MOMENT_LANES {
+                        assert_eq!(
+                            a[k][t].to_bits(),
+                            p[k][t].to_bits(),
+                            "[{lo}, {hi}] sum {k} lane {t}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

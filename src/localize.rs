@@ -583,6 +583,8 @@ struct NoiseKernel {
     gain: f64,
     /// `(Δrow, Δcol, weight)` of raw pixels around the deconvolved pixel; weights sum to 1.
     taps: Vec<(i32, i32, f64)>,
+    /// Smallest and largest `Δrow`, then `Δcol`, of the taps (px).
+    extent: [i64; 4],
 }
 
 impl NoiseKernel {
@@ -622,7 +624,16 @@ impl NoiseKernel {
         for t in &mut taps {
             t.2 /= kept;
         }
-        Ok(Self { gain, taps })
+        let ext = |f: fn(&(i32, i32, f64)) -> i32| {
+            let it = || taps.iter().map(f).map(i64::from);
+            (it().min().unwrap_or(0), it().max().unwrap_or(0))
+        };
+        let ((r0, r1), (c0, c1)) = (ext(|t| t.0), ext(|t| t.1));
+        Ok(Self {
+            gain,
+            taps,
+            extent: [r0, r1, c0, c1],
+        })
     }
 
     /// Weighted mean raw value (e⁻) around `(row, col)` of `raw`, negative values clipped; taps outside the
@@ -630,6 +641,18 @@ impl NoiseKernel {
     fn local_mean(&self, raw: &Array2<f32>, row: i64, col: i64) -> f64 {
         let (h, w) = raw.dim();
         let (mut s, mut ws) = (0.0, 0.0);
+        let [r0, r1, c0, c1] = self.extent;
+        let inside = row + r0 >= 0 && col + c0 >= 0 && row + r1 < h as i64 && col + c1 < w as i64;
+        if let (true, Some(sl)) = (inside, raw.as_slice()) {
+            // Every tap inside: no per-tap bounds test (same sums in the same order).
+            let base = row * w as i64 + col;
+            for &(dr, dc, wt) in &self.taps {
+                let k = (base + i64::from(dr) * w as i64 + i64::from(dc)) as usize;
+                s += wt * f64::from(sl[k].max(0.0));
+                ws += wt;
+            }
+            return if ws > 0.0 { s / ws } else { 0.0 };
+        }
         for &(dr, dc, wt) in &self.taps {
             let (r, c) = (row + i64::from(dr), col + i64::from(dc));
             if r >= 0 && c >= 0 && (r as usize) < h && (c as usize) < w {
@@ -930,11 +953,10 @@ impl Localizer {
         let border = self.fit_window / 2 + 1;
         for c in 0..2 {
             let r = self.rects[c];
-            for i in 0..r.height {
-                for j in 0..r.width {
-                    s.chan[c][(i, j)] = s.electrons[(r.y + i, r.x + j)];
-                }
-            }
+            s.chan[c].assign(
+                &s.electrons
+                    .slice(ndarray::s![r.y..r.y + r.height, r.x..r.x + r.width]),
+            );
             s.wiener[c]
                 .apply_into(s.chan[c].view(), s.decon[c].view_mut())
                 .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;

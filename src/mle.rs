@@ -1495,9 +1495,11 @@ impl JointFitter<ProfileGeometry> {
                     };
                     q += k * k / (m + b + k);
                 }
-            }
-            if q >= NEGLIGIBLE_KNOWN {
-                return false;
+                // The sum only grows: stop at the first row that reaches the limit (in a dense frame
+                // that is within the first rows).
+                if q >= NEGLIGIBLE_KNOWN {
+                    return false;
+                }
             }
         }
         true

@@ -511,7 +511,37 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd_active() {
+            #[allow(unsafe_code)]
+            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
+            unsafe {
+                self.eval_window_avx2::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+            }
+            return;
+        }
         self.eval_window_inline::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+    }
+
+    /// [`Self::eval_window_inline`] compiled for AVX2 (eight `f32` lanes; the same operations in the same
+    /// order, no fused multiply–add, so the values equal the portable ones): the public entry points call
+    /// it when the CPU has AVX2 (the joint fit inlines the body into its own AVX2 instance).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn eval_window_avx2<const DERIVS: bool>(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        self.eval_window_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
     /// As [`Self::eval_window`] but only the values `out.v` (the derivative planes are left as they were):
@@ -529,6 +559,15 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd_active() {
+            #[allow(unsafe_code)]
+            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
+            unsafe {
+                self.eval_window_avx2::<false>(x, y, z_nm, col0, row0, w, h, out, s);
+            }
+            return;
+        }
         self.eval_window_inline::<false>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
