@@ -581,10 +581,11 @@ impl GhostEnvelope {
 struct NoiseKernel {
     /// Noise-variance gain `Σ g²` of the filter (deconvolved variance per unit raw variance).
     gain: f64,
-    /// `(Δrow, Δcol, weight)` of raw pixels around the deconvolved pixel; weights sum to 1.
-    taps: Vec<(i32, i32, f64)>,
-    /// Smallest and largest `Δrow`, then `Δcol`, of the taps (px).
-    extent: [i64; 4],
+    /// The taps by row: `(Δrow, first Δcol, offset into weights, length)`, each row's `Δcol` range
+    /// contiguous (gaps between kept taps carry weight 0), rows in increasing `Δrow`.
+    rows: Vec<(i64, i64, usize, usize)>,
+    /// Weights of raw pixels around the deconvolved pixel, row after row; they sum to 1.
+    weights: Vec<f64>,
 }
 
 impl NoiseKernel {
@@ -624,15 +625,27 @@ impl NoiseKernel {
         for t in &mut taps {
             t.2 /= kept;
         }
-        let ext = |f: fn(&(i32, i32, f64)) -> i32| {
-            let it = || taps.iter().map(f).map(i64::from);
-            (it().min().unwrap_or(0), it().max().unwrap_or(0))
-        };
-        let ((r0, r1), (c0, c1)) = (ext(|t| t.0), ext(|t| t.1));
+        // Row runs over contiguous pixels, so the local mean reads memory in order and vectorises.
+        taps.sort_by_key(|t| (t.0, t.1));
+        let (mut rows, mut weights) = (Vec::new(), Vec::new());
+        for row in taps.chunk_by(|a, b| a.0 == b.0) {
+            let (dc0, dc1) = (row[0].1, row[row.len() - 1].1);
+            let start = weights.len();
+            weights.resize(start + (dc1 - dc0 + 1) as usize, 0.0);
+            for t in row {
+                weights[start + (t.1 - dc0) as usize] = t.2;
+            }
+            rows.push((
+                i64::from(row[0].0),
+                i64::from(dc0),
+                start,
+                weights.len() - start,
+            ));
+        }
         Ok(Self {
             gain,
-            taps,
-            extent: [r0, r1, c0, c1],
+            rows,
+            weights,
         })
     }
 
@@ -640,26 +653,39 @@ impl NoiseKernel {
     /// image are left out (weights renormalised).
     fn local_mean(&self, raw: &Array2<f32>, row: i64, col: i64) -> f64 {
         let (h, w) = raw.dim();
-        let (mut s, mut ws) = (0.0, 0.0);
-        let [r0, r1, c0, c1] = self.extent;
-        let inside = row + r0 >= 0 && col + c0 >= 0 && row + r1 < h as i64 && col + c1 < w as i64;
-        if let (true, Some(sl)) = (inside, raw.as_slice()) {
-            // Every tap inside: no per-tap bounds test (same sums in the same order).
-            let base = row * w as i64 + col;
-            for &(dr, dc, wt) in &self.taps {
-                let k = (base + i64::from(dr) * w as i64 + i64::from(dc)) as usize;
-                s += wt * f64::from(sl[k].max(0.0));
-                ws += wt;
+        let raw = raw.as_standard_layout();
+        let Some(sl) = raw.as_slice() else {
+            return 0.0;
+        };
+        const L: usize = 4;
+        let (mut s, mut ws) = ([0.0f64; L], [0.0f64; L]);
+        for &(dr, dc0, start, len) in &self.rows {
+            let r = row + dr;
+            if r < 0 || r >= h as i64 {
+                continue;
             }
-            return if ws > 0.0 { s / ws } else { 0.0 };
-        }
-        for &(dr, dc, wt) in &self.taps {
-            let (r, c) = (row + i64::from(dr), col + i64::from(dc));
-            if r >= 0 && c >= 0 && (r as usize) < h && (c as usize) < w {
-                s += wt * f64::from(raw[(r as usize, c as usize)].max(0.0));
-                ws += wt;
+            // Columns c0 … c1 − 1 of this tap row that lie inside the image.
+            let c0 = col + dc0;
+            let (a, b) = (c0.max(0), (c0 + len as i64).min(w as i64));
+            if a >= b {
+                continue;
+            }
+            let wt = &self.weights[start + (a - c0) as usize..start + (b - c0) as usize];
+            let px = &sl[r as usize * w + a as usize..r as usize * w + b as usize];
+            let (wc, wr) = wt.as_chunks::<L>();
+            let (pc, pr) = px.as_chunks::<L>();
+            for (wv, pv) in wc.iter().zip(pc) {
+                for t in 0..L {
+                    s[t] += wv[t] * f64::from(pv[t].max(0.0));
+                    ws[t] += wv[t];
+                }
+            }
+            for (t, (&wv, &pv)) in wr.iter().zip(pr).enumerate() {
+                s[t] += wv * f64::from(pv.max(0.0));
+                ws[t] += wv;
             }
         }
+        let (s, ws): (f64, f64) = (s.iter().sum(), ws.iter().sum());
         if ws > 0.0 {
             s / ws
         } else {
@@ -1943,6 +1969,73 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The noise kernel's local mean is a weighted mean with weights summing to 1: a constant image gives the
+    /// constant everywhere (corners included, where taps fall outside and the weights are renormalised),
+    /// negative values count as 0, and an impulse is spread with total weight 1 over the positions that see it.
+    #[test]
+    fn noise_kernel_local_mean_is_a_normalised_weighted_mean() {
+        let psf = Array2::from_shape_fn((15, 15), |(r, c)| {
+            let (dy, dx) = (r as f64 - 7.0, c as f64 - 7.0);
+            (-(dx * dx + 0.5 * dy * dy) / 8.0).exp() as f32
+        });
+        let k = NoiseKernel::new(&psf, (7.5, 7.5), 1e-2).expect("kernel");
+        assert!(k.gain > 0.0 && k.rows.len() > 1);
+        let total: f64 = k.weights.iter().sum();
+        assert!((total - 1.0).abs() < 1e-12, "{total}");
+        let (h, w) = (60usize, 70usize);
+        let flat = Array2::from_elem((h, w), 7.25f32);
+        for (r, c) in [(30, 35), (0, 0), (59, 69), (2, 68), (45, 1)] {
+            let m = k.local_mean(&flat, r, c);
+            assert!((m - 7.25).abs() < 1e-9, "({r}, {c}): {m}");
+        }
+        let neg = Array2::from_elem((h, w), -3.0f32);
+        assert_eq!(k.local_mean(&neg, 30, 35), 0.0);
+        let mut imp = Array2::<f32>::zeros((h, w));
+        imp[(30, 35)] = 1.0;
+        let spread: f64 = (0..h as i64)
+            .flat_map(|r| (0..w as i64).map(move |c| (r, c)))
+            .map(|(r, c)| k.local_mean(&imp, r, c))
+            .sum();
+        assert!((spread - 1.0).abs() < 1e-9, "{spread}");
+        // Against the plain definition (every tap with a 2-D bounds test) on a random image, at positions
+        // whose taps leave the image on each side.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let img = Array2::from_shape_fn((h, w), |_| rng.gen_range(-2.0f32..10.0));
+        let taps: Vec<(i64, i64, f64)> = k
+            .rows
+            .iter()
+            .flat_map(|&(dr, dc0, start, len)| {
+                (0..len).map(move |j| (dr, dc0 + j as i64, start + j))
+            })
+            .map(|(dr, dc, i)| (dr, dc, k.weights[i]))
+            .collect();
+        for (r, c) in [
+            (30, 35),
+            (0, 0),
+            (59, 69),
+            (3, 66),
+            (57, 2),
+            (30, 0),
+            (0, 35),
+        ] {
+            let (mut s, mut ws) = (0.0, 0.0);
+            for &(dr, dc, wt) in &taps {
+                let (rr, cc) = (r + dr, c + dc);
+                if rr >= 0 && cc >= 0 && rr < h as i64 && cc < w as i64 {
+                    s += wt * f64::from(img[(rr as usize, cc as usize)].max(0.0));
+                    ws += wt;
+                }
+            }
+            let m = k.local_mean(&img, r, c);
+            assert!(
+                (m - s / ws).abs() < 1e-9 * (s / ws),
+                "({r}, {c}): {m} vs {}",
+                s / ws
+            );
+        }
+    }
 
     /// The spline-MLE options are checked with the other options (a clear input error, before any
     /// calibration is loaded); the Gaussian method ignores them.
