@@ -533,33 +533,48 @@ impl GhostEnvelope {
             return Ok(Self { half, values });
         }
         let n = crate::psf::fast_size(2 * wpx + 8);
-        let mut w = Wiener::new(n, n, focus.view(), origin, nsr)
-            .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
-        let mut img = Array2::<f32>::zeros((n, n));
-        let mut out = Array2::<f32>::zeros((n, n));
         let off = (n - wpx) / 2;
-        for p in stack {
-            img.fill(0.0);
-            for ((r, c), &v) in p.indexed_iter() {
-                img[(off + r, off + c)] = v;
-            }
-            w.apply_into(img.view(), out.view_mut())
+        // The envelope of one share of the planes (one Wiener plan per share); shares run in parallel (this
+        // is part of a localiser's set-up) and the maximum does not depend on their order.
+        let share = |planes: &[Array2<f32>]| -> Result<Vec<f32>, LocalizeError> {
+            let mut env = vec![0.0f32; side * side];
+            let mut w = Wiener::new(n, n, focus.view(), origin, nsr)
                 .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
-            let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
-            for ((r, c), &v) in out.indexed_iter() {
-                if v > pk {
-                    (pk, pr, pc) = (v, r as i64, c as i64);
+            let mut img = Array2::<f32>::zeros((n, n));
+            let mut out = Array2::<f32>::zeros((n, n));
+            for p in planes {
+                img.fill(0.0);
+                img.slice_mut(ndarray::s![off..off + p.nrows(), off..off + p.ncols()])
+                    .assign(p);
+                w.apply_into(img.view(), out.view_mut())
+                    .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
+                let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
+                for ((r, c), &v) in out.indexed_iter() {
+                    if v > pk {
+                        (pk, pr, pc) = (v, r as i64, c as i64);
+                    }
+                }
+                if !(pk.is_finite() && pk > 0.0) {
+                    continue;
+                }
+                for ((r, c), &v) in out.indexed_iter() {
+                    let (dr, dc) = (r as i64 - pr, c as i64 - pc);
+                    if dr.abs() <= half && dc.abs() <= half {
+                        let k = ((dr + half) as usize) * side + (dc + half) as usize;
+                        env[k] = env[k].max(v / pk);
+                    }
                 }
             }
-            if !(pk.is_finite() && pk > 0.0) {
-                continue;
-            }
-            for ((r, c), &v) in out.indexed_iter() {
-                let (dr, dc) = (r as i64 - pr, c as i64 - pc);
-                if dr.abs() <= half && dc.abs() <= half {
-                    let k = ((dr + half) as usize) * side + (dc + half) as usize;
-                    values[k] = values[k].max(v / pk);
-                }
+            Ok(env)
+        };
+        let per = stack.len().div_ceil(rayon::current_num_threads().max(1));
+        let shares: Vec<Vec<f32>> = stack
+            .par_chunks(per.max(1))
+            .map(share)
+            .collect::<Result<_, _>>()?;
+        for env in shares {
+            for (v, e) in values.iter_mut().zip(env) {
+                *v = v.max(e);
             }
         }
         Ok(Self { half, values })

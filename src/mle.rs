@@ -403,65 +403,87 @@ impl MaskTemplates {
         };
         let nz = model.psf[0].planes().clamp(2, MASK_PLANES);
         let dz = ((zb - za) / (nz - 1) as f64).max(1e-9);
-        let mut runs: [Vec<Vec<(i32, i32, i32)>>; 2] = [Vec::new(), Vec::new()];
-        let mut win = PsfWindow::default();
-        let mut sc = SplineScratch::default();
-        let mut score: Vec<(f64, u32)> = Vec::new();
-        let mut sel: Vec<u32> = Vec::new();
-        for (c, out) in runs.iter_mut().enumerate() {
+        // Depths in parallel (this is most of a localiser's set-up time); each returns its
+        // `MASK_BETAS.len()` masks, collected in depth order.
+        let runs: [Vec<Vec<(i32, i32, i32)>>; 2] = std::array::from_fn(|c| {
+            use rayon::prelude::*;
             let psf = &model.psf[c];
             let (nx, ny) = psf.window_px();
             let (oy, ox) = psf.origin_px();
-            for i in 0..nz {
-                let z = za + i as f64 * dz;
-                // Pixel (r, q) of this window sits at sample (r, q).
-                psf.eval_window(ox, oy, z, 0, 0, nx, ny, &mut win, &mut sc);
-                for &beta in &MASK_BETAS {
-                    let w = |i: usize| 1.0 / (f64::from(win.v[i]) + beta);
-                    let norm = |d: &[f32]| {
-                        let t: f64 = (0..d.len())
-                            .map(|i| f64::from(d[i]) * f64::from(d[i]) * w(i))
-                            .sum();
-                        if t > 0.0 {
-                            1.0 / t
-                        } else {
-                            0.0
-                        }
-                    };
-                    let (nx_, ny_, nz_) = (norm(&win.dx), norm(&win.dy), norm(&win.dz));
-                    score.clear();
-                    score.extend((0..nx * ny).map(|i| {
-                        let sq = |d: &[f32]| f64::from(d[i]) * f64::from(d[i]);
-                        let g = nx_ * sq(&win.dx) + ny_ * sq(&win.dy) + nz_ * sq(&win.dz);
-                        (g * w(i), i as u32)
-                    }));
-                    let kk = k.min(score.len());
-                    if kk < score.len() {
-                        score.select_nth_unstable_by(kk, |a, b| b.0.total_cmp(&a.0));
-                    }
-                    sel.clear();
-                    sel.extend(score[..kk].iter().map(|t| t.1));
-                    sel.sort_unstable();
-                    let mut rr: Vec<(i32, i32, i32)> = Vec::new();
-                    for &p in &sel {
-                        let (r, q) = ((p as usize / nx) as i32, (p as usize % nx) as i32);
-                        match rr.last_mut() {
-                            Some(last) if last.0 == r && q - last.2 <= MASK_GAP_PX => {
-                                last.2 = q + 1
-                            }
-                            _ => rr.push((r, q, q + 1)),
-                        }
-                    }
-                    out.push(rr);
-                }
-            }
-        }
+            let per_depth: Vec<Vec<Vec<(i32, i32, i32)>>> = (0..nz)
+                .into_par_iter()
+                .map_init(
+                    || {
+                        let score: Vec<(f64, u32)> = Vec::new();
+                        let sel: Vec<u32> = Vec::new();
+                        (PsfWindow::default(), SplineScratch::default(), score, sel)
+                    },
+                    |(win, sc, score, sel), i| {
+                        let z = za + i as f64 * dz;
+                        // Pixel (r, q) of this window sits at sample (r, q).
+                        psf.eval_window(ox, oy, z, 0, 0, nx, ny, win, sc);
+                        MASK_BETAS
+                            .iter()
+                            .map(|&beta| Self::mask(win, nx, ny, beta, k, score, sel))
+                            .collect()
+                    },
+                )
+                .collect();
+            per_depth.into_iter().flatten().collect()
+        });
         Self {
             z0_nm: za,
             dz_nm: dz,
             planes: nz,
             runs,
         }
+    }
+
+    /// The runs `(row, first col, end col)` of the `k` pixels of the `nx × ny` model window `win` with the
+    /// largest Fisher-information score at background level `beta`.
+    fn mask(
+        win: &PsfWindow,
+        nx: usize,
+        ny: usize,
+        beta: f64,
+        k: usize,
+        score: &mut Vec<(f64, u32)>,
+        sel: &mut Vec<u32>,
+    ) -> Vec<(i32, i32, i32)> {
+        let w = |i: usize| 1.0 / (f64::from(win.v[i]) + beta);
+        let norm = |d: &[f32]| {
+            let t: f64 = (0..d.len())
+                .map(|i| f64::from(d[i]) * f64::from(d[i]) * w(i))
+                .sum();
+            if t > 0.0 {
+                1.0 / t
+            } else {
+                0.0
+            }
+        };
+        let (nx_, ny_, nz_) = (norm(&win.dx), norm(&win.dy), norm(&win.dz));
+        score.clear();
+        score.extend((0..nx * ny).map(|i| {
+            let sq = |d: &[f32]| f64::from(d[i]) * f64::from(d[i]);
+            let g = nx_ * sq(&win.dx) + ny_ * sq(&win.dy) + nz_ * sq(&win.dz);
+            (g * w(i), i as u32)
+        }));
+        let kk = k.min(score.len());
+        if kk < score.len() {
+            score.select_nth_unstable_by(kk, |a, b| b.0.total_cmp(&a.0));
+        }
+        sel.clear();
+        sel.extend(score[..kk].iter().map(|t| t.1));
+        sel.sort_unstable();
+        let mut rr: Vec<(i32, i32, i32)> = Vec::new();
+        for &p in sel.iter() {
+            let (r, q) = ((p as usize / nx) as i32, (p as usize % nx) as i32);
+            match rr.last_mut() {
+                Some(last) if last.0 == r && q - last.2 <= MASK_GAP_PX => last.2 = q + 1,
+                _ => rr.push((r, q, q + 1)),
+            }
+        }
+        rr
     }
 
     /// Runs of channel `c` at depth `z` and level `beta`.

@@ -10,10 +10,13 @@
 //!
 //! The joint spline MLE ([`JointFitter::fit`]) has the same two instances; its per-pixel gradient and
 //! Fisher sums have, in addition, a hand-written AVX2 kernel (`mle::fisher_chunks_avx2`, bit-identical to
-//! the portable lanes), because the compiler's vectorisation of them stayed 2-lane. These are the only
-//! `unsafe` in the crate: calling a `#[target_feature]` function is unsafe because running AVX2
-//! instructions on a CPU without them is undefined behaviour; each call is guarded by the runtime check
-//! (and the kernel's unaligned loads/stores stay inside slices of checked length).
+//! the portable lanes), because the compiler's vectorisation of them stayed 2-lane. The same pattern —
+//! an AVX2 instance or hand-written kernel behind the runtime check — serves the joint detection's depth
+//! scan and the sigma clipping's lane sums (`detect`), the deviance table (`mle`) and the spline's public
+//! evaluation entry points (`spline`); with the spline's prefetch hints these are the crate's `unsafe`:
+//! calling a `#[target_feature]` function is unsafe because running AVX2 instructions on a CPU without
+//! them is undefined behaviour; each call is guarded by the runtime check (and the kernels' unaligned
+//! loads/stores stay inside slices of checked length).
 
 use super::{FitModel, FitResult, Fitter};
 use crate::mle::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch};
