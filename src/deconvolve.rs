@@ -735,9 +735,16 @@ impl Wiener {
                 output: out.dim(),
             });
         }
-        for ((r, c), v) in input.indexed_iter() {
-            if !v.is_finite() {
-                return Err(DeconvError::NonFiniteInput { row: r, col: c });
+        // A branch-free scan first (it vectorises); the position only when something is not finite.
+        let all_finite = match input.as_slice() {
+            Some(sl) => sl.iter().fold(true, |a, v| a & v.is_finite()),
+            None => input.iter().all(|v| v.is_finite()),
+        };
+        if !all_finite {
+            for ((r, c), v) in input.indexed_iter() {
+                if !v.is_finite() {
+                    return Err(DeconvError::NonFiniteInput { row: r, col: c });
+                }
             }
         }
 
