@@ -567,11 +567,9 @@ impl GhostEnvelope {
             }
             Ok(env)
         };
+        // `stack` is not empty here, so `per ≥ 1`.
         let per = stack.len().div_ceil(rayon::current_num_threads().max(1));
-        let shares: Vec<Vec<f32>> = stack
-            .par_chunks(per.max(1))
-            .map(share)
-            .collect::<Result<_, _>>()?;
+        let shares: Vec<Vec<f32>> = stack.par_chunks(per).map(share).collect::<Result<_, _>>()?;
         for env in shares {
             for (v, e) in values.iter_mut().zip(env) {
                 *v = v.max(e);

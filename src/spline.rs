@@ -511,16 +511,34 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
+        self.eval_window_dispatch::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+    }
+
+    /// [`Self::eval_window_inline`] by its AVX2 instance when the CPU has AVX2, else the portable one.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn eval_window_dispatch<const DERIVS: bool>(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if crate::fit::simd_active() {
             #[allow(unsafe_code)]
             // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
             unsafe {
-                self.eval_window_avx2::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+                self.eval_window_avx2::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
             }
             return;
         }
-        self.eval_window_inline::<true>(x, y, z_nm, col0, row0, w, h, out, s);
+        self.eval_window_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
     /// [`Self::eval_window_inline`] compiled for AVX2 (eight `f32` lanes; the same operations in the same
@@ -559,16 +577,7 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::fit::simd_active() {
-            #[allow(unsafe_code)]
-            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
-            unsafe {
-                self.eval_window_avx2::<false>(x, y, z_nm, col0, row0, w, h, out, s);
-            }
-            return;
-        }
-        self.eval_window_inline::<false>(x, y, z_nm, col0, row0, w, h, out, s);
+        self.eval_window_dispatch::<false>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
     /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`]: [`Self::eval_runs_inline`]
