@@ -27,8 +27,11 @@
 //! full Newton step predicts; half the squared Fisher-metric distance to the optimum) or the decrease of an
 //! accepted step falls below `tolerance` (absolute, log-likelihood units): the default 1e-3 leaves every
 //! parameter within `√(2·1e-3)` ≈ 0.045 of its CRLB from the optimum, and saves the evaluation of steps that
-//! could only move it by less. The reported uncertainties are the CRLB `√diag(H⁻¹)` at the
-//! fitted parameters. Photons and backgrounds are first solved linearly at the starting position; if the fit
+//! could only move it by less. Between that and `final_step` (default 0.1, ≈ 0.45 CRLB) the fit ends with
+//! the full Newton step without evaluating it (Fisher scoring contracts the remaining distance several-fold
+//! per step; ≈ 0.04 CRLB rms is left), which saves about one model evaluation in three. The reported
+//! uncertainties are the CRLB `√diag(H⁻¹)` at the last evaluated point (the fitted parameters, or within that
+//! last step of them). Photons and backgrounds are first solved linearly at the starting position; if the fit
 //! from the caller's start does not converge, a coarse search over z (channel-1 image fixed) restarts it.
 //!
 //! # Goodness of fit
@@ -157,6 +160,12 @@ pub struct MleOptions {
     /// Convergence: the Newton decrement `gᵀH⁻¹g/2` or an accepted step's decrease of `−ln L` below this
     /// (log-likelihood units); default 1e-3 (parameters within ≈ 0.045 CRLB of the optimum).
     pub tolerance: f64,
+    /// Final Newton step: at an accepted point whose Newton decrement `gᵀH⁻¹g/2` is below this (but not
+    /// below `tolerance`), the fit ends with the full Newton step from there instead of evaluating it (the
+    /// statistics are taken at the evaluated point, corrected by the decrease the step predicts); default
+    /// 0.1 (the point is then within ≈ 0.45 CRLB of the optimum, and the step leaves ≈ 0.04 CRLB rms; 0 =
+    /// every step is evaluated). Saves about one model evaluation in three.
+    pub final_step: f64,
     /// Initial Marquardt λ; default 1e-3.
     pub lambda_init: f64,
     /// EM excess-noise factor F² (1 without EM gain); default 1.
@@ -190,6 +199,7 @@ impl Default for MleOptions {
             window_px: 95,
             max_iterations: 40,
             tolerance: 1e-3,
+            final_step: 0.1,
             lambda_init: 1e-3,
             excess_noise: 1.0,
             gof_max_z: 4.0,
@@ -222,6 +232,12 @@ impl MleOptions {
             return Err(MleError::Options(
                 "tolerance, lambda_init and gof_max_z must be finite and > 0".into(),
             ));
+        }
+        if !(self.final_step.is_finite() && self.final_step >= 0.0) {
+            return Err(MleError::Options(format!(
+                "final_step must be finite and ≥ 0, got {}",
+                self.final_step
+            )));
         }
         if self.shape_gof_z.is_nan() {
             return Err(MleError::Options("shape_gof_z must not be NaN".into()));
@@ -505,6 +521,8 @@ impl MaskTemplates {
 
 /// Objective state at one parameter vector.
 struct Eval {
+    /// Parameters of the evaluation.
+    at: [f64; N_PARAMS],
     nll: f64,
     g: Vector6<f64>,
     h: Matrix6<f64>,
@@ -882,6 +900,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         let mut ev = Eval {
+            at: *p,
             nll: 0.0,
             g: Vector6::zeros(),
             h: Matrix6::zeros(),
@@ -995,10 +1014,25 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 // the tolerance, a further step would move every parameter by less than √(2·tol) of its
                 // CRLB (0.045 σ at 1e-3): stop without evaluating it.
                 if let Some(ch) = cur.h.cholesky() {
-                    let nd = cur.g.dot(&ch.solve(&cur.g));
+                    let step = ch.solve(&(-cur.g));
+                    let nd = -cur.g.dot(&step);
                     if nd.is_finite() && 0.5 * nd < self.opts.tolerance {
                         status = FitStatus::Converged;
                         break;
+                    }
+                    if nd.is_finite() && 0.5 * nd < self.opts.final_step {
+                        // The quadratic model is accurate this close to the optimum: take its step
+                        // without evaluating it (`finish` corrects the statistics by `nd/2`).
+                        let mut q = p;
+                        for k in 0..N_PARAMS {
+                            q[k] += step[k];
+                        }
+                        self.constrain(&mut q);
+                        if q.iter().all(|v| v.is_finite()) {
+                            p = q;
+                            status = FitStatus::Converged;
+                            break;
+                        }
                     }
                 }
             }
@@ -1211,8 +1245,22 @@ impl<G: ChannelGeometry> JointFitter<G> {
             }
         }
         // Model values at the fit for the deviance: the psf windows hold the last evaluation; unless that
-        // was the accepted step of the fit (on these pixels), re-evaluate.
-        let p = f.params;
+        // was the accepted step of the fit (on these pixels), re-evaluate. After a final Newton step
+        // (`MleOptions::final_step`) the accepted point is `ev.at`, not the fit: the statistics are taken
+        // there and moved to the fit by the decrease the quadratic model predicts for the step `δ`,
+        // `−gᵀδ − δᵀHδ/2` (≤ `final_step`; the exact change differs by third-order terms).
+        let p = if s.psf_at_fit { ev.at } else { f.params };
+        let gain = if p == f.params {
+            0.0
+        } else {
+            let d = Vector6::from_fn(|k, _| f.params[k] - p[k]);
+            let q = -ev.g.dot(&d) - 0.5 * d.dot(&(ev.h * d));
+            if q.is_finite() {
+                q.max(0.0)
+            } else {
+                0.0
+            }
+        };
         let inv_f2 = 1.0 / self.opts.excess_noise;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         let (mut ll, mut dev, mut e_dev, mut v_dev) = (0.0, 0.0, 0.0, 0.0);
@@ -1275,9 +1323,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
             dll0 += l0 - (a - m);
             dev += 2.0 * (m - sd + sdl - a);
         }
-        f.log_likelihood = ll;
-        f.llr = -2.0 * dll0;
-        f.deviance = dev;
+        f.log_likelihood = ll + gain;
+        f.llr = -2.0 * dll0 + 2.0 * gain;
+        f.deviance = dev - 2.0 * gain;
         f.gof_z = (dev - (e_dev - N_PARAMS as f64)) / v_dev.max(1e-12).sqrt();
         f.gof_flag = f.gof_z > self.opts.gof_max_z;
         f

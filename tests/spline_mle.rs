@@ -496,6 +496,78 @@ fn masked_fits_are_unbiased_calibrated_and_nearly_as_precise() {
     assert_eq!(searched, 3, "the search was not used");
 }
 
+/// The final Newton step (`MleOptions::final_step`) ends fits with fewer model evaluations at the same
+/// answer: positions within a small fraction of the CRLB of fully converged fits, the same uncertainties,
+/// and log-likelihood, deviance and significance moved to the returned parameters by the predicted gain.
+#[test]
+fn final_newton_step_saves_evaluations_without_moving_the_fit() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = |final_step: f64, tolerance: f64| MleOptions {
+        window_px: 19,
+        final_step,
+        tolerance,
+        ..MleOptions::default()
+    };
+    let quick = JointFitter::new(model.clone(), Affine, opts(0.1, 1e-3)).unwrap();
+    let tight = JointFitter::new(model.clone(), Affine, opts(0.0, 1e-9)).unwrap();
+    let plain = JointFitter::new(model, Affine, opts(0.0, 1e-3)).unwrap();
+    assert_eq!(MleOptions::default().final_step, quick.options().final_step);
+    let (mut sq, mut st, mut sp) = (quick.scratch(), tight.scratch(), plain.scratch());
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    // Iterations (= model evaluations after the start's) with and without the final step.
+    let (mut it_q, mut it_p) = (0u32, 0u32);
+    let (mut d_pos, mut d_ll, mut d_dev, mut d_llr) = (vec![], vec![], vec![], vec![]);
+    let mut worst = 0.0f64;
+    for k in 0..120 {
+        let z = -1000.0 + 2000.0 * (k % 9) as f64 / 8.0;
+        let t = (
+            40.0 + 0.13 * (k % 7) as f64,
+            41.0 + 0.11 * (k % 5) as f64,
+            z,
+        );
+        let spot = simulate_spot(&mut o, &quick, t, 3000.0, 3.0, &mut rng, None, None);
+        let w = windows(&spot, 19, None);
+        let start = (t.0 + 0.3, t.1 - 0.3, z + 150.0);
+        let a = quick.fit(&w, start, &mut sq);
+        let b = tight.fit(&w, start, &mut st);
+        assert_eq!(a.status, FitStatus::Converged, "{a:?}");
+        assert_eq!(b.status, FitStatus::Converged, "{b:?}");
+        it_q += a.iterations;
+        it_p += plain.fit(&w, start, &mut sp).iterations;
+        for i in 0..3 {
+            let d = (a.params[i] - b.params[i]) / b.crlb[i];
+            worst = worst.max(d.abs());
+            d_pos.push(d);
+            assert!(
+                (a.crlb[i] / b.crlb[i] - 1.0).abs() < 0.03,
+                "CRLB {i}: {} vs {}",
+                a.crlb[i],
+                b.crlb[i]
+            );
+        }
+        d_ll.push(a.log_likelihood - b.log_likelihood);
+        d_dev.push(a.deviance - b.deviance);
+        d_llr.push(a.llr - b.llr);
+    }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    assert!(worst < 0.25, "a position moved by {worst:.3} CRLB");
+    assert!(rms(&d_pos) < 0.08, "positions rms {:.4} CRLB", rms(&d_pos));
+    // The optimum's log-likelihood is at least the quick fit's; the predicted gain brings the quick fit's
+    // statistics to within a small fraction of the step's gain (≤ 0.1) of it.
+    for (name, v, tol) in [
+        ("ln L", &d_ll, 0.01),
+        ("deviance", &d_dev, 0.02),
+        ("llr", &d_llr, 0.02),
+    ] {
+        assert!(rms(v) < tol, "{name}: rms difference {:.4}", rms(v));
+    }
+    assert!(
+        f64::from(it_q) < 0.8 * f64::from(it_p),
+        "iterations {it_q} vs {it_p} without the final step"
+    );
+}
+
 #[test]
 fn goodness_of_fit_flags_overlapping_emitters_and_search_recovers_bad_starts() {
     let mut o = Optics::new(3.0);
