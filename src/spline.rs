@@ -64,8 +64,13 @@ fn shifted4(t: &[f32], n: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
 /// Four rows `stride` apart of `n` values from `base`.
 #[inline(always)]
 fn strided4(p: &[f32], base: usize, stride: usize, n: usize) -> (&[f32], &[f32], &[f32], &[f32]) {
-    let g = |k: usize| &p[base + k * stride..base + k * stride + n];
-    (g(0), g(1), g(2), g(3))
+    let (b1, b2, b3) = (base + stride, base + 2 * stride, base + 3 * stride);
+    (
+        &p[base..base + n],
+        &p[b1..b1 + n],
+        &p[b2..b2 + n],
+        &p[b3..b3 + n],
+    )
 }
 
 /// Control rows whose coefficients [`SplinePsf::eval_runs_inline`] requests ahead of their use.
@@ -81,17 +86,166 @@ fn prefetch(p: &[f32]) {
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
         // 16 f32 per 64-byte line; the last element too, as the slice need not start on a line.
-        let ptrs = (0..p.len()).step_by(16).map(|i| &p[i]).chain(p.last());
-        for r in ptrs {
+        let hint = |r: &f32| {
             // SAFETY: a prefetch of a valid address (an element of `p`) reads nothing and cannot fault.
             #[allow(unsafe_code, unused_unsafe)]
             unsafe {
                 _mm_prefetch::<_MM_HINT_T0>((r as *const f32).cast::<i8>())
             };
+        };
+        let mut i = 0;
+        while i < p.len() {
+            hint(&p[i]);
+            i += 16;
+        }
+        if let Some(r) = p.last() {
+            hint(r);
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = p;
+}
+
+/// Slack after the coefficients and the contraction buffers: the loops of
+/// [`SplinePsf::eval_runs_inline`] work in whole 8-lane chunks and read (and, in the buffers, write) up to
+/// 7 values past a row's end, plus the 3 of the x stencil.
+const LANE_PAD: usize = 16;
+
+/// `n` rounded up to whole 8-lane chunks.
+#[inline(always)]
+fn pad8(n: usize) -> usize {
+    n.div_ceil(8) * 8
+}
+
+/// The `n / 8` whole chunks of `p` (length ≥ `8·⌈n/8⌉` rounds down to them).
+#[inline(always)]
+fn chunks8(p: &[f32], m: usize) -> &[[f32; 8]] {
+    &p.as_chunks::<8>().0[..m]
+}
+
+/// Four views of `k8` whole chunks.
+type Chunks4<'a> = (
+    &'a [[f32; 8]],
+    &'a [[f32; 8]],
+    &'a [[f32; 8]],
+    &'a [[f32; 8]],
+);
+
+/// [`shifted4`] from `base` as `k8` whole chunks each.
+#[inline(always)]
+fn shifted_chunks8(p: &[f32], base: usize, k8: usize) -> Chunks4<'_> {
+    let (a, b, c, d) = shifted4(&p[base..base + 8 * k8 + 3], 8 * k8);
+    (
+        chunks8(a, k8),
+        chunks8(b, k8),
+        chunks8(c, k8),
+        chunks8(d, k8),
+    )
+}
+
+/// [`strided4`] as `k8` whole chunks each.
+#[inline(always)]
+fn strided_chunks8(p: &[f32], base: usize, stride: usize, k8: usize) -> Chunks4<'_> {
+    let (a, b, c, d) = strided4(p, base, stride, 8 * k8);
+    (
+        chunks8(a, k8),
+        chunks8(b, k8),
+        chunks8(c, k8),
+        chunks8(d, k8),
+    )
+}
+
+/// `w₀·a₀ + w₁·a₁ + w₂·a₂ + w₃·a₃` of one 8-lane chunk (the B-spline stencil; left to right, as the
+/// scalar reference).
+#[inline(always)]
+fn stencil8(w: [f32; 4], a0: &[f32; 8], a1: &[f32; 8], a2: &[f32; 8], a3: &[f32; 8]) -> [f32; 8] {
+    let mut o = [0.0f32; 8];
+    for l in 0..8 {
+        o[l] = w[0] * a0[l] + w[1] * a1[l] + w[2] * a2[l] + w[3] * a3[l];
+    }
+    o
+}
+
+/// `write8!(out, |j| chunk)`: `out[c] = chunk(c / 8)[c mod 8]` for the `out.len()` values, whole chunks
+/// straight into `out`, the last partial one through a local chunk (so that nothing past `out` is
+/// written). A macro, not a function taking a closure: closures are not inlined into the AVX2 instances
+/// reliably, and a call per chunk costs more than the chunk.
+macro_rules! write8 {
+    ($out:expr, |$j:ident| $chunk:expr) => {{
+        let (oc, ot) = $out.as_chunks_mut::<8>();
+        let m = oc.len();
+        for $j in 0..m {
+            oc[$j] = $chunk;
+        }
+        if !ot.is_empty() {
+            let $j = m;
+            let v: [f32; 8] = $chunk;
+            for (o, v) in ot.iter_mut().zip(v) {
+                *o = v;
+            }
+        }
+    }};
+}
+
+/// Negative values of a chunk set to 0 (a PSF is not negative).
+#[inline(always)]
+fn clamp8(v: [f32; 8]) -> [f32; 8] {
+    let mut o = [0.0f32; 8];
+    for l in 0..8 {
+        o[l] = if v[l] > 0.0 { v[l] } else { 0.0 };
+    }
+    o
+}
+
+/// `d` where `g > 0`, else 0, lane by lane (`neg`: `−d`).
+#[inline(always)]
+fn select8(g: [f32; 8], d: [f32; 8], neg: bool) -> [f32; 8] {
+    let mut o = [0.0f32; 8];
+    for l in 0..8 {
+        let v = if neg { -d[l] } else { d[l] };
+        o[l] = if g[l] > 0.0 { v } else { 0.0 };
+    }
+    o
+}
+
+/// Control row `q`'s coefficient segment of [`SplinePsf::eval_runs_inline`] (`crange` its column ranges,
+/// `(iv0, iu0)` the window's control offset, `ex` the plane width): the plane offset of its first column
+/// and its length, `None` if no pixel uses the row.
+#[inline(always)]
+fn segment(
+    crange: &[(usize, usize)],
+    q: usize,
+    (iv0, iu0): (i64, i64),
+    ex: usize,
+) -> Option<(usize, usize)> {
+    let &(lo, hi) = crange.get(q)?;
+    (lo < hi).then(|| {
+        (
+            (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize,
+            hi - lo + 3,
+        )
+    })
+}
+
+/// Prefetch control row `q`'s segment (if short, see [`PREFETCH_MAX_COLS`]) in the 4 planes from offset
+/// `plane0`, `pe` apart.
+#[inline(always)]
+fn prefetch_segment(
+    coef: &[f32],
+    crange: &[(usize, usize)],
+    q: usize,
+    offs: (i64, i64),
+    ex: usize,
+    plane0: usize,
+    pe: usize,
+) {
+    if let Some((o, ncx)) = segment(crange, q, offs, ex) {
+        if ncx <= PREFETCH_MAX_COLS {
+            for j in 0..4 {
+                prefetch(src_plane(coef, plane0 + j * pe + o, ncx));
+            }
+        }
+    }
 }
 
 /// `n` coefficients from `o` (a slice the z loops can zip without bounds checks).
@@ -294,7 +448,8 @@ pub struct SplinePsf {
     origin_px: (f64, f64),
     /// Control coefficients `(nz + 2) × (ny + 2) × (nx + 2)`, x fastest; single precision, as stored in the
     /// profile (a model built at calibration and the same model read back are then identical, and the
-    /// evaluation reads half the memory: the 4 planes of one depth cell are ≈ 70 kB for a 63 px window).
+    /// evaluation reads half the memory: the 4 planes of one depth cell are ≈ 70 kB for a 63 px window);
+    /// then [`LANE_PAD`] zeros (the 8-lane loops read whole chunks).
     coef: Vec<f32>,
 }
 
@@ -450,6 +605,7 @@ impl SplinePsf {
                 coef[k * pe + i] = outl[k] as f32;
             }
         }
+        coef.resize(coef.len() + LANE_PAD, 0.0);
         Ok(Self {
             nx,
             ny,
@@ -607,9 +763,11 @@ impl SplinePsf {
     /// As [`Self::eval_window`] (values only unless `DERIVS`) but only on the pixels of `runs` (row-sorted, non-overlapping runs of
     /// a `w × h` window whose first pixel is `(col0, row0)`): the outputs are compact, run after run, `Σ
     /// (c1 − c0)` values. The z and x contractions are done once per control row, over the columns that the
-    /// runs of the four pixel rows using it need. The loops are written so that each vectorises across
-    /// pixel columns: no branches (the clamp of negative values is a select); the output is only
-    /// zero-filled when part of a run lies outside the sampled box.
+    /// runs of the four pixel rows using it need. The loops work in whole 8-lane chunks of pixel columns
+    /// (`[f32; 8]` arrays: one AVX2 instruction each, no branches — the clamp of negative values is a
+    /// select — and no scalar remainder loop; masks have ≈ 20-pixel runs and ≈ 25-column control rows, where
+    /// the compiler's remainder loops did most of the work); the output is only zero-filled when part of a
+    /// run lies outside the sampled box.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     pub(crate) fn eval_runs_inline<const DERIVS: bool>(
@@ -691,7 +849,7 @@ impl SplinePsf {
             zero_all(out);
         }
         let stride = w + 3;
-        let m = (h + 3) * stride;
+        let m = (h + 3) * stride + LANE_PAD;
         for b in [&mut s.t, &mut s.ux] {
             b.resize(m, 0.0);
         }
@@ -710,74 +868,71 @@ impl SplinePsf {
         // unrelated depths: the first evaluation of a fit reads them from memory. Each control row's four
         // short segments are requested `PREFETCH_ROWS` rows ahead, so that those misses overlap the
         // contractions of the rows before (no effect on the values).
-        let segment = |q: usize| -> Option<(usize, usize)> {
-            let &(lo, hi) = s.crange.get(q)?;
-            (lo < hi).then(|| {
-                (
-                    (iv0 + q as i64) as usize * ex + (iu0 + lo as i64) as usize,
-                    hi - lo + 3,
-                )
-            })
-        };
         // Long rows (whole windows: the neighbour canvas) are left to the hardware prefetcher, which
-        // follows them well; there the hints only cost issue slots and fill buffers.
-        let prefetch_row = |q: usize| {
-            if let Some((o, ncx)) = segment(q).filter(|&(_, ncx)| ncx <= PREFETCH_MAX_COLS) {
-                for j in 0..4 {
-                    prefetch(src_plane(&self.coef, (kz + j) * pe + o, ncx));
-                }
-            }
-        };
+        // follows them well; there the hints only cost issue slots and fill buffers. (Plain functions, not
+        // closures: closures are not reliably inlined into the AVX2 instances.)
         for q in 0..PREFETCH_ROWS {
-            prefetch_row(q);
+            prefetch_segment(&self.coef, &s.crange, q, (iv0, iu0), ex, kz * pe, pe);
         }
         for q in 0..s.crange.len() {
-            prefetch_row(q + PREFETCH_ROWS);
-            let Some((o, ncx)) = segment(q) else {
+            prefetch_segment(
+                &self.coef,
+                &s.crange,
+                q + PREFETCH_ROWS,
+                (iv0, iu0),
+                ex,
+                kz * pe,
+                pe,
+            );
+            let Some((o, ncx)) = segment(&s.crange, q, (iv0, iu0), ex) else {
                 continue;
             };
             // 1. Contract z over control columns lo … hi + 2 of this control row (the `ncx` from `o`):
             // value and ∂/∂z in one pass over the 4 planes.
             let (lo, hi) = s.crange[q];
             let base = q * stride + lo;
+            // Whole 8-lane chunks: the last one reads up to 7 coefficients past the row (the next row's, or
+            // the padding) and writes as far into the buffers' slack; those columns are never used.
+            let n8 = pad8(ncx);
+            let k8 = n8 / 8;
             let (c0, c1, c2, c3) = (
-                src_plane(&self.coef, kz * pe + o, ncx),
-                src_plane(&self.coef, (kz + 1) * pe + o, ncx),
-                src_plane(&self.coef, (kz + 2) * pe + o, ncx),
-                src_plane(&self.coef, (kz + 3) * pe + o, ncx),
+                chunks8(src_plane(&self.coef, kz * pe + o, n8), k8),
+                chunks8(src_plane(&self.coef, (kz + 1) * pe + o, n8), k8),
+                chunks8(src_plane(&self.coef, (kz + 2) * pe + o, n8), k8),
+                chunks8(src_plane(&self.coef, (kz + 3) * pe + o, n8), k8),
             );
-            let t = &mut s.t[base..base + ncx];
+            let t = &mut s.t[base..base + n8].as_chunks_mut::<8>().0[..k8];
             if DERIVS {
-                let tz = &mut s.tz[base..base + ncx];
-                for c in 0..ncx {
-                    let (a0, a1, a2, a3) = (c0[c], c1[c], c2[c], c3[c]);
-                    t[c] = bz[0] * a0 + bz[1] * a1 + bz[2] * a2 + bz[3] * a3;
-                    tz[c] = dbz[0] * a0 + dbz[1] * a1 + dbz[2] * a2 + dbz[3] * a3;
+                let tz = &mut s.tz[base..base + n8].as_chunks_mut::<8>().0[..k8];
+                for j in 0..k8 {
+                    t[j] = stencil8(bz, &c0[j], &c1[j], &c2[j], &c3[j]);
+                    tz[j] = stencil8(dbz, &c0[j], &c1[j], &c2[j], &c3[j]);
                 }
             } else {
-                for c in 0..ncx {
-                    t[c] = bz[0] * c0[c] + bz[1] * c1[c] + bz[2] * c2[c] + bz[3] * c3[c];
+                for j in 0..k8 {
+                    t[j] = stencil8(bz, &c0[j], &c1[j], &c2[j], &c3[j]);
                 }
             }
-            // 2. Contract x for pixel columns lo … hi − 1.
+            // 2. Contract x for pixel columns lo … hi − 1 (whole chunks, reading ≤ 10 values past them).
             let ncol = hi - lo;
-            let (t0, t1, t2, t3) = shifted4(&s.t[base..base + ncx], ncol);
-            let ux = &mut s.ux[base..base + ncol];
+            let n8 = pad8(ncol);
+            let k8 = n8 / 8;
+            let (t0, t1, t2, t3) = shifted_chunks8(&s.t, base, k8);
+            let ux = &mut s.ux[base..base + n8].as_chunks_mut::<8>().0[..k8];
             if DERIVS {
-                let udx = &mut s.udx[base..base + ncol];
-                for c in 0..ncol {
-                    let (a0, a1, a2, a3) = (t0[c], t1[c], t2[c], t3[c]);
-                    ux[c] = bx[0] * a0 + bx[1] * a1 + bx[2] * a2 + bx[3] * a3;
-                    udx[c] = dbx[0] * a0 + dbx[1] * a1 + dbx[2] * a2 + dbx[3] * a3;
+                let udx = &mut s.udx[base..base + n8].as_chunks_mut::<8>().0[..k8];
+                for j in 0..k8 {
+                    ux[j] = stencil8(bx, &t0[j], &t1[j], &t2[j], &t3[j]);
+                    udx[j] = stencil8(dbx, &t0[j], &t1[j], &t2[j], &t3[j]);
                 }
-                let (t0, t1, t2, t3) = shifted4(&s.tz[base..base + ncx], ncol);
-                let uz = &mut s.uz[base..base + ncol];
-                for c in 0..ncol {
-                    uz[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+                let (t0, t1, t2, t3) = shifted_chunks8(&s.tz, base, k8);
+                let uz = &mut s.uz[base..base + n8].as_chunks_mut::<8>().0[..k8];
+                for j in 0..k8 {
+                    uz[j] = stencil8(bx, &t0[j], &t1[j], &t2[j], &t3[j]);
                 }
             } else {
-                for c in 0..ncol {
-                    ux[c] = bx[0] * t0[c] + bx[1] * t1[c] + bx[2] * t2[c] + bx[3] * t3[c];
+                for j in 0..k8 {
+                    ux[j] = stencil8(bx, &t0[j], &t1[j], &t2[j], &t3[j]);
                 }
             }
         }
@@ -785,6 +940,21 @@ impl SplinePsf {
         // undershoot of the interpolant (or of a noisy, background-subtracted stack) is clamped to 0, with
         // zero derivatives, so that no pixel has a spuriously tiny expectation with a finite slope (which
         // would dominate Poisson weights 1/μ).
+        //
+        // Whole 8-lane chunks of the inputs (reading ≤ 7 values past a run in the buffers' slack). Without
+        // clipping, the outputs get whole chunks too: the last one spills ≤ 7 values into the next run's
+        // place, which that run then overwrites (runs are written in output order), and past the last run
+        // into 8 values of slack (removed below). With clipping (pixels outside the sampled box, which
+        // must keep the zeros of `zero_all`) each run gets exactly its values (`write8!`'s partial chunk).
+        let pad = !clipped;
+        if pad {
+            out.v.resize(n + 8, 0.0);
+            if DERIVS {
+                for b in [&mut out.dx, &mut out.dy, &mut out.dz] {
+                    b.resize(n + 8, 0.0);
+                }
+            }
+        }
         let mut k0 = 0;
         for r in runs {
             let len = r.len();
@@ -801,35 +971,45 @@ impl SplinePsf {
             k0 += len;
             let ncol = b - a;
             let base = row * stride + a;
-            let rows = |p| strided4(p, base, stride, ncol);
-            let (a0, a1, a2, a3) = rows(&s.ux);
-            let ov = &mut out.v[o..o + ncol];
-            for c in 0..ncol {
-                let v = by[0] * a0[c] + by[1] * a1[c] + by[2] * a2[c] + by[3] * a3[c];
-                ov[c] = if v > 0.0 { v } else { 0.0 };
-            }
+            let k8 = pad8(ncol) / 8;
+            let wl = if pad { 8 * k8 } else { ncol };
+            let (a0, a1, a2, a3) = strided_chunks8(&s.ux, base, stride, k8);
+            write8!(&mut out.v[o..o + wl], |j| clamp8(stencil8(
+                by, &a0[j], &a1[j], &a2[j], &a3[j]
+            )));
             if !DERIVS {
                 continue;
             }
-            // Separate loops, each a select (a fused loop with four selects on one condition
-            // compiles to a branch and stays scalar).
-            let ov = &out.v[o..o + ncol];
-            let odx = &mut out.dx[o..o + ncol];
-            let (b0, b1, b2, b3) = rows(&s.udx);
-            for c in 0..ncol {
-                let d = -(by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c]);
-                odx[c] = if ov[c] > 0.0 { d } else { 0.0 };
-            }
-            let ody = &mut out.dy[o..o + ncol];
-            for c in 0..ncol {
-                let d = -(dby[0] * a0[c] + dby[1] * a1[c] + dby[2] * a2[c] + dby[3] * a3[c]);
-                ody[c] = if ov[c] > 0.0 { d } else { 0.0 };
-            }
-            let odz = &mut out.dz[o..o + ncol];
-            let (b0, b1, b2, b3) = rows(&s.uz);
-            for c in 0..ncol {
-                let d = by[0] * b0[c] + by[1] * b1[c] + by[2] * b2[c] + by[3] * b3[c];
-                odz[c] = if ov[c] > 0.0 { d } else { 0.0 };
+            // Separate loops, each a select on the clamped value (recomputed for a partial last chunk,
+            // whose lanes past the run `out` does not hold).
+            let ov = &out.v[o..o + wl];
+            let (vc, _) = ov.as_chunks::<8>();
+            let l = k8 - 1;
+            let last = clamp8(stencil8(by, &a0[l], &a1[l], &a2[l], &a3[l]));
+            let (b0, b1, b2, b3) = strided_chunks8(&s.udx, base, stride, k8);
+            write8!(&mut out.dx[o..o + wl], |j| select8(
+                if j < vc.len() { vc[j] } else { last },
+                stencil8(by, &b0[j], &b1[j], &b2[j], &b3[j]),
+                true
+            ));
+            write8!(&mut out.dy[o..o + wl], |j| select8(
+                if j < vc.len() { vc[j] } else { last },
+                stencil8(dby, &a0[j], &a1[j], &a2[j], &a3[j]),
+                true
+            ));
+            let (b0, b1, b2, b3) = strided_chunks8(&s.uz, base, stride, k8);
+            write8!(&mut out.dz[o..o + wl], |j| select8(
+                if j < vc.len() { vc[j] } else { last },
+                stencil8(by, &b0[j], &b1[j], &b2[j], &b3[j]),
+                false
+            ));
+        }
+        if pad {
+            out.v.truncate(n);
+            if DERIVS {
+                for b in [&mut out.dx, &mut out.dy, &mut out.dz] {
+                    b.truncate(n);
+                }
             }
         }
     }
@@ -875,6 +1055,7 @@ impl SplinePsf {
                 coef.push(v);
             }
         }
+        coef.resize(coef.len() + LANE_PAD, 0.0);
         Ok(Self {
             nx,
             ny,
