@@ -1276,8 +1276,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             // Mean excess over the known neighbours (d − known, as d' − add).
             let var = self.uniform_var(w, c);
-            let b0 =
-                (dd.iter().zip(add).map(|(&d, &a)| d - a + var).sum::<f64>() / n as f64).max(1e-6);
+            let b0 = (excess_sum(dd, add, var) / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
             // Per-pixel μ and ln μ in loops without reductions (they vectorise), the deviance moments from the
@@ -1289,13 +1288,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let (mu, rest) = lg.split_at_mut(n);
             let (lmu, rest) = rest.split_at_mut(n);
             let (ed, vd) = rest.split_at_mut(n);
-            let v = &s.psf[c].v[..n];
-            for k in 0..n {
-                mu[k] = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-            }
-            for k in 0..n {
-                lmu[k] = fastmath::ln(mu[k]);
-            }
+            mu_and_ln(&s.psf[c].v[..n], add, (nf, b, inv_f2), mu, lmu, true);
             table.fill(mu, lmu, ed, vd);
             e_dev += lane_sum(ed);
             v_dev += lane_sum(vd);
@@ -2063,6 +2056,92 @@ fn fisher_tail(
     (hsum4(nll), gr, sr)
 }
 
+/// `μ = max(nf·v + b + add, 1e-9)·inv_f2` and `ln μ` per pixel into `mu`, `lmu` (the final statistics);
+/// `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA; bit-identical).
+#[inline(always)]
+fn mu_and_ln(
+    v: &[f32],
+    add: &[f64],
+    (nf, b, inv_f2): (f64, f64, f64),
+    mu: &mut [f64],
+    lmu: &mut [f64],
+    simd: bool,
+) {
+    let n = v.len().min(add.len()).min(mu.len()).min(lmu.len());
+    let mut start = 0;
+    #[cfg(target_arch = "x86_64")]
+    if simd && crate::fit::simd_active() {
+        #[allow(unsafe_code)]
+        // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
+        unsafe {
+            start = mu_and_ln_avx2(
+                &v[..n],
+                &add[..n],
+                (nf, b, inv_f2),
+                &mut mu[..n],
+                &mut lmu[..n],
+            );
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
+    for k in start..n {
+        mu[k] = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
+        lmu[k] = fastmath::ln(mu[k]);
+    }
+}
+
+/// The whole 4-pixel chunks of [`mu_and_ln`] with AVX2: the same operations in the same order (no fused
+/// multiply–add; `ln` by [`fastmath::ln_avx2`]), so the values are identical. Returns the pixels done.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn mu_and_ln_avx2(
+    v: &[f32],
+    add: &[f64],
+    (nf, b, inv_f2): (f64, f64, f64),
+    mu: &mut [f64],
+    lmu: &mut [f64],
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = v.len().min(add.len()).min(mu.len()).min(lmu.len());
+    let m = n / 4 * 4;
+    let c = _mm256_set1_pd;
+    let (nf4, b4, eps, f4) = (c(nf), c(b), c(1e-9), c(inv_f2));
+    for k in (0..m).step_by(4) {
+        // SAFETY: k + 3 < m ≤ every slice's length.
+        unsafe {
+            let v4 = _mm256_cvtps_pd(_mm_loadu_ps(v.as_ptr().add(k)));
+            let x = _mm256_add_pd(
+                _mm256_add_pd(_mm256_mul_pd(nf4, v4), b4),
+                _mm256_loadu_pd(add.as_ptr().add(k)),
+            );
+            let m4 = _mm256_mul_pd(_mm256_max_pd(x, eps), f4);
+            _mm256_storeu_pd(mu.as_mut_ptr().add(k), m4);
+            _mm256_storeu_pd(lmu.as_mut_ptr().add(k), fastmath::ln_avx2(m4));
+        }
+    }
+    m
+}
+
+/// `Σ d − a + var` over the pixels, in four lanes (vectorises; fixed order), the tail in lane 0.
+#[inline(always)]
+fn excess_sum(dd: &[f64], add: &[f64], var: f64) -> f64 {
+    let n = dd.len().min(add.len());
+    let mut acc = [0.0f64; 4];
+    let (dc, dt) = dd[..n].as_chunks::<4>();
+    let (ac, at) = add[..n].as_chunks::<4>();
+    for (d, a) in dc.iter().zip(ac) {
+        for l in 0..4 {
+            acc[l] += d[l] - a[l] + var;
+        }
+    }
+    for (d, a) in dt.iter().zip(at) {
+        acc[0] += d - a + var;
+    }
+    hsum4(acc)
+}
+
 /// `Σ x` in four lanes (vectorises; fixed order), the tail in lane 0.
 #[inline(always)]
 fn lane_sum(x: &[f64]) -> f64 {
@@ -2261,34 +2340,131 @@ impl DevianceTable {
 /// below 4096 (raw frames), else `ln` and [`ln_factorial`] (fractional data: camera variance, EM scaling).
 #[inline(always)]
 fn data_sums(dd: &[f64], inv_f2: f64) -> (f64, f64, f64) {
-    let t = count_table();
-    let (mut s0, mut s1, mut s2) = ([0.0f64; 4], [0.0f64; 4], [0.0f64; 4]);
-    for (k, &x) in dd.iter().enumerate() {
+    data_sums_with(dd, inv_f2, true)
+}
+
+/// [`data_sums`]; `simd` allows the AVX2 kernel for the whole 4-pixel chunks (used only when the CPU has
+/// AVX2 and FMA; bit-identical).
+#[inline(always)]
+fn data_sums_with(dd: &[f64], inv_f2: f64, simd: bool) -> (f64, f64, f64) {
+    let mut lanes = ([0.0f64; 4], [0.0f64; 4], [0.0f64; 4]);
+    let mut start = 0;
+    #[cfg(target_arch = "x86_64")]
+    if simd && crate::fit::simd_active() {
+        #[allow(unsafe_code)]
+        // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
+        unsafe {
+            start = data_sums_avx2(dd, inv_f2, &mut lanes);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
+    let (s0, s1, s2) = &mut lanes;
+    for (k, &x) in dd.iter().enumerate().skip(start) {
         let d = x * inv_f2;
-        let (dl, lf) = if (0.0..COUNT_TABLE as f64).contains(&d) && d.fract() == 0.0 {
-            t[d as usize]
-        } else {
-            // Fractional (camera variance, EM scaling) or beyond the table; d ≥ 0 (`prepare` clamps).
-            (d * fastmath::ln(d.max(1e-300)), ln_factorial(d))
-        };
+        let [dl, lf] = count_terms(d);
         s0[k % 4] += d;
         s1[k % 4] += dl;
         s2[k % 4] += lf;
     }
-    (hsum4(s0), hsum4(s1), hsum4(s2))
+    (hsum4(lanes.0), hsum4(lanes.1), hsum4(lanes.2))
+}
+
+/// `[d ln d, ln d!]` of one pixel: the table for counts below 4096, else computed.
+#[inline(always)]
+fn count_terms(d: f64) -> [f64; 2] {
+    if (0.0..COUNT_TABLE as f64).contains(&d) && d.fract() == 0.0 {
+        count_table()[d as usize]
+    } else {
+        // Fractional (camera variance, EM scaling) or beyond the table; d ≥ 0 (`prepare` clamps).
+        [d * fastmath::ln(d.max(1e-300)), ln_factorial(d)]
+    }
+}
+
+/// The whole 4-pixel chunks of [`data_sums`] into its lane sums, with AVX2: a chunk of table counts reads
+/// its four `[d ln d, ln d!]` pairs by index (transposed into two vectors); a chunk with any other value
+/// takes the scalar terms. The same terms added to the same lanes in the same order: bit-identical.
+/// Returns the pixels done.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn data_sums_avx2(dd: &[f64], inv_f2: f64, lanes: &mut ([f64; 4], [f64; 4], [f64; 4])) -> usize {
+    use std::arch::x86_64::*;
+    let t = count_table();
+    let m = dd.len() / 4 * 4;
+    let (f, zero, top) = (
+        _mm256_set1_pd(inv_f2),
+        _mm256_setzero_pd(),
+        _mm256_set1_pd(COUNT_TABLE as f64),
+    );
+    // SAFETY: the lane arrays hold exactly 4 f64.
+    let (mut s0, mut s1, mut s2) = unsafe {
+        (
+            _mm256_loadu_pd(lanes.0.as_ptr()),
+            _mm256_loadu_pd(lanes.1.as_ptr()),
+            _mm256_loadu_pd(lanes.2.as_ptr()),
+        )
+    };
+    let mut ix = [0i32; 4];
+    for k in (0..m).step_by(4) {
+        // SAFETY: k + 3 < m ≤ dd.len().
+        let d = _mm256_mul_pd(unsafe { _mm256_loadu_pd(dd.as_ptr().add(k)) }, f);
+        let ok = _mm256_and_pd(
+            _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GE_OQ>(d, zero),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(d, top),
+            ),
+            _mm256_cmp_pd::<_CMP_EQ_OQ>(
+                _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(d),
+                d,
+            ),
+        );
+        let (dl, lf) = if _mm256_movemask_pd(ok) == 0b1111 {
+            // SAFETY: every lane is an integer in 0 … 4095 (`ok`), an index into the table.
+            unsafe {
+                _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(d));
+                let pair = |j: usize| _mm_loadu_pd(t.as_ptr().add(ix[j] as usize).cast::<f64>());
+                let a = _mm256_set_m128d(pair(2), pair(0));
+                let b = _mm256_set_m128d(pair(3), pair(1));
+                (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b))
+            }
+        } else {
+            let mut v = [0.0f64; 4];
+            // SAFETY: `v` holds 4 f64.
+            unsafe { _mm256_storeu_pd(v.as_mut_ptr(), d) };
+            let terms = v.map(count_terms);
+            // SAFETY: 4-element arrays.
+            unsafe {
+                (
+                    _mm256_loadu_pd(terms.map(|q| q[0]).as_ptr()),
+                    _mm256_loadu_pd(terms.map(|q| q[1]).as_ptr()),
+                )
+            }
+        };
+        s0 = _mm256_add_pd(s0, d);
+        s1 = _mm256_add_pd(s1, dl);
+        s2 = _mm256_add_pd(s2, lf);
+    }
+    // SAFETY: as above.
+    unsafe {
+        _mm256_storeu_pd(lanes.0.as_mut_ptr(), s0);
+        _mm256_storeu_pd(lanes.1.as_mut_ptr(), s1);
+        _mm256_storeu_pd(lanes.2.as_mut_ptr(), s2);
+    }
+    m
 }
 
 /// Counts with tabulated `k ln k` and `ln k!` ([`count_table`], [`ln_factorial`]).
 const COUNT_TABLE: usize = 4096;
 
 /// `(k ln k, ln k!)` for the counts `k < COUNT_TABLE` (`k ln k` as [`data_sums`] computes it otherwise).
-fn count_table() -> &'static [(f64, f64)] {
-    static T: OnceLock<Vec<(f64, f64)>> = OnceLock::new();
+fn count_table() -> &'static [[f64; 2]] {
+    static T: OnceLock<Vec<[f64; 2]>> = OnceLock::new();
     T.get_or_init(|| {
         (0..COUNT_TABLE)
             .map(|k| {
                 let d = k as f64;
-                (d * fastmath::ln(d.max(1e-300)), libm::lgamma(d + 1.0))
+                [d * fastmath::ln(d.max(1e-300)), libm::lgamma(d + 1.0)]
             })
             .collect()
     })
@@ -2299,7 +2475,7 @@ fn count_table() -> &'static [(f64, f64)] {
 #[inline(always)]
 fn ln_factorial(d: f64) -> f64 {
     if (0.0..COUNT_TABLE as f64).contains(&d) && d.fract() == 0.0 {
-        count_table()[d as usize].1
+        count_table()[d as usize][1]
     } else {
         fastmath::ln_gamma(d.max(0.0) + 1.0)
     }
@@ -2405,6 +2581,56 @@ mod tests {
                     );
                     k += 1;
                 }
+            }
+            // Data sums: the AVX2 chunks equal the scalar loop bit for bit, with counts, values beyond the
+            // table and fractional values (camera variance) in some chunks; and equal a plain loop.
+            let mut data: Vec<f64> = dd.clone();
+            for (i, x) in data.iter_mut().enumerate() {
+                match i % 11 {
+                    3 => *x += 0.37,
+                    7 => *x = 4096.0 + i as f64,
+                    _ => {}
+                }
+            }
+            // μ and ln μ: the AVX2 chunks equal the scalar loop bit for bit (including μ clamped at 1e-9).
+            let vneg: Vec<f32> =
+                ps.v.iter()
+                    .enumerate()
+                    .map(|(i, &x)| if i % 5 == 2 { -x } else { x })
+                    .collect();
+            let (mut m1, mut l1, mut m2, mut l2) =
+                (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+            mu_and_ln(&vneg, &add, (nf, -b, 0.7), &mut m1, &mut l1, true);
+            mu_and_ln(&vneg, &add, (nf, -b, 0.7), &mut m2, &mut l2, false);
+            for k in 0..n {
+                assert_eq!(
+                    (m1[k].to_bits(), l1[k].to_bits()),
+                    (m2[k].to_bits(), l2[k].to_bits()),
+                    "n {n}: μ {k}"
+                );
+                assert!((l1[k] - m1[k].ln()).abs() < 1e-12 * m1[k].ln().abs().max(1.0));
+            }
+            for (v, inv_f2) in [(&dd, 1.0), (&data, 1.0), (&dd, 0.5)] {
+                let a = data_sums_with(v, inv_f2, true);
+                let b = data_sums_with(v, inv_f2, false);
+                assert_eq!(
+                    (a.0.to_bits(), a.1.to_bits(), a.2.to_bits()),
+                    (b.0.to_bits(), b.1.to_bits(), b.2.to_bits()),
+                    "n {n}: data sums {a:?} vs {b:?}"
+                );
+                let (mut r0, mut r1, mut r2) = (0.0, 0.0, 0.0);
+                for &x in v.iter() {
+                    let d = x * inv_f2;
+                    r0 += d;
+                    r1 += if d > 0.0 { d * d.ln() } else { 0.0 };
+                    r2 += libm::lgamma(d + 1.0);
+                }
+                let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * y.abs().max(1.0);
+                assert!(
+                    close(a.0, r0) && close(a.1, r1) && close(a.2, r2),
+                    "n {n}: {a:?} vs {:?}",
+                    (r0, r1, r2)
+                );
             }
             // Deviance table: μ from 1e-9 (below the table) to 1e5 (above it).
             let t = deviance_table();
