@@ -811,6 +811,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             // Row sums of the excess `d − known` (f32 lanes within a row, f64 across rows: they only pick
             // one of the masks' five signal-to-background levels), the ring = the first and last rows and
             // columns.
+            let excess = |i: usize| f64::from(d[i]) - w.known[c].map_or(0.0, |k| f64::from(k[i]));
             let (mut sum, mut ring) = (0.0f64, 0.0f64);
             for r in 0..side {
                 let e = f64::from(row_excess(d, w.known[c], r, side));
@@ -818,14 +819,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 if r == 0 || r + 1 == side {
                     ring += e;
                 } else {
-                    let (i, j) = (r * side, r * side + side - 1);
-                    ring += match w.known[c] {
-                        Some(k) => {
-                            (f64::from(d[i]) - f64::from(k[i]))
-                                + (f64::from(d[j]) - f64::from(k[j]))
-                        }
-                        None => f64::from(d[i]) + f64::from(d[j]),
-                    };
+                    ring += excess(r * side) + excess(r * side + side - 1);
                 }
             }
             let nring = if side > 1 { 4 * side - 4 } else { 1 };
