@@ -734,58 +734,45 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// Fill the per-fit arrays `d'` and `v + known` of both channels (see [`MleScratch`]) on the pixels of
-    /// the current runs, in run order. (Indexed loops, not `extend` with closures: those were not inlined
-    /// into the AVX2 instance.)
+    /// the current runs, in run order.
     #[inline(always)]
     fn prepare(&self, w: &JointWindows, s: &mut MleScratch) {
         let side = w.side;
         for c in 0..2 {
-            let mut n = 0;
-            for r in &s.runs[c] {
-                n += r.len();
-            }
             let (dd, add) = (&mut s.dd[c], &mut s.add[c]);
-            dd.resize(n, 0.0);
-            add.resize(n, 0.0);
-            let mut k = 0;
+            dd.clear();
+            add.clear();
             for r in &s.runs[c] {
                 let o = r.row as usize * side;
                 let (a, b) = (o + r.c0 as usize, o + r.c1 as usize);
-                let len = b - a;
-                let (dd, add) = (&mut dd[k..k + len], &mut add[k..k + len]);
-                let data = &w.data[c][a..b];
                 match w.var_map[c] {
                     Some(m) => {
-                        let m = &m[a..b];
-                        for i in 0..len {
-                            dd[i] = (f64::from(data[i]) + f64::from(m[i])).max(0.0);
-                            add[i] = f64::from(m[i]);
-                        }
+                        dd.extend(
+                            w.data[c][a..b]
+                                .iter()
+                                .zip(&m[a..b])
+                                .map(|(&d, &v)| (f64::from(d) + f64::from(v)).max(0.0)),
+                        );
+                        add.extend(m[a..b].iter().map(|&v| f64::from(v)));
                     }
                     None => {
                         let v = w.var_e2[c];
-                        for i in 0..len {
-                            dd[i] = (f64::from(data[i]) + v).max(0.0);
-                            add[i] = v;
-                        }
+                        dd.extend(w.data[c][a..b].iter().map(|&d| (f64::from(d) + v).max(0.0)));
+                        add.resize(add.len() + (b - a), v);
                     }
                 }
-                if let Some(kn) = w.known[c] {
-                    let kn = &kn[a..b];
-                    for i in 0..len {
-                        add[i] += f64::from(kn[i]);
+                if let Some(k) = w.known[c] {
+                    let n0 = add.len() - (b - a);
+                    for (a, &k) in add[n0..].iter_mut().zip(&k[a..b]) {
+                        *a += f64::from(k);
                     }
                 }
-                k += len;
             }
-            s.npx[c] = n;
-            let (d32, a32) = (&mut s.dd32[c], &mut s.add32[c]);
-            d32.resize(n, 0.0);
-            a32.resize(n, 0.0);
-            for i in 0..n {
-                d32[i] = dd[i] as f32;
-                a32[i] = add[i] as f32;
-            }
+            s.npx[c] = dd.len();
+            s.dd32[c].clear();
+            s.dd32[c].extend(dd.iter().map(|&v| v as f32));
+            s.add32[c].clear();
+            s.add32[c].extend(add.iter().map(|&v| v as f32));
         }
     }
 
