@@ -798,10 +798,39 @@ impl<G: ChannelGeometry> JointFitter<G> {
             // Row sums of the excess `d − known` (f32 lanes within a row, f64 across rows: they only pick
             // one of the masks' five signal-to-background levels), the ring = the first and last rows and
             // columns.
+            let row_excess = |r: usize| -> f32 {
+                let row = &d[r * side..(r + 1) * side];
+                let mut acc = [0.0f32; 8];
+                let (rc, rt) = row.as_chunks::<8>();
+                match w.known[c] {
+                    Some(k) => {
+                        let (kc, kt) = k[r * side..(r + 1) * side].as_chunks::<8>();
+                        for (x, y) in rc.iter().zip(kc) {
+                            for l in 0..8 {
+                                acc[l] += x[l] - y[l];
+                            }
+                        }
+                        for (x, y) in rt.iter().zip(kt) {
+                            acc[0] += x - y;
+                        }
+                    }
+                    None => {
+                        for x in rc {
+                            for l in 0..8 {
+                                acc[l] += x[l];
+                            }
+                        }
+                        for x in rt {
+                            acc[0] += x;
+                        }
+                    }
+                }
+                acc.iter().sum()
+            };
             let excess = |i: usize| f64::from(d[i]) - w.known[c].map_or(0.0, |k| f64::from(k[i]));
             let (mut sum, mut ring) = (0.0f64, 0.0f64);
             for r in 0..side {
-                let e = f64::from(row_excess(d, w.known[c], r, side));
+                let e = f64::from(row_excess(r));
                 sum += e;
                 if r == 0 || r + 1 == side {
                     ring += e;
@@ -2093,39 +2122,6 @@ fn mu_and_ln_avx2(
         }
     }
     m
-}
-
-/// Sum of row `r` of a `side`-wide window's excess `d − known` in eight `f32` lanes (the mask choice of
-/// [`JointFitter::select_mask`]; a function, not a closure, so that it is inlined into the AVX2 instance).
-#[inline(always)]
-fn row_excess(d: &[f32], known: Option<&[f32]>, r: usize, side: usize) -> f32 {
-    let row = &d[r * side..(r + 1) * side];
-    let mut acc = [0.0f32; 8];
-    let (rc, rt) = row.as_chunks::<8>();
-    match known {
-        Some(k) => {
-            let (kc, kt) = k[r * side..(r + 1) * side].as_chunks::<8>();
-            for (x, y) in rc.iter().zip(kc) {
-                for l in 0..8 {
-                    acc[l] += x[l] - y[l];
-                }
-            }
-            for (x, y) in rt.iter().zip(kt) {
-                acc[0] += x - y;
-            }
-        }
-        None => {
-            for x in rc {
-                for l in 0..8 {
-                    acc[l] += x[l];
-                }
-            }
-            for x in rt {
-                acc[0] += x;
-            }
-        }
-    }
-    acc.iter().sum()
 }
 
 /// `Σ d − a + var` over the pixels, in four lanes (vectorises; fixed order), the tail in lane 0.
