@@ -1022,7 +1022,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
                     }
                     if nd.is_finite() && 0.5 * nd < self.opts.final_step {
                         // The quadratic model is accurate this close to the optimum: take its step
-                        // without evaluating it (`finish` corrects the statistics by `nd/2`).
+                        // without evaluating it (`finish` moves the statistics by the gain the model
+                        // predicts for the step as constrained, ≤ nd/2).
                         let mut q = p;
                         for k in 0..N_PARAMS {
                             q[k] += step[k];
@@ -2423,9 +2424,15 @@ fn data_sums_avx2(dd: &[f64], inv_f2: f64, lanes: &mut ([f64; 4], [f64; 4], [f64
             // SAFETY: every lane is an integer in 0 … 4095 (`ok`), an index into the table.
             unsafe {
                 _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(d));
-                let pair = |j: usize| _mm_loadu_pd(t.as_ptr().add(ix[j] as usize).cast::<f64>());
-                let a = _mm256_set_m128d(pair(2), pair(0));
-                let b = _mm256_set_m128d(pair(3), pair(1));
+                let p = t.as_ptr().cast::<f64>();
+                let (p0, p1, p2, p3) = (
+                    _mm_loadu_pd(p.add(2 * ix[0] as usize)),
+                    _mm_loadu_pd(p.add(2 * ix[1] as usize)),
+                    _mm_loadu_pd(p.add(2 * ix[2] as usize)),
+                    _mm_loadu_pd(p.add(2 * ix[3] as usize)),
+                );
+                let a = _mm256_set_m128d(p2, p0);
+                let b = _mm256_set_m128d(p3, p1);
                 (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b))
             }
         } else {

@@ -85,14 +85,16 @@ fn prefetch(p: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        // 16 f32 per 64-byte line; the last element too, as the slice need not start on a line.
-        let hint = |r: &f32| {
+        // 16 f32 per 64-byte line; the last element too, as the slice need not start on a line. (A nested
+        // function, not a closure, like the other helpers of the AVX2 instances.)
+        #[inline(always)]
+        fn hint(r: &f32) {
             // SAFETY: a prefetch of a valid address (an element of `p`) reads nothing and cannot fault.
             #[allow(unsafe_code, unused_unsafe)]
             unsafe {
                 _mm_prefetch::<_MM_HINT_T0>((r as *const f32).cast::<i8>())
             };
-        };
+        }
         let mut i = 0;
         while i < p.len() {
             hint(&p[i]);
@@ -131,10 +133,12 @@ type Chunks4<'a> = (
     &'a [[f32; 8]],
 );
 
-/// [`shifted4`] from `base` as `k8` whole chunks each.
+/// Four views of `8·k8` values as `k8` whole chunks each.
 #[inline(always)]
-fn shifted_chunks8(p: &[f32], base: usize, k8: usize) -> Chunks4<'_> {
-    let (a, b, c, d) = shifted4(&p[base..base + 8 * k8 + 3], 8 * k8);
+fn chunks4<'a>(
+    (a, b, c, d): (&'a [f32], &'a [f32], &'a [f32], &'a [f32]),
+    k8: usize,
+) -> Chunks4<'a> {
     (
         chunks8(a, k8),
         chunks8(b, k8),
@@ -143,16 +147,16 @@ fn shifted_chunks8(p: &[f32], base: usize, k8: usize) -> Chunks4<'_> {
     )
 }
 
+/// [`shifted4`] from `base` as `k8` whole chunks each.
+#[inline(always)]
+fn shifted_chunks8(p: &[f32], base: usize, k8: usize) -> Chunks4<'_> {
+    chunks4(shifted4(&p[base..base + 8 * k8 + 3], 8 * k8), k8)
+}
+
 /// [`strided4`] as `k8` whole chunks each.
 #[inline(always)]
 fn strided_chunks8(p: &[f32], base: usize, stride: usize, k8: usize) -> Chunks4<'_> {
-    let (a, b, c, d) = strided4(p, base, stride, 8 * k8);
-    (
-        chunks8(a, k8),
-        chunks8(b, k8),
-        chunks8(c, k8),
-        chunks8(d, k8),
-    )
+    chunks4(strided4(p, base, stride, 8 * k8), k8)
 }
 
 /// `w₀·a₀ + w₁·a₁ + w₂·a₂ + w₃·a₃` of one 8-lane chunk (the B-spline stencil; left to right, as the
@@ -984,8 +988,13 @@ impl SplinePsf {
             // whose lanes past the run `out` does not hold).
             let ov = &out.v[o..o + wl];
             let (vc, _) = ov.as_chunks::<8>();
+            // (Whole chunks only in `out.v` when padded: then no chunk needs the recomputation.)
             let l = k8 - 1;
-            let last = clamp8(stencil8(by, &a0[l], &a1[l], &a2[l], &a3[l]));
+            let last = if pad {
+                [0.0; 8]
+            } else {
+                clamp8(stencil8(by, &a0[l], &a1[l], &a2[l], &a3[l]))
+            };
             let (b0, b1, b2, b3) = strided_chunks8(&s.udx, base, stride, k8);
             write8!(&mut out.dx[o..o + wl], |j| select8(
                 if j < vc.len() { vc[j] } else { last },
