@@ -523,7 +523,10 @@ impl MaskTemplates {
 struct Eval {
     /// Parameters of the evaluation.
     at: [f64; N_PARAMS],
+    /// The objective: `Σ_c hd_c / F²` (negative log-likelihood up to a constant of the data).
     nll: f64,
+    /// Per channel the half deviance `Σ μ − d' + d' ln(d'/μ)` over the fit's pixels (unscaled).
+    hd: [f64; 2],
     g: Vector6<f64>,
     h: Matrix6<f64>,
 }
@@ -879,7 +882,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
     }
 
-    /// Negative log-likelihood (without the constant), gradient and Fisher matrix at `p`; `with_derivs`
+    /// Negative log-likelihood up to a constant of the data (the half deviance, see [`half_dev32`]), gradient and Fisher matrix at `p`; `with_derivs`
     /// false computes only the objective; `fresh` says that the model windows already hold the model (and,
     /// with `with_derivs`, its derivatives) at `p`'s position on these pixels. Needs [`Self::prepare`] for
     /// these windows.
@@ -902,6 +905,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
         let mut ev = Eval {
             at: *p,
             nll: 0.0,
+            hd: [0.0; 2],
             g: Vector6::zeros(),
             h: Matrix6::zeros(),
         };
@@ -915,7 +919,15 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 if !fresh {
                     self.eval_fit_pixels::<false>(c, w, centre, p[2], s);
                 }
-                ev.nll += nll_sum(&s.psf[c].v[..n], &s.dd[c][..n], &s.add[c][..n], nf, b);
+                let hd = nll_sum(
+                    &s.psf[c].v[..n],
+                    [&s.dd[c][..n], &s.add[c][..n]],
+                    [&s.dd32[c][..n], &s.add32[c][..n]],
+                    nf,
+                    b,
+                );
+                ev.hd[c] = hd;
+                ev.nll += hd;
                 continue;
             }
             if !fresh {
@@ -924,6 +936,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             let (nll, gr, sr) =
                 fisher_sums(&s.psf[c], [dd, add], [&s.dd32[c], &s.add32[c]], nf, b, n);
+            ev.hd[c] = nll;
             ev.nll += nll;
             let t = [
                 [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
@@ -1263,7 +1276,12 @@ impl<G: ChannelGeometry> JointFitter<G> {
             }
         };
         let inv_f2 = 1.0 / self.opts.excess_noise;
-        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        // The half deviances at `p` (and the model windows there): the last evaluation's, else a new one.
+        let hd = if s.psf_at_fit {
+            ev.hd
+        } else {
+            self.evaluate(w, &p, false, false, s).hd
+        };
         let (mut ll, mut dev, mut e_dev, mut v_dev) = (0.0, 0.0, 0.0, 0.0);
         // ln L₀ − ln L without the lgamma terms (they cancel).
         let mut dll0 = 0.0;
@@ -1271,18 +1289,16 @@ impl<G: ChannelGeometry> JointFitter<G> {
         for c in 0..2 {
             let fc = self.frac(c);
             let n = s.npx[c];
-            if !s.psf_at_fit {
-                self.eval_fit_pixels::<false>(c, w, centres[c].0, p[2], s);
-            }
             let (dd, add) = (&s.dd[c][..n], &s.add[c][..n]);
             // Mean excess over the known neighbours (d − known, as d' − add).
             let var = self.uniform_var(w, c);
             let b0 = (excess_sum(dd, add, var) / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // Per-pixel μ and ln μ in loops without reductions (they vectorise), the deviance moments from the
-            // table, then lane sums. With A = Σ d ln μ, M = Σ μ and the data's own Σ d, Σ d ln d, Σ ln d!:
-            // ln L = A − M − Σ ln d!, deviance = 2 (M − Σ d + Σ d ln d − A), ln L₀ − ln L = L₀ − (A − M).
+            // Per-pixel μ and ln μ (a loop without reductions: it vectorises), the deviance moments from
+            // the table, then lane sums. In counts d = d'/F², μ/F²: the deviance is 2·hd/F² (the ratio
+            // d/μ does not depend on F²), and with the data's own Σ d, Σ d ln d, Σ ln d!,
+            // ln L = Σ d ln μ − μ − ln d! = −hd/F² − Σ d + Σ d ln d − Σ ln d!.
             let lg = &mut s.logs;
             lg.clear();
             lg.resize(4 * n, 0.0);
@@ -1293,12 +1309,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
             table.fill(mu, lmu, ed, vd);
             e_dev += lane_sum(ed);
             v_dev += lane_sum(vd);
-            for k in 0..n {
-                ed[k] = dd[k] * inv_f2 * lmu[k];
-            }
-            let (a, m) = (lane_sum(ed), lane_sum(mu));
             let (sd, sdl, slf) = data_sums(dd, inv_f2);
-            // The null model: a uniform background b₀ over the known neighbours (and camera variance).
+            let am = -hd[c] * inv_f2 - sd + sdl; // Σ d ln μ − μ
+                                                 // The null model: a uniform background b₀ over the known neighbours (and camera variance).
             let uniform = w.known[c].is_none() && w.var_map[c].is_none();
             let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
             let l0 = if n == 0 {
@@ -1313,9 +1326,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
                 lane_sum(vd)
             };
-            ll += a - m - slf;
-            dll0 += l0 - (a - m);
-            dev += 2.0 * (m - sd + sdl - a);
+            ll += am - slf;
+            dll0 += l0 - am;
+            dev += 2.0 * hd[c] * inv_f2;
         }
         f.log_likelihood = ll + gain;
         f.llr = -2.0 * dll0 + 2.0 * gain;
@@ -1736,35 +1749,58 @@ fn hsum4(x: F4) -> f64 {
     (x[0] + x[2]) + (x[1] + x[3])
 }
 
-/// `μ = max(nf·v + b + add, 1e-9)` and `mu − d' ln μ` of four pixels.
+/// Floor of `d'/μ` inside the logarithm of [`half_dev32`] (so that `d' = 0` gives `0 · ln(floor) = 0`).
+const HALF_DEV_TINY: f32 = 1e-30;
+
+/// One pixel's half Poisson deviance `μ − d' + d' ln(d'/μ)` in `f32` (`w` = 1/μ): the objective's
+/// per-pixel term. It differs from `μ − d' ln μ` by `d' ln d' − d'`, a constant of the data, so fits and
+/// likelihood-ratio comparisons are unchanged; but its terms are ≈ 0.5 instead of ≈ d' ln d', so single
+/// precision (8 lanes, no division in the logarithm) keeps the sums within ≈ 1e-4 where they are compared
+/// at 1e-3 (`d'·w` carries ≤ 1 ulp: an absolute error ≤ 1.2e-7 · d' per term, random across pixels).
 #[inline(always)]
-fn mu_nll4(v: F4, d: F4, a: F4, nf: f64, b: f64) -> (F4, F4) {
-    let mut mu = [0.0; 4];
-    for l in 0..4 {
-        mu[l] = (nf * v[l] + b + a[l]).max(1e-9);
-    }
-    let mut q = [0.0; 4];
-    for l in 0..4 {
-        // d ≥ 0 and μ ≥ 1e-9, so d·ln μ is 0 for d = 0: no branch; the inlined ln (not libm's)
-        // vectorises.
-        q[l] = mu[l] - d[l] * fastmath::ln(mu[l]);
-    }
-    (mu, q)
+fn half_dev32(mu: f32, d: f32, w: f32) -> f32 {
+    (mu - d) + d * fastmath::ln_f32((d * w).max(HALF_DEV_TINY))
 }
 
-/// `Σ μ − d' ln μ` of one channel, `μ = max(nf·v + b + add, 1e-9)`.
+/// [`half_dev32`] in `f64` (the pixels after the last whole 8-pixel chunk).
 #[inline(always)]
-fn nll_sum(v: &[f32], dd: &[f64], add: &[f64], nf: f64, b: f64) -> f64 {
+fn half_dev64(mu: f64, d: f64, w: f64) -> f64 {
+    (mu - d) + d * fastmath::ln((d * w).max(1e-300))
+}
+
+/// The objective of one channel without derivatives: `Σ μ − d' + d' ln(d'/μ)`, `μ = max(nf·v + b + add,
+/// 1e-9)`, summed exactly as [`fisher_sums`] sums it (the same terms into the same lanes: equal bit for bit).
+#[inline(always)]
+fn nll_sum(v: &[f32], [dd, add]: [&[f64]; 2], [dd32, add32]: [&[f32]; 2], nf: f64, b: f64) -> f64 {
+    let n = v
+        .len()
+        .min(dd.len())
+        .min(add.len())
+        .min(dd32.len())
+        .min(add32.len());
+    let (nf32, b32) = (nf as f32, b as f32);
     let mut acc = [0.0f64; 4];
-    let (vc, vt) = v.as_chunks::<4>();
-    let (dc, dt) = dd.as_chunks::<4>();
-    let (ac, at) = add.as_chunks::<4>();
+    let m = n / 8;
+    let (vc, dc, ac) = (
+        &v.as_chunks::<8>().0[..m],
+        &dd32.as_chunks::<8>().0[..m],
+        &add32.as_chunks::<8>().0[..m],
+    );
     for ((v, d), a) in vc.iter().zip(dc).zip(ac) {
-        add4(&mut acc, mu_nll4(v.map(f64::from), *d, *a, nf, b).1);
+        let mut t = [0.0f32; 8];
+        for l in 0..8 {
+            let mu = (nf32 * v[l] + b32 + a[l]).max(1e-9);
+            t[l] = half_dev32(mu, d[l], 1.0 / mu);
+        }
+        for half in 0..2 {
+            for l in 0..4 {
+                acc[l] += f64::from(t[4 * half + l]);
+            }
+        }
     }
-    for ((v, d), a) in vt.iter().zip(dt).zip(at) {
-        let mu = (nf * f64::from(*v) + b + a).max(1e-9);
-        acc[0] += mu - d * fastmath::ln(mu);
+    for k in 8 * m..n {
+        let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9);
+        acc[0] += half_dev64(mu, dd[k], 1.0 / mu);
     }
     hsum4(acc)
 }
@@ -1851,6 +1887,7 @@ fn fisher_chunks(
     let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
     let (dd, add) = (&dd[..n], &add[..n]);
     let (dd32, add32) = (&dd32[..n], &add32[..n]);
+    let _ = (dd, add);
     let mut nll = [0.0f64; 4];
     let mut g = [[0.0f32; 8]; 5];
     let mut h = [[0.0f32; 8]; 15];
@@ -1861,10 +1898,6 @@ fn fisher_chunks(
         &vy.as_chunks::<8>().0[..m],
         &vz.as_chunks::<8>().0[..m],
     );
-    let (dc, ac) = (
-        &dd.as_chunks::<4>().0[..2 * m],
-        &add.as_chunks::<4>().0[..2 * m],
-    );
     let (dc32, ac32) = (
         &dd32.as_chunks::<8>().0[..m],
         &add32.as_chunks::<8>().0[..m],
@@ -1872,21 +1905,20 @@ fn fisher_chunks(
     let (nf32, b32) = (nf as f32, b as f32);
     for j in 0..m {
         let (v, x, y, z) = (vc[j], xc[j], yc[j], zc[j]);
-        for half in 0..2 {
-            let o = 4 * half;
-            let v4 = [v[o], v[o + 1], v[o + 2], v[o + 3]].map(f64::from);
-            add4(
-                &mut nll,
-                mu_nll4(v4, dc[2 * j + half], ac[2 * j + half], nf, b).1,
-            );
-        }
-        // μ again in f32 for the weights (their rounding is far below that of the sums).
         let (d32, a32) = (dc32[j], ac32[j]);
         let mut w = [0.0f32; 8];
         let mut gi = [0.0f32; 8];
+        let mut t = [0.0f32; 8];
         for l in 0..8 {
-            w[l] = 1.0 / (nf32 * v[l] + b32 + a32[l]).max(1e-9);
+            let mu = (nf32 * v[l] + b32 + a32[l]).max(1e-9);
+            w[l] = 1.0 / mu;
             gi[l] = 1.0 - d32[l] * w[l];
+            t[l] = half_dev32(mu, d32[l], w[l]);
+        }
+        for half in 0..2 {
+            for l in 0..4 {
+                nll[l] += f64::from(t[4 * half + l]);
+            }
         }
         mac8(&mut g[0], gi, x);
         mac8(&mut g[1], gi, y);
@@ -1936,15 +1968,19 @@ fn fisher_chunks_avx2(
     let mut nll = _mm256_setzero_pd();
     let mut g = [_mm256_setzero_ps(); 5];
     let mut h = [_mm256_setzero_ps(); 15];
-    let (nf4, b4, eps4) = (_mm256_set1_pd(nf), _mm256_set1_pd(b), _mm256_set1_pd(1e-9));
+    let _ = (dd, add);
     let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
-    let (eps8, one8) = (_mm256_set1_ps(1e-9), _mm256_set1_ps(1.0));
+    let (eps8, one8, tiny8) = (
+        _mm256_set1_ps(1e-9),
+        _mm256_set1_ps(1.0),
+        _mm256_set1_ps(HALF_DEV_TINY),
+    );
     let mac =
         |acc: &mut __m256, a: __m256, b: __m256| *acc = _mm256_add_ps(*acc, _mm256_mul_ps(a, b));
     for j in 0..m {
         let o = 8 * j;
         // SAFETY: o + 8 ≤ 8·m ≤ n, and every slice has length n (sliced above).
-        let (v8, x8, y8, z8, d8, a8, dlo, dhi, alo, ahi) = unsafe {
+        let (v8, x8, y8, z8, d8, a8) = unsafe {
             (
                 _mm256_loadu_ps(v.as_ptr().add(o)),
                 _mm256_loadu_ps(vx.as_ptr().add(o)),
@@ -1952,31 +1988,22 @@ fn fisher_chunks_avx2(
                 _mm256_loadu_ps(vz.as_ptr().add(o)),
                 _mm256_loadu_ps(dd32.as_ptr().add(o)),
                 _mm256_loadu_ps(add32.as_ptr().add(o)),
-                _mm256_loadu_pd(dd.as_ptr().add(o)),
-                _mm256_loadu_pd(dd.as_ptr().add(o + 4)),
-                _mm256_loadu_pd(add.as_ptr().add(o)),
-                _mm256_loadu_pd(add.as_ptr().add(o + 4)),
             )
         };
-        let halves = [
-            (_mm256_castps256_ps128(v8), dlo, alo),
-            (_mm256_extractf128_ps::<1>(v8), dhi, ahi),
-        ];
-        for (vh, d4, a4) in halves {
-            let v4 = _mm256_cvtps_pd(vh);
-            let mu = _mm256_max_pd(
-                _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(nf4, v4), b4), a4),
-                eps4,
-            );
-            let q = _mm256_sub_pd(mu, _mm256_mul_pd(d4, fastmath::ln_avx2(mu)));
-            nll = _mm256_add_pd(nll, q);
-        }
         let mu8 = _mm256_max_ps(
             _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
             eps8,
         );
         let w = _mm256_div_ps(one8, mu8);
-        let gi = _mm256_sub_ps(one8, _mm256_mul_ps(d8, w));
+        let dw = _mm256_mul_ps(d8, w);
+        let gi = _mm256_sub_ps(one8, dw);
+        // The half-deviance terms (see `half_dev32`), summed in f64.
+        let t = _mm256_add_ps(
+            _mm256_sub_ps(mu8, d8),
+            _mm256_mul_ps(d8, fastmath::ln_f32_avx2(_mm256_max_ps(dw, tiny8))),
+        );
+        nll = _mm256_add_pd(nll, _mm256_cvtps_pd(_mm256_castps256_ps128(t)));
+        nll = _mm256_add_pd(nll, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(t)));
         mac(&mut g[0], gi, x8);
         mac(&mut g[1], gi, y8);
         mac(&mut g[2], gi, z8);
@@ -2040,8 +2067,8 @@ fn fisher_tail(
     for k in n - n % 8..n {
         let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9);
         let d = dd[k];
-        nll[0] += mu - d * fastmath::ln(mu);
         let w = 1.0 / mu;
+        nll[0] += half_dev64(mu, d, w);
         let gi = 1.0 - d * w;
         let r = [vx[k], vy[k], vz[k], v[k], 1.0].map(f64::from);
         let mut q = 0;
@@ -2552,11 +2579,17 @@ mod tests {
             );
             // Against plain f64 loops; G and S are summed in f32 lanes (≈ n/8 terms each): within 1e-5 of
             // the sum of the terms' magnitudes (a wrong term or pairing misses by orders of magnitude).
+            // The objective without derivatives sums the same terms into the same lanes.
+            let ns = nll_sum(&ps.v, [&dd, &add], [&dd32, &add32], nf, b);
+            assert_eq!(nll.to_bits(), ns.to_bits(), "n {n}: nll_sum");
             let (mut rn, mut rg, mut rh) = (0.0, [0.0; 5], [[0.0; 5]; 5]);
+            let mut an = 0.0;
             let (mut ag, mut ah) = ([0.0f64; 5], [[0.0f64; 5]; 5]);
             for i in 0..n {
                 let mu = (nf * f64::from(ps.v[i]) + b + add[i]).max(1e-9);
-                rn += mu - dd[i] * mu.ln();
+                let d = dd[i];
+                rn += mu - d + if d > 0.0 { d * (d / mu).ln() } else { 0.0 };
+                an += mu + d;
                 let r = [ps.dx[i], ps.dy[i], ps.dz[i], ps.v[i], 1.0].map(f64::from);
                 for a in 0..5 {
                     rg[a] += (1.0 - dd[i] / mu) * r[a];
@@ -2567,9 +2600,11 @@ mod tests {
                     }
                 }
             }
+            // Half-deviance terms in f32: each within ≈ 1e-7 of μ + d (a wrong term misses by O(1)).
             assert!(
-                (nll - rn).abs() < 1e-9 * rn.abs().max(1.0),
-                "n {n}: {nll} vs {rn}"
+                (nll - rn).abs() < 1e-6 * an,
+                "n {n}: {nll} vs {rn} (allowance {})",
+                1e-6 * an
             );
             let mut k = 0;
             for a in 0..5 {

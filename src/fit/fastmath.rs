@@ -11,7 +11,11 @@
 //!   `s¹⁹`. Error < 1e-15 (relative, or absolute near `x = 1`) for positive normal `x`; callers must
 //!   ensure `x > 0` and normal.
 //!
-//! Both are checked against the C library in the tests.
+//! * [`ln_f32`] / [`ln_f32_avx2`]: single precision for the likelihood terms of the joint MLE (8 lanes per
+//!   AVX2 instruction): `x = 2^e·m`, `m ∈ [√½, √2)`, `ln m` by the degree-9 polynomial in `m − 1` of Cephes'
+//!   `logf` (no division). Error ≤ 2 ulp of the result, or 1e-7 absolute near `x = 1`.
+//!
+//! All are checked against the C library in the tests.
 
 /// `log2(e)`.
 const LOG2E: f64 = std::f64::consts::LOG2_E;
@@ -140,6 +144,79 @@ pub(crate) fn ln_avx2(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m25
     )
 }
 
+/// Coefficients of Cephes' `logf` polynomial: `ln(1 + f) ≈ f − f²/2 + f³·P(f)`, highest first.
+const LNF_P: [f32; 9] = [
+    7.037_683_6e-2,
+    -1.151_461_0e-1,
+    1.167_699_9e-1,
+    -1.242_014_1e-1,
+    1.424_932_3e-1,
+    -1.666_805_8e-1,
+    2.000_071_4e-1,
+    -2.499_999_4e-1,
+    3.333_333_1e-1,
+];
+/// `ln 2` split for `e·ln 2` (Cephes): the high part has trailing zero bits.
+const LNF_HI: f32 = 0.693_359_4;
+/// Low part of `ln 2` (`ln 2 − LNF_HI`).
+const LNF_LO: f32 = -2.121_944_4e-4;
+
+/// `ln x` in single precision for positive, normal, finite `x` (error ≤ 2 ulp, or 1e-7 absolute near 1);
+/// other inputs give meaningless finite values. The operations of [`ln_f32_avx2`] lane for lane, so the two
+/// agree bit for bit.
+#[inline(always)]
+pub(crate) fn ln_f32(x: f32) -> f32 {
+    let bits = x.to_bits() as i32;
+    // x = 2^(e + 1)·m with m ∈ [0.5, 1).
+    let e = ((bits >> 23) & 0xff) - 126;
+    let m = f32::from_bits(((bits & 0x007f_ffff) | 0x3f00_0000) as u32);
+    let small = m < std::f32::consts::FRAC_1_SQRT_2;
+    let e = e as f32 - if small { 1.0 } else { 0.0 };
+    let f = if small { m + m } else { m } - 1.0;
+    let z = f * f;
+    let mut y = LNF_P[0];
+    for &c in &LNF_P[1..] {
+        y = y * f + c;
+    }
+    let y = y * f * z + e * LNF_LO - 0.5 * z;
+    (f + y) + e * LNF_HI
+}
+
+/// [`ln_f32`] of eight lanes with AVX2 intrinsics (the same operations in the same order, no fused
+/// multiply–add). Callers need AVX2 (see `crate::fit::simd`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) fn ln_f32_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let c = _mm256_set1_ps;
+    let bits = _mm256_castps_si256(x);
+    let e = _mm256_sub_epi32(
+        _mm256_and_si256(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(0xff)),
+        _mm256_set1_epi32(126),
+    );
+    let m = _mm256_castsi256_ps(_mm256_or_si256(
+        _mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)),
+        _mm256_set1_epi32(0x3f00_0000),
+    ));
+    let small = _mm256_cmp_ps::<_CMP_LT_OQ>(m, c(std::f32::consts::FRAC_1_SQRT_2));
+    let e = _mm256_sub_ps(_mm256_cvtepi32_ps(e), _mm256_and_ps(small, c(1.0)));
+    let f = _mm256_sub_ps(_mm256_blendv_ps(m, _mm256_add_ps(m, m), small), c(1.0));
+    let z = _mm256_mul_ps(f, f);
+    let mut y = c(LNF_P[0]);
+    for &k in &LNF_P[1..] {
+        y = _mm256_add_ps(_mm256_mul_ps(y, f), c(k));
+    }
+    let y = _mm256_sub_ps(
+        _mm256_add_ps(
+            _mm256_mul_ps(_mm256_mul_ps(y, f), z),
+            _mm256_mul_ps(e, c(LNF_LO)),
+        ),
+        _mm256_mul_ps(c(0.5), z),
+    );
+    _mm256_add_ps(_mm256_add_ps(f, y), _mm256_mul_ps(e, c(LNF_HI)))
+}
+
 /// `ln Γ(x)` for `x ≥ 1` (relative error < 1e-13, absolute < 1e-14 near the zeros at 1 and 2): shifted up
 /// by the recurrence `Γ(x) = Γ(x + k)/(x(x + 1)…(x + k − 1))` to `x + k ≥ 12`, then Stirling's series to
 /// `x⁻⁹`; branch-free apart from the shift count, and no libm call (libm's `lgamma` of every pixel's
@@ -257,5 +334,57 @@ mod tests {
         // Near 1 the relative error must stay small too (s is computed without cancellation).
         let x = 1.0 + 1e-10;
         assert!(((ln(x) - x.ln()) / x.ln()).abs() < 1e-14);
+    }
+
+    #[test]
+    fn ln_f32_matches_std_ln_and_its_avx2_lanes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut xs: Vec<f32> = (0..200_000)
+            .map(|i| match i % 3 {
+                0 => rng.gen_range(1e-3f32..1e4),
+                1 => rng.gen_range(0.5f32..2.0),
+                _ => 10f32.powf(rng.gen_range(-37.0..38.0)),
+            })
+            .collect();
+        xs.extend([
+            1.0,
+            std::f32::consts::FRAC_1_SQRT_2,
+            std::f32::consts::SQRT_2,
+            0.5,
+            2.0,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+            1.0 + f32::EPSILON,
+            1.0 - f32::EPSILON / 2.0,
+        ]);
+        let mut worst: f64 = 0.0;
+        for &x in &xs {
+            let want = f64::from(x).ln();
+            let got = f64::from(ln_f32(x));
+            // ≤ 2 ulp of the result (an ulp of ln x is 2^−23·|ln x| at most), or 1e-7 absolute near 1.
+            let err = (got - want).abs() / (want.abs() * 2.4e-7).max(1e-7);
+            worst = worst.max(err);
+        }
+        assert!(worst <= 1.0, "worst error {worst} of the allowance");
+        assert_eq!(ln_f32(1.0), 0.0);
+        // Near 1: relative accuracy (f = m − 1 is exact).
+        let x = 1.0f32 + 64.0 * f32::EPSILON;
+        let want = f64::from(x).ln();
+        assert!(((f64::from(ln_f32(x)) - want) / want).abs() < 3e-7);
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd::avx2_fma() {
+            use std::arch::x86_64::*;
+            for c in xs.chunks_exact(8) {
+                let mut out = [0.0f32; 8];
+                #[allow(unsafe_code)]
+                // SAFETY: AVX2 and FMA checked above; `c` and `out` hold 8 f32.
+                unsafe {
+                    _mm256_storeu_ps(out.as_mut_ptr(), ln_f32_avx2(_mm256_loadu_ps(c.as_ptr())));
+                }
+                for (o, &x) in out.iter().zip(c) {
+                    assert_eq!(o.to_bits(), ln_f32(x).to_bits(), "ln {x}");
+                }
+            }
+        }
     }
 }
