@@ -1295,20 +1295,12 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let b0 = (excess_sum(dd, add, var) / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // Per-pixel μ and ln μ (a loop without reductions: it vectorises), the deviance moments from
-            // the table, then lane sums. In counts d = d'/F², μ/F²: the deviance is 2·hd/F² (the ratio
+            // The deviance moments from the table (one pass). In counts d = d'/F², μ/F²: the deviance is 2·hd/F² (the ratio
             // d/μ does not depend on F²), and with the data's own Σ d, Σ d ln d, Σ ln d!,
             // ln L = Σ d ln μ − μ − ln d! = −hd/F² − Σ d + Σ d ln d − Σ ln d!.
-            let lg = &mut s.logs;
-            lg.clear();
-            lg.resize(4 * n, 0.0);
-            let (mu, rest) = lg.split_at_mut(n);
-            let (lmu, rest) = rest.split_at_mut(n);
-            let (ed, vd) = rest.split_at_mut(n);
-            mu_and_ln(&s.psf[c].v[..n], add, (nf, b, inv_f2), mu, lmu, true);
-            table.fill(mu, lmu, ed, vd);
-            e_dev += lane_sum(ed);
-            v_dev += lane_sum(vd);
+            let (e, v) = table.moments(&s.psf[c].v[..n], &s.add32[c][..n], (nf, b, inv_f2));
+            e_dev += e;
+            v_dev += v;
             let (sd, sdl, slf) = data_sums(dd, inv_f2);
             let am = -hd[c] * inv_f2 - sd + sdl; // Σ d ln μ − μ
                                                  // The null model: a uniform background b₀ over the known neighbours (and camera variance).
@@ -1320,10 +1312,12 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let mu0 = mu0_of(0);
                 fastmath::ln(mu0) * sd - n as f64 * mu0
             } else {
-                for k in 0..n {
+                let vd = &mut s.logs;
+                vd.clear();
+                vd.extend((0..n).map(|k| {
                     let mu0 = mu0_of(k);
-                    vd[k] = dd[k] * inv_f2 * fastmath::ln(mu0) - mu0;
-                }
+                    dd[k] * inv_f2 * fastmath::ln(mu0) - mu0
+                }));
                 lane_sum(vd)
             };
             ll += am - slf;
@@ -2084,74 +2078,6 @@ fn fisher_tail(
     (hsum4(nll), gr, sr)
 }
 
-/// `μ = max(nf·v + b + add, 1e-9)·inv_f2` and `ln μ` per pixel into `mu`, `lmu` (the final statistics);
-/// `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA; bit-identical).
-#[inline(always)]
-fn mu_and_ln(
-    v: &[f32],
-    add: &[f64],
-    (nf, b, inv_f2): (f64, f64, f64),
-    mu: &mut [f64],
-    lmu: &mut [f64],
-    simd: bool,
-) {
-    let n = v.len().min(add.len()).min(mu.len()).min(lmu.len());
-    let mut start = 0;
-    #[cfg(target_arch = "x86_64")]
-    if simd && crate::fit::simd_active() {
-        #[allow(unsafe_code)]
-        // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
-        unsafe {
-            start = mu_and_ln_avx2(
-                &v[..n],
-                &add[..n],
-                (nf, b, inv_f2),
-                &mut mu[..n],
-                &mut lmu[..n],
-            );
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = simd;
-    for k in start..n {
-        mu[k] = (nf * f64::from(v[k]) + b + add[k]).max(1e-9) * inv_f2;
-        lmu[k] = fastmath::ln(mu[k]);
-    }
-}
-
-/// The whole 4-pixel chunks of [`mu_and_ln`] with AVX2: the same operations in the same order (no fused
-/// multiply–add; `ln` by [`fastmath::ln_avx2`]), so the values are identical. Returns the pixels done.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(unsafe_code)]
-fn mu_and_ln_avx2(
-    v: &[f32],
-    add: &[f64],
-    (nf, b, inv_f2): (f64, f64, f64),
-    mu: &mut [f64],
-    lmu: &mut [f64],
-) -> usize {
-    use std::arch::x86_64::*;
-    let n = v.len().min(add.len()).min(mu.len()).min(lmu.len());
-    let m = n / 4 * 4;
-    let c = _mm256_set1_pd;
-    let (nf4, b4, eps, f4) = (c(nf), c(b), c(1e-9), c(inv_f2));
-    for k in (0..m).step_by(4) {
-        // SAFETY: k + 3 < m ≤ every slice's length.
-        unsafe {
-            let v4 = _mm256_cvtps_pd(_mm_loadu_ps(v.as_ptr().add(k)));
-            let x = _mm256_add_pd(
-                _mm256_add_pd(_mm256_mul_pd(nf4, v4), b4),
-                _mm256_loadu_pd(add.as_ptr().add(k)),
-            );
-            let m4 = _mm256_mul_pd(_mm256_max_pd(x, eps), f4);
-            _mm256_storeu_pd(mu.as_mut_ptr().add(k), m4);
-            _mm256_storeu_pd(lmu.as_mut_ptr().add(k), fastmath::ln_avx2(m4));
-        }
-    }
-    m
-}
-
 /// `Σ d − a + var` over the pixels, in four lanes (vectorises; fixed order), the tail in lane 0.
 #[inline(always)]
 fn excess_sum(dd: &[f64], add: &[f64], var: f64) -> f64 {
@@ -2197,7 +2123,7 @@ struct DevianceTable {
     /// Reciprocal of the grid step in ln μ.
     inv_step: f64,
     /// Per grid cell `i` the values that interpolation in it reads, `[e_i, e_i+1, v_i, v_i+1]` (one 32-byte
-    /// load per pixel in [`Self::fill_avx2`]).
+    /// load per pixel in [`Self::moments_avx2`]).
     cells: Vec<[f64; 4]>,
 }
 
@@ -2230,8 +2156,8 @@ impl DevianceTable {
         self.at_ln(mu, fastmath::ln(mu.max(1e-12)))
     }
 
-    /// Expectation and variance at `mu` whose logarithm `ln_mu` the caller has (the scalar reference of
-    /// [`Self::fill`]).
+    /// Expectation and variance at `mu` whose logarithm `ln_mu` the caller has (the f64 reference of
+    /// [`Self::moments`]).
     #[cfg(test)]
     fn at_ln(&self, mu: f64, ln_mu: f64) -> (f64, f64) {
         let x = (ln_mu.max(-27.631) - self.log_mu0) * self.inv_step;
@@ -2249,27 +2175,35 @@ impl DevianceTable {
         (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t)
     }
 
-    /// [`Self::at_ln`] for every pixel of a window (`mu` = μ > 0, `lmu` = ln μ) into `e`, `var`: a
-    /// branch-free loop over the table (clamped index, the asymptotic values selected above the table; with
-    /// AVX2 when the CPU has it, bit-identical), then the rare pixels below the table (μ < 1e-4) exactly.
+    /// `Σ E` and `Σ Var` of the deviance terms over a window's pixels with expectations
+    /// `μ = max(nf·v + b + add, 1e-9)·inv_f2` (`p` = `(nf, b, inv_f2)`): one pass, `μ` and the table
+    /// coordinate `ln μ` in `f32` (8 lanes; the moments vary by < 1e-5 over that rounding), the
+    /// interpolation and the sums in `f64`; the AVX2 kernel when the CPU has it (bit-identical); the rare
+    /// pixels below the table (μ < 1e-4) exactly, after the loop.
     #[inline(always)]
-    fn fill(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64]) {
-        self.fill_with(mu, lmu, e, var, true);
+    fn moments(&self, v: &[f32], add: &[f32], p: (f64, f64, f64)) -> (f64, f64) {
+        self.moments_with(v, add, p, true)
     }
 
-    /// [`Self::fill`]; `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA).
+    /// [`Self::moments`]; `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA).
     #[inline(always)]
-    fn fill_with(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64], simd: bool) {
-        let n = mu.len();
-        let (lmu, e, var) = (&lmu[..n], &mut e[..n], &mut var[..n]);
+    fn moments_with(
+        &self,
+        v: &[f32],
+        add: &[f32],
+        (nf, b, f2): (f64, f64, f64),
+        simd: bool,
+    ) -> (f64, f64) {
+        let n = v.len().min(add.len());
+        let (v, add) = (&v[..n], &add[..n]);
         let last = self.cells.len();
-        let cells = &self.cells[..];
+        let mut lanes = ([0.0f64; 4], [0.0f64; 4]);
         #[cfg(target_arch = "x86_64")]
         let (start, mut below) = if simd && crate::fit::simd_active() {
             #[allow(unsafe_code)]
             // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
             unsafe {
-                self.fill_avx2(mu, lmu, e, var)
+                self.moments_avx2(v, add, (nf, b, f2), &mut lanes)
             }
         } else {
             (0, false)
@@ -2279,86 +2213,141 @@ impl DevianceTable {
             let _ = simd;
             (0, false)
         };
+        let (nf32, b32, f32_) = (nf as f32, b as f32, f2 as f32);
+        let (lo32, step32) = (self.log_mu0 as f32, self.inv_step as f32);
+        let mu_at = |k: usize| (nf32 * v[k] + b32 + add[k]).max(1e-9) * f32_;
+        let x_at = |mu: f32| f64::from((fastmath::ln_f32(mu) - lo32) * step32);
+        // Whole 8-pixel chunks into lanes k mod 4 (as the kernel), then the tail into lane 0.
+        let m = n / 8 * 8;
         for k in start..n {
-            let x = (lmu[k] - self.log_mu0) * self.inv_step;
+            let mu = mu_at(k);
+            let x = x_at(mu);
             below |= x <= 0.0;
             let xc = x.clamp(0.0, last as f64);
             let i = (xc as usize).min(last - 1);
             let t = xc - i as f64;
-            let q = cells[i];
+            let q = self.cells[i];
             let (ei, vi) = (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t);
             let hi = x >= last as f64;
-            e[k] = if hi { 1.0 + 1.0 / (6.0 * mu[k]) } else { ei };
-            var[k] = if hi { 2.0 } else { vi };
+            let (e, var) = if x <= 0.0 {
+                (0.0, 0.0)
+            } else if hi {
+                (1.0 + 1.0 / (6.0 * f64::from(mu)), 2.0)
+            } else {
+                (ei, vi)
+            };
+            let l = if k < m { k % 4 } else { 0 };
+            lanes.0[l] += e;
+            lanes.1[l] += var;
         }
+        let (mut se, mut sv) = (hsum4(lanes.0), hsum4(lanes.1));
         if below {
             for k in 0..n {
-                if (lmu[k] - self.log_mu0) * self.inv_step <= 0.0 {
-                    (e[k], var[k]) = Self::exact(mu[k]);
+                let mu = mu_at(k);
+                if x_at(mu) <= 0.0 {
+                    let (e, var) = Self::exact(f64::from(mu));
+                    se += e;
+                    sv += var;
                 }
             }
         }
+        (se, sv)
     }
 
-    /// The whole 4-pixel chunks of [`Self::fill`] with AVX2 (each pixel's cell one 32-byte load, the
-    /// four transposed): the scalar loop's operations in its order, without fused multiply–adds, so the
-    /// values are the same bit for bit. Returns the pixels done and whether any lies below the table.
+    /// The whole 8-pixel chunks of [`Self::moments`] with AVX2 into its lanes (each pixel's cell one
+    /// 32-byte load, four transposed per half chunk): the scalar loop's operations in its order, without
+    /// fused multiply–adds, so the sums are the same bit for bit. Returns the pixels done and whether any
+    /// lies below the table.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[allow(unsafe_code)]
-    fn fill_avx2(&self, mu: &[f64], lmu: &[f64], e: &mut [f64], var: &mut [f64]) -> (usize, bool) {
+    fn moments_avx2(
+        &self,
+        v: &[f32],
+        add: &[f32],
+        (nf, b, f2): (f64, f64, f64),
+        lanes: &mut ([f64; 4], [f64; 4]),
+    ) -> (usize, bool) {
         use std::arch::x86_64::*;
-        let n = mu.len().min(lmu.len()).min(e.len()).min(var.len());
+        let n = v.len().min(add.len());
         let last = self.cells.len();
         if last < 1 || last > i32::MAX as usize {
             return (0, false);
         }
         let c = _mm256_set1_pd;
-        let (lo, step, lastf, top) = (
-            c(self.log_mu0),
-            c(self.inv_step),
-            c(last as f64),
-            c((last - 1) as f64),
-        );
+        let cs = _mm256_set1_ps;
+        let (nf8, b8, f8, eps8) = (cs(nf as f32), cs(b as f32), cs(f2 as f32), cs(1e-9));
+        let (lo8, step8) = (cs(self.log_mu0 as f32), cs(self.inv_step as f32));
+        let (lastf, top) = (c(last as f64), c((last - 1) as f64));
         let (zero, one, two, six) = (_mm256_setzero_pd(), c(1.0), c(2.0), c(6.0));
         let cells = self.cells.as_ptr().cast::<f64>();
-        let mut below = zero;
-        let m = n / 4 * 4;
+        // SAFETY: the lane arrays hold exactly 4 f64.
+        let (mut se, mut sv) = unsafe {
+            (
+                _mm256_loadu_pd(lanes.0.as_ptr()),
+                _mm256_loadu_pd(lanes.1.as_ptr()),
+            )
+        };
+        let mut below = _mm256_setzero_pd();
+        let m = n / 8 * 8;
         let mut ix = [0i32; 4];
-        for k in (0..m).step_by(4) {
-            // SAFETY: k + 3 < n ≤ every slice's length; each cell index is in 0 … last − 1 (the clamp and
+        for k in (0..m).step_by(8) {
+            // SAFETY: k + 7 < m ≤ both slices' lengths; each cell index is in 0 … last − 1 (the clamp and
             // the min), so its 4 values lie inside `cells`.
             unsafe {
-                let x = _mm256_mul_pd(
-                    _mm256_sub_pd(_mm256_loadu_pd(lmu.as_ptr().add(k)), lo),
-                    step,
+                let x8 = _mm256_add_ps(_mm256_mul_ps(nf8, _mm256_loadu_ps(v.as_ptr().add(k))), b8);
+                let mu8 = _mm256_mul_ps(
+                    _mm256_max_ps(
+                        _mm256_add_ps(x8, _mm256_loadu_ps(add.as_ptr().add(k))),
+                        eps8,
+                    ),
+                    f8,
                 );
-                below = _mm256_or_pd(below, _mm256_cmp_pd::<_CMP_LE_OQ>(x, zero));
-                let xc = _mm256_min_pd(_mm256_max_pd(x, zero), lastf);
-                let fi = _mm256_min_pd(
-                    _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(xc),
-                    top,
-                );
-                let t = _mm256_sub_pd(xc, fi);
-                let u = _mm256_sub_pd(one, t);
-                _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(fi));
-                let row = |j: usize| _mm256_loadu_pd(cells.add(4 * ix[j] as usize));
-                let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-                // [e_i, e_i+1, v_i, v_i+1] of 4 pixels → e_i, e_i+1, v_i, v_i+1 across the pixels.
-                let (a0, a1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
-                let (a2, a3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
-                let e0 = _mm256_permute2f128_pd::<0x20>(a0, a2);
-                let v0 = _mm256_permute2f128_pd::<0x31>(a0, a2);
-                let e1 = _mm256_permute2f128_pd::<0x20>(a1, a3);
-                let v1 = _mm256_permute2f128_pd::<0x31>(a1, a3);
-                let ei = _mm256_add_pd(_mm256_mul_pd(e0, u), _mm256_mul_pd(e1, t));
-                let vi = _mm256_add_pd(_mm256_mul_pd(v0, u), _mm256_mul_pd(v1, t));
-                let hi = _mm256_cmp_pd::<_CMP_GE_OQ>(x, lastf);
-                let mk = _mm256_loadu_pd(mu.as_ptr().add(k));
-                let easy = _mm256_add_pd(one, _mm256_div_pd(one, _mm256_mul_pd(six, mk)));
-                _mm256_storeu_pd(e.as_mut_ptr().add(k), _mm256_blendv_pd(ei, easy, hi));
-                _mm256_storeu_pd(var.as_mut_ptr().add(k), _mm256_blendv_pd(vi, two, hi));
+                let xs8 = _mm256_mul_ps(_mm256_sub_ps(fastmath::ln_f32_avx2(mu8), lo8), step8);
+                let halves = [
+                    (_mm256_castps256_ps128(xs8), _mm256_castps256_ps128(mu8)),
+                    (
+                        _mm256_extractf128_ps::<1>(xs8),
+                        _mm256_extractf128_ps::<1>(mu8),
+                    ),
+                ];
+                for (xh, mh) in halves {
+                    let x = _mm256_cvtps_pd(xh);
+                    let low = _mm256_cmp_pd::<_CMP_LE_OQ>(x, zero);
+                    below = _mm256_or_pd(below, low);
+                    let xc = _mm256_min_pd(_mm256_max_pd(x, zero), lastf);
+                    let fi = _mm256_min_pd(
+                        _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(xc),
+                        top,
+                    );
+                    let t = _mm256_sub_pd(xc, fi);
+                    let u = _mm256_sub_pd(one, t);
+                    _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(fi));
+                    let row = |j: usize| _mm256_loadu_pd(cells.add(4 * ix[j] as usize));
+                    let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+                    // [e_i, e_i+1, v_i, v_i+1] of 4 pixels → e_i, e_i+1, v_i, v_i+1 across the pixels.
+                    let (a0, a1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
+                    let (a2, a3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
+                    let e0 = _mm256_permute2f128_pd::<0x20>(a0, a2);
+                    let v0 = _mm256_permute2f128_pd::<0x31>(a0, a2);
+                    let e1 = _mm256_permute2f128_pd::<0x20>(a1, a3);
+                    let v1 = _mm256_permute2f128_pd::<0x31>(a1, a3);
+                    let ei = _mm256_add_pd(_mm256_mul_pd(e0, u), _mm256_mul_pd(e1, t));
+                    let vi = _mm256_add_pd(_mm256_mul_pd(v0, u), _mm256_mul_pd(v1, t));
+                    let hi = _mm256_cmp_pd::<_CMP_GE_OQ>(x, lastf);
+                    let mk = _mm256_cvtps_pd(mh);
+                    let easy = _mm256_add_pd(one, _mm256_div_pd(one, _mm256_mul_pd(six, mk)));
+                    let e = _mm256_blendv_pd(_mm256_blendv_pd(ei, easy, hi), zero, low);
+                    let var = _mm256_blendv_pd(_mm256_blendv_pd(vi, two, hi), zero, low);
+                    se = _mm256_add_pd(se, e);
+                    sv = _mm256_add_pd(sv, var);
+                }
             }
+        }
+        // SAFETY: as above.
+        unsafe {
+            _mm256_storeu_pd(lanes.0.as_mut_ptr(), se);
+            _mm256_storeu_pd(lanes.1.as_mut_ptr(), sv);
         }
         (m, _mm256_movemask_pd(below) != 0)
     }
@@ -2634,24 +2623,6 @@ mod tests {
                     _ => {}
                 }
             }
-            // μ and ln μ: the AVX2 chunks equal the scalar loop bit for bit (including μ clamped at 1e-9).
-            let vneg: Vec<f32> =
-                ps.v.iter()
-                    .enumerate()
-                    .map(|(i, &x)| if i % 5 == 2 { -x } else { x })
-                    .collect();
-            let (mut m1, mut l1, mut m2, mut l2) =
-                (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-            mu_and_ln(&vneg, &add, (nf, -b, 0.7), &mut m1, &mut l1, true);
-            mu_and_ln(&vneg, &add, (nf, -b, 0.7), &mut m2, &mut l2, false);
-            for k in 0..n {
-                assert_eq!(
-                    (m1[k].to_bits(), l1[k].to_bits()),
-                    (m2[k].to_bits(), l2[k].to_bits()),
-                    "n {n}: μ {k}"
-                );
-                assert!((l1[k] - m1[k].ln()).abs() < 1e-12 * m1[k].ln().abs().max(1.0));
-            }
             for (v, inv_f2) in [(&dd, 1.0), (&data, 1.0), (&dd, 0.5)] {
                 let a = data_sums_with(v, inv_f2, true);
                 let b = data_sums_with(v, inv_f2, false);
@@ -2674,36 +2645,43 @@ mod tests {
                     (r0, r1, r2)
                 );
             }
-            // Deviance table: μ from 1e-9 (below the table) to 1e5 (above it).
+            // Deviance moments: μ from 1e-9 (below the table, and clamped) to 1e5 (above it). The AVX2
+            // kernel (when this CPU runs it) equals the portable loop bit for bit; both equal the per-pixel
+            // table lookup in f64 (the f32 coordinate moves a value by < 1e-6 of the sum).
             let t = deviance_table();
             let v: Vec<f32> = (0..n)
-                .map(|i| 10f32.powf(-9.0 + 14.0 * i as f32 / n as f32))
+                .map(|i| {
+                    let x = 10f32.powf(-9.0 + 14.0 * i as f32 / n as f32);
+                    if i % 13 == 5 {
+                        -x
+                    } else {
+                        x
+                    }
+                })
                 .collect();
-            let lmu: Vec<f64> = v
-                .iter()
-                .map(|&m| fastmath::ln(f64::from(m).max(1e-9)))
+            let add32: Vec<f32> = (0..n)
+                .map(|i| if i % 3 == 0 { 0.0 } else { 1e-9 })
                 .collect();
-            let (mut e, mut var) = (vec![0.0; n], vec![0.0; n]);
-            let mu: Vec<f64> = v.iter().map(|&m| f64::from(m).max(1e-9)).collect();
-            t.fill(&mu, &lmu, &mut e, &mut var);
-            // The AVX2 kernel (when this CPU runs it) equals the scalar loop bit for bit.
-            let (mut e2, mut var2) = (vec![0.0; n], vec![0.0; n]);
-            t.fill_with(&mu, &lmu, &mut e2, &mut var2, false);
-            for i in 0..n {
-                assert_eq!(e[i].to_bits(), e2[i].to_bits(), "E at {}", mu[i]);
-                assert_eq!(var[i].to_bits(), var2[i].to_bits(), "Var at {}", mu[i]);
-            }
-            for i in 0..n {
-                let (re, rv) = t.at_ln(f64::from(v[i]).max(1e-9), lmu[i]);
-                assert!(
-                    (e[i] - re).abs() <= 1e-12 * re.abs().max(1e-12),
-                    "E at {}",
-                    v[i]
+            for p in [(1.0, 0.0, 1.0), (2.0, 1e-9, 0.5)] {
+                let a = t.moments_with(&v, &add32, p, true);
+                let b = t.moments_with(&v, &add32, p, false);
+                assert_eq!(
+                    (a.0.to_bits(), a.1.to_bits()),
+                    (b.0.to_bits(), b.1.to_bits()),
+                    "n {n}"
                 );
+                let (mut re, mut rv, mut scale) = (0.0, 0.0, 0.0);
+                for k in 0..n {
+                    let mu = ((p.0 * f64::from(v[k]) + p.1 + f64::from(add32[k])).max(1e-9)) * p.2;
+                    let (e, var) = t.at(mu);
+                    re += e;
+                    rv += var;
+                    scale += e.abs() + var.abs();
+                }
                 assert!(
-                    (var[i] - rv).abs() <= 1e-12 * rv.abs().max(1e-12),
-                    "Var at {}",
-                    v[i]
+                    (a.0 - re).abs() <= 1e-6 * scale && (a.1 - rv).abs() <= 1e-6 * scale,
+                    "n {n}: {a:?} vs {:?}",
+                    (re, rv)
                 );
             }
         }

@@ -91,70 +91,17 @@ pub(crate) fn ln(x: f64) -> f64 {
     e * LN2_HI + (lnm + e * LN2_LO)
 }
 
-/// [`ln`] of four lanes with AVX2 intrinsics: the same operations in the same order (no fused
-/// multiply–add), so every lane equals [`ln`] of it bit for bit. Callers need AVX2 (see `crate::fit::simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-pub(crate) fn ln_avx2(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
-    use std::arch::x86_64::*;
-    const MANTISSA: i64 = 0x000F_FFFF_FFFF_FFFF;
-    const ONE_BITS: i64 = 0x3FF0_0000_0000_0000;
-    const TWO52: f64 = 4_503_599_627_370_496.0;
-    let c = _mm256_set1_pd;
-    let bits = _mm256_castpd_si256(x);
-    let e_biased = _mm256_sub_pd(
-        _mm256_castsi256_pd(_mm256_or_si256(
-            _mm256_set1_epi64x(0x4330_0000_0000_0000),
-            _mm256_srli_epi64::<52>(bits),
-        )),
-        c(TWO52),
-    );
-    let m = _mm256_castsi256_pd(_mm256_or_si256(
-        _mm256_and_si256(bits, _mm256_set1_epi64x(MANTISSA)),
-        _mm256_set1_epi64x(ONE_BITS),
-    ));
-    let big = _mm256_cmp_pd::<_CMP_GT_OQ>(m, c(std::f64::consts::SQRT_2));
-    let m = _mm256_blendv_pd(m, _mm256_mul_pd(m, c(0.5)), big);
-    let e = _mm256_sub_pd(e_biased, _mm256_blendv_pd(c(1023.0), c(1022.0), big));
-    let s = _mm256_div_pd(_mm256_sub_pd(m, c(1.0)), _mm256_add_pd(m, c(1.0)));
-    let s2 = _mm256_mul_pd(s, s);
-    let s4 = _mm256_mul_pd(s2, s2);
-    let s8 = _mm256_mul_pd(s4, s4);
-    let lin = |a: f64, b: f64| _mm256_add_pd(c(a), _mm256_mul_pd(s2, c(b)));
-    let p01 = lin(1.0, 1.0 / 3.0);
-    let p23 = lin(1.0 / 5.0, 1.0 / 7.0);
-    let p45 = lin(1.0 / 9.0, 1.0 / 11.0);
-    let p67 = lin(1.0 / 13.0, 1.0 / 15.0);
-    let p89 = lin(1.0 / 17.0, 1.0 / 19.0);
-    let p = _mm256_add_pd(
-        _mm256_add_pd(p01, _mm256_mul_pd(s4, p23)),
-        _mm256_mul_pd(
-            s8,
-            _mm256_add_pd(
-                _mm256_add_pd(p45, _mm256_mul_pd(s4, p67)),
-                _mm256_mul_pd(s8, p89),
-            ),
-        ),
-    );
-    let lnm = _mm256_mul_pd(_mm256_mul_pd(c(2.0), s), p);
-    _mm256_add_pd(
-        _mm256_mul_pd(e, c(LN2_HI)),
-        _mm256_add_pd(lnm, _mm256_mul_pd(e, c(LN2_LO))),
-    )
-}
-
 /// Coefficients of Cephes' `logf` polynomial: `ln(1 + f) ≈ f − f²/2 + f³·P(f)`, highest first.
 const LNF_P: [f32; 9] = [
     7.037_683_6e-2,
-    -1.151_461_0e-1,
+    -1.151_461e-1,
     1.167_699_9e-1,
     -1.242_014_1e-1,
     1.424_932_3e-1,
     -1.666_805_8e-1,
     2.000_071_4e-1,
     -2.499_999_4e-1,
-    3.333_333_1e-1,
+    3.333_333e-1,
 ];
 /// `ln 2` split for `e·ln 2` (Cephes): the high part has trailing zero bits.
 const LNF_HI: f32 = 0.693_359_4;
