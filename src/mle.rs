@@ -18,6 +18,8 @@
 //! `var/gain²`) is added to data and model, `d'ᵢ = max(dᵢ + vᵢ, 0)`, `μ'ᵢ = μᵢ + vᵢ`, and
 //! `−ln L = Σ μ'ᵢ − d'ᵢ ln μ'ᵢ + ln Γ(d'ᵢ + 1)`. With EM gain the counts are divided by the excess-noise
 //! factor `F²` (Poisson in `d'/F²`), which scales the log-likelihood and the Fisher information by `1/F²`.
+//! The fit minimises the half deviance `Σ μ' − d' + d' ln(d'/μ')` (`−ln L` minus a constant of the data),
+//! whose per-pixel terms are small enough for single precision (8 lanes) with `f64` sums.
 //!
 //! # Fit
 //! Levenberg–Marquardt with the Fisher information as the Hessian (Fisher scoring, as Gpufit's MLE):
@@ -1835,13 +1837,13 @@ fn hsum8(x: F8) -> f64 {
     ((x[0] + x[4]) + (x[2] + x[6])) + ((x[1] + x[5]) + (x[3] + x[7]))
 }
 
-/// One channel's `Σ μ − d' ln μ`, `G = Σ (1 − d'/μ) r` and the upper triangle (row by row) of
+/// One channel's objective `Σ μ − d' + d' ln(d'/μ)` (see [`half_dev32`]), `G = Σ (1 − d'/μ) r` and the upper triangle (row by row) of
 /// `S = Σ r rᵀ/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)` over the first `n` pixels (see
 /// [`JointFitter::evaluate`]), in 8-pixel chunks, then the tail (< 8 pixels) in `f64`; the AVX2 kernel
 /// ([`fisher_chunks_avx2`]) when the CPU has it, with bit-identical results.
 ///
-/// The objective is summed in `f64` (the fit compares values that differ by 1e-3 on totals of 1e4–1e5);
-/// `G` and `S` in `f32` lanes (8 per AVX2 instruction): each lane sums ≈ n/8 terms, so the relative
+/// The objective's terms in `f32` (≈ 0.5 each), summed in `f64` lanes (the fit compares values that differ
+/// by 1e-3); `G` and `S` in `f32` lanes (8 per AVX2 instruction): each lane sums ≈ n/8 terms, so the relative
 /// rounding of `S` is ≈ 1e-6 and that of `G` ≈ 1e-7·√n of its noise scale `√S`, below 1e-4 σ for the
 /// step and the CRLB.
 #[inline(always)]
@@ -1864,7 +1866,7 @@ fn fisher_sums(
     fisher_tail(ps, dd, nf, b, n, lanes)
 }
 
-/// Lane accumulators of [`fisher_sums`] over its whole 8-pixel chunks: `Σ μ − d' ln μ` (4 × f64), `G`
+/// Lane accumulators of [`fisher_sums`] over its whole 8-pixel chunks: the objective (4 × f64), `G`
 /// (5 × 8 f32) and `S` (15 × 8 f32).
 type FisherLanes = ([f64; 4], [F8; 5], [F8; 15]);
 
