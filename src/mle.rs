@@ -321,7 +321,8 @@ pub struct MleScratch {
     /// The same in `f32`, for the gradient and Fisher sums ([`fisher_sums`]).
     dd32: [Vec<f32>; 2],
     add32: [Vec<f32>; 2],
-    /// Logarithms of the final statistics ([`JointFitter::finish`]).
+    /// Per-pixel null-model terms of the final statistics with a non-uniform background
+    /// ([`JointFitter::finish`]).
     logs: Vec<f64>,
     /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
     pub win: [Vec<f32>; 2],
@@ -884,8 +885,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
         }
     }
 
-    /// Negative log-likelihood up to a constant of the data (the half deviance, see [`half_dev32`]), gradient and Fisher matrix at `p`; `with_derivs`
-    /// false computes only the objective; `fresh` says that the model windows already hold the model (and,
+    /// Negative log-likelihood up to a constant of the data (the half deviance, see [`half_dev32`]),
+    /// gradient and Fisher matrix at `p`; `with_derivs` false computes only the objective; `fresh` says that the model windows already hold the model (and,
     /// with `with_derivs`, its derivatives) at `p`'s position on these pixels. Needs [`Self::prepare`] for
     /// these windows.
     ///
@@ -1297,15 +1298,16 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let b0 = (excess_sum(dd, add, var) / n as f64).max(1e-6);
             let nf = p[3] * fc;
             let b = p[4 + c];
-            // The deviance moments from the table (one pass). In counts d = d'/F², μ/F²: the deviance is 2·hd/F² (the ratio
-            // d/μ does not depend on F²), and with the data's own Σ d, Σ d ln d, Σ ln d!,
+            // The deviance moments from the table (one pass). In counts d = d'/F², μ/F²: the deviance is
+            // 2·hd/F² (the ratio d/μ does not depend on F²), and with the data's own Σ d, Σ d ln d, Σ ln d!,
             // ln L = Σ d ln μ − μ − ln d! = −hd/F² − Σ d + Σ d ln d − Σ ln d!.
             let (e, v) = table.moments(&s.psf[c].v[..n], &s.add32[c][..n], (nf, b, inv_f2));
             e_dev += e;
             v_dev += v;
             let (sd, sdl, slf) = data_sums(dd, inv_f2);
-            let am = -hd[c] * inv_f2 - sd + sdl; // Σ d ln μ − μ
-                                                 // The null model: a uniform background b₀ over the known neighbours (and camera variance).
+            // Σ d ln μ − μ.
+            let am = -hd[c] * inv_f2 - sd + sdl;
+            // The null model: a uniform background b₀ over the known neighbours (and camera variance).
             let uniform = w.known[c].is_none() && w.var_map[c].is_none();
             let mu0_of = |k: usize| (b0 + add[k]).max(1e-9) * inv_f2;
             let l0 = if n == 0 {
@@ -1837,8 +1839,8 @@ fn hsum8(x: F8) -> f64 {
     ((x[0] + x[4]) + (x[2] + x[6])) + ((x[1] + x[5]) + (x[3] + x[7]))
 }
 
-/// One channel's objective `Σ μ − d' + d' ln(d'/μ)` (see [`half_dev32`]), `G = Σ (1 − d'/μ) r` and the upper triangle (row by row) of
-/// `S = Σ r rᵀ/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)` over the first `n` pixels (see
+/// One channel's objective `Σ μ − d' + d' ln(d'/μ)` (see [`half_dev32`]), `G = Σ (1 − d'/μ) r` and the
+/// upper triangle (row by row) of `S = Σ r rᵀ/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)` over the first `n` pixels (see
 /// [`JointFitter::evaluate`]), in 8-pixel chunks, then the tail (< 8 pixels) in `f64`; the AVX2 kernel
 /// ([`fisher_chunks_avx2`]) when the CPU has it, with bit-identical results.
 ///
@@ -1859,10 +1861,10 @@ fn fisher_sums(
     if crate::fit::simd_active() {
         #[allow(unsafe_code)]
         // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
-        let lanes = unsafe { fisher_chunks_avx2(ps, dd, dd32, nf, b, n) };
+        let lanes = unsafe { fisher_chunks_avx2(ps, dd32, nf, b, n) };
         return fisher_tail(ps, dd, nf, b, n, lanes);
     }
-    let lanes = fisher_chunks(ps, dd, dd32, nf, b, n);
+    let lanes = fisher_chunks(ps, dd32, nf, b, n);
     fisher_tail(ps, dd, nf, b, n, lanes)
 }
 
@@ -1874,16 +1876,13 @@ type FisherLanes = ([f64; 4], [F8; 5], [F8; 15]);
 #[inline(always)]
 fn fisher_chunks(
     ps: &PsfWindow,
-    [dd, add]: [&[f64]; 2],
     [dd32, add32]: [&[f32]; 2],
     nf: f64,
     b: f64,
     n: usize,
 ) -> FisherLanes {
     let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
-    let (dd, add) = (&dd[..n], &add[..n]);
     let (dd32, add32) = (&dd32[..n], &add32[..n]);
-    let _ = (dd, add);
     let mut nll = [0.0f64; 4];
     let mut g = [[0.0f32; 8]; 5];
     let mut h = [[0.0f32; 8]; 15];
@@ -1942,15 +1941,14 @@ fn fisher_chunks(
 }
 
 /// [`fisher_chunks`] with AVX2 intrinsics, written by hand because the compiler's vectorisation of the
-/// portable lane arrays (mixed `f64`/`f32`, the inlined `ln`) came out as 2-lane and scalar code with
-/// shuffles (≈ 20 cycles per pixel, a third of a fit). The same operations in the same order on the same
+/// portable lane arrays (then mixed `f64`/`f32` with the inlined `f64` `ln`) came out as 2-lane and scalar
+/// code with shuffles (≈ 20 cycles per pixel, a third of a fit). The same operations in the same order on the same
 /// lanes, without fused multiply–adds: the lanes equal the portable ones bit for bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(unsafe_code)]
 fn fisher_chunks_avx2(
     ps: &PsfWindow,
-    [dd, add]: [&[f64]; 2],
     [dd32, add32]: [&[f32]; 2],
     nf: f64,
     b: f64,
@@ -1958,13 +1956,11 @@ fn fisher_chunks_avx2(
 ) -> FisherLanes {
     use std::arch::x86_64::*;
     let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
-    let (dd, add) = (&dd[..n], &add[..n]);
     let (dd32, add32) = (&dd32[..n], &add32[..n]);
     let m = n / 8;
     let mut nll = _mm256_setzero_pd();
     let mut g = [_mm256_setzero_ps(); 5];
     let mut h = [_mm256_setzero_ps(); 15];
-    let _ = (dd, add);
     let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
     let (eps8, one8, tiny8) = (
         _mm256_set1_ps(1e-9),
@@ -2557,7 +2553,7 @@ mod tests {
             let (nll, g, h) = fisher_sums(&ps, [&dd, &add], [&dd32, &add32], nf, b, n);
             // The dispatching call (AVX2 kernel on this CPU when it has it) equals the portable chunks
             // bit for bit.
-            let lanes = fisher_chunks(&ps, [&dd, &add], [&dd32, &add32], nf, b, n);
+            let lanes = fisher_chunks(&ps, [&dd32, &add32], nf, b, n);
             let (pn, pg, ph) = fisher_tail(&ps, [&dd, &add], nf, b, n, lanes);
             assert_eq!(nll.to_bits(), pn.to_bits(), "n {n}: nll");
             assert!(
