@@ -2115,19 +2115,30 @@ fn fit_ok(f: &MleFit) -> bool {
 }
 
 /// Expectation and variance of one pixel's Poisson deviance term `2[μ − k + k ln(k/μ)]`, `k ~ Poisson(μ)`,
-/// tabulated on a log grid of μ.
+/// tabulated for μ from 2⁻¹⁴ (6.1e-5) to 2¹³ (8,192) at 16 nodes per octave (`2^e·(1 + j/16)`), linear in
+/// μ between nodes: a pixel's cell and its position in it are then the bits of its `f32` μ (the exponent
+/// and 4 leading mantissa bits, and the rest, which is linear in μ within an octave), without a logarithm.
+/// Interpolation error ≤ 2.2e-4 of E and 5.7e-4 of Var (worst near μ = 0.5).
 struct DevianceTable {
-    log_mu0: f64,
-    /// Reciprocal of the grid step in ln μ.
-    inv_step: f64,
-    /// Per grid cell `i` the values that interpolation in it reads, `[e_i, e_i+1, v_i, v_i+1]` (one 32-byte
+    /// Bit pattern of the first node, 2⁻¹⁴ as `f32`.
+    lo_bits: i32,
+    /// Per cell `i` (nodes `i`, `i + 1`) in `f32`: `[E_i, E_{i+1} − E_i, V_i, V_{i+1} − V_i]` (one 16-byte
     /// load per pixel in [`Self::moments_avx2`]).
-    cells: Vec<[f64; 4]>,
+    cells: Vec<[f32; 4]>,
 }
+
+/// Leading mantissa bits of a deviance-table cell index: 16 cells per octave.
+const DEV_SUB_BITS: u32 = 4;
+/// Mantissa bits of the position within a deviance-table cell.
+const DEV_FRAC_BITS: u32 = 23 - DEV_SUB_BITS;
+/// Octaves of the deviance table (2⁻¹⁴ … 2¹³).
+const DEV_OCTAVES: usize = 27;
+/// Exponent of the deviance table's first node.
+const DEV_LO_EXP: i32 = -14;
 
 impl DevianceTable {
     fn exact(mu: f64) -> (f64, f64) {
-        // Terms beyond k_max carry < 1e-15 of the probability: below the table (μ < 1e-4, the far pixels
+        // Terms beyond k_max carry < 1e-15 of the probability: below the table (μ < 6.1e-5, the far pixels
         // of background-free data, where this is called per pixel) k ≤ 3 suffices (P(4) ≈ μ⁴/24).
         let kmax = if mu < 1e-4 {
             3
@@ -2149,35 +2160,62 @@ impl DevianceTable {
         (e, (e2 - e * e).max(0.0))
     }
 
-    #[cfg(test)]
-    fn at(&self, mu: f64) -> (f64, f64) {
-        self.at_ln(mu, fastmath::ln(mu.max(1e-12)))
+    /// Node `i` of the table: `2^(DEV_LO_EXP + i / 16) · (1 + (i mod 16)/16)` (exact in `f32`).
+    fn node(i: usize) -> f64 {
+        let per = 1usize << DEV_SUB_BITS;
+        2f64.powi(DEV_LO_EXP + (i / per) as i32) * (1.0 + (i % per) as f64 / per as f64)
     }
 
-    /// Expectation and variance at `mu` whose logarithm `ln_mu` the caller has (the f64 reference of
-    /// [`Self::moments`]).
-    #[cfg(test)]
-    fn at_ln(&self, mu: f64, ln_mu: f64) -> (f64, f64) {
-        let x = (ln_mu.max(-27.631) - self.log_mu0) * self.inv_step;
-        let last = self.cells.len();
-        if x >= last as f64 {
-            // Asymptotics: E = 1 + 1/(6μ), Var = 2.
-            return (1.0 + 1.0 / (6.0 * mu), 2.0);
+    /// The table, from [`Self::exact`] at its nodes (≈ 3 ms).
+    fn build() -> Self {
+        let n = DEV_OCTAVES << DEV_SUB_BITS;
+        let at: Vec<(f64, f64)> = (0..=n).map(|i| Self::exact(Self::node(i))).collect();
+        let cells = at
+            .windows(2)
+            .map(|w| {
+                let ((e0, v0), (e1, v1)) = (w[0], w[1]);
+                [e0 as f32, (e1 - e0) as f32, v0 as f32, (v1 - v0) as f32]
+            })
+            .collect();
+        Self {
+            lo_bits: (Self::node(0) as f32).to_bits() as i32,
+            cells,
         }
-        if x <= 0.0 {
+    }
+
+    /// The largest in-table coordinate (bits above the first node): the end of the last cell.
+    #[inline(always)]
+    fn top_rel(&self) -> i32 {
+        ((self.cells.len() as i32) << DEV_FRAC_BITS) - 1
+    }
+
+    /// Cell and position in it of an expectation whose `f32` bit pattern lies `rel` above the first node's
+    /// (clamped to the table: the last node's values above it; the callers handle `rel < 0`).
+    #[inline(always)]
+    fn cell_of(&self, rel: i32) -> (usize, f32) {
+        let r = rel.clamp(0, self.top_rel());
+        let t = (r & ((1 << DEV_FRAC_BITS) - 1)) as f32 * (1.0 / (1u32 << DEV_FRAC_BITS) as f32);
+        ((r >> DEV_FRAC_BITS) as usize, t)
+    }
+
+    /// Expectation and variance at `mu` from the table in `f64` (the reference of [`Self::moments`]):
+    /// exact below it, the last node's above it (within 2e-5 of E = 1 + 1/(6μ) and 1e-4 of Var = 2).
+    #[cfg(test)]
+    fn at(&self, mu: f64) -> (f64, f64) {
+        let rel = (mu as f32).to_bits() as i32 - self.lo_bits;
+        if rel < 0 {
             return Self::exact(mu);
         }
-        let i = x.floor() as usize;
-        let t = x - i as f64;
-        let q = self.cells[i];
-        (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t)
+        let (i, _) = self.cell_of(rel);
+        let t = ((mu - Self::node(i)) / (Self::node(i + 1) - Self::node(i))).clamp(0.0, 1.0);
+        let q = self.cells[i].map(f64::from);
+        (q[0] + t * q[1], q[2] + t * q[3])
     }
 
     /// `Σ E` and `Σ Var` of the deviance terms over a window's pixels with expectations
-    /// `μ = max(nf·v + b + add, 1e-9)·inv_f2` (`p` = `(nf, b, inv_f2)`): one pass, `μ` and the table
-    /// coordinate `ln μ` in `f32` (8 lanes; the moments vary by < 1e-5 over that rounding), the
-    /// interpolation and the sums in `f64`; the AVX2 kernel when the CPU has it (bit-identical); the rare
-    /// pixels below the table (μ < 1e-4) exactly, after the loop.
+    /// `μ = max(nf·v + b + add, 1e-9)·inv_f2` (`p` = `(nf, b, inv_f2)`): one pass, `μ` and the
+    /// interpolation in `f32` (8 lanes), the sums in `f64`; the AVX2 kernel when the CPU has it
+    /// (bit-identical); the rare pixels below the table exactly, after the loop.
     #[inline(always)]
     fn moments(&self, v: &[f32], add: &[f32], p: (f64, f64, f64)) -> (f64, f64) {
         self.moments_with(v, add, p, true)
@@ -2194,10 +2232,9 @@ impl DevianceTable {
     ) -> (f64, f64) {
         let n = v.len().min(add.len());
         let (v, add) = (&v[..n], &add[..n]);
-        let last = self.cells.len();
         let mut lanes = ([0.0f64; 4], [0.0f64; 4]);
         #[cfg(target_arch = "x86_64")]
-        let (start, mut below) = if simd && crate::fit::simd_active() {
+        let (start, mut below) = if simd && crate::fit::simd_active() && !self.cells.is_empty() {
             #[allow(unsafe_code)]
             // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
             unsafe {
@@ -2212,37 +2249,30 @@ impl DevianceTable {
             (0, false)
         };
         let (nf32, b32, f32_) = (nf as f32, b as f32, f2 as f32);
-        let (lo32, step32) = (self.log_mu0 as f32, self.inv_step as f32);
         let mu_at = |k: usize| (nf32 * v[k] + b32 + add[k]).max(1e-9) * f32_;
-        let x_at = |mu: f32| f64::from((fastmath::ln_f32(mu) - lo32) * step32);
+        let rel_at = |mu: f32| mu.to_bits() as i32 - self.lo_bits;
         // Whole 8-pixel chunks into lanes k mod 4 (as the kernel), then the tail into lane 0.
         let m = n / 8 * 8;
-        for k in start..n {
-            let mu = mu_at(k);
-            let x = x_at(mu);
-            below |= x <= 0.0;
-            let xc = x.clamp(0.0, last as f64);
-            let i = (xc as usize).min(last - 1);
-            let t = xc - i as f64;
-            let q = self.cells[i];
-            let (ei, vi) = (q[0] * (1.0 - t) + q[1] * t, q[2] * (1.0 - t) + q[3] * t);
-            let hi = x >= last as f64;
-            let (e, var) = if x <= 0.0 {
-                (0.0, 0.0)
-            } else if hi {
-                (1.0 + 1.0 / (6.0 * f64::from(mu)), 2.0)
-            } else {
-                (ei, vi)
-            };
-            let l = if k < m { k % 4 } else { 0 };
-            lanes.0[l] += e;
-            lanes.1[l] += var;
+        if !self.cells.is_empty() {
+            for k in start..n {
+                let rel = rel_at(mu_at(k));
+                if rel < 0 {
+                    below = true;
+                    continue;
+                }
+                let (i, t) = self.cell_of(rel);
+                let q = self.cells[i];
+                let (e, var) = (q[0] + t * q[1], q[2] + t * q[3]);
+                let l = if k < m { k % 4 } else { 0 };
+                lanes.0[l] += f64::from(e);
+                lanes.1[l] += f64::from(var);
+            }
         }
         let (mut se, mut sv) = (hsum4(lanes.0), hsum4(lanes.1));
-        if below {
+        if below || self.cells.is_empty() {
             for k in 0..n {
                 let mu = mu_at(k);
-                if x_at(mu) <= 0.0 {
+                if self.cells.is_empty() || rel_at(mu) < 0 {
                     let (e, var) = Self::exact(f64::from(mu));
                     se += e;
                     sv += var;
@@ -2253,9 +2283,9 @@ impl DevianceTable {
     }
 
     /// The whole 8-pixel chunks of [`Self::moments`] with AVX2 into its lanes (each pixel's cell one
-    /// 32-byte load, four transposed per half chunk): the scalar loop's operations in its order, without
-    /// fused multiply–adds, so the sums are the same bit for bit. Returns the pixels done and whether any
-    /// lies below the table.
+    /// 16-byte load, the eight transposed): the portable loop's operations in its order, without fused
+    /// multiply–adds, so the sums are the same bit for bit. Returns the pixels done and whether any lies
+    /// below the table. Needs a non-empty table.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[allow(unsafe_code)]
@@ -2268,17 +2298,19 @@ impl DevianceTable {
     ) -> (usize, bool) {
         use std::arch::x86_64::*;
         let n = v.len().min(add.len());
-        let last = self.cells.len();
-        if last < 1 || last > i32::MAX as usize {
+        if self.cells.is_empty() || self.cells.len() >= (1 << (31 - DEV_FRAC_BITS)) {
             return (0, false);
         }
-        let c = _mm256_set1_pd;
         let cs = _mm256_set1_ps;
         let (nf8, b8, f8, eps8) = (cs(nf as f32), cs(b as f32), cs(f2 as f32), cs(1e-9));
-        let (lo8, step8) = (cs(self.log_mu0 as f32), cs(self.inv_step as f32));
-        let (lastf, top) = (c(last as f64), c((last - 1) as f64));
-        let (zero, one, two, six) = (_mm256_setzero_pd(), c(1.0), c(2.0), c(6.0));
-        let cells = self.cells.as_ptr().cast::<f64>();
+        let (lo8, top8) = (
+            _mm256_set1_epi32(self.lo_bits),
+            _mm256_set1_epi32(self.top_rel()),
+        );
+        let fmask8 = _mm256_set1_epi32((1 << DEV_FRAC_BITS) - 1);
+        let scale8 = cs(1.0 / (1u32 << DEV_FRAC_BITS) as f32);
+        let zero8 = _mm256_setzero_si256();
+        let cells = self.cells.as_ptr().cast::<f32>();
         // SAFETY: the lane arrays hold exactly 4 f64.
         let (mut se, mut sv) = unsafe {
             (
@@ -2286,12 +2318,12 @@ impl DevianceTable {
                 _mm256_loadu_pd(lanes.1.as_ptr()),
             )
         };
-        let mut below = _mm256_setzero_pd();
+        let mut neg = _mm256_setzero_si256();
         let m = n / 8 * 8;
-        let mut ix = [0i32; 4];
+        let mut ix = [0i32; 8];
         for k in (0..m).step_by(8) {
-            // SAFETY: k + 7 < m ≤ both slices' lengths; each cell index is in 0 … last − 1 (the clamp and
-            // the min), so its 4 values lie inside `cells`.
+            // SAFETY: k + 7 < m ≤ both slices' lengths; each cell index is in 0 … len − 1 (the clamp to
+            // `top_rel`), so its 4 values lie inside `cells`.
             unsafe {
                 let x8 = _mm256_add_ps(_mm256_mul_ps(nf8, _mm256_loadu_ps(v.as_ptr().add(k))), b8);
                 let mu8 = _mm256_mul_ps(
@@ -2301,45 +2333,34 @@ impl DevianceTable {
                     ),
                     f8,
                 );
-                let xs8 = _mm256_mul_ps(_mm256_sub_ps(fastmath::ln_f32_avx2(mu8), lo8), step8);
-                let halves = [
-                    (_mm256_castps256_ps128(xs8), _mm256_castps256_ps128(mu8)),
-                    (
-                        _mm256_extractf128_ps::<1>(xs8),
-                        _mm256_extractf128_ps::<1>(mu8),
-                    ),
-                ];
-                for (xh, mh) in halves {
-                    let x = _mm256_cvtps_pd(xh);
-                    let low = _mm256_cmp_pd::<_CMP_LE_OQ>(x, zero);
-                    below = _mm256_or_pd(below, low);
-                    let xc = _mm256_min_pd(_mm256_max_pd(x, zero), lastf);
-                    let fi = _mm256_min_pd(
-                        _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(xc),
-                        top,
-                    );
-                    let t = _mm256_sub_pd(xc, fi);
-                    let u = _mm256_sub_pd(one, t);
-                    _mm_storeu_si128(ix.as_mut_ptr().cast(), _mm256_cvttpd_epi32(fi));
-                    let row = |j: usize| _mm256_loadu_pd(cells.add(4 * ix[j] as usize));
-                    let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-                    // [e_i, e_i+1, v_i, v_i+1] of 4 pixels → e_i, e_i+1, v_i, v_i+1 across the pixels.
-                    let (a0, a1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
-                    let (a2, a3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
-                    let e0 = _mm256_permute2f128_pd::<0x20>(a0, a2);
-                    let v0 = _mm256_permute2f128_pd::<0x31>(a0, a2);
-                    let e1 = _mm256_permute2f128_pd::<0x20>(a1, a3);
-                    let v1 = _mm256_permute2f128_pd::<0x31>(a1, a3);
-                    let ei = _mm256_add_pd(_mm256_mul_pd(e0, u), _mm256_mul_pd(e1, t));
-                    let vi = _mm256_add_pd(_mm256_mul_pd(v0, u), _mm256_mul_pd(v1, t));
-                    let hi = _mm256_cmp_pd::<_CMP_GE_OQ>(x, lastf);
-                    let mk = _mm256_cvtps_pd(mh);
-                    let easy = _mm256_add_pd(one, _mm256_div_pd(one, _mm256_mul_pd(six, mk)));
-                    let e = _mm256_blendv_pd(_mm256_blendv_pd(ei, easy, hi), zero, low);
-                    let var = _mm256_blendv_pd(_mm256_blendv_pd(vi, two, hi), zero, low);
-                    se = _mm256_add_pd(se, e);
-                    sv = _mm256_add_pd(sv, var);
-                }
+                let rel = _mm256_sub_epi32(_mm256_castps_si256(mu8), lo8);
+                let low = _mm256_cmpgt_epi32(zero8, rel);
+                neg = _mm256_or_si256(neg, low);
+                let r = _mm256_min_epi32(_mm256_max_epi32(rel, zero8), top8);
+                let t = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(r, fmask8)), scale8);
+                _mm256_storeu_si256(
+                    ix.as_mut_ptr().cast(),
+                    _mm256_srli_epi32::<{ DEV_FRAC_BITS as i32 }>(r),
+                );
+                let row = |j: usize| _mm_loadu_ps(cells.add(4 * ix[j] as usize));
+                // [E, ΔE, V, ΔV] of pixels j and j + 4 in one register, then a 4 × 4 transpose per half.
+                let a0 = _mm256_set_m128(row(4), row(0));
+                let a1 = _mm256_set_m128(row(5), row(1));
+                let a2 = _mm256_set_m128(row(6), row(2));
+                let a3 = _mm256_set_m128(row(7), row(3));
+                let (u0, u1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
+                let (u2, u3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
+                let e0 = _mm256_shuffle_ps::<0x44>(u0, u2);
+                let de = _mm256_shuffle_ps::<0xEE>(u0, u2);
+                let v0 = _mm256_shuffle_ps::<0x44>(u1, u3);
+                let dv = _mm256_shuffle_ps::<0xEE>(u1, u3);
+                let keep = _mm256_castsi256_ps(low);
+                let e = _mm256_andnot_ps(keep, _mm256_add_ps(e0, _mm256_mul_ps(t, de)));
+                let var = _mm256_andnot_ps(keep, _mm256_add_ps(v0, _mm256_mul_ps(t, dv)));
+                se = _mm256_add_pd(se, _mm256_cvtps_pd(_mm256_castps256_ps128(e)));
+                se = _mm256_add_pd(se, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(e)));
+                sv = _mm256_add_pd(sv, _mm256_cvtps_pd(_mm256_castps256_ps128(var)));
+                sv = _mm256_add_pd(sv, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(var)));
             }
         }
         // SAFETY: as above.
@@ -2347,7 +2368,7 @@ impl DevianceTable {
             _mm256_storeu_pd(lanes.0.as_mut_ptr(), se);
             _mm256_storeu_pd(lanes.1.as_mut_ptr(), sv);
         }
-        (m, _mm256_movemask_pd(below) != 0)
+        (m, _mm256_movemask_ps(_mm256_castsi256_ps(neg)) != 0)
     }
 }
 
@@ -2504,24 +2525,7 @@ fn ln_factorial(d: f64) -> f64 {
 
 fn deviance_table() -> &'static DevianceTable {
     static T: OnceLock<DevianceTable> = OnceLock::new();
-    T.get_or_init(|| {
-        let (lo, hi, n) = (1e-4f64.ln(), 1e4f64.ln(), 321);
-        let step = (hi - lo) / (n - 1) as f64;
-        let (mut e, mut v) = (Vec::with_capacity(n), Vec::with_capacity(n));
-        for i in 0..n {
-            let (a, b) = DevianceTable::exact((lo + step * i as f64).exp());
-            e.push(a);
-            v.push(b);
-        }
-        let cells = (0..n - 1)
-            .map(|i| [e[i], e[i + 1], v[i], v[i + 1]])
-            .collect();
-        DevianceTable {
-            log_mu0: lo,
-            inv_step: 1.0 / step,
-            cells,
-        }
-    })
+    T.get_or_init(DevianceTable::build)
 }
 
 #[cfg(test)]
@@ -2703,17 +2707,38 @@ mod tests {
             assert!((e - le).abs() < 1e-12 * le, "E at {mu}: {e} vs {le}");
             assert!((v - (le2 - le * le)).abs() < 1e-10 * v, "Var at {mu}");
         }
+        // The table at every cell's midpoint (where linear interpolation errs most) and a quarter in, over
+        // the whole range: within 2.5e-4 of E and 6e-4 of Var (relative; absolute below 0.01).
         let t = deviance_table();
-        for &mu in &[3e-4, 0.01, 0.3, 1.0, 4.7, 30.0, 500.0] {
-            let (e, v) = t.at(mu);
-            let (ee, vv) = DevianceTable::exact(mu);
+        assert_eq!(t.cells.len(), DEV_OCTAVES << DEV_SUB_BITS);
+        let (mut worst_e, mut worst_v) = (0.0f64, 0.0f64);
+        for i in 0..t.cells.len() {
+            for f in [0.25, 0.5] {
+                let mu = DevianceTable::node(i)
+                    + f * (DevianceTable::node(i + 1) - DevianceTable::node(i));
+                let (e, v) = t.at(mu);
+                let (ee, vv) = DevianceTable::exact(mu);
+                worst_e = worst_e.max((e - ee).abs() / ee.max(0.01));
+                worst_v = worst_v.max((v - vv).abs() / vv.max(0.01));
+            }
+        }
+        assert!(
+            worst_e < 2.5e-4 && worst_v < 6e-4,
+            "worst {worst_e:e} / {worst_v:e}"
+        );
+        // Nodes are exact; above the table the last node's values, close to the asymptotics.
+        for &mu in &[DevianceTable::node(0), 0.5, 1.0, 64.0] {
+            let ((e, v), (ee, vv)) = (t.at(mu), DevianceTable::exact(mu));
             assert!(
-                (e - ee).abs() < 2e-3 * ee.max(0.01),
-                "E at {mu}: {e} vs {ee}"
+                (e - ee).abs() < 1e-6 * ee && (v - vv).abs() < 1e-6 * vv,
+                "node {mu}"
             );
+        }
+        for &mu in &[9000.0, 1e5, 1e8] {
+            let (e, v) = t.at(mu);
             assert!(
-                (v - vv).abs() < 5e-3 * vv.max(0.01),
-                "Var at {mu}: {v} vs {vv}"
+                (e - (1.0 + 1.0 / (6.0 * mu))).abs() < 2.5e-5 && (v - 2.0).abs() < 1e-4,
+                "above the table at {mu}: {e} {v}"
             );
         }
         let (e, v) = DevianceTable::exact(200.0);
