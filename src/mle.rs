@@ -990,6 +990,39 @@ impl<G: ChannelGeometry> JointFitter<G> {
         ev
     }
 
+    /// The Fisher matrix and gradient of `ev` (at `p`) for a step of the parameters that are free: a
+    /// parameter at a bound of [`Self::constrain`] whose gradient pushes it further out is held there
+    /// (its row and column replaced by the identity's, its gradient by 0, so its step is 0), as in a
+    /// projected Newton method. Without this, the step of an emitter on background-free data asks for a
+    /// negative background, the clamp spoils the other parameters' part of it, and the fit zigzags for
+    /// tens of iterations (9 on average at background 0) instead of converging in a few. For KKT points
+    /// (held parameters have no further descent) the Newton decrement of the rest is the convergence test.
+    #[inline(always)]
+    fn free_system(&self, p: &[f64; N_PARAMS], ev: &Eval) -> (Matrix6<f64>, Vector6<f64>) {
+        let (lo, hi) = self.z_range();
+        let g = &ev.g;
+        let held = [
+            false,
+            false,
+            (p[2] <= lo && g[2] > 0.0) || (p[2] >= hi && g[2] < 0.0),
+            p[3] <= 1.0 && g[3] > 0.0,
+            p[4] <= 1e-6 && g[4] > 0.0,
+            p[5] <= 1e-6 && g[5] > 0.0,
+        ];
+        let (mut h, mut g) = (ev.h, ev.g);
+        for k in 0..N_PARAMS {
+            if held[k] {
+                for j in 0..N_PARAMS {
+                    h[(k, j)] = 0.0;
+                    h[(j, k)] = 0.0;
+                }
+                h[(k, k)] = 1.0;
+                g[k] = 0.0;
+            }
+        }
+        (h, g)
+    }
+
     fn constrain(&self, p: &mut [f64; N_PARAMS]) {
         let (lo, hi) = self.z_range();
         p[2] = p[2].clamp(lo, hi);
@@ -1029,9 +1062,10 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 // a full Newton step, and the squared Fisher-metric distance to its optimum over 2. Below
                 // the tolerance, a further step would move every parameter by less than √(2·tol) of its
                 // CRLB (0.045 σ at 1e-3): stop without evaluating it.
-                if let Some(ch) = cur.h.cholesky() {
-                    let step = ch.solve(&(-cur.g));
-                    let nd = -cur.g.dot(&step);
+                let (h, g) = self.free_system(&p, &cur);
+                if let Some(ch) = h.cholesky() {
+                    let step = ch.solve(&(-g));
+                    let nd = -g.dot(&step);
                     if nd.is_finite() && 0.5 * nd < self.opts.tolerance {
                         status = FitStatus::Converged;
                         break;
@@ -1054,7 +1088,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
             }
             it += 1;
-            let mut a = cur.h;
+            let (mut a, g) = self.free_system(&p, &cur);
             for k in 0..N_PARAMS {
                 a[(k, k)] *= 1.0 + lambda;
             }
@@ -1066,7 +1100,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
                 continue;
             };
-            let mut d = ch.solve(&(-cur.g));
+            let mut d = ch.solve(&(-g));
             // Trust limits: 1 px laterally, 250 nm in z.
             let lat = d[0].abs().max(d[1].abs());
             if lat > 1.0 {
@@ -2140,11 +2174,23 @@ impl DevianceTable {
     fn exact(mu: f64) -> (f64, f64) {
         // Terms beyond k_max carry < 1e-15 of the probability: below the table (μ < 6.1e-5, the far pixels
         // of background-free data, where this is called per pixel) k ≤ 3 suffices (P(4) ≈ μ⁴/24).
-        let kmax = if mu < 1e-4 {
-            3
-        } else {
-            (mu + 12.0 * mu.sqrt() + 15.0).ceil() as u64
-        };
+        if mu < 1e-4 {
+            // k = 0 … 3 in closed form: one logarithm and one exponential (this runs per pixel).
+            let (l, p0) = (mu.ln(), (-mu).exp());
+            let (mut e, mut e2, mut pk) = (p0 * 2.0 * mu, p0 * 4.0 * mu * mu, p0);
+            for (k, ln_k) in [
+                (1.0f64, 0.0f64),
+                (2.0, std::f64::consts::LN_2),
+                (3.0, 1.0986122886681098),
+            ] {
+                pk *= mu / k;
+                let t = 2.0 * (mu - k + k * (ln_k - l));
+                e += pk * t;
+                e2 += pk * t * t;
+            }
+            return (e, (e2 - e * e).max(0.0));
+        }
+        let kmax = (mu + 12.0 * mu.sqrt() + 15.0).ceil() as u64;
         let (mut e, mut e2) = (0.0, 0.0);
         let mut lp = -mu; // ln P(k) for k = 0
         for k in 0..=kmax {

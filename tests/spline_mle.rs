@@ -946,3 +946,59 @@ fn avx2_and_portable_joint_fits_are_identical() {
     }
     assert!(compared >= 10, "only {compared} converged fits compared");
 }
+
+/// Background-free data: the fitted backgrounds end at their lower bound, where the projected step holds
+/// them. Without it every step asks for a negative background, the clamp spoils the rest of the step and
+/// the fit zigzags with rejected steps (9 iterations on average in `ckm bench mle --background 0`); with
+/// it the fits converge in a few iterations, unbiased and efficient.
+#[test]
+fn background_free_fits_hold_the_background_at_its_bound_and_converge_in_few_iterations() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let (mut ex, mut ey, mut ez) = (vec![], vec![], vec![]);
+    let (mut its, mut at_bound) = (0u32, 0usize);
+    let n = 120;
+    for k in 0..n {
+        let z = -1000.0 + 2000.0 * (k % 9) as f64 / 8.0;
+        let t = (
+            40.0 + 0.13 * (k % 7) as f64,
+            41.0 + 0.11 * (k % 5) as f64,
+            z,
+        );
+        let spot = simulate_spot(&mut o, &fitter, t, 3000.0, 0.0, &mut rng, None, None);
+        let f = fitter.fit(
+            &windows(&spot, 19, None),
+            (t.0 + 0.3, t.1 - 0.3, z + 150.0),
+            &mut s,
+        );
+        assert_eq!(f.status, FitStatus::Converged, "{f:?}");
+        its += f.iterations;
+        at_bound += f.params[4..].iter().filter(|&&b| b <= 1e-6).count();
+        ex.push((f.params[0] - t.0) / f.crlb[0]);
+        ey.push((f.params[1] - t.1) / f.crlb[1]);
+        ez.push((f.params[2] - t.2) / f.crlb[2]);
+    }
+    let mean_it = f64::from(its) / n as f64;
+    eprintln!(
+        "{mean_it:.2} iterations per fit, {at_bound} of {} backgrounds at the bound",
+        2 * n
+    );
+    assert!(
+        at_bound > n,
+        "the bound is rarely active: {at_bound} of {}",
+        2 * n
+    );
+    assert!(mean_it < 3.5, "{mean_it:.2} iterations per fit");
+    for (name, e) in [("x", &ex), ("y", &ey), ("z", &ez)] {
+        let (m, sd) = std_mean(e);
+        assert!(m.abs() < 0.3, "{name} bias {m:.3} σ");
+        assert!((0.8..1.2).contains(&sd), "{name} error/crlb std {sd:.3}");
+    }
+}
