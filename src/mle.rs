@@ -1049,6 +1049,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
         s: &mut MleScratch,
     ) -> (MleFit, Eval) {
         let mut cur = self.evaluate(w, &p, true, fresh, s);
+        // The system of the free parameters at `cur` (recomputed when the point changes).
+        let mut free = self.free_system(&p, &cur);
         s.psf_at_fit = true;
         let mut lambda = self.opts.lambda_init;
         let mut status = FitStatus::MaxIterations;
@@ -1062,7 +1064,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 // a full Newton step, and the squared Fisher-metric distance to its optimum over 2. Below
                 // the tolerance, a further step would move every parameter by less than √(2·tol) of its
                 // CRLB (0.045 σ at 1e-3): stop without evaluating it.
-                let (h, g) = self.free_system(&p, &cur);
+                let (h, g) = &free;
                 if let Some(ch) = h.cholesky() {
                     let step = ch.solve(&(-g));
                     let nd = -g.dot(&step);
@@ -1088,7 +1090,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 }
             }
             it += 1;
-            let (mut a, g) = self.free_system(&p, &cur);
+            let (mut a, g) = free;
             for k in 0..N_PARAMS {
                 a[(k, k)] *= 1.0 + lambda;
             }
@@ -1124,6 +1126,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 let dec = cur.nll - next.nll;
                 p = q;
                 cur = next;
+                free = self.free_system(&p, &cur);
                 new_point = true;
                 lambda = (lambda * 0.1).max(1e-9);
                 if dec < self.opts.tolerance {
@@ -2280,7 +2283,7 @@ impl DevianceTable {
         let (v, add) = (&v[..n], &add[..n]);
         let mut lanes = ([0.0f64; 4], [0.0f64; 4]);
         #[cfg(target_arch = "x86_64")]
-        let (start, mut below) = if simd && crate::fit::simd_active() && !self.cells.is_empty() {
+        let (start, mut below) = if simd && crate::fit::simd_active() {
             #[allow(unsafe_code)]
             // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
             unsafe {
@@ -2299,26 +2302,25 @@ impl DevianceTable {
         let rel_at = |mu: f32| mu.to_bits() as i32 - self.lo_bits;
         // Whole 8-pixel chunks into lanes k mod 4 (as the kernel), then the tail into lane 0.
         let m = n / 8 * 8;
-        if !self.cells.is_empty() {
-            for k in start..n {
-                let rel = rel_at(mu_at(k));
-                if rel < 0 {
-                    below = true;
-                    continue;
-                }
-                let (i, t) = self.cell_of(rel);
-                let q = self.cells[i];
-                let (e, var) = (q[0] + t * q[1], q[2] + t * q[3]);
-                let l = if k < m { k % 4 } else { 0 };
-                lanes.0[l] += f64::from(e);
-                lanes.1[l] += f64::from(var);
+        // (The table is never empty: `build` makes `DEV_OCTAVES << DEV_SUB_BITS` cells.)
+        for k in start..n {
+            let rel = rel_at(mu_at(k));
+            if rel < 0 {
+                below = true;
+                continue;
             }
+            let (i, t) = self.cell_of(rel);
+            let q = self.cells[i];
+            let (e, var) = (q[0] + t * q[1], q[2] + t * q[3]);
+            let l = if k < m { k % 4 } else { 0 };
+            lanes.0[l] += f64::from(e);
+            lanes.1[l] += f64::from(var);
         }
         let (mut se, mut sv) = (hsum4(lanes.0), hsum4(lanes.1));
-        if below || self.cells.is_empty() {
+        if below {
             for k in 0..n {
                 let mu = mu_at(k);
-                if self.cells.is_empty() || rel_at(mu) < 0 {
+                if rel_at(mu) < 0 {
                     let (e, var) = Self::exact(f64::from(mu));
                     se += e;
                     sv += var;
