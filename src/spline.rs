@@ -13,6 +13,11 @@
 //! sampled box the model is 0 laterally and clamped to the end planes in z; negative values (undershoot, or a
 //! noisy background-subtracted stack) are clamped to 0.
 //!
+//! Before interpolation every plane is cleaned of the calibration's noise and pedestal (`clean_plane`): the
+//! PSF's support is found on a blurred copy, the far field's median is removed as pedestal, pixels outside the
+//! support are set to 0 — noise left in the far field and clipped at 0 would otherwise act as a pedestal of a
+//! few % of the unit sum, which the fit pays for in photons (fitted intensities 4–13 % high before).
+//!
 //! # Evaluation
 //! For one emitter on a `w × h` window every pixel shares the same fractional offset, so the 64-term
 //! tensor sum is done separably: contract the 4 control planes in z (value and ∂/∂z), then rows in x, then
@@ -391,26 +396,146 @@ fn smooth_along_z(f: &mut [f64], plane: usize, nz: usize, sigma: f64) {
     }
 }
 
-/// Undo a negative pedestal of a background-subtracted, unit-sum PSF plane: a calibration offset estimated
-/// too high (e.g. from a border ring that holds neighbours' tails) leaves most of the window slightly
-/// negative. The 5th percentile of the plane is taken as the pedestal where it is negative and added back;
-/// the remaining negative values are set to 0 and the plane is renormalised to unit sum.
-fn remove_pedestal(p: &mut [f64]) {
-    if p.is_empty() {
+/// Lateral Gaussian σ (px) of the blurred plane on which [`clean_plane`] finds the PSF's support.
+const SUPPORT_BLUR_PX: f64 = 1.5;
+/// Support threshold of [`clean_plane`]: the blurred plane above this many σ of its noise.
+const SUPPORT_SIGMA: f64 = 3.0;
+/// Dilation (px, square) of the thresholded support in [`clean_plane`].
+const SUPPORT_DILATE_PX: usize = 2;
+
+/// Clean a background-subtracted PSF plane (`ny × nx`, row-major) of the calibration's noise and pedestal,
+/// then scale it to unit sum. A plane averaged from a few beads carries their shot noise (≈ 1e-6 of the
+/// unit sum per pixel at 10⁶ photons) over the whole window; left in the model it is structured model error
+/// at high photon counts, and any rule that clips it (negative values set to 0, a low percentile taken as
+/// pedestal) turns it into a positive pedestal that the fit pays for in photons (≈ 9 % over a 159² window).
+/// So: the noise σ from the median absolute second difference along rows, centred on the dimmer half of the
+/// plane blurred by a Gaussian of [`SUPPORT_BLUR_PX`]; the **support** = pixels where the blurred plane is
+/// more than [`SUPPORT_SIGMA`] σ of the blurred noise above its median, dilated by [`SUPPORT_DILATE_PX`]; the
+/// **pedestal** = the median outside that support (the far field's mean level: the calibration's background
+/// estimate off, or a faint halo the background estimate of a frame cannot tell from background), subtracted;
+/// the support found again, now above 0; pixels outside it set to 0, negative pixels inside it to 0 (a PSF is
+/// non-negative). A noise-free plane (σ = 0) only has its negative pixels set to 0.
+fn clean_plane(p: &mut [f64], nx: usize, ny: usize) {
+    if p.is_empty() || p.len() != nx * ny {
         return;
     }
-    let mut v: Vec<f64> = p.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let q = v[v.len() / 20];
-    let shift = if q < 0.0 { -q } else { 0.0 };
+    // Separable blur kernel and the blurred noise's σ factor (Σ w² of the 2D kernel = (Σ w_i²)²).
+    let half = (3.0 * SUPPORT_BLUR_PX).ceil() as usize;
+    let mut w: Vec<f64> = (0..=2 * half)
+        .map(|i| {
+            let x = i as f64 - half as f64;
+            (-x * x / (2.0 * SUPPORT_BLUR_PX * SUPPORT_BLUR_PX)).exp()
+        })
+        .collect();
+    let ws: f64 = w.iter().sum();
+    w.iter_mut().for_each(|v| *v /= ws);
+    let w2: f64 = w.iter().map(|v| v * v).sum();
+    let mut tmp = vec![0.0; p.len()];
+    let mut blur = vec![0.0; p.len()];
+    blur_plane(p, nx, ny, &w, &mut tmp, &mut blur);
+    let mut sorted = blur.clone();
+    let m = sorted.len() / 2;
+    let blur_median = *sorted.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
+    // Noise σ: second differences along rows (variance 6 σ², zero on a linear ramp) centred on the dimmer
+    // half of the blurred plane — the far field, where they hold noise only, even when the PSF fills much of
+    // a small window.
+    let mut d: Vec<f64> = Vec::with_capacity(p.len());
+    for r in 0..ny {
+        for c in 1..nx.saturating_sub(1) {
+            let i = r * nx + c;
+            if blur[i] <= blur_median {
+                d.push((p[i - 1] - 2.0 * p[i] + p[i + 1]).abs());
+            }
+        }
+    }
+    let sigma = if d.is_empty() {
+        0.0
+    } else {
+        let m = d.len() / 2;
+        1.4826 * *d.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1 / 6f64.sqrt()
+    };
+    if !(sigma.is_finite() && sigma > 0.0) {
+        // Noise-free plane: nothing to separate; negative values (a pedestal) to 0.
+        let mut sum = 0.0;
+        for v in p.iter_mut() {
+            *v = v.max(0.0);
+            sum += *v;
+        }
+        if sum > 0.0 && sum.is_finite() {
+            p.iter_mut().for_each(|v| *v /= sum);
+        }
+        return;
+    }
+    let threshold = SUPPORT_SIGMA * sigma * w2;
+    let mut support = vec![false; p.len()];
+    let mut grown = vec![false; p.len()];
+    let mut outside: Vec<f64> = Vec::with_capacity(p.len());
+    for pass in 0..2 {
+        // First pass: the support above the blurred plane's median (most of a window is far field), so that a
+        // positive pedestal does not make the whole window support.
+        let level = if pass == 0 {
+            blur_median
+        } else {
+            blur_plane(p, nx, ny, &w, &mut tmp, &mut blur);
+            0.0
+        };
+        for (s, &b) in support.iter_mut().zip(&blur) {
+            *s = b - level > threshold;
+        }
+        dilate(&support, nx, ny, SUPPORT_DILATE_PX, &mut grown);
+        if pass == 0 {
+            outside.clear();
+            outside.extend(p.iter().zip(&grown).filter(|(_, &g)| !g).map(|(&v, _)| v));
+            // A pedestal needs a far field to be measured on (a fifth of the window).
+            if outside.len() * 5 < p.len() {
+                break;
+            }
+            let m = outside.len() / 2;
+            let ped = *outside.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
+            p.iter_mut().for_each(|v| *v -= ped);
+        }
+    }
     let mut sum = 0.0;
-    for x in p.iter_mut() {
-        *x = (*x + shift).max(0.0);
-        sum += *x;
+    for (v, &g) in p.iter_mut().zip(&grown) {
+        *v = if g { v.max(0.0) } else { 0.0 };
+        sum += *v;
     }
     if sum > 0.0 && sum.is_finite() {
-        for x in p.iter_mut() {
-            *x /= sum;
+        p.iter_mut().for_each(|v| *v /= sum);
+    }
+}
+
+/// `out` = `p` (`ny × nx`) convolved with the separable kernel `w` (odd length) along x then y, edges clamped.
+fn blur_plane(p: &[f64], nx: usize, ny: usize, w: &[f64], tmp: &mut [f64], out: &mut [f64]) {
+    let half = (w.len() / 2) as i64;
+    let clampi = |i: i64, n: usize| i.clamp(0, n as i64 - 1) as usize;
+    for r in 0..ny {
+        for c in 0..nx {
+            tmp[r * nx + c] = w
+                .iter()
+                .enumerate()
+                .map(|(k, &wk)| wk * p[r * nx + clampi(c as i64 + k as i64 - half, nx)])
+                .sum();
+        }
+    }
+    for r in 0..ny {
+        for c in 0..nx {
+            out[r * nx + c] = w
+                .iter()
+                .enumerate()
+                .map(|(k, &wk)| wk * tmp[clampi(r as i64 + k as i64 - half, ny) * nx + c])
+                .sum();
+        }
+    }
+}
+
+/// `out` = `m` (`ny × nx`) dilated by a `(2·rad + 1)²` square.
+fn dilate(m: &[bool], nx: usize, ny: usize, rad: usize, out: &mut [bool]) {
+    for r in 0..ny {
+        for c in 0..nx {
+            let (r0, r1) = (r.saturating_sub(rad), (r + rad).min(ny - 1));
+            let (c0, c1) = (c.saturating_sub(rad), (c + rad).min(nx - 1));
+            out[r * nx + c] = (r0..=r1).any(|rr| m[rr * nx + c0..=rr * nx + c1].iter().any(|&b| b));
         }
     }
 }
@@ -568,7 +693,7 @@ impl SplinePsf {
                 let vb = planes[b][(r, c)];
                 f[k * plane + r * nx + c] = (1.0 - w) * f64::from(va) + w * f64::from(vb);
             }
-            remove_pedestal(&mut f[k * plane..(k + 1) * plane]);
+            clean_plane(&mut f[k * plane..(k + 1) * plane], nx, ny);
         }
         smooth_along_z(&mut f, plane, nz, z_smooth_nm / dz);
         let (ex, ey, ez) = (nx + 2, ny + 2, nz + 2);
@@ -1262,7 +1387,7 @@ mod tests {
     }
 
     #[test]
-    fn reproduces_a_bilinear_field_and_removes_a_pedestal() {
+    fn reproduces_a_bilinear_field_and_zeroes_a_noise_free_pedestal() {
         // The natural spline reproduces linear functions exactly; planes are renormalised to unit sum, so
         // use a field that does not change with z and compare with it normalised.
         let (nx, ny, nz) = (7, 6, 5);
@@ -1270,7 +1395,6 @@ mod tests {
         let sum: f64 = (0..ny)
             .flat_map(|r| (0..nx).map(move |c| g(c as f64, r as f64)))
             .sum();
-        // A negative pedestal on every pixel: removed by the build.
         let planes: Vec<Array2<f32>> = (0..nz)
             .map(|_| Array2::from_shape_fn((ny, nx), |(r, c)| (g(c as f64, r as f64) / sum) as f32))
             .collect();
@@ -1289,12 +1413,51 @@ mod tests {
         }
         assert_eq!(s.value(-0.5, 1.0, 0.0), 0.0);
         assert_eq!(s.value(6.5, 1.0, 0.0), 0.0);
+        // A noise-free plane with a negative pedestal: the pedestal goes, the spot keeps its shape.
         let mut p: Vec<f64> = (0..400)
             .map(|i| if i < 40 { 0.02 } else { -1e-4 })
             .collect();
-        remove_pedestal(&mut p);
+        clean_plane(&mut p, 20, 20);
         assert!(p[100].abs() < 1e-12 && (p.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         assert!((p[0] - 0.025).abs() < 1e-9, "{}", p[0]);
+    }
+
+    #[test]
+    fn cleaned_planes_keep_the_spot_and_drop_noise_and_pedestal() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        // A 95² unit-sum Gaussian spot (σ 3 px) with the noise of a few averaged 10⁶-photon beads and a
+        // pedestal of either sign. Clipping the noise (the previous rule: 5th percentile as pedestal, negatives
+        // at 0) scaled the spot by 1 / (1 + 95² · ≈ 2σ) ≈ 0.96 here.
+        let n = 95;
+        let truth: Vec<f64> = (0..n * n)
+            .map(|i| {
+                let (r, c) = ((i / n) as f64 - 40.3, (i % n) as f64 - 51.6);
+                (-(r * r + c * c) / 18.0).exp() / (18.0 * std::f64::consts::PI)
+            })
+            .collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let noise = Normal::new(0.0, 2e-6).unwrap();
+        for ped in [-3e-6, 0.0, 3e-6] {
+            let mut p: Vec<f64> = truth
+                .iter()
+                .map(|&t| t + ped + noise.sample(&mut rng))
+                .collect();
+            clean_plane(&mut p, n, n);
+            assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+            let core =
+                |v: &[f64]| -> f64 { (0..n * n).filter(|&i| truth[i] > 1e-4).map(|i| v[i]).sum() };
+            let ratio = core(&p) / core(&truth);
+            assert!(
+                (ratio - 1.0).abs() < 0.005,
+                "pedestal {ped}: core ratio {ratio}"
+            );
+            let far = (0..n * n)
+                .filter(|&i| truth[i] < 1e-9)
+                .map(|i| p[i].abs())
+                .sum::<f64>();
+            assert!(far < 2e-3, "pedestal {ped}: far field keeps {far}");
+        }
     }
 
     #[test]

@@ -517,7 +517,9 @@ fn spline_mle_localises_the_second_stack() {
         "spline MLE on the second stack: {} localisations, rms {rms:.1} nm",
         pts.len()
     );
-    // Measured 47.9 nm with 61 px windows (63.6 nm at 31 px before the significance rule); a wrong geometry or
-    // z derivative gives hundreds of nm, and so did keeping insignificant rows as neighbours (352 nm).
-    assert!(rms <= 60.0, "rms {rms} nm");
+    // Measured 33.6 nm with the PSF planes cleaned of the stack's noise outside their support (47.9 nm when that
+    // noise stayed in the model, clipped at 0 and shifted by the 5th-percentile pedestal; 73.7 nm unclipped;
+    // 63.6 nm at 31 px windows before the significance rule); a wrong geometry or z derivative gives hundreds
+    // of nm, and so did keeping insignificant rows as neighbours (352 nm).
+    assert!(rms <= 42.0, "rms {rms} nm");
 }
