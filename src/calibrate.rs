@@ -928,6 +928,7 @@ pub fn calibrate(
         sections_with_table,
         planes: np,
         model_lateral_offset_nm: None,
+        intensity_scale: None,
     };
     let created = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -983,6 +984,8 @@ pub fn calibrate(
     // Absolute centring predicted from the PSF model (a failure leaves it unknown rather than failing).
     profile.summary.model_lateral_offset_nm =
         crate::localize::model_lateral_offset_nm(&profile).ok();
+    // Photometry of the Gaussian method from the calibrated PSFs (a failure leaves it to be computed on load).
+    profile.summary.intensity_scale = crate::localize::intensity_scale(&profile).ok();
     Ok(profile)
 }
 

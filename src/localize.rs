@@ -16,7 +16,11 @@
 //! by Levenberg–Marquardt on each deconvolved channel (unweighted least squares, thesis Eq. 2.87);
 //! **z** from the signed disparity `u·(p₂ − F(p₁))` through the per-section tables; **x, y** from each channel
 //! with the cubic translation removed (lateral tables, referred to the reference channel at its turning point)
-//! and combined with the variance-minimising weight.
+//! and combined with the variance-minimising weight. **Intensity**: each channel's fitted Gaussian volume on
+//! the deconvolved frame, divided by the profile's intensity scale at the localisation's depth (the flux the
+//! same fit measures per photon of the calibrated PSF; [`intensity_scale`]), summed over the channels — so it is
+//! photons (the volume alone is 0.38–0.43 × the photons: deconvolution with the in-focus PSF leaves much of a
+//! cubic-mask image's light outside the fitted main lobe).
 //!
 //! **Uncertainties**: each fit's position errors come from the least-squares sandwich with the *coloured* noise
 //! of deconvolved frames (`Cov = A⁻¹ Jᵀ R J A⁻¹`, `R` = the frame's robust noise variance × the Wiener filter's
@@ -432,6 +436,8 @@ pub struct Localizer {
     mle: Option<crate::mle::JointFitter<crate::mle::ProfileGeometry>>,
     /// Joint biplane detection (`joint_detection`).
     joint: Option<JointDetection>,
+    /// Gaussian-method flux per photon versus depth (the profile's, or computed from its PSF stacks).
+    intensity_scale: crate::profile::IntensityScale,
 }
 
 /// The planned geometry of joint biplane detection.
@@ -823,7 +829,11 @@ impl Localizer {
         let joint = params
             .joint_detection
             .then(|| JointDetection::new(profile, &map));
-        Ok(Self {
+        let stored_scale = profile.summary.intensity_scale.clone();
+        let mut loc = Self {
+            intensity_scale: stored_scale
+                .clone()
+                .unwrap_or_else(crate::profile::IntensityScale::identity),
             mle,
             joint,
             ghost_envelope,
@@ -855,7 +865,125 @@ impl Localizer {
             excess: camera.em_excess_noise().unwrap_or(1.0),
             read_var_e2: camera.read_noise_e().powi(2),
             camera,
-        })
+        };
+        if stored_scale.is_none() {
+            // A profile from before the table existed: measure it now (a failure keeps flux per photon 1).
+            if let Ok(t) = loc.measure_intensity_scale() {
+                loc.intensity_scale = t;
+            }
+        }
+        Ok(loc)
+    }
+
+    /// The Gaussian method's flux per photon of each channel's calibrated PSF at up to
+    /// [`INTENSITY_SCALE_DEPTHS`] depths over the disparity table's range: the calibrated PSF at that depth
+    /// (the spline model's window when the profile has one — the light the spline MLE counts — else the PSF
+    /// stack's plane; unit sum × 10⁶ photons) alone in an empty channel, Wiener-deconvolved and fitted at the
+    /// deconvolved peak exactly as in [`Localizer::frame`]; flux = the fit's volume × (1 + NSR), as the table
+    /// reported it before this correction, divided by the photons placed in the channel.
+    fn measure_intensity_scale(&self) -> Result<crate::profile::IntensityScale, LocalizeError> {
+        let p = &self.profile;
+        if p.psf_stacks.len() != 2 || p.z_nm.is_empty() {
+            return Err(LocalizeError::Profile("no PSF stacks".into()));
+        }
+        let (zlo, zhi) = p.z_table.z_range_nm;
+        let finite = |c: usize, k: usize| {
+            p.psf_stacks[c]
+                .get(k)
+                .is_some_and(|a| !a.is_empty() && a.iter().all(|v| v.is_finite()))
+        };
+        let planes: Vec<usize> = (0..p.z_nm.len())
+            .filter(|&k| p.z_nm[k] >= zlo && p.z_nm[k] <= zhi && finite(0, k) && finite(1, k))
+            .collect();
+        if planes.is_empty() {
+            return Err(LocalizeError::Profile(
+                "no PSF plane in the table's range".into(),
+            ));
+        }
+        let n = planes.len().min(INTENSITY_SCALE_DEPTHS);
+        let chosen: Vec<usize> = (0..n)
+            .map(|i| {
+                planes[if n == 1 {
+                    0
+                } else {
+                    i * (planes.len() - 1) / (n - 1)
+                }]
+            })
+            .collect();
+        let mut s = self.scratch()?;
+        let nsr = p.psf.nsr;
+        const PHOTONS: f64 = 1e6;
+        let mut out = crate::profile::IntensityScale::identity();
+        let (mut win, mut ss) = (
+            crate::spline::PsfWindow::default(),
+            crate::spline::SplineScratch::default(),
+        );
+        for &k in &chosen {
+            let mut ratio = [f64::NAN; 2];
+            for c in 0..2 {
+                let (h, w) = s.chan[c].dim();
+                s.chan[c].fill(0.0);
+                let mut placed = 0.0;
+                if let Some(sp) = &p.spline {
+                    // The spline's window (larger than the stacks': the light the spline MLE counts too).
+                    sp.psf[c].eval_window(
+                        0.5 * w as f64 + 0.3,
+                        0.5 * h as f64 + 0.3,
+                        p.z_nm[k],
+                        0,
+                        0,
+                        w,
+                        h,
+                        &mut win,
+                        &mut ss,
+                    );
+                    for (o, &v) in s.chan[c].iter_mut().zip(&win.v) {
+                        let e = f64::from(v.max(0.0)) * PHOTONS;
+                        *o = e as f32;
+                        placed += e;
+                    }
+                } else {
+                    let plane = &p.psf_stacks[c][k];
+                    let (ph, pw) = plane.dim();
+                    let (r0, c0) = (h as i64 / 2 - ph as i64 / 2, w as i64 / 2 - pw as i64 / 2);
+                    for ((r, q), &v) in plane.indexed_iter() {
+                        let (fr, fc) = (r0 + r as i64, c0 + q as i64);
+                        if fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w {
+                            let e = f64::from(v.max(0.0)) * PHOTONS;
+                            s.chan[c][(fr as usize, fc as usize)] = e as f32;
+                            placed += e;
+                        }
+                    }
+                }
+                s.wiener[c]
+                    .apply_into(s.chan[c].view(), s.decon[c].view_mut())
+                    .map_err(|e| LocalizeError::Profile(format!("deconvolution: {e}")))?;
+                let (mut best, mut at) = (f32::NEG_INFINITY, (0.0, 0.0));
+                for ((r, q), &v) in s.decon[c].indexed_iter() {
+                    if v > best {
+                        best = v;
+                        at = (q as f64 + 0.5, r as f64 + 0.5);
+                    }
+                }
+                if let Ok(f) = self.fit(c, at, 1.0, &mut s) {
+                    let flux = f.amp * 2.0 * std::f64::consts::PI * f.sx * f.sy * (1.0 + nsr);
+                    if placed > 0.0 {
+                        ratio[c] = flux / placed;
+                    }
+                }
+            }
+            if ratio.iter().all(|r| r.is_finite() && *r > 0.0) {
+                out.z_nm.push(p.z_nm[k]);
+                out.per_photon[0].push(ratio[0]);
+                out.per_photon[1].push(ratio[1]);
+            }
+        }
+        if out.z_nm.is_empty() {
+            return Err(LocalizeError::Profile(
+                "the PSF stacks could not be fitted".into(),
+            ));
+        }
+        Ok(out)
     }
 
     /// Whether detection runs on its own filter (a detection NSR different from the fitting NSR).
@@ -1734,7 +1862,8 @@ impl Localizer {
             z_nm: z,
             sigma1_nm: f1.sx * pix,
             sigma2_nm: f1.sy * pix,
-            intensity: flux(f1) + flux(f2),
+            intensity: flux(f1) / self.intensity_scale.at(0, zl.z_nm)
+                + flux(f2) / self.intensity_scale.at(1, zl.z_nm),
             offset: 0.5 * (f1.bg + f2.bg),
             bkgstd,
             chi2: f1.chi2 + f2.chi2,
@@ -1746,6 +1875,20 @@ impl Localizer {
             status,
         }
     }
+}
+
+/// Depths at which [`intensity_scale`] measures the Gaussian method's photometry.
+pub const INTENSITY_SCALE_DEPTHS: usize = 16;
+
+/// The Gaussian method's flux per photon of each channel's calibrated PSF versus depth (stored in the
+/// profile's summary by `ckm calibrate`; see `Localizer::measure_intensity_scale`).
+///
+/// # Errors
+/// Localiser construction failures; no PSF plane in the disparity table's range could be fitted.
+pub fn intensity_scale(profile: &Profile) -> Result<crate::profile::IntensityScale, LocalizeError> {
+    let mut plain = profile.clone();
+    plain.summary.intensity_scale = Some(crate::profile::IntensityScale::identity());
+    Localizer::new(&plain, &LocalizeParams::default())?.measure_intensity_scale()
 }
 
 /// Predicted offset (x, y; nm) between the pipeline's lateral position and the true position of an emitter:

@@ -133,6 +133,51 @@ pub struct CalibrationSummary {
     /// Absent in profiles made before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_lateral_offset_nm: Option<[f64; 2]>,
+    /// Photometry of the Gaussian method: the flux its fit on deconvolved frames measures per photon of each
+    /// channel's calibrated PSF, versus depth; `ckm localize` divides by it so that `intensity` is photons.
+    /// Absent in profiles made before it existed (then computed when a localiser is built).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intensity_scale: Option<IntensityScale>,
+}
+
+/// Flux per photon (dimensionless) of the Gaussian method's fit on deconvolved frames, per channel, at depths
+/// of the calibration z axis (see [`CalibrationSummary::intensity_scale`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IntensityScale {
+    /// Depths (nm, calibration z axis), increasing.
+    pub z_nm: Vec<f64>,
+    /// Flux per photon of channel 1 and channel 2 at each depth.
+    pub per_photon: [Vec<f64>; 2],
+}
+
+impl IntensityScale {
+    /// No correction (flux per photon 1 at every depth).
+    pub fn identity() -> Self {
+        Self {
+            z_nm: Vec::new(),
+            per_photon: [Vec::new(), Vec::new()],
+        }
+    }
+
+    /// Flux per photon of channel `c` at depth `z_nm` (nm): linear between the depths, the end values beyond
+    /// them, 1 without a table or for a non-finite depth.
+    pub fn at(&self, c: usize, z_nm: f64) -> f64 {
+        let t = &self.per_photon[c.min(1)];
+        let z = &self.z_nm;
+        if t.is_empty() || t.len() != z.len() || !z_nm.is_finite() {
+            return 1.0;
+        }
+        if z_nm <= z[0] {
+            return t[0];
+        }
+        if z_nm >= z[z.len() - 1] {
+            return t[t.len() - 1];
+        }
+        let i = z.partition_point(|&v| v <= z_nm).clamp(1, z.len() - 1);
+        let f = (z_nm - z[i - 1]) / (z[i] - z[i - 1]);
+        t[i - 1] + f * (t[i] - t[i - 1])
+    }
 }
 
 /// Counts and positions of the bead fiducials.
@@ -445,5 +490,26 @@ impl Profile {
             }
         };
         Ok(prof)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::IntensityScale;
+
+    #[test]
+    fn intensity_scale_interpolates_between_depths_and_holds_the_ends() {
+        let t = IntensityScale {
+            z_nm: vec![-1000.0, 0.0, 2000.0],
+            per_photon: [vec![0.4, 0.5, 0.3], vec![0.2, 0.2, 0.6]],
+        };
+        assert!((t.at(0, -500.0) - 0.45).abs() < 1e-12);
+        assert!((t.at(0, 1000.0) - 0.4).abs() < 1e-12);
+        assert!((t.at(1, 1500.0) - 0.5).abs() < 1e-12);
+        assert_eq!(t.at(0, 0.0), 0.5);
+        assert_eq!(t.at(0, -5000.0), 0.4);
+        assert_eq!(t.at(1, 9000.0), 0.6);
+        assert_eq!(t.at(0, f64::NAN), 1.0);
+        assert_eq!(IntensityScale::identity().at(1, 0.0), 1.0);
     }
 }

@@ -421,6 +421,7 @@ fn check_against_truth(method: ckm::localize::LocalizeMethod) {
     let mut scr = loc.scratch().expect("scratch");
     let mut norm: [Vec<f64>; 3] = Default::default();
     let mut err: [Vec<f64>; 3] = Default::default();
+    let mut photometry = Vec::new();
     for (k, f) in frames(&s).iter().enumerate() {
         let r = loc.frame(k as u32, f.view(), &mut scr).expect("frame");
         for l in r.locs.iter().filter(|l| l.status == 0) {
@@ -437,6 +438,7 @@ fn check_against_truth(method: ckm::localize::LocalizeMethod) {
             }
             let e = [l.x_nm - t.x_nm, l.y_nm - t.y_nm, l.z_nm - t.z_nm];
             let u = [l.uncertainty_x_nm, l.uncertainty_y_nm, l.uncertainty_z_nm];
+            photometry.push(l.intensity / t.photons);
             for a in 0..3 {
                 err[a].push(e[a]);
                 norm[a].push(e[a] / u[a]);
@@ -466,6 +468,12 @@ fn check_against_truth(method: ckm::localize::LocalizeMethod) {
         "lateral bias {bias:?}"
     );
     assert!(bias[2].abs() <= 30.0, "z bias {bias:?}");
+    // `intensity` is photons (CONVENTIONS.md): the Gaussian method's flux on deconvolved frames was 0.40 × the
+    // truth before the profile's intensity scale divided it out.
+    photometry.sort_by(f64::total_cmp);
+    let med = photometry[photometry.len() / 2];
+    eprintln!("{method:?}: fitted / true photons, median {med:.3}");
+    assert!((0.9..=1.12).contains(&med), "fitted / true photons {med}");
 }
 
 #[test]
