@@ -757,6 +757,14 @@ struct SpotFit {
     status: FitStatus,
 }
 
+impl SpotFit {
+    /// The fitted Gaussian's volume × (1 + `nsr`): the flux (photoelectrons) of the deconvolved spot, before
+    /// the profile's intensity scale.
+    fn flux(&self, nsr: f64) -> f64 {
+        self.amp * 2.0 * std::f64::consts::PI * self.sx * self.sy * (1.0 + nsr)
+    }
+}
+
 impl Localizer {
     /// Plan a localiser.
     ///
@@ -829,9 +837,10 @@ impl Localizer {
         let joint = params
             .joint_detection
             .then(|| JointDetection::new(profile, &map));
-        let stored_scale = profile.summary.intensity_scale.clone();
         let mut loc = Self {
-            intensity_scale: stored_scale
+            intensity_scale: profile
+                .summary
+                .intensity_scale
                 .clone()
                 .unwrap_or_else(crate::profile::IntensityScale::identity),
             mle,
@@ -866,7 +875,7 @@ impl Localizer {
             read_var_e2: camera.read_noise_e().powi(2),
             camera,
         };
-        if stored_scale.is_none() {
+        if profile.summary.intensity_scale.is_none() {
             // A profile from before the table existed: measure it now (a failure keeps flux per photon 1).
             if let Ok(t) = loc.measure_intensity_scale() {
                 loc.intensity_scale = t;
@@ -966,9 +975,8 @@ impl Localizer {
                     }
                 }
                 if let Ok(f) = self.fit(c, at, 1.0, &mut s) {
-                    let flux = f.amp * 2.0 * std::f64::consts::PI * f.sx * f.sy * (1.0 + nsr);
                     if placed > 0.0 {
-                        ratio[c] = flux / placed;
+                        ratio[c] = f.flux(nsr) / placed;
                     }
                 }
             }
@@ -1841,7 +1849,6 @@ impl Localizer {
             zl.z_nm
         };
         let nsr = self.profile.psf.nsr;
-        let flux = |f: &SpotFit| f.amp * 2.0 * std::f64::consts::PI * f.sx * f.sy * (1.0 + nsr);
         let status = if zl.clamped {
             5
         } else if !inside {
@@ -1862,8 +1869,8 @@ impl Localizer {
             z_nm: z,
             sigma1_nm: f1.sx * pix,
             sigma2_nm: f1.sy * pix,
-            intensity: flux(f1) / self.intensity_scale.at(0, zl.z_nm)
-                + flux(f2) / self.intensity_scale.at(1, zl.z_nm),
+            intensity: f1.flux(nsr) / self.intensity_scale.at(0, zl.z_nm)
+                + f2.flux(nsr) / self.intensity_scale.at(1, zl.z_nm),
             offset: 0.5 * (f1.bg + f2.bg),
             bkgstd,
             chi2: f1.chi2 + f2.chi2,

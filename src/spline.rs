@@ -454,45 +454,34 @@ fn clean_plane(p: &mut [f64], nx: usize, ny: usize) {
         let m = d.len() / 2;
         1.4826 * *d.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1 / 6f64.sqrt()
     };
-    if !(sigma.is_finite() && sigma > 0.0) {
-        // Noise-free plane: nothing to separate; negative values (a pedestal) to 0.
-        let mut sum = 0.0;
-        for v in p.iter_mut() {
-            *v = v.max(0.0);
-            sum += *v;
-        }
-        if sum > 0.0 && sum.is_finite() {
-            p.iter_mut().for_each(|v| *v /= sum);
-        }
-        return;
-    }
-    let threshold = SUPPORT_SIGMA * sigma * w2;
-    let mut support = vec![false; p.len()];
-    let mut grown = vec![false; p.len()];
-    let mut outside: Vec<f64> = Vec::with_capacity(p.len());
-    for pass in 0..2 {
-        // First pass: the support above the blurred plane's median (most of a window is far field), so that a
-        // positive pedestal does not make the whole window support.
-        let level = if pass == 0 {
-            blur_median
-        } else {
-            blur_plane(p, nx, ny, &w, &mut tmp, &mut blur);
-            0.0
-        };
-        for (s, &b) in support.iter_mut().zip(&blur) {
-            *s = b - level > threshold;
-        }
-        dilate(&support, nx, ny, SUPPORT_DILATE_PX, &mut grown);
-        if pass == 0 {
-            outside.clear();
-            outside.extend(p.iter().zip(&grown).filter(|(_, &g)| !g).map(|(&v, _)| v));
-            // A pedestal needs a far field to be measured on (a fifth of the window).
-            if outside.len() * 5 < p.len() {
-                break;
+    // Noise-free plane (σ = 0): nothing to separate, every pixel is support.
+    let mut grown = vec![true; p.len()];
+    if sigma.is_finite() && sigma > 0.0 {
+        let threshold = SUPPORT_SIGMA * sigma * w2;
+        let mut support = vec![false; p.len()];
+        // Support where the blurred plane exceeds `level` by the threshold, dilated into `grown`.
+        let mut mark = |blur: &[f64], level: f64, grown: &mut [bool]| {
+            for (s, &b) in support.iter_mut().zip(blur) {
+                *s = b - level > threshold;
             }
+            dilate(&support, nx, ny, SUPPORT_DILATE_PX, grown);
+        };
+        // First relative to the blurred plane's median (most of a window is far field), so that a positive
+        // pedestal does not make the whole window support.
+        mark(&blur, blur_median, &mut grown);
+        let mut outside: Vec<f64> = p
+            .iter()
+            .zip(&grown)
+            .filter(|(_, &g)| !g)
+            .map(|(&v, _)| v)
+            .collect();
+        // A pedestal needs a far field to be measured on (a fifth of the window).
+        if outside.len() * 5 >= p.len() {
             let m = outside.len() / 2;
             let ped = *outside.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
             p.iter_mut().for_each(|v| *v -= ped);
+            blur_plane(p, nx, ny, &w, &mut tmp, &mut blur);
+            mark(&blur, 0.0, &mut grown);
         }
     }
     let mut sum = 0.0;
