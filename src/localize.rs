@@ -12,7 +12,14 @@
 //! thresholded at `joint_threshold_sigma` ([`crate::detect::joint_statistic_into`]); its peaks not already
 //! paired become pairs (channel-2 peak within 1.5 px of the prediction, side-lobe test with a 3× margin, the
 //! threshold met with each channel's local noise), so emitters too faint for the per-channel threshold in one
-//! or both channels are found; **fit**: elliptical Gaussian with the calibrated orientation
+//! or both channels are found; **residual detection** (`residual_detection`, default with the spline MLE,
+//! which then runs the joint statistic here instead of on the frame's detection images): after the frame's
+//! spline-MLE fits, their model images are subtracted from the raw channels, the residual is filtered with a
+//! near-matched Wiener filter (`residual_nsr`; the deconvolution at the fitting NSR keeps only ≈ 60 % of the
+//! matched filter's signal-to-noise ratio for the cubic PSF), normalised by the camera's noise and searched
+//! with the joint statistic at `residual_threshold_sigma`; each new pair is fitted by the MLE with the others'
+//! images known, its neighbours refitted with it, and kept when significant and fitting well;
+//! **fit**: elliptical Gaussian with the calibrated orientation
 //! by Levenberg–Marquardt on each deconvolved channel (unweighted least squares, thesis Eq. 2.87);
 //! **z** from the signed disparity `u·(p₂ − F(p₁))` through the per-section tables; **x, y** from each channel
 //! with the cubic translation removed (lateral tables, referred to the reference channel at its turning point)
@@ -145,7 +152,36 @@ pub struct LocalizeParams {
     /// Threshold (σ of the joint statistic, dimensionless) of joint detection.
     #[serde(default = "default_joint_threshold")]
     pub joint_threshold_sigma: f64,
+    /// Residual detection (spline MLE with joint detection): after the frame's fits, their model images
+    /// are subtracted from the raw channels and the residual is searched again with the joint statistic on
+    /// a near-matched filter (`residual_nsr`), with the camera's noise; the new candidates are fitted with
+    /// the others' images as known counts. Finds faint emitters that the deconvolved detection images miss.
+    /// When on, joint detection searches only the residual (not the frame's detection images).
+    #[serde(default)]
+    pub residual_detection: bool,
+    /// Threshold (σ of the joint statistic, dimensionless) of residual detection.
+    #[serde(default = "default_residual_threshold")]
+    pub residual_threshold_sigma: f64,
+    /// NSR of the residual detection filter (dimensionless, relative to `|H(0)|² = 1`; large = matched
+    /// filter).
+    #[serde(default = "default_residual_nsr")]
+    pub residual_nsr: f64,
 }
+
+/// Default [`LocalizeParams::residual_threshold_sigma`].
+fn default_residual_threshold() -> f64 {
+    RESIDUAL_THRESHOLD_SIGMA
+}
+
+/// Default [`LocalizeParams::residual_nsr`].
+fn default_residual_nsr() -> f64 {
+    RESIDUAL_NSR
+}
+
+/// Default threshold (σ) of residual detection.
+pub const RESIDUAL_THRESHOLD_SIGMA: f64 = 6.0;
+/// Default NSR of the residual detection filter.
+pub const RESIDUAL_NSR: f64 = 1.0;
 
 /// Default [`LocalizeParams::joint_threshold_sigma`].
 fn default_joint_threshold() -> f64 {
@@ -157,6 +193,8 @@ pub const JOINT_THRESHOLD_SIGMA: f64 = 6.5;
 /// Default threshold (σ) of joint detection with the spline MLE: its significance test rejects the
 /// extra noise candidates (movie study in BENCHMARKS.md, session 10).
 pub const SPLINE_MLE_JOINT_THRESHOLD_SIGMA: f64 = 5.5;
+/// Factor on `ghost_margin` in the side-lobe test among residual candidates.
+const RESIDUAL_GHOST_FACTOR: f64 = 1.0;
 /// Factor on `ghost_margin` in the side-lobe test of joint candidates.
 const JOINT_GHOST_FACTOR: f64 = 3.0;
 /// Each channel's least normalised peak (σ) for joint detection.
@@ -186,13 +224,18 @@ impl Default for LocalizeParams {
             detect_nsr: None,
             joint_detection: false,
             joint_threshold_sigma: JOINT_THRESHOLD_SIGMA,
+            residual_detection: false,
+            residual_threshold_sigma: RESIDUAL_THRESHOLD_SIGMA,
+            residual_nsr: RESIDUAL_NSR,
         }
     }
 }
 
 impl LocalizeParams {
     /// The defaults for `method`: the Gaussian pipeline detects at 6σ; the spline MLE at 5σ per channel
-    /// and with joint biplane detection at [`SPLINE_MLE_JOINT_THRESHOLD_SIGMA`] (its significance test and
+    /// with residual detection (the joint statistic on the residual of the first fits, at
+    /// [`RESIDUAL_THRESHOLD_SIGMA`]; with `residual_detection` off, on the frame's detection images at
+    /// [`SPLINE_MLE_JOINT_THRESHOLD_SIGMA`]) (its significance test and
     /// width-or-fit rule, not the detection thresholds, reject ghosts and side lobes, so fainter true
     /// emitters can be let through).
     pub fn for_method(method: LocalizeMethod) -> Self {
@@ -204,6 +247,7 @@ impl LocalizeParams {
                 threshold_sigma: 5.0,
                 joint_detection: true,
                 joint_threshold_sigma: SPLINE_MLE_JOINT_THRESHOLD_SIGMA,
+                residual_detection: true,
                 ..d
             },
         }
@@ -253,6 +297,15 @@ impl LocalizeParams {
         }
         if !(self.joint_threshold_sigma.is_finite() && self.joint_threshold_sigma > 0.0) {
             return bad("--joint-threshold-sigma", self.joint_threshold_sigma);
+        }
+        if !(self.residual_threshold_sigma.is_finite() && self.residual_threshold_sigma > 0.0) {
+            return bad("--residual-threshold-sigma", self.residual_threshold_sigma);
+        }
+        if !(self.residual_nsr.is_finite() && self.residual_nsr > 0.0 && self.residual_nsr <= 1e6) {
+            return Err(LocalizeError::Input(format!(
+                "--residual-nsr must be finite, > 0 and ≤ 1e6, got {}",
+                self.residual_nsr
+            )));
         }
         if self.method == LocalizeMethod::SplineMle {
             self.mle
@@ -312,6 +365,9 @@ pub struct FrameStats {
     /// could not move the fit.
     #[serde(default)]
     pub neighbour_refits: [usize; 2],
+    /// Candidates of residual detection fitted, and those kept (significant, fitting well).
+    #[serde(default)]
+    pub residual: [usize; 2],
 }
 
 /// The `status` column's codes and their meaning (module docs), as the tables' JSON metadata lists them.
@@ -365,6 +421,8 @@ impl FrameStats {
         self.rejected_significance += o.rejected_significance;
         self.neighbour_refits[0] += o.neighbour_refits[0];
         self.neighbour_refits[1] += o.neighbour_refits[1];
+        self.residual[0] += o.residual[0];
+        self.residual[1] += o.residual[1];
         self.gof_n += o.gof_n;
         self.gof_sum += o.gof_sum;
         self.gof_sum_sq += o.gof_sum_sq;
@@ -436,8 +494,23 @@ pub struct Localizer {
     mle: Option<crate::mle::JointFitter<crate::mle::ProfileGeometry>>,
     /// Joint biplane detection (`joint_detection`).
     joint: Option<JointDetection>,
+    /// Per channel: the noise kernel of the residual detection filter (`residual_detection` with the
+    /// spline MLE and joint detection).
+    res_kernel: Option<[NoiseKernel; 2]>,
+    /// Per channel: side-lobe envelope of calibration PSFs through the residual filter (the matched
+    /// filter's long cross-shaped lobes: one faint emitter would otherwise give several candidates).
+    res_envelope: Option<[GhostEnvelope; 2]>,
     /// Gaussian-method flux per photon versus depth (the profile's, or computed from its PSF stacks).
     intensity_scale: crate::profile::IntensityScale,
+}
+
+/// Which images joint detection searches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum JointSource {
+    /// The frame's detection images (before any fit).
+    Detection,
+    /// The residual after the frame's spline-MLE fits, through the residual detection filter.
+    Residual,
 }
 
 /// The planned geometry of joint biplane detection.
@@ -733,6 +806,8 @@ pub struct LocalizeScratch {
     shape: Vec<bool>,
     /// The same for the localisations the spline MLE kept after its first pass.
     kept_shape: Vec<bool>,
+    /// Which of those survived the significance and fit tests (residual detection).
+    kept_mask: Vec<bool>,
     mle: crate::mle::MleScratch,
     /// Joint detection: the channels' noise-normalised detection images (empty without joint detection).
     norm: [Array2<f32>; 2],
@@ -740,6 +815,11 @@ pub struct LocalizeScratch {
     jstat: Array2<f32>,
     jbest: Vec<u16>,
     jpeaks: Vec<(usize, usize, f32)>,
+    /// Residual detection: its filters, the residual channels (e⁻) and their filtered images (empty
+    /// without residual detection).
+    wiener_res: Vec<Wiener>,
+    res: [Array2<f32>; 2],
+    rdet: [Array2<f32>; 2],
 }
 
 /// One channel's fit of an emitter (px in its region).
@@ -837,6 +917,39 @@ impl Localizer {
         let joint = params
             .joint_detection
             .then(|| JointDetection::new(profile, &map));
+        let res_kernel = if params.residual_detection && joint.is_some() && mle.is_some() {
+            Some([
+                NoiseKernel::new(
+                    &profile.psf_focus[0],
+                    profile.psf.origin_px[0],
+                    params.residual_nsr,
+                )?,
+                NoiseKernel::new(
+                    &profile.psf_focus[1],
+                    profile.psf.origin_px[1],
+                    params.residual_nsr,
+                )?,
+            ])
+        } else {
+            None
+        };
+        let res_envelope = match res_kernel {
+            Some(_) => Some([
+                GhostEnvelope::new(
+                    profile.psf_stacks.first().map_or(&[][..], |v| &v[..]),
+                    &profile.psf_focus[0],
+                    profile.psf.origin_px[0],
+                    params.residual_nsr,
+                )?,
+                GhostEnvelope::new(
+                    profile.psf_stacks.get(1).map_or(&[][..], |v| &v[..]),
+                    &profile.psf_focus[1],
+                    profile.psf.origin_px[1],
+                    params.residual_nsr,
+                )?,
+            ]),
+            None => None,
+        };
         let mut loc = Self {
             intensity_scale: profile
                 .summary
@@ -845,6 +958,8 @@ impl Localizer {
                 .unwrap_or_else(crate::profile::IntensityScale::identity),
             mle,
             joint,
+            res_kernel,
+            res_envelope,
             ghost_envelope,
             profile: profile.clone(),
             params: params.clone(),
@@ -1017,6 +1132,7 @@ impl Localizer {
         let (fw, fh) = self.frame_size();
         let mut wiener = Vec::new();
         let mut wiener_det = Vec::new();
+        let mut wiener_res = Vec::new();
         let mut fitters = Vec::new();
         let opts = FitOptions {
             max_iterations: self.params.max_iterations,
@@ -1034,6 +1150,18 @@ impl Localizer {
                 )
                 .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?,
             );
+            if self.res_kernel.is_some() {
+                wiener_res.push(
+                    Wiener::new(
+                        r.height,
+                        r.width,
+                        self.profile.psf_focus[c].view(),
+                        self.profile.psf.origin_px[c],
+                        self.params.residual_nsr,
+                    )
+                    .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?,
+                );
+            }
             if self.separate_detection() {
                 wiener_det.push(
                     Wiener::new(
@@ -1074,6 +1202,7 @@ impl Localizer {
             jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
             shape: Vec::new(),
             kept_shape: Vec::new(),
+            kept_mask: Vec::new(),
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
             norm: if self.joint.is_some() {
                 [z(&self.rects[0]), z(&self.rects[1])]
@@ -1087,6 +1216,17 @@ impl Localizer {
             },
             jbest: Vec::new(),
             jpeaks: Vec::new(),
+            res: if self.res_kernel.is_some() {
+                [z(&self.rects[0]), z(&self.rects[1])]
+            } else {
+                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
+            },
+            rdet: if self.res_kernel.is_some() {
+                [z(&self.rects[0]), z(&self.rects[1])]
+            } else {
+                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
+            },
+            wiener_res,
         })
     }
 
@@ -1183,9 +1323,17 @@ impl Localizer {
             s.cands[0].len() - pairs.len(),
             s.cands[1].len() - pairs.len(),
         ];
-        if let Some(j) = &self.joint {
+        // With residual detection the joint statistic runs on the residual instead (after the first fits).
+        if let Some(j) = self.joint.as_ref().filter(|_| self.res_kernel.is_none()) {
             let before = pairs.len();
-            self.joint_pairs(j, det_bg_noise, border, &mut pairs, s)?;
+            self.joint_pairs(
+                j,
+                JointSource::Detection,
+                det_bg_noise,
+                border,
+                &mut pairs,
+                s,
+            )?;
             stats.joint_pairs = pairs.len() - before;
         }
         let mut locs = Vec::with_capacity(pairs.len());
@@ -1260,6 +1408,7 @@ impl Localizer {
                 &s.chan,
                 [self.read_var_e2; 2],
                 zoff,
+                self.res_kernel.is_some(),
                 |i, l, f| {
                     if shapes[i] {
                         kept_shape.push(true);
@@ -1280,10 +1429,12 @@ impl Localizer {
             let fits = s.mle.last_fits();
             let mut k = 0;
             let (mut gn, mut gs, mut gq) = (0usize, 0.0f64, 0.0f64);
+            let mut mask = std::mem::take(&mut s.kept_mask);
+            mask.clear();
             locs.retain(|l| {
                 let (f, shape) = (&fits[k], kept_shape[k]);
                 k += 1;
-                if l.status == 8 {
+                let keep = if l.status == 8 {
                     true
                 } else if f.llr < o.min_llr {
                     bad_llr += 1;
@@ -1291,6 +1442,14 @@ impl Localizer {
                 } else if !shape && (f.gof_z.is_nan() || f.gof_z > o.shape_gof_z) {
                     bad_shape += 1;
                     false
+                } else {
+                    true
+                };
+                mask.push(keep);
+                if !keep {
+                    false
+                } else if l.status == 8 {
+                    true
                 } else {
                     // Rows failing the width test are kept only with a small gof_z: they would bias the
                     // dataset's mean downwards, so only the others enter the model check.
@@ -1311,11 +1470,117 @@ impl Localizer {
             stats.rejected_significance += bad_llr;
             stats.neighbour_refits[0] += refits[0];
             stats.neighbour_refits[1] += refits[1];
+            if let (Some(j), Some(_)) = (&self.joint, &self.res_kernel) {
+                m.retain_model_rows(&mask, &s.chan, &mut s.mle);
+                s.kept_mask = mask;
+                self.residual_pass(
+                    m, j, frame, zoff, border, noise, &mut pairs, &mut locs, &mut stats, s,
+                )?;
+                m.clear_model(&s.chan, &mut s.mle);
+            } else {
+                s.kept_mask = mask;
+            }
         }
         s.shape.clear();
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
+    }
+
+    /// Residual detection (`residual_detection`): the frame model of the spline-MLE rows that passed the
+    /// frame's tests (kept by `refine_frame`, trimmed by `retain_model_rows`) subtracted from each raw
+    /// channel, the residual filtered with the residual filter, normalised by the camera's noise at its
+    /// robust background level, the joint statistic thresholded at `residual_threshold_sigma` and its peaks
+    /// not near a detection of the first pass (either channel within 3 px) nor a side lobe of a brighter
+    /// residual peak paired as in joint detection; each is started from the Gaussian fits (or the detection),
+    /// fitted by the MLE with the frame model as known counts and, when significant (`mle.min_llr`), fitting
+    /// well (`gof_z ≤ mle.shape_gof_z`) and inside the calibrated range, added to the model; then the earlier
+    /// rows its image reaches are refitted and the new rows refitted and judged again
+    /// (`settle_added_rows`).
+    #[allow(clippy::too_many_arguments)]
+    fn residual_pass(
+        &self,
+        m: &crate::mle::JointFitter<crate::mle::ProfileGeometry>,
+        j: &JointDetection,
+        frame: u32,
+        zoff: f64,
+        border: usize,
+        noise: [f32; 2],
+        pairs: &mut Vec<(usize, usize, Option<usize>)>,
+        locs: &mut Vec<Localization>,
+        stats: &mut FrameStats,
+        s: &mut LocalizeScratch,
+    ) -> Result<(), LocalizeError> {
+        let Some(kernel) = &self.res_kernel else {
+            return Ok(());
+        };
+        let mut bg_noise = [(0.0f32, 0.0f32); 2];
+        for c in 0..2 {
+            s.res[c].assign(&s.chan[c]);
+            if let (Some(model), Some(r)) = (s.mle.frame_model(), s.res[c].as_slice_mut()) {
+                if model[c].len() == r.len() {
+                    for (v, &k) in r.iter_mut().zip(&model[c]) {
+                        *v -= k;
+                    }
+                }
+            }
+            s.wiener_res[c]
+                .apply_into(s.res[c].view(), s.rdet[c].view_mut())
+                .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;
+            // The background level from the residual's robust statistics; its noise from the camera model
+            // (a robust σ would count the residual's faint emitters as noise: with many of them missed by
+            // the first pass it was 1.1–1.5× the model's and hid them).
+            let (b, _) = s.detector.background_noise(s.rdet[c].view());
+            // The camera's noise at the background (the filter's DC gain is 1 / (1 + NSR)).
+            let be = f64::from(b) * (1.0 + self.params.residual_nsr);
+            let var =
+                (self.excess * be.max(0.0) + self.read_var_e2).max(self.params.min_variance_e2);
+            bg_noise[c] = (b, (kernel[c].gain * var).sqrt() as f32);
+        }
+        let first = pairs.len();
+        self.joint_pairs(j, JointSource::Residual, bg_noise, border, pairs, s)?;
+        let o = &self.params.mle;
+        // The row tests of the first pass for a row that failed the width test: significant, fitting well,
+        // inside the calibrated range.
+        let accept = |l: &Localization, f: &crate::mle::MleFit| {
+            l.status != 8 && l.status != 5 && f.llr >= o.min_llr && f.gof_z <= o.shape_gof_z
+        };
+        let first_row = locs.len();
+        for i in first..pairs.len() {
+            let (a, b, k) = pairs[i];
+            let z = k.map_or(0.0, |k| j.z_nm.get(k).copied().unwrap_or(0.0));
+            let (d1, d2) = (s.cands[0][a], s.cands[1][b]);
+            let f1 = self
+                .fit(0, (d1.x_px, d1.y_px), f64::from(noise[0]), s)
+                .unwrap_or_else(|_| self.unfitted(0, &d1, z));
+            let f2 = self
+                .fit(1, (d2.x_px, d2.y_px), f64::from(noise[1]), s)
+                .unwrap_or_else(|_| self.unfitted(1, &d2, z));
+            let mut l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
+            stats.residual[0] += 1;
+            if m.add_frame_row(
+                &mut l,
+                &s.chan,
+                [self.read_var_e2; 2],
+                zoff,
+                accept,
+                &mut s.mle,
+            )
+            .is_some()
+            {
+                locs.push(l);
+            }
+        }
+        stats.residual[1] += m.settle_added_rows(
+            locs,
+            first_row,
+            &s.chan,
+            [self.read_var_e2; 2],
+            zoff,
+            accept,
+            &mut s.mle,
+        );
+        Ok(())
     }
 
     /// A stand-in for a failed Gaussian fit of channel `c` at detection `d` of an emitter at depth `z_nm`
@@ -1344,9 +1609,11 @@ impl Localizer {
     /// Joint biplane detection (module docs): pairs `(channel-1 index, channel-2 index, Some(depth))` of
     /// emitters found by the joint statistic and not already among `pairs` are appended to `pairs`, their
     /// detections to `s.cands`. `bg_noise` = each channel's detection-image background and noise σ.
+    #[allow(clippy::too_many_arguments)]
     fn joint_pairs(
         &self,
         j: &JointDetection,
+        src: JointSource,
         bg_noise: [(f32, f32); 2],
         border: usize,
         pairs: &mut Vec<(usize, usize, Option<usize>)>,
@@ -1355,9 +1622,19 @@ impl Localizer {
         if bg_noise.iter().any(|&(b, n)| !(b.is_finite() && n > 0.0)) {
             return Ok(());
         }
+        let (kernel, t) = match (src, &self.res_kernel) {
+            (JointSource::Detection, _) => (&self.det_kernel, self.params.joint_threshold_sigma),
+            (JointSource::Residual, Some(k)) => (k, self.params.residual_threshold_sigma),
+            (JointSource::Residual, None) => return Ok(()),
+        };
         let separate = self.separate_detection();
+        let first = [s.cands[0].len(), s.cands[1].len()];
         for c in 0..2 {
-            let img = if separate { &s.det[c] } else { &s.decon[c] };
+            let img = match src {
+                JointSource::Residual => &s.rdet[c],
+                JointSource::Detection if separate => &s.det[c],
+                JointSource::Detection => &s.decon[c],
+            };
             let (b, n) = bg_noise[c];
             let inv = 1.0 / n;
             ndarray::Zip::from(&mut s.norm[c])
@@ -1375,7 +1652,6 @@ impl Localizer {
             &mut s.jbest,
         )
         .map_err(|e| LocalizeError::Input(format!("joint detection: {e}")))?;
-        let t = self.params.joint_threshold_sigma;
         let mut peaks = std::mem::take(&mut s.jpeaks);
         s.detector
             .peaks_into(s.jstat.view(), t, 3, border, &mut peaks);
@@ -1420,7 +1696,11 @@ impl Localizer {
             }
             let Some((_, r2, c2)) = top else { continue };
             // Cheapest tests first (at background 0 the deconvolution's structure gives many peaks).
-            let img = |c: usize| if separate { &s.det[c] } else { &s.decon[c] };
+            let img = |c: usize| match src {
+                JointSource::Residual => &s.rdet[c],
+                JointSource::Detection if separate => &s.det[c],
+                JointSource::Detection => &s.decon[c],
+            };
             let d1 =
                 crate::detect::candidate_at(img(0).view(), r, c, 2, bg_noise[0].0, bg_noise[0].1);
             let d2 =
@@ -1433,21 +1713,29 @@ impl Localizer {
             }
             // Side lobes of bright emitters in both channels can line up along the segment at some depth:
             // a joint candidate must clear a wider margin than a per-channel detection.
+            // (Not in the residual: the fitted emitters' images, lobes included, are subtracted there.)
             let gm = JOINT_GHOST_FACTOR;
-            if self.is_ghost(0, &d1, &s.cands[0], gm) || self.is_ghost(1, &d2, &s.cands[1], gm) {
+            if src == JointSource::Detection
+                && (self.is_ghost(0, &d1, &s.cands[0], gm)
+                    || self.is_ghost(1, &d2, &s.cands[1], gm))
+            {
                 continue;
+            }
+            // In the residual, lobes of the brighter residual candidates (the matched filter's cross).
+            if let (JointSource::Residual, Some(env)) = (src, &self.res_envelope) {
+                let m = self.params.ghost_margin * RESIDUAL_GHOST_FACTOR;
+                if Self::is_ghost_of(&env[0], m, &d1, &s.cands[0][first[0]..])
+                    || Self::is_ghost_of(&env[1], m, &d2, &s.cands[1][first[1]..])
+                {
+                    continue;
+                }
             }
             // Significance with the local noise of each channel (emitters' own shot noise included).
             let mut zs = [0.0f64; 2];
             for (ch, (rr, cc)) in [(r, c), (r2, c2)].into_iter().enumerate() {
                 let (b, n) = bg_noise[ch];
-                let sd = self.local_noise(
-                    &s.chan[ch],
-                    rr as i64,
-                    cc as i64,
-                    f64::from(n),
-                    &self.det_kernel[ch],
-                );
+                let sd =
+                    self.local_noise(&s.chan[ch], rr as i64, cc as i64, f64::from(n), &kernel[ch]);
                 zs[ch] = f64::from(img(ch)[(rr, cc)] - b) / sd;
             }
             let min = f64::from(JOINT_MIN_CHANNEL_SIGMA);
@@ -1465,11 +1753,19 @@ impl Localizer {
     /// Whether detection `d` of channel `c` is a side lobe of a brighter detection in `others` (the test
     /// of [`Self::drop_ghosts`] with `factor` × `ghost_margin`).
     fn is_ghost(&self, c: usize, d: &Candidate, others: &[Candidate], factor: f64) -> bool {
-        let m = self.params.ghost_margin * factor;
+        Self::is_ghost_of(
+            &self.ghost_envelope[c],
+            self.params.ghost_margin * factor,
+            d,
+            others,
+        )
+    }
+
+    /// Whether detection `d` is at most `m` × the side-lobe envelope `env` of a brighter one in `others`.
+    fn is_ghost_of(env: &GhostEnvelope, m: f64, d: &Candidate, others: &[Candidate]) -> bool {
         if m <= 0.0 {
             return false;
         }
-        let env = &self.ghost_envelope[c];
         let hi = f64::from(d.peak - d.background);
         others.iter().any(|o| {
             let ho = f64::from(o.peak - o.background);

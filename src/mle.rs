@@ -337,8 +337,15 @@ pub struct MleScratch {
     /// row-major), the fit being refitted taken out, and each fit's image where the model reaches.
     canvas: [Vec<f32>; 2],
     images: Vec<FitImage>,
-    /// Rectangles of the canvas written in this frame (cleared at its end).
+    /// Rectangles of the canvas written in this frame (cleared at its end, or by the next
+    /// [`JointFitter::refine_frame`] / [`JointFitter::clear_model`] when the model was kept).
     touched: Vec<[(usize, usize, usize, usize); 2]>,
+    /// Whether `canvas` holds the frame's model after [`JointFitter::refine_frame`] (`keep_model`), and the
+    /// channel regions' sizes (rows, columns) it was written for.
+    model_kept: bool,
+    canvas_dims: [(usize, usize); 2],
+    /// Which rows added by [`JointFitter::add_frame_row`] survive [`JointFitter::settle_added_rows`].
+    keep_added: Vec<bool>,
 }
 
 /// One fit's expected photoelectrons (no background) over the part of each channel region its model
@@ -374,6 +381,13 @@ impl MleScratch {
     /// The fits of the last [`JointFitter::refine_frame`] call, one per localisation, in order.
     pub fn last_fits(&self) -> &[MleFit] {
         &self.fits
+    }
+
+    /// The frame's model kept by [`JointFitter::refine_frame`] with `keep_model`: per channel region
+    /// (row-major, e⁻, no background) the sum of the images of its trusted fits (and of those added by
+    /// [`JointFitter::add_frame_row`]); `None` when no model is kept.
+    pub fn frame_model(&self) -> Option<&[Vec<f32>; 2]> {
+        self.model_kept.then_some(&self.canvas)
     }
 }
 
@@ -1451,16 +1465,22 @@ impl JointFitter<ProfileGeometry> {
     /// fit. A refit that fails keeps the previous pass's result; a refit whose neighbours' counts could not
     /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. Returns the
     /// refits done and skipped. [`MleScratch::last_fits`] then holds one fit
-    /// per remaining row. Allocation-free once the scratch has grown to the frame's size.
+    /// per remaining row. With `keep_model` the frame's model (the trusted fits' images) stays in the scratch
+    /// afterwards ([`MleScratch::frame_model`]) for residual detection and [`Self::add_frame_row`], until
+    /// the next call or [`Self::clear_model`]. Allocation-free once the scratch has grown to the frame's
+    /// size.
+    #[allow(clippy::too_many_arguments)]
     pub fn refine_frame(
         &self,
         locs: &mut Vec<crate::table::Localization>,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
+        keep_model: bool,
         mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
     ) -> [usize; 2] {
+        self.clear_model(chan, s);
         let mut refits = [0usize; 2];
         let pix = self.geometry.pixel_nm;
         let mut rows = std::mem::take(&mut s.rows);
@@ -1488,7 +1508,12 @@ impl JointFitter<ProfileGeometry> {
         locs.truncate(kept);
         rows.truncate(kept);
         fits.truncate(kept);
-        if locs.len() > 1 && self.opts.neighbour_passes > 0 {
+        let passes = if locs.len() > 1 {
+            self.opts.neighbour_passes
+        } else {
+            0
+        };
+        if passes > 0 || keep_model {
             // The known term of a refit is the sum of the other trusted fits' images: kept as one canvas
             // per channel region (each fit's image evaluated once, then only after its own refit) instead
             // of evaluating every neighbour on every window (quadratic in the emitters per frame).
@@ -1498,13 +1523,7 @@ impl JointFitter<ProfileGeometry> {
             let mut images = std::mem::take(&mut s.images);
             let mut touched = std::mem::take(&mut s.touched);
             touched.clear();
-            for c in 0..2 {
-                let (h, w) = chan[c].dim();
-                if canvas[c].len() != h * w {
-                    canvas[c].clear();
-                    canvas[c].resize(h * w, 0.0);
-                }
-            }
+            Self::size_canvas(&mut canvas, &mut s.canvas_dims, chan);
             images.resize_with(locs.len().max(images.len()), FitImage::default);
             for i in 0..locs.len() {
                 if trusted[i] && fit_ok(&fits[i]) {
@@ -1513,7 +1532,7 @@ impl JointFitter<ProfileGeometry> {
                     touched.push(images[i].rect);
                 }
             }
-            for _ in 0..self.opts.neighbour_passes {
+            for _ in 0..passes {
                 for i in 0..locs.len() {
                     let own = trusted[i] && fit_ok(&fits[i]);
                     if own {
@@ -1548,23 +1567,281 @@ impl JointFitter<ProfileGeometry> {
                     }
                 }
             }
-            for rect in &touched {
-                for c in 0..2 {
-                    let (c0, r0, bw, bh) = rect[c];
-                    let w = chan[c].dim().1;
-                    for r in r0..r0 + bh {
-                        canvas[c][r * w + c0..r * w + c0 + bw].fill(0.0);
-                    }
-                }
-            }
             s.canvas = canvas;
             s.images = images;
             s.touched = touched;
+            if keep_model {
+                s.model_kept = true;
+            } else {
+                Self::clear_touched(s);
+            }
         }
         s.rows = rows;
         s.fits = fits;
         s.trusted = trusted;
         refits
+    }
+
+    /// Give each channel's canvas the size of its region in `chan`, all zeros where it is new.
+    fn size_canvas(
+        canvas: &mut [Vec<f32>; 2],
+        dims: &mut [(usize, usize); 2],
+        chan: &[ndarray::Array2<f32>; 2],
+    ) {
+        for c in 0..2 {
+            let d = chan[c].dim();
+            if dims[c] != d || canvas[c].len() != d.0 * d.1 {
+                canvas[c].clear();
+                canvas[c].resize(d.0 * d.1, 0.0);
+                dims[c] = d;
+            }
+        }
+    }
+
+    /// Zero the rectangles of the canvas written since it was last cleared.
+    fn clear_touched(s: &mut MleScratch) {
+        for rect in &s.touched {
+            for c in 0..2 {
+                let (c0, r0, bw, bh) = rect[c];
+                let w = s.canvas_dims[c].1;
+                for r in r0..r0 + bh {
+                    s.canvas[c][r * w + c0..r * w + c0 + bw].fill(0.0);
+                }
+            }
+        }
+        s.touched.clear();
+        s.model_kept = false;
+    }
+
+    /// Drop the frame model kept by [`Self::refine_frame`] (the canvas back to zeros; `chan` gives the
+    /// regions' sizes).
+    pub fn clear_model(&self, chan: &[ndarray::Array2<f32>; 2], s: &mut MleScratch) {
+        let same = (0..2).all(|c| s.canvas_dims[c] == chan[c].dim());
+        if same {
+            Self::clear_touched(s);
+        } else {
+            s.touched.clear();
+            s.model_kept = false;
+            Self::size_canvas(&mut s.canvas, &mut s.canvas_dims, chan);
+            for c in 0..2 {
+                s.canvas[c].fill(0.0);
+            }
+        }
+    }
+
+    /// Keep only the rows of the kept frame model marked in `keep` (one flag per row that
+    /// [`Self::refine_frame`] returned, in order): the dropped rows' images leave the model, and the frame's
+    /// rows, fits and images stay aligned with the caller's remaining localisations (for
+    /// [`Self::add_frame_row`]).
+    pub fn retain_model_rows(
+        &self,
+        keep: &[bool],
+        chan: &[ndarray::Array2<f32>; 2],
+        s: &mut MleScratch,
+    ) {
+        let n = s.fits.len().min(keep.len());
+        if !s.model_kept {
+            return;
+        }
+        let mut canvas = std::mem::take(&mut s.canvas);
+        let mut images = std::mem::take(&mut s.images);
+        images.resize_with(images.len().max(n), FitImage::default);
+        let mut k = 0;
+        for i in 0..n {
+            let ok = fit_ok(&s.fits[i]);
+            if !keep[i] {
+                if s.trusted[i] && ok {
+                    images[i].add_to(&mut canvas, chan, -1.0);
+                }
+                continue;
+            }
+            // A row kept only tentatively (never a neighbour in the passes above) has now passed the
+            // caller's tests: the model must contain it.
+            if !s.trusted[i] && ok {
+                self.fit_image(&s.fits[i].clone(), chan, &mut images[i], s);
+                images[i].add_to(&mut canvas, chan, 1.0);
+                s.touched.push(images[i].rect);
+                s.trusted[i] = true;
+            }
+            s.rows.swap(k, i);
+            s.fits.swap(k, i);
+            s.trusted.swap(k, i);
+            images.swap(k, i);
+            k += 1;
+        }
+        s.rows.truncate(k);
+        s.fits.truncate(k);
+        s.trusted.truncate(k);
+        s.canvas = canvas;
+        s.images = images;
+    }
+
+    /// Add one more emitter to the frame (residual detection): `l` (the start) is fitted with the kept
+    /// frame model as known counts; when `accept(row, fit)` holds, its image joins the model and it becomes
+    /// a row of the model (after the rows [`Self::retain_model_rows`] kept), and its fit is returned (`l`
+    /// updated). `None` (nothing changed) when rejected or without a kept model. Call
+    /// [`Self::settle_added_rows`] after the last addition.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_frame_row(
+        &self,
+        l: &mut crate::table::Localization,
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        accept: impl Fn(&crate::table::Localization, &MleFit) -> bool,
+        s: &mut MleScratch,
+    ) -> Option<MleFit> {
+        if !s.model_kept {
+            return None;
+        }
+        let mut canvas = std::mem::take(&mut s.canvas);
+        let f = self.refine_with(l, chan, var_e2, z_offset_nm, Some(&canvas), s);
+        if fit_ok(&f) && accept(l, &f) {
+            let n = s.fits.len();
+            let mut images = std::mem::take(&mut s.images);
+            images.resize_with(images.len().max(n + 1), FitImage::default);
+            self.fit_image(&f, chan, &mut images[n], s);
+            images[n].add_to(&mut canvas, chan, 1.0);
+            s.touched.push(images[n].rect);
+            s.images = images;
+            s.rows.push(l.clone());
+            s.fits.push(f);
+            s.trusted.push(true);
+            s.canvas = canvas;
+            Some(f)
+        } else {
+            s.canvas = canvas;
+            None
+        }
+    }
+
+    /// After [`Self::add_frame_row`] added rows `first..` of the model (and `locs`, aligned with the
+    /// model's rows, got them appended in the same order): each earlier row that an added row's image
+    /// reaches (the bound of the neighbour-aware refits, `known_is_negligible`) is refitted once with all the others known,
+    /// then each added row is refitted with its updated neighbours and judged again by `accept`; rows
+    /// failing it leave `locs` and the model. Returns the number of added rows kept.
+    #[allow(clippy::too_many_arguments)]
+    pub fn settle_added_rows(
+        &self,
+        locs: &mut Vec<crate::table::Localization>,
+        first: usize,
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        accept: impl Fn(&crate::table::Localization, &MleFit) -> bool,
+        s: &mut MleScratch,
+    ) -> usize {
+        let n = s.fits.len();
+        if !s.model_kept || locs.len() != n || first >= n {
+            return 0;
+        }
+        let pix = self.geometry.pixel_nm;
+        let mut canvas = std::mem::take(&mut s.canvas);
+        let mut images = std::mem::take(&mut s.images);
+        let mut keep = std::mem::take(&mut s.keep_added);
+        keep.clear();
+        // One refit of row i with the others known; `added` rows must still pass `accept`.
+        let mut refit = |i: usize,
+                         added: bool,
+                         canvas: &mut [Vec<f32>; 2],
+                         images: &mut [FitImage],
+                         s: &mut MleScratch|
+         -> bool {
+            images[i].add_to(canvas, chan, -1.0);
+            let mut li = s.rows[i].clone();
+            let p = s.fits[i].params;
+            li.x_nm = p[0] * pix;
+            li.y_nm = p[1] * pix;
+            li.z_nm = p[2] - z_offset_nm;
+            let fi = self.refine_with(&mut li, chan, var_e2, z_offset_nm, Some(&*canvas), s);
+            if fit_ok(&fi) {
+                if added && !accept(&li, &fi) {
+                    return false;
+                }
+                locs[i] = li;
+                s.fits[i] = fi;
+                self.fit_image(&fi, chan, &mut images[i], s);
+                s.touched.push(images[i].rect);
+            }
+            images[i].add_to(canvas, chan, 1.0);
+            true
+        };
+        for i in 0..first {
+            let reached = s.trusted[i]
+                && fit_ok(&s.fits[i])
+                && (first..n)
+                    .any(|k| !self.image_is_negligible(&s.fits[i], &images[i], &images[k], chan));
+            if reached {
+                refit(i, false, &mut canvas, &mut images, s);
+            }
+        }
+        for k in first..n {
+            keep.push(refit(k, true, &mut canvas, &mut images, s));
+        }
+        // Compact the added rows (order kept).
+        let mut w = first;
+        for k in first..n {
+            if keep[k - first] {
+                locs.swap(w, k);
+                s.rows.swap(w, k);
+                s.fits.swap(w, k);
+                s.trusted.swap(w, k);
+                images.swap(w, k);
+                w += 1;
+            }
+        }
+        locs.truncate(w);
+        s.rows.truncate(w);
+        s.fits.truncate(w);
+        s.trusted.truncate(w);
+        s.canvas = canvas;
+        s.images = images;
+        s.keep_added = keep;
+        w - first
+    }
+
+    /// Whether image `other` is too faint in fit `f`'s windows to move it (`own` its image): the bound of
+    /// [`Self::known_is_negligible`] with `other` as the known counts.
+    fn image_is_negligible(
+        &self,
+        f: &MleFit,
+        own: &FitImage,
+        other: &FitImage,
+        chan: &[ndarray::Array2<f32>; 2],
+    ) -> bool {
+        let side = self.opts.window_px;
+        let p = f.params;
+        let mut q = 0.0;
+        for c in 0..2 {
+            let (h, w) = chan[c].dim();
+            let Some((wc, wr)) = self.window_corner(c, p[0], p[1], p[2], w, h) else {
+                return false;
+            };
+            let (wc, wr) = (wc as usize, wr as usize);
+            let (kc, kr, kw, kh) = other.rect[c];
+            let (oc, or, ow, oh) = own.rect[c];
+            let b = p[4 + c].max(1e-6);
+            let (r0, r1) = (wr.max(kr), (wr + side).min(kr + kh));
+            let (c0, c1) = (wc.max(kc), (wc + side).min(kc + kw));
+            for r in r0..r1 {
+                for col in c0..c1 {
+                    let k = f64::from(other.v[c][(r - kr) * kw + col - kc].max(0.0));
+                    if k == 0.0 {
+                        continue;
+                    }
+                    let m = if r >= or && r < or + oh && col >= oc && col < oc + ow {
+                        f64::from(own.v[c][(r - or) * ow + col - oc])
+                    } else {
+                        0.0
+                    };
+                    q += k * k / (m + b + k);
+                }
+                if q >= NEGLIGIBLE_KNOWN {
+                    return false;
+                }
+            }
+        }
+        true
     }
 
     /// Whether the other fits' images `canvas` (the refitted one taken out) are too faint in fit `f`'s windows

@@ -794,6 +794,11 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
         "non-boolean joint_detection",
     );
     case(
+        post_job(jf(&movie).text("residual_detection", "often")),
+        400,
+        "non-boolean residual_detection",
+    );
+    case(
         post_job(jf(&movie).text("frame_range", "5:2")),
         400,
         "reversed frame range",

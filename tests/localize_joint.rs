@@ -37,8 +37,8 @@ fn score(loc: &Localizer, s: &Simulated) -> (usize, usize, usize) {
     (tp, rows, joint)
 }
 
-#[test]
-fn joint_detection_finds_faint_beads_without_false_ones() {
+/// The calibration of both tests: 30 beads at 10⁶ photons, background 5, −8 … +8 µm.
+fn profile() -> ckm::profile::Profile {
     let cal = stack(&CalibrationSim {
         channel_px: (256, 256),
         beads: 30,
@@ -52,7 +52,7 @@ fn joint_detection_finds_faint_beads_without_false_ones() {
         seed: 11,
         noise_seed: None,
     });
-    let profile = calibrate(
+    calibrate(
         &Setup::demo(),
         &frames(&cal),
         &ZAxis::Uniform {
@@ -63,25 +63,61 @@ fn joint_detection_finds_faint_beads_without_false_ones() {
         (None, None),
         &|_, _, _| {},
     )
-    .expect("calibrate");
-    // Faint beads (1,300 photons over both channels, background 5 e⁻/px) at 1 µm steps over −5 … +5 µm,
-    // localised with the spline MLE (its significance test judges the extra candidates).
-    let faint = stack(&CalibrationSim {
+    .expect("calibrate")
+}
+
+/// Faint beads (`photons` over both channels, background `background` e⁻/px) at 1 µm steps over −5 … +5 µm.
+fn faint_stack(photons: f64, background: f64) -> Simulated {
+    stack(&CalibrationSim {
         channel_px: (256, 256),
         beads: 30,
         z_start_nm: -5000.0,
         z_step_nm: 1000.0,
         z_count: 11,
-        photons: 1300.0,
-        background: 5.0,
+        photons,
+        background,
         min_separation_px: 40.0,
         margin_px: 26.0,
         seed: 41,
         noise_seed: Some(3),
-    });
+    })
+}
+
+/// A frame gives the same rows with a fresh scratch as after other frames (the neighbour-aware refits and
+/// residual detection keep the fits' images in per-thread canvases that must be empty again after each
+/// frame).
+fn rows_do_not_depend_on_earlier_frames(loc: &Localizer, s: &Simulated) {
+    let f = frames(s);
+    let rows = |r: &ckm::localize::FrameResult| -> Vec<[f64; 3]> {
+        r.locs.iter().map(|l| [l.x_nm, l.y_nm, l.z_nm]).collect()
+    };
+    let mut used = loc.scratch().expect("scratch");
+    for k in [3usize, 7] {
+        for (j, g) in f.iter().enumerate().filter(|&(j, _)| j != k) {
+            loc.frame(j as u32, g.view(), &mut used).expect("frame");
+        }
+        let mut fresh = loc.scratch().expect("scratch");
+        let a = loc.frame(k as u32, f[k].view(), &mut fresh).expect("frame");
+        let b = loc.frame(k as u32, f[k].view(), &mut used).expect("frame");
+        assert!(a.locs.len() > 5, "frame {k}: {} rows", a.locs.len());
+        assert_eq!(
+            rows(&a),
+            rows(&b),
+            "frame {k}: rows depend on earlier frames"
+        );
+    }
+}
+
+#[test]
+fn joint_detection_finds_faint_beads_without_false_ones() {
+    let profile = profile();
+    // 1,300 photons at background 5, localised with the spline MLE (its significance test judges the
+    // extra candidates).
+    let faint = faint_stack(1300.0, 5.0);
     let n: usize = faint.truth.iter().map(Vec::len).sum();
     let base = LocalizeParams {
         joint_detection: false,
+        residual_detection: false,
         ..LocalizeParams::for_method(LocalizeMethod::SplineMle)
     };
     let off = Localizer::new(&profile, &base).expect("localizer");
@@ -116,25 +152,44 @@ fn joint_detection_finds_faint_beads_without_false_ones() {
         "false rows rose by {extra_false} for {} more true",
         tp1 - tp0
     );
-    // The neighbour-aware refits keep the other fits' images in per-thread canvases that must be empty again
-    // after each frame: a frame gives the same rows with a fresh scratch as after other frames.
-    let f = frames(&faint);
-    let rows = |r: &ckm::localize::FrameResult| -> Vec<[f64; 3]> {
-        r.locs.iter().map(|l| [l.x_nm, l.y_nm, l.z_nm]).collect()
+    rows_do_not_depend_on_earlier_frames(&on, &faint);
+}
+
+#[test]
+fn residual_detection_finds_more_faint_beads_than_joint_detection() {
+    let profile = profile();
+    // Fainter still (1,000 photons at background 10): the deconvolved detection images lose ≈ 40 % of the
+    // matched filter's signal-to-noise ratio, the residual's near-matched filter does not.
+    let faint = faint_stack(1000.0, 10.0);
+    let n: usize = faint.truth.iter().map(Vec::len).sum();
+    let joint = LocalizeParams {
+        residual_detection: false,
+        ..LocalizeParams::for_method(LocalizeMethod::SplineMle)
     };
-    let mut used = on.scratch().expect("scratch");
-    for k in [3usize, 7] {
-        for (j, g) in f.iter().enumerate().filter(|&(j, _)| j != k) {
-            on.frame(j as u32, g.view(), &mut used).expect("frame");
-        }
-        let mut fresh = on.scratch().expect("scratch");
-        let a = on.frame(k as u32, f[k].view(), &mut fresh).expect("frame");
-        let b = on.frame(k as u32, f[k].view(), &mut used).expect("frame");
-        assert!(a.locs.len() > 5, "frame {k}: {} rows", a.locs.len());
-        assert_eq!(
-            rows(&a),
-            rows(&b),
-            "frame {k}: rows depend on earlier frames"
-        );
-    }
+    let residual = LocalizeParams::for_method(LocalizeMethod::SplineMle);
+    assert!(
+        residual.residual_detection,
+        "residual detection is the spline-MLE default"
+    );
+    let a = Localizer::new(&profile, &joint).expect("localizer");
+    let b = Localizer::new(&profile, &residual).expect("localizer");
+    let (tp0, fp0, _) = score(&a, &faint);
+    let (tp1, fp1, j1) = score(&b, &faint);
+    eprintln!("{n} beads: joint detection {tp0} found ({fp0} false rows), residual {tp1} found ({fp1} false)");
+    assert_eq!(
+        j1, 0,
+        "the frame images are not searched jointly with residual detection"
+    );
+    assert!(
+        tp0 < n * 9 / 10,
+        "the beads are not faint enough: {tp0} of {n}"
+    );
+    assert!(tp1 >= tp0 + n / 20, "residual {tp1} vs joint {tp0} of {n}");
+    let extra_false = fp1.saturating_sub(fp0);
+    assert!(
+        extra_false * 2 <= tp1 - tp0,
+        "false rows rose by {extra_false} for {} more true",
+        tp1 - tp0
+    );
+    rows_do_not_depend_on_earlier_frames(&b, &faint);
 }

@@ -474,6 +474,9 @@ async fn post_job(
                 "joint_detection" => {
                     opts.joint_detection = Some(boolean(&name, &field_text(f, limit).await?)?)
                 }
+                "residual_detection" => {
+                    opts.residual_detection = Some(boolean(&name, &field_text(f, limit).await?)?)
+                }
                 "pair_max_px" => {
                     opts.pair_max_px = Some(number(&name, &field_text(f, limit).await?)?)
                 }
@@ -483,7 +486,8 @@ async fn post_job(
                 other => {
                     return Err(ApiError::BadRequest(format!(
                 "unknown field {other:?} (expected frames, calibration_id, z_relative_to_focus, \
-                     threshold_sigma, joint_detection, pair_max_px, lateral, method, frame_range)"
+                     threshold_sigma, joint_detection, residual_detection, pair_max_px, lateral, method, \
+                     frame_range)"
             )))
                 }
             }
@@ -755,6 +759,7 @@ struct SessionOptions {
     z_relative_to_focus: Option<bool>,
     threshold_sigma: Option<f64>,
     joint_detection: Option<bool>,
+    residual_detection: Option<bool>,
     pair_max_px: Option<f64>,
     lateral: Option<LateralMode>,
     method: Option<crate::localize::LocalizeMethod>,
@@ -776,6 +781,7 @@ impl TryFrom<SessionOptions> for LocalizeParams {
             z_relative_to_focus: o.z_relative_to_focus.unwrap_or(d.z_relative_to_focus),
             threshold_sigma: o.threshold_sigma.unwrap_or(d.threshold_sigma),
             joint_detection: o.joint_detection.unwrap_or(d.joint_detection),
+            residual_detection: o.residual_detection.unwrap_or(d.residual_detection),
             pair_max_perp_px: o.pair_max_px.unwrap_or(d.pair_max_perp_px),
             lateral: o.lateral.unwrap_or(d.lateral),
             method: o.method.unwrap_or(d.method),

@@ -127,6 +127,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         detect_nsr: None,
         joint_detection: None,
         joint_threshold_sigma: None,
+        residual_detection: None,
+        residual_threshold_sigma: ckm::localize::RESIDUAL_THRESHOLD_SIGMA,
+        residual_nsr: ckm::localize::RESIDUAL_NSR,
     })?;
     eprintln!("5/5 score and render");
     let sa = ScoreArgs {

@@ -124,6 +124,18 @@ pub struct LocalizeArgs {
     /// `--method spline-mle`, 6.5 otherwise.
     #[arg(long, value_parser = finite)]
     pub joint_threshold_sigma: Option<f64>,
+    /// Residual detection (`true`/`false`, spline MLE with joint detection): subtract each frame's fitted
+    /// emitters and search the residual with the joint statistic on a near-matched filter (instead of the
+    /// frame's deconvolved detection images) for fainter emitters; default: on with `--method spline-mle`
+    /// (`false`: ≈ 1.3–1.4× faster, fewer faint emitters found).
+    #[arg(long, value_name = "BOOL")]
+    pub residual_detection: Option<bool>,
+    /// Threshold of residual detection (σ of the joint statistic on the residual).
+    #[arg(long, default_value_t = ckm::localize::RESIDUAL_THRESHOLD_SIGMA, value_parser = finite)]
+    pub residual_threshold_sigma: f64,
+    /// NSR of the residual detection filter (dimensionless; large = matched filter).
+    #[arg(long, default_value_t = ckm::localize::RESIDUAL_NSR, value_parser = finite)]
+    pub residual_nsr: f64,
 }
 
 /// Parse `A:B` (1-based inclusive) into a 0-based half-open range.
@@ -322,6 +334,9 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         joint_threshold_sigma: a
             .joint_threshold_sigma
             .unwrap_or(base.joint_threshold_sigma),
+        residual_detection: a.residual_detection.unwrap_or(base.residual_detection),
+        residual_threshold_sigma: a.residual_threshold_sigma,
+        residual_nsr: a.residual_nsr,
         mle: ckm::mle::MleOptions {
             window_px: a.mle_window_px,
             mask_pixels: a.mle_mask_pixels,
@@ -399,6 +414,12 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
     if done + skipped > 0 {
         eprintln!(
             "neighbour-aware refits (spline MLE): {done} done, {skipped} skipped (neighbours too faint in the windows to move the fit)"
+        );
+    }
+    let [tried, kept] = t.residual;
+    if tried > 0 {
+        eprintln!(
+            "residual detection (spline MLE): {tried} candidates in the fits' residuals, {kept} kept (significant, fitting well)"
         );
     }
     if let Some(m) = t.model_check() {

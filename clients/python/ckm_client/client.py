@@ -566,6 +566,8 @@ class Client:
         ``"spline-mle"``, the joint biplane Poisson MLE with the calibrated spline PSFs, as ``--method``),
         ``z_relative_to_focus`` (bool), ``threshold_sigma`` (default 6 for gaussian, 5 for spline-mle),
         ``joint_detection`` (bool: also detect from both channels' summed evidence; default on for spline-mle),
+        ``residual_detection`` (bool, spline-mle: search the residual of the fitted emitters for fainter ones;
+        default on),
         ``pair_max_px``, ``lateral`` (weighted/average/reference), ``frame_range`` (1-based inclusive
         ``"A:B"`` or a tuple). Returns the
         queued :class:`Job`; call ``job.wait()``.
@@ -584,7 +586,8 @@ class Client:
 
     def session(self, calibration: Union[Calibration, str], **options: Any) -> Session:
         """Open a live session (options: ``method`` (``"gaussian"`` | ``"spline-mle"``),
-        ``z_relative_to_focus``, ``threshold_sigma``, ``joint_detection``, ``pair_max_px``, ``lateral``)."""
+        ``z_relative_to_focus``, ``threshold_sigma``, ``joint_detection``, ``residual_detection``, ``pair_max_px``,
+        ``lateral``)."""
         cal_id = calibration.id if isinstance(calibration, Calibration) else str(calibration)
         body = {"calibration_id": cal_id, "options": {k: v for k, v in options.items() if v is not None}}
         return Session(self, self._json("POST", "/v1/sessions", json=body))
