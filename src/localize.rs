@@ -513,6 +513,17 @@ enum JointSource {
     Residual,
 }
 
+impl JointSource {
+    /// Channel `c`'s image searched (`separate`: the detection filter differs from the fitting one).
+    fn image(self, s: &LocalizeScratch, separate: bool, c: usize) -> &Array2<f32> {
+        match self {
+            JointSource::Residual => &s.rdet[c],
+            JointSource::Detection if separate => &s.det[c],
+            JointSource::Detection => &s.decon[c],
+        }
+    }
+}
+
 /// The planned geometry of joint biplane detection.
 #[derive(Debug, Clone)]
 struct JointDetection {
@@ -1110,6 +1121,11 @@ impl Localizer {
     }
 
     /// Whether detection runs on its own filter (a detection NSR different from the fitting NSR).
+    /// Whether joint detection searches the frame's detection images (on, and residual detection off).
+    fn joint_on_frame(&self) -> bool {
+        self.joint.is_some() && self.res_kernel.is_none()
+    }
+
     fn separate_detection(&self) -> bool {
         self.det_nsr != self.profile.psf.nsr
     }
@@ -1293,7 +1309,7 @@ impl Localizer {
             let mut v = std::mem::take(&mut s.cands[c]);
             let img = if separate { &s.det[c] } else { &s.decon[c] };
             s.detector.candidates_into(img.view(), &dp, &mut v);
-            if self.joint.is_some() {
+            if self.joint_on_frame() {
                 det_bg_noise[c] = match v.first() {
                     Some(d) => (d.background, d.noise),
                     None => {
@@ -1324,7 +1340,7 @@ impl Localizer {
             s.cands[1].len() - pairs.len(),
         ];
         // With residual detection the joint statistic runs on the residual instead (after the first fits).
-        if let Some(j) = self.joint.as_ref().filter(|_| self.res_kernel.is_none()) {
+        if let Some(j) = self.joint.as_ref().filter(|_| self.joint_on_frame()) {
             let before = pairs.len();
             self.joint_pairs(
                 j,
@@ -1629,18 +1645,15 @@ impl Localizer {
         };
         let separate = self.separate_detection();
         let first = [s.cands[0].len(), s.cands[1].len()];
+        let mut norm = std::mem::take(&mut s.norm);
         for c in 0..2 {
-            let img = match src {
-                JointSource::Residual => &s.rdet[c],
-                JointSource::Detection if separate => &s.det[c],
-                JointSource::Detection => &s.decon[c],
-            };
             let (b, n) = bg_noise[c];
             let inv = 1.0 / n;
-            ndarray::Zip::from(&mut s.norm[c])
-                .and(img)
+            ndarray::Zip::from(&mut norm[c])
+                .and(src.image(s, separate, c))
                 .for_each(|o, &v| *o = (v - b) * inv);
         }
+        s.norm = norm;
         crate::detect::joint_statistic_into(
             s.norm[0].view(),
             s.norm[1].view(),
@@ -1696,11 +1709,7 @@ impl Localizer {
             }
             let Some((_, r2, c2)) = top else { continue };
             // Cheapest tests first (at background 0 the deconvolution's structure gives many peaks).
-            let img = |c: usize| match src {
-                JointSource::Residual => &s.rdet[c],
-                JointSource::Detection if separate => &s.det[c],
-                JointSource::Detection => &s.decon[c],
-            };
+            let img = |c: usize| src.image(s, separate, c);
             let d1 =
                 crate::detect::candidate_at(img(0).view(), r, c, 2, bg_noise[0].0, bg_noise[0].1);
             let d2 =

@@ -1658,7 +1658,8 @@ impl JointFitter<ProfileGeometry> {
             // A row kept only tentatively (never a neighbour in the passes above) has now passed the
             // caller's tests: the model must contain it.
             if !s.trusted[i] && ok {
-                self.fit_image(&s.fits[i].clone(), chan, &mut images[i], s);
+                let fi = s.fits[i];
+                self.fit_image(&fi, chan, &mut images[i], s);
                 images[i].add_to(&mut canvas, chan, 1.0);
                 s.touched.push(images[i].rect);
                 s.trusted[i] = true;
@@ -1809,39 +1810,12 @@ impl JointFitter<ProfileGeometry> {
         other: &FitImage,
         chan: &[ndarray::Array2<f32>; 2],
     ) -> bool {
-        let side = self.opts.window_px;
-        let p = f.params;
-        let mut q = 0.0;
-        for c in 0..2 {
-            let (h, w) = chan[c].dim();
-            let Some((wc, wr)) = self.window_corner(c, p[0], p[1], p[2], w, h) else {
-                return false;
-            };
-            let (wc, wr) = (wc as usize, wr as usize);
-            let (kc, kr, kw, kh) = other.rect[c];
-            let (oc, or, ow, oh) = own.rect[c];
-            let b = p[4 + c].max(1e-6);
-            let (r0, r1) = (wr.max(kr), (wr + side).min(kr + kh));
-            let (c0, c1) = (wc.max(kc), (wc + side).min(kc + kw));
-            for r in r0..r1 {
-                for col in c0..c1 {
-                    let k = f64::from(other.v[c][(r - kr) * kw + col - kc].max(0.0));
-                    if k == 0.0 {
-                        continue;
-                    }
-                    let m = if r >= or && r < or + oh && col >= oc && col < oc + ow {
-                        f64::from(own.v[c][(r - or) * ow + col - oc])
-                    } else {
-                        0.0
-                    };
-                    q += k * k / (m + b + k);
-                }
-                if q >= NEGLIGIBLE_KNOWN {
-                    return false;
-                }
-            }
-        }
-        true
+        self.negligible_known(
+            f,
+            own,
+            [(&other.v[0], other.rect[0]), (&other.v[1], other.rect[1])],
+            chan,
+        )
     }
 
     /// Whether the other fits' images `canvas` (the refitted one taken out) are too faint in fit `f`'s windows
@@ -1857,6 +1831,23 @@ impl JointFitter<ProfileGeometry> {
         canvas: &[Vec<f32>; 2],
         chan: &[ndarray::Array2<f32>; 2],
     ) -> bool {
+        let full = |c: usize| {
+            let (h, w) = chan[c].dim();
+            (&canvas[c][..], (0, 0, w, h))
+        };
+        self.negligible_known(f, own, [full(0), full(1)], chan)
+    }
+
+    /// The bound of [`Self::known_is_negligible`] for known counts given per channel as row-major values
+    /// over a rectangle (first column, first row, width, height; px of the channel region).
+    #[allow(clippy::type_complexity)]
+    fn negligible_known(
+        &self,
+        f: &MleFit,
+        own: &FitImage,
+        known: [(&[f32], (usize, usize, usize, usize)); 2],
+        chan: &[ndarray::Array2<f32>; 2],
+    ) -> bool {
         let side = self.opts.window_px;
         let p = f.params;
         let mut q = 0.0;
@@ -1866,19 +1857,25 @@ impl JointFitter<ProfileGeometry> {
                 return false;
             };
             let (wc, wr) = (wc as usize, wr as usize);
-            let (oc, or, bw, bh) = own.rect[c];
+            let (kv, (kc, kr, kw, kh)) = known[c];
+            let (oc, or, ow, oh) = own.rect[c];
             let b = p[4 + c].max(1e-6);
-            for r in wr..wr + side {
-                let row = &canvas[c][r * w + wc..r * w + wc + side];
-                let inside = r >= or && r < or + bh;
+            let (c0, c1) = (wc.max(kc), (wc + side).min(kc + kw));
+            if c0 >= c1 {
+                continue;
+            }
+            for r in wr.max(kr)..(wr + side).min(kr + kh) {
+                let o = (r - kr) * kw;
+                let row = &kv[o + c0 - kc..o + c1 - kc];
+                let inside = r >= or && r < or + oh;
                 for (j, &k) in row.iter().enumerate() {
                     let k = f64::from(k.max(0.0));
                     if k == 0.0 {
                         continue;
                     }
-                    let col = wc + j;
-                    let m = if inside && col >= oc && col < oc + bw {
-                        f64::from(own.v[c][(r - or) * bw + col - oc])
+                    let col = c0 + j;
+                    let m = if inside && col >= oc && col < oc + ow {
+                        f64::from(own.v[c][(r - or) * ow + col - oc])
                     } else {
                         0.0
                     };
