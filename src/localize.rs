@@ -14,11 +14,13 @@
 //! threshold met with each channel's local noise), so emitters too faint for the per-channel threshold in one
 //! or both channels are found; **residual detection** (`residual_detection`, default with the spline MLE,
 //! which then runs the joint statistic here instead of on the frame's detection images): after the frame's
-//! spline-MLE fits, their model images are subtracted from the raw channels, the residual is filtered with a
-//! near-matched Wiener filter (`residual_nsr`; the deconvolution at the fitting NSR keeps only ≈ 60 % of the
-//! matched filter's signal-to-noise ratio for the cubic PSF), normalised by the camera's noise and searched
-//! with the joint statistic at `residual_threshold_sigma`; each new pair is fitted by the MLE with the others'
-//! images known, its neighbours refitted with it, and kept when significant and fitting well;
+//! first spline-MLE fits, their model images are subtracted from the raw channels, the residual is filtered
+//! with a near-matched Wiener filter (`residual_nsr`; the deconvolution at the fitting NSR keeps only ≈ 60 %
+//! of the matched filter's signal-to-noise ratio for the cubic PSF), normalised by the camera's noise and
+//! searched with the joint statistic at `residual_threshold_sigma`; each new pair is fitted by the MLE with
+//! the others' images known and added when significant and fitting well, then the neighbour-aware refits
+//! refit every row with all the others known and the added rows are judged again (and dropped within
+//! 1 px of another row: two rows on one emitter);
 //! **fit**: elliptical Gaussian with the calibrated orientation
 //! by Levenberg–Marquardt on each deconvolved channel (unweighted least squares, thesis Eq. 2.87);
 //! **z** from the signed disparity `u·(p₂ − F(p₁))` through the per-section tables; **x, y** from each channel
@@ -195,6 +197,17 @@ pub const JOINT_THRESHOLD_SIGMA: f64 = 6.5;
 pub const SPLINE_MLE_JOINT_THRESHOLD_SIGMA: f64 = 5.5;
 /// Factor on `ghost_margin` in the side-lobe test among residual candidates.
 const RESIDUAL_GHOST_FACTOR: f64 = 1.0;
+/// A row added by residual detection closer than this (px, lateral) to another row of the frame fits the
+/// same emitter (the residual of a first fit not yet corrected for its neighbours) and is dropped.
+const RESIDUAL_DUPLICATE_PX: f64 = 1.0;
+
+/// Whether `l` lies within [`RESIDUAL_DUPLICATE_PX`] (`pixel_nm` per px) of one of `others`.
+fn duplicate_of(l: &Localization, others: &[Localization], pixel_nm: f64) -> bool {
+    let d = RESIDUAL_DUPLICATE_PX * pixel_nm;
+    others
+        .iter()
+        .any(|o| (o.x_nm - l.x_nm).powi(2) + (o.y_nm - l.y_nm).powi(2) < d * d)
+}
 /// Factor on `ghost_margin` in the side-lobe test of joint candidates.
 const JOINT_GHOST_FACTOR: f64 = 3.0;
 /// Each channel's least normalised peak (σ) for joint detection.
@@ -817,8 +830,8 @@ pub struct LocalizeScratch {
     shape: Vec<bool>,
     /// The same for the localisations the spline MLE kept after its first pass.
     kept_shape: Vec<bool>,
-    /// Which of those survived the significance and fit tests (residual detection).
-    kept_mask: Vec<bool>,
+    /// Which rows added by residual detection duplicate another row after the refits.
+    duplicate: Vec<bool>,
     mle: crate::mle::MleScratch,
     /// Joint detection: the channels' noise-normalised detection images (empty without joint detection).
     norm: [Array2<f32>; 2],
@@ -1218,7 +1231,7 @@ impl Localizer {
             jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
             shape: Vec::new(),
             kept_shape: Vec::new(),
-            kept_mask: Vec::new(),
+            duplicate: Vec::new(),
             mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
             norm: if self.joint.is_some() {
                 [z(&self.rects[0]), z(&self.rects[1])]
@@ -1419,12 +1432,13 @@ impl Localizer {
             kept_shape.clear();
 
             let (mut bad_shape, mut bad_llr) = (0, 0);
-            let refits = m.refine_frame(
+            let with_model = self.joint.is_some() && self.res_kernel.is_some();
+            m.begin_frame(
                 &mut locs,
                 &s.chan,
                 [self.read_var_e2; 2],
                 zoff,
-                self.res_kernel.is_some(),
+                with_model,
                 |i, l, f| {
                     if shapes[i] {
                         kept_shape.push(true);
@@ -1439,18 +1453,50 @@ impl Localizer {
                 },
                 &mut s.mle,
             );
+            // Residual detection adds rows (after these, in `locs` and in the frame's rows) before the
+            // neighbour-aware refits, which then refit every row with all the others known.
+            let first_added = locs.len();
+            if let (Some(j), true) = (&self.joint, with_model) {
+                let tried =
+                    self.residual_pass(m, j, frame, zoff, border, noise, &mut pairs, &mut locs, s);
+                match tried {
+                    Ok(n) => stats.residual[0] += n,
+                    Err(e) => {
+                        m.clear_model(&s.chan, &mut s.mle);
+                        return Err(e);
+                    }
+                }
+            }
+            let refits =
+                m.neighbour_refits(&mut locs, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
             // Then every MLE row must be significant (`min_llr`: side lobes and ghosts of bright neighbours,
             // which the neighbour-aware refit explains, fall below it), and a pair failing the width test
-            // must fit well.
+            // must fit well; an added row must pass that too and lie inside the calibrated range.
             let fits = s.mle.last_fits();
+            // An added row that the refits moved onto another row's emitter.
+            let mut dup = std::mem::take(&mut s.duplicate);
+            dup.clear();
+            let pix = self.profile.setup.pixel_size_nm;
+            dup.extend((first_added..locs.len()).map(|i| duplicate_of(&locs[i], &locs[..i], pix)));
             let mut k = 0;
             let (mut gn, mut gs, mut gq) = (0usize, 0.0f64, 0.0f64);
-            let mut mask = std::mem::take(&mut s.kept_mask);
-            mask.clear();
+            let mut added_kept = 0;
             locs.retain(|l| {
-                let (f, shape) = (&fits[k], kept_shape[k]);
+                let f = &fits[k];
+                let (added, shape) = (
+                    k >= first_added,
+                    kept_shape.get(k).copied().unwrap_or(false),
+                );
                 k += 1;
-                let keep = if l.status == 8 {
+                let keep = if added {
+                    let ok = l.status != 8
+                        && l.status != 5
+                        && f.llr >= o.min_llr
+                        && f.gof_z <= o.shape_gof_z
+                        && !dup[k - 1 - first_added];
+                    added_kept += usize::from(ok);
+                    ok
+                } else if l.status == 8 {
                     true
                 } else if f.llr < o.min_llr {
                     bad_llr += 1;
@@ -1461,7 +1507,6 @@ impl Localizer {
                 } else {
                     true
                 };
-                mask.push(keep);
                 if !keep {
                     false
                 } else if l.status == 8 {
@@ -1477,6 +1522,8 @@ impl Localizer {
                     true
                 }
             });
+            s.duplicate = dup;
+            stats.residual[1] += added_kept;
             stats.gof_n += gn;
             stats.gof_sum += gs;
             stats.gof_sum_sq += gq;
@@ -1486,16 +1533,6 @@ impl Localizer {
             stats.rejected_significance += bad_llr;
             stats.neighbour_refits[0] += refits[0];
             stats.neighbour_refits[1] += refits[1];
-            if let (Some(j), Some(_)) = (&self.joint, &self.res_kernel) {
-                m.retain_model_rows(&mask, &s.chan, &mut s.mle);
-                s.kept_mask = mask;
-                self.residual_pass(
-                    m, j, frame, zoff, border, noise, &mut pairs, &mut locs, &mut stats, s,
-                )?;
-                m.clear_model(&s.chan, &mut s.mle);
-            } else {
-                s.kept_mask = mask;
-            }
         }
         s.shape.clear();
         stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
@@ -1503,16 +1540,16 @@ impl Localizer {
         Ok(FrameResult { locs, stats })
     }
 
-    /// Residual detection (`residual_detection`): the frame model of the spline-MLE rows that passed the
-    /// frame's tests (kept by `refine_frame`, trimmed by `retain_model_rows`) subtracted from each raw
+    /// Residual detection (`residual_detection`): the frame model of the first spline-MLE fits
+    /// (`begin_frame`, the rows kept tentatively included) subtracted from each raw
     /// channel, the residual filtered with the residual filter, normalised by the camera's noise at its
     /// robust background level, the joint statistic thresholded at `residual_threshold_sigma` and its peaks
     /// not near a detection of the first pass (either channel within 3 px) nor a side lobe of a brighter
     /// residual peak paired as in joint detection; each is started from the Gaussian fits (or the detection),
     /// fitted by the MLE with the frame model as known counts and, when significant (`mle.min_llr`), fitting
-    /// well (`gof_z ≤ mle.shape_gof_z`) and inside the calibrated range, added to the model; then the earlier
-    /// rows its image reaches are refitted and the new rows refitted and judged again
-    /// (`settle_added_rows`).
+    /// well (`gof_z ≤ mle.shape_gof_z`) and inside the calibrated range, added to the model and appended to
+    /// `locs` (the neighbour-aware refits then refit it with the others and judge it again). Returns the
+    /// candidates tried.
     #[allow(clippy::too_many_arguments)]
     fn residual_pass(
         &self,
@@ -1524,11 +1561,10 @@ impl Localizer {
         noise: [f32; 2],
         pairs: &mut Vec<(usize, usize, Option<usize>)>,
         locs: &mut Vec<Localization>,
-        stats: &mut FrameStats,
         s: &mut LocalizeScratch,
-    ) -> Result<(), LocalizeError> {
+    ) -> Result<usize, LocalizeError> {
         let Some(kernel) = &self.res_kernel else {
-            return Ok(());
+            return Ok(0);
         };
         let mut bg_noise = [(0.0f32, 0.0f32); 2];
         for c in 0..2 {
@@ -1558,10 +1594,7 @@ impl Localizer {
         let o = &self.params.mle;
         // The row tests of the first pass for a row that failed the width test: significant, fitting well,
         // inside the calibrated range.
-        let accept = |l: &Localization, f: &crate::mle::MleFit| {
-            l.status != 8 && l.status != 5 && f.llr >= o.min_llr && f.gof_z <= o.shape_gof_z
-        };
-        let first_row = locs.len();
+        let pix = self.profile.setup.pixel_size_nm;
         for i in first..pairs.len() {
             let (a, b, k) = pairs[i];
             let z = k.map_or(0.0, |k| j.z_nm.get(k).copied().unwrap_or(0.0));
@@ -1573,7 +1606,14 @@ impl Localizer {
                 .fit(1, (d2.x_px, d2.y_px), f64::from(noise[1]), s)
                 .unwrap_or_else(|_| self.unfitted(1, &d2, z));
             let mut l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
-            stats.residual[0] += 1;
+            let rows = &locs[..];
+            let accept = |l: &Localization, f: &crate::mle::MleFit| {
+                l.status != 8
+                    && l.status != 5
+                    && f.llr >= o.min_llr
+                    && f.gof_z <= o.shape_gof_z
+                    && !duplicate_of(l, rows, pix)
+            };
             if m.add_frame_row(
                 &mut l,
                 &s.chan,
@@ -1587,16 +1627,7 @@ impl Localizer {
                 locs.push(l);
             }
         }
-        stats.residual[1] += m.settle_added_rows(
-            locs,
-            first_row,
-            &s.chan,
-            [self.read_var_e2; 2],
-            zoff,
-            accept,
-            &mut s.mle,
-        );
-        Ok(())
+        Ok(pairs.len() - first)
     }
 
     /// A stand-in for a failed Gaussian fit of channel `c` at detection `d` of an emitter at depth `z_nm`

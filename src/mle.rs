@@ -328,7 +328,8 @@ pub struct MleScratch {
     pub win: [Vec<f32>; 2],
     /// Known neighbour images of the current windows ([`JointFitter::refine_frame`]).
     known: [Vec<f32>; 2],
-    /// Per-frame buffers of [`JointFitter::refine_frame`]: the Gaussian rows and the fits of the last pass.
+    /// Per-frame buffers of [`JointFitter::begin_frame`] / [`JointFitter::neighbour_refits`]: the Gaussian
+    /// rows and the fits of the last pass.
     rows: Vec<crate::table::Localization>,
     fits: Vec<MleFit>,
     /// Which rows of the frame may act as neighbours.
@@ -338,14 +339,14 @@ pub struct MleScratch {
     canvas: [Vec<f32>; 2],
     images: Vec<FitImage>,
     /// Rectangles of the canvas written in this frame (cleared at its end, or by the next
-    /// [`JointFitter::refine_frame`] / [`JointFitter::clear_model`] when the model was kept).
+    /// [`JointFitter::begin_frame`] / [`JointFitter::clear_model`] if a frame stopped early).
     touched: Vec<[(usize, usize, usize, usize); 2]>,
-    /// Whether `canvas` holds the frame's model after [`JointFitter::refine_frame`] (`keep_model`), and the
-    /// channel regions' sizes (rows, columns) it was written for.
+    /// Whether `canvas` holds the frame's fits (between [`JointFitter::begin_frame`] and the end of
+    /// [`JointFitter::neighbour_refits`]), and the channel regions' sizes (rows, columns) it was written for.
     model_kept: bool,
     canvas_dims: [(usize, usize); 2],
-    /// Which rows added by [`JointFitter::add_frame_row`] survive [`JointFitter::settle_added_rows`].
-    keep_added: Vec<bool>,
+    /// Whether the canvas holds the tentative rows' images too ([`JointFitter::begin_frame`] with `model`).
+    tentative_in_model: bool,
 }
 
 /// One fit's expected photoelectrons (no background) over the part of each channel region its model
@@ -354,7 +355,10 @@ pub struct MleScratch {
 struct FitImage {
     /// Per channel: first column, first row, width, height (px, channel region; width 0 = nothing).
     rect: [(usize, usize, usize, usize); 2],
+    /// Per channel: the PSF values (fraction of the photons per pixel, row-major over `rect`) and the
+    /// photons they scale to (e⁻, the fit's photons × the channel's share).
     v: [Vec<f32>; 2],
+    scale: [f32; 2],
 }
 
 impl FitImage {
@@ -364,13 +368,14 @@ impl FitImage {
         for c in 0..2 {
             let (c0, r0, bw, bh) = self.rect[c];
             let w = chan[c].dim().1;
+            let k = sign * self.scale[c];
             for r in 0..bh {
                 let o = (r0 + r) * w + c0;
                 for (d, &v) in canvas[c][o..o + bw]
                     .iter_mut()
                     .zip(&self.v[c][r * bw..(r + 1) * bw])
                 {
-                    *d += sign * v;
+                    *d += k * v;
                 }
             }
         }
@@ -378,14 +383,16 @@ impl FitImage {
 }
 
 impl MleScratch {
-    /// The fits of the last [`JointFitter::refine_frame`] call, one per localisation, in order.
+    /// The fits of the frame's last stage ([`JointFitter::begin_frame`], [`JointFitter::neighbour_refits`]),
+    /// one per localisation, in order.
     pub fn last_fits(&self) -> &[MleFit] {
         &self.fits
     }
 
-    /// The frame's model kept by [`JointFitter::refine_frame`] with `keep_model`: per channel region
-    /// (row-major, e⁻, no background) the sum of the images of its trusted fits (and of those added by
-    /// [`JointFitter::add_frame_row`]); `None` when no model is kept.
+    /// The frame's model between [`JointFitter::begin_frame`] and [`JointFitter::neighbour_refits`]: per
+    /// channel region (row-major, e⁻, no background) the sum of the images of its fits (the tentative
+    /// ones only with `begin_frame`'s `model`; and those added by [`JointFitter::add_frame_row`]); `None`
+    /// outside.
     pub fn frame_model(&self) -> Option<&[Vec<f32>; 2]> {
         self.model_kept.then_some(&self.canvas)
     }
@@ -1457,32 +1464,43 @@ impl JointFitter<ProfileGeometry> {
         self.refine_with(l, chan, var_e2, z_offset_nm, None, s)
     }
 
-    /// Refine all localisations of one frame (as [`Self::refine`]); `keep(index, refined row, fit)` then
-    /// removes a row (`None`; it is not a neighbour below), keeps it (`Some(true)`) or keeps it tentatively
-    /// (`Some(false)`: refitted below, but never a neighbour of the others); then, `neighbour_passes` times, refit each with the fitted images of the others (those whose
-    /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
-    /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
-    /// fit. A refit that fails keeps the previous pass's result; a refit whose neighbours' counts could not
-    /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. Returns the
-    /// refits done and skipped. [`MleScratch::last_fits`] then holds one fit
-    /// per remaining row. With `keep_model` the frame's model (the trusted fits' images) stays in the scratch
-    /// afterwards ([`MleScratch::frame_model`]) for residual detection and [`Self::add_frame_row`], until
-    /// the next call or [`Self::clear_model`]. Allocation-free once the scratch has grown to the frame's
-    /// size.
-    #[allow(clippy::too_many_arguments)]
+    /// Refine all localisations of one frame (as [`Self::refine`]) and refit them with their neighbours
+    /// known: [`Self::begin_frame`] then [`Self::neighbour_refits`] (see there; `keep` as in
+    /// `begin_frame`). Returns the refits done and skipped. Allocation-free once the scratch has grown to
+    /// the frame's size.
     pub fn refine_frame(
         &self,
         locs: &mut Vec<crate::table::Localization>,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        keep_model: bool,
-        mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
+        keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
     ) -> [usize; 2] {
+        self.begin_frame(locs, chan, var_e2, z_offset_nm, false, keep, s);
+        self.neighbour_refits(locs, chan, var_e2, z_offset_nm, s)
+    }
+
+    /// First stage of a frame: refine all its localisations (as [`Self::refine`]), then
+    /// `keep(index, refined row, fit)` removes a row (`None`; it is not a neighbour below), keeps it
+    /// (`Some(true)`) or keeps it tentatively (`Some(false)`: refitted by [`Self::neighbour_refits`], but
+    /// never a neighbour of the others). The trusted fits' images are summed into the frame's canvas (each
+    /// fit's image evaluated once) when neighbour refits will follow; with `model` always, and the
+    /// tentative rows' images too: [`MleScratch::frame_model`] is then the model of every fitted row (for
+    /// residual detection and [`Self::add_frame_row`]) until [`Self::neighbour_refits`], which takes the
+    /// tentative images out again. [`MleScratch::last_fits`] holds one fit per remaining row.
+    #[allow(clippy::too_many_arguments)]
+    pub fn begin_frame(
+        &self,
+        locs: &mut Vec<crate::table::Localization>,
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        model: bool,
+        mut keep: impl FnMut(usize, &crate::table::Localization, &MleFit) -> Option<bool>,
+        s: &mut MleScratch,
+    ) {
         self.clear_model(chan, s);
-        let mut refits = [0usize; 2];
-        let pix = self.geometry.pixel_nm;
         let mut rows = std::mem::take(&mut s.rows);
         let mut fits = std::mem::take(&mut s.fits);
         let mut trusted = std::mem::take(&mut s.trusted);
@@ -1508,12 +1526,7 @@ impl JointFitter<ProfileGeometry> {
         locs.truncate(kept);
         rows.truncate(kept);
         fits.truncate(kept);
-        let passes = if locs.len() > 1 {
-            self.opts.neighbour_passes
-        } else {
-            0
-        };
-        if passes > 0 || keep_model {
+        if model || (self.opts.neighbour_passes > 0 && locs.len() > 1) {
             // The known term of a refit is the sum of the other trusted fits' images: kept as one canvas
             // per channel region (each fit's image evaluated once, then only after its own refit) instead
             // of evaluating every neighbour on every window (quadratic in the emitters per frame).
@@ -1526,59 +1539,102 @@ impl JointFitter<ProfileGeometry> {
             Self::size_canvas(&mut canvas, &mut s.canvas_dims, chan);
             images.resize_with(locs.len().max(images.len()), FitImage::default);
             for i in 0..locs.len() {
-                if trusted[i] && fit_ok(&fits[i]) {
+                if (trusted[i] || model) && fit_ok(&fits[i]) {
                     self.fit_image(&fits[i], chan, &mut images[i], s);
                     images[i].add_to(&mut canvas, chan, 1.0);
                     touched.push(images[i].rect);
                 }
             }
-            for _ in 0..passes {
-                for i in 0..locs.len() {
-                    let own = trusted[i] && fit_ok(&fits[i]);
-                    if own {
-                        images[i].add_to(&mut canvas, chan, -1.0);
-                    }
-                    if own && self.known_is_negligible(&fits[i], &images[i], &canvas, chan) {
-                        // The neighbours cannot move this fit: keep it (its image is unchanged).
-                        images[i].add_to(&mut canvas, chan, 1.0);
-                        refits[1] += 1;
-                        continue;
-                    }
-                    let mut l = rows[i].clone();
-                    if fit_ok(&fits[i]) {
-                        let p = fits[i].params;
-                        l.x_nm = p[0] * pix;
-                        l.y_nm = p[1] * pix;
-                        l.z_nm = p[2] - z_offset_nm;
-                    }
-                    let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some(&canvas), s);
-                    refits[0] += 1;
-                    let accepted = fit_ok(&f) || !fit_ok(&fits[i]);
-                    if accepted {
-                        locs[i] = l;
-                        fits[i] = f;
-                    }
-                    if trusted[i] && fit_ok(&fits[i]) {
-                        if accepted || !own {
-                            self.fit_image(&fits[i], chan, &mut images[i], s);
-                            touched.push(images[i].rect);
-                        }
-                        images[i].add_to(&mut canvas, chan, 1.0);
-                    }
-                }
-            }
             s.canvas = canvas;
             s.images = images;
             s.touched = touched;
-            if keep_model {
-                s.model_kept = true;
-            } else {
-                Self::clear_touched(s);
-            }
+            s.model_kept = true;
+            s.tentative_in_model = model;
         }
         s.rows = rows;
         s.fits = fits;
         s.trusted = trusted;
+    }
+
+    /// Second stage of a frame ([`Self::begin_frame`], then any [`Self::add_frame_row`]):
+    /// `neighbour_passes` times, refit each row with the fitted images of the trusted others (those whose
+    /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
+    /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
+    /// fit. A refit that fails keeps the previous pass's result; a refit whose neighbours' counts could not
+    /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. `locs`
+    /// must be aligned with the stage's rows. Returns the refits done and skipped; the frame's model is
+    /// dropped afterwards. [`MleScratch::last_fits`] then holds one fit per row.
+    pub fn neighbour_refits(
+        &self,
+        locs: &mut [crate::table::Localization],
+        chan: &[ndarray::Array2<f32>; 2],
+        var_e2: [f64; 2],
+        z_offset_nm: f64,
+        s: &mut MleScratch,
+    ) -> [usize; 2] {
+        let mut refits = [0usize; 2];
+        let n = locs.len().min(s.fits.len());
+        if !s.model_kept {
+            return refits;
+        }
+        let pix = self.geometry.pixel_nm;
+        let passes = if n > 1 { self.opts.neighbour_passes } else { 0 };
+        let mut canvas = std::mem::take(&mut s.canvas);
+        let mut images = std::mem::take(&mut s.images);
+        let mut touched = std::mem::take(&mut s.touched);
+        let rows = std::mem::take(&mut s.rows);
+        let mut fits = std::mem::take(&mut s.fits);
+        let trusted = std::mem::take(&mut s.trusted);
+        if s.tentative_in_model {
+            // The tentative rows explained the residual; they are not neighbours of the others.
+            for i in 0..n {
+                if !trusted[i] && fit_ok(&fits[i]) {
+                    images[i].add_to(&mut canvas, chan, -1.0);
+                }
+            }
+        }
+        for _ in 0..passes {
+            for i in 0..n {
+                let own = trusted[i] && fit_ok(&fits[i]);
+                if own {
+                    images[i].add_to(&mut canvas, chan, -1.0);
+                }
+                if own && self.known_is_negligible(&fits[i], &images[i], &canvas, chan) {
+                    // The neighbours cannot move this fit: keep it (its image is unchanged).
+                    images[i].add_to(&mut canvas, chan, 1.0);
+                    refits[1] += 1;
+                    continue;
+                }
+                let mut l = rows[i].clone();
+                if fit_ok(&fits[i]) {
+                    let p = fits[i].params;
+                    l.x_nm = p[0] * pix;
+                    l.y_nm = p[1] * pix;
+                    l.z_nm = p[2] - z_offset_nm;
+                }
+                let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some(&canvas), s);
+                refits[0] += 1;
+                let accepted = fit_ok(&f) || !fit_ok(&fits[i]);
+                if accepted {
+                    locs[i] = l;
+                    fits[i] = f;
+                }
+                if trusted[i] && fit_ok(&fits[i]) {
+                    if accepted || !own {
+                        self.fit_image(&fits[i], chan, &mut images[i], s);
+                        touched.push(images[i].rect);
+                    }
+                    images[i].add_to(&mut canvas, chan, 1.0);
+                }
+            }
+        }
+        s.canvas = canvas;
+        s.images = images;
+        s.touched = touched;
+        s.rows = rows;
+        s.fits = fits;
+        s.trusted = trusted;
+        Self::clear_touched(s);
         refits
     }
 
@@ -1611,9 +1667,10 @@ impl JointFitter<ProfileGeometry> {
         }
         s.touched.clear();
         s.model_kept = false;
+        s.tentative_in_model = false;
     }
 
-    /// Drop the frame model kept by [`Self::refine_frame`] (the canvas back to zeros; `chan` gives the
+    /// Drop the frame model of [`Self::begin_frame`] (the canvas back to zeros; `chan` gives the
     /// regions' sizes).
     pub fn clear_model(&self, chan: &[ndarray::Array2<f32>; 2], s: &mut MleScratch) {
         let same = (0..2).all(|c| s.canvas_dims[c] == chan[c].dim());
@@ -1622,6 +1679,7 @@ impl JointFitter<ProfileGeometry> {
         } else {
             s.touched.clear();
             s.model_kept = false;
+            s.tentative_in_model = false;
             Self::size_canvas(&mut s.canvas, &mut s.canvas_dims, chan);
             for c in 0..2 {
                 s.canvas[c].fill(0.0);
@@ -1629,59 +1687,11 @@ impl JointFitter<ProfileGeometry> {
         }
     }
 
-    /// Keep only the rows of the kept frame model marked in `keep` (one flag per row that
-    /// [`Self::refine_frame`] returned, in order): the dropped rows' images leave the model, and the frame's
-    /// rows, fits and images stay aligned with the caller's remaining localisations (for
-    /// [`Self::add_frame_row`]).
-    pub fn retain_model_rows(
-        &self,
-        keep: &[bool],
-        chan: &[ndarray::Array2<f32>; 2],
-        s: &mut MleScratch,
-    ) {
-        let n = s.fits.len().min(keep.len());
-        if !s.model_kept {
-            return;
-        }
-        let mut canvas = std::mem::take(&mut s.canvas);
-        let mut images = std::mem::take(&mut s.images);
-        images.resize_with(images.len().max(n), FitImage::default);
-        let mut k = 0;
-        for i in 0..n {
-            let ok = fit_ok(&s.fits[i]);
-            if !keep[i] {
-                if s.trusted[i] && ok {
-                    images[i].add_to(&mut canvas, chan, -1.0);
-                }
-                continue;
-            }
-            // A row kept only tentatively (never a neighbour in the passes above) has now passed the
-            // caller's tests: the model must contain it.
-            if !s.trusted[i] && ok {
-                let fi = s.fits[i];
-                self.fit_image(&fi, chan, &mut images[i], s);
-                images[i].add_to(&mut canvas, chan, 1.0);
-                s.touched.push(images[i].rect);
-                s.trusted[i] = true;
-            }
-            s.rows.swap(k, i);
-            s.fits.swap(k, i);
-            s.trusted.swap(k, i);
-            images.swap(k, i);
-            k += 1;
-        }
-        s.rows.truncate(k);
-        s.fits.truncate(k);
-        s.trusted.truncate(k);
-        s.canvas = canvas;
-        s.images = images;
-    }
-
-    /// Add one more emitter to the frame (residual detection): `l` (the start) is fitted with the kept
-    /// frame model as known counts; when `accept(row, fit)` holds, its image joins the model and it becomes
-    /// a row of the model (after the rows [`Self::retain_model_rows`] kept), and its fit is returned (`l`
-    /// updated). `None` (nothing changed) when rejected or without a kept model. Call
-    /// [`Self::settle_added_rows`] after the last addition.
+    /// Add one more emitter to the frame (residual detection), between [`Self::begin_frame`] and
+    /// [`Self::neighbour_refits`]: `l` (the start) is fitted with the frame's model as known counts; when
+    /// `accept(row, fit)` holds, its image joins the model, it becomes a trusted row of the frame (after
+    /// the others; the caller appends `l` to its rows likewise) and its fit is returned (`l` updated).
+    /// `None` (nothing changed) when rejected or without a frame model.
     #[allow(clippy::too_many_arguments)]
     pub fn add_frame_row(
         &self,
@@ -1714,108 +1724,6 @@ impl JointFitter<ProfileGeometry> {
             s.canvas = canvas;
             None
         }
-    }
-
-    /// After [`Self::add_frame_row`] added rows `first..` of the model (and `locs`, aligned with the
-    /// model's rows, got them appended in the same order): each earlier row that an added row's image
-    /// reaches (the bound of the neighbour-aware refits, `known_is_negligible`) is refitted once with all the others known,
-    /// then each added row is refitted with its updated neighbours and judged again by `accept`; rows
-    /// failing it leave `locs` and the model. Returns the number of added rows kept.
-    #[allow(clippy::too_many_arguments)]
-    pub fn settle_added_rows(
-        &self,
-        locs: &mut Vec<crate::table::Localization>,
-        first: usize,
-        chan: &[ndarray::Array2<f32>; 2],
-        var_e2: [f64; 2],
-        z_offset_nm: f64,
-        accept: impl Fn(&crate::table::Localization, &MleFit) -> bool,
-        s: &mut MleScratch,
-    ) -> usize {
-        let n = s.fits.len();
-        if !s.model_kept || locs.len() != n || first >= n {
-            return 0;
-        }
-        let pix = self.geometry.pixel_nm;
-        let mut canvas = std::mem::take(&mut s.canvas);
-        let mut images = std::mem::take(&mut s.images);
-        let mut keep = std::mem::take(&mut s.keep_added);
-        keep.clear();
-        // One refit of row i with the others known; `added` rows must still pass `accept`.
-        let mut refit = |i: usize,
-                         added: bool,
-                         canvas: &mut [Vec<f32>; 2],
-                         images: &mut [FitImage],
-                         s: &mut MleScratch|
-         -> bool {
-            images[i].add_to(canvas, chan, -1.0);
-            let mut li = s.rows[i].clone();
-            let p = s.fits[i].params;
-            li.x_nm = p[0] * pix;
-            li.y_nm = p[1] * pix;
-            li.z_nm = p[2] - z_offset_nm;
-            let fi = self.refine_with(&mut li, chan, var_e2, z_offset_nm, Some(&*canvas), s);
-            if fit_ok(&fi) {
-                if added && !accept(&li, &fi) {
-                    return false;
-                }
-                locs[i] = li;
-                s.fits[i] = fi;
-                self.fit_image(&fi, chan, &mut images[i], s);
-                s.touched.push(images[i].rect);
-            }
-            images[i].add_to(canvas, chan, 1.0);
-            true
-        };
-        for i in 0..first {
-            let reached = s.trusted[i]
-                && fit_ok(&s.fits[i])
-                && (first..n)
-                    .any(|k| !self.image_is_negligible(&s.fits[i], &images[i], &images[k], chan));
-            if reached {
-                refit(i, false, &mut canvas, &mut images, s);
-            }
-        }
-        for k in first..n {
-            keep.push(refit(k, true, &mut canvas, &mut images, s));
-        }
-        // Compact the added rows (order kept).
-        let mut w = first;
-        for k in first..n {
-            if keep[k - first] {
-                locs.swap(w, k);
-                s.rows.swap(w, k);
-                s.fits.swap(w, k);
-                s.trusted.swap(w, k);
-                images.swap(w, k);
-                w += 1;
-            }
-        }
-        locs.truncate(w);
-        s.rows.truncate(w);
-        s.fits.truncate(w);
-        s.trusted.truncate(w);
-        s.canvas = canvas;
-        s.images = images;
-        s.keep_added = keep;
-        w - first
-    }
-
-    /// Whether image `other` is too faint in fit `f`'s windows to move it (`own` its image): the bound of
-    /// [`Self::known_is_negligible`] with `other` as the known counts.
-    fn image_is_negligible(
-        &self,
-        f: &MleFit,
-        own: &FitImage,
-        other: &FitImage,
-        chan: &[ndarray::Array2<f32>; 2],
-    ) -> bool {
-        self.negligible_known(
-            f,
-            own,
-            [(&other.v[0], other.rect[0]), (&other.v[1], other.rect[1])],
-            chan,
-        )
     }
 
     /// Whether the other fits' images `canvas` (the refitted one taken out) are too faint in fit `f`'s windows
@@ -1875,7 +1783,7 @@ impl JointFitter<ProfileGeometry> {
                     }
                     let col = c0 + j;
                     let m = if inside && col >= oc && col < oc + ow {
-                        f64::from(own.v[c][(r - or) * ow + col - oc])
+                        f64::from(own.v[c][(r - or) * ow + col - oc] * own.scale[c])
                     } else {
                         0.0
                     };
@@ -1892,7 +1800,9 @@ impl JointFitter<ProfileGeometry> {
     }
 
     /// The image (photons × PSF, no background) of fit `f` over the part of each channel region of `chan`
-    /// that its model reaches (the spline's sample box around the predicted image centre), into `out`.
+    /// that its model reaches (the pixels whose spline stencil lies inside the sample box, around the
+    /// predicted image centre), into `out`. The PSF is evaluated straight into the image's buffers and
+    /// scaled where the image is used (no copy, no zero-filled margin).
     fn fit_image(
         &self,
         f: &MleFit,
@@ -1903,26 +1813,30 @@ impl JointFitter<ProfileGeometry> {
         let p = f.params;
         let centres = self.geometry.centres(p[0], p[1], p[2]);
         for c in 0..2 {
+            // (The buffer keeps its length: most images have the same size, so that evaluating into it
+            // needs no zero fill.)
             out.rect[c] = (0, 0, 0, 0);
-            out.v[c].clear();
             let ((px, py), _) = centres[c];
             let (nx, ny) = self.model.psf[c].window_px();
             let (oy, ox) = self.model.psf[c].origin_px();
             let (h, w) = chan[c].dim();
-            // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`): the model
-            // is 0 outside 0 … n − 1; one pixel of margin on each side.
-            let lo = |p: f64, o: f64| (p - o).floor() - 1.0;
-            let (x0, y0) = (lo(px, ox), lo(py, oy));
-            if !(x0.is_finite() && y0.is_finite()) {
+            // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`), whose
+            // stencil lies inside the box when 0 ≤ q + ⌊ox − px⌋ ≤ n − 2: elsewhere the model is 0.
+            let (fx, fy) = ((ox - px).floor(), (oy - py).floor());
+            if !(fx.is_finite() && fy.is_finite()) {
                 continue;
             }
-            let (x1, y1) = (x0 + nx as f64 + 3.0, y0 + ny as f64 + 3.0);
             let clip = |a: f64, n: usize| a.clamp(0.0, n as f64) as usize;
-            let (c0, c1, r0, r1) = (clip(x0, w), clip(x1, w), clip(y0, h), clip(y1, h));
+            let (c0, c1) = (clip(-fx, w), clip(nx as f64 - 1.0 - fx, w));
+            let (r0, r1) = (clip(-fy, h), clip(ny as f64 - 1.0 - fy, h));
             if c0 >= c1 || r0 >= r1 {
                 continue;
             }
             let (bw, bh) = (c1 - c0, r1 - r0);
+            let mut win = crate::spline::PsfWindow {
+                v: std::mem::take(&mut out.v[c]),
+                ..Default::default()
+            };
             self.model.psf[c].eval_values(
                 px,
                 py,
@@ -1931,15 +1845,12 @@ impl JointFitter<ProfileGeometry> {
                 r0 as i64,
                 bw,
                 bh,
-                &mut s.psf[c],
+                &mut win,
                 &mut s.spline,
             );
-            let nf = p[3] * self.frac(c);
-            out.v[c].extend(
-                s.psf[c].v[..bw * bh]
-                    .iter()
-                    .map(|&v| (nf * f64::from(v)) as f32),
-            );
+            win.v.truncate(bw * bh);
+            out.v[c] = win.v;
+            out.scale[c] = (p[3] * self.frac(c)) as f32;
             out.rect[c] = (c0, r0, bw, bh);
         }
     }
