@@ -194,7 +194,7 @@ paths:
                 z_relative_to_focus: {type: boolean, default: false, description: report z relative to the calibrated nominal focus}
                 threshold_sigma: {type: number, description: 'detection threshold (robust sigma), finite, > 0; default 6 (gaussian) or 5 (spline-mle)'}
                 joint_detection: {type: boolean, description: 'also detect emitters from both channels'' evidence summed along the disparity segment (finds faint emitters below the per-channel threshold); default false (gaussian) or true (spline-mle)'}
-                residual_detection: {type: boolean, description: 'spline-mle with joint detection: subtract each frame''s fitted emitters and search the residual jointly on a near-matched filter instead of the deconvolved detection images (finds fainter emitters; false is about 1.3x faster); default true (spline-mle)'}
+                residual_detection: {type: boolean, description: 'spline-mle with joint detection: subtract each frame''s fitted emitters and search the residual jointly on a near-matched filter instead of the deconvolved detection images (finds fainter emitters; false is about 1.1x faster); default true (spline-mle)'}
                 pair_max_px: {type: number, default: 1.5, description: 'largest distance (px) from the disparity segment, finite, > 0'}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
                 method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag, 8 = MLE failed)'}
