@@ -201,6 +201,12 @@ const RESIDUAL_GHOST_FACTOR: f64 = 1.0;
 /// same emitter (the residual of a first fit not yet corrected for its neighbours) and is dropped.
 const RESIDUAL_DUPLICATE_PX: f64 = 1.0;
 
+/// The tests of a row added by residual detection (those of a first-pass row that failed the width
+/// test, and inside the calibrated range): its MLE did not fail, no clamped z, significant, fitting well.
+fn added_row_ok(l: &Localization, f: &crate::mle::MleFit, o: &crate::mle::MleOptions) -> bool {
+    l.status != 8 && l.status != 5 && f.llr >= o.min_llr && f.gof_z <= o.shape_gof_z
+}
+
 /// Whether `l` lies within [`RESIDUAL_DUPLICATE_PX`] (`pixel_nm` per px) of one of `others`.
 fn duplicate_of(l: &Localization, others: &[Localization], pixel_nm: f64) -> bool {
     let d = RESIDUAL_DUPLICATE_PX * pixel_nm;
@@ -941,39 +947,22 @@ impl Localizer {
         let joint = params
             .joint_detection
             .then(|| JointDetection::new(profile, &map));
-        let res_kernel = if params.residual_detection && joint.is_some() && mle.is_some() {
-            Some([
-                NoiseKernel::new(
-                    &profile.psf_focus[0],
-                    profile.psf.origin_px[0],
-                    params.residual_nsr,
-                )?,
-                NoiseKernel::new(
-                    &profile.psf_focus[1],
-                    profile.psf.origin_px[1],
-                    params.residual_nsr,
-                )?,
-            ])
-        } else {
-            None
-        };
-        let res_envelope = match res_kernel {
-            Some(_) => Some([
-                GhostEnvelope::new(
-                    profile.psf_stacks.first().map_or(&[][..], |v| &v[..]),
-                    &profile.psf_focus[0],
-                    profile.psf.origin_px[0],
-                    params.residual_nsr,
-                )?,
-                GhostEnvelope::new(
-                    profile.psf_stacks.get(1).map_or(&[][..], |v| &v[..]),
-                    &profile.psf_focus[1],
-                    profile.psf.origin_px[1],
-                    params.residual_nsr,
-                )?,
-            ]),
-            None => None,
-        };
+        let (res_kernel, res_envelope) =
+            if params.residual_detection && joint.is_some() && mle.is_some() {
+                let nsr = params.residual_nsr;
+                let (focus, origin) = (&profile.psf_focus, profile.psf.origin_px);
+                let kernel = |c: usize| NoiseKernel::new(&focus[c], origin[c], nsr);
+                let envelope = |c: usize| {
+                    let stack = profile.psf_stacks.get(c).map_or(&[][..], |v| &v[..]);
+                    GhostEnvelope::new(stack, &focus[c], origin[c], nsr)
+                };
+                (
+                    Some([kernel(0)?, kernel(1)?]),
+                    Some([envelope(0)?, envelope(1)?]),
+                )
+            } else {
+                (None, None)
+            };
         let mut loc = Self {
             intensity_scale: profile
                 .summary
@@ -1133,12 +1122,12 @@ impl Localizer {
         Ok(out)
     }
 
-    /// Whether detection runs on its own filter (a detection NSR different from the fitting NSR).
     /// Whether joint detection searches the frame's detection images (on, and residual detection off).
     fn joint_on_frame(&self) -> bool {
         self.joint.is_some() && self.res_kernel.is_none()
     }
 
+    /// Whether detection runs on its own filter (a detection NSR different from the fitting NSR).
     fn separate_detection(&self) -> bool {
         self.det_nsr != self.profile.psf.nsr
     }
@@ -1210,6 +1199,14 @@ impl Localizer {
             );
         }
         let z = |r: &Rect| Array2::<f32>::zeros((r.height, r.width));
+        // Residual detection's planes per channel (empty without it).
+        let res_planes = || {
+            if self.res_kernel.is_some() {
+                [z(&self.rects[0]), z(&self.rects[1])]
+            } else {
+                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
+            }
+        };
         let zd = |r: &Rect| {
             if self.separate_detection() {
                 z(r)
@@ -1245,16 +1242,8 @@ impl Localizer {
             },
             jbest: Vec::new(),
             jpeaks: Vec::new(),
-            res: if self.res_kernel.is_some() {
-                [z(&self.rects[0]), z(&self.rects[1])]
-            } else {
-                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
-            },
-            rdet: if self.res_kernel.is_some() {
-                [z(&self.rects[0]), z(&self.rects[1])]
-            } else {
-                [Array2::zeros((0, 0)), Array2::zeros((0, 0))]
-            },
+            res: res_planes(),
+            rdet: res_planes(),
             wiener_res,
         })
     }
@@ -1432,7 +1421,8 @@ impl Localizer {
             kept_shape.clear();
 
             let (mut bad_shape, mut bad_llr) = (0, 0);
-            let with_model = self.joint.is_some() && self.res_kernel.is_some();
+            // (`res_kernel` exists only with joint detection.)
+            let with_model = self.res_kernel.is_some();
             m.begin_frame(
                 &mut locs,
                 &s.chan,
@@ -1489,11 +1479,7 @@ impl Localizer {
                 );
                 k += 1;
                 let keep = if added {
-                    let ok = l.status != 8
-                        && l.status != 5
-                        && f.llr >= o.min_llr
-                        && f.gof_z <= o.shape_gof_z
-                        && !dup[k - 1 - first_added];
+                    let ok = added_row_ok(l, f, o) && !dup[k - 1 - first_added];
                     added_kept += usize::from(ok);
                     ok
                 } else if l.status == 8 {
@@ -1592,8 +1578,6 @@ impl Localizer {
         let first = pairs.len();
         self.joint_pairs(j, JointSource::Residual, bg_noise, border, pairs, s)?;
         let o = &self.params.mle;
-        // The row tests of the first pass for a row that failed the width test: significant, fitting well,
-        // inside the calibrated range.
         let pix = self.profile.setup.pixel_size_nm;
         for i in first..pairs.len() {
             let (a, b, k) = pairs[i];
@@ -1608,11 +1592,7 @@ impl Localizer {
             let mut l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
             let rows = &locs[..];
             let accept = |l: &Localization, f: &crate::mle::MleFit| {
-                l.status != 8
-                    && l.status != 5
-                    && f.llr >= o.min_llr
-                    && f.gof_z <= o.shape_gof_z
-                    && !duplicate_of(l, rows, pix)
+                added_row_ok(l, f, o) && !duplicate_of(l, rows, pix)
             };
             if m.add_frame_row(
                 &mut l,

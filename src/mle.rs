@@ -1739,23 +1739,6 @@ impl JointFitter<ProfileGeometry> {
         canvas: &[Vec<f32>; 2],
         chan: &[ndarray::Array2<f32>; 2],
     ) -> bool {
-        let full = |c: usize| {
-            let (h, w) = chan[c].dim();
-            (&canvas[c][..], (0, 0, w, h))
-        };
-        self.negligible_known(f, own, [full(0), full(1)], chan)
-    }
-
-    /// The bound of [`Self::known_is_negligible`] for known counts given per channel as row-major values
-    /// over a rectangle (first column, first row, width, height; px of the channel region).
-    #[allow(clippy::type_complexity)]
-    fn negligible_known(
-        &self,
-        f: &MleFit,
-        own: &FitImage,
-        known: [(&[f32], (usize, usize, usize, usize)); 2],
-        chan: &[ndarray::Array2<f32>; 2],
-    ) -> bool {
         let side = self.opts.window_px;
         let p = f.params;
         let mut q = 0.0;
@@ -1765,23 +1748,17 @@ impl JointFitter<ProfileGeometry> {
                 return false;
             };
             let (wc, wr) = (wc as usize, wr as usize);
-            let (kv, (kc, kr, kw, kh)) = known[c];
             let (oc, or, ow, oh) = own.rect[c];
             let b = p[4 + c].max(1e-6);
-            let (c0, c1) = (wc.max(kc), (wc + side).min(kc + kw));
-            if c0 >= c1 {
-                continue;
-            }
-            for r in wr.max(kr)..(wr + side).min(kr + kh) {
-                let o = (r - kr) * kw;
-                let row = &kv[o + c0 - kc..o + c1 - kc];
+            for r in wr..wr + side {
+                let row = &canvas[c][r * w + wc..r * w + wc + side];
                 let inside = r >= or && r < or + oh;
                 for (j, &k) in row.iter().enumerate() {
                     let k = f64::from(k.max(0.0));
                     if k == 0.0 {
                         continue;
                     }
-                    let col = c0 + j;
+                    let col = wc + j;
                     let m = if inside && col >= oc && col < oc + ow {
                         f64::from(own.v[c][(r - or) * ow + col - oc] * own.scale[c])
                     } else {

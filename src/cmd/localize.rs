@@ -127,7 +127,7 @@ pub struct LocalizeArgs {
     /// Residual detection (`true`/`false`, spline MLE with joint detection): subtract each frame's fitted
     /// emitters and search the residual with the joint statistic on a near-matched filter (instead of the
     /// frame's deconvolved detection images) for fainter emitters; default: on with `--method spline-mle`
-    /// (`false`: ≈ 1.3–1.4× faster, fewer faint emitters found).
+    /// (`false`: ≈ 1.1–1.2× faster, fewer faint emitters found).
     #[arg(long, value_name = "BOOL")]
     pub residual_detection: Option<bool>,
     /// Threshold of residual detection (σ of the joint statistic on the residual).
