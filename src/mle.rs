@@ -29,9 +29,10 @@
 //! full Newton step predicts; half the squared Fisher-metric distance to the optimum) or the decrease of an
 //! accepted step falls below `tolerance` (absolute, log-likelihood units): the default 1e-3 leaves every
 //! parameter within `√(2·1e-3)` ≈ 0.045 of its CRLB from the optimum, and saves the evaluation of steps that
-//! could only move it by less. Between that and `final_step` (default 0.1, ≈ 0.45 CRLB) the fit ends with
+//! could only move it by less. Between that and `final_step` (default 0.3, ≈ 0.77 CRLB) the fit ends with
 //! the full Newton step without evaluating it (Fisher scoring contracts the remaining distance several-fold
-//! per step; ≈ 0.04 CRLB rms is left), which saves about one model evaluation in three. The reported
+//! per step; ≈ 0.03 CRLB rms is left from the fully converged fit), which saves about half of the model
+//! evaluations after the start's. The reported
 //! uncertainties are the CRLB `√diag(H⁻¹)` at the last evaluated point (the fitted parameters, or within that
 //! last step of them). Photons and backgrounds are first solved linearly at the starting position; if the fit
 //! from the caller's start does not converge, a coarse search over z (channel-1 image fixed) restarts it.
@@ -165,8 +166,8 @@ pub struct MleOptions {
     /// Final Newton step: at an accepted point whose Newton decrement `gᵀH⁻¹g/2` is below this (but not
     /// below `tolerance`), the fit ends with the full Newton step from there instead of evaluating it (the
     /// statistics are taken at the evaluated point, corrected by the decrease the step predicts); default
-    /// 0.1 (the point is then within ≈ 0.45 CRLB of the optimum, and the step leaves ≈ 0.04 CRLB rms; 0 =
-    /// every step is evaluated). Saves about one model evaluation in three.
+    /// 0.3 (the point is then within ≈ 0.77 CRLB of the optimum, and the step leaves ≈ 0.03 CRLB rms; 0 =
+    /// every step is evaluated). Saves about half of the evaluations after the start's (0.1: a third).
     pub final_step: f64,
     /// Initial Marquardt λ; default 1e-3.
     pub lambda_init: f64,
@@ -201,7 +202,7 @@ impl Default for MleOptions {
             window_px: 95,
             max_iterations: 40,
             tolerance: 1e-3,
-            final_step: 0.1,
+            final_step: 0.3,
             lambda_init: 1e-3,
             excess_noise: 1.0,
             gof_max_z: 4.0,

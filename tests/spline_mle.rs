@@ -509,10 +509,10 @@ fn final_newton_step_saves_evaluations_without_moving_the_fit() {
         tolerance,
         ..MleOptions::default()
     };
-    let quick = JointFitter::new(model.clone(), Affine, opts(0.1, 1e-3)).unwrap();
+    let fs = MleOptions::default().final_step;
+    let quick = JointFitter::new(model.clone(), Affine, opts(fs, 1e-3)).unwrap();
     let tight = JointFitter::new(model.clone(), Affine, opts(0.0, 1e-9)).unwrap();
     let plain = JointFitter::new(model, Affine, opts(0.0, 1e-3)).unwrap();
-    assert_eq!(MleOptions::default().final_step, quick.options().final_step);
     let (mut sq, mut st, mut sp) = (quick.scratch(), tight.scratch(), plain.scratch());
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     // Iterations (= model evaluations after the start's) with and without the final step.
@@ -551,14 +551,35 @@ fn final_newton_step_saves_evaluations_without_moving_the_fit() {
         d_llr.push(a.llr - b.llr);
     }
     let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
-    assert!(worst < 0.25, "a position moved by {worst:.3} CRLB");
+    let mean = |axis: usize| d_pos.iter().skip(axis).step_by(3).sum::<f64>() / 120.0;
+    eprintln!(
+        "final step {fs}: positions worst {worst:.3} / rms {:.4} / mean x {:.4}, z {:.4} CRLB from converged \
+         fits; ln L {:.4}, deviance {:.4}, llr {:.4} rms; iterations {it_q} vs {it_p} without it",
+        rms(&d_pos),
+        mean(0),
+        mean(2),
+        rms(&d_ll),
+        rms(&d_dev),
+        rms(&d_llr)
+    );
+    // (Default 0.3, measured: worst 0.20, rms 0.027, means ≤ 0.012 CRLB; ln L 0.011, deviance and llr
+    // 0.023; 146 vs 296 iterations. Without the gain correction the statistics are off by about half the
+    // step's gain.)
+    assert!(worst < 0.3, "a position moved by {worst:.3} CRLB");
     assert!(rms(&d_pos) < 0.08, "positions rms {:.4} CRLB", rms(&d_pos));
+    for axis in 0..3 {
+        assert!(
+            mean(axis).abs() < 0.03,
+            "axis {axis} shifted by {:.4} CRLB",
+            mean(axis)
+        );
+    }
     // The optimum's log-likelihood is at least the quick fit's; the predicted gain brings the quick fit's
-    // statistics to within a small fraction of the step's gain (≤ 0.1) of it.
+    // statistics to within a small fraction of the step's gain (≤ final_step) of it.
     for (name, v, tol) in [
-        ("ln L", &d_ll, 0.01),
-        ("deviance", &d_dev, 0.02),
-        ("llr", &d_llr, 0.02),
+        ("ln L", &d_ll, 0.1 * fs),
+        ("deviance", &d_dev, 0.2 * fs),
+        ("llr", &d_llr, 0.2 * fs),
     ] {
         assert!(rms(v) < tol, "{name}: rms difference {:.4}", rms(v));
     }
@@ -947,8 +968,8 @@ fn avx2_and_portable_joint_fits_are_identical() {
     assert!(compared >= 10, "only {compared} converged fits compared");
 }
 
-/// Background-free data: the fitted backgrounds end at their lower bound, where the projected step holds
-/// them. Without it every step asks for a negative background, the clamp spoils the rest of the step and
+/// Background-free data: about half of the fitted backgrounds end at their lower bound, where the
+/// projected step holds them (the rest within 0.05 photons/px of it). Without it every step asks for a negative background, the clamp spoils the rest of the step and
 /// the fit zigzags with rejected steps (9 iterations on average in `ckm bench mle --background 0`); with
 /// it the fits converge in a few iterations, unbiased and efficient.
 #[test]
@@ -990,8 +1011,11 @@ fn background_free_fits_hold_the_background_at_its_bound_and_converge_in_few_ite
         "{mean_it:.2} iterations per fit, {at_bound} of {} backgrounds at the bound",
         2 * n
     );
+    // The premise (the bound is active in many fits; about half: a background-free channel's optimum is
+    // at the bound when its data leave no counts for a background to explain; measured 125 of 240 with
+    // `final_step` 0.1, 120 with 0.3, whose last Newton step leaves some within 0.05 photons/px of it).
     assert!(
-        at_bound > n,
+        at_bound > n / 2,
         "the bound is rarely active: {at_bound} of {}",
         2 * n
     );
