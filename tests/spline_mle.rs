@@ -551,7 +551,8 @@ fn final_newton_step_saves_evaluations_without_moving_the_fit() {
         d_llr.push(a.llr - b.llr);
     }
     let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
-    let mean = |axis: usize| d_pos.iter().skip(axis).step_by(3).sum::<f64>() / 120.0;
+    let mean =
+        |axis: usize| d_pos.iter().skip(axis).step_by(3).sum::<f64>() / (d_pos.len() / 3) as f64;
     eprintln!(
         "final step {fs}: positions worst {worst:.3} / rms {:.4} / mean x {:.4}, z {:.4} CRLB from converged \
          fits; ln L {:.4}, deviance {:.4}, llr {:.4} rms; iterations {it_q} vs {it_p} without it",
