@@ -792,17 +792,34 @@ impl Wiener {
             let qrow = |r: usize, c: usize| if have_q { q[r * wp + c] } else { 0.0 };
             let taper_w = &self.taper_w;
             let taper_h = &self.taper_h;
-            // Frame row r extended across the column gap: bg + prediction + edge residual · taper.
+            // Frame row r extended across the column gap: bg + prediction + edge residual · taper. (Slices
+            // and the prediction-free case as separate loops: these fills were a fifth of a filter's work
+            // through the element-wise closures; the values are the same.)
+            let gap = wp - w;
             let extend = |r: usize, buf: &mut [f32]| {
-                for (d, s) in buf.iter_mut().zip(input.row(r)) {
-                    *d = *s;
+                let row = input.row(r);
+                match row.as_slice() {
+                    Some(src) => buf[..w].copy_from_slice(src),
+                    None => {
+                        for (d, s) in buf.iter_mut().zip(row) {
+                            *d = *s;
+                        }
+                    }
                 }
                 let e_last = buf[w - 1] - bg - qrow(r, w - 1);
                 let e_first = buf[0] - bg - qrow(r, 0);
-                for j in 1..=wp - w {
-                    let (a, b) = taper_w.at(j);
-                    let c = w - 1 + j;
-                    buf[c] = bg + qrow(r, c) + e_last * a + e_first * b;
+                let (ends, starts) = (&taper_w.end[1..=gap], &taper_w.start[1..=gap]);
+                let tail = &mut buf[w..w + gap];
+                if have_q {
+                    let qr = &q[r * wp + w..r * wp + wp];
+                    for (j, d) in tail.iter_mut().enumerate() {
+                        // `Taper::at(j + 1)`: the end weight j + 1 and the start weight gap − j.
+                        *d = bg + qr[j] + e_last * ends[j] + e_first * starts[gap - 1 - j];
+                    }
+                } else {
+                    for ((d, &a), &b) in tail.iter_mut().zip(ends).zip(starts.iter().rev()) {
+                        *d = bg + 0.0 + e_last * a + e_first * b;
+                    }
                 }
             };
             extend(0, &mut self.ext_top);
@@ -818,8 +835,16 @@ impl Wiener {
                 } else {
                     let j = r + 1 - h; // distance below the last frame row, 1..=gap
                     let (a, b) = taper_h.at(j);
-                    for (c, ((d, &lo), &hi)) in buf.iter_mut().zip(bottom).zip(top).enumerate() {
-                        *d = bg + qrow(r, c) + lo * a + hi * b;
+                    let rows = buf.iter_mut().zip(bottom).zip(top);
+                    if have_q {
+                        let qr = &q[r * wp..(r + 1) * wp];
+                        for (((d, &lo), &hi), &qv) in rows.zip(qr) {
+                            *d = bg + qv + lo * a + hi * b;
+                        }
+                    } else {
+                        for ((d, &lo), &hi) in rows {
+                            *d = bg + 0.0 + lo * a + hi * b;
+                        }
                     }
                 }
             })?;
@@ -828,8 +853,14 @@ impl Wiener {
             }
         }
         self.fft.inverse(h, |r, row| {
-            for (d, s) in out.row_mut(r).iter_mut().zip(row) {
-                *d = *s;
+            let mut o = out.row_mut(r);
+            match o.as_slice_mut() {
+                Some(d) => d.copy_from_slice(&row[..w]),
+                None => {
+                    for (d, s) in o.iter_mut().zip(row) {
+                        *d = *s;
+                    }
+                }
             }
         })?;
         Ok(())

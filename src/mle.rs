@@ -348,6 +348,119 @@ pub struct MleScratch {
     canvas_dims: [(usize, usize); 2],
     /// Whether the canvas holds the tentative rows' images too ([`JointFitter::begin_frame`] with `model`).
     tentative_in_model: bool,
+    /// Where the rest of the last neighbour pass reads the canvas ([`JointFitter::neighbour_refits`]).
+    reads: CanvasReads,
+}
+
+/// The windows of the neighbour canvas that the rest of the last neighbour pass reads
+/// ([`JointFitter::neighbour_refits`]), and the buffers that turn them into row runs of an image. After a
+/// refit in the last pass, its image is needed only where a later row's refit (or its
+/// [`JointFitter::known_is_negligible`] test) reads the canvas: it is evaluated and added only there.
+/// Every pixel a refit reads lies in the windows of all the rows before it, so each read sees exactly the
+/// values of a canvas kept whole (the tables are identical); the rest of the canvas is stale until it is
+/// cleared at the end of the frame.
+/// Per channel, the corners (col, row) px of the up to two fit windows one row's refit reads.
+type RowReads = [[Option<(usize, usize)>; 2]; 2];
+
+#[derive(Debug, Clone, Default)]
+struct CanvasReads {
+    /// Per row of the pass, per channel: the corners (col, row, px in the channel region) of the up to two
+    /// `window_px`-sided windows the row's refit reads (its start's and, for a trusted fit, the fit's).
+    windows: Vec<RowReads>,
+    /// The last [`Self::runs_for`] result: runs relative to the image's rectangle.
+    runs: Vec<Run>,
+    /// Buffers of [`Self::runs_for`]: the windows meeting the rectangle, the rows where their set
+    /// changes, and the merged column spans of one such band of rows.
+    near: Vec<(usize, usize)>,
+    bands: Vec<usize>,
+    spans: Vec<(usize, usize)>,
+    /// PSF values on `runs` (compact, run after run).
+    vals: PsfWindow,
+}
+
+impl CanvasReads {
+    /// Into `self.runs`: the row runs (relative to `rect` = first column, first row, width, height, px in
+    /// channel `c`'s region) of the pixels of `rect` inside a window of a row `from..`; row-sorted and
+    /// non-overlapping. A sweep over the rows where the set of windows changes: each band of rows gets the
+    /// merged spans of its windows once.
+    fn runs_for(&mut self, from: usize, c: usize, rect: (usize, usize, usize, usize), side: usize) {
+        self.runs.clear();
+        let (c0, r0, bw, bh) = rect;
+        if bw == 0 || bh == 0 {
+            return;
+        }
+        let (c1, r1) = (c0 + bw, r0 + bh);
+        self.near.clear();
+        for w in self.windows.iter().skip(from) {
+            for &(wc, wr) in w[c].iter().flatten() {
+                if wc < c1 && wc + side > c0 && wr < r1 && wr + side > r0 {
+                    self.near.push((wc, wr));
+                }
+            }
+        }
+        if self.near.is_empty() {
+            return;
+        }
+        self.bands.clear();
+        self.bands.push(r0);
+        self.bands.push(r1);
+        for &(_, wr) in &self.near {
+            self.bands.push(wr.max(r0));
+            self.bands.push((wr + side).min(r1));
+        }
+        self.bands.sort_unstable();
+        self.bands.dedup();
+        for b in 0..self.bands.len() - 1 {
+            let (ra, rb) = (self.bands[b], self.bands[b + 1]);
+            self.spans.clear();
+            for &(wc, wr) in &self.near {
+                if wr <= ra && wr + side > ra {
+                    self.spans.push((wc.max(c0), (wc + side).min(c1)));
+                }
+            }
+            if self.spans.is_empty() {
+                continue;
+            }
+            self.spans.sort_unstable();
+            // Merge in place: overlapping or touching spans become one.
+            let mut k = 0;
+            for j in 1..self.spans.len() {
+                if self.spans[j].0 <= self.spans[k].1 {
+                    self.spans[k].1 = self.spans[k].1.max(self.spans[j].1);
+                } else {
+                    k += 1;
+                    self.spans[k] = self.spans[j];
+                }
+            }
+            self.spans.truncate(k + 1);
+            for r in ra..rb {
+                for &(a, e) in &self.spans {
+                    self.runs.push(Run {
+                        row: (r - r0) as u32,
+                        c0: (a - c0) as u32,
+                        c1: (e - c0) as u32,
+                    });
+                }
+            }
+        }
+    }
+
+    /// The bounding rectangle (channel-region px) of `self.runs` of an image at `rect`; width 0 when empty.
+    fn runs_rect(&self, rect: (usize, usize, usize, usize)) -> (usize, usize, usize, usize) {
+        let (Some(first), Some(last)) = (self.runs.first(), self.runs.last()) else {
+            return (0, 0, 0, 0);
+        };
+        let (a, e) = self
+            .runs
+            .iter()
+            .fold((u32::MAX, 0), |(a, e), r| (a.min(r.c0), e.max(r.c1)));
+        (
+            rect.0 + a as usize,
+            rect.1 + first.row as usize,
+            (e - a) as usize,
+            (last.row - first.row) as usize + 1,
+        )
+    }
 }
 
 /// One fit's expected photoelectrons (no background) over the part of each channel region its model
@@ -378,6 +491,33 @@ impl FitImage {
                 {
                     *d += k * v;
                 }
+            }
+        }
+    }
+}
+
+impl FitImage {
+    /// As [`Self::add_to`] on channel `c` only, and there only on `runs` (relative to the image's
+    /// rectangle, inside it).
+    fn add_runs_to(
+        &self,
+        canvas: &mut [Vec<f32>; 2],
+        chan: &[ndarray::Array2<f32>; 2],
+        sign: f32,
+        c: usize,
+        runs: &[Run],
+    ) {
+        let (c0, r0, bw, _) = self.rect[c];
+        let w = chan[c].dim().1;
+        let k = sign * self.scale[c];
+        for run in runs {
+            let (row, a, e) = (run.row as usize, run.c0 as usize, run.c1 as usize);
+            let o = (r0 + row) * w + c0;
+            for (d, &v) in canvas[c][o + a..o + e]
+                .iter_mut()
+                .zip(&self.v[c][row * bw + a..row * bw + e])
+            {
+                *d += k * v;
             }
         }
     }
@@ -1594,15 +1734,41 @@ impl JointFitter<ProfileGeometry> {
                 }
             }
         }
-        for _ in 0..passes {
+        let mut reads = std::mem::take(&mut s.reads);
+        for pass in 0..passes {
+            // In the last pass the canvas is kept only where the rows still to be refitted read it.
+            let last = pass + 1 == passes;
+            if last {
+                reads.windows.clear();
+                for i in 0..n {
+                    let w = self.read_windows(&rows[i], &fits[i], trusted[i], chan, z_offset_nm);
+                    reads.windows.push(w);
+                }
+            }
+            // `images[i]` added to (sign 1) or taken from the canvas: in the last pass only where rows
+            // `from..` read it.
+            let update = |canvas: &mut [Vec<f32>; 2],
+                          reads: &mut CanvasReads,
+                          img: &FitImage,
+                          sign: f32,
+                          from: usize| {
+                if last {
+                    for c in 0..2 {
+                        reads.runs_for(from, c, img.rect[c], self.opts.window_px);
+                        img.add_runs_to(canvas, chan, sign, c, &reads.runs);
+                    }
+                } else {
+                    img.add_to(canvas, chan, sign);
+                }
+            };
             for i in 0..n {
                 let own = trusted[i] && fit_ok(&fits[i]);
                 if own {
-                    images[i].add_to(&mut canvas, chan, -1.0);
+                    update(&mut canvas, &mut reads, &images[i], -1.0, i);
                 }
                 if own && self.known_is_negligible(&fits[i], &images[i], &canvas, chan) {
                     // The neighbours cannot move this fit: keep it (its image is unchanged).
-                    images[i].add_to(&mut canvas, chan, 1.0);
+                    update(&mut canvas, &mut reads, &images[i], 1.0, i + 1);
                     refits[1] += 1;
                     continue;
                 }
@@ -1621,14 +1787,28 @@ impl JointFitter<ProfileGeometry> {
                     fits[i] = f;
                 }
                 if trusted[i] && fit_ok(&fits[i]) {
-                    if accepted || !own {
-                        self.fit_image(&fits[i], chan, &mut images[i], s);
-                        touched.push(images[i].rect);
+                    if last && (accepted || !own) {
+                        // The new image is not kept: nothing reads it after this pass.
+                        self.add_image_for_reads(
+                            &fits[i],
+                            chan,
+                            &mut canvas,
+                            &mut reads,
+                            i + 1,
+                            &mut touched,
+                            &mut s.spline,
+                        );
+                    } else {
+                        if accepted || !own {
+                            self.fit_image(&fits[i], chan, &mut images[i], s);
+                            touched.push(images[i].rect);
+                        }
+                        update(&mut canvas, &mut reads, &images[i], 1.0, i + 1);
                     }
-                    images[i].add_to(&mut canvas, chan, 1.0);
                 }
             }
         }
+        s.reads = reads;
         s.canvas = canvas;
         s.images = images;
         s.touched = touched;
@@ -1655,8 +1835,18 @@ impl JointFitter<ProfileGeometry> {
         }
     }
 
-    /// Zero the rectangles of the canvas written since it was last cleared.
+    /// Zero the rectangles of the canvas written since it was last cleared (the whole canvas when they add
+    /// up to more: in a crowded frame the images overlap many times over).
     fn clear_touched(s: &mut MleScratch) {
+        for c in 0..2 {
+            let area: usize = s.touched.iter().map(|r| r[c].2 * r[c].3).sum();
+            if area >= s.canvas[c].len() {
+                s.canvas[c].fill(0.0);
+                for r in &mut s.touched {
+                    r[c] = (0, 0, 0, 0);
+                }
+            }
+        }
         for rect in &s.touched {
             for c in 0..2 {
                 let (c0, r0, bw, bh) = rect[c];
@@ -1795,22 +1985,9 @@ impl JointFitter<ProfileGeometry> {
             // needs no zero fill.)
             out.rect[c] = (0, 0, 0, 0);
             let ((px, py), _) = centres[c];
-            let (nx, ny) = self.model.psf[c].window_px();
-            let (oy, ox) = self.model.psf[c].origin_px();
-            let (h, w) = chan[c].dim();
-            // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`), whose
-            // stencil lies inside the box when 0 ≤ q + ⌊ox − px⌋ ≤ n − 2: elsewhere the model is 0.
-            let (fx, fy) = ((ox - px).floor(), (oy - py).floor());
-            if !(fx.is_finite() && fy.is_finite()) {
+            let Some((c0, r0, bw, bh)) = self.image_rect(c, px, py, chan) else {
                 continue;
-            }
-            let clip = |a: f64, n: usize| a.clamp(0.0, n as f64) as usize;
-            let (c0, c1) = (clip(-fx, w), clip(nx as f64 - 1.0 - fx, w));
-            let (r0, r1) = (clip(-fy, h), clip(ny as f64 - 1.0 - fy, h));
-            if c0 >= c1 || r0 >= r1 {
-                continue;
-            }
-            let (bw, bh) = (c1 - c0, r1 - r0);
+            };
             let mut win = crate::spline::PsfWindow {
                 v: std::mem::take(&mut out.v[c]),
                 ..Default::default()
@@ -1831,6 +2008,126 @@ impl JointFitter<ProfileGeometry> {
             out.scale[c] = (p[3] * self.frac(c)) as f32;
             out.rect[c] = (c0, r0, bw, bh);
         }
+    }
+
+    /// The rectangle (first column, first row, width, height; px in channel `c`'s region of `chan`) that the
+    /// model of an emitter imaged at `(px, py)` reaches: the pixels whose spline stencil lies inside the
+    /// sample box (elsewhere the model is 0). `None` when it misses the region.
+    fn image_rect(
+        &self,
+        c: usize,
+        px: f64,
+        py: f64,
+        chan: &[ndarray::Array2<f32>; 2],
+    ) -> Option<(usize, usize, usize, usize)> {
+        let (nx, ny) = self.model.psf[c].window_px();
+        let (oy, ox) = self.model.psf[c].origin_px();
+        let (h, w) = chan[c].dim();
+        // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`), whose
+        // stencil lies inside the box when 0 ≤ q + ⌊ox − px⌋ ≤ n − 2.
+        let (fx, fy) = ((ox - px).floor(), (oy - py).floor());
+        if !(fx.is_finite() && fy.is_finite()) {
+            return None;
+        }
+        let clip = |a: f64, n: usize| a.clamp(0.0, n as f64) as usize;
+        let (c0, c1) = (clip(-fx, w), clip(nx as f64 - 1.0 - fx, w));
+        let (r0, r1) = (clip(-fy, h), clip(ny as f64 - 1.0 - fy, h));
+        (c0 < c1 && r0 < r1).then_some((c0, r0, c1 - c0, r1 - r0))
+    }
+
+    /// Fit `f`'s image added to `canvas` only where rows `from..` of the last neighbour pass read it
+    /// (`reads`, see [`CanvasReads`]); the rectangles written are appended to `touched`.
+    #[allow(clippy::too_many_arguments)]
+    fn add_image_for_reads(
+        &self,
+        f: &MleFit,
+        chan: &[ndarray::Array2<f32>; 2],
+        canvas: &mut [Vec<f32>; 2],
+        reads: &mut CanvasReads,
+        from: usize,
+        touched: &mut Vec<[(usize, usize, usize, usize); 2]>,
+        spline: &mut SplineScratch,
+    ) {
+        let p = f.params;
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        let mut written = [(0, 0, 0, 0); 2];
+        for c in 0..2 {
+            let ((px, py), _) = centres[c];
+            let Some(rect) = self.image_rect(c, px, py, chan) else {
+                continue;
+            };
+            reads.runs_for(from, c, rect, self.opts.window_px);
+            if reads.runs.is_empty() {
+                continue;
+            }
+            let (c0, r0, bw, bh) = rect;
+            self.model.psf[c].eval_values_runs(
+                px,
+                py,
+                p[2],
+                c0 as i64,
+                r0 as i64,
+                bw,
+                bh,
+                &reads.runs,
+                &mut reads.vals,
+                spline,
+            );
+            let w = chan[c].dim().1;
+            let k = (p[3] * self.frac(c)) as f32;
+            let mut at = 0;
+            for run in &reads.runs {
+                let (a, e) = (run.c0 as usize, run.c1 as usize);
+                let o = (r0 + run.row as usize) * w + c0;
+                for (d, &v) in canvas[c][o + a..o + e]
+                    .iter_mut()
+                    .zip(&reads.vals.v[at..at + e - a])
+                {
+                    *d += k * v;
+                }
+                at += e - a;
+            }
+            written[c] = reads.runs_rect(rect);
+        }
+        if written.iter().any(|r| r.2 > 0) {
+            touched.push(written);
+        }
+    }
+
+    /// The windows (per channel, up to two corners) that a neighbour refit of the row with Gaussian row
+    /// `row` and last fit `fit` reads from the canvas: its start's (as [`Self::refine_with`] derives it)
+    /// and, for a `trusted` fit, the fit's own ([`Self::known_is_negligible`]).
+    fn read_windows(
+        &self,
+        row: &crate::table::Localization,
+        fit: &MleFit,
+        trusted: bool,
+        chan: &[ndarray::Array2<f32>; 2],
+        z_offset_nm: f64,
+    ) -> RowReads {
+        let pix = self.geometry.pixel_nm;
+        let ok = fit_ok(fit);
+        let p = fit.params;
+        let (x_nm, y_nm, z_nm) = if ok {
+            (p[0] * pix, p[1] * pix, p[2] - z_offset_nm)
+        } else {
+            (row.x_nm, row.y_nm, row.z_nm)
+        };
+        let start = (x_nm / pix, y_nm / pix, z_nm + z_offset_nm);
+        std::array::from_fn(|c| {
+            let (h, w) = chan[c].dim();
+            let corner = |x: f64, y: f64, z: f64| {
+                self.window_corner(c, x, y, z, w, h)
+                    .map(|(a, b)| (a as usize, b as usize))
+            };
+            let a = corner(start.0, start.1, start.2);
+            let b = if trusted && ok {
+                corner(p[0], p[1], p[2]).filter(|&b| Some(b) != a)
+            } else {
+                None
+            };
+            [a, b]
+        })
     }
 
     fn refine_with(
@@ -2742,6 +3039,90 @@ fn deviance_table() -> &'static DevianceTable {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The runs of [`CanvasReads::runs_for`] are exactly the pixels of the rectangle inside a window of the
+    /// rows from `from` on (brute force over random layouts, windows overlapping, touching, outside, clipped
+    /// by the rectangle), row-sorted and non-overlapping; and their bounding rectangle is that of the pixels.
+    #[test]
+    fn canvas_read_runs_are_the_pixels_the_later_windows_cover() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut reads = CanvasReads::default();
+        let side = 7;
+        for trial in 0..400 {
+            let rows = rng.gen_range(1..7);
+            reads.windows.clear();
+            for _ in 0..rows {
+                let mut w: RowReads = [[None; 2]; 2];
+                for c in 0..2 {
+                    for k in 0..2 {
+                        if rng.gen_bool(0.7) {
+                            w[c][k] = Some((rng.gen_range(0..30), rng.gen_range(0..30)));
+                        }
+                    }
+                }
+                reads.windows.push(w);
+            }
+            let rect = (
+                rng.gen_range(0..20),
+                rng.gen_range(0..20),
+                rng.gen_range(0..18),
+                rng.gen_range(0..18),
+            );
+            let from = rng.gen_range(0..=rows);
+            let c = trial % 2;
+            reads.runs_for(from, c, rect, side);
+            let (c0, r0, bw, bh) = rect;
+            let inside = |col: usize, row: usize| {
+                reads.windows[from..].iter().any(|w| {
+                    w[c].iter().flatten().any(|&(wc, wr)| {
+                        (wc..wc + side).contains(&col) && (wr..wr + side).contains(&row)
+                    })
+                })
+            };
+            let mut want = vec![false; bw * bh];
+            for r in 0..bh {
+                for q in 0..bw {
+                    want[r * bw + q] = inside(c0 + q, r0 + r);
+                }
+            }
+            let mut got = vec![false; bw * bh];
+            let mut last = (0u32, 0u32);
+            for (i, run) in reads.runs.iter().enumerate() {
+                assert!(run.c0 < run.c1 && (run.c1 as usize) <= bw && (run.row as usize) < bh);
+                if i > 0 {
+                    assert!(
+                        (run.row, run.c0) > last,
+                        "trial {trial}: runs out of order or overlapping"
+                    );
+                }
+                last = (run.row, run.c1);
+                for q in run.c0..run.c1 {
+                    assert!(
+                        !got[run.row as usize * bw + q as usize],
+                        "trial {trial}: pixel twice"
+                    );
+                    got[run.row as usize * bw + q as usize] = true;
+                }
+            }
+            assert_eq!(got, want, "trial {trial}: rect {rect:?}, from {from}");
+            let (mut lo, mut hi) = ((usize::MAX, usize::MAX), (0, 0));
+            for r in 0..bh {
+                for q in 0..bw {
+                    if want[r * bw + q] {
+                        lo = (lo.0.min(c0 + q), lo.1.min(r0 + r));
+                        hi = (hi.0.max(c0 + q + 1), hi.1.max(r0 + r + 1));
+                    }
+                }
+            }
+            let bb = reads.runs_rect(rect);
+            if lo.0 == usize::MAX {
+                assert_eq!(bb.2, 0);
+            } else {
+                assert_eq!(bb, (lo.0, lo.1, hi.0 - lo.0, hi.1 - lo.1), "trial {trial}");
+            }
+        }
+    }
 
     /// The vectorised sums equal a plain per-pixel loop (any window length: chunks and tail), and the
     /// table fill equals the scalar lookup, including pixels below and above the table.

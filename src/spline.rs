@@ -854,6 +854,55 @@ impl SplinePsf {
         self.eval_window_dispatch::<false>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
+    /// As [`Self::eval_values`] but only on the pixels of `runs` (row-sorted, non-overlapping runs of the
+    /// `w × h` window whose first pixel is `(col0, row0)`): `out.v` holds their values, run after run
+    /// (`Σ (c1 − c0)` values; each equal to the whole window's value at that pixel).
+    #[allow(clippy::too_many_arguments)]
+    pub fn eval_values_runs(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        runs: &[Run],
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd_active() {
+            #[allow(unsafe_code)]
+            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
+            unsafe {
+                self.eval_values_runs_avx2(x, y, z_nm, col0, row0, w, h, runs, out, s);
+            }
+            return;
+        }
+        self.eval_runs_inline::<false>(x, y, z_nm, col0, row0, w, h, runs, out, s);
+    }
+
+    /// [`Self::eval_runs_inline`] (values only) compiled for AVX2, as [`Self::eval_window_avx2`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn eval_values_runs_avx2(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        runs: &[Run],
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        self.eval_runs_inline::<false>(x, y, z_nm, col0, row0, w, h, runs, out, s);
+    }
+
     /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`]: [`Self::eval_runs_inline`]
     /// on runs covering the window (kept in the scratch), whose output is then row-major.
     #[allow(clippy::too_many_arguments)]
@@ -968,12 +1017,18 @@ impl SplinePsf {
         }
         let stride = w + 3;
         let m = (h + 3) * stride + LANE_PAD;
+        // Grown only, never shrunk: a scratch serves fit windows and larger images in turn, and resizing
+        // down and up again zero-filled the difference every time (every value used is written first).
         for b in [&mut s.t, &mut s.ux] {
-            b.resize(m, 0.0);
+            if b.len() < m {
+                b.resize(m, 0.0);
+            }
         }
         if DERIVS {
             for b in [&mut s.tz, &mut s.udx, &mut s.uz] {
-                b.resize(m, 0.0);
+                if b.len() < m {
+                    b.resize(m, 0.0);
+                }
             }
         }
         let pe = ex * (self.ny + 2);
@@ -1532,6 +1587,15 @@ mod tests {
                     }
                 }
                 assert_eq!(o.v.len(), n);
+                if !derivs {
+                    // The public values-only entry (the AVX2 instance on CPUs that have it) agrees.
+                    let mut p = PsfWindow {
+                        v: vec![7.0; n + 3],
+                        ..PsfWindow::default()
+                    };
+                    s.eval_values_runs(x, y, zz, col0, row0, w, h, &runs, &mut p, &mut sc);
+                    assert_eq!(p.v, o.v, "{col0} {row0}: eval_values_runs");
+                }
             }
         }
     }
