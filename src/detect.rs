@@ -559,7 +559,13 @@ pub fn candidate_at(
 /// raise every channel-1 pixel whose disparity segment crosses it — and only where the channel-2 sample
 /// lies inside `n2`. `stat` (channel-1 shape) receives the statistic (`−∞` where no depth counts or
 /// within `border` px of the edge), `best` the index of the best depth (`u16::MAX` where none).
-/// Allocation-free once `best` has grown.
+///
+/// Pixels whose statistic cannot exceed `above` are skipped (`−∞`, `u16::MAX`): their bound is `n1` plus the
+/// largest `n2` in the box that holds every sample of their disparity segment (a sliding maximum of `n2`,
+/// into `boxmax`). The local maxima above `above` ([`Detector::peaks_into`] with that threshold) are then
+/// those of the whole statistic; `above = −∞` computes every pixel. In a sparse frame most pixels' segments
+/// hold only noise, and the depth scan runs only near emitters. Allocation-free once `best` and `boxmax`
+/// have grown.
 ///
 /// # Errors
 /// [`DetectError::InvalidParameter`] when `map` or `stat` does not match the shape of `n1`, or there are
@@ -572,8 +578,10 @@ pub fn joint_statistic_into(
     offsets: &[(f32, f32)],
     min_channel: f32,
     border: usize,
+    above: f64,
     stat: &mut ndarray::Array2<f32>,
     best: &mut Vec<u16>,
+    boxmax: &mut Vec<f32>,
 ) -> Result<(), DetectError> {
     let (h, w) = n1.dim();
     if map.len() != h * w {
@@ -608,6 +616,29 @@ pub fn joint_statistic_into(
         return Ok(());
     };
     let simd = crate::fit::simd_active();
+    // The samples of a pixel whose channel-2 position is (mx, my) lie in columns ⌊mx + ox_min − ½⌋ …
+    // ⌊mx + ox_max − ½⌋ + 1 (rows likewise): a box of `bw × bh` from the first (one more for rounding).
+    let skip = above > f64::NEG_INFINITY && !offsets.is_empty();
+    let (ox_min, oy_min) = offsets.iter().fold((f32::INFINITY, f32::INFINITY), |m, o| {
+        (m.0.min(o.0), m.1.min(o.1))
+    });
+    let mut box_off = 0;
+    if skip {
+        let (ox_max, oy_max) = offsets
+            .iter()
+            .fold((f32::NEG_INFINITY, f32::NEG_INFINITY), |m, o| {
+                (m.0.max(o.0), m.1.max(o.1))
+            });
+        let span = |a: f32, b: f32| (f64::from(b) - f64::from(a)).ceil().max(0.0) as usize + 3;
+        box_off = box_max(
+            n2s,
+            w2,
+            h2,
+            span(ox_min, ox_max),
+            span(oy_min, oy_max),
+            boxmax,
+        );
+    }
     for r in border..h.saturating_sub(border) {
         for c in border..w.saturating_sub(border) {
             let a = n1[[r, c]];
@@ -615,6 +646,22 @@ pub fn joint_statistic_into(
                 continue;
             }
             let (mx, my) = map[r * w + c];
+            if skip {
+                // The first sample column and row (the kernel's f32 operations: monotone in the offset).
+                let (fx, fy) = ((mx + ox_min - 0.5).floor(), (my + oy_min - 0.5).floor());
+                // No valid sample: a sample needs column c0 + 1 < w2 and row r0 + 1 < h2.
+                if fx >= (w2 - 1) as f32 || fy >= (h2 - 1) as f32 {
+                    continue;
+                }
+                let (c0, r0) = (fx.max(0.0) as usize, fy.max(0.0) as usize);
+                let m = boxmax[box_off + r0 * w2 + c0];
+                // A bilinear sample is a convex combination of its 4 pixels (f32 rounding: the margin).
+                let t = f64::from(a) + f64::from(m);
+                let bound = t * std::f64::consts::FRAC_1_SQRT_2 + t.abs() * 1e-5 + 1e-6;
+                if !(m >= min_channel && bound > above) {
+                    continue;
+                }
+            }
             let (mut top, mut kbest) = (f32::NEG_INFINITY, u16::MAX);
             // Depths 0 … k0 − 1 by the AVX2 kernel (same samples bit for bit, same first-maximum rule),
             // the rest (or all) below.
@@ -655,6 +702,63 @@ pub fn joint_statistic_into(
         }
     }
     Ok(())
+}
+
+/// `out[r·w + c]` = the largest non-NaN value of `img` (`w × h`, row-major) in rows `r … r + bh − 1` and
+/// columns `c … c + bw − 1` (clipped to the image; −∞ where all are NaN): window maxima by doubling
+/// (`m_{2s}[c] = max(m_s[c], m_s[c + s])`), row-wise then column-wise, between the two halves of `buf`
+/// (plain loops over whole rows with NaN already replaced: they vectorise to `vmaxps`). The result is
+/// `buf[..w·h]` or `buf[w·h..]`; its offset is returned.
+fn box_max(img: &[f32], w: usize, h: usize, bw: usize, bh: usize, buf: &mut Vec<f32>) -> usize {
+    let n = w * h;
+    buf.clear();
+    buf.extend(
+        img[..n]
+            .iter()
+            .map(|&v| if v.is_nan() { f32::NEG_INFINITY } else { v }),
+    );
+    buf.resize(2 * n, f32::NEG_INFINITY);
+    let max = |a: f32, b: f32| if a > b { a } else { b };
+    // The window shifts: 1, 2, 4, … while the window fits, then the rest (window s + d, d ≤ s).
+    let shifts = |len: usize| {
+        let mut v = [0usize; 64];
+        let (mut k, mut s) = (0, 1);
+        while 2 * s <= len {
+            v[k] = s;
+            k += 1;
+            s *= 2;
+        }
+        if s < len {
+            v[k] = len - s;
+            k += 1;
+        }
+        (v, k)
+    };
+    let mut cur = 0; // offset of the current maxima
+    let (sx, kx) = shifts(bw.min(w));
+    for &d in &sx[..kx] {
+        let (lo, hi) = buf.split_at_mut(n);
+        let (src, dst) = if cur == 0 { (&*lo, hi) } else { (&*hi, lo) };
+        for (s, o) in src.chunks_exact(w).zip(dst.chunks_exact_mut(w)) {
+            // Columns whose window reaches past the row keep their clipped maximum.
+            for ((o, &a), &b) in o.iter_mut().zip(s).zip(&s[d..]) {
+                *o = max(a, b);
+            }
+            o[w - d..].copy_from_slice(&s[w - d..]);
+        }
+        cur = n - cur;
+    }
+    let (sy, ky) = shifts(bh.min(h));
+    for &d in &sy[..ky] {
+        let (lo, hi) = buf.split_at_mut(n);
+        let (src, dst) = if cur == 0 { (&*lo, hi) } else { (&*hi, lo) };
+        for ((o, &a), &b) in dst[..n - d * w].iter_mut().zip(src).zip(&src[d * w..]) {
+            *o = max(a, b);
+        }
+        dst[n - d * w..].copy_from_slice(&src[n - d * w..]);
+        cur = n - cur;
+    }
+    cur
 }
 
 /// The depth scan of [`joint_statistic_into`] for one channel-1 pixel whose channel-2 position is
@@ -887,8 +991,10 @@ mod tests {
             &offsets,
             1.5,
             4,
+            f64::NEG_INFINITY,
             &mut stat,
             &mut best,
+            &mut Vec::new(),
         )
         .expect("shapes match");
         det.peaks_into(stat.view(), 4.8, 3, 4, &mut peaks);
@@ -914,8 +1020,10 @@ mod tests {
             &offsets,
             1.5,
             4,
+            f64::NEG_INFINITY,
             &mut small,
-            &mut best
+            &mut best,
+            &mut Vec::new()
         )
         .is_err());
         assert!(joint_statistic_into(
@@ -925,8 +1033,10 @@ mod tests {
             &offsets,
             1.5,
             4,
+            f64::NEG_INFINITY,
             &mut stat,
-            &mut best
+            &mut best,
+            &mut Vec::new()
         )
         .is_err());
     }
@@ -1034,8 +1144,10 @@ mod tests {
                 &offsets,
                 1.5,
                 1,
+                f64::NEG_INFINITY,
                 &mut stat,
                 &mut best,
+                &mut Vec::new(),
             )
             .expect("shapes match");
             crate::fit::set_simd_enabled(true);
@@ -1049,6 +1161,125 @@ mod tests {
         let found = ba.iter().filter(|&&k| k != u16::MAX).count();
         assert!(found > h * w / 4, "{found} pixels with a depth");
         assert!(ba.iter().any(|&k| k != u16::MAX && k >= 40));
+    }
+
+    /// The sliding box maxima equal a brute-force maximum (boxes clipped at the edges, NaN ignored, boxes
+    /// wider or taller than the image, single rows and columns).
+    #[test]
+    fn box_maxima_equal_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let mut buf = Vec::new();
+        for &(w, h) in &[(1usize, 1usize), (7, 1), (1, 9), (13, 11), (40, 23)] {
+            let mut img = white_noise(h, w, &mut rng);
+            img[[h / 2, w / 2]] = f32::NAN;
+            let sl = img.as_slice().expect("contiguous");
+            for &(bw, bh) in &[(1usize, 1usize), (2, 3), (5, 4), (9, 17), (45, 30)] {
+                let off = box_max(sl, w, h, bw, bh, &mut buf);
+                for r in 0..h {
+                    for c in 0..w {
+                        let mut m = f32::NEG_INFINITY;
+                        for rr in r..(r + bh).min(h) {
+                            for cc in c..(c + bw).min(w) {
+                                let v = sl[rr * w + cc];
+                                if v > m {
+                                    m = v;
+                                }
+                            }
+                        }
+                        assert_eq!(
+                            buf[off + r * w + c],
+                            m,
+                            "{w}×{h}, box {bw}×{bh}, ({r}, {c})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Skipping the pixels whose bound cannot exceed the threshold changes no pixel above it and so no
+    /// peak above it, and skips most pixels of a noise frame (rotated map, depths off the edges, NaN).
+    #[test]
+    fn joint_statistic_above_a_threshold_has_the_full_statistics_peaks() {
+        let (h, w) = (64usize, 70usize);
+        let mut rng = ChaCha8Rng::seed_from_u64(29);
+        let mut n1 = white_noise(h, w, &mut rng);
+        let mut n2 = white_noise(h + 6, w + 9, &mut rng);
+        n2[[7, 9]] = f32::NAN;
+        // Two spots, matched across the channels at depths 12 and 30, and one in channel 2 alone.
+        let map: Vec<(f32, f32)> = (0..h * w)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
+                (1.3 + 0.999 * x - 0.01 * y, -0.7 + 0.01 * x + 0.999 * y)
+            })
+            .collect();
+        let offsets: Vec<(f32, f32)> = (0..43)
+            .map(|k| (-9.0 + 0.53 * k as f32, 6.0 - 0.37 * k as f32))
+            .collect();
+        for &(r, c, k, amp) in &[(20usize, 25usize, 12usize, 6.0f32), (45, 50, 30, 9.0)] {
+            n1[[r, c]] += amp;
+            let (mx, my) = map[r * w + c];
+            let (x2, y2) = (mx + offsets[k].0, my + offsets[k].1);
+            let (c2, r2) = ((x2 - 0.5).round() as usize, (y2 - 0.5).round() as usize);
+            n2[[r2, c2]] += amp;
+        }
+        n2[[40, 12]] += 12.0;
+        let stat_of = |above: f64| {
+            let mut stat = Array2::<f32>::zeros((h, w));
+            let (mut best, mut bx) = (Vec::new(), Vec::new());
+            joint_statistic_into(
+                n1.view(),
+                n2.view(),
+                &map,
+                &offsets,
+                1.5,
+                2,
+                above,
+                &mut stat,
+                &mut best,
+                &mut bx,
+            )
+            .expect("shapes match");
+            (stat, best)
+        };
+        let (full, full_best) = stat_of(f64::NEG_INFINITY);
+        let mut det = Detector::new();
+        // (The residual detection's threshold is 6σ.)
+        for t in [4.0f64, 5.0, 6.0] {
+            let (part, part_best) = stat_of(t);
+            let mut skipped = 0;
+            for i in 0..h * w {
+                let (a, b) = (full.as_slice().unwrap()[i], part.as_slice().unwrap()[i]);
+                if f64::from(a) > t {
+                    assert_eq!(
+                        a.to_bits(),
+                        b.to_bits(),
+                        "t {t}: pixel {i} above the threshold"
+                    );
+                    assert_eq!(full_best[i], part_best[i]);
+                } else if b == f32::NEG_INFINITY && a > f32::NEG_INFINITY {
+                    skipped += 1;
+                } else {
+                    assert_eq!(a.to_bits(), b.to_bits());
+                }
+            }
+            let (mut pa, mut pb) = (Vec::new(), Vec::new());
+            det.peaks_into(full.view(), t, 3, 2, &mut pa);
+            det.peaks_into(part.view(), t, 3, 2, &mut pb);
+            assert_eq!(pa, pb, "t {t}: peaks differ");
+            assert!(!pa.is_empty());
+            let computed = full.iter().filter(|v| **v > f32::NEG_INFINITY).count();
+            eprintln!(
+                "t {t}: {skipped} of {computed} pixels skipped, {} peaks",
+                pa.len()
+            );
+            if t >= 6.0 {
+                assert!(
+                    skipped * 2 > computed,
+                    "t {t}: only {skipped} of {computed} pixels skipped"
+                );
+            }
+        }
     }
 
     #[test]
@@ -1073,8 +1304,10 @@ mod tests {
             &offsets,
             m as f32,
             0,
+            f64::NEG_INFINITY,
             &mut stat,
             &mut best,
+            &mut Vec::new(),
         )
         .expect("shapes match");
         let expected = |t: f64| {

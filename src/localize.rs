@@ -844,6 +844,8 @@ pub struct LocalizeScratch {
     /// Joint detection statistic on the channel-1 grid, its best depth per pixel and its peaks.
     jstat: Array2<f32>,
     jbest: Vec<u16>,
+    /// Sliding maxima of the channel-2 detection image ([`crate::detect::joint_statistic_into`]).
+    jbox: Vec<f32>,
     jpeaks: Vec<(usize, usize, f32)>,
     /// Residual detection: its filters, the residual channels (e⁻) and their filtered images (empty
     /// without residual detection).
@@ -1241,6 +1243,7 @@ impl Localizer {
                 Array2::zeros((0, 0))
             },
             jbest: Vec::new(),
+            jbox: Vec::new(),
             jpeaks: Vec::new(),
             res: res_planes(),
             rdet: res_planes(),
@@ -1672,8 +1675,10 @@ impl Localizer {
             &j.offsets,
             JOINT_MIN_CHANNEL_SIGMA,
             border,
+            t,
             &mut s.jstat,
             &mut s.jbest,
+            &mut s.jbox,
         )
         .map_err(|e| LocalizeError::Input(format!("joint detection: {e}")))?;
         let mut peaks = std::mem::take(&mut s.jpeaks);
