@@ -2365,7 +2365,7 @@ pub struct RunStats {
 /// Frames in [`run`]'s pipeline at most, per worker: read and queued, being localised, or localised and
 /// waiting for an earlier frame to reach the sink. Bounds the memory (frame buffers and results) whatever
 /// the length of the movie; 8 per worker keeps every worker busy across frames of uneven cost.
-const PIPELINE_FRAMES_PER_WORKER: usize = 8;
+pub const PIPELINE_FRAMES_PER_WORKER: usize = 8;
 
 /// A frame a worker localised ([`WorkerReport::Frame`]).
 struct FrameDone {

@@ -352,16 +352,16 @@ pub struct MleScratch {
     reads: CanvasReads,
 }
 
+/// Per channel, the corners (col, row) px of the up to two fit windows one row's refit reads.
+type RowReads = [[Option<(usize, usize)>; 2]; 2];
+
 /// The windows of the neighbour canvas that the rest of the last neighbour pass reads
 /// ([`JointFitter::neighbour_refits`]), and the buffers that turn them into row runs of an image. After a
 /// refit in the last pass, its image is needed only where a later row's refit (or its
 /// [`JointFitter::known_is_negligible`] test) reads the canvas: it is evaluated and added only there.
-/// Every pixel a refit reads lies in the windows of all the rows before it, so each read sees exactly the
-/// values of a canvas kept whole (the tables are identical); the rest of the canvas is stale until it is
-/// cleared at the end of the frame.
-/// Per channel, the corners (col, row) px of the up to two fit windows one row's refit reads.
-type RowReads = [[Option<(usize, usize)>; 2]; 2];
-
+/// A pixel that row j reads lies in its own windows, so every row before j updated it: each read sees
+/// exactly the values of a canvas kept whole (the tables are identical); the rest of the canvas is stale
+/// until it is cleared at the end of the frame.
 #[derive(Debug, Clone, Default)]
 struct CanvasReads {
     /// Per row of the pass, per channel: the corners (col, row, px in the channel region) of the up to two
@@ -494,9 +494,7 @@ impl FitImage {
             }
         }
     }
-}
 
-impl FitImage {
     /// As [`Self::add_to`] on channel `c` only, and there only on `runs` (relative to the image's
     /// rectangle, inside it).
     fn add_runs_to(
