@@ -1009,7 +1009,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             let nc = (sum - b * (side * side) as f64).max(1.0);
             let ((px, py), _) = centres[c];
             let (oy, ox) = self.model.psf[c].origin_px();
-            // Window pixel q sits at sample coordinate q + u0 (see `SplinePsf::eval_window_inline`).
+            // Window pixel q sits at sample coordinate q + u0 (see `SplinePsf::eval_runs_inline`).
             let du = (w.corner[c].0 as f64 + ox - px).round();
             let dv = (w.corner[c].1 as f64 + oy - py).round();
             let (du, dv) = if du.is_finite() && dv.is_finite() {
@@ -2021,7 +2021,7 @@ impl JointFitter<ProfileGeometry> {
         let (nx, ny) = self.model.psf[c].window_px();
         let (oy, ox) = self.model.psf[c].origin_px();
         let (h, w) = chan[c].dim();
-        // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_window_inline`), whose
+        // Pixel q has sample coordinate q − px + ox (see `SplinePsf::eval_runs_inline`), whose
         // stencil lies inside the box when 0 ≤ q + ⌊ox − px⌋ ≤ n − 2.
         let (fx, fy) = ((ox - px).floor(), (oy - py).floor());
         if !(fx.is_finite() && fy.is_finite()) {

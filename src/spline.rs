@@ -576,7 +576,7 @@ pub struct SplinePsf {
 pub struct SplineScratch {
     /// Column range `[lo, hi)` of the pixels that use each control row ([`SplinePsf::eval_runs_inline`]).
     crange: Vec<(usize, usize)>,
-    /// Runs covering the last whole window ([`SplinePsf::eval_window_inline`]).
+    /// Runs covering the last whole window ([`SplinePsf::eval_window`]).
     full: Vec<Run>,
     /// z-contracted control rows (value, ∂/∂z) and their x contractions (value, ∂/∂x, ∂/∂z), in `f32`.
     t: Vec<f32>,
@@ -788,7 +788,8 @@ impl SplinePsf {
         self.eval_window_dispatch::<true>(x, y, z_nm, col0, row0, w, h, out, s);
     }
 
-    /// [`Self::eval_window_inline`] by its AVX2 instance when the CPU has AVX2, else the portable one.
+    /// [`Self::eval_runs_dispatch`] on runs covering the whole window (kept in the scratch), whose output is
+    /// then row-major: the body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`].
     #[allow(clippy::too_many_arguments)]
     #[inline]
     fn eval_window_dispatch<const DERIVS: bool>(
@@ -803,25 +804,18 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::fit::simd_active() {
-            #[allow(unsafe_code)]
-            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
-            unsafe {
-                self.eval_window_avx2::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
-            }
-            return;
+        let mut runs = std::mem::take(&mut s.full);
+        if runs.len() != h || runs.first().is_some_and(|r| r.c1 as usize != w) {
+            full_runs(w, h, &mut runs);
         }
-        self.eval_window_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
+        self.eval_runs_dispatch::<DERIVS>(x, y, z_nm, col0, row0, w, h, &runs, out, s);
+        s.full = runs;
     }
 
-    /// [`Self::eval_window_inline`] compiled for AVX2 (eight `f32` lanes; the same operations in the same
-    /// order, no fused multiply–add, so the values equal the portable ones): the public entry points call
-    /// it when the CPU has AVX2 (the joint fit inlines the body into its own AVX2 instance).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
+    /// [`Self::eval_runs_inline`] by its AVX2 instance when the CPU has AVX2, else the portable one.
     #[allow(clippy::too_many_arguments)]
-    fn eval_window_avx2<const DERIVS: bool>(
+    #[inline]
+    fn eval_runs_dispatch<const DERIVS: bool>(
         &self,
         x: f64,
         y: f64,
@@ -830,10 +824,42 @@ impl SplinePsf {
         row0: i64,
         w: usize,
         h: usize,
+        runs: &[Run],
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        self.eval_window_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, out, s);
+        #[cfg(target_arch = "x86_64")]
+        if crate::fit::simd_active() {
+            #[allow(unsafe_code)]
+            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
+            unsafe {
+                self.eval_runs_avx2::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
+            }
+            return;
+        }
+        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
+    }
+
+    /// [`Self::eval_runs_inline`] compiled for AVX2 (eight `f32` lanes; the same operations in the same
+    /// order, no fused multiply–add, so the values equal the portable ones): the public entry points call
+    /// it when the CPU has AVX2 (the joint fit inlines the body into its own AVX2 instance).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn eval_runs_avx2<const DERIVS: bool>(
+        &self,
+        x: f64,
+        y: f64,
+        z_nm: f64,
+        col0: i64,
+        row0: i64,
+        w: usize,
+        h: usize,
+        runs: &[Run],
+        out: &mut PsfWindow,
+        s: &mut SplineScratch,
+    ) {
+        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
     }
 
     /// As [`Self::eval_window`] but only the values `out.v` (the derivative planes are left as they were):
@@ -871,60 +897,7 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::fit::simd_active() {
-            #[allow(unsafe_code)]
-            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
-            unsafe {
-                self.eval_values_runs_avx2(x, y, z_nm, col0, row0, w, h, runs, out, s);
-            }
-            return;
-        }
-        self.eval_runs_inline::<false>(x, y, z_nm, col0, row0, w, h, runs, out, s);
-    }
-
-    /// [`Self::eval_runs_inline`] (values only) compiled for AVX2, as [`Self::eval_window_avx2`].
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    fn eval_values_runs_avx2(
-        &self,
-        x: f64,
-        y: f64,
-        z_nm: f64,
-        col0: i64,
-        row0: i64,
-        w: usize,
-        h: usize,
-        runs: &[Run],
-        out: &mut PsfWindow,
-        s: &mut SplineScratch,
-    ) {
-        self.eval_runs_inline::<false>(x, y, z_nm, col0, row0, w, h, runs, out, s);
-    }
-
-    /// The body of [`Self::eval_window`] (`DERIVS`) and [`Self::eval_values`]: [`Self::eval_runs_inline`]
-    /// on runs covering the window (kept in the scratch), whose output is then row-major.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    pub(crate) fn eval_window_inline<const DERIVS: bool>(
-        &self,
-        x: f64,
-        y: f64,
-        z_nm: f64,
-        col0: i64,
-        row0: i64,
-        w: usize,
-        h: usize,
-        out: &mut PsfWindow,
-        s: &mut SplineScratch,
-    ) {
-        let mut runs = std::mem::take(&mut s.full);
-        if runs.len() != h || runs.first().is_some_and(|r| r.c1 as usize != w) {
-            full_runs(w, h, &mut runs);
-        }
-        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, &runs, out, s);
-        s.full = runs;
+        self.eval_runs_dispatch::<false>(x, y, z_nm, col0, row0, w, h, runs, out, s);
     }
 
     /// As [`Self::eval_window`] (values only unless `DERIVS`) but only on the pixels of `runs` (row-sorted, non-overlapping runs of

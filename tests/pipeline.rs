@@ -46,6 +46,16 @@ struct Frames<'a> {
     fail_at: Option<usize>,
 }
 
+impl<'a> Frames<'a> {
+    fn new(frames: &'a [Array2<f32>], fail_at: Option<usize>) -> Self {
+        Self {
+            frames,
+            next: 0,
+            fail_at,
+        }
+    }
+}
+
 impl FrameSource for Frames<'_> {
     fn width(&self) -> usize {
         self.frames[0].ncols()
@@ -133,11 +143,7 @@ fn streamed_frames_arrive_in_order_and_equal_frame_by_frame_results() {
     );
     // More frames than the pipeline holds (8 per worker), on 1, 2 and 3 workers.
     for threads in [1, 2, 3] {
-        let mut src = Frames {
-            frames: &f,
-            next: 0,
-            fail_at: None,
-        };
+        let mut src = Frames::new(&f, None);
         let (got, progress, res) = streamed(&loc, &mut src, None, threads, None, None);
         let stats = res.expect("run");
         assert_eq!(stats.totals.frames, 48);
@@ -149,11 +155,7 @@ fn streamed_frames_arrive_in_order_and_equal_frame_by_frame_results() {
         assert_eq!(progress, (1..=48).collect::<Vec<_>>());
     }
     // A range: frames 5 … 22 only, numbered as in the source.
-    let mut src = Frames {
-        frames: &f,
-        next: 0,
-        fail_at: None,
-    };
+    let mut src = Frames::new(&f, None);
     let (got, _, res) = streamed(&loc, &mut src, Some((5, 23)), 2, None, None);
     res.expect("run");
     let ids: Vec<u32> = got.iter().map(|g| g.0).collect();
@@ -169,11 +171,7 @@ fn failures_stop_the_run_after_delivering_the_frames_before_them() {
     let ids = |got: &[(u32, Vec<[f64; 3]>)]| got.iter().map(|g| g.0).collect::<Vec<_>>();
 
     // A read error at frame 25: frames 0 … 24 are localised and delivered, then the error.
-    let mut src = Frames {
-        frames: &f,
-        next: 0,
-        fail_at: Some(25),
-    };
+    let mut src = Frames::new(&f, Some(25));
     let (got, _, res) = streamed(&loc, &mut src, None, 2, None, None);
     assert!(
         matches!(&res, Err(LocalizeError::Read(m)) if m.contains("disk gone")),
@@ -182,11 +180,7 @@ fn failures_stop_the_run_after_delivering_the_frames_before_them() {
     assert_eq!(ids(&got), (0..25).collect::<Vec<_>>());
 
     // The sink failing at frame 7: nothing after it reaches the sink.
-    let mut src = Frames {
-        frames: &f,
-        next: 0,
-        fail_at: None,
-    };
+    let mut src = Frames::new(&f, None);
     let (got, _, res) = streamed(&loc, &mut src, None, 2, Some(7), None);
     assert!(
         matches!(&res, Err(LocalizeError::Sink(m)) if m == "disk full"),
@@ -195,11 +189,7 @@ fn failures_stop_the_run_after_delivering_the_frames_before_them() {
     assert_eq!(ids(&got), (0..7).collect::<Vec<_>>());
 
     // Cancelled once 10 frames are done: the rest of the movie is not read.
-    let mut src = Frames {
-        frames: &f,
-        next: 0,
-        fail_at: None,
-    };
+    let mut src = Frames::new(&f, None);
     let (got, _, res) = streamed(&loc, &mut src, None, 2, None, Some(10));
     assert!(matches!(res, Err(LocalizeError::Cancelled)), "{res:?}");
     assert!(
@@ -214,11 +204,7 @@ fn failures_stop_the_run_after_delivering_the_frames_before_them() {
 
     // A frame with a non-finite pixel fails with the frames before it delivered.
     f[12][[40, 30]] = f32::NAN;
-    let mut src = Frames {
-        frames: &f,
-        next: 0,
-        fail_at: None,
-    };
+    let mut src = Frames::new(&f, None);
     let (got, _, res) = streamed(&loc, &mut src, None, 2, None, None);
     assert!(res.is_err(), "a NaN frame was accepted");
     assert_eq!(ids(&got), (0..12).collect::<Vec<_>>());
