@@ -197,7 +197,7 @@ paths:
                 residual_detection: {type: boolean, description: 'spline-mle with joint detection: subtract each frame''s fitted emitters and search the residual jointly on a near-matched filter instead of the deconvolved detection images (finds fainter emitters; false is about 1.1x faster); default true (spline-mle)'}
                 pair_max_px: {type: number, default: 1.5, description: 'largest distance (px) from the disparity segment, finite, > 0'}
                 lateral: {type: string, enum: [weighted, average, reference], default: weighted}
-                method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag, 8 = MLE failed)'}
+                method: {type: string, enum: [gaussian, spline-mle], default: gaussian, description: 'gaussian (thesis pipeline) or spline-mle (joint biplane Poisson MLE with the calibrated spline PSFs; status 7 = goodness-of-fit flag (deviance or PSF scale), 8 = MLE failed)'}
                 frame_range: {type: string, example: '1:500', description: 'frames to process, 1-based inclusive A:B (either side may be empty)'}
       responses:
         '202':

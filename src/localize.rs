@@ -380,6 +380,15 @@ pub struct FrameStats {
     /// Sum of their `gof_z²`.
     #[serde(default)]
     pub gof_sum_sq: f64,
+    /// Those rows with a finite PSF-scale score `shape_z` ([`crate::mle::MleFit::shape_z`]).
+    #[serde(default)]
+    pub shape_n: usize,
+    /// Sum of their `shape_z`.
+    #[serde(default)]
+    pub shape_sum: f64,
+    /// Sum of their `shape_z²`.
+    #[serde(default)]
+    pub shape_sum_sq: f64,
     /// Spline-MLE neighbour-aware refits done, and skipped because the neighbours' counts in the windows
     /// could not move the fit.
     #[serde(default)]
@@ -396,7 +405,7 @@ pub fn status_codes_json() -> serde_json::Value {
         "1": "a fit hit the iteration limit",
         "5": "z clamped to the calibrated range",
         "6": "outside the channel map triangulation (affine used)",
-        "7": "spline-MLE goodness-of-fit flag",
+        "7": "spline-MLE goodness-of-fit flag (deviance or PSF scale)",
         "8": "spline-MLE failed (Gaussian estimate kept)",
     })
 }
@@ -418,6 +427,31 @@ pub struct ModelCheck {
     pub sd_gof_z: f64,
     /// `mean / (sd / √n)`: the mean's significance.
     pub t: f64,
+    /// Localisations with a PSF-scale score `shape_z`.
+    pub shape_localizations: usize,
+    /// Mean `shape_z` (dimensionless; ≈ 0 when the PSF model is right, > 0 = spots wider than the model).
+    pub mean_shape_z: f64,
+    /// Standard deviation of `shape_z` (≈ 1 when the model is right).
+    pub sd_shape_z: f64,
+    /// `mean_shape_z / (sd_shape_z / √n)`: that mean's significance (NaN without 3 scores).
+    pub shape_t: f64,
+}
+
+/// Mean, standard deviation and `mean / (sd / √n)` of `n` values from their sum and sum of squares
+/// (NaN for fewer than 3 values).
+fn mean_sd_t(n: usize, sum: f64, sum_sq: f64) -> (f64, f64, f64) {
+    if n < 3 {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    let nf = n as f64;
+    let mean = sum / nf;
+    let sd = ((sum_sq - nf * mean * mean) / (nf - 1.0)).max(0.0).sqrt();
+    let t = if sd > 0.0 {
+        mean / (sd / nf.sqrt())
+    } else {
+        0.0
+    };
+    (mean, sd, t)
 }
 
 impl FrameStats {
@@ -445,6 +479,9 @@ impl FrameStats {
         self.gof_n += o.gof_n;
         self.gof_sum += o.gof_sum;
         self.gof_sum_sq += o.gof_sum_sq;
+        self.shape_n += o.shape_n;
+        self.shape_sum += o.shape_sum;
+        self.shape_sum_sq += o.shape_sum_sq;
     }
 
     /// The dataset-level model check of the spline-MLE rows, `None` without at least 3 of them.
@@ -452,21 +489,17 @@ impl FrameStats {
         if self.gof_n < 3 {
             return None;
         }
-        let n = self.gof_n as f64;
-        let mean = self.gof_sum / n;
-        let sd = ((self.gof_sum_sq - n * mean * mean) / (n - 1.0))
-            .max(0.0)
-            .sqrt();
-        let t = if sd > 0.0 {
-            mean / (sd / n.sqrt())
-        } else {
-            0.0
-        };
+        let (mean, sd, t) = mean_sd_t(self.gof_n, self.gof_sum, self.gof_sum_sq);
+        let (ms, ss, ts) = mean_sd_t(self.shape_n, self.shape_sum, self.shape_sum_sq);
         Some(ModelCheck {
             localizations: self.gof_n,
             mean_gof_z: mean,
             sd_gof_z: sd,
             t,
+            shape_localizations: self.shape_n,
+            mean_shape_z: ms,
+            sd_shape_z: ss,
+            shape_t: ts,
         })
     }
 }
@@ -1473,6 +1506,7 @@ impl Localizer {
             dup.extend((first_added..locs.len()).map(|i| duplicate_of(&locs[i], &locs[..i], pix)));
             let mut k = 0;
             let (mut gn, mut gs, mut gq) = (0usize, 0.0f64, 0.0f64);
+            let (mut sn, mut ss, mut sq) = (0usize, 0.0f64, 0.0f64);
             let mut added_kept = 0;
             locs.retain(|l| {
                 let f = &fits[k];
@@ -1507,6 +1541,11 @@ impl Localizer {
                         gn += 1;
                         gs += f.gof_z;
                         gq += f.gof_z * f.gof_z;
+                        if f.shape_z.is_finite() {
+                            sn += 1;
+                            ss += f.shape_z;
+                            sq += f.shape_z * f.shape_z;
+                        }
                     }
                     true
                 }
@@ -1516,6 +1555,9 @@ impl Localizer {
             stats.gof_n += gn;
             stats.gof_sum += gs;
             stats.gof_sum_sq += gq;
+            stats.shape_n += sn;
+            stats.shape_sum += ss;
+            stats.shape_sum_sq += sq;
             s.shape = shapes;
             s.kept_shape = kept_shape;
             stats.rejected_shape += bad_shape;

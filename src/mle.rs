@@ -41,6 +41,18 @@
 //! The deviance `D = 2 Σ [μ' − d' + d' ln(d'/μ')]` is compared with its expectation under the fitted model
 //! (`Σ E[Dᵢ] − 6`, per-pixel Poisson expectations and variances from a table):
 //! `gof_z = (D − E[D]) / √Var[D]`; overlapping emitters or a wrong PSF push it up.
+//!
+//! The deviance spreads a model error over all the window's pixels (thousands of degrees of freedom); an
+//! error the fit can partly absorb is invisible to it. A cubic mask 3 % stronger than calibrated is such a
+//! case: its translation law is absorbed by z and x, y, and what remains is a spot ≈ 1–3 % wider than the
+//! model. The **PSF-scale score** `shape_z` tests that one direction: the efficient score (Rao) test of a
+//! dilation `s` of both channels' PSFs about their image centres, `μ_s(X) = N f P(p + (X − p)/s) + b`,
+//! with the fitted parameters projected out through the Fisher matrix (`JointFitter::shape_score`). It is
+//! ≈ N(0, 1) for a right model (measured sd 1.02–1.03), positive when the spots are wider than the model.
+//! A fit is flagged (`gof_flag`, table status 7) when `gof_z > gof_max_z` or `|shape_z| > shape_max_z`;
+//! the dataset-level model check ([`crate::localize::ModelCheck`]) also reports the mean `shape_z`, which
+//! detects a 3 % α error at 4,000 photons (t ≈ 35 over 180 spots) where the mean deviance does not move
+//! (BENCHMARKS.md, "Session 23").
 
 // Per-channel arrays ([0] = reference channel, [1] = second) are indexed together.
 #![allow(clippy::needless_range_loop)]
@@ -175,6 +187,9 @@ pub struct MleOptions {
     pub excess_noise: f64,
     /// A fit is flagged (goodness of fit) when `gof_z` exceeds this; default 4.
     pub gof_max_z: f64,
+    /// A fit is also flagged when the PSF-scale score `|shape_z|` exceeds this ([`MleFit::shape_z`]);
+    /// default 4 (a 6·10⁻⁵ false-alarm rate for a right model; a large value such as 1e9 turns the test off).
+    pub shape_max_z: f64,
     /// Depths of the coarse z search when the fit from the start fails; default 27.
     pub coarse_z_steps: usize,
     /// Neighbour-aware refits of a frame ([`JointFitter::refine_frame`]): after the independent fits, each
@@ -206,6 +221,7 @@ impl Default for MleOptions {
             lambda_init: 1e-3,
             excess_noise: 1.0,
             gof_max_z: 4.0,
+            shape_max_z: 4.0,
             coarse_z_steps: 27,
             neighbour_passes: 1,
             min_llr: 36.0,
@@ -244,6 +260,12 @@ impl MleOptions {
         }
         if self.shape_gof_z.is_nan() {
             return Err(MleError::Options("shape_gof_z must not be NaN".into()));
+        }
+        if self.shape_max_z.is_nan() || self.shape_max_z <= 0.0 {
+            return Err(MleError::Options(format!(
+                "shape_max_z must be > 0 (1e9 = off), got {}",
+                self.shape_max_z
+            )));
         }
         if !(self.min_llr.is_finite() && self.min_llr >= 0.0) {
             return Err(MleError::Options(format!(
@@ -296,7 +318,12 @@ pub struct MleFit {
     pub deviance: f64,
     /// Standardised deviance `(D − E[D])/√Var[D]` (see the module docs).
     pub gof_z: f64,
-    /// Whether `gof_z` exceeds the option's limit (model does not explain the data).
+    /// PSF-scale score `Z` (dimensionless, ≈ N(0, 1) when the model is right; > 0 = the spots are wider
+    /// than the model): the efficient score test of a dilation of both channels' PSFs about their
+    /// centres (see the module docs). NaN when it cannot be computed.
+    pub shape_z: f64,
+    /// Whether `gof_z` exceeds `gof_max_z` or `|shape_z|` exceeds `shape_max_z` (the model does not explain
+    /// the data).
     pub gof_flag: bool,
     /// Whether the coarse z search was used.
     pub searched: bool,
@@ -325,6 +352,8 @@ pub struct MleScratch {
     /// Per-pixel null-model terms of the final statistics with a non-uniform background
     /// ([`JointFitter::finish`]).
     logs: Vec<f64>,
+    /// Per fit pixel its centre's offset from the image centre (px, x then y; [`JointFitter::shape_score`]).
+    offsets: [Vec<f32>; 2],
     /// Window buffers (filled by [`JointFitter::refine`]; free for callers otherwise).
     pub win: [Vec<f32>; 2],
     /// Known neighbour images of the current windows ([`JointFitter::refine_frame`]).
@@ -681,6 +710,17 @@ impl MaskTemplates {
         &self.runs[c][k * MASK_BETAS.len() + best.0]
     }
 }
+
+/// `0, 1, 2, …` as `f32`: the column offsets within a run of pixels ([`JointFitter::shape_score`]).
+static RAMP: [f32; 256] = {
+    let mut r = [0.0f32; 256];
+    let mut i = 0;
+    while i < 256 {
+        r[i] = i as f32;
+        i += 1;
+    }
+    r
+};
 
 /// Objective state at one parameter vector.
 struct Eval {
@@ -1159,16 +1199,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
     /// (held parameters have no further descent) the Newton decrement of the rest is the convergence test.
     #[inline(always)]
     fn free_system(&self, p: &[f64; N_PARAMS], ev: &Eval) -> (Matrix6<f64>, Vector6<f64>) {
-        let (lo, hi) = self.z_range();
-        let g = &ev.g;
-        let held = [
-            false,
-            false,
-            (p[2] <= lo && g[2] > 0.0) || (p[2] >= hi && g[2] < 0.0),
-            p[3] <= 1.0 && g[3] > 0.0,
-            p[4] <= 1e-6 && g[4] > 0.0,
-            p[5] <= 1e-6 && g[5] > 0.0,
-        ];
+        let held = self.held(p, ev);
         let (mut h, mut g) = (ev.h, ev.g);
         for k in 0..N_PARAMS {
             if held[k] {
@@ -1181,6 +1212,21 @@ impl<G: ChannelGeometry> JointFitter<G> {
             }
         }
         (h, g)
+    }
+
+    /// The parameters at a bound of [`Self::constrain`] whose gradient in `ev` pushes them further out.
+    #[inline(always)]
+    fn held(&self, p: &[f64; N_PARAMS], ev: &Eval) -> [bool; N_PARAMS] {
+        let (lo, hi) = self.z_range();
+        let g = &ev.g;
+        [
+            false,
+            false,
+            (p[2] <= lo && g[2] > 0.0) || (p[2] >= hi && g[2] < 0.0),
+            p[3] <= 1.0 && g[3] > 0.0,
+            p[4] <= 1e-6 && g[4] > 0.0,
+            p[5] <= 1e-6 && g[5] > 0.0,
+        ]
     }
 
     fn constrain(&self, p: &mut [f64; N_PARAMS]) {
@@ -1316,6 +1362,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             log_likelihood: f64::NAN,
             deviance: f64::NAN,
             gof_z: f64::NAN,
+            shape_z: f64::NAN,
             gof_flag: false,
             searched: false,
             llr: f64::NAN,
@@ -1443,6 +1490,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             log_likelihood: f64::NAN,
             deviance: f64::NAN,
             gof_z: f64::NAN,
+            shape_z: f64::NAN,
             gof_flag: false,
             searched: false,
             llr: f64::NAN,
@@ -1529,8 +1577,113 @@ impl<G: ChannelGeometry> JointFitter<G> {
         f.llr = -2.0 * dll0 + 2.0 * gain;
         f.deviance = dev - 2.0 * gain;
         f.gof_z = (dev - (e_dev - N_PARAMS as f64)) / v_dev.max(1e-12).sqrt();
-        f.gof_flag = f.gof_z > self.opts.gof_max_z;
+        // The scale test needs the model's derivatives at `p` on these pixels: the last evaluation's when
+        // it was the accepted step (`ev`), else a new one (after a coarse search, rare).
+        f.shape_z = if s.psf_at_fit {
+            self.shape_score(w, &p, ev, s)
+        } else {
+            let e = self.evaluate(w, &p, true, false, s);
+            self.shape_score(w, &p, &e, s)
+        };
+        f.gof_flag = f.gof_z > self.opts.gof_max_z || f.shape_z.abs() > self.opts.shape_max_z;
         f
+    }
+
+    /// The PSF-scale score `Z` at `p` (see [`MleFit::shape_z`], module docs; `ev` and the model windows `s.psf` with
+    /// derivatives at `p` on the current pixels). The dilation `μ_s(X) = N f P(p + (X − p)/s) + b` has
+    /// `∂μ/∂s = N f [(X − pₓ) ∂P/∂x + (Y − p_y) ∂P/∂y]` at `s = 1` (∂/∂x of the emitter). With the gradient
+    /// `g_s` of `−ln L` in `s`, its Fisher information `I_ss` and the cross terms `I_sθ` with the fitted
+    /// parameters (those held at a bound left out, as in [`Self::free_system`]), the efficient score
+    /// `g* = g_s − I_sθ H⁻¹ g_θ` has variance `I* = I_ss − I_sθ H⁻¹ I_θs` under the model, whatever the
+    /// fitted parameters' remaining distance from the optimum; `Z = −g*/√I*`.
+    #[inline(always)]
+    fn shape_score(
+        &self,
+        w: &JointWindows,
+        p: &[f64; N_PARAMS],
+        ev: &Eval,
+        s: &mut MleScratch,
+    ) -> f64 {
+        let inv_f2 = 1.0 / self.opts.excess_noise;
+        let centres = self.geometry.centres(p[0], p[1], p[2]);
+        let (mut g_s, mut i_ss) = (0.0f64, 0.0f64);
+        let mut i_st = Vector6::<f64>::zeros();
+        for c in 0..2 {
+            let fc = self.frac(c);
+            let ((px, py), jac) = centres[c];
+            let nf = p[3] * fc;
+            let b = p[4 + c];
+            let n = s.npx[c];
+            // Pixel centres relative to the image centre, in run order (the buffers only grow).
+            if s.runs[c].iter().map(|r| r.len()).sum::<usize>() != n {
+                return f64::NAN;
+            }
+            let [ox, oy] = &mut s.offsets;
+            if ox.len() < n {
+                ox.resize(n, 0.0);
+                oy.resize(n, 0.0);
+            }
+            let (x0, y0) = (
+                w.corner[c].0 as f64 + 0.5 - px,
+                w.corner[c].1 as f64 + 0.5 - py,
+            );
+            let mut k = 0;
+            for r in &s.runs[c] {
+                let len = r.len();
+                oy[k..k + len].fill((y0 + f64::from(r.row)) as f32);
+                let xb = (x0 + f64::from(r.c0)) as f32;
+                let dst = &mut ox[k..k + len];
+                let head = len.min(RAMP.len());
+                for (o, &i) in dst[..head].iter_mut().zip(&RAMP) {
+                    *o = xb + i;
+                }
+                for (i, o) in dst.iter_mut().enumerate().skip(head) {
+                    *o = xb + i as f32;
+                }
+                k += len;
+            }
+            let (gu, suu, sur) = shape_sums(
+                &s.psf[c],
+                [&s.dd[c], &s.add[c]],
+                [&s.dd32[c], &s.add32[c]],
+                [&s.offsets[0], &s.offsets[1]],
+                nf,
+                b,
+                n,
+            );
+            g_s += nf * gu * inv_f2;
+            i_ss += nf * nf * suu * inv_f2;
+            // The chain rule of `evaluate` (rows: x, y, z, N, b_c), times ∂μ/∂s's factor N f.
+            let t = [
+                [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
+                [nf * jac[0][1], nf * jac[1][1], 0.0, 0.0, 0.0],
+                [nf * jac[0][2], nf * jac[1][2], nf, 0.0, 0.0],
+                [0.0, 0.0, 0.0, fc, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 1.0],
+            ];
+            let idx = [0, 1, 2, 3, 4 + c];
+            for i in 0..5 {
+                let v: f64 = (0..5).map(|j| t[i][j] * sur[j]).sum();
+                i_st[idx[i]] += v * nf * inv_f2;
+            }
+        }
+        let (h, g) = self.free_system(p, ev);
+        for (k, held) in self.held(p, ev).into_iter().enumerate() {
+            if held {
+                i_st[k] = 0.0;
+            }
+        }
+        let Some(ch) = h.cholesky() else {
+            return f64::NAN;
+        };
+        let hi = ch.solve(&i_st);
+        let g_eff = g_s - hi.dot(&g);
+        let i_eff = i_ss - hi.dot(&i_st);
+        if i_eff > 0.0 && g_eff.is_finite() {
+            -g_eff / i_eff.sqrt()
+        } else {
+            f64::NAN
+        }
     }
 }
 
@@ -2569,6 +2722,166 @@ fn fisher_tail(
         }
     }
     (hsum4(nll), gr, sr)
+}
+
+/// One channel's sums of the PSF-scale test ([`JointFitter::shape_score`]) over the first `n` pixels:
+/// with `u = oₓ ∂P/∂x + o_y ∂P/∂y` (the offsets `o` of the pixel centres from the image centre, px),
+/// `Σ (1 − d'/μ) u`, `Σ u²/μ` and `Σ u r/μ` for `r = (∂P/∂x, ∂P/∂y, ∂P/∂z, P, 1)`; `f32` lanes over whole
+/// 8-pixel chunks (as [`fisher_sums`]), the tail in `f64`.
+#[inline(always)]
+fn shape_sums(
+    ps: &PsfWindow,
+    [dd, add]: [&[f64]; 2],
+    [dd32, add32]: [&[f32]; 2],
+    [ox, oy]: [&[f32]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> (f64, f64, [f64; 5]) {
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    let (dd32, add32, ox, oy) = (&dd32[..n], &add32[..n], &ox[..n], &oy[..n]);
+    let m = n / 8;
+    #[cfg(target_arch = "x86_64")]
+    let lanes = if crate::fit::simd_active() {
+        #[allow(unsafe_code)]
+        // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
+        unsafe {
+            shape_chunks_avx2(ps, [dd32, add32], [ox, oy], nf, b, n)
+        }
+    } else {
+        shape_chunks(ps, [dd32, add32], [ox, oy], nf, b, n)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let lanes = shape_chunks(ps, [dd32, add32], [ox, oy], nf, b, n);
+    let (gu, suu, sur) = lanes;
+    let (mut g, mut q) = (hsum8(gu), hsum8(suu));
+    let mut r = sur.map(hsum8);
+    for k in 8 * m..n {
+        let mu = (nf * f64::from(v[k]) + b + add[k]).max(1e-9);
+        let w = 1.0 / mu;
+        let (x, y) = (f64::from(vx[k]), f64::from(vy[k]));
+        let u = f64::from(ox[k]) * x + f64::from(oy[k]) * y;
+        g += (1.0 - dd[k] * w) * u;
+        let wu = w * u;
+        q += wu * u;
+        for (o, t) in r
+            .iter_mut()
+            .zip([x, y, f64::from(vz[k]), f64::from(v[k]), 1.0])
+        {
+            *o += wu * t;
+        }
+    }
+    (g, q, r)
+}
+
+/// Lane accumulators of [`shape_sums`] over the whole 8-pixel chunks: `Σ (1 − d'/μ) u`, `Σ u²/μ`, `Σ u r/μ`.
+type ShapeLanes = (F8, F8, [F8; 5]);
+
+/// The chunks of [`shape_sums`], portable.
+#[inline(always)]
+fn shape_chunks(
+    ps: &PsfWindow,
+    [dd32, add32]: [&[f32]; 2],
+    [ox, oy]: [&[f32]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> ShapeLanes {
+    let m = n / 8;
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    fn chunks(x: &[f32], m: usize) -> &[F8] {
+        &x.as_chunks::<8>().0[..m]
+    }
+    let ch = |x| chunks(x, m);
+    let (vc, xc, yc, zc) = (ch(v), ch(vx), ch(vy), ch(vz));
+    let (dc, ac, oxc, oyc) = (ch(dd32), ch(add32), ch(ox), ch(oy));
+    let (nf32, b32) = (nf as f32, b as f32);
+    let (mut gu, mut suu) = ([0.0f32; 8], [0.0f32; 8]);
+    let mut sur = [[0.0f32; 8]; 5];
+    for j in 0..m {
+        let (mut wu, mut gi, mut u) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+        for l in 0..8 {
+            let mu = (nf32 * vc[j][l] + b32 + ac[j][l]).max(1e-9);
+            let w = 1.0 / mu;
+            gi[l] = 1.0 - dc[j][l] * w;
+            u[l] = oxc[j][l] * xc[j][l] + oyc[j][l] * yc[j][l];
+            wu[l] = w * u[l];
+        }
+        mac8(&mut gu, gi, u);
+        mac8(&mut suu, wu, u);
+        mac8(&mut sur[0], wu, xc[j]);
+        mac8(&mut sur[1], wu, yc[j]);
+        mac8(&mut sur[2], wu, zc[j]);
+        mac8(&mut sur[3], wu, vc[j]);
+        add8(&mut sur[4], wu);
+    }
+    (gu, suu, sur)
+}
+
+/// [`shape_chunks`] with AVX2 intrinsics (as [`fisher_chunks_avx2`]: the same operations in the same order
+/// on the same lanes, no fused multiply–adds, so the lanes equal the portable ones bit for bit).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
+fn shape_chunks_avx2(
+    ps: &PsfWindow,
+    [dd32, add32]: [&[f32]; 2],
+    [ox, oy]: [&[f32]; 2],
+    nf: f64,
+    b: f64,
+    n: usize,
+) -> ShapeLanes {
+    use std::arch::x86_64::*;
+    let (v, vx, vy, vz) = (&ps.v[..n], &ps.dx[..n], &ps.dy[..n], &ps.dz[..n]);
+    let (dd32, add32, ox, oy) = (&dd32[..n], &add32[..n], &ox[..n], &oy[..n]);
+    let m = n / 8;
+    let (mut gu, mut suu) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    let mut sur = [_mm256_setzero_ps(); 5];
+    let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
+    let (eps8, one8) = (_mm256_set1_ps(1e-9), _mm256_set1_ps(1.0));
+    let mac =
+        |acc: &mut __m256, a: __m256, b: __m256| *acc = _mm256_add_ps(*acc, _mm256_mul_ps(a, b));
+    for j in 0..m {
+        let o = 8 * j;
+        // SAFETY: o + 8 ≤ 8·m ≤ n, and every slice has length n (sliced above).
+        let (v8, x8, y8, z8, d8, a8, ox8, oy8) = unsafe {
+            (
+                _mm256_loadu_ps(v.as_ptr().add(o)),
+                _mm256_loadu_ps(vx.as_ptr().add(o)),
+                _mm256_loadu_ps(vy.as_ptr().add(o)),
+                _mm256_loadu_ps(vz.as_ptr().add(o)),
+                _mm256_loadu_ps(dd32.as_ptr().add(o)),
+                _mm256_loadu_ps(add32.as_ptr().add(o)),
+                _mm256_loadu_ps(ox.as_ptr().add(o)),
+                _mm256_loadu_ps(oy.as_ptr().add(o)),
+            )
+        };
+        let mu8 = _mm256_max_ps(
+            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
+            eps8,
+        );
+        let w = _mm256_div_ps(one8, mu8);
+        let gi = _mm256_sub_ps(one8, _mm256_mul_ps(d8, w));
+        let u = _mm256_add_ps(_mm256_mul_ps(ox8, x8), _mm256_mul_ps(oy8, y8));
+        let wu = _mm256_mul_ps(w, u);
+        mac(&mut gu, gi, u);
+        mac(&mut suu, wu, u);
+        mac(&mut sur[0], wu, x8);
+        mac(&mut sur[1], wu, y8);
+        mac(&mut sur[2], wu, z8);
+        mac(&mut sur[3], wu, v8);
+        sur[4] = _mm256_add_ps(sur[4], wu);
+    }
+    let mut out: ShapeLanes = ([0.0; 8], [0.0; 8], [[0.0; 8]; 5]);
+    // SAFETY: each destination is an array of exactly 8 f32 lanes.
+    unsafe {
+        _mm256_storeu_ps(out.0.as_mut_ptr(), gu);
+        _mm256_storeu_ps(out.1.as_mut_ptr(), suu);
+        for (o, x) in out.2.iter_mut().zip(&sur) {
+            _mm256_storeu_ps(o.as_mut_ptr(), *x);
+        }
+    }
+    out
 }
 
 /// `Σ d − a + var` over the pixels, in four lanes (vectorises; fixed order), the tail in lane 0.

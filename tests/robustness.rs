@@ -216,6 +216,9 @@ struct Stats {
     err_unc: [f64; 3],
     /// Fraction of matched localisations flagged by the goodness of fit (status 7).
     flagged: f64,
+    /// The same with only the deviance test (`shape_max_z` off) and with only the PSF-scale test
+    /// (`gof_max_z` off); NaN for the Gaussian method.
+    flagged_by: [f64; 2],
     /// Mean `chi2` column (the Poisson deviance for spline-MLE rows; residual sum of squares for Gaussian rows).
     mean_chi2: f64,
     /// Per depth: (z, matched, mean z error).
@@ -240,10 +243,28 @@ fn rms(v: &[f64]) -> f64 {
 }
 
 fn localise(cal: &ckm::profile::Profile, data: &Simulated, method: LocalizeMethod) -> Stats {
-    let params = LocalizeParams {
+    let mut st = localise_with(cal, data, method, |_| {});
+    if method == LocalizeMethod::SplineMle {
+        // The flags do not change which rows are kept, but a flag replaces the status of a fit at the
+        // iteration limit (1, not matched here) by 7: the matched rows can differ by one or two.
+        let dev = localise_with(cal, data, method, |o| o.shape_max_z = 1e9);
+        let scale = localise_with(cal, data, method, |o| o.gof_max_z = 1e9);
+        st.flagged_by = [dev.flagged, scale.flagged];
+    }
+    st
+}
+
+fn localise_with(
+    cal: &ckm::profile::Profile,
+    data: &Simulated,
+    method: LocalizeMethod,
+    opts: impl Fn(&mut ckm::mle::MleOptions),
+) -> Stats {
+    let mut params = LocalizeParams {
         method,
         ..LocalizeParams::default()
     };
+    opts(&mut params.mle);
     let loc = Localizer::new(cal, &params).expect("localizer");
     let mut scr = loc.scratch().expect("scratch");
     let (mut sig, mut bias) = ([vec![], vec![], vec![]], [vec![], vec![], vec![]]);
@@ -307,6 +328,7 @@ fn localise(cal: &ckm::profile::Profile, data: &Simulated, method: LocalizeMetho
         }),
         err_unc: f3(&|a| std(&norm[a])),
         flagged: flagged as f64 / matched.max(1) as f64,
+        flagged_by: [f64::NAN; 2],
         mean_chi2: mean(&chi2.values().copied().collect::<Vec<_>>()),
         per_depth,
         chi2,
@@ -417,7 +439,7 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
             .expect("case")
     };
     eprintln!(
-        "| data | method | matched | σx / σy / σz (nm) | bias x / y / z (nm) | rms per-depth bias x / y / z | wobble x / y / z | err/unc. x / y / z | flagged | mean chi2 (Δ paired ± s.e.) |"
+        "| data | method | matched | σx / σy / σz (nm) | bias x / y / z (nm) | rms per-depth bias x / y / z | wobble x / y / z | err/unc. x / y / z | flagged (deviance / scale) | mean chi2 (Δ paired ± s.e.) |"
     );
     for (name, method, st) in &res {
         let nominal = if name.ends_with("40k") {
@@ -428,7 +450,7 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
         let (dm, ds) = chi2_excess(st, &get(nominal, *method));
         let v = |a: [f64; 3]| format!("{:.1} / {:.1} / {:.1}", a[0], a[1], a[2]);
         eprintln!(
-            "| {name} | {method:?} | {}/{} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {:.1} % | {:.0} ({dm:+.1} ± {ds:.1}) |",
+            "| {name} | {method:?} | {}/{} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {:.1} % ({:.1} / {:.1}) | {:.0} ({dm:+.1} ± {ds:.1}) |",
             st.matched,
             st.beads,
             v(st.sigma),
@@ -439,6 +461,8 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
             st.err_unc[1],
             st.err_unc[2],
             100.0 * st.flagged,
+            100.0 * st.flagged_by[0],
+            100.0 * st.flagged_by[1],
             st.mean_chi2
         );
         let pd: Vec<String> = st
@@ -449,10 +473,14 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
         eprintln!("    per depth (µm:matched:mean z err nm) {}", pd.join(" "));
         if let Some(m) = st.check {
             eprintln!(
-                "    model check: mean gof_z {:+.2} ± {:.2} (t = {:.1})",
+                "    model check: mean gof_z {:+.2} ± {:.2} (t = {:.1}); mean shape_z {:+.2} ± {:.2}, sd {:.2} (t = {:.1})",
                 m.mean_gof_z,
                 m.sd_gof_z / (m.localizations as f64).sqrt(),
                 m.t,
+                m.mean_shape_z,
+                m.sd_shape_z / (m.shape_localizations as f64).sqrt(),
+                m.sd_shape_z,
+                m.shape_t,
             );
         }
     }
@@ -584,5 +612,44 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
     assert!(
         s4.mean_gof_z > n4.mean_gof_z + 2.0 * se(&n4).hypot(se(&s4)),
         "model check SA {s4:?} vs nominal {n4:?}"
+    );
+
+    // The PSF-scale score sees the α error that the deviance cannot (a 3 % stronger mask makes every spot
+    // ≈ 1–3 % wider; the rest of the change is absorbed by z and x, y). Measured: mean shape_z nominal
+    // −0.15 ± 0.06 (sd 1.03: calibrated), α × 1.03 +2.02 ± 0.06 (t = 35) at 4,000 photons, where the mean
+    // gof_z moves by +0.02.
+    let a4 = c("alpha x1.03");
+    let se_s = |m: &ckm::localize::ModelCheck| m.sd_shape_z / (m.shape_localizations as f64).sqrt();
+    assert!(
+        (0.8..1.25).contains(&n4.sd_shape_z) && n4.mean_shape_z.abs() < 0.5,
+        "nominal shape_z {n4:?}"
+    );
+    assert!(
+        a4.mean_shape_z > n4.mean_shape_z + 10.0 * se_s(&n4).hypot(se_s(&a4)),
+        "model check α {a4:?} vs nominal {n4:?}"
+    );
+    // Per localisation, at 4,000 photons the α signal (≈ 2σ per spot) stays below the flag; spherical
+    // aberration raises the scale flag (measured 0.0 % nominal → 6.3 % / 6.8 % for ±50 nm). At 40,000
+    // photons the scale flag separates the α error where the deviance flag is saturated by this crowded
+    // calibration's own error (measured scale flag: nominal 2.1 %, α 100 %, SA 81 %; deviance 96–100 %).
+    let scale = |name: &str| get(name, LocalizeMethod::SplineMle).flagged_by[1];
+    assert!(
+        scale("nominal") <= 0.02,
+        "nominal scale flags {}",
+        scale("nominal")
+    );
+    for name in ["SA +50 nm", "SA -50 nm"] {
+        assert!(
+            scale(name) >= scale("nominal") + 0.025,
+            "{name}: scale flags {} vs nominal {}",
+            scale(name),
+            scale("nominal")
+        );
+    }
+    assert!(
+        scale("nominal 40k") <= 0.1 && scale("alpha x1.03 40k") >= 0.8,
+        "40k scale flags: nominal {}, α {}",
+        scale("nominal 40k"),
+        scale("alpha x1.03 40k")
     );
 }

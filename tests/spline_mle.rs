@@ -649,6 +649,62 @@ fn goodness_of_fit_flags_overlapping_emitters_and_search_recovers_bad_starts() {
     assert!((f.params[0] - t.0).abs() < 4.0 * f.crlb[0]);
 }
 
+/// The PSF-scale score `shape_z` is a calibrated N(0, 1) statistic when the data follow the model (here
+/// the analytic PSF the spline was built from, not the spline), and it sees what the deviance hardly can:
+/// data from optics with a 3 % stronger cubic mask (wider spots; nearly degenerate with a z shift of the
+/// model) push it up, 3 % weaker down (measured at 20,000 photons: +1.51 / −1.76 against +0.07 nominal,
+/// 7 and 10 standard errors, while the deviance's `gof_z` moves by 2).
+#[test]
+fn psf_scale_score_is_standard_normal_and_sees_an_alpha_error() {
+    let mut o = Optics::new(3.0);
+    let model = Arc::new(spline_model(&mut o));
+    let opts = MleOptions {
+        window_px: 19,
+        ..MleOptions::default()
+    };
+    let fitter = JointFitter::new(model, Affine, opts).unwrap();
+    let mut s = fitter.scratch();
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let n = 60;
+    let mut run = |o: &mut Optics| {
+        let (mut z, mut dev, mut flags) = (vec![], vec![], 0);
+        for k in 0..n {
+            let t = (40.3 + 0.01 * k as f64, 40.6, -900.0 + 30.0 * k as f64);
+            let spot = simulate_spot(o, &fitter, t, 20_000.0, 3.0, &mut rng, None, None);
+            let f = fitter.fit(&windows(&spot, 19, None), (t.0, t.1, t.2), &mut s);
+            assert_eq!(f.status, FitStatus::Converged);
+            assert!(f.shape_z.is_finite(), "{f:?}");
+            z.push(f.shape_z);
+            dev.push(f.gof_z);
+            flags += usize::from(f.gof_flag);
+        }
+        (std_mean(&z), std_mean(&dev), flags)
+    };
+    let (nom, nom_dev, nom_flags) = run(&mut o);
+    let (hi, hi_dev, _) = run(&mut Optics::new(3.09));
+    let (lo, lo_dev, _) = run(&mut Optics::new(2.91));
+    eprintln!(
+        "(mean, sd) of shape_z / gof_z: nominal {nom:?} / {nom_dev:?} ({nom_flags} flagged), \
+         α × 1.03 {hi:?} / {hi_dev:?}, α × 0.97 {lo:?} / {lo_dev:?}"
+    );
+    // Right model: mean within ≈ 2 s.e. (0.13) of 0, sd within 20 % of 1, no flags.
+    assert!(nom.0.abs() < 0.3 && (0.8..1.2).contains(&nom.1), "{nom:?}");
+    assert_eq!(nom_flags, 0);
+    // Separation from the nominal mean in standard errors.
+    let sep =
+        |a: (f64, f64), b: (f64, f64)| (a.0 - b.0) / ((a.1 * a.1 + b.1 * b.1) / n as f64).sqrt();
+    let (s_hi, s_lo) = (sep(hi, nom), sep(lo, nom));
+    assert!(
+        s_hi > 5.0 && s_lo < -5.0,
+        "α × 1.03: {s_hi:.1} s.e., α × 0.97: {s_lo:.1} s.e."
+    );
+    let d_hi = sep(hi_dev, nom_dev);
+    assert!(
+        s_hi > 2.0 * d_hi.abs(),
+        "shape {s_hi:.1} vs deviance {d_hi:.1} s.e."
+    );
+}
+
 /// The significance `llr` (likelihood ratio against no emitter) follows Wilks: on emitter-free windows it
 /// stays at the χ² level of the 4 emitter parameters, far below the default `min_llr` (36); with an emitter
 /// its mean is the noise-free (Asimov) value `2Σ[μ ln(μ/b₀) − (μ − b₀)]` (b₀ the null's background fitted to
@@ -964,6 +1020,7 @@ fn avx2_and_portable_joint_fits_are_identical() {
         assert_eq!(a.deviance.to_bits(), b.deviance.to_bits());
         assert_eq!(a.llr.to_bits(), b.llr.to_bits());
         assert_eq!(a.log_likelihood.to_bits(), b.log_likelihood.to_bits());
+        assert_eq!(a.shape_z.to_bits(), b.shape_z.to_bits());
         compared += usize::from(a.status == FitStatus::Converged);
     }
     assert!(compared >= 10, "only {compared} converged fits compared");

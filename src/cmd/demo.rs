@@ -124,6 +124,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         mle_mask_pixels: ckm::mle::MleOptions::default().mask_pixels,
         mle_min_llr: ckm::mle::MleOptions::default().min_llr,
         mle_shape_gof_z: ckm::mle::MleOptions::default().shape_gof_z,
+        mle_scale_max_z: ckm::mle::MleOptions::default().shape_max_z,
         detect_nsr: None,
         joint_detection: None,
         joint_threshold_sigma: None,

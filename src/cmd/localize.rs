@@ -45,7 +45,7 @@ pub enum MethodArg {
     /// Elliptical Gaussians on deconvolved frames, disparity → z tables (thesis).
     Gaussian,
     /// The Gaussian estimate refined by the joint biplane Poisson MLE with the calibrated spline PSFs on the
-    /// raw frames (status 7 = goodness-of-fit flag, 8 = MLE failed, Gaussian row kept).
+    /// raw frames (status 7 = goodness-of-fit flag: deviance or PSF scale, 8 = MLE failed, Gaussian row kept).
     SplineMle,
 }
 
@@ -100,6 +100,10 @@ pub struct LocalizeArgs {
     /// most this.
     #[arg(long, default_value_t = ckm::mle::MleOptions::default().shape_gof_z, value_parser = finite)]
     pub mle_shape_gof_z: f64,
+    /// Spline-MLE rows whose PSF-scale score |z| exceeds this are flagged (status 7): spots wider or
+    /// narrower than the calibrated PSF (a large value such as 1e9 turns the test off; > 0).
+    #[arg(long, default_value_t = ckm::mle::MleOptions::default().shape_max_z, value_parser = finite)]
+    pub mle_scale_max_z: f64,
     /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
     /// the fitting deconvolution.
     #[arg(long, value_parser = finite)]
@@ -342,6 +346,7 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             mask_pixels: a.mle_mask_pixels,
             min_llr: a.mle_min_llr,
             shape_gof_z: a.mle_shape_gof_z,
+            shape_max_z: a.mle_scale_max_z,
             ..ckm::mle::MleOptions::default()
         },
         method,
@@ -431,6 +436,15 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             m.localizations,
             m.t,
         );
+        if m.shape_localizations >= 3 {
+            eprintln!(
+                "model check (spline MLE): mean PSF-scale z {:+.2} ± {:.2} (t = {:.1}; > 0: spots wider than the \
+                 calibrated PSF, < 0: narrower)",
+                m.mean_shape_z,
+                m.sd_shape_z / (m.shape_localizations as f64).sqrt(),
+                m.shape_t,
+            );
+        }
     }
     Ok(stats)
 }
