@@ -117,12 +117,26 @@ fn spline_fit_rois_is_unbiased_and_reports_its_spread() {
     assert_eq!(
         lines.next().unwrap(),
         "x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,crlb_z_nm,\
-         log_likelihood,gof_z,status,iterations"
+         log_likelihood,gof_z,status,iterations,shape_z"
     );
     let rows: Vec<Vec<f64>> = lines
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
         .collect();
     assert_eq!(rows.len(), truth.len());
+    // The PSF-scale score of the converged fits is ≈ N(0, 1): the data come from the calibrated optics.
+    let sz: Vec<f64> = rows
+        .iter()
+        .filter(|r| r[11] == 0.0)
+        .map(|r| r[13])
+        .collect();
+    let m = sz.len() as f64;
+    let mean = sz.iter().sum::<f64>() / m;
+    let sd = (sz.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (m - 1.0)).sqrt();
+    eprintln!("shape_z over {m} fits: mean {mean:+.2}, sd {sd:.2}");
+    assert!(
+        mean.abs() < 0.5 && (0.7..1.4).contains(&sd),
+        "shape_z mean {mean:.2}, sd {sd:.2}"
+    );
     for (d, &z) in depths.iter().enumerate() {
         let sl = &rows[d * n..(d + 1) * n];
         let tr = &truth[d * n..(d + 1) * n];

@@ -23,8 +23,10 @@
 //! coordinates, not relative to focus). Each pair is fitted by [`ckm::mle::JointFitter`] with the profile's
 //! spline PSFs, channel map and lateral tables (`--read-noise-e` gives the uniform read noise). Output header
 //! exactly `x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,crlb_z_nm,log_likelihood,
-//! gof_z,status,iterations` (status: 0 converged, 1 max iterations, 2 singular, 3 out of window, 4 invalid
-//! input; `photons` over both channels' PSF windows, backgrounds in e⁻/px, CRLB = reported uncertainty).
+//! gof_z,status,iterations,shape_z` (status: 0 converged, 1 max iterations, 2 singular, 3 out of window, 4
+//! invalid input; `photons` over both channels' PSF windows, backgrounds in e⁻/px, CRLB = reported
+//! uncertainty; `gof_z` the deviance z-score and `shape_z` the PSF-scale score, both ≈ N(0, 1) when the
+//! calibrated PSF explains the data, [`ckm::mle::MleFit`]).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -317,7 +319,7 @@ pub fn run(a: FitRoisArgs) -> Result<()> {
 /// CSV header of the `--model spline` output.
 pub const SPLINE_HEADER: &str =
     "x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,\
-crlb_z_nm,log_likelihood,gof_z,status,iterations";
+crlb_z_nm,log_likelihood,gof_z,status,iterations,shape_z";
 
 /// Header of the `--corners` file.
 const CORNERS_HEADER: [&str; 7] = ["col_1", "row_1", "col_2", "row_2", "x_px", "y_px", "z_nm"];
@@ -507,7 +509,7 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
         let p = f.params;
         let _ = writeln!(
             text,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             p[0],
             p[1],
             p[2],
@@ -520,7 +522,8 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
             f.log_likelihood,
             f.gof_z,
             f.status.code(),
-            f.iterations
+            f.iterations,
+            f.shape_z
         );
     }
     ckm::util::write_atomic(&a.out, text.as_bytes())
