@@ -926,6 +926,21 @@ mod tests {
         Array2::from_shape_fn((h, w), |_| n.sample(rng) as f32)
     }
 
+    /// A near-identity affine channel map of an `h × w` region (channel-2 px per channel-1 pixel) and a
+    /// 43-depth disparity segment running diagonally (px), for the joint-statistic tests.
+    fn skewed_map_and_segment(h: usize, w: usize) -> [Vec<(f32, f32)>; 2] {
+        let map = (0..h * w)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
+                (1.3 + 0.999 * x - 0.01 * y, -0.7 + 0.01 * x + 0.999 * y)
+            })
+            .collect();
+        let offsets = (0..43)
+            .map(|k| (-9.0 + 0.53 * k as f32, 6.0 - 0.37 * k as f32))
+            .collect();
+        [map, offsets]
+    }
+
     /// Add a Gaussian spot of peak height `amp` at (x, y) px (pixel-centre convention) to `img`.
     fn add_peak(img: &mut Array2<f32>, x: f64, y: f64, sigma: f64, amp: f64) {
         for ((r, c), v) in img.indexed_iter_mut() {
@@ -1124,15 +1139,7 @@ mod tests {
                 n2[[r, c]] = 4.0;
             }
         }
-        let map: Vec<(f32, f32)> = (0..h * w)
-            .map(|i| {
-                let (x, y) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
-                (1.3 + 0.999 * x - 0.01 * y, -0.7 + 0.01 * x + 0.999 * y)
-            })
-            .collect();
-        let offsets: Vec<(f32, f32)> = (0..43)
-            .map(|k| (-9.0 + 0.53 * k as f32, 6.0 - 0.37 * k as f32))
-            .collect();
+        let [map, offsets] = skewed_map_and_segment(h, w);
         let run = |simd: bool| {
             crate::fit::set_simd_enabled(simd);
             let mut stat = Array2::<f32>::zeros((h, w));
@@ -1207,15 +1214,7 @@ mod tests {
         let mut n2 = white_noise(h + 6, w + 9, &mut rng);
         n2[[7, 9]] = f32::NAN;
         // Two spots, matched across the channels at depths 12 and 30, and one in channel 2 alone.
-        let map: Vec<(f32, f32)> = (0..h * w)
-            .map(|i| {
-                let (x, y) = ((i % w) as f32 + 0.5, (i / w) as f32 + 0.5);
-                (1.3 + 0.999 * x - 0.01 * y, -0.7 + 0.01 * x + 0.999 * y)
-            })
-            .collect();
-        let offsets: Vec<(f32, f32)> = (0..43)
-            .map(|k| (-9.0 + 0.53 * k as f32, 6.0 - 0.37 * k as f32))
-            .collect();
+        let [map, offsets] = skewed_map_and_segment(h, w);
         for &(r, c, k, amp) in &[(20usize, 25usize, 12usize, 6.0f32), (45, 50, 30, 9.0)] {
             n1[[r, c]] += amp;
             let (mx, my) = map[r * w + c];

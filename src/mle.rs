@@ -711,6 +711,20 @@ impl MaskTemplates {
     }
 }
 
+/// The chain rule `T` from one channel's spline basis `r = (∂P/∂x_img, ∂P/∂y_img, ∂P/∂z, P, 1)` to the
+/// parameters `(x, y, z, N, b_c)` (rows): photons `nf = N·f_c` in the channel, split `fc`, image-centre
+/// Jacobian `jac` ([`Centre`]).
+#[inline(always)]
+fn chain_rule(nf: f64, fc: f64, jac: &[[f64; 3]; 2]) -> [[f64; 5]; 5] {
+    [
+        [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
+        [nf * jac[0][1], nf * jac[1][1], 0.0, 0.0, 0.0],
+        [nf * jac[0][2], nf * jac[1][2], nf, 0.0, 0.0],
+        [0.0, 0.0, 0.0, fc, 0.0],
+        [0.0, 0.0, 0.0, 0.0, 1.0],
+    ]
+}
+
 /// `0, 1, 2, …` as `f32`: the column offsets within a run of pixels ([`JointFitter::shape_score`]).
 static RAMP: [f32; 256] = {
     let mut r = [0.0f32; 256];
@@ -1141,13 +1155,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 fisher_sums(&s.psf[c], [dd, add], [&s.dd32[c], &s.add32[c]], nf, b, n);
             ev.hd[c] = nll;
             ev.nll += nll;
-            let t = [
-                [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
-                [nf * jac[0][1], nf * jac[1][1], 0.0, 0.0, 0.0],
-                [nf * jac[0][2], nf * jac[1][2], nf, 0.0, 0.0],
-                [0.0, 0.0, 0.0, fc, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 1.0],
-            ];
+            let t = chain_rule(nf, fc, &jac);
             // S is stored as its upper triangle, row by row.
             let mut sm = [[0.0f64; 5]; 5];
             let mut k = 0;
@@ -1653,14 +1661,8 @@ impl<G: ChannelGeometry> JointFitter<G> {
             );
             g_s += nf * gu * inv_f2;
             i_ss += nf * nf * suu * inv_f2;
-            // The chain rule of `evaluate` (rows: x, y, z, N, b_c), times ∂μ/∂s's factor N f.
-            let t = [
-                [nf * jac[0][0], nf * jac[1][0], 0.0, 0.0, 0.0],
-                [nf * jac[0][1], nf * jac[1][1], 0.0, 0.0, 0.0],
-                [nf * jac[0][2], nf * jac[1][2], nf, 0.0, 0.0],
-                [0.0, 0.0, 0.0, fc, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 1.0],
-            ];
+            // The chain rule of `evaluate`, times ∂μ/∂s's factor N f.
+            let t = chain_rule(nf, fc, &jac);
             let idx = [0, 1, 2, 3, 4 + c];
             for i in 0..5 {
                 let v: f64 = (0..5).map(|j| t[i][j] * sur[j]).sum();
@@ -2610,11 +2612,7 @@ fn fisher_chunks_avx2(
     let mut g = [_mm256_setzero_ps(); 5];
     let mut h = [_mm256_setzero_ps(); 15];
     let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
-    let (eps8, one8, tiny8) = (
-        _mm256_set1_ps(1e-9),
-        _mm256_set1_ps(1.0),
-        _mm256_set1_ps(HALF_DEV_TINY),
-    );
+    let (one8, tiny8) = (_mm256_set1_ps(1.0), _mm256_set1_ps(HALF_DEV_TINY));
     let mac =
         |acc: &mut __m256, a: __m256, b: __m256| *acc = _mm256_add_ps(*acc, _mm256_mul_ps(a, b));
     for j in 0..m {
@@ -2630,12 +2628,7 @@ fn fisher_chunks_avx2(
                 _mm256_loadu_ps(add32.as_ptr().add(o)),
             )
         };
-        let mu8 = _mm256_max_ps(
-            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
-            eps8,
-        );
-        let w = _mm256_div_ps(one8, mu8);
-        let dw = _mm256_mul_ps(d8, w);
+        let (mu8, w, dw) = weights8(v8, a8, d8, nf8, b8);
         let gi = _mm256_sub_ps(one8, dw);
         // The half-deviance terms (see `half_dev32`), summed in f64.
         let t = _mm256_add_ps(
@@ -2683,6 +2676,31 @@ fn fisher_chunks_avx2(
         }
     }
     out
+}
+
+/// One 8-pixel chunk's model `μ = max(nf·v + b + a, 1e-9)`, weight `w = 1/μ` and `d'·w` (the AVX2 kernels
+/// [`fisher_chunks_avx2`] and [`shape_chunks_avx2`]; the portable loops do the same per lane).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn weights8(
+    v8: std::arch::x86_64::__m256,
+    a8: std::arch::x86_64::__m256,
+    d8: std::arch::x86_64::__m256,
+    nf8: std::arch::x86_64::__m256,
+    b8: std::arch::x86_64::__m256,
+) -> (
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+) {
+    use std::arch::x86_64::*;
+    let mu8 = _mm256_max_ps(
+        _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
+        _mm256_set1_ps(1e-9),
+    );
+    let w = _mm256_div_ps(_mm256_set1_ps(1.0), mu8);
+    (mu8, w, _mm256_mul_ps(d8, w))
 }
 
 /// The end of [`fisher_sums`]: the lane sums, plus the last `n mod 8` pixels in `f64`.
@@ -2838,7 +2856,7 @@ fn shape_chunks_avx2(
     let (mut gu, mut suu) = (_mm256_setzero_ps(), _mm256_setzero_ps());
     let mut sur = [_mm256_setzero_ps(); 5];
     let (nf8, b8) = (_mm256_set1_ps(nf as f32), _mm256_set1_ps(b as f32));
-    let (eps8, one8) = (_mm256_set1_ps(1e-9), _mm256_set1_ps(1.0));
+    let one8 = _mm256_set1_ps(1.0);
     let mac =
         |acc: &mut __m256, a: __m256, b: __m256| *acc = _mm256_add_ps(*acc, _mm256_mul_ps(a, b));
     for j in 0..m {
@@ -2856,12 +2874,8 @@ fn shape_chunks_avx2(
                 _mm256_loadu_ps(oy.as_ptr().add(o)),
             )
         };
-        let mu8 = _mm256_max_ps(
-            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nf8, v8), b8), a8),
-            eps8,
-        );
-        let w = _mm256_div_ps(one8, mu8);
-        let gi = _mm256_sub_ps(one8, _mm256_mul_ps(d8, w));
+        let (_, w, dw) = weights8(v8, a8, d8, nf8, b8);
+        let gi = _mm256_sub_ps(one8, dw);
         let u = _mm256_add_ps(_mm256_mul_ps(ox8, x8), _mm256_mul_ps(oy8, y8));
         let wu = _mm256_mul_ps(w, u);
         mac(&mut gu, gi, u);
