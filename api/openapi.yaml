@@ -5,9 +5,9 @@ info:
   description: |
     Calibrate a biplane cubic-phase-mask microscope from a bead z-stack, localise uploaded movies as
     background jobs, localise frames live as they arrive (sessions), and compute depth maps of extended
-    scenes from one biplane frame (depthmaps). Units follow CONVENTIONS.md:
+    scenes from one biplane frame (depthmaps). Units follow [docs/conventions.md](../docs/conventions.md):
     nanometres on the object side, photons = photoelectrons; frames are 1-based in CSV and 0-based in
-    JSON / NDJSON.
+    JSON / NDJSON. A guide with examples: [docs/api.md](../docs/api.md).
 
     Ids are server-generated UUIDs; a path id that is not a UUID gets 400. Every error is
     `application/problem+json` (schema `Problem`). With `--token-file`, every route except `/healthz` needs
@@ -56,7 +56,7 @@ paths:
                   calibrations: {type: array, items: {$ref: '#/components/schemas/Calibration'}}
         '401': {$ref: '#/components/responses/Problem'}
     post:
-      summary: Calibrate from a through-focus bead stack (runs asynchronously)
+      summary: Calibrate from a through-focus bead stack (runs asynchronously, with the defaults of ckm calibrate)
       requestBody:
         required: true
         content:
@@ -66,7 +66,7 @@ paths:
               required: [stack, z_start_nm, z_step_nm]
               properties:
                 stack: {type: string, format: binary, description: 'multi-page TIFF (u8/u16/i16/u32/f32), both channels per frame, ≥ 5 planes'}
-                setup: {type: string, description: 'setup.json text (CONVENTIONS.md); default the built-in thesis instrument'}
+                setup: {type: string, description: 'setup.json text (docs/setup.md); default the built-in thesis instrument'}
                 z_start_nm: {type: number, description: depth of the bead layer in the first frame (nm), finite}
                 z_step_nm: {type: number, description: depth step between frames (nm), finite, non-zero}
       responses:
@@ -97,7 +97,9 @@ paths:
         links, devices), absolute paths, '..' components, deeper nesting, unknown or repeated names → 422;
         an entry or a total unpacked size above --max-upload-mb → 413. The profile is validated in a
         temporary directory (schema, PSF sizes, plane counts, channel maps, a localiser is built,
-        fiducials.csv parsed) and only then moved into place.
+        fiducials.csv parsed) and only then moved into place. The optional psf_spline_1.tif, psf_spline_2.tif
+        and psf_spline.json of a profile written by ckm calibrate are not accepted: leave them out (the spline
+        PSF is rebuilt from the stacks on load).
       parameters:
         - {name: name, in: query, schema: {type: string, maxLength: 200}, description: 'display name (source_name); default "import"'}
       requestBody:
@@ -180,7 +182,7 @@ paths:
                 properties:
                   jobs: {type: array, items: {$ref: '#/components/schemas/Job'}}
     post:
-      summary: Localise a movie with a calibration (the upload is streamed to disk; runs asynchronously)
+      summary: Localise a movie with a calibration (the upload is streamed to disk; runs asynchronously; options not listed take the defaults of ckm localize)
       requestBody:
         required: true
         content:
@@ -497,7 +499,7 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
     TooMany:
-      description: too many queued jobs; retry after the given seconds
+      description: too many calibrations, jobs and depth maps waiting for a worker (--max-queued); retry after the given seconds
       headers:
         Retry-After: {schema: {type: integer}}
       content:
@@ -578,10 +580,10 @@ components:
         intensity: {type: number, description: 'photons (e-), both channels ["intensity [photon]"]'}
         offset: {type: number, description: 'e-/px, fitted background ["offset [photon]"]'}
         bkgstd: {type: number, description: 'e-/px, background noise ["bkgstd [photon]"]'}
-        chi2: {type: number, description: 'fit residual sum of squares ["chi2"]'}
+        chi2: {type: number, description: 'gaussian: residual sum of squares of both fits; spline-mle: the deviance ["chi2"]'}
         uncertainty_xy: {type: number, description: 'nm ["uncertainty_xy [nm]"]'}
         uncertainty_z: {type: number, description: 'nm ["uncertainty_z [nm]"]'}
         uncertainty_x: {type: number, description: 'nm ["uncertainty_x [nm]"]'}
         uncertainty_y: {type: number, description: 'nm ["uncertainty_y [nm]"]'}
         disparity: {type: number, description: 'nm, signed disparity ["disparity [nm]"]'}
-        status: {type: integer, description: '0 converged, 1 iteration limit, 5 z clamped, 6 outside the channel map ["status"]'}
+        status: {type: integer, description: '0 converged, 1 iteration limit, 5 z clamped to the calibrated range, 6 outside the channel map (affine used), 7 spline-MLE goodness-of-fit flag (deviance or PSF scale), 8 spline MLE failed (Gaussian row kept) ["status"]'}
