@@ -6,33 +6,29 @@
 //! approximately linear in z. This crate simulates the instrument, computes the Cramér–Rao lower bound,
 //! calibrates from bead z-stacks and localises emitters in 3D.
 //!
-//! One module per pipeline stage (see `../shared/STYLE.md`). Units: nanometres on the object side unless a
-//! name says `_px`; intensities in photoelectrons; angles in radians in code.
+//! The modules are the program's layers, each importing only those above it in this list
+//! (`docs/architecture.md`; checked by `tests/architecture.rs`):
+//!
+//! - [`util`]: FFT plans, small linear algebra, SIMD switch, geometry, hashing and atomic writes;
+//! - [`io`]: TIFF stacks, localisation tables, raster plots and PNG;
+//! - [`instrument`]: setup file, camera, PSF model, Cramér–Rao bound, simulator;
+//! - [`profile`]: the calibration profile and its parts (channel map, z tables, spline PSF);
+//! - [`localize`]: the per-frame stages (deconvolve, detect, pair, fit) and the streaming pipeline;
+//! - [`calibrate`]: the calibration procedure that builds a profile from a bead z-stack;
+//! - [`depthmap`]: dense depth maps of extended scenes;
+//! - [`analysis`]: scoring against ground truth, rendering, calibration plots;
+//! - [`service`]: the HTTP service (the only module that knows HTTP).
+//!
+//! Units: nanometres on the object side unless a name says `_px`; intensities in photoelectrons; angles in
+//! radians in code (`docs/conventions.md`).
 #![deny(missing_docs)]
 
-pub mod api;
+pub mod analysis;
 pub mod calibrate;
-pub mod camera;
-pub mod crlb;
-pub mod deconvolve;
 pub mod depthmap;
-pub mod depthmap_io;
-pub mod detect;
-pub mod fit;
-pub mod geometry;
+pub mod instrument;
+pub mod io;
 pub mod localize;
-pub mod mle;
-pub mod pair;
-pub mod plot;
 pub mod profile;
-pub mod psf;
-pub mod register;
-pub mod render;
-pub mod score;
-pub mod setup;
-pub mod simulate;
-pub mod spline;
-pub mod table;
-pub mod tiff_io;
+pub mod service;
 pub mod util;
-pub mod zcal;

@@ -8,8 +8,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use ckm::setup::Setup;
-use ckm::simulate::{simulate_calibration, simulate_movie, CalibrationSim, MovieSim};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{simulate_calibration, simulate_movie, CalibrationSim, MovieSim};
 use reqwest::blocking::{multipart, Client};
 use serde_json::Value;
 
@@ -70,8 +70,8 @@ fn fixtures() -> &'static Fixtures {
         )
         .unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let stack = ckm::tiff_io::to_bytes_u16(&cal.frames).unwrap();
-        let movie_bytes = ckm::tiff_io::to_bytes_u16(&movie.frames).unwrap();
+        let stack = ckm::io::tiff::to_bytes_u16(&cal.frames).unwrap();
+        let movie_bytes = ckm::io::tiff::to_bytes_u16(&movie.frames).unwrap();
         let setup_json = serde_json::to_string_pretty(&setup).unwrap();
         std::fs::write(dir.path().join("stack.tif"), &stack).unwrap();
         std::fs::write(dir.path().join("movie.tif"), &movie_bytes).unwrap();
@@ -433,7 +433,7 @@ fn job_and_session_results_equal_the_cli_row_for_row() {
         .as_str()
         .unwrap()
         .to_string();
-    let tiff4 = ckm::tiff_io::to_bytes_u16(&f.movie_frames[..4]).unwrap();
+    let tiff4 = ckm::io::tiff::to_bytes_u16(&f.movie_frames[..4]).unwrap();
     let b1: Value = c
         .post(s.url(&format!("/v1/sessions/{sid}/frames")))
         .header("content-type", "image/tiff")
@@ -576,8 +576,8 @@ fn bad_input_corpus_gets_documented_4xx_problems_and_the_server_survives() {
         *b = 0xff;
     }
     let small =
-        ckm::tiff_io::to_bytes_u16(&vec![ndarray::Array2::<u16>::zeros((64, 64)); 3]).unwrap();
-    let wide = ckm::tiff_io::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((8, 2048))]).unwrap();
+        ckm::io::tiff::to_bytes_u16(&vec![ndarray::Array2::<u16>::zeros((64, 64)); 3]).unwrap();
+    let wide = ckm::io::tiff::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((8, 2048))]).unwrap();
     let part = |b: &[u8]| multipart::Part::bytes(b.to_vec()).file_name("x.tif");
     let cal_form = |stack: &[u8]| {
         multipart::Form::new()
@@ -1314,7 +1314,7 @@ fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
                     .to_string();
                 let mut live = 0;
                 for k in 0..f.movie_frames.len() {
-                    let b = ckm::tiff_io::to_bytes_u16(&f.movie_frames[k..k + 1]).unwrap();
+                    let b = ckm::io::tiff::to_bytes_u16(&f.movie_frames[k..k + 1]).unwrap();
                     let r = c
                         .post(s.url(&format!("/v1/sessions/{sid}/frames")))
                         .header("content-type", "image/tiff")
@@ -1382,7 +1382,7 @@ fn openapi_lists_exactly_the_routes_of_the_router() {
             }
         }
     }
-    let routes: std::collections::BTreeSet<(String, String)> = ckm::api::ROUTES
+    let routes: std::collections::BTreeSet<(String, String)> = ckm::service::ROUTES
         .iter()
         .map(|(m, p)| (m.to_string(), p.to_string()))
         .collect();
@@ -1935,7 +1935,7 @@ fn server_throughput_matches_the_cli() {
     )
     .unwrap();
     let stack = dir.path().join("stack.tif");
-    ckm::tiff_io::write_stack_u16(&stack, &cal.frames).unwrap();
+    ckm::io::tiff::write_stack_u16(&stack, &cal.frames).unwrap();
     drop(cal);
     let prof = dir.path().join("prof");
     run_cli(&[
@@ -1961,7 +1961,7 @@ fn server_throughput_matches_the_cli() {
     )
     .unwrap();
     let movie_path = dir.path().join("movie.tif");
-    ckm::tiff_io::write_stack_u16(&movie_path, &movie.frames).unwrap();
+    ckm::io::tiff::write_stack_u16(&movie_path, &movie.frames).unwrap();
     let movie_bytes = std::fs::read(&movie_path).unwrap();
     let runs = 3;
     let seconds_of = |v: &Value| v["metadata"]["seconds"].as_f64().unwrap_or(f64::NAN);
@@ -2132,7 +2132,7 @@ fn problem_detail(r: reqwest::blocking::Response, status: u16, case: &str) -> St
 
 #[test]
 fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
-    use ckm::simulate::{render_scene, SceneSim};
+    use ckm::instrument::simulate::{render_scene, SceneSim};
     let s = Server::start(&["--workers", "2", "--max-upload-mb", "2"]);
     let c = client();
     // The demo calibration, imported.
@@ -2160,7 +2160,7 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
     let frame = scene.expose(&prof.setup, 60.0, 3).unwrap().frame_adu;
     let tmp = tempfile::tempdir().unwrap();
     let frame_path = tmp.path().join("frame.tif");
-    ckm::tiff_io::write_stack_f32(&frame_path, std::slice::from_ref(&frame)).unwrap();
+    ckm::io::tiff::write_stack_f32(&frame_path, std::slice::from_ref(&frame)).unwrap();
     let frame_tif = std::fs::read(&frame_path).unwrap();
     let opts = [
         ("z_min_nm", "-3000"),
@@ -2259,8 +2259,8 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
     assert_eq!(cli_summary["params"]["read_noise_e"], 1.5);
     // Not only identical but right: confident textured pixels near the truth (7 depths per 3 µm; the
     // numerics' own accuracy is tested in tests/depthmap.rs).
-    let depth = ckm::tiff_io::read_stack(&out.join("depth.tif")).unwrap();
-    let conf = ckm::tiff_io::read_stack(&out.join("confidence.tif")).unwrap();
+    let depth = ckm::io::tiff::read_stack(&out.join("depth.tif")).unwrap();
+    let conf = ckm::io::tiff::read_stack(&out.join("confidence.tif")).unwrap();
     let (mut se, mut n) = (0.0f64, 0usize);
     let (h, w) = scene.depth_nm.dim();
     assert_eq!(depth[0].dim(), (h, w));
@@ -2277,7 +2277,7 @@ fn depthmap_route_equals_the_cli_and_rejects_bad_input() {
     assert!(rms < 400.0, "depth rms error {rms:.0} nm over {n} px");
 
     // 2. Bad input: each with its status and a specific detail; nothing is queued.
-    let small = ckm::tiff_io::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((64, 64))]).unwrap();
+    let small = ckm::io::tiff::to_bytes_u16(&[ndarray::Array2::<u16>::zeros((64, 64))]).unwrap();
     let d = problem_detail(post(form(&cal, &small, &[])), 422, "frame size");
     assert!(d.contains("64×64") && d.contains("256×128"), "{d}");
     let d = problem_detail(

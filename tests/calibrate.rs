@@ -2,13 +2,13 @@
 use std::sync::OnceLock;
 
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
-use ckm::localize::{LocalizeParams, Localizer};
-use ckm::profile::Profile;
-use ckm::psf::{predicted_cubic_shift_nm, PsfModel};
-use ckm::setup::Setup;
-use ckm::simulate::{
+use ckm::instrument::psf::{predicted_cubic_shift_nm, PsfModel};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{
     pupil_from_setup, simulate_calibration, BiplaneRenderer, CalibrationSim, Simulated,
 };
+use ckm::localize::{LocalizeParams, Localizer};
+use ckm::profile::Profile;
 
 const Z0: f64 = -8000.0;
 const DZ: f64 = 100.0;

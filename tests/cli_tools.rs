@@ -54,7 +54,7 @@ fn fit_rois_recovers_positions_and_writes_the_header() {
     let tif = dir.path().join("rois.tif");
     let out = dir.path().join("fits.csv");
     let (pages, truth) = gaussian_rois(300, 11, 42);
-    ckm::tiff_io::write_stack_u16(&tif, &pages).unwrap();
+    ckm::io::tiff::write_stack_u16(&tif, &pages).unwrap();
     for (model, objective) in [("gauss-symmetric", "mle"), ("gauss-elliptical", "ls")] {
         let o = ckm(&[
             "fit-rois",
@@ -138,7 +138,7 @@ fn fit_rois_rejects_bad_inputs() {
     assert!(stderr(&o).contains("nope.tif"), "{}", stderr(&o));
     // Non-square pages.
     let rect = dir.path().join("rect.tif");
-    ckm::tiff_io::write_stack_u16(&rect, &[Array2::<u16>::from_elem((9, 11), 100)]).unwrap();
+    ckm::io::tiff::write_stack_u16(&rect, &[Array2::<u16>::from_elem((9, 11), 100)]).unwrap();
     let o = ckm(&[
         "fit-rois",
         p(&rect),
@@ -186,7 +186,7 @@ fn fit_rois_rejects_bad_inputs() {
     // NaN and non-positive options.
     let (pages, _) = gaussian_rois(2, 9, 3);
     let good = dir.path().join("good.tif");
-    ckm::tiff_io::write_stack_u16(&good, &pages).unwrap();
+    ckm::io::tiff::write_stack_u16(&good, &pages).unwrap();
     for (flag, value, msg) in [
         ("--offset-adu", "NaN", "finite"),
         ("--sensitivity-e-per-adu", "nan", "finite"),
@@ -217,7 +217,7 @@ fn fit_rois_rejects_bad_inputs() {
 
 /// Two acquisitions of the same 400 beads over z ∈ [−2000, 2000) nm, each with independent Gaussian errors
 /// σ = (10, 15, 40) nm per axis, 4 frames.
-fn repeat_tables(seed: u64) -> (ckm::table::LocTable, ckm::table::LocTable) {
+fn repeat_tables(seed: u64) -> (ckm::io::table::LocTable, ckm::io::table::LocTable) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let pos = rand_distr::Uniform::new(0.0, 50_000.0);
     let zpos = rand_distr::Uniform::new(-2000.0, 2000.0);
@@ -233,7 +233,7 @@ fn repeat_tables(seed: u64) -> (ckm::table::LocTable, ckm::table::LocTable) {
             ];
             for out in [&mut a, &mut b] {
                 let e: Vec<f64> = noise.iter().map(|n| n.sample(&mut rng)).collect();
-                out.push(ckm::table::Localization::new(
+                out.push(ckm::io::table::Localization::new(
                     frame,
                     t[0] + e[0],
                     t[1] + e[1],
@@ -242,7 +242,10 @@ fn repeat_tables(seed: u64) -> (ckm::table::LocTable, ckm::table::LocTable) {
             }
         }
     }
-    (ckm::table::LocTable::new(a), ckm::table::LocTable::new(b))
+    (
+        ckm::io::table::LocTable::new(a),
+        ckm::io::table::LocTable::new(b),
+    )
 }
 
 fn check_precision(json: &str) {
@@ -281,8 +284,8 @@ fn precision_recovers_known_sigma() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = repeat_tables(7);
     let (pa, pb) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
-    ckm::table::write_path(&a, &pa, ckm::table::TableFormat::Csv).unwrap();
-    ckm::table::write_path(&b, &pb, ckm::table::TableFormat::Csv).unwrap();
+    ckm::io::table::write_path(&a, &pa, ckm::io::table::TableFormat::Csv).unwrap();
+    ckm::io::table::write_path(&b, &pb, ckm::io::table::TableFormat::Csv).unwrap();
     let o = ckm(&[
         "precision",
         p(&pa),
@@ -315,10 +318,10 @@ fn precision_recovers_known_sigma() {
         rows.push(y);
     }
     let pi = dir.path().join("interleaved.csv");
-    ckm::table::write_path(
-        &ckm::table::LocTable::new(rows),
+    ckm::io::table::write_path(
+        &ckm::io::table::LocTable::new(rows),
         &pi,
-        ckm::table::TableFormat::Csv,
+        ckm::io::table::TableFormat::Csv,
     )
     .unwrap();
     let o = ckm(&[
@@ -348,8 +351,8 @@ fn precision_recovers_known_sigma() {
 
 #[test]
 fn calibration_plots_writes_decodable_pngs() {
-    let setup = ckm::setup::Setup::demo();
-    let sim = ckm::simulate::CalibrationSim {
+    let setup = ckm::instrument::setup::Setup::demo();
+    let sim = ckm::instrument::simulate::CalibrationSim {
         channel_px: (128, 128),
         beads: 8,
         min_separation_px: 40.0,
@@ -360,7 +363,8 @@ fn calibration_plots_writes_decodable_pngs() {
         photons: 1e6,
         ..Default::default()
     };
-    let s = ckm::simulate::simulate_calibration(&setup, &sim, None, &|_| {}).expect("simulate");
+    let s = ckm::instrument::simulate::simulate_calibration(&setup, &sim, None, &|_| {})
+        .expect("simulate");
     let frames: Vec<Array2<f32>> = s.frames.iter().map(|f| f.mapv(f32::from)).collect();
     let profile = ckm::calibrate::calibrate(
         &setup,

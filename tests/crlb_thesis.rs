@@ -1,7 +1,7 @@
 //! Acceptance of the Cramér–Rao bound against thesis Table 2.1 (40×, 0.50 NA, 530 nm, 162.5 nm pixels,
 //! 4,000 photons, 5 background photons per pixel).
-use ckm::crlb::{channels_for, compute, CrlbConfig, CrlbParams, CrlbReport};
-use ckm::psf::PupilParams;
+use ckm::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams, CrlbReport};
+use ckm::instrument::psf::PupilParams;
 
 fn thesis(config: CrlbConfig, z: f64, step: f64) -> CrlbReport {
     let base = PupilParams::cubic(0.5, 1.0, 530.0, 3.0, 0.0);

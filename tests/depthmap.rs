@@ -7,8 +7,8 @@ use ckm::depthmap::{
     channels_photons, depth_map, single_psf_recovery, DepthCalibration, DepthError, DepthParams,
     GuidedParams, IntensityMode, NsrMode,
 };
+use ckm::instrument::simulate::{render_scene, Scene, SceneSim};
 use ckm::profile::Profile;
-use ckm::simulate::{render_scene, Scene, SceneSim};
 use ndarray::Array2;
 
 fn profile() -> &'static Profile {

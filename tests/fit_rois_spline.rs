@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use ckm::mle::{JointFitter, MleOptions};
+use ckm::localize::mle::{JointFitter, MleOptions};
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -72,7 +72,7 @@ fn write_pairs(dir: &Path, depths: &[f64], n: usize, seed: u64) -> Vec<[f64; 3]>
             truth.push([x, y, z]);
         }
     }
-    ckm::tiff_io::write_stack_u16(&dir.join("rois.tif"), &pages).unwrap();
+    ckm::io::tiff::write_stack_u16(&dir.join("rois.tif"), &pages).unwrap();
     std::fs::write(dir.join("corners.csv"), csv).unwrap();
     truth
 }
@@ -213,9 +213,9 @@ fn spline_fit_rois_rejects_bad_inputs() {
     assert!(e.contains("more ROI pairs than rows"), "{e}");
     // An odd number of pages.
     std::fs::write(&cor, &good).unwrap();
-    let pages = ckm::tiff_io::read_stack(&dir.path().join("rois.tif")).unwrap();
+    let pages = ckm::io::tiff::read_stack(&dir.path().join("rois.tif")).unwrap();
     let u16s: Vec<Array2<u16>> = pages[..5].iter().map(|p| p.mapv(|v| v as u16)).collect();
-    ckm::tiff_io::write_stack_u16(&dir.path().join("rois.tif"), &u16s).unwrap();
+    ckm::io::tiff::write_stack_u16(&dir.path().join("rois.tif"), &u16s).unwrap();
     let o = run(dir.path(), &[]);
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);

@@ -1,9 +1,9 @@
 //! Joint biplane detection (issue 7) against simulator truth: faint beads that the per-channel threshold misses
 //! in one or both channels are found when both channels' evidence is summed along the disparity segment.
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Simulated};
 use ckm::localize::{LocalizeMethod, LocalizeParams, Localizer};
-use ckm::setup::Setup;
-use ckm::simulate::{simulate_calibration, CalibrationSim, Simulated};
 
 fn stack(p: &CalibrationSim) -> Simulated {
     simulate_calibration(&Setup::demo(), p, None, &|_| {}).expect("simulate")

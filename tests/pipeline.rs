@@ -4,11 +4,11 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{simulate_calibration, CalibrationSim};
+use ckm::io::tiff::{FrameSource, TiffError};
 use ckm::localize::{run, FrameResult, LocalizeError, LocalizeMethod, LocalizeParams, Localizer};
 use ckm::profile::Profile;
-use ckm::setup::Setup;
-use ckm::simulate::{simulate_calibration, CalibrationSim};
-use ckm::tiff_io::{FrameSource, TiffError};
 use ndarray::Array2;
 
 /// Frames of a bead layer stepping through focus (demo instrument, 2 × 128² px): different beads'

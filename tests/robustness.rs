@@ -10,13 +10,13 @@
 use std::f64::consts::PI;
 
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
-use ckm::geometry::Rect;
-use ckm::localize::{LocalizeMethod, LocalizeParams, Localizer};
-use ckm::psf::Deriv;
-use ckm::setup::Setup;
-use ckm::simulate::{
+use ckm::instrument::psf::Deriv;
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{
     simulate_calibration, BiplaneRenderer, CalibrationSim, ChannelTransform, Simulated,
 };
+use ckm::localize::{LocalizeMethod, LocalizeParams, Localizer};
+use ckm::util::geometry::Rect;
 use rustfft::num_complex::Complex64;
 
 /// The instrument of the experiment: the thesis setup with shot noise only (QE 1, no read noise).
@@ -45,7 +45,7 @@ fn bessel_j0(x: f64) -> f64 {
 /// nm² of image plane, for a PSF normalised to unit energy (Hankel transform of the pupil):
 /// `I(r) = π·k²·|∫₀¹ exp(iφ(ρ))·J₀(2π·k·ρ·r)·2ρ dρ|²`, `k = NA/λ`, `φ(ρ) = 2π·[W(ρ)/λ + d·Kz(ρ)]` with
 /// `W = S·(6ρ⁴ − 6ρ² + 1)` (the setup's definition of the key) and the exact defocus `Kz = √((n/λ)² − (kρ)²)` —
-/// a 1-D radial quadrature, independent of the pupil grid and FFTs of `ckm::psf`.
+/// a 1-D radial quadrature, independent of the pupil grid and FFTs of `ckm::instrument::psf`.
 fn radial_closed_form(s_nm: f64, defocus_nm: f64, r_nm: &[f64]) -> Vec<f64> {
     let (na, n, lambda) = (0.5, 1.0, 532.0);
     let k = na / lambda;
@@ -171,7 +171,7 @@ fn spherical_aberration_key_reaches_the_simulated_psf() {
         let r = BiplaneRenderer::new(&setup, 128, 64, -2000.0, 2000.0, t).expect("renderer");
         let mut scr = r.scratch();
         let mut buf = ndarray::Array2::<f64>::zeros((64, 128));
-        let e = ckm::simulate::Emitter {
+        let e = ckm::instrument::simulate::Emitter {
             x_nm: 32.3 * 162.5,
             y_nm: 31.8 * 162.5,
             z_nm: 700.0,
@@ -258,7 +258,7 @@ fn localise_with(
     cal: &ckm::profile::Profile,
     data: &Simulated,
     method: LocalizeMethod,
-    opts: impl Fn(&mut ckm::mle::MleOptions),
+    opts: impl Fn(&mut ckm::localize::mle::MleOptions),
 ) -> Stats {
     let mut params = LocalizeParams {
         method,

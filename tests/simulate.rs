@@ -1,11 +1,11 @@
 //! Simulator acceptance: frames agree with the truth and the camera model; biplane disparity is linear in z.
-use ckm::geometry::Rect;
-use ckm::psf::{predicted_cubic_shift_nm, Deriv, PsfModel};
-use ckm::setup::Setup;
-use ckm::simulate::{
+use ckm::instrument::psf::{predicted_cubic_shift_nm, Deriv, PsfModel};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{
     pupil_from_setup, simulate_calibration, simulate_movie, CalibrationSim, ChannelTransform,
     MovieSim,
 };
+use ckm::util::geometry::Rect;
 
 fn shot_noise_setup() -> Setup {
     let mut s = Setup::demo();
@@ -159,7 +159,7 @@ fn biplane_disparity_is_linear_in_z_and_flips_with_offsets() {
         resid.sqrt()
     );
     // Quadratic law ⇒ slope = 4·δ·c²·λ/(3αNA)·√2 along the diagonal (c the effective defocus coefficient).
-    let c = ckm::psf::effective_defocus_coefficient(0.5, 1.0, 532.0);
+    let c = ckm::instrument::psf::effective_defocus_coefficient(0.5, 1.0, 532.0);
     let pred = 4.0 * 3850.0 * c * c * 532.0 / (3.0 * 3.0 * 0.5) * std::f64::consts::SQRT_2;
     assert!(
         (slope.abs() / pred - 1.0).abs() < 0.1,
@@ -188,7 +188,7 @@ fn channel_transform_is_not_affine() {
             dst.push(t.apply(x, y));
         }
     }
-    let a = ckm::geometry::Affine2::fit(&src, &dst).unwrap();
+    let a = ckm::util::geometry::Affine2::fit(&src, &dst).unwrap();
     let rms = (src
         .iter()
         .zip(&dst)

@@ -1,4 +1,4 @@
-//! Spline PSF and joint biplane MLE against independent truth: the analytic pupil-model PSF (`ckm::psf`) as
+//! Spline PSF and joint biplane MLE against independent truth: the analytic pupil-model PSF (`ckm::instrument::psf`) as
 //! the "experimental" stack, Poisson data simulated from that analytic model (not from the spline), and the
 //! Cramér–Rao bound computed from the analytic model's own derivatives.
 
@@ -7,11 +7,13 @@
 
 use std::sync::Arc;
 
-use ckm::fit::FitStatus;
-use ckm::geometry::Rect;
-use ckm::mle::{Centre, ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS};
-use ckm::psf::{Deriv, PsfModel, PsfScratch, PsfSpectrum, PupilParams};
-use ckm::spline::{SplineModel, SplinePsf};
+use ckm::instrument::psf::{Deriv, PsfModel, PsfScratch, PsfSpectrum, PupilParams};
+use ckm::localize::fit::FitStatus;
+use ckm::localize::mle::{
+    Centre, ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS,
+};
+use ckm::profile::spline::{SplineModel, SplinePsf};
+use ckm::util::geometry::Rect;
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -160,8 +162,8 @@ fn spline_matches_the_analytic_psf_between_samples() {
         let dz = o.render(0, &spec, x, y, &roi, Deriv::Z);
         let peak = truth.iter().cloned().fold(0.0, f64::max) / norm;
         let dzmax = dz.iter().map(|v| v.abs()).fold(0.0, f64::max) / norm;
-        let mut out = ckm::spline::PsfWindow::default();
-        let mut s = ckm::spline::SplineScratch::default();
+        let mut out = ckm::profile::spline::PsfWindow::default();
+        let mut s = ckm::profile::spline::SplineScratch::default();
         // Compare on the central 21×21 pixels (the stack window edge is outside the model).
         sp.eval_window(x, y, z, 0, 0, STACK_W, STACK_W, &mut out, &mut s);
         for r in 5..26 {
@@ -306,8 +308,8 @@ fn analytic_crlb(o: &mut Optics, fitter: &JointFitter<Affine>, s: &Spot) -> [f64
         }
     }
     let refs: Vec<&[f64]> = d.iter().map(|v| &v[..]).collect();
-    let f = ckm::crlb::fisher_poisson(&nu, &refs);
-    let b = ckm::crlb::bounds_from_fisher(&f);
+    let f = ckm::instrument::crlb::fisher_poisson(&nu, &refs);
+    let b = ckm::instrument::crlb::bounds_from_fisher(&f);
     [b[0].unwrap(), b[1].unwrap(), b[2].unwrap()]
 }
 
@@ -839,7 +841,7 @@ fn diag_exact_model_spline_for_profile() {
         .unwrap_or(0.0);
     let prof = ckm::profile::Profile::load(std::path::Path::new(&inp)).unwrap();
     let sp = prof.spline.clone().unwrap();
-    let pupil = ckm::simulate::pupil_from_setup(&prof.setup);
+    let pupil = ckm::instrument::simulate::pupil_from_setup(&prof.setup);
     let pix = prof.setup.pixel_size_nm;
     let z = &prof.z_nm;
     let (zlo, zhi) = (z[0], z[z.len() - 1]);
@@ -964,12 +966,12 @@ fn diag_exact_model_spline_for_profile() {
     eprintln!("exact-model spline written to {out}");
 }
 
-/// The AVX2 instance of the joint fit (runtime dispatch, `ckm::fit::set_simd_enabled`) returns exactly the
+/// The AVX2 instance of the joint fit (runtime dispatch, `ckm::util::simd::set_simd_enabled`) returns exactly the
 /// portable instance's fits — parameters, CRLB, iterations, deviance, significance — with and without an
 /// sCMOS variance map and known neighbour counts (every branch of the per-pixel terms).
 #[test]
 fn avx2_and_portable_joint_fits_are_identical() {
-    if !ckm::fit::simd_available() {
+    if !ckm::util::simd::simd_available() {
         eprintln!("CPU without AVX2/FMA: only the portable path exists");
         return;
     }
@@ -1003,9 +1005,9 @@ fn avx2_and_portable_joint_fits_are_identical() {
             win.known = [Some(&known[..]), Some(&known[..])];
         }
         let start = (t.0 + 0.3, t.1 - 0.2, t.2 + 120.0);
-        ckm::fit::set_simd_enabled(false);
+        ckm::util::simd::set_simd_enabled(false);
         let a = fitter.fit(&win, start, &mut s);
-        ckm::fit::set_simd_enabled(true);
+        ckm::util::simd::set_simd_enabled(true);
         let b = fitter.fit(&win, start, &mut s);
         assert_eq!(a.status, b.status);
         assert_eq!(a.iterations, b.iterations);

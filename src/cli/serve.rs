@@ -1,0 +1,103 @@
+//! `ckm serve`: the HTTP service (see `ckm::service`).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+/// Options of `ckm serve`.
+#[derive(Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Address to listen on (loopback by default; expose deliberately).
+    #[arg(long, default_value = "127.0.0.1:8571")]
+    pub addr: SocketAddr,
+    /// Data directory: SQLite database, calibration profiles, uploads and results.
+    #[arg(long, value_name = "DIR", default_value = "ckm-data")]
+    pub data: PathBuf,
+    /// File holding a bearer token; when given, every route except /healthz requires it.
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// Largest request body (MiB); larger uploads get 413.
+    #[arg(long, default_value_t = 2048)]
+    pub max_upload_mb: usize,
+    /// Concurrent CPU-heavy tasks (calibrations, jobs, live batches). Default: 2, or 1 on a single core.
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Jobs + calibrations that may wait for a worker before submissions get 429.
+    #[arg(long, default_value_t = 16)]
+    pub max_queued: usize,
+    /// Largest frame width and height (px) accepted in uploads.
+    #[arg(long, default_value_t = 8192)]
+    pub max_frame_px: usize,
+    /// Largest number of frames accepted in one upload or session.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub max_frames: usize,
+    /// Request timeout (s): a request body may stall this long; requests that do not upload must be answered
+    /// (response head) within it, else 408. Streamed result downloads are not cut.
+    #[arg(long, default_value_t = 60.0)]
+    pub request_timeout_s: f64,
+    /// Log as JSON lines instead of text (filter with RUST_LOG, default `info`).
+    #[arg(long)]
+    pub log_json: bool,
+}
+
+/// Run `ckm serve` until SIGTERM / Ctrl-C.
+pub fn run(a: ServeArgs) -> Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let sub = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if a.log_json {
+        sub.json().try_init()
+    } else {
+        sub.try_init()
+    };
+    let token = match &a.token_file {
+        Some(p) => {
+            let t = std::fs::read_to_string(p)
+                .with_context(|| format!("reading the token file {}", p.display()))?;
+            let t = t.trim().to_string();
+            if t.len() < 8 {
+                bail!(
+                    "the token in {} must have at least 8 characters",
+                    p.display()
+                );
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    if a.max_upload_mb == 0 {
+        bail!("--max-upload-mb must be ≥ 1");
+    }
+    if !(a.request_timeout_s.is_finite()
+        && a.request_timeout_s > 0.0
+        && a.request_timeout_s <= 86_400.0)
+    {
+        bail!("--request-timeout-s must be in (0, 86400] s");
+    }
+    let workers = match a.workers {
+        Some(0) => bail!("--workers must be ≥ 1"),
+        Some(w) => w,
+        None => std::thread::available_parallelism()
+            .map(|n| n.get().clamp(1, 2))
+            .unwrap_or(1),
+    };
+    let mut cfg = ckm::service::Config::new(&a.data);
+    cfg.max_upload_bytes = a.max_upload_mb.saturating_mul(1024 * 1024);
+    cfg.workers = workers;
+    cfg.max_queued = a.max_queued;
+    cfg.token = token;
+    cfg.limits.max_width = a.max_frame_px;
+    cfg.limits.max_height = a.max_frame_px;
+    cfg.limits.max_frames = a.max_frames;
+    cfg.request_timeout = std::time::Duration::from_secs_f64(a.request_timeout_s);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(ckm::service::serve(a.addr, cfg))
+        .map_err(|e| anyhow::anyhow!("ckm serve: {e}"))
+}

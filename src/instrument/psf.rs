@@ -1,0 +1,1134 @@
+//! Scalar high-NA pupil model of the cubic-phase-mask PSF (thesis Eq. 2.76), pixel-integrated and exact.
+//!
+//! ```text
+//! PSF(x, y; d) = |F{ P(kx, ky) · exp(i·2π·[α(u'³ + v'³) + A(u² − v²) + S·Z₄₀(ρ)]) · exp(2πi·Kz·d) }|²
+//! Kz = sqrt((n/λ)² − kx² − ky²),   u = kx/(NA/λ), v = ky/(NA/λ),   (u', v') = R(−mask angle)·(u, v)
+//! ```
+//! `P` is the circular aperture of radius NA/λ (optionally decentred by `aperture_shift` pupil radii, thesis
+//! §2.1), `d` the defocus of the emitter relative to the channel's focal plane (object side, nm), `A` an optional
+//! astigmatism and `S` an optional primary spherical aberration (waves, Zernike `6ρ⁴ − 6ρ² + 1`). Defocus uses the
+//! exact `Kz`, not the paraxial `−λk²/(2n)`.
+//!
+//! ## How it is computed (and why it is exact)
+//! The intensity is band-limited to `|f| < 2·NA/λ`. For one defocus the model computes, on a periodic domain of
+//! `N × N` camera pixels (period `L = N·p`, chosen from ray bounds so that the whole PSF over the requested defocus
+//! range fits in one period):
+//! 1. the field `E` on a fine grid (`os` samples per pixel, `p/os < λ/(4NA)`) by one FFT of the sampled pupil
+//!    (anti-aliased aperture edge);
+//! 2. `|E|²` and its Fourier series (one more FFT) — exact, because the fine grid samples the band-limited
+//!    intensity above Nyquist;
+//! 3. the pixel-integrated spectrum `G(f) = Î(f)·p²·sinc(p·fx)·sinc(p·fy)` normalised so that `G(0) = 1`: the
+//!    PSF integrates to one over the infinite plane, so a window that truncates it sums to less than one, by the
+//!    amount [`PsfModel::render_roi`] reports.
+//!
+//! Rendering an emitter at any sub-pixel `(x, y)` is then a phase ramp on `G`, a fold onto the pixel grid and one
+//! `N × N` inverse FFT: pixel integration and sub-pixel placement are exact (no oversample-and-bin error).
+//! Derivatives with respect to `x`, `y` (ramp) and `z` (`∂E/∂d = F{P·2πi·Kz}`) are analytic.
+//!
+//! FFT plans are made once in [`PsfModel::new`]; [`PsfScratch`] holds every buffer, so rendering allocates
+//! nothing. A model is `Sync`: share it across threads, one scratch per thread.
+
+use std::f64::consts::PI;
+use std::sync::Arc;
+
+use rustfft::num_complex::Complex64;
+use rustfft::{Fft, FftPlanner};
+
+use crate::util::geometry::Rect;
+
+/// Errors of the PSF model.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PsfError {
+    /// A parameter is out of range or not finite.
+    #[error("PSF parameter {name}: {problem}")]
+    Parameter {
+        /// Parameter name.
+        name: &'static str,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The requested defocus range needs a domain larger than the limit.
+    #[error("PSF domain of {needed} px exceeds the limit of {limit} px (defocus range too large for these optics)")]
+    DomainTooLarge {
+        /// Needed domain size (px).
+        needed: usize,
+        /// Limit (px).
+        limit: usize,
+    },
+    /// Output buffer has the wrong size.
+    #[error("output buffer holds {got} values, {expected} needed")]
+    BufferSize {
+        /// Expected length.
+        expected: usize,
+        /// Given length.
+        got: usize,
+    },
+}
+
+/// Optical parameters of one imaging channel's pupil.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PupilParams {
+    /// Numerical aperture.
+    pub numerical_aperture: f64,
+    /// Refractive index of the immersion / object medium.
+    pub immersion_index: f64,
+    /// Emission wavelength (nm, vacuum).
+    pub wavelength_nm: f64,
+    /// Peak cubic phase at the pupil edge (waves): phase = 2π·α·(u'³ + v'³).
+    pub cubic_alpha_waves: f64,
+    /// Rotation of the mask about the optical axis (rad).
+    pub cubic_angle_rad: f64,
+    /// Astigmatism (waves): phase = 2π·A·(u² − v²).
+    pub astigmatism_waves: f64,
+    /// Primary spherical aberration (waves): phase = 2π·S·(6ρ⁴ − 6ρ² + 1).
+    pub spherical_waves: f64,
+    /// Decentre of the aperture relative to the mask (pupil radii, lab axes x, y).
+    pub aperture_shift: (f64, f64),
+}
+
+impl PupilParams {
+    /// A cubic-mask pupil without other aberrations.
+    pub fn cubic(na: f64, n: f64, wavelength_nm: f64, alpha_waves: f64, angle_rad: f64) -> Self {
+        Self {
+            numerical_aperture: na,
+            immersion_index: n,
+            wavelength_nm,
+            cubic_alpha_waves: alpha_waves,
+            cubic_angle_rad: angle_rad,
+            astigmatism_waves: 0.0,
+            spherical_waves: 0.0,
+            aperture_shift: (0.0, 0.0),
+        }
+    }
+
+    /// Pupil radius in spatial frequency, NA/λ (cycles/nm).
+    pub fn k_na(&self) -> f64 {
+        self.numerical_aperture / self.wavelength_nm
+    }
+
+    fn validate(&self) -> Result<(), PsfError> {
+        let bad = |name, problem: String| Err(PsfError::Parameter { name, problem });
+        let na = self.numerical_aperture;
+        if !(na.is_finite() && na > 0.0) {
+            return bad("numerical_aperture", format!("must be > 0, got {na}"));
+        }
+        let n = self.immersion_index;
+        let (sx, sy) = self.aperture_shift;
+        if !(sx.is_finite() && sy.is_finite()) {
+            return bad("aperture_shift", "must be finite".into());
+        }
+        let reach = na * (1.0 + (sx * sx + sy * sy).sqrt());
+        if !(n.is_finite() && reach < n) {
+            return bad(
+                "numerical_aperture",
+                format!("aperture reaches NA {reach:.3} which must be < immersion index {n}"),
+            );
+        }
+        if !(self.wavelength_nm.is_finite() && self.wavelength_nm > 0.0) {
+            return bad(
+                "wavelength_nm",
+                format!("must be > 0, got {}", self.wavelength_nm),
+            );
+        }
+        for (name, v) in [
+            ("cubic_alpha_waves", self.cubic_alpha_waves),
+            ("cubic_angle_rad", self.cubic_angle_rad),
+            ("astigmatism_waves", self.astigmatism_waves),
+            ("spherical_waves", self.spherical_waves),
+        ] {
+            if !v.is_finite() {
+                return bad(name, format!("must be finite, got {v}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Phase (waves) of the mask and aberrations at normalised pupil coordinates `(u, v)`, without defocus, and
+    /// its gradient `(∂/∂u, ∂/∂v)`.
+    fn base_phase(&self, u: f64, v: f64) -> (f64, f64, f64) {
+        let (s, c) = self.cubic_angle_rad.sin_cos();
+        // Mask coordinates: rotate the lab pupil coordinates by −angle.
+        let up = c * u + s * v;
+        let vp = -s * u + c * v;
+        let a = self.cubic_alpha_waves;
+        let cubic = a * (up * up * up + vp * vp * vp);
+        // d/du of up = c, of vp = −s; d/dv of up = s, of vp = c.
+        let dcu = a * 3.0 * (up * up * c - vp * vp * s);
+        let dcv = a * 3.0 * (up * up * s + vp * vp * c);
+        let am = self.astigmatism_waves;
+        let ast = am * (u * u - v * v);
+        let rho2 = u * u + v * v;
+        let sp = self.spherical_waves;
+        let sph = sp * (6.0 * rho2 * rho2 - 6.0 * rho2 + 1.0);
+        let dsph = sp * (24.0 * rho2 - 12.0);
+        (
+            cubic + ast + sph,
+            dcu + 2.0 * am * u + dsph * u,
+            dcv - 2.0 * am * v + dsph * v,
+        )
+    }
+}
+
+/// Effective defocus coefficient (waves at the pupil edge per nm of defocus, negative): least-squares fit of the
+/// exact defocus phase `d·(Kz(ρ) − n/λ)` by `a + c·ρ²·d` over the uniformly weighted unit pupil disc.
+///
+/// The paraxial value is `−NA²/(2·n·λ)`.
+pub fn effective_defocus_coefficient(na: f64, n: f64, wavelength_nm: f64) -> f64 {
+    // Quadrature over ρ with weight ρ dρ (the angular integral is a constant factor).
+    let k = 2000;
+    let kn = n / wavelength_nm;
+    let kna = na / wavelength_nm;
+    let (mut s0, mut s1, mut s2, mut f0, mut f1) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..k {
+        let rho = (i as f64 + 0.5) / k as f64;
+        let w = rho;
+        let kr = kna * rho;
+        let f = (kn * kn - kr * kr).sqrt() - kn;
+        let r2 = rho * rho;
+        s0 += w;
+        s1 += w * r2;
+        s2 += w * r2 * r2;
+        f0 += w * f;
+        f1 += w * f * r2;
+    }
+    // Normal equations for (a, c): [s0 s1; s1 s2]·[a; c] = [f0; f1].
+    (s0 * f1 - s1 * f0) / (s0 * s2 - s1 * s1)
+}
+
+/// Predicted lateral translation (nm, lab axes) of the cubic PSF at defocus `d` from the quadratic law of thesis
+/// Eq. 2.16, `|δx| = |δy| = λ·W²/(3·α·NA)` along the mask's diagonal, with `W` the effective defocus in waves.
+pub fn predicted_cubic_shift_nm(p: &PupilParams, defocus_nm: f64) -> (f64, f64) {
+    if p.cubic_alpha_waves == 0.0 {
+        return (0.0, 0.0);
+    }
+    let w = effective_defocus_coefficient(p.numerical_aperture, p.immersion_index, p.wavelength_nm)
+        * defocus_nm;
+    let mag = p.wavelength_nm * w * w / (3.0 * p.cubic_alpha_waves * p.numerical_aperture);
+    let (s, c) = p.cubic_angle_rad.sin_cos();
+    // Mask axes (1, 1) rotated by +angle into the lab frame.
+    (mag * (c - s), mag * (s + c))
+}
+
+/// Which quantity [`PsfModel::render_roi`] writes: the PSF or one of its derivatives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Deriv {
+    /// The pixel-integrated PSF (fraction of the emitter's photons per pixel).
+    Value,
+    /// ∂/∂x of the emitter position (per nm).
+    X,
+    /// ∂/∂y of the emitter position (per nm).
+    Y,
+    /// ∂/∂z of the emitter depth (per nm; needs a spectrum made with the z derivative).
+    Z,
+}
+
+/// The pixel-integrated spectrum of the PSF at one defocus (see the module docs).
+#[derive(Debug, Clone)]
+pub struct PsfSpectrum {
+    /// Defocus (nm).
+    pub defocus_nm: f64,
+    band: usize,
+    g: Vec<Complex64>,
+    gz: Option<Vec<Complex64>>,
+}
+
+impl PsfSpectrum {
+    /// True if the spectrum carries the z derivative.
+    pub fn has_z_derivative(&self) -> bool {
+        self.gz.is_some()
+    }
+}
+
+/// Per-thread buffers for [`PsfModel`].
+pub struct PsfScratch {
+    field: Vec<Complex64>,
+    field_z: Vec<Complex64>,
+    tmp: Vec<Complex64>,
+    dom: Vec<Complex64>,
+    fft: Vec<Complex64>,
+    ramp_x: Vec<Complex64>,
+    ramp_y: Vec<Complex64>,
+    out: Vec<f64>,
+}
+
+/// One aperture sample of the pupil grid.
+#[derive(Debug, Clone, Copy)]
+struct PupilSample {
+    /// Index into the `nf × nf` field (row-major, FFT order).
+    index: usize,
+    /// Amplitude (edge coverage fraction).
+    amp: f64,
+    /// Base phase (waves).
+    phase: f64,
+    /// `Kz − n/λ` (cycles/nm).
+    kz: f64,
+}
+
+/// The PSF of one channel, planned for a pixel size and a defocus range.
+pub struct PsfModel {
+    params: PupilParams,
+    pixel_nm: f64,
+    os: usize,
+    n: usize,
+    nf: usize,
+    period_nm: f64,
+    band: usize,
+    centre_nm: (f64, f64),
+    samples: Vec<PupilSample>,
+    fft_f_inv: Arc<dyn Fft<f64>>,
+    fft_f_fwd: Arc<dyn Fft<f64>>,
+    fft_d_inv: Arc<dyn Fft<f64>>,
+    scratch_len: usize,
+}
+
+impl std::fmt::Debug for PsfModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PsfModel")
+            .field("params", &self.params)
+            .field("pixel_nm", &self.pixel_nm)
+            .field("oversampling", &self.os)
+            .field("domain_px", &self.n)
+            .field("band", &self.band)
+            .finish()
+    }
+}
+
+/// Largest domain the model accepts (px per side).
+pub const MAX_DOMAIN_PX: usize = 1536;
+
+/// Smallest number of pupil samples across the aperture diameter.
+const MIN_PUPIL_SAMPLES: f64 = 48.0;
+
+/// Next FFT-friendly size (factors 2, 3, 5 only) that is even and ≥ n.
+pub fn fast_size(n: usize) -> usize {
+    let mut m = n.max(2);
+    loop {
+        if m.is_multiple_of(2) {
+            let mut r = m;
+            for f in [2, 3, 5] {
+                while r.is_multiple_of(f) {
+                    r /= f;
+                }
+            }
+            if r == 1 {
+                return m;
+            }
+        }
+        m += 1;
+    }
+}
+
+impl PsfModel {
+    /// Plan a PSF model for pixels of `pixel_nm` (object side) and emitters with defocus in
+    /// `[defocus_min_nm, defocus_max_nm]`; the periodic domain is at least `min_domain_px` pixels wide.
+    ///
+    /// # Errors
+    /// Invalid optics, non-finite range, or a domain above [`MAX_DOMAIN_PX`].
+    pub fn new(
+        params: &PupilParams,
+        pixel_nm: f64,
+        defocus_min_nm: f64,
+        defocus_max_nm: f64,
+        min_domain_px: usize,
+    ) -> Result<Self, PsfError> {
+        params.validate()?;
+        if !(pixel_nm.is_finite() && pixel_nm > 0.0) {
+            return Err(PsfError::Parameter {
+                name: "pixel_nm",
+                problem: format!("must be > 0, got {pixel_nm}"),
+            });
+        }
+        if !(defocus_min_nm.is_finite()
+            && defocus_max_nm.is_finite()
+            && defocus_min_nm <= defocus_max_nm)
+        {
+            return Err(PsfError::Parameter {
+                name: "defocus range",
+                problem: format!("need finite min ≤ max, got [{defocus_min_nm}, {defocus_max_nm}]"),
+            });
+        }
+        let lambda = params.wavelength_nm;
+        let na = params.numerical_aperture;
+        let kna = params.k_na();
+        let kn = params.immersion_index / lambda;
+        // Fine sampling: p/os below the intensity Nyquist interval λ/(4NA), with margin.
+        let nyq = lambda / (4.0 * na);
+        let os = ((pixel_nm / (0.95 * nyq)).ceil() as usize).max(1);
+
+        // Ray bounds over the defocus range: position = −∂φ/∂k (φ in waves, k in cycles/nm).
+        let (sx, sy) = params.aperture_shift;
+        let nd = 9;
+        let mut bb = [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        let nr = 64;
+        for i in 0..=nr {
+            for j in 0..=nr {
+                let u = sx + 2.0 * (i as f64 / nr as f64) - 1.0;
+                let v = sy + 2.0 * (j as f64 / nr as f64) - 1.0;
+                if (u - sx).powi(2) + (v - sy).powi(2) > 1.0 {
+                    continue;
+                }
+                let (_, du, dv) = params.base_phase(u, v);
+                let kx = u * kna;
+                let ky = v * kna;
+                let kz = (kn * kn - kx * kx - ky * ky).sqrt();
+                for t in 0..nd {
+                    let d = defocus_min_nm
+                        + (defocus_max_nm - defocus_min_nm) * t as f64 / (nd - 1) as f64;
+                    let x = -du / kna + d * kx / kz;
+                    let y = -dv / kna + d * ky / kz;
+                    bb[0] = bb[0].min(x);
+                    bb[1] = bb[1].max(x);
+                    bb[2] = bb[2].min(y);
+                    bb[3] = bb[3].max(y);
+                }
+            }
+        }
+        // Diffraction margin around the geometric bounds.
+        let margin = 6.0 * lambda / na;
+        let width = (bb[1] - bb[0]).max(bb[3] - bb[2]) + 2.0 * margin;
+        let min_for_pupil = MIN_PUPIL_SAMPLES / (2.0 * kna * pixel_nm);
+        let needed = ((width / pixel_nm).ceil() as usize)
+            .max(min_domain_px)
+            .max(min_for_pupil.ceil() as usize);
+        let n = fast_size(needed);
+        if n > MAX_DOMAIN_PX || n * os > 4 * MAX_DOMAIN_PX {
+            return Err(PsfError::DomainTooLarge {
+                needed: n,
+                limit: MAX_DOMAIN_PX,
+            });
+        }
+        let nf = n * os;
+        let period = n as f64 * pixel_nm;
+        let centre_nm = (0.5 * (bb[0] + bb[1]), 0.5 * (bb[2] + bb[3]));
+
+        // Pupil samples on the k grid k = m/L, anti-aliased edge by 8×8 sub-cell coverage.
+        let dk = 1.0 / period;
+        let mut samples = Vec::new();
+        let half = (nf / 2) as i64;
+        let mmax = ((kna * (1.0 + (sx * sx + sy * sy).sqrt())) / dk).ceil() as i64 + 1;
+        let cell_u = dk / kna;
+        for my in -mmax..=mmax {
+            for mx in -mmax..=mmax {
+                if mx.abs() >= half || my.abs() >= half {
+                    continue;
+                }
+                let u = mx as f64 * cell_u;
+                let v = my as f64 * cell_u;
+                let r = ((u - sx).powi(2) + (v - sy).powi(2)).sqrt();
+                let amp = if r < 1.0 - cell_u {
+                    1.0
+                } else if r > 1.0 + cell_u {
+                    0.0
+                } else {
+                    let ns = 8;
+                    let mut hit = 0;
+                    for a in 0..ns {
+                        for b in 0..ns {
+                            let uu = u + cell_u * ((a as f64 + 0.5) / ns as f64 - 0.5);
+                            let vv = v + cell_u * ((b as f64 + 0.5) / ns as f64 - 0.5);
+                            if (uu - sx).powi(2) + (vv - sy).powi(2) <= 1.0 {
+                                hit += 1;
+                            }
+                        }
+                    }
+                    hit as f64 / (ns * ns) as f64
+                };
+                if amp <= 0.0 {
+                    continue;
+                }
+                let kx = mx as f64 * dk;
+                let ky = my as f64 * dk;
+                let (phase, _, _) = params.base_phase(u, v);
+                let kz = (kn * kn - kx * kx - ky * ky).max(0.0).sqrt() - kn;
+                let ix = mx.rem_euclid(nf as i64) as usize;
+                let iy = my.rem_euclid(nf as i64) as usize;
+                samples.push(PupilSample {
+                    index: iy * nf + ix,
+                    amp,
+                    phase,
+                    kz,
+                });
+            }
+        }
+        // Intensity band: |m| ≤ 2·NA/λ·L (+1 for safety), clipped to the fine grid.
+        let band = ((2.0 * kna * period).ceil() as usize + 1).min(nf / 2 - 1);
+
+        let mut planner = FftPlanner::new();
+        let fft_f_inv = planner.plan_fft_inverse(nf);
+        let fft_f_fwd = planner.plan_fft_forward(nf);
+        let fft_d_inv = planner.plan_fft_inverse(n);
+        let scratch_len = fft_f_inv
+            .get_inplace_scratch_len()
+            .max(fft_f_fwd.get_inplace_scratch_len())
+            .max(fft_d_inv.get_inplace_scratch_len());
+        Ok(Self {
+            params: *params,
+            pixel_nm,
+            os,
+            n,
+            nf,
+            period_nm: period,
+            band,
+            centre_nm,
+            samples,
+            fft_f_inv,
+            fft_f_fwd,
+            fft_d_inv,
+            scratch_len,
+        })
+    }
+
+    /// The pupil parameters.
+    pub fn params(&self) -> &PupilParams {
+        &self.params
+    }
+
+    /// Pixel size (nm, object side).
+    pub fn pixel_nm(&self) -> f64 {
+        self.pixel_nm
+    }
+
+    /// Side of the periodic rendering domain (px).
+    pub fn domain_px(&self) -> usize {
+        self.n
+    }
+
+    /// Fine samples per pixel used for the field.
+    pub fn oversampling(&self) -> usize {
+        self.os
+    }
+
+    /// Number of pupil samples inside the aperture.
+    pub fn pupil_samples(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Offset (nm) from the emitter to the centre of the PSF's ray bounding box over the defocus range.
+    pub fn centre_offset_nm(&self) -> (f64, f64) {
+        self.centre_nm
+    }
+
+    /// Allocate the per-thread buffers.
+    pub fn scratch(&self) -> PsfScratch {
+        let nf2 = self.nf * self.nf;
+        let n2 = self.n * self.n;
+        PsfScratch {
+            field: vec![Complex64::default(); nf2],
+            field_z: vec![Complex64::default(); nf2],
+            tmp: vec![Complex64::default(); nf2],
+            dom: vec![Complex64::default(); n2],
+            fft: vec![Complex64::default(); self.scratch_len],
+            ramp_x: vec![Complex64::default(); 2 * self.band + 1],
+            ramp_y: vec![Complex64::default(); 2 * self.band + 1],
+            out: vec![0.0; n2],
+        }
+    }
+
+    /// The pixel-integrated, unit-energy spectrum at `defocus_nm` (object side, emitter minus focal plane),
+    /// optionally with its z derivative (for the Cramér–Rao bound).
+    pub fn spectrum(&self, defocus_nm: f64, with_z: bool, s: &mut PsfScratch) -> PsfSpectrum {
+        let nf = self.nf;
+        s.field.iter_mut().for_each(|c| *c = Complex64::default());
+        if with_z {
+            s.field_z.iter_mut().for_each(|c| *c = Complex64::default());
+        }
+        for smp in &self.samples {
+            let ph = 2.0 * PI * (smp.phase + smp.kz * defocus_nm);
+            let e = Complex64::from_polar(smp.amp, ph);
+            s.field[smp.index] = e;
+            if with_z {
+                s.field_z[smp.index] = e * Complex64::new(0.0, 2.0 * PI * smp.kz);
+            }
+        }
+        fft2(&mut s.field, nf, &self.fft_f_inv, &mut s.tmp, &mut s.fft);
+        if with_z {
+            fft2(&mut s.field_z, nf, &self.fft_f_inv, &mut s.tmp, &mut s.fft);
+            for (ez, e) in s.field_z.iter_mut().zip(s.field.iter()) {
+                *ez = Complex64::new(2.0 * (e.conj() * *ez).re, 0.0);
+            }
+        }
+        for e in s.field.iter_mut() {
+            *e = Complex64::new(e.norm_sqr(), 0.0);
+        }
+        fft2(&mut s.field, nf, &self.fft_f_fwd, &mut s.tmp, &mut s.fft);
+        if with_z {
+            fft2(&mut s.field_z, nf, &self.fft_f_fwd, &mut s.tmp, &mut s.fft);
+        }
+        // Fourier coefficients of the unit-energy PSF are Î_m/(Î_0·L²); pixel integration multiplies by
+        // p²·sinc·sinc, and p²/L² = 1/N².
+        let norm = 1.0 / (s.field[0].re * (self.n * self.n) as f64);
+        let b = self.band as i64;
+        let w = 2 * self.band + 1;
+        let p = self.pixel_nm;
+        let mut g = vec![Complex64::default(); w * w];
+        let mut gz = if with_z {
+            Some(vec![Complex64::default(); w * w])
+        } else {
+            None
+        };
+        let sinc = |m: i64| {
+            let t = PI * p * m as f64 / self.period_nm;
+            if t == 0.0 {
+                1.0
+            } else {
+                t.sin() / t
+            }
+        };
+        for my in -b..=b {
+            let sy = sinc(my);
+            let iy = my.rem_euclid(nf as i64) as usize;
+            for mx in -b..=b {
+                let f = norm * sy * sinc(mx);
+                let ix = mx.rem_euclid(nf as i64) as usize;
+                let k = ((my + b) as usize) * w + (mx + b) as usize;
+                g[k] = s.field[iy * nf + ix] * f;
+                if let Some(gz) = gz.as_mut() {
+                    gz[k] = s.field_z[iy * nf + ix] * f;
+                }
+            }
+        }
+        PsfSpectrum {
+            defocus_nm,
+            band: self.band,
+            g,
+            gz,
+        }
+    }
+
+    /// Translation (nm) of the PSF at defocus `d_nm` relative to the PSF at `d_ref_nm`, from the peak of their
+    /// cross-correlation (computed from the spectra; coarse search on a 40 nm grid within ±600 nm of `guess`,
+    /// then parabola refinement). This is how the thesis measured the cubic PSF's shifts (§4.2).
+    pub fn correlation_shift_nm(&self, d_nm: f64, d_ref_nm: f64, guess: (f64, f64)) -> (f64, f64) {
+        let mut s = self.scratch();
+        let a = self.spectrum(d_nm, false, &mut s);
+        let r = self.spectrum(d_ref_nm, false, &mut s);
+        let b = a.band as i64;
+        let w = 2 * a.band + 1;
+        let df = 1.0 / self.period_nm;
+        let cross: Vec<Complex64> = a.g.iter().zip(&r.g).map(|(x, y)| x * y.conj()).collect();
+        let corr = |x: f64, y: f64| {
+            let mut acc = 0.0;
+            for my in -b..=b {
+                let ry = Complex64::from_polar(1.0, 2.0 * PI * df * my as f64 * y);
+                for mx in -b..=b {
+                    let k = (my + b) as usize * w + (mx + b) as usize;
+                    let ph = Complex64::from_polar(1.0, 2.0 * PI * df * mx as f64 * x);
+                    acc += (cross[k] * ph * ry).re;
+                }
+            }
+            acc
+        };
+        let mut best = (guess.0, guess.1, f64::NEG_INFINITY);
+        let step = 40.0;
+        for i in -15..=15 {
+            for j in -15..=15 {
+                let (x, y) = (guess.0 + i as f64 * step, guess.1 + j as f64 * step);
+                let c = corr(x, y);
+                if c > best.2 {
+                    best = (x, y, c);
+                }
+            }
+        }
+        let (mut x, mut y) = (best.0, best.1);
+        for h in [10.0, 2.0] {
+            for _ in 0..3 {
+                let (cm, c0, cp) = (corr(x - h, y), corr(x, y), corr(x + h, y));
+                let den = cm - 2.0 * c0 + cp;
+                if den < 0.0 {
+                    x += h * 0.5 * (cm - cp) / den;
+                }
+                let (cm, c0, cp) = (corr(x, y - h), corr(x, y), corr(x, y + h));
+                let den = cm - 2.0 * c0 + cp;
+                if den < 0.0 {
+                    y += h * 0.5 * (cm - cp) / den;
+                }
+            }
+        }
+        (x, y)
+    }
+
+    /// Channel pixel `(col, row)` of the rendering domain's first pixel for an emitter at `(x_nm, y_nm)`.
+    pub fn domain_origin(&self, x_nm: f64, y_nm: f64) -> (i64, i64) {
+        let half = (self.n / 2) as f64;
+        let c0 = ((x_nm + self.centre_nm.0) / self.pixel_nm - half).floor() as i64;
+        let r0 = ((y_nm + self.centre_nm.1) / self.pixel_nm - half).floor() as i64;
+        (c0, r0)
+    }
+
+    /// Render the PSF (or a derivative) of an emitter at `(x_nm, y_nm)` (channel coordinates, nm) over the whole
+    /// periodic domain into `s`'s output buffer; returns the domain origin. Values are fractions of the emitter's
+    /// photons per pixel.
+    fn render_domain(
+        &self,
+        spec: &PsfSpectrum,
+        x_nm: f64,
+        y_nm: f64,
+        deriv: Deriv,
+        s: &mut PsfScratch,
+    ) -> (i64, i64) {
+        let (c0, r0) = self.domain_origin(x_nm, y_nm);
+        let p = self.pixel_nm;
+        // Pixel (c, r) of the domain has its centre at x_e + c·p + δx.
+        let dx = (c0 as f64 + 0.5) * p - x_nm;
+        let dy = (r0 as f64 + 0.5) * p - y_nm;
+        let b = spec.band as i64;
+        let w = 2 * spec.band + 1;
+        let df = 1.0 / self.period_nm;
+        for m in -b..=b {
+            let f = m as f64 * df;
+            s.ramp_x[(m + b) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dx);
+            s.ramp_y[(m + b) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dy);
+        }
+        let src = match deriv {
+            Deriv::Z => spec.gz.as_deref().unwrap_or(&spec.g),
+            _ => &spec.g,
+        };
+        let n = self.n as i64;
+        s.dom.iter_mut().for_each(|c| *c = Complex64::default());
+        for my in -b..=b {
+            let ry = s.ramp_y[(my + b) as usize];
+            let iy = my.rem_euclid(n) as usize;
+            let row = &src[(my + b) as usize * w..(my + b + 1) as usize * w];
+            for mx in -b..=b {
+                let mut v = row[(mx + b) as usize] * ry * s.ramp_x[(mx + b) as usize];
+                // d/dx_e of exp(2πi f (x_c − x_e)) = −2πi f.
+                match deriv {
+                    Deriv::X => v *= Complex64::new(0.0, -2.0 * PI * mx as f64 * df),
+                    Deriv::Y => v *= Complex64::new(0.0, -2.0 * PI * my as f64 * df),
+                    Deriv::Value | Deriv::Z => {}
+                }
+                let ix = mx.rem_euclid(n) as usize;
+                s.dom[iy * self.n + ix] += v;
+            }
+        }
+        fft2(&mut s.dom, self.n, &self.fft_d_inv, &mut s.tmp, &mut s.fft);
+        for (o, c) in s.out.iter_mut().zip(s.dom.iter()) {
+            *o = c.re;
+        }
+        (c0, r0)
+    }
+
+    /// Render into a window `roi` of the channel's pixel grid (row-major `roi.width × roi.height` values written
+    /// to `out`); pixels outside the PSF's domain get 0. Returns the sum of the written values for
+    /// [`Deriv::Value`] (the fraction of the emitter's energy inside the window; 1 − truncated fraction).
+    ///
+    /// # Errors
+    /// `out` of the wrong length.
+    #[allow(clippy::too_many_arguments)]
+    pub fn render_roi(
+        &self,
+        spec: &PsfSpectrum,
+        x_nm: f64,
+        y_nm: f64,
+        roi: &Rect,
+        deriv: Deriv,
+        s: &mut PsfScratch,
+        out: &mut [f64],
+    ) -> Result<f64, PsfError> {
+        let need = roi.width * roi.height;
+        if out.len() != need {
+            return Err(PsfError::BufferSize {
+                expected: need,
+                got: out.len(),
+            });
+        }
+        out.iter_mut().for_each(|v| *v = 0.0);
+        let mut total = 0.0;
+        self.for_each_pixel(spec, x_nm, y_nm, roi, deriv, s, |i, v| {
+            out[i] = v;
+            total += v;
+        });
+        Ok(total)
+    }
+
+    /// Add `photons ×` the PSF of an emitter at `(x_nm, y_nm)` into `image` (row-major, `roi.width ×
+    /// roi.height`, whose first pixel is channel pixel `(roi.x, roi.y)`), clipped to the image.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_to_image(
+        &self,
+        spec: &PsfSpectrum,
+        x_nm: f64,
+        y_nm: f64,
+        photons: f64,
+        roi: &Rect,
+        s: &mut PsfScratch,
+        image: &mut [f64],
+    ) -> Result<(), PsfError> {
+        let need = roi.width * roi.height;
+        if image.len() != need {
+            return Err(PsfError::BufferSize {
+                expected: need,
+                got: image.len(),
+            });
+        }
+        self.for_each_pixel(spec, x_nm, y_nm, roi, Deriv::Value, s, |i, v| {
+            image[i] += photons * v;
+        });
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn for_each_pixel(
+        &self,
+        spec: &PsfSpectrum,
+        x_nm: f64,
+        y_nm: f64,
+        roi: &Rect,
+        deriv: Deriv,
+        s: &mut PsfScratch,
+        mut f: impl FnMut(usize, f64),
+    ) {
+        let (c0, r0) = self.render_domain(spec, x_nm, y_nm, deriv, s);
+        let n = self.n as i64;
+        let (rx0, ry0) = (roi.x as i64, roi.y as i64);
+        let (rw, rh) = (roi.width as i64, roi.height as i64);
+        // Intersection of the domain [c0, c0+n) with the roi [rx0, rx0+rw).
+        let cx_lo = c0.max(rx0);
+        let cx_hi = (c0 + n).min(rx0 + rw);
+        let cy_lo = r0.max(ry0);
+        let cy_hi = (r0 + n).min(ry0 + rh);
+        if cx_lo >= cx_hi || cy_lo >= cy_hi {
+            return;
+        }
+        for cy in cy_lo..cy_hi {
+            let dr = (cy - r0) as usize;
+            let orow = (cy - ry0) as usize * roi.width;
+            for cx in cx_lo..cx_hi {
+                let dc = (cx - c0) as usize;
+                f(orow + (cx - rx0) as usize, s.out[dr * self.n + dc]);
+            }
+        }
+    }
+}
+
+/// In-place 2D FFT of a square `n × n` row-major buffer (rows, transpose, rows, transpose).
+fn fft2(
+    buf: &mut [Complex64],
+    n: usize,
+    fft: &Arc<dyn Fft<f64>>,
+    tmp: &mut [Complex64],
+    scratch: &mut [Complex64],
+) {
+    let tmp = &mut tmp[..n * n];
+    let scratch = &mut scratch[..fft.get_inplace_scratch_len()];
+    fft.process_with_scratch(buf, scratch);
+    transpose(buf, tmp, n);
+    fft.process_with_scratch(tmp, scratch);
+    transpose(tmp, buf, n);
+}
+
+fn transpose(src: &[Complex64], dst: &mut [Complex64], n: usize) {
+    const B: usize = 32;
+    for bi in (0..n).step_by(B) {
+        for bj in (0..n).step_by(B) {
+            for i in bi..(bi + B).min(n) {
+                for j in bj..(bj + B).min(n) {
+                    dst[j * n + i] = src[i * n + j];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn thesis_cubic() -> PupilParams {
+        PupilParams::cubic(0.5, 1.0, 532.0, 3.0, 0.0)
+    }
+
+    fn clear() -> PupilParams {
+        PupilParams::cubic(0.5, 1.0, 532.0, 0.0, 0.0)
+    }
+
+    /// Brute-force reference: direct pupil integral at point positions, integrated over each pixel by a fine
+    /// midpoint rule, normalised by Parseval.
+    fn brute_pixel(
+        p: &PupilParams,
+        pixel: f64,
+        d: f64,
+        x_e: f64,
+        y_e: f64,
+        col: i64,
+        row: i64,
+    ) -> f64 {
+        let kna = p.k_na();
+        let kn = p.immersion_index / p.wavelength_nm;
+        let m = 40;
+        let dk = 2.0 * kna / m as f64;
+        let mut pup = Vec::new();
+        for i in 0..m {
+            for j in 0..m {
+                let kx = -kna + (i as f64 + 0.5) * dk;
+                let ky = -kna + (j as f64 + 0.5) * dk;
+                if kx * kx + ky * ky > kna * kna {
+                    continue;
+                }
+                let (ph, _, _) = p.base_phase(kx / kna, ky / kna);
+                let kz = (kn * kn - kx * kx - ky * ky).sqrt() - kn;
+                pup.push((kx, ky, 2.0 * PI * (ph + kz * d)));
+            }
+        }
+        let energy = pup.len() as f64 * dk * dk;
+        let ns = 12;
+        let mut acc = 0.0;
+        for a in 0..ns {
+            for b in 0..ns {
+                let x = (col as f64 + (a as f64 + 0.5) / ns as f64) * pixel - x_e;
+                let y = (row as f64 + (b as f64 + 0.5) / ns as f64) * pixel - y_e;
+                let mut e = Complex64::default();
+                for &(kx, ky, ph) in &pup {
+                    e += Complex64::from_polar(1.0, ph + 2.0 * PI * (kx * x + ky * y));
+                }
+                acc += (e * dk * dk).norm_sqr();
+            }
+        }
+        acc * (pixel / ns as f64).powi(2) / energy
+    }
+
+    #[test]
+    fn matches_brute_force_pixel_integral() {
+        let p = thesis_cubic();
+        let model = PsfModel::new(&p, 162.5, -3000.0, 3000.0, 0).unwrap();
+        let mut s = model.scratch();
+        let d = 2000.0;
+        let spec = model.spectrum(d, false, &mut s);
+        let (xe, ye) = (1000.3, 1200.7);
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: 20,
+            height: 20,
+        };
+        let mut out = vec![0.0; 400];
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Value, &mut s, &mut out)
+            .unwrap();
+        // Compare the brightest few pixels to the brute-force integral.
+        let mut idx: Vec<usize> = (0..400).collect();
+        idx.sort_by(|a, b| out[*b].partial_cmp(&out[*a]).unwrap());
+        for &i in idx.iter().take(4) {
+            let (c, r) = ((i % 20) as i64, (i / 20) as i64);
+            let bf = brute_pixel(&p, 162.5, d, xe, ye, c, r);
+            let rel = (out[i] - bf).abs() / bf;
+            eprintln!("brute pixel ({c},{r}): rel err {rel:.2e}");
+            assert!(
+                rel < 0.03,
+                "pixel ({c},{r}): model {} brute {} rel {rel}",
+                out[i],
+                bf
+            );
+        }
+    }
+
+    #[test]
+    fn energy_normalised_and_truncation_reported() {
+        let model = PsfModel::new(&thesis_cubic(), 162.5, -8000.0, 8000.0, 0).unwrap();
+        let mut s = model.scratch();
+        for d in [-8000.0, 0.0, 5000.0] {
+            let spec = model.spectrum(d, false, &mut s);
+            let n = model.domain_px();
+            let big = Rect {
+                x: 0,
+                y: 0,
+                width: 3 * n,
+                height: 3 * n,
+            };
+            let mut out = vec![0.0; big.width * big.height];
+            let c = 1.5 * n as f64 * 162.5;
+            let total = model
+                .render_roi(&spec, c, c, &big, Deriv::Value, &mut s, &mut out)
+                .unwrap();
+            assert!((total - 1.0).abs() < 1e-9, "d={d}: total {total}");
+            // A 20×20 window truncates the large cubic PSF.
+            let (c0, r0) = ((c / 162.5) as usize - 10, (c / 162.5) as usize - 10);
+            let small = Rect {
+                x: c0,
+                y: r0,
+                width: 20,
+                height: 20,
+            };
+            let mut o2 = vec![0.0; 400];
+            let part = model
+                .render_roi(&spec, c, c, &small, Deriv::Value, &mut s, &mut o2)
+                .unwrap();
+            let direct: f64 = o2.iter().sum();
+            assert!(
+                part < 0.9 && part > 0.1 && (part - direct).abs() < 1e-12,
+                "{part}"
+            );
+        }
+    }
+
+    #[test]
+    fn clear_aperture_fwhm_matches_airy() {
+        // Fine pixels so the pixel integration barely widens the spot.
+        let p = clear();
+        let pix = 20.0;
+        let model = PsfModel::new(&p, pix, 0.0, 0.0, 0).unwrap();
+        let mut s = model.scratch();
+        let spec = model.spectrum(0.0, false, &mut s);
+        let w = 80;
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: w,
+            height: w,
+        };
+        let mut out = vec![0.0; w * w];
+        let c = 40.0 * pix; // emitter at a pixel corner → symmetric about x = 40 px
+        model
+            .render_roi(
+                &spec,
+                c + pix / 2.0,
+                c + pix / 2.0,
+                &roi,
+                Deriv::Value,
+                &mut s,
+                &mut out,
+            )
+            .unwrap();
+        let row = &out[40 * w..41 * w];
+        let peak = row[40];
+        // Linear interpolation of the half-maximum crossing.
+        let mut k = 40;
+        while row[k] > peak / 2.0 {
+            k += 1;
+        }
+        let frac = (row[k - 1] - peak / 2.0) / (row[k - 1] - row[k]);
+        let half_width = (k as f64 - 1.0 + frac - 40.0) * pix;
+        let fwhm = 2.0 * half_width;
+        // Airy FWHM = 0.5145 λ/NA (paraxial); the pixel box of 20 nm adds < 1 %.
+        let airy = 0.5145 * 532.0 / 0.5;
+        assert!((fwhm / airy - 1.0).abs() < 0.05, "fwhm {fwhm} airy {airy}");
+    }
+
+    #[test]
+    fn analytic_derivatives_match_central_differences() {
+        let p = thesis_cubic();
+        let model = PsfModel::new(&p, 162.5, -6000.0, 6000.0, 0).unwrap();
+        let mut s = model.scratch();
+        let (xe, ye, d) = (3010.0, 2990.0, 2500.0);
+        let roi = Rect {
+            x: 5,
+            y: 5,
+            width: 30,
+            height: 30,
+        };
+        let nn = 900;
+        let spec = model.spectrum(d, true, &mut s);
+        let mut dx = vec![0.0; nn];
+        let mut dy = vec![0.0; nn];
+        let mut dz = vec![0.0; nn];
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::X, &mut s, &mut dx)
+            .unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Y, &mut s, &mut dy)
+            .unwrap();
+        model
+            .render_roi(&spec, xe, ye, &roi, Deriv::Z, &mut s, &mut dz)
+            .unwrap();
+        let h = 1.0;
+        let mut a = vec![0.0; nn];
+        let mut b = vec![0.0; nn];
+        let check = |ana: &[f64], a: &[f64], b: &[f64], hh: f64, what: &str| {
+            let num: Vec<f64> = a.iter().zip(b).map(|(p, m)| (p - m) / (2.0 * hh)).collect();
+            let scale = num.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            let err = ana
+                .iter()
+                .zip(&num)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(err < 1e-3 * scale, "{what}: max err {err} scale {scale}");
+        };
+        let s0 = model.spectrum(d, false, &mut s);
+        model
+            .render_roi(&s0, xe + h, ye, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&s0, xe - h, ye, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
+        check(&dx, &a, &b, h, "x");
+        model
+            .render_roi(&s0, xe, ye + h, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&s0, xe, ye - h, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
+        check(&dy, &a, &b, h, "y");
+        let hz = 2.0;
+        let sp = model.spectrum(d + hz, false, &mut s);
+        let sm = model.spectrum(d - hz, false, &mut s);
+        model
+            .render_roi(&sp, xe, ye, &roi, Deriv::Value, &mut s, &mut a)
+            .unwrap();
+        model
+            .render_roi(&sm, xe, ye, &roi, Deriv::Value, &mut s, &mut b)
+            .unwrap();
+        check(&dz, &a, &b, hz, "z");
+    }
+
+    #[test]
+    fn cubic_shift_follows_quadratic_law_and_rotates_with_mask() {
+        for angle_deg in [0.0_f64, 30.0] {
+            let p = PupilParams::cubic(0.5, 1.0, 532.0, 3.0, angle_deg.to_radians());
+            let model = PsfModel::new(&p, 162.5, -12000.0, 12000.0, 0).unwrap();
+            let mut ratios = Vec::new();
+            for d in [-10000.0, -6000.0, 6000.0, 10000.0] {
+                let pred = predicted_cubic_shift_nm(&p, d);
+                // The measured shift is along the predicted direction but it includes the defocus-dependent
+                // change of shape; use the prediction only as a search start.
+                let (mx, my) = model.correlation_shift_nm(d, 0.0, (0.8 * pred.0, 0.8 * pred.1));
+                let mag_pred = (pred.0 * pred.0 + pred.1 * pred.1).sqrt();
+                let mag = (mx * mx + my * my).sqrt();
+                // Direction: within 5° of the rotated diagonal.
+                let ang = my.atan2(mx) - pred.1.atan2(pred.0);
+                assert!(ang.abs() < 5f64.to_radians(), "d={d} angle off by {ang}");
+                ratios.push(mag / mag_pred);
+                // Quadratic law: shift is even in d.
+            }
+            eprintln!("angle {angle_deg}: measured/predicted shift {ratios:?}");
+            for r in &ratios {
+                assert!(
+                    (r - 1.0).abs() < 0.10,
+                    "angle {angle_deg}: ratios {ratios:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn exact_defocus_stronger_than_paraxial() {
+        // Documented: at NA 0.5 (n = 1) the exact-Kz coefficient is 7.1 % stronger than NA²/(2nλ); at NA 1.4 in
+        // oil (n = 1.518) it is 38.6 % stronger (least-squares ρ² fit over the uniformly weighted pupil).
+        let c05 = effective_defocus_coefficient(0.5, 1.0, 532.0);
+        let par05 = -0.25 / (2.0 * 532.0);
+        let r05 = c05 / par05;
+        assert!(r05 > 1.06 && r05 < 1.08, "NA 0.5 ratio {r05}");
+        let c14 = effective_defocus_coefficient(1.4, 1.518, 650.0);
+        let par14 = -1.96 / (2.0 * 1.518 * 650.0);
+        let r14 = c14 / par14;
+        assert!(r14 > 1.35 && r14 < 1.42, "NA 1.4 ratio {r14}");
+        eprintln!("exact/paraxial defocus coefficient: NA0.5 {r05:.4}, NA1.4 {r14:.4}");
+    }
+
+    #[test]
+    fn rejects_bad_parameters() {
+        let mut p = clear();
+        p.numerical_aperture = 1.2;
+        assert!(PsfModel::new(&p, 100.0, 0.0, 0.0, 0).is_err());
+        assert!(PsfModel::new(&clear(), f64::NAN, 0.0, 0.0, 0).is_err());
+        assert!(PsfModel::new(&clear(), 100.0, 10.0, -10.0, 0).is_err());
+        let mut p = clear();
+        p.aperture_shift = (1.2, 0.0);
+        assert!(PsfModel::new(&p, 100.0, 0.0, 0.0, 0).is_err());
+    }
+}

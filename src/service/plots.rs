@@ -1,0 +1,96 @@
+//! `GET /v1/calibrations/{id}/plots/{name}.png`: the diagnostic figures of `ckm calibration plots`
+//! ([`crate::analysis::calibration_plots`]), rendered on a worker the first time any of them is asked for and cached
+//! as `calibrations/<id>/plots/<name>.png` (each written to a temporary file and renamed).
+
+use axum::body::Body;
+use axum::extract::{Path as UrlPath, State};
+use axum::http::{header, HeaderValue};
+use axum::response::Response;
+
+use super::db::state;
+use super::{parse_id, ApiError, ApiResult, AppState};
+use crate::analysis::calibration_plots::{calibration_figures, read_fiducials, CALIBRATION_PLOTS};
+use crate::io::plot::DEFAULT_SIZE_PX;
+
+/// Handler of `GET /v1/calibrations/{id}/plots/{file}` (`file` = a name of [`CALIBRATION_PLOTS`] + `.png`).
+pub(crate) async fn calibration_plot(
+    State(st): State<AppState>,
+    UrlPath((id, file)): UrlPath<(String, String)>,
+) -> ApiResult<Response> {
+    let id = parse_id(&id)?;
+    let name = file
+        .strip_suffix(".png")
+        .and_then(|n| CALIBRATION_PLOTS.iter().copied().find(|k| *k == n))
+        .ok_or_else(|| {
+            ApiError::NotFound(format!(
+                "no plot {file:?}; the plots are {}",
+                CALIBRATION_PLOTS.map(|n| format!("{n}.png")).join(", ")
+            ))
+        })?;
+    let row = st
+        .db
+        .calibration(&id.to_string())?
+        .ok_or_else(|| ApiError::NotFound(format!("no calibration {id}")))?;
+    if row.state != state::DONE {
+        return Err(ApiError::Conflict(format!(
+            "calibration {id} is {}; plots exist only when it is done",
+            row.state
+        )));
+    }
+    let dir = st.path("calibrations", &id, "");
+    let cached = dir.join("plots").join(format!("{name}.png"));
+    let png = match tokio::fs::read(&cached).await {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let permit = st
+                .sem
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(ApiError::internal)?;
+            let st2 = st.clone();
+            tokio::task::spawn_blocking(move || -> ApiResult<Vec<u8>> {
+                let _permit = permit;
+                render_and_cache(&st2, &id, &dir, name)
+            })
+            .await??
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let mut r = Response::new(Body::from(png));
+    r.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
+    Ok(r)
+}
+
+/// Render every figure of the calibration, cache them all (atomically, one by one) and return `name`'s PNG.
+fn render_and_cache(
+    st: &AppState,
+    id: &uuid::Uuid,
+    dir: &std::path::Path,
+    name: &str,
+) -> ApiResult<Vec<u8>> {
+    let profile = st.profile(id)?;
+    let rows = read_fiducials(&dir.join("fiducials.csv")).map_err(ApiError::internal)?;
+    let figs = calibration_figures(&profile, &rows, DEFAULT_SIZE_PX.0, DEFAULT_SIZE_PX.1)
+        .map_err(ApiError::internal)?;
+    let plots = dir.join("plots");
+    // Not `create_dir_all`: a calibration deleted meanwhile must not be re-created.
+    match std::fs::create_dir(&plots) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ApiError::NotFound(format!("calibration {id} was deleted")))
+        }
+        Err(e) => return Err(e.into()),
+    }
+    let mut out = None;
+    for (n, img) in &figs.images {
+        let bytes = crate::io::plot::encode_png(img).map_err(ApiError::internal)?;
+        crate::util::write_atomic(&plots.join(format!("{n}.png")), &bytes)?;
+        if *n == name {
+            out = Some(bytes);
+        }
+    }
+    out.ok_or_else(|| ApiError::Internal(format!("plot {name} was not drawn")))
+}
