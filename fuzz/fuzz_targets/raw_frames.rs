@@ -3,7 +3,7 @@
 //! query values (including unparsable ones), the rest is the body.
 #![no_main]
 
-use ckm::tiff_io::ReadLimits;
+use ckm::io::tiff::ReadLimits;
 use libfuzzer_sys::fuzz_target;
 
 fn text(b: u8, v: usize) -> Option<String> {
@@ -33,7 +33,7 @@ fuzz_target!(|data: &[u8]| {
     let c = usize::from(data[2]) % 10;
     let (wq, hq, cq) = (text(data[3], w), text(data[4], h), text(data[5], c));
     let body = &data[6..];
-    if let Ok(frames) = ckm::api::decode_frame_batch(
+    if let Ok(frames) = ckm::service::decode_frame_batch(
         "application/octet-stream",
         wq.as_deref(),
         hq.as_deref(),

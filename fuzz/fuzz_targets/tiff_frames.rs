@@ -2,7 +2,7 @@
 //! job probes), frame counting, and the session batch decoder for `Content-Type: image/tiff`.
 #![no_main]
 
-use ckm::tiff_io::{self, ReadLimits};
+use ckm::io::tiff::{self, ReadLimits};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
@@ -16,5 +16,5 @@ fuzz_target!(|data: &[u8]| {
     let _ = tiff_io::read_stack_bytes_with_limits(data, &limits);
     let _ = tiff_io::count_frames_in(&mut std::io::Cursor::new(data), &limits);
     let _ = tiff_io::stack_info_bytes(data);
-    let _ = ckm::api::decode_frame_batch("image/tiff", None, None, None, data, limits);
+    let _ = ckm::service::decode_frame_batch("image/tiff", None, None, None, data, limits);
 });
