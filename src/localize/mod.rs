@@ -410,14 +410,21 @@ pub struct FrameStats {
 
 /// The `status` column's codes and their meaning (module docs), as the tables' JSON metadata lists them.
 pub fn status_codes_json() -> serde_json::Value {
-    serde_json::json!({
-        "0": "converged",
-        "1": "a fit hit the iteration limit",
-        "5": "z clamped to the calibrated range",
-        "6": "outside the channel map triangulation (affine used)",
-        "7": "spline-MLE goodness-of-fit flag (deviance or PSF scale)",
-        "8": "spline-MLE failed (Gaussian estimate kept)",
-    })
+    use crate::io::table::RowStatus;
+    let emitted = [
+        RowStatus::Converged,
+        RowStatus::MaxIterations,
+        RowStatus::ZClamped,
+        RowStatus::OutsideMap,
+        RowStatus::ModelFlag,
+        RowStatus::MleFailed,
+    ];
+    serde_json::Value::Object(
+        emitted
+            .into_iter()
+            .map(|s| (s.code().to_string(), s.description().into()))
+            .collect(),
+    )
 }
 
 /// Dataset-level check of the spline PSF model (issue 7): per-localisation goodness of fit is limited by
@@ -2603,6 +2610,38 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The metadata's status list is the table's status enum: the codes the pipeline emits, with the
+    /// descriptions readers see, and the fitter's codes are the table's.
+    #[test]
+    fn status_codes_are_the_row_status_enum() {
+        use crate::io::table::RowStatus;
+        assert_eq!(
+            status_codes_json(),
+            serde_json::json!({
+                "0": "converged",
+                "1": "a fit hit the iteration limit",
+                "5": "z clamped to the calibrated range",
+                "6": "outside the channel map triangulation (affine used)",
+                "7": "spline-MLE goodness-of-fit flag (deviance or PSF scale)",
+                "8": "spline-MLE failed (Gaussian estimate kept)",
+            })
+        );
+        for f in [
+            FitStatus::Converged,
+            FitStatus::MaxIterations,
+            FitStatus::Singular,
+            FitStatus::OutOfWindow,
+            FitStatus::InvalidInput,
+        ] {
+            let row = RowStatus::from_code(f.code()).expect("a row status per fit status");
+            assert_eq!(row.code(), f.code());
+        }
+        assert_eq!(RowStatus::from_code(9), None);
+        for (i, s) in RowStatus::ALL.iter().enumerate() {
+            assert_eq!(usize::from(s.code()), i);
+        }
+    }
 
     /// The noise kernel's local mean is a weighted mean with weights summing to 1: a constant image gives the
     /// constant everywhere (corners included, where taps fall outside and the weights are renormalised),
