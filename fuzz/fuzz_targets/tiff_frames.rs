@@ -1,4 +1,4 @@
-//! Fuzz the TIFF decoding used by uploads: `tiff_io::read_stack_bytes_with_limits` (calibration stacks,
+//! Fuzz the TIFF decoding used by uploads: `tiff::read_stack_bytes_with_limits` (calibration stacks,
 //! job probes), frame counting, and the session batch decoder for `Content-Type: image/tiff`.
 #![no_main]
 
@@ -13,8 +13,8 @@ fuzz_target!(|data: &[u8]| {
         max_frames: 64,
         ..ReadLimits::default()
     };
-    let _ = tiff_io::read_stack_bytes_with_limits(data, &limits);
-    let _ = tiff_io::count_frames_in(&mut std::io::Cursor::new(data), &limits);
-    let _ = tiff_io::stack_info_bytes(data);
+    let _ = tiff::read_stack_bytes_with_limits(data, &limits);
+    let _ = tiff::count_frames_in(&mut std::io::Cursor::new(data), &limits);
+    let _ = tiff::stack_info_bytes(data);
     let _ = ckm::service::decode_frame_batch("image/tiff", None, None, None, data, limits);
 });
