@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 
-use ckm::io::table::{CsvWriter, LocTable, Localization, TableFormat};
+use ckm::io::table::{LocTable, Localization, TableFormat, TableWriter};
 use ckm::io::tiff::{FrameSource, MultiFileReader};
 use ckm::localize::{
     run, FrameResult, LateralMode, LocalizeError, LocalizeMethod, LocalizeParams, Localizer,
@@ -201,7 +201,7 @@ pub fn metadata(
 struct Out {
     tmp: tempfile::NamedTempFile,
     format: FormatArg,
-    csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
+    csv: Option<TableWriter<std::io::BufWriter<std::fs::File>>>,
     json_rows: Vec<Localization>,
     id: u64,
 }
@@ -220,8 +220,7 @@ impl Out {
         let mut csv = None;
         if format == FormatArg::Csv {
             let f = tmp.reopen()?;
-            let mut w = CsvWriter::new(std::io::BufWriter::new(f));
-            w.write_header()?;
+            let w = TableWriter::new(std::io::BufWriter::new(f), TableFormat::Csv)?;
             csv = Some(w);
         }
         Ok(Self {
@@ -259,7 +258,7 @@ impl Out {
         match self.format {
             FormatArg::Csv => {
                 if let Some(w) = self.csv.take() {
-                    let mut inner = w.into_inner()?;
+                    let mut inner = w.finish(&meta)?;
                     inner.flush()?;
                 }
             }
@@ -271,7 +270,7 @@ impl Out {
                 };
                 let f = self.tmp.reopen()?;
                 let mut w = std::io::BufWriter::new(f);
-                ckm::io::table::write_json(&table, &mut w)?;
+                ckm::io::table::write(&table, &mut w, TableFormat::Json)?;
                 w.flush()?;
             }
         }

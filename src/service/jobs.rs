@@ -12,7 +12,7 @@ use super::db::state;
 use super::{AppState, JobCtl};
 use crate::calibrate::{calibrate, CalibrateParams, ZAxis};
 use crate::instrument::setup::Setup;
-use crate::io::table::{CsvWriter, Localization};
+use crate::io::table::{Localization, TableFormat, TableWriter};
 use crate::io::tiff::{FrameReader, FrameSource};
 use crate::localize::{
     run, FrameResult, LocalizeError, LocalizeParams, LocalizeScratch, Localizer,
@@ -214,8 +214,11 @@ fn localize_job(
         .prefix(".job-")
         .tempfile_in(st.tmp_dir())
         .map_err(internal)?;
-    let mut w = CsvWriter::new(std::io::BufWriter::new(tmp.reopen().map_err(internal)?));
-    w.write_header().map_err(internal)?;
+    let mut w = TableWriter::new(
+        std::io::BufWriter::new(tmp.reopen().map_err(internal)?),
+        TableFormat::Csv,
+    )
+    .map_err(internal)?;
     let mut n = 0u64;
     let mut sink_err: Option<std::io::Error> = None;
     let res = run(
@@ -251,7 +254,7 @@ fn localize_job(
             return Err(WorkError::User(e.to_string()));
         }
     };
-    let mut inner = w.into_inner().map_err(internal)?;
+    let mut inner = w.finish(&serde_json::Value::Null).map_err(internal)?;
     inner.flush().map_err(internal)?;
     drop(inner);
     tmp.as_file().sync_all().map_err(internal)?;
@@ -274,12 +277,11 @@ pub(crate) fn save_session_table(
     let tmp = tempfile::Builder::new()
         .prefix(".session-")
         .tempfile_in(st.tmp_dir())?;
-    let mut w = CsvWriter::new(std::io::BufWriter::new(tmp.reopen()?));
-    w.write_header()?;
+    let mut w = TableWriter::new(std::io::BufWriter::new(tmp.reopen()?), TableFormat::Csv)?;
     for (i, l) in s.rows.iter().enumerate() {
         w.write_row(l, i as u64 + 1)?;
     }
-    w.into_inner()?.flush()?;
+    w.finish(&serde_json::Value::Null)?.flush()?;
     tmp.as_file().sync_all()?;
     let meta = serde_json::json!({
         "ckm_version": env!("CARGO_PKG_VERSION"),

@@ -24,7 +24,7 @@ use super::jobs::{self, Session};
 use super::{json_response, parse_id, poison, too_large, ApiError, ApiResult, AppState, JobCtl};
 use crate::calibrate::ZAxis;
 use crate::instrument::setup::Setup;
-use crate::io::table::{JsonWriter, NdjsonWriter, TableFormat};
+use crate::io::table::{TableFormat, TableWriter};
 use crate::io::tiff::FrameReader;
 use crate::localize::{LateralMode, LocalizeParams, Localizer};
 
@@ -1087,14 +1087,13 @@ async fn post_frames(
             .fetch_add(batch.len() as u64, Ordering::Relaxed);
         let mut buf = Vec::new();
         if nd {
-            let mut w = NdjsonWriter::new(&mut buf);
+            let mut w = TableWriter::new(&mut buf, TableFormat::Ndjson)?;
             for (i, l) in batch.iter().enumerate() {
                 w.write_row(l, first_id + i as u64)?;
             }
-            w.into_inner()?;
+            w.finish(&serde_json::Value::Null)?;
         } else {
-            let mut w = JsonWriter::new(&mut buf);
-            w.write_header()?;
+            let mut w = TableWriter::new(&mut buf, TableFormat::Json)?;
             for (i, l) in batch.iter().enumerate() {
                 w.write_row(l, first_id + i as u64)?;
             }
@@ -1148,27 +1147,25 @@ async fn session_localizations(
         let rows = s.rows.iter().enumerate().filter(|(_, l)| l.frame as usize >= since);
         match format {
             TableFormat::Csv => {
-                let mut w = crate::io::table::CsvWriter::new(&mut buf);
-                w.write_header()?;
+                let mut w = TableWriter::new(&mut buf, TableFormat::Csv)?;
                 for (i, l) in rows {
                     w.write_row(l, i as u64 + 1)?;
                 }
-                w.into_inner()?;
+                w.finish(&serde_json::Value::Null)?;
             }
             TableFormat::Json => {
-                let mut w = JsonWriter::new(&mut buf);
-                w.write_header()?;
+                let mut w = TableWriter::new(&mut buf, TableFormat::Json)?;
                 for (i, l) in rows {
                     w.write_row(l, i as u64 + 1)?;
                 }
                 w.finish(&json!({"session_id": id.to_string(), "since_frame": since, "frames_total": s.frames}))?;
             }
             _ => {
-                let mut w = NdjsonWriter::new(&mut buf);
+                let mut w = TableWriter::new(&mut buf, TableFormat::Ndjson)?;
                 for (i, l) in rows {
                     w.write_row(l, i as u64 + 1)?;
                 }
-                w.into_inner()?;
+                w.finish(&serde_json::Value::Null)?;
             }
         }
         Ok(buf)

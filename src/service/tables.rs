@@ -8,7 +8,7 @@ use bytes::Bytes;
 use serde_json::{json, Value};
 use tokio::sync::mpsc;
 
-use crate::io::table::{CsvWriter, JsonWriter, NdjsonWriter, TableFormat};
+use crate::io::table::{TableFormat, TableWriter};
 use crate::localize::{LocalizeParams, RunStats};
 use crate::profile::Profile;
 
@@ -90,24 +90,7 @@ pub(crate) fn write_table(
     let mut r = BufReader::with_capacity(CHUNK, file);
     let mut header = String::new();
     r.read_line(&mut header)?;
-    enum W<'a> {
-        Csv(CsvWriter<&'a mut dyn Write>),
-        Json(JsonWriter<&'a mut dyn Write>),
-        Nd(NdjsonWriter<&'a mut dyn Write>),
-    }
-    let mut w = match format {
-        TableFormat::Csv => {
-            let mut w = CsvWriter::new(out);
-            w.write_header()?;
-            W::Csv(w)
-        }
-        TableFormat::Json => {
-            let mut w = JsonWriter::new(out);
-            w.write_header()?;
-            W::Json(w)
-        }
-        _ => W::Nd(NdjsonWriter::new(out)),
-    };
+    let mut w = TableWriter::new(out, format)?;
     let (lo, hi) = frames.unwrap_or((0, u32::MAX));
     let mut id = 0u64;
     let mut chunk = String::with_capacity(CHUNK * 2);
@@ -139,18 +122,10 @@ pub(crate) fn write_table(
             if loc.frame < lo || loc.frame >= hi {
                 continue;
             }
-            match &mut w {
-                W::Csv(w) => w.write_row(loc, id)?,
-                W::Json(w) => w.write_row(loc, id)?,
-                W::Nd(w) => w.write_row(loc, id)?,
-            }
+            w.write_row(loc, id)?;
         }
     }
-    match w {
-        W::Csv(w) => w.into_inner().map(drop),
-        W::Json(w) => w.finish(metadata).map(drop),
-        W::Nd(w) => w.into_inner().map(drop),
-    }
+    w.finish(metadata).map(drop)
 }
 
 /// Metadata of a job's run (same keys as the sidecar of `ckm localize`).
@@ -218,12 +193,13 @@ mod tests {
         let mut out = Vec::new();
         write_table(&p, &meta, TableFormat::Json, None, &mut out).unwrap();
         let mut want = Vec::new();
-        crate::io::table::write_json(
+        crate::io::table::write(
             &LocTable {
                 rows: t.rows.clone(),
                 metadata: meta.clone(),
             },
             &mut want,
+            TableFormat::Json,
         )
         .unwrap();
         assert_eq!(
