@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use ckm::analysis::render::{render_png, RenderOptions};
-use ckm::analysis::score::{score, ScoreParams, ScoreReport};
+use ckm::analysis::score::{ideal_scores_for_setup, score, ScoreError, ScoreParams, ScoreReport};
 
 use super::finite;
 
@@ -39,128 +39,21 @@ pub struct ScoreArgs {
     pub json: bool,
 }
 
-/// The bound on a depth grid: (z in nm, [σx, σy, σz] in nm where the Fisher matrix is regular).
-type BoundTable = (Vec<f64>, Vec<Option<[f64; 3]>>);
-
-/// Ideal scores of `truth` for the biplane CRLB of `setup`: the bound is computed on a grid of photon counts
-/// (log-spaced over the truth's range), each distinct background and depths every 250 nm over the truth's
-/// range, then interpolated bilinearly in (ln photons, z).
+/// Ideal scores of `truth` for the biplane CRLB of `setup`
+/// ([`ckm::analysis::score::ideal_scores_for_setup`]).
 pub fn ideal(
     truth: &[ckm::io::table::TruthRow],
     setup: &ckm::instrument::setup::Setup,
     p: &ScoreParams,
 ) -> Result<ckm::analysis::score::IdealScores> {
-    use ckm::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams};
-    if truth.is_empty() {
-        anyhow::bail!("the truth table is empty");
+    match ideal_scores_for_setup(truth, setup, p) {
+        Err(ScoreError::TooManyBackgrounds { found, max }) => {
+            anyhow::bail!(
+                "--ideal-setup supports up to {max} distinct backgrounds, the truth has {found}"
+            )
+        }
+        r => Ok(r?),
     }
-    let fin = |v: f64| v.is_finite();
-    let (mut nmin, mut nmax, mut zmin, mut zmax) =
-        (f64::INFINITY, 0.0f64, f64::INFINITY, f64::NEG_INFINITY);
-    let mut backgrounds: Vec<f64> = Vec::new();
-    for t in truth {
-        if !(fin(t.photons)
-            && t.photons > 0.0
-            && fin(t.z_nm)
-            && fin(t.background)
-            && t.background >= 0.0)
-        {
-            anyhow::bail!("truth row with invalid photons / z / background: {t:?}");
-        }
-        nmin = nmin.min(t.photons);
-        nmax = nmax.max(t.photons);
-        zmin = zmin.min(t.z_nm);
-        zmax = zmax.max(t.z_nm);
-        if !backgrounds
-            .iter()
-            .any(|b| (b - t.background).abs() <= 1e-9 * (1.0 + b))
-        {
-            backgrounds.push(t.background);
-        }
-    }
-    if backgrounds.len() > 8 {
-        anyhow::bail!(
-            "--ideal-setup supports up to 8 distinct backgrounds, the truth has {}",
-            backgrounds.len()
-        );
-    }
-    let photon_grid: Vec<f64> = if nmax / nmin < 1.0001 {
-        vec![nmin]
-    } else {
-        (0..7)
-            .map(|i| nmin * (nmax / nmin).powf(f64::from(i) / 6.0))
-            .collect()
-    };
-    let step = 250.0;
-    let z0 = (zmin / step).floor() * step;
-    let z1 = ((zmax / step).ceil() * step).max(z0 + step);
-    let base = ckm::instrument::simulate::pupil_from_setup(setup);
-    let offsets = [
-        setup.channels[0].focus_offset_nm,
-        setup.channels[1].focus_offset_nm,
-    ];
-    let channels = channels_for(CrlbConfig::Biplane, &base, offsets);
-    // Read noise as extra Poisson-like background (the usual shifted-Poisson approximation).
-    let read_var = setup.camera.read_noise_e * setup.camera.read_noise_e;
-    // tables[b][n] = (z grid, σ per z)
-    let mut tables: Vec<Vec<BoundTable>> = Vec::new();
-    for &b in &backgrounds {
-        let mut row = Vec::new();
-        for &n in &photon_grid {
-            let r = compute(
-                "biplane",
-                &channels,
-                &CrlbParams {
-                    pixel_nm: setup.pixel_size_nm,
-                    photons: n,
-                    background: b + read_var,
-                    z_min_nm: z0,
-                    z_max_nm: z1,
-                    z_step_nm: step,
-                    roi_px: None,
-                    nuisance: true,
-                },
-            )?;
-            let s: Vec<Option<[f64; 3]>> = (0..r.z_nm.len())
-                .map(
-                    |i| match (r.sigma_x_nm[i], r.sigma_y_nm[i], r.sigma_z_nm[i]) {
-                        (Some(x), Some(y), Some(z)) => Some([x, y, z]),
-                        _ => None,
-                    },
-                )
-                .collect();
-            row.push((r.z_nm, s));
-        }
-        tables.push(row);
-    }
-    let at = |tab: &BoundTable, z: f64| -> Option<[f64; 3]> {
-        let (zs, s) = tab;
-        let i = zs
-            .partition_point(|&v| v <= z)
-            .clamp(1, zs.len().max(2) - 1);
-        if zs.len() < 2 {
-            return s.first().copied().flatten();
-        }
-        let t = ((z - zs[i - 1]) / (zs[i] - zs[i - 1])).clamp(0.0, 1.0);
-        let (a, b) = (s[i - 1]?, s[i]?);
-        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
-    };
-    let bound = |photons: f64, background: f64, z: f64| -> Option<[f64; 3]> {
-        let bi = backgrounds
-            .iter()
-            .position(|b| (b - background).abs() <= 1e-9 * (1.0 + b))?;
-        let row = &tables[bi];
-        if row.len() == 1 {
-            return at(&row[0], z);
-        }
-        let ln = |v: f64| v.ln();
-        let u = (ln(photons) - ln(photon_grid[0])) / (ln(photon_grid[1]) - ln(photon_grid[0]));
-        let j = (u.floor() as usize).min(row.len() - 2);
-        let t = (u - j as f64).clamp(0.0, 1.0);
-        let (a, b) = (at(&row[j], z)?, at(&row[j + 1], z)?);
-        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
-    };
-    Ok(ckm::analysis::score::ideal_scores(truth, p, bound)?)
 }
 
 /// Score a localisation table against ground truth.
