@@ -222,16 +222,44 @@ pub fn calibration_figures(
     }
     let (w, h) = (width_px, height_px);
     let mut images: Vec<(&'static str, RgbImage)> = Vec::with_capacity(CALIBRATION_PLOTS.len());
-    let (zlo_all, zhi_all) = p
-        .z_nm
+    let stack = stack_range_nm(p);
+    let dis = disparities(p, rows)?;
+    images.push((
+        "disparity_vs_z",
+        render(&disparity_plot(p, rows, &dis, stack), w, h),
+    ));
+    let (plot, rms, count) = z_residual_plot(p, rows, &dis);
+    images.push(("z_residuals", render(&plot, w, h)));
+    images.push(("lateral_shift", render(&lateral_plot(p, stack), w, h)));
+    images.push(("widths_vs_z", render(&widths_plot(p), w, h)));
+    images.push(("psf_focus", psf_panels(p)));
+    images.push(("map_residuals", render(&map_residual_plot(p, rows)?, w, h)));
+    Ok(CalibrationFigures {
+        images,
+        z_residual_rms_nm: rms,
+        z_residual_count: count,
+    })
+}
+
+/// The z range of the whole stack (nm): lowest and highest plane.
+fn stack_range_nm(p: &Profile) -> (f64, f64) {
+    p.z_nm
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &z| {
             (l.min(z), h.max(z))
-        });
-    let (ulo, uhi) = p.z_table.z_range_nm;
+        })
+}
 
-    // Disparity versus z.
-    let dis = disparities(p, rows)?;
+/// Disparity versus z: every bead per plane, the plane means and the table curve d(z) over the usable
+/// range (lighter over the whole stack `(zlo_all, zhi_all)`, nm).
+fn disparity_plot(
+    p: &Profile,
+    rows: &[FiducialRow],
+    dis: &Disparities,
+    (zlo_all, zhi_all): (f64, f64),
+) -> Plot {
+    let np = p.z_nm.len();
+    let (ulo, uhi) = p.z_table.z_range_nm;
     let zd: Vec<(f64, f64)> = rows
         .iter()
         .zip(&dis.d_nm)
@@ -239,7 +267,7 @@ pub fn calibration_figures(
         .collect();
     let mean_d = per_plane_mean(np, rows.iter().zip(&dis.d_nm).map(|(r, &d)| (r.plane, d)));
     let curve = |z: f64| p.z_table.curve.eval(z);
-    let plot = Plot {
+    Plot {
         title: format!(
             "Disparity vs z ({}), usable {:.0} to {:.0} nm",
             p.summary.z_table_curve, ulo, uhi
@@ -267,10 +295,14 @@ pub fn calibration_figures(
                 PALETTE[1],
             ),
         ],
-    };
-    images.push(("disparity_vs_z", render(&plot, w, h)));
+    }
+}
 
-    // Table z − stage z.
+/// Table z − stage z of every bead-plane inside the usable range, with the per-plane rms; also returns the
+/// overall rms (nm) and the number of bead-planes in it.
+fn z_residual_plot(p: &Profile, rows: &[FiducialRow], dis: &Disparities) -> (Plot, f64, usize) {
+    let np = p.z_nm.len();
+    let (ulo, uhi) = p.z_table.z_range_nm;
     let mut resid = Vec::new();
     let mut per_plane: Vec<(usize, f64)> = Vec::new();
     for ((r, &d), &(x, y)) in rows.iter().zip(&dis.d_nm).zip(&dis.ref_nm) {
@@ -298,9 +330,11 @@ pub fn calibration_figures(
             series("plane rms", plane_rms, Style::Line, PALETTE[1]),
         ],
     };
-    images.push(("z_residuals", render(&plot, w, h)));
+    (plot, rms, resid.len())
+}
 
-    // Lateral tables.
+/// Both channels' lateral tables (x and y shift, px) over the whole stack `(zlo_all, zhi_all)` (nm).
+fn lateral_plot(p: &Profile, (zlo_all, zhi_all): (f64, f64)) -> Plot {
     let mut lat = Vec::new();
     for c in 0..2 {
         let t = &p.lateral[c];
@@ -317,7 +351,7 @@ pub fn calibration_figures(
             PALETTE[2 * c + 1],
         ));
     }
-    let plot = Plot {
+    Plot {
         title: format!(
             "Lateral shift vs z (turning points {:.0} nm, {:.0} nm)",
             p.lateral[0].turning_point_nm, p.lateral[1].turning_point_nm
@@ -325,10 +359,11 @@ pub fn calibration_figures(
         x_label: "stage z [nm]".into(),
         y_label: "shift [px]".into(),
         series: lat,
-    };
-    images.push(("lateral_shift", render(&plot, w, h)));
+    }
+}
 
-    // Widths.
+/// Median fitted σx, σy (px) of each channel per plane.
+fn widths_plot(p: &Profile) -> Plot {
     let mut ws = Vec::new();
     for c in 0..2 {
         let wc = &p.widths_px[c];
@@ -347,15 +382,16 @@ pub fn calibration_figures(
             ));
         }
     }
-    let plot = Plot {
+    Plot {
         title: "Fitted widths (median over beads, deconvolved)".into(),
         x_label: "stage z [nm]".into(),
         y_label: "σ [px]".into(),
         series: ws,
-    };
-    images.push(("widths_vs_z", render(&plot, w, h)));
+    }
+}
 
-    // In-focus PSFs.
+/// The in-focus PSFs of both channels side by side, log-scaled grey (three decades).
+fn psf_panels(p: &Profile) -> RgbImage {
     let names: Vec<String> = (0..p.psf_focus.len())
         .map(|c| {
             format!(
@@ -373,9 +409,12 @@ pub fn calibration_figures(
         .collect();
     let side = p.psf.window_px.max(1) as u32;
     let zoom = (360 / side).clamp(1, 16);
-    images.push(("psf_focus", grey_panels(&panels, zoom, Some(3.0))));
+    grey_panels(&panels, zoom, Some(3.0))
+}
 
-    // Focus-map residual vectors.
+/// Bead positions at the focus plane (channel 1, px) with the focus map's residual vectors p₂ − F(p₁)
+/// (mean removed), magnified so that the rms vector is about 4 % of the field.
+fn map_residual_plot(p: &Profile, rows: &[FiducialRow]) -> Result<Plot, CalibrationPlotError> {
     let map = p.focus_map()?;
     let kf = p.maps.focus_plane;
     let at_focus: Vec<&FiducialRow> = rows.iter().filter(|r| r.plane == kf).collect();
@@ -421,7 +460,7 @@ pub fn calibration_figures(
         .iter()
         .map(|f| (f[0], f[1]))
         .collect();
-    let plot = Plot {
+    Ok(Plot {
         title: format!(
             "Focus map residuals at plane {kf} (rms {:.2} nm)",
             rms_px * p.setup.pixel_size_nm
@@ -443,13 +482,6 @@ pub fn calibration_figures(
                 PALETTE[1],
             ),
         ],
-    };
-    images.push(("map_residuals", render(&plot, w, h)));
-
-    Ok(CalibrationFigures {
-        images,
-        z_residual_rms_nm: rms,
-        z_residual_count: resid.len(),
     })
 }
 
