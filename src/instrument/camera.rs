@@ -40,7 +40,7 @@
 //!
 //! # Inverse (analysis)
 //!
-//! `CONVENTIONS.md`: `e = (ADU − offset(r, c)) × s`. Quantum efficiency is **not** divided out:
+//! `docs/conventions.md`: `e = (ADU − offset(r, c)) × s`. Quantum efficiency is **not** divided out:
 //! reported "photons" are photoelectrons. [`Camera::to_photoelectrons_into`] applies this per
 //! pixel, and [`Camera::read_noise_var_e2`] gives the per-pixel read-noise variance in e⁻² for
 //! noise models (e.g. sCMOS-aware weights).
@@ -738,7 +738,7 @@ mod tests {
         for ((r, c), &v) in e.indexed_iter() {
             assert_eq!(f64::from(v), q[(r, c)], "pixel ({r}, {c})");
         }
-        // The model mean maps back to QE·N photoelectrons (no QE division, CONVENTIONS.md).
+        // The model mean maps back to QE·N photoelectrons (no QE division, docs/conventions.md).
         let mean_adu =
             Array2::from_shape_fn((rows, cols), |(r, c)| cam.expected_adu(r, c, 250.0) as f32);
         let e = cam.to_photoelectrons(mean_adu.view()).unwrap();
