@@ -1,11 +1,12 @@
-//! Dense depth maps (issue 8, thesis §2.6.1, §2.7.1) on simulated extended scenes with the demo calibration
+//! Dense depth maps (thesis §2.6.1, §2.7.1) on simulated extended scenes with the demo calibration
 //! profile (`calib/demo`, 2 × 128 × 128 px, 41 planes from −6 to +6 µm, calibrated by `ckm calibrate`).
 use std::path::Path;
 use std::sync::OnceLock;
 
+use ckm::depthmap::output::channels_photons;
 use ckm::depthmap::{
-    channels_photons, depth_map, single_psf_recovery, DepthCalibration, DepthError, DepthParams,
-    GuidedParams, IntensityMode, NsrMode,
+    depth_map, single_psf_recovery, DepthCalibration, DepthError, DepthParams, GuidedParams,
+    IntensityMode, NsrMode,
 };
 use ckm::instrument::simulate::{render_scene, Scene, SceneSim};
 use ckm::profile::Profile;
@@ -162,7 +163,7 @@ fn flat_interior() -> Array2<bool> {
     })
 }
 
-/// Issue 8's acceptance on the tilted plane + bump (−3.5 … +3.9 µm) with the default parameters (automatic
+/// Acceptance on the tilted plane + bump (−3.5 … +3.9 µm) with the default parameters (automatic
 /// depth-dependent NSR, σ = 6 px, noise-adaptive smoothing): depth rms of the product's depth map over
 /// confident textured pixels ≤ 150 nm at 60 dB and ≤ 300 nm at 30 dB (noise seed 3), the featureless patch
 /// low-confidence and ≥ 90 % of the textured pixels confident, and the composed (two-channel Wiener fused)
@@ -251,10 +252,8 @@ fn depth_intensity_and_confidence_on_a_tilted_scene() {
 }
 
 /// Depth rms (confident textured pixels) over noise seeds 3 … 7 with the defaults and with the prior-aligned
-/// second pass switched off. Measured (BENCHMARKS.md): defaults 60 dB 120 … 123 nm, 30 dB 199 / 276 / 215 /
-/// 248 / 213 nm; first pass only 148 … 151 nm and 274 / 346 / 291 / 335 / 298 nm. The issue's targets
-/// (≤ 150 nm at 60 dB, ≤ 300 nm at 30 dB) must hold on every seed, and the second pass must lower the error
-/// clearly on every seed.
+/// second pass switched off. The targets (≤ 150 nm at 60 dB, ≤ 300 nm at 30 dB) must hold on every seed, and
+/// the second pass must lower the error clearly on every seed.
 #[test]
 fn depth_error_over_noise_seeds() {
     let truth = &scene().depth_nm;

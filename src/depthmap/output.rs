@@ -9,7 +9,8 @@
 //!   the calibration, sweep range and parameters), so a service can answer 422 at once;
 //! - [`run`]: ADU frame → photons per channel → [`depth_map`], timed;
 //! - [`summary_json`] and [`write_outputs`]: `depth.tif`, `intensity.tif`, `confidence.tif` (32-bit float,
-//!   one page each), `preview.png` and `summary.json` ([`OUTPUT_FILES`]), each written atomically.
+//!   one page each), `preview.png` ([`preview_image`]) and `summary.json` ([`OUTPUT_FILES`]), each written
+//!   atomically.
 
 use std::path::Path;
 use std::time::Instant;
@@ -18,8 +19,8 @@ use ndarray::{Array2, ArrayView2};
 use serde_json::json;
 
 use crate::depthmap::{
-    channels_photons, depth_map, preview_image, DepthCalibration, DepthError, DepthParams,
-    DepthResult, GuidedParams, IntensityMode, NsrMode,
+    depth_map, param, DepthCalibration, DepthError, DepthParams, DepthResult, GuidedParams,
+    IntensityMode, NsrMode,
 };
 use crate::profile::Profile;
 
@@ -316,6 +317,125 @@ pub fn write_outputs(
     let text = serde_json::to_string_pretty(summary).map_err(std::io::Error::other)?;
     crate::util::write_atomic(&dir.join("summary.json"), text.as_bytes())?;
     Ok(())
+}
+
+/// The two channel regions of a camera frame in photoelectrons: `(ADU − offset) × sensitivity`.
+///
+/// # Errors
+/// A region outside the frame.
+pub fn channels_photons(
+    frame_adu: ArrayView2<f32>,
+    rects: &[crate::util::geometry::Rect; 2],
+    camera: &crate::instrument::setup::CameraSpec,
+) -> Result<[Array2<f32>; 2], DepthError> {
+    let (fh, fw) = frame_adu.dim();
+    let mut out = Vec::with_capacity(2);
+    for (i, r) in rects.iter().enumerate() {
+        if !r.fits_in(fw, fh) {
+            return param(
+                "frame",
+                format!(
+                    "channel {} region {}×{} px at ({}, {}) does not fit the {fw}×{fh} px frame",
+                    i + 1,
+                    r.width,
+                    r.height,
+                    r.x,
+                    r.y
+                ),
+            );
+        }
+        let (off, sens) = (
+            camera.offset_adu as f32,
+            camera.sensitivity_e_per_adu as f32,
+        );
+        out.push(Array2::from_shape_fn((r.height, r.width), |(y, x)| {
+            (frame_adu[[r.y + y, r.x + x]] - off) * sens
+        }));
+    }
+    let b = out.pop().unwrap_or_default();
+    let a = out.pop().unwrap_or_default();
+    Ok([a, b])
+}
+
+/// Preview image: the intensity in grey (1st–99th percentile), tinted by depth (turbo colour map over the
+/// depth range shown) with opacity ∝ confidence, enlarged to at least 384 px, and a labelled colour bar (µm).
+pub fn preview_image(r: &DepthResult) -> image::RgbImage {
+    use crate::io::colormap::Colormap;
+    let (h, w) = r.depth_nm.dim();
+    let pct = |a: &Array2<f32>, q: &[f64]| -> Vec<f64> {
+        let mut v: Vec<f32> = a.iter().copied().filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            return vec![0.0; q.len()];
+        }
+        v.sort_by(f32::total_cmp);
+        q.iter()
+            .map(|&f| f64::from(v[((v.len() - 1) as f64 * f).round() as usize]))
+            .collect()
+    };
+    let iq = pct(&r.intensity, &[0.01, 0.99]);
+    let (i_lo, i_hi) = (iq[0], if iq[1] > iq[0] { iq[1] } else { iq[0] + 1.0 });
+    let (z_lo, z_hi) = match (r.depths_nm.first(), r.depths_nm.last()) {
+        (Some(&a), Some(&b)) if b > a => (a, b),
+        _ => (0.0, 1.0),
+    };
+    let k = (384 / h.min(w).max(1)).max(1) as u32;
+    let (pw, ph) = (w as u32 * k, h as u32 * k);
+    let bar_x = pw + 12;
+    let width = bar_x + 16 + 60;
+    let mut img = image::RgbImage::from_pixel(width, ph.max(120), image::Rgb([255, 255, 255]));
+    for y in 0..h {
+        for x in 0..w {
+            let g = ((f64::from(r.intensity[[y, x]]) - i_lo) / (i_hi - i_lo)).clamp(0.0, 1.0);
+            let t = (f64::from(r.depth_nm[[y, x]]) - z_lo) / (z_hi - z_lo);
+            let col = Colormap::Turbo.rgb(t);
+            let a = 0.65 * f64::from(r.confidence[[y, x]]).clamp(0.0, 1.0);
+            let px = col.map(|c| {
+                let v = (1.0 - a) * g + a * c * (0.35 + 0.65 * g);
+                (v.clamp(0.0, 1.0) * 255.0).round() as u8
+            });
+            for dy in 0..k {
+                for dx in 0..k {
+                    img.put_pixel(x as u32 * k + dx, y as u32 * k + dy, image::Rgb(px));
+                }
+            }
+        }
+    }
+    let bar_h = ph.max(120) - 20;
+    for yy in 0..bar_h {
+        let t = 1.0 - f64::from(yy) / f64::from(bar_h.max(2) - 1);
+        let c = Colormap::Turbo.rgb(t).map(|v| (v * 255.0).round() as u8);
+        for xx in 0..16 {
+            img.put_pixel(bar_x + xx, 10 + yy, image::Rgb(c));
+        }
+    }
+    let ticks = crate::io::plot::nice_ticks(z_lo / 1000.0, z_hi / 1000.0, 6);
+    let step = if ticks.len() > 1 {
+        ticks[1] - ticks[0]
+    } else {
+        1.0
+    };
+    for t in &ticks {
+        let f = (t * 1000.0 - z_lo) / (z_hi - z_lo);
+        let y = 10.0 + (1.0 - f) * f64::from(bar_h - 1);
+        let label = crate::io::plot::tick_label(*t, step);
+        crate::io::plot::draw_text(
+            &mut img,
+            i64::from(bar_x + 20),
+            y as i64 - 4,
+            &label,
+            1,
+            image::Rgb([0, 0, 0]),
+        );
+    }
+    crate::io::plot::draw_text(
+        &mut img,
+        i64::from(bar_x),
+        i64::from(bar_h + 11),
+        "z µm",
+        1,
+        image::Rgb([0, 0, 0]),
+    );
+    img
 }
 
 #[cfg(test)]
