@@ -1,4 +1,4 @@
-//! Calibration acceptance (issue 3) on stacks from the simulator with the non-linear channel distortion on.
+//! Calibration acceptance on stacks from the simulator with the non-linear channel distortion on.
 use std::sync::OnceLock;
 
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
@@ -375,7 +375,7 @@ fn spline_window_is_independent_of_the_psf_window() {
     assert_eq!(sp.psf[1].origin_px(), (30.5, 30.5));
 }
 
-/// Issue 4: reported uncertainties are calibrated (error / uncertainty has a standard deviation of 0.8–1.25
+/// Reported uncertainties are calibrated (error / uncertainty has a standard deviation of 0.8–1.25
 /// per axis against the simulator's truth) and, with the PSF model's predicted centring removed, the lateral
 /// bias is ≤ 10 nm and the z bias ≤ 30 nm. Beads at 4,000 photons, background 5 e⁻/px.
 #[test]
@@ -383,8 +383,8 @@ fn uncertainties_calibrated_and_biases_small_against_truth() {
     check_against_truth(ckm::localize::LocalizeMethod::Gaussian);
 }
 
-/// Issue 7: the same for the joint spline MLE, whose PSF stacks are registered on the beads' Gaussian-fit
-/// positions — without the predicted centring offset its positions were ≈ 1 px off.
+/// The same for the joint spline MLE, whose PSF stacks are registered on the beads' Gaussian-fit positions, so
+/// that its positions rely on the predicted centring offset (they are ≈ 1 px off without it).
 #[test]
 fn spline_mle_uncertainties_calibrated_and_biases_small_against_truth() {
     check_against_truth(ckm::localize::LocalizeMethod::SplineMle);
@@ -468,8 +468,8 @@ fn check_against_truth(method: ckm::localize::LocalizeMethod) {
         "lateral bias {bias:?}"
     );
     assert!(bias[2].abs() <= 30.0, "z bias {bias:?}");
-    // `intensity` is photons (CONVENTIONS.md): the Gaussian method's flux on deconvolved frames was 0.40 × the
-    // truth before the profile's intensity scale divided it out.
+    // `intensity` is photons (docs/conventions.md): the profile's intensity scale divides out the Gaussian
+    // method's flux scale on deconvolved frames (≈ 0.40 × the truth).
     photometry.sort_by(f64::total_cmp);
     let med = photometry[photometry.len() / 2];
     eprintln!("{method:?}: fitted / true photons, median {med:.3}");

@@ -57,9 +57,9 @@ fn astigmatic_row_matches_table_2_1() {
 
 #[test]
 fn biplane_bound_is_finite_everywhere_and_worse_than_published() {
-    // The published biplane row (22.12 / 22.12 / 82.12 nm) is not reproduced with these conventions (see
-    // BENCHMARKS.md); what must hold is that σz exists at every depth (no singularity: the biplane breaks the
-    // symmetry about focus) and that the bound is well above the published numbers.
+    // The published biplane row (22.12 / 22.12 / 82.12 nm) is not reproduced with these conventions; what
+    // must hold is that σz exists at every depth (no singularity: the biplane breaks the symmetry about
+    // focus) and that the bound is well above the published numbers.
     let r = thesis(CrlbConfig::Biplane, 20000.0, 500.0);
     assert!(
         r.sigma_z_nm.iter().all(|v| v.is_some()),

@@ -1,8 +1,8 @@
-//! Issue 7, "robust to model error": calibrate on a stack simulated with the nominal optics, then localise bead
+//! Robustness to model error: calibrate on a stack simulated with the nominal optics, then localise bead
 //! data simulated with slightly different optics — the cubic mask's α 3 % too strong, or 50 nm of primary
 //! spherical aberration (`optics.spherical_aberration_nm`) that the calibration never saw — and measure against
 //! the simulator's truth how precision, bias and the goodness-of-fit flag of the joint spline MLE (and, for
-//! comparison, the Gaussian pipeline) respond. Numbers: BENCHMARKS.md, spline-MLE section, "Model error".
+//! comparison, the Gaussian pipeline) respond.
 //!
 //! Also checks that the new setup key reaches the simulator's PSF at all, against an independent closed form of
 //! the on-axis intensity (so a key that is ignored, has its sign flipped or is read in the wrong units fails).
@@ -406,7 +406,7 @@ fn model_error_degrades_precision_gracefully_and_raises_the_gof_flag() {
     sph.optics.spherical_aberration_nm = 50.0;
     let mut sph_neg = setup.clone();
     sph_neg.optics.spherical_aberration_nm = -50.0;
-    // (name, optics, photons, methods): the 4,000-photon beads of the issue with both methods, and bright
+    // (name, optics, photons, methods): the 4,000-photon beads of the acceptance case with both methods, and bright
     // (40,000-photon) beads where the model error, not the shot noise, dominates the deviance.
     let both = &[LocalizeMethod::SplineMle, LocalizeMethod::Gaussian][..];
     let mle = &[LocalizeMethod::SplineMle][..];
