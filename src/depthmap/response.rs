@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::depthmap::calibration::DepthCalibration;
-use crate::depthmap::spectra::Plans;
+use crate::depthmap::spectra::{FftBuf, Plans};
 use crate::depthmap::sweep::sweep;
 use crate::depthmap::{param, DepthError, DepthParams};
 use crate::instrument::simulate::BlobField;
@@ -165,18 +165,13 @@ fn synth_plane(
     seed: u64,
 ) -> Result<[Array2<f32>; 2], DepthError> {
     use rand::SeedableRng;
-    use rand_distr::{Distribution, StandardNormal};
     let (h, w) = cal.channel_shape;
     let (ph, pw) = cal.psf[0][0].dim();
     let (hp, wp) = (fast_fft_len(h + 2 * ph), fast_fft_len(w + 2 * pw));
     let plans = Plans::new(hp, wp);
-    let wc = plans.wc();
     let mut b = plans.buffers();
     let (lo, t) = cal.bracket(z);
     let k = if t < 0.5 { lo } else { lo + 1 };
-    let (sa, sb) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
-    let s1 = (sa.0 + t * (sb.0 - sa.0), sa.1 + t * (sb.1 - sa.1));
-    let scale = 1.0 / (hp as f64 * wp as f64);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xC0FF_EE00 ^ seed);
     let mut out: [Array2<f32>; 2] = [Array2::zeros((h, w)), Array2::zeros((h, w))];
     let mut obj = vec![0.0f32; hp * wp];
@@ -185,90 +180,138 @@ fn synth_plane(
         let (dr, dc) = (or - 0.5, oc - 0.5);
         let (nr, nc) = (dr.round(), dc.round());
         let (fr, fc) = (dr - nr, dc - nc);
-        let (nr, nc) = (nr as i64, nc as i64);
-        obj.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
-            let qy = r as f64 - ph as f64 + 0.5 + fr;
-            let mut p: (f64, f64) = (0.0, 0.0);
-            for (cc, o) in row.iter_mut().enumerate() {
-                let qx = cc as f64 - pw as f64 + 0.5 + fc;
-                let (px, py, area) = if c == 0 {
-                    (qx - s1.0, qy - s1.1, 1.0)
-                } else {
-                    // Newton iterations on Q(p) = q with the Jacobian of the first plane's map.
-                    if cc == 0 || !p.0.is_finite() {
-                        let g = cal.maps[lo].global().inverse();
-                        p = match g {
-                            Some(g) => {
-                                let u = g.apply(qx, qy);
-                                (u.0 - sa.0, u.1 - sa.1)
-                            }
-                            None => (qx, qy),
-                        };
-                    }
-                    let jac = cal.maps[lo].jacobian(p.0 + sa.0, p.1 + sa.1);
-                    let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
-                    if det.abs() > 1e-12 {
-                        for _ in 0..4 {
-                            let m = cal.map_at(lo, t, p.0, p.1);
-                            let (ex, ey) = (qx - m.0, qy - m.1);
-                            p.0 += (jac[1][1] * ex - jac[0][1] * ey) / det;
-                            p.1 += (-jac[1][0] * ex + jac[0][0] * ey) / det;
-                        }
-                    }
-                    (
-                        p.0,
-                        p.1,
-                        if det.abs() > 1e-12 {
-                            1.0 / det.abs()
-                        } else {
-                            1.0
-                        },
-                    )
-                };
-                *o = (area * (1.0 + RESPONSE_CONTRAST * field.eval(px, py).tanh())) as f32;
-            }
-        });
-        plans.forward(&mut b, |r, buf| {
-            buf.copy_from_slice(&obj[r * wp..(r + 1) * wp])
-        })?;
-        let ospec = b.spec.clone();
-        let psf = &cal.psf[c][k];
-        let sum: f32 = psf.iter().sum();
-        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-        plans.forward(&mut b, |r, buf| {
-            buf.iter_mut().for_each(|v| *v = 0.0);
-            let i = (r as i64 + nr).rem_euclid(hp as i64) as usize;
-            if i < ph {
-                for jx in 0..pw {
-                    let kk = (jx as i64 - nc).rem_euclid(wp as i64) as usize;
-                    buf[kk] += psf[[i, jx]] * inv;
-                }
-            }
-        })?;
-        debug_assert_eq!(b.spec.len(), hp * wc);
-        for (v, o) in b.spec.iter_mut().zip(&ospec) {
-            *v = *v * *o * scale as f32;
-        }
-        let img = &mut out[c];
-        plans.inverse(&mut b, h + ph, |r, row| {
-            if r >= ph {
-                for (x, v) in img.row_mut(r - ph).iter_mut().enumerate() {
-                    *v = row[x + pw];
-                }
-            }
-        })?;
-        let m = img.iter().map(|&v| f64::from(v)).sum::<f64>() / (h * w) as f64;
-        let level = if means[c].is_finite() && means[c] > 0.0 && m > 0.0 {
-            means[c] / m
-        } else {
-            1.0
-        };
-        let rn2 = read_noise_e * read_noise_e;
-        for v in img.iter_mut() {
-            let e = f64::from(*v) * level;
-            let n: f64 = StandardNormal.sample(&mut rng);
-            *v = (e + n * (e.max(0.0) + rn2).sqrt()) as f32;
-        }
+        plane_object(cal, c, (lo, t), field, (fr, fc), &mut obj, wp);
+        convolve(
+            &plans,
+            &mut b,
+            &obj,
+            &cal.psf[c][k],
+            (nr as i64, nc as i64),
+            &mut out[c],
+        )?;
+        expose(&mut out[c], means[c], read_noise_e, &mut rng);
     }
     Ok(out)
+}
+
+/// The object of channel `c` on the canvas (`wp` columns, the PSF window's size of padding before the
+/// channel; `frac`: the sub-pixel part of the PSF origin, row/col px) for a plane at the depth between
+/// planes `lo` and `lo + 1` with weight `t`: channel 1 samples the texture moved by `s₁`, channel 2 through
+/// the inverse of the interpolated map (Newton iterations with the Jacobian of plane `lo`'s map), with its
+/// pixel-area factor.
+fn plane_object(
+    cal: &DepthCalibration,
+    c: usize,
+    (lo, t): (usize, f64),
+    field: &BlobField,
+    (fr, fc): (f64, f64),
+    obj: &mut [f32],
+    wp: usize,
+) {
+    let (ph, pw) = cal.psf[0][0].dim();
+    let (sa, sb) = (cal.shift1_px[lo], cal.shift1_px[lo + 1]);
+    let s1 = (sa.0 + t * (sb.0 - sa.0), sa.1 + t * (sb.1 - sa.1));
+    obj.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
+        let qy = r as f64 - ph as f64 + 0.5 + fr;
+        let mut p: (f64, f64) = (0.0, 0.0);
+        for (cc, o) in row.iter_mut().enumerate() {
+            let qx = cc as f64 - pw as f64 + 0.5 + fc;
+            let (px, py, area) = if c == 0 {
+                (qx - s1.0, qy - s1.1, 1.0)
+            } else {
+                // Newton iterations on Q(p) = q with the Jacobian of the first plane's map.
+                if cc == 0 || !p.0.is_finite() {
+                    let g = cal.maps[lo].global().inverse();
+                    p = match g {
+                        Some(g) => {
+                            let u = g.apply(qx, qy);
+                            (u.0 - sa.0, u.1 - sa.1)
+                        }
+                        None => (qx, qy),
+                    };
+                }
+                let jac = cal.maps[lo].jacobian(p.0 + sa.0, p.1 + sa.1);
+                let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
+                if det.abs() > 1e-12 {
+                    for _ in 0..4 {
+                        let m = cal.map_at(lo, t, p.0, p.1);
+                        let (ex, ey) = (qx - m.0, qy - m.1);
+                        p.0 += (jac[1][1] * ex - jac[0][1] * ey) / det;
+                        p.1 += (-jac[1][0] * ex + jac[0][0] * ey) / det;
+                    }
+                }
+                (
+                    p.0,
+                    p.1,
+                    if det.abs() > 1e-12 {
+                        1.0 / det.abs()
+                    } else {
+                        1.0
+                    },
+                )
+            };
+            *o = (area * (1.0 + RESPONSE_CONTRAST * field.eval(px, py).tanh())) as f32;
+        }
+    });
+}
+
+/// The canvas `obj` convolved with the unit-sum `psf` placed with its integer origin `(nr, nc)` (row, col
+/// px) into `img` (the channel, after the canvas' PSF-sized padding).
+fn convolve(
+    plans: &Plans,
+    b: &mut FftBuf,
+    obj: &[f32],
+    psf: &Array2<f32>,
+    (nr, nc): (i64, i64),
+    img: &mut Array2<f32>,
+) -> Result<(), DepthError> {
+    let (hp, wp) = (plans.hp, plans.wp);
+    let (ph, pw) = psf.dim();
+    let h = img.nrows();
+    let scale = 1.0 / (hp as f64 * wp as f64);
+    plans.forward(b, |r, buf| buf.copy_from_slice(&obj[r * wp..(r + 1) * wp]))?;
+    let ospec = b.spec.clone();
+    let sum: f32 = psf.iter().sum();
+    let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+    plans.forward(b, |r, buf| {
+        buf.iter_mut().for_each(|v| *v = 0.0);
+        let i = (r as i64 + nr).rem_euclid(hp as i64) as usize;
+        if i < ph {
+            for jx in 0..pw {
+                let kk = (jx as i64 - nc).rem_euclid(wp as i64) as usize;
+                buf[kk] += psf[[i, jx]] * inv;
+            }
+        }
+    })?;
+    debug_assert_eq!(b.spec.len(), hp * plans.wc());
+    for (v, o) in b.spec.iter_mut().zip(&ospec) {
+        *v = *v * *o * scale as f32;
+    }
+    plans.inverse(b, h + ph, |r, row| {
+        if r >= ph {
+            for (x, v) in img.row_mut(r - ph).iter_mut().enumerate() {
+                *v = row[x + pw];
+            }
+        }
+    })?;
+    Ok(())
+}
+
+/// Scale the expected image `img` to the mean photons `mean` (if positive) and add Gaussian-approximated
+/// shot and read noise (`read_noise_e` e⁻ RMS) from `rng`.
+fn expose(img: &mut Array2<f32>, mean: f64, read_noise_e: f64, rng: &mut rand_chacha::ChaCha8Rng) {
+    use rand_distr::{Distribution, StandardNormal};
+    let (h, w) = img.dim();
+    let m = img.iter().map(|&v| f64::from(v)).sum::<f64>() / (h * w) as f64;
+    let level = if mean.is_finite() && mean > 0.0 && m > 0.0 {
+        mean / m
+    } else {
+        1.0
+    };
+    let rn2 = read_noise_e * read_noise_e;
+    for v in img.iter_mut() {
+        let e = f64::from(*v) * level;
+        let n: f64 = StandardNormal.sample(rng);
+        *v = (e + n * (e.max(0.0) + rn2).sqrt()) as f32;
+    }
 }

@@ -8,11 +8,13 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::instrument::psf::{Deriv, PsfModel};
 use crate::instrument::setup::Setup;
 use crate::instrument::simulate::transform::inverse_transform;
 use crate::instrument::simulate::{
     bad, frame_size_for, poisson, BiplaneRenderer, ChannelTransform, SimError,
 };
+use crate::util::fft::fft2_square;
 use crate::util::geometry::Rect;
 
 /// Parameters of `ckm simulate scene`: a textured extended object on a smooth depth surface.
@@ -196,55 +198,15 @@ pub fn render_scene(
     p: &SceneSim,
     transform: Option<ChannelTransform>,
 ) -> Result<Scene, SimError> {
-    for (name, v) in [
-        ("--z-centre-nm", p.z_centre_nm),
-        ("--tilt-nm", p.tilt_nm),
-        ("--bump-nm", p.bump_nm),
-        ("--bump-sigma", p.bump_sigma),
-        ("--texture-px", p.texture_px),
-        ("--contrast", p.contrast),
-        ("--flat-radius-px", p.flat_radius_px),
-        ("--layer-nm", p.layer_nm),
-    ] {
-        if !v.is_finite() {
-            return bad(name, format!("must be finite, got {v}"));
-        }
-    }
-    if p.layer_nm < 1.0 {
-        return bad("--layer-nm", format!("must be ≥ 1 nm, got {}", p.layer_nm));
-    }
-    if !(p.texture_px >= 0.3 && p.texture_px <= 50.0) {
-        return bad(
-            "--texture-px",
-            format!("must be 0.3 … 50, got {}", p.texture_px),
-        );
-    }
-    if !(0.0..=1.0).contains(&p.contrast) {
-        return bad("--contrast", format!("must be 0 … 1, got {}", p.contrast));
-    }
-    if p.bump_sigma <= 0.0 || p.flat_radius_px < 0.0 {
-        return bad("--bump-sigma/--flat-radius-px", "must be > 0 / ≥ 0".into());
-    }
+    p.check()?;
     let (cw, ch) = p.channel_px;
     let (fw, fh) = frame_size_for(setup, cw, ch)?;
     let pix = setup.pixel_size_nm;
     let t = transform.unwrap_or_else(|| {
         ChannelTransform::simulator_default(cw as f64 * pix, ch as f64 * pix, pix)
     });
-    // Depth range over the extended field.
-    let mut zlo = f64::INFINITY;
-    let mut zhi = f64::NEG_INFINITY;
     let ext = 0.5 * cw.max(ch) as f64;
-    let steps = 64;
-    for i in 0..=steps {
-        for j in 0..=steps {
-            let x = -ext + (cw as f64 + 2.0 * ext) * j as f64 / steps as f64;
-            let y = -ext + (ch as f64 + 2.0 * ext) * i as f64 / steps as f64;
-            let z = p.depth_at(x, y);
-            zlo = zlo.min(z);
-            zhi = zhi.max(z);
-        }
-    }
+    let (zlo, zhi) = p.depth_range(ext);
     let r = BiplaneRenderer::new(setup, fw, fh, zlo - p.layer_nm, zhi + p.layer_nm, t)?;
     let n_dom = r.models[0].domain_px().max(r.models[1].domain_px());
     let margin = n_dom / 2 + 2;
@@ -259,102 +221,28 @@ pub fn render_scene(
     let object =
         |x: f64, y: f64| -> f64 { 1.0 + p.contrast * p.texture_at(x, y) * field.eval(x, y).tanh() };
     let (ew, eh) = (cw + 2 * margin, ch + 2 * margin);
-    let n = crate::instrument::psf::fast_size(ew.max(eh) + n_dom);
-    let nl = ((zhi - zlo) / p.layer_nm).ceil() as usize + 2;
-    let det = t.affine.det().abs();
-    let scale = t.affine.mean_scale();
-    let mut expected: Vec<Array2<f64>> = Vec::new();
+    let grid = LayerGrid {
+        margin,
+        extended_px: (ew, eh),
+        n: crate::instrument::psf::fast_size(ew.max(eh) + n_dom),
+        layers: ((zhi - zlo) / p.layer_nm).ceil() as usize + 2,
+        z0_nm: zlo,
+        layer_nm: p.layer_nm,
+    };
     let mut planner = rustfft::FftPlanner::<f64>::new();
-    let fwd = planner.plan_fft_forward(n);
-    let inv = planner.plan_fft_inverse(n);
-    use rustfft::num_complex::Complex64;
+    let fwd = planner.plan_fft_forward(grid.n);
+    let inv = planner.plan_fft_inverse(grid.n);
+    let mut expected: Vec<Array2<f64>> = Vec::new();
     for c in 0..2 {
         let share = if c == 0 { r.split } else { 1.0 - r.split };
-        // Samples of the extended grid: (layer, weight-split photons).
-        let mut layers: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nl];
-        for gy in 0..eh {
-            for gx in 0..ew {
-                let px = gx as f64 - margin as f64 + 0.5;
-                let py = gy as f64 - margin as f64 + 0.5;
-                let (qx, qy, area) = if c == 0 {
-                    (px, py, 1.0)
-                } else {
-                    let Some((ux, uy)) = inverse_transform(&t, px * pix, py * pix) else {
-                        return bad("channel transform", "is singular".into());
-                    };
-                    (ux / pix, uy / pix, 1.0 / det)
-                };
-                let photons = object(qx, qy) * share * area;
-                let f = (p.depth_at(qx, qy) - zlo) / p.layer_nm;
-                let k = (f.floor().max(0.0) as usize).min(nl - 2);
-                let w1 = (f - k as f64).clamp(0.0, 1.0);
-                let idx = gy * n + gx;
-                layers[k].push((idx, photons * (1.0 - w1)));
-                layers[k + 1].push((idx, photons * w1));
-            }
-        }
-        let model = &r.models[c];
-        let nd = model.domain_px();
-        let roi = Rect {
-            x: 0,
-            y: 0,
-            width: nd,
-            height: nd,
-        };
-        let half = nd / 2;
-        let parts: Vec<Vec<Complex64>> = layers
-            .par_iter()
-            .enumerate()
-            .filter(|(_, l)| !l.is_empty())
-            .map_init(
-                || (model.scratch(), vec![0.0f64; nd * nd]),
-                |(s, kbuf), (k, l)| -> Result<Vec<Complex64>, SimError> {
-                    let z = zlo + k as f64 * p.layer_nm;
-                    let spec = model.spectrum(z - r.offsets_nm[c], false, s);
-                    let pm = model.pixel_nm();
-                    let centre = (half as f64 + 0.5) * pm;
-                    model.render_roi(
-                        &spec,
-                        centre,
-                        centre,
-                        &roi,
-                        crate::instrument::psf::Deriv::Value,
-                        s,
-                        kbuf,
-                    )?;
-                    let mut kern = vec![Complex64::new(0.0, 0.0); n * n];
-                    for i in 0..nd {
-                        for j in 0..nd {
-                            let rr = (i as i64 - half as i64).rem_euclid(n as i64) as usize;
-                            let cc = (j as i64 - half as i64).rem_euclid(n as i64) as usize;
-                            kern[rr * n + cc] += Complex64::new(kbuf[i * nd + j], 0.0);
-                        }
-                    }
-                    let mut img = vec![Complex64::new(0.0, 0.0); n * n];
-                    for &(idx, v) in l {
-                        img[idx].re += v;
-                    }
-                    crate::util::fft::fft2_square(&mut kern, n, fwd.as_ref());
-                    crate::util::fft::fft2_square(&mut img, n, fwd.as_ref());
-                    for (a, b) in img.iter_mut().zip(&kern) {
-                        *a *= *b;
-                    }
-                    Ok(img)
-                },
-            )
-            .collect::<Result<_, SimError>>()?;
-        let mut acc = vec![Complex64::new(0.0, 0.0); n * n];
-        for part in &parts {
-            for (a, b) in acc.iter_mut().zip(part) {
-                *a += *b;
-            }
-        }
-        crate::util::fft::fft2_square(&mut acc, n, inv.as_ref());
-        let norm = 1.0 / (n * n) as f64;
-        let _ = scale;
-        expected.push(Array2::from_shape_fn((ch, cw), |(row, col)| {
-            (acc[(row + margin) * n + col + margin].re * norm).max(0.0)
-        }));
+        let layers = grid.samples(c, p, &t, pix, share, &object)?;
+        expected.push(grid.convolve(
+            &r.models[c],
+            r.offsets_nm[c],
+            &layers,
+            (cw, ch),
+            (fwd.as_ref(), inv.as_ref()),
+        )?);
     }
     let depth_nm = Array2::from_shape_fn((ch, cw), |(y, x)| {
         p.depth_at(x as f64 + 0.5, y as f64 + 0.5) as f32
@@ -379,6 +267,186 @@ pub fn render_scene(
         rects: r.rects(),
         frame_size: (fw, fh),
     })
+}
+
+impl SceneSim {
+    /// Check the parameters (finite, layer spacing ≥ 1 nm, texture 0.3 … 50 px, contrast 0 … 1, bump σ > 0,
+    /// featureless radius ≥ 0).
+    fn check(&self) -> Result<(), SimError> {
+        let p = self;
+        for (name, v) in [
+            ("--z-centre-nm", p.z_centre_nm),
+            ("--tilt-nm", p.tilt_nm),
+            ("--bump-nm", p.bump_nm),
+            ("--bump-sigma", p.bump_sigma),
+            ("--texture-px", p.texture_px),
+            ("--contrast", p.contrast),
+            ("--flat-radius-px", p.flat_radius_px),
+            ("--layer-nm", p.layer_nm),
+        ] {
+            if !v.is_finite() {
+                return bad(name, format!("must be finite, got {v}"));
+            }
+        }
+        if p.layer_nm < 1.0 {
+            return bad("--layer-nm", format!("must be ≥ 1 nm, got {}", p.layer_nm));
+        }
+        if !(p.texture_px >= 0.3 && p.texture_px <= 50.0) {
+            return bad(
+                "--texture-px",
+                format!("must be 0.3 … 50, got {}", p.texture_px),
+            );
+        }
+        if !(0.0..=1.0).contains(&p.contrast) {
+            return bad("--contrast", format!("must be 0 … 1, got {}", p.contrast));
+        }
+        if p.bump_sigma <= 0.0 || p.flat_radius_px < 0.0 {
+            return bad("--bump-sigma/--flat-radius-px", "must be > 0 / ≥ 0".into());
+        }
+        Ok(())
+    }
+
+    /// Smallest and largest depth (nm) over the channel extended by `ext` px on every side (sampled on a
+    /// 65 × 65 grid).
+    fn depth_range(&self, ext: f64) -> (f64, f64) {
+        let (cw, ch) = self.channel_px;
+        let mut zlo = f64::INFINITY;
+        let mut zhi = f64::NEG_INFINITY;
+        let steps = 64;
+        for i in 0..=steps {
+            for j in 0..=steps {
+                let x = -ext + (cw as f64 + 2.0 * ext) * j as f64 / steps as f64;
+                let y = -ext + (ch as f64 + 2.0 * ext) * i as f64 / steps as f64;
+                let z = self.depth_at(x, y);
+                zlo = zlo.min(z);
+                zhi = zhi.max(z);
+            }
+        }
+        (zlo, zhi)
+    }
+}
+
+/// The grid of the layered convolution: the channel extended by `margin` px on every side, embedded in an
+/// `n × n` FFT canvas, and the depth layers `z0_nm + k·layer_nm`.
+struct LayerGrid {
+    margin: usize,
+    /// Extended grid (width, height) px.
+    extended_px: (usize, usize),
+    n: usize,
+    layers: usize,
+    z0_nm: f64,
+    layer_nm: f64,
+}
+
+/// Samples of one depth layer: (canvas index, photons).
+type LayerSamples = Vec<(usize, f64)>;
+
+impl LayerGrid {
+    /// The photons of channel `c` (its `share` of the object `object`, per extended-grid pixel) split
+    /// linearly between the two layers bracketing each sample's depth; channel 2 samples the object through
+    /// the inverse of `t` with the pixel-area factor `1/det A` (`pix`: pixel size, nm).
+    fn samples(
+        &self,
+        c: usize,
+        p: &SceneSim,
+        t: &ChannelTransform,
+        pix: f64,
+        share: f64,
+        object: &dyn Fn(f64, f64) -> f64,
+    ) -> Result<Vec<LayerSamples>, SimError> {
+        let (ew, eh) = self.extended_px;
+        let (margin, n, nl) = (self.margin, self.n, self.layers);
+        let det = t.affine.det().abs();
+        let mut layers: Vec<LayerSamples> = vec![Vec::new(); nl];
+        for gy in 0..eh {
+            for gx in 0..ew {
+                let px = gx as f64 - margin as f64 + 0.5;
+                let py = gy as f64 - margin as f64 + 0.5;
+                let (qx, qy, area) = if c == 0 {
+                    (px, py, 1.0)
+                } else {
+                    let Some((ux, uy)) = inverse_transform(t, px * pix, py * pix) else {
+                        return bad("channel transform", "is singular".into());
+                    };
+                    (ux / pix, uy / pix, 1.0 / det)
+                };
+                let photons = object(qx, qy) * share * area;
+                let f = (p.depth_at(qx, qy) - self.z0_nm) / self.layer_nm;
+                let k = (f.floor().max(0.0) as usize).min(nl - 2);
+                let w1 = (f - k as f64).clamp(0.0, 1.0);
+                let idx = gy * n + gx;
+                layers[k].push((idx, photons * (1.0 - w1)));
+                layers[k + 1].push((idx, photons * w1));
+            }
+        }
+        Ok(layers)
+    }
+
+    /// Every non-empty layer convolved with `model`'s PSF at its depth (defocus = depth − `offset_nm`), summed,
+    /// and cropped to the channel (`channel_px` = (width, height)): expected photons per pixel, rows = y.
+    fn convolve(
+        &self,
+        model: &PsfModel,
+        offset_nm: f64,
+        layers: &[LayerSamples],
+        (cw, ch): (usize, usize),
+        (fwd, inv): (&dyn rustfft::Fft<f64>, &dyn rustfft::Fft<f64>),
+    ) -> Result<Array2<f64>, SimError> {
+        use rustfft::num_complex::Complex64;
+        let (n, margin) = (self.n, self.margin);
+        let nd = model.domain_px();
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: nd,
+            height: nd,
+        };
+        let half = nd / 2;
+        let parts: Vec<Vec<Complex64>> = layers
+            .par_iter()
+            .enumerate()
+            .filter(|(_, l)| !l.is_empty())
+            .map_init(
+                || (model.scratch(), vec![0.0f64; nd * nd]),
+                |(s, kbuf), (k, l)| -> Result<Vec<Complex64>, SimError> {
+                    let z = self.z0_nm + k as f64 * self.layer_nm;
+                    let spec = model.spectrum(z - offset_nm, false, s);
+                    let pm = model.pixel_nm();
+                    let centre = (half as f64 + 0.5) * pm;
+                    model.render_roi(&spec, centre, centre, &roi, Deriv::Value, s, kbuf)?;
+                    let mut kern = vec![Complex64::new(0.0, 0.0); n * n];
+                    for i in 0..nd {
+                        for j in 0..nd {
+                            let rr = (i as i64 - half as i64).rem_euclid(n as i64) as usize;
+                            let cc = (j as i64 - half as i64).rem_euclid(n as i64) as usize;
+                            kern[rr * n + cc] += Complex64::new(kbuf[i * nd + j], 0.0);
+                        }
+                    }
+                    let mut img = vec![Complex64::new(0.0, 0.0); n * n];
+                    for &(idx, v) in l {
+                        img[idx].re += v;
+                    }
+                    fft2_square(&mut kern, n, fwd);
+                    fft2_square(&mut img, n, fwd);
+                    for (a, b) in img.iter_mut().zip(&kern) {
+                        *a *= *b;
+                    }
+                    Ok(img)
+                },
+            )
+            .collect::<Result<_, SimError>>()?;
+        let mut acc = vec![Complex64::new(0.0, 0.0); n * n];
+        for part in &parts {
+            for (a, b) in acc.iter_mut().zip(part) {
+                *a += *b;
+            }
+        }
+        fft2_square(&mut acc, n, inv);
+        let norm = 1.0 / (n * n) as f64;
+        Ok(Array2::from_shape_fn((ch, cw), |(row, col)| {
+            (acc[(row + margin) * n + col + margin].re * norm).max(0.0)
+        }))
+    }
 }
 
 /// Mean photons per channel pixel `m` with `20·log10(m / √(m + read_noise²)) = snr_db` (thesis Eq. 4.5 for
