@@ -1,4 +1,7 @@
-//! Diagnostic (ignored test): how much of the Fisher information pixel masks of several shapes keep compared with\nsquare windows and the whole PSF domain. Run with\n`DIAG_BG=B cargo test --release --lib diag_pixel_mask -- --ignored --nocapture` (B: background photons per pixel,\ndefault 5).
+//! Diagnostic (ignored test): how much of the Fisher information pixel masks of several shapes keep, compared
+//! with square windows and the whole PSF domain. Run with
+//! `DIAG_BG=B cargo test --release --lib diag_pixel_mask -- --ignored --nocapture` (B: background photons per
+//! pixel, default 5).
 
 use super::*;
 use crate::instrument::setup::Setup;

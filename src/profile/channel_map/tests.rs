@@ -1,4 +1,5 @@
-//! Unit tests of the channel maps: exactness at the fiducials, degenerate input, slivers, inversion and leave-one-out residuals.
+//! Unit tests of the channel maps: exactness at the fiducials, degenerate input, slivers, inversion and
+//! leave-one-out residuals.
 
 use super::*;
 use rand::{Rng, SeedableRng};
