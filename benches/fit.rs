@@ -1,4 +1,4 @@
-//! Fits per second of the Levenberg–Marquardt spot fitter (`ckm::localize::fit`).
+//! Fits per second of the Levenberg–Marquardt spot fitter (`ckm::localize::fit::gaussian`).
 //!
 //! Windows of 7×7, 9×9 and 11×11 px with one Poisson-noise elliptical Gaussian spot (σ = 1.3 px,
 //! background 10 e⁻/px, photons scaled with the window: 1000 / 2000 / 3000, random sub-pixel position)
@@ -13,7 +13,7 @@
 // `criterion_group!` expands to an undocumented `pub fn`.
 #![allow(missing_docs)]
 
-use ckm::localize::fit::{
+use ckm::localize::fit::gaussian::{
     fit_batch, EllipticalGaussian, FitOptions, Fitter, LsErrorModel, Objective,
 };
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
@@ -64,8 +64,12 @@ fn bench_fit(c: &mut Criterion) {
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(2));
         for size in [7usize, 9, 11] {
-            let (rois, _) =
-                ckm::localize::fit::benchmark_windows(&model, size, COUNT, 42 + size as u64);
+            let (rois, _) = ckm::localize::fit::gaussian::benchmark_windows(
+                &model,
+                size,
+                COUNT,
+                42 + size as u64,
+            );
             report(label, model, opts, &rois, size);
             group.throughput(Throughput::Elements(COUNT as u64));
             let mut fitter = Fitter::new(model, opts).expect("valid options");

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use ckm::localize::mle::{JointFitter, MleOptions};
+use ckm::localize::fit::spline_mle::{JointFitter, MleOptions};
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

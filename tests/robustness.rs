@@ -258,7 +258,7 @@ fn localise_with(
     cal: &ckm::profile::Profile,
     data: &Simulated,
     method: LocalizeMethod,
-    opts: impl Fn(&mut ckm::localize::mle::MleOptions),
+    opts: impl Fn(&mut ckm::localize::fit::spline_mle::MleOptions),
 ) -> Stats {
     let mut params = LocalizeParams {
         method,

@@ -8,10 +8,10 @@
 use std::sync::Arc;
 
 use ckm::instrument::psf::{Deriv, PsfModel, PsfScratch, PsfSpectrum, PupilParams};
-use ckm::localize::fit::FitStatus;
-use ckm::localize::mle::{
+use ckm::localize::fit::spline_mle::{
     Centre, ChannelGeometry, JointFitter, JointWindows, MleOptions, N_PARAMS,
 };
+use ckm::localize::fit::FitStatus;
 use ckm::profile::spline::{SplineModel, SplinePsf};
 use ckm::util::geometry::Rect;
 use ndarray::Array2;

@@ -44,9 +44,10 @@ use crate::instrument::setup::Setup;
 use crate::instrument::simulate::pupil_from_setup;
 use crate::localize::deconvolve::Wiener;
 use crate::localize::detect::{self, DetectParams};
-use crate::localize::fit::{
-    EllipticalGaussian, EllipticalGaussianFreeTheta, FitOptions, FitStatus, Fitter,
+use crate::localize::fit::gaussian::{
+    EllipticalGaussian, EllipticalGaussianFreeTheta, FitOptions, Fitter,
 };
+use crate::localize::fit::FitStatus;
 use crate::localize::pair::{estimate_affine, EstimateOptions};
 use crate::profile::channel_map::{summarize_loo, PiecewiseAffine};
 use crate::profile::ztable::{

@@ -59,7 +59,7 @@ pub struct MleBench {
     #[arg(long, default_value_t = 31)]
     pub window_px: usize,
     /// Pixels per channel the fit uses (the most informative of the window; 0 = all).
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().mask_pixels)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().mask_pixels)]
     pub mask_pixels: usize,
     /// Timed passes over the spots per thread count; the fastest is reported (robust to a shared,
     /// noisy machine).
@@ -93,7 +93,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
 }
 
 fn fit(a: FitBench) -> Result<()> {
-    use ckm::localize::fit::{EllipticalGaussian, FitOptions, FitPrecision, Fitter};
+    use ckm::localize::fit::gaussian::{EllipticalGaussian, FitOptions, FitPrecision, Fitter};
     if a.count == 0 || a.repeats == 0 {
         anyhow::bail!("--count and --repeats must be ≥ 1");
     }
@@ -109,7 +109,7 @@ fn fit(a: FitBench) -> Result<()> {
             anyhow::bail!("--window-px must be ≥ 3, got {size}");
         }
         let (rois, truth) =
-            ckm::localize::fit::benchmark_windows(&model, size, a.count, size as u64);
+            ckm::localize::fit::gaussian::benchmark_windows(&model, size, a.count, size as u64);
         let n = size * size;
         let mut reference: Vec<f64> = Vec::new();
         let simd = ckm::util::simd::simd_available();
@@ -177,7 +177,7 @@ fn fit(a: FitBench) -> Result<()> {
 }
 
 fn mle(a: MleBench) -> Result<()> {
-    use ckm::localize::mle::{JointFitter, JointWindows, MleOptions, ProfileGeometry};
+    use ckm::localize::fit::spline_mle::{JointFitter, JointWindows, MleOptions, ProfileGeometry};
     use rand::SeedableRng;
     use rand_distr::{Distribution, Poisson};
     let prof = ckm::profile::Profile::load(&a.calibration)?;

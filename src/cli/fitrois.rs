@@ -2,7 +2,7 @@
 //!
 //! Each TIFF page is one ROI and the whole page is the fit window. Pixels are converted to photoelectrons,
 //! `e = (ADU − offset) · sensitivity`, and fitted with the Levenberg–Marquardt fitter
-//! ([`ckm::localize::fit::fit_batch`]) by an elliptical Gaussian with fixed orientation θ or a symmetric Gaussian,
+//! ([`ckm::localize::fit::gaussian::fit_batch`]) by an elliptical Gaussian with fixed orientation θ or a symmetric Gaussian,
 //! least squares or Poisson MLE. The stack is streamed in chunks, so its size is not limited by memory.
 //!
 //! Output CSV, one row per page in page order, header exactly
@@ -20,13 +20,13 @@
 //! `col_1,row_1,col_2,row_2,x_px,y_px,z_nm`: the channel-region pixel (0-based column, row) of each ROI's
 //! first pixel, and the fit's start — reference position in px of the channel-1 region (first pixel centre
 //! 0.5, cubic translation removed as for `ckm localize`) and calibration z (nm; the profile's axial
-//! coordinates, not relative to focus). Each pair is fitted by [`ckm::localize::mle::JointFitter`] with the profile's
+//! coordinates, not relative to focus). Each pair is fitted by [`ckm::localize::fit::spline_mle::JointFitter`] with the profile's
 //! spline PSFs, channel map and lateral tables (`--read-noise-e` gives the uniform read noise). Output header
 //! exactly `x_px,y_px,z_nm,photons,background_1,background_2,crlb_x_px,crlb_y_px,crlb_z_nm,log_likelihood,
 //! gof_z,status,iterations,shape_z` (status: 0 converged, 1 max iterations, 2 singular, 3 out of window, 4
 //! invalid input; `photons` over both channels' PSF windows, backgrounds in e⁻/px, CRLB = reported
 //! uncertainty; `gof_z` the deviance z-score and `shape_z` the PSF-scale score, both ≈ N(0, 1) when the
-//! calibrated PSF explains the data, [`ckm::localize::mle::MleFit`]).
+//! calibrated PSF explains the data, [`ckm::localize::fit::spline_mle::MleFit`]).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -37,7 +37,7 @@ use clap::{Args, ValueEnum};
 use ndarray::Array2;
 
 use ckm::io::tiff::FrameReader;
-use ckm::localize::fit::{
+use ckm::localize::fit::gaussian::{
     fit_batch, EllipticalGaussian, FitModel, FitOptions, FitResult, Objective, SymmetricGaussian,
 };
 
@@ -428,12 +428,12 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
         );
     }
     let side = w;
-    let opts = ckm::localize::mle::MleOptions {
+    let opts = ckm::localize::fit::spline_mle::MleOptions {
         window_px: side,
-        ..ckm::localize::mle::MleOptions::default()
+        ..ckm::localize::fit::spline_mle::MleOptions::default()
     };
     opts.validate().map_err(|e| anyhow::anyhow!(e))?;
-    let fitter = ckm::localize::mle::JointFitter::for_profile(&profile, &opts, None)
+    let fitter = ckm::localize::fit::spline_mle::JointFitter::for_profile(&profile, &opts, None)
         .map_err(|e| anyhow::anyhow!(e))?;
     if fitter.options().window_px != side {
         bail!(
@@ -448,7 +448,7 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
         .build()?;
     let n = side * side;
     let var = a.read_noise_e * a.read_noise_e;
-    let mut fits: Vec<ckm::localize::mle::MleFit> = Vec::with_capacity(specs.len());
+    let mut fits: Vec<ckm::localize::fit::spline_mle::MleFit> = Vec::with_capacity(specs.len());
     let (page, fit_time) =
         stream_roi_chunks(&mut reader, &a.rois, side, a.offset_adu, sens, 2, |buf| {
             let pairs_in_buf = buf.len() / (2 * n);
@@ -461,13 +461,13 @@ fn run_spline(a: &FitRoisArgs) -> Result<()> {
                     specs.len()
                 );
             }
-            let chunk: Vec<ckm::localize::mle::MleFit> = pool.install(|| {
+            let chunk: Vec<ckm::localize::fit::spline_mle::MleFit> = pool.install(|| {
                 buf.par_chunks(2 * n)
                     .zip(specs[first..first + pairs_in_buf].par_iter())
                     .map_init(
                         || fitter.scratch(),
                         |s, (d, sp)| {
-                            let win = ckm::localize::mle::JointWindows {
+                            let win = ckm::localize::fit::spline_mle::JointWindows {
                                 data: [&d[..n], &d[n..]],
                                 var_map: [None, None],
                                 var_e2: [var, var],

@@ -86,23 +86,23 @@ pub struct LocalizeArgs {
     #[arg(long, value_enum, default_value_t = MethodArg::Gaussian)]
     pub method: MethodArg,
     /// Fit window side (px, odd) of the spline MLE in each channel (capped 2 px below the spline model's window).
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().window_px)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().window_px)]
     pub mle_window_px: usize,
     /// Pixels per channel that each spline-MLE fit uses: the most informative of its window for the
     /// emitter's start (precomputed Fisher-information masks of the spline); 0 = the whole window.
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().mask_pixels)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().mask_pixels)]
     pub mle_mask_pixels: usize,
     /// Smallest significance (likelihood-ratio statistic, ≈ matched-filter SNR²) of a kept spline-MLE
     /// localisation.
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().min_llr, value_parser = finite)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().min_llr, value_parser = finite)]
     pub mle_min_llr: f64,
     /// A pair failing the Gaussian width test is kept when its spline-MLE goodness of fit (z-score) is at
     /// most this.
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().shape_gof_z, value_parser = finite)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().shape_gof_z, value_parser = finite)]
     pub mle_shape_gof_z: f64,
     /// Spline-MLE rows whose PSF-scale score |z| exceeds this are flagged (status 7): spots wider or
     /// narrower than the calibrated PSF (a large value such as 1e9 turns the test off; > 0).
-    #[arg(long, default_value_t = ckm::localize::mle::MleOptions::default().shape_max_z, value_parser = finite)]
+    #[arg(long, default_value_t = ckm::localize::fit::spline_mle::MleOptions::default().shape_max_z, value_parser = finite)]
     pub mle_scale_max_z: f64,
     /// Detection filter NSR (dimensionless; larger = closer to the matched filter); default: detect on
     /// the fitting deconvolution.
@@ -341,13 +341,13 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         residual_detection: a.residual_detection.unwrap_or(base.residual_detection),
         residual_threshold_sigma: a.residual_threshold_sigma,
         residual_nsr: a.residual_nsr,
-        mle: ckm::localize::mle::MleOptions {
+        mle: ckm::localize::fit::spline_mle::MleOptions {
             window_px: a.mle_window_px,
             mask_pixels: a.mle_mask_pixels,
             min_llr: a.mle_min_llr,
             shape_gof_z: a.mle_shape_gof_z,
             shape_max_z: a.mle_scale_max_z,
-            ..ckm::localize::mle::MleOptions::default()
+            ..ckm::localize::fit::spline_mle::MleOptions::default()
         },
         method,
         ..base

@@ -238,7 +238,9 @@ impl Localizer {
     #[allow(clippy::too_many_arguments)]
     fn refine(
         &self,
-        m: &crate::localize::mle::JointFitter<crate::localize::mle::ProfileGeometry>,
+        m: &crate::localize::fit::spline_mle::JointFitter<
+            crate::localize::fit::spline_mle::ProfileGeometry,
+        >,
         frame: u32,
         border: usize,
         noise: [f32; 2],

@@ -36,8 +36,8 @@ const RESIDUAL_DUPLICATE_PX: f64 = 1.0;
 /// test, and inside the calibrated range): its MLE did not fail, no clamped z, significant, fitting well.
 pub(super) fn added_row_ok(
     l: &Localization,
-    f: &crate::localize::mle::MleFit,
-    o: &crate::localize::mle::MleOptions,
+    f: &crate::localize::fit::spline_mle::MleFit,
+    o: &crate::localize::fit::spline_mle::MleOptions,
 ) -> bool {
     l.status != 8 && l.status != 5 && f.llr >= o.min_llr && f.gof_z <= o.shape_gof_z
 }
@@ -161,7 +161,9 @@ impl Localizer {
     #[allow(clippy::too_many_arguments)]
     pub(super) fn residual_pass(
         &self,
-        m: &crate::localize::mle::JointFitter<crate::localize::mle::ProfileGeometry>,
+        m: &crate::localize::fit::spline_mle::JointFitter<
+            crate::localize::fit::spline_mle::ProfileGeometry,
+        >,
         j: &JointDetection,
         frame: u32,
         zoff: f64,
@@ -213,7 +215,7 @@ impl Localizer {
                 .unwrap_or_else(|_| self.unfitted(1, &d2, z));
             let mut l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
             let rows = &locs[..];
-            let accept = |l: &Localization, f: &crate::localize::mle::MleFit| {
+            let accept = |l: &Localization, f: &crate::localize::fit::spline_mle::MleFit| {
                 added_row_ok(l, f, o) && !duplicate_of(l, rows, pix)
             };
             if m.add_frame_row(

@@ -12,7 +12,7 @@ use crate::instrument::camera::Camera;
 use crate::io::table::Localization;
 use crate::localize::deconvolve::Wiener;
 use crate::localize::detect::{Candidate, Detector};
-use crate::localize::fit::{EllipticalGaussian, FitOptions, Fitter};
+use crate::localize::fit::gaussian::{EllipticalGaussian, FitOptions, Fitter};
 use crate::profile::channel_map::PiecewiseAffine;
 use crate::profile::Profile;
 use crate::util::geometry::{Affine2, Rect};
@@ -56,8 +56,11 @@ pub struct Localizer {
     /// Read-noise variance (e⁻²).
     pub(super) read_var_e2: f64,
     /// The joint spline MLE (method `SplineMle`).
-    pub(super) mle:
-        Option<crate::localize::mle::JointFitter<crate::localize::mle::ProfileGeometry>>,
+    pub(super) mle: Option<
+        crate::localize::fit::spline_mle::JointFitter<
+            crate::localize::fit::spline_mle::ProfileGeometry,
+        >,
+    >,
     /// Joint biplane detection (`joint_detection`).
     pub(super) joint: Option<JointDetection>,
     /// Per channel: the noise kernel of the residual detection filter (`residual_detection` with the
@@ -92,7 +95,7 @@ pub struct LocalizeScratch {
     pub(super) kept_shape: Vec<bool>,
     /// Which rows added by residual detection duplicate another row after the refits.
     pub(super) duplicate: Vec<bool>,
-    pub(super) mle: crate::localize::mle::MleScratch,
+    pub(super) mle: crate::localize::fit::spline_mle::MleScratch,
     /// Joint detection: the channels' noise-normalised detection images (empty without joint detection).
     pub(super) norm: [Array2<f32>; 2],
     /// Joint detection statistic on the channel-1 grid, its best depth per pixel and its peaks.
@@ -169,7 +172,7 @@ impl Localizer {
         let mle = match params.method {
             LocalizeMethod::Gaussian => None,
             LocalizeMethod::SplineMle => Some(
-                crate::localize::mle::JointFitter::for_profile(
+                crate::localize::fit::spline_mle::JointFitter::for_profile(
                     profile,
                     &params.mle,
                     camera.em_excess_noise(),

@@ -27,7 +27,6 @@
 pub mod deconvolve;
 pub mod detect;
 pub mod fit;
-pub mod mle;
 pub mod pair;
 
 mod convert;

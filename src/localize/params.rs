@@ -25,7 +25,7 @@ pub enum LocalizeMethod {
     #[default]
     Gaussian,
     /// The Gaussian estimate refined by the joint biplane Poisson MLE with the calibrated spline PSFs on
-    /// the raw frames ([`crate::localize::mle`]).
+    /// the raw frames ([`crate::localize::fit::spline_mle`]).
     SplineMle,
 }
 
@@ -37,7 +37,7 @@ pub struct LocalizeParams {
     pub method: LocalizeMethod,
     /// Options of the joint spline MLE (method `SplineMle`; the EM excess noise comes from the camera).
     #[serde(default)]
-    pub mle: crate::localize::mle::MleOptions,
+    pub mle: crate::localize::fit::spline_mle::MleOptions,
     /// Detection threshold on the deconvolved image (robust σ above background).
     pub threshold_sigma: f64,
     /// Largest distance (px) of a channel-2 detection from the predicted disparity segment.
@@ -122,7 +122,7 @@ impl Default for LocalizeParams {
     fn default() -> Self {
         Self {
             method: LocalizeMethod::Gaussian,
-            mle: crate::localize::mle::MleOptions::default(),
+            mle: crate::localize::fit::spline_mle::MleOptions::default(),
             threshold_sigma: 6.0,
             pair_max_perp_px: 1.5,
             pair_margin_nm: 300.0,

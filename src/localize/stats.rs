@@ -41,7 +41,7 @@ pub struct FrameStats {
     /// Sum of their `gof_z²`.
     #[serde(default)]
     pub gof_sum_sq: f64,
-    /// Those rows with a finite PSF-scale score `shape_z` ([`crate::localize::mle::MleFit::shape_z`]).
+    /// Those rows with a finite PSF-scale score `shape_z` ([`crate::localize::fit::spline_mle::MleFit::shape_z`]).
     #[serde(default)]
     pub shape_n: usize,
     /// Sum of their `shape_z`.

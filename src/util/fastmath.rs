@@ -130,7 +130,7 @@ pub(crate) fn ln_f32(x: f32) -> f32 {
 }
 
 /// [`ln_f32`] of eight lanes with AVX2 intrinsics (the same operations in the same order, no fused
-/// multiply–add). Callers need AVX2 (see `crate::localize::fit::simd`).
+/// multiply–add). Callers need AVX2 (see `crate::util::simd`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]

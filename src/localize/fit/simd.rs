@@ -18,8 +18,10 @@
 //! them is undefined behaviour; each call is guarded by the runtime check (and the kernels' unaligned
 //! loads/stores stay inside slices of checked length).
 
-use super::{FitModel, FitResult, Fitter};
-use crate::localize::mle::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch};
+use super::gaussian::{FitModel, FitResult, Fitter};
+use crate::localize::fit::spline_mle::{
+    ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch,
+};
 
 pub(crate) use crate::util::simd::avx2_fma;
 
@@ -85,7 +87,9 @@ fn joint_fit_avx2_impl<G: ChannelGeometry>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::localize::fit::{EllipticalGaussian, FitModel, FitOptions, Objective, PixelGrid};
+    use crate::localize::fit::gaussian::{
+        EllipticalGaussian, FitModel, FitOptions, Objective, PixelGrid,
+    };
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Poisson};

@@ -442,7 +442,8 @@ pub(crate) fn fit_elliptical(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::localize::fit::{benchmark_windows, FitStatus, Fitter};
+    use crate::localize::fit::gaussian::{benchmark_windows, Fitter};
+    use crate::localize::fit::FitStatus;
 
     /// Fits in single precision agree with the `f64` path on photon-noise spots (several orientations,
     /// square and oblong windows, with and without a starting point): same status, positions and widths

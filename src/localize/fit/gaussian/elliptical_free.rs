@@ -142,10 +142,11 @@ impl FitModel<7> for EllipticalGaussianFreeTheta {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::localize::fit::tests::{
+    use crate::localize::fit::gaussian::tests::{
         check_jacobian, check_noise_free, check_window_matches_pointwise, render,
     };
-    use crate::localize::fit::{FitOptions, FitStatus, Fitter};
+    use crate::localize::fit::gaussian::{FitOptions, Fitter};
+    use crate::localize::fit::FitStatus;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

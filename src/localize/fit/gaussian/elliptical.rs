@@ -209,7 +209,7 @@ impl FitModel<6> for EllipticalGaussian {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::localize::fit::tests::{
+    use crate::localize::fit::gaussian::tests::{
         check_jacobian, check_noise_free, check_window_matches_pointwise,
     };
     use rand::{Rng, SeedableRng};
