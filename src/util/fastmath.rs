@@ -11,8 +11,8 @@
 //!   `s¹⁹`. Error < 1e-15 (relative, or absolute near `x = 1`) for positive normal `x`; callers must
 //!   ensure `x > 0` and normal.
 //!
-//! * [`ln_f32`] / [`ln_f32_avx2`]: single precision for the likelihood terms of the joint MLE (8 lanes per
-//!   AVX2 instruction): `x = 2^e·m`, `m ∈ [√½, √2)`, `ln m` by the degree-9 polynomial in `m − 1` of Cephes'
+//! * [`ln_f32`]: single precision for the likelihood terms of the joint MLE (its 8-lane AVX2 twin is
+//!   `util::simd`'s `ln8`): `x = 2^e·m`, `m ∈ [√½, √2)`, `ln m` by the degree-9 polynomial in `m − 1` of Cephes'
 //!   `logf` (no division). Error ≤ 2 ulp of the result, or 1e-7 absolute near `x = 1`.
 //!
 //! All are checked against the C library in the tests.
@@ -92,7 +92,7 @@ pub(crate) fn ln(x: f64) -> f64 {
 }
 
 /// Coefficients of Cephes' `logf` polynomial: `ln(1 + f) ≈ f − f²/2 + f³·P(f)`, highest first.
-const LNF_P: [f32; 9] = [
+pub(crate) const LNF_P: [f32; 9] = [
     7.037_683_6e-2,
     -1.151_461e-1,
     1.167_699_9e-1,
@@ -104,13 +104,13 @@ const LNF_P: [f32; 9] = [
     3.333_333e-1,
 ];
 /// `ln 2` split for `e·ln 2` (Cephes): the high part has trailing zero bits.
-const LNF_HI: f32 = 0.693_359_4;
+pub(crate) const LNF_HI: f32 = 0.693_359_4;
 /// Low part of `ln 2` (`ln 2 − LNF_HI`).
-const LNF_LO: f32 = -2.121_944_4e-4;
+pub(crate) const LNF_LO: f32 = -2.121_944_4e-4;
 
 /// `ln x` in single precision for positive, normal, finite `x` (error ≤ 2 ulp, or 1e-7 absolute near 1);
-/// other inputs give meaningless finite values. The operations of [`ln_f32_avx2`] lane for lane, so the two
-/// agree bit for bit.
+/// other inputs give meaningless finite values. `util::simd`'s `ln8` does the same operations lane for lane,
+/// so the two agree bit for bit.
 #[inline(always)]
 pub(crate) fn ln_f32(x: f32) -> f32 {
     let bits = x.to_bits() as i32;
@@ -127,41 +127,6 @@ pub(crate) fn ln_f32(x: f32) -> f32 {
     }
     let y = y * f * z + e * LNF_LO - 0.5 * z;
     (f + y) + e * LNF_HI
-}
-
-/// [`ln_f32`] of eight lanes with AVX2 intrinsics (the same operations in the same order, no fused
-/// multiply–add). Callers need AVX2 (see `crate::util::simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-pub(crate) fn ln_f32_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
-    use std::arch::x86_64::*;
-    let c = _mm256_set1_ps;
-    let bits = _mm256_castps_si256(x);
-    let e = _mm256_sub_epi32(
-        _mm256_and_si256(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(0xff)),
-        _mm256_set1_epi32(126),
-    );
-    let m = _mm256_castsi256_ps(_mm256_or_si256(
-        _mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)),
-        _mm256_set1_epi32(0x3f00_0000),
-    ));
-    let small = _mm256_cmp_ps::<_CMP_LT_OQ>(m, c(std::f32::consts::FRAC_1_SQRT_2));
-    let e = _mm256_sub_ps(_mm256_cvtepi32_ps(e), _mm256_and_ps(small, c(1.0)));
-    let f = _mm256_sub_ps(_mm256_blendv_ps(m, _mm256_add_ps(m, m), small), c(1.0));
-    let z = _mm256_mul_ps(f, f);
-    let mut y = c(LNF_P[0]);
-    for &k in &LNF_P[1..] {
-        y = _mm256_add_ps(_mm256_mul_ps(y, f), c(k));
-    }
-    let y = _mm256_sub_ps(
-        _mm256_add_ps(
-            _mm256_mul_ps(_mm256_mul_ps(y, f), z),
-            _mm256_mul_ps(e, c(LNF_LO)),
-        ),
-        _mm256_mul_ps(c(0.5), z),
-    );
-    _mm256_add_ps(_mm256_add_ps(f, y), _mm256_mul_ps(e, c(LNF_HI)))
 }
 
 /// `ln Γ(x)` for `x ≥ 1` (relative error < 1e-13, absolute < 1e-14 near the zeros at 1 and 2): shifted up
@@ -284,7 +249,7 @@ mod tests {
     }
 
     #[test]
-    fn ln_f32_matches_std_ln_and_its_avx2_lanes() {
+    fn ln_f32_matches_std_ln() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let mut xs: Vec<f32> = (0..200_000)
             .map(|i| match i % 3 {
@@ -318,20 +283,5 @@ mod tests {
         let x = 1.0f32 + 64.0 * f32::EPSILON;
         let want = f64::from(x).ln();
         assert!(((f64::from(ln_f32(x)) - want) / want).abs() < 3e-7);
-        #[cfg(target_arch = "x86_64")]
-        if crate::util::simd::avx2_fma() {
-            use std::arch::x86_64::*;
-            for c in xs.chunks_exact(8) {
-                let mut out = [0.0f32; 8];
-                #[allow(unsafe_code)]
-                // SAFETY: AVX2 and FMA checked above; `c` and `out` hold 8 f32.
-                unsafe {
-                    _mm256_storeu_ps(out.as_mut_ptr(), ln_f32_avx2(_mm256_loadu_ps(c.as_ptr())));
-                }
-                for (o, &x) in out.iter().zip(c) {
-                    assert_eq!(o.to_bits(), ln_f32(x).to_bits(), "ln {x}");
-                }
-            }
-        }
     }
 }

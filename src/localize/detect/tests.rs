@@ -199,7 +199,7 @@ fn clipped_lane_sums_avx2_equals_portable() {
         (9.5, 10.0),
     ] {
         let shift = if lo.is_finite() { 0.5 * (lo + hi) } else { 1.0 };
-        let p = clipped_lane_sums_portable(chunks, lo, hi, shift);
+        let p = simd::clipped_lane_sums_portable(chunks, lo, hi, shift);
         let kept: Vec<f64> = v
             .iter()
             .map(|&x| f64::from(x))
@@ -220,11 +220,8 @@ fn clipped_lane_sums_avx2_equals_portable() {
             (s2 - es2).abs() <= 1e-9 * (1.0 + es2),
             "[{lo}, {hi}]: {s2} vs {es2}"
         );
-        #[cfg(target_arch = "x86_64")]
-        if crate::util::simd::simd_available() {
-            #[allow(unsafe_code)]
-            // SAFETY: checked above that the CPU has AVX2 and FMA.
-            let a = unsafe { clipped_lane_sums_avx2(chunks, lo, hi, shift) };
+        if let Some(t) = crate::util::simd::Avx2Fma::available() {
+            let a = crate::util::simd::clipped_lane_sums_with(Some(t), chunks, lo, hi, shift);
             for k in 0..3 {
                 for t in 0..MOMENT_LANES {
                     assert_eq!(

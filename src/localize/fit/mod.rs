@@ -4,8 +4,6 @@
 //! outcome of one fit, shared by both.
 
 pub mod gaussian;
-#[cfg(target_arch = "x86_64")]
-pub(crate) mod simd;
 pub mod spline_mle;
 
 use serde::{Deserialize, Serialize};

@@ -157,7 +157,8 @@ impl SplinePsf {
         s.full = runs;
     }
 
-    /// [`Self::eval_runs_inline`] by its AVX2 instance when the CPU has AVX2, else the portable one.
+    /// [`Self::eval_runs_inline`] by its AVX2 instance when the CPU has AVX2, else the portable one (the
+    /// same values; the joint fit inlines the body into its own AVX2 instance instead).
     #[allow(clippy::too_many_arguments)]
     #[inline]
     pub(super) fn eval_runs_dispatch<const DERIVS: bool>(
@@ -173,38 +174,10 @@ impl SplinePsf {
         out: &mut PsfWindow,
         s: &mut SplineScratch,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::util::simd::simd_active() {
-            #[allow(unsafe_code)]
-            // SAFETY: `simd_active()` returned true: the CPU has AVX2 and FMA.
-            unsafe {
-                self.eval_runs_avx2::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
-            }
-            return;
-        }
-        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
-    }
-
-    /// [`Self::eval_runs_inline`] compiled for AVX2 (eight `f32` lanes; the same operations in the same
-    /// order, no fused multiply–add, so the values equal the portable ones): the public entry points call
-    /// it when the CPU has AVX2 (the joint fit inlines the body into its own AVX2 instance).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn eval_runs_avx2<const DERIVS: bool>(
-        &self,
-        x: f64,
-        y: f64,
-        z_nm: f64,
-        col0: i64,
-        row0: i64,
-        w: usize,
-        h: usize,
-        runs: &[Run],
-        out: &mut PsfWindow,
-        s: &mut SplineScratch,
-    ) {
-        self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s);
+        crate::util::simd::dispatch(
+            #[inline(always)]
+            || self.eval_runs_inline::<DERIVS>(x, y, z_nm, col0, row0, w, h, runs, out, s),
+        );
     }
 
     /// As [`Self::eval_window`] but only the values `out.v` (the derivative planes are left as they were):

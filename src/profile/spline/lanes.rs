@@ -2,6 +2,8 @@
 //! on one chunk, the clamp and select of the outputs, and prefetch hints for the coefficients. Plain
 //! `[f32; 8]` arrays: each operation is one AVX2 instruction in the evaluation's AVX2 instance.
 
+use crate::util::simd::prefetch;
+
 /// Four views of length `n` of `t` shifted by 0 … 3 (`[c + a]` for `c < n`): equal-length slices, so the
 /// loops over them have no bounds checks and vectorise.
 #[inline(always)]
@@ -31,35 +33,6 @@ pub(super) const PREFETCH_ROWS: usize = 4;
 
 /// Longest control-row segment (coefficients) that [`SplinePsf::eval_runs_inline`] prefetches.
 pub(super) const PREFETCH_MAX_COLS: usize = 64;
-
-/// Ask the CPU to bring every cache line of `p` into its caches (a hint: no effect on any value).
-#[inline(always)]
-pub(super) fn prefetch(p: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        // 16 f32 per 64-byte line; the last element too, as the slice need not start on a line. (A nested
-        // function, not a closure, like the other helpers of the AVX2 instances.)
-        #[inline(always)]
-        fn hint(r: &f32) {
-            // SAFETY: a prefetch of a valid address (an element of `p`) reads nothing and cannot fault.
-            #[allow(unsafe_code, unused_unsafe)]
-            unsafe {
-                _mm_prefetch::<_MM_HINT_T0>((r as *const f32).cast::<i8>())
-            };
-        }
-        let mut i = 0;
-        while i < p.len() {
-            hint(&p[i]);
-            i += 16;
-        }
-        if let Some(r) = p.last() {
-            hint(r);
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = p;
-}
 
 /// `n` rounded up to whole 8-lane chunks.
 #[inline(always)]

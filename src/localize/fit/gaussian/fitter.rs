@@ -3,10 +3,9 @@
 
 use super::grid::{planes, FitScratch};
 use super::{
-    fastmath, linalg, simd, FitError, FitModel, FitOptions, FitResult, FitStatus, LsErrorModel,
-    Objective,
+    fastmath, linalg, FitError, FitModel, FitOptions, FitResult, FitStatus, LsErrorModel, Objective,
 };
-use crate::util::simd::simd_active;
+use crate::util::simd;
 
 /// Objective, gradient and Gauss–Newton/Fisher Hessian at one parameter vector.
 #[derive(Debug, Clone, Copy)]
@@ -300,14 +299,15 @@ impl<M: FitModel<N>, const N: usize> Fitter<M, N> {
         height: usize,
         init: Option<&[f64; N]>,
     ) -> FitResult<N> {
-        #[cfg(target_arch = "x86_64")]
-        if simd_active() {
-            return simd::fit_avx2(self, window, width, height, init);
-        }
-        self.fit_impl(window, width, height, init)
+        simd::dispatch(
+            #[inline(always)]
+            || self.fit_impl(window, width, height, init),
+        )
     }
 
-    /// The body of [`Fitter::fit`], inlined into each instruction-set variant (see [`simd`]).
+    /// The body of [`Fitter::fit`], inlined into each instruction-set instance ([`simd::dispatch`]: the model
+    /// kernels, the `JᵀJ` dot products, the standard errors and the small linear solves are vectorised for
+    /// AVX2 there).
     #[inline(always)]
     pub(crate) fn fit_impl(
         &mut self,

@@ -122,8 +122,6 @@ use grid::{planes, separable_exps, SEPARABLE_MAX};
 use moments::{constrain_gaussian, SpotMoments};
 use serde::{Deserialize, Serialize};
 
-#[cfg(target_arch = "x86_64")]
-use super::simd;
 use super::FitStatus;
 use crate::util::{fastmath, linalg};
 

@@ -725,3 +725,63 @@ fn default_tolerance_stops_close_to_the_optimum() {
         assert!(mean_iters < 6.0, "{objective:?}: {mean_iters}");
     }
 }
+
+/// The AVX2 instance returns the same fits as the portable one (positions, errors, status, iterations)
+/// on noisy windows, for least squares and Poisson MLE, general and separable kernels.
+#[test]
+fn avx2_path_matches_portable() {
+    let Some(avx2) = crate::util::simd::Avx2Fma::available() else {
+        eprintln!("CPU without AVX2/FMA: only the portable path exists");
+        return;
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for (theta, objective) in [
+        (0.5, Objective::LeastSquares),
+        (0.0, Objective::LeastSquares),
+        (0.5, Objective::PoissonMle),
+    ] {
+        let model = EllipticalGaussian::new(theta).expect("valid θ");
+        let opts = FitOptions {
+            objective,
+            ..FitOptions::default()
+        };
+        let mut f = Fitter::new(model, opts).expect("valid options");
+        let size = 9;
+        let grid = PixelGrid::new(size, size);
+        let mut values = vec![0.0; grid.stride()];
+        let mut jac = vec![0.0; grid.stride() * 6];
+        for _ in 0..200 {
+            let p = [
+                rng.gen_range(3.5..5.5),
+                rng.gen_range(3.5..5.5),
+                rng.gen_range(1.0..1.8),
+                rng.gen_range(1.0..1.8),
+                rng.gen_range(50.0..400.0),
+                rng.gen_range(1.0..10.0),
+            ];
+            model.evaluate_window(&p, &grid, &mut values, &mut jac);
+            let w: Vec<f32> = values[..size * size]
+                .iter()
+                .map(|&mu| Poisson::new(mu).map_or(0.0, |d| d.sample(&mut rng)) as f32)
+                .collect();
+            let a = f.fit_impl(&w, size, size, None);
+            let b = avx2.run(|| f.fit_impl(&w, size, size, None));
+            assert_eq!(a.status, b.status);
+            assert_eq!(a.iterations, b.iterations);
+            for k in 0..6 {
+                let tol = 1e-9 * (1.0 + a.params[k].abs());
+                assert!(
+                    (a.params[k] - b.params[k]).abs() <= tol,
+                    "param {k}: {} vs {}",
+                    a.params[k],
+                    b.params[k]
+                );
+                let (ea, eb) = (a.std_errors[k], b.std_errors[k]);
+                assert!(
+                    ea == eb || (ea - eb).abs() <= 1e-9 * ea.abs(),
+                    "error {k}: {ea} vs {eb}"
+                );
+            }
+        }
+    }
+}

@@ -7,9 +7,10 @@ use std::sync::OnceLock;
 use nalgebra::Vector6;
 
 use super::model::{chain_rule, Eval};
-use super::sums::{data_sums, excess_sum, hsum4, lane_sum, shape_sums};
+use super::sums::{data_sums, excess_sum, lane_sum, shape_sums};
 use super::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch, N_PARAMS};
 use crate::util::fastmath;
+use crate::util::simd::{self, hsum4, Avx2Fma};
 
 impl<G: ChannelGeometry> JointFitter<G> {
     /// CRLB, log-likelihood, deviance and goodness of fit at the final parameters.
@@ -332,33 +333,26 @@ impl DevianceTable {
         self.moments_with(v, add, p, true)
     }
 
-    /// [`Self::moments`]; `simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA).
+    /// [`Self::moments`]; `allow_simd` allows the AVX2 kernel (used only when the CPU has AVX2 and FMA).
     #[inline(always)]
     pub(super) fn moments_with(
         &self,
         v: &[f32],
         add: &[f32],
         (nf, b, f2): (f64, f64, f64),
-        simd: bool,
+        allow_simd: bool,
     ) -> (f64, f64) {
         let n = v.len().min(add.len());
         let (v, add) = (&v[..n], &add[..n]);
         let mut lanes = ([0.0f64; 4], [0.0f64; 4]);
-        #[cfg(target_arch = "x86_64")]
-        let (start, mut below) = if simd && crate::util::simd::simd_active() {
-            #[allow(unsafe_code)]
-            // SAFETY: `simd_active()` is true only on CPUs with AVX2 and FMA.
-            unsafe {
-                self.moments_avx2(v, add, (nf, b, f2), &mut lanes)
-            }
-        } else {
-            (0, false)
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        let (start, mut below) = {
-            let _ = simd;
-            (0, false)
-        };
+        let (start, mut below) = simd::deviance_moment_lanes::<{ DEV_FRAC_BITS as i32 }>(
+            Avx2Fma::active().filter(|_| allow_simd),
+            (&self.cells, self.lo_bits, self.top_rel()),
+            v,
+            add,
+            (nf, b, f2),
+            &mut lanes,
+        );
         let (nf32, b32, f32_) = (nf as f32, b as f32, f2 as f32);
         let mu_at = |k: usize| (nf32 * v[k] + b32 + add[k]).max(1e-9) * f32_;
         let rel_at = |mu: f32| mu.to_bits() as i32 - self.lo_bits;
@@ -390,95 +384,6 @@ impl DevianceTable {
             }
         }
         (se, sv)
-    }
-
-    /// The whole 8-pixel chunks of [`Self::moments`] with AVX2 into its lanes (each pixel's cell one
-    /// 16-byte load, the eight transposed): the portable loop's operations in its order, without fused
-    /// multiply–adds, so the sums are the same bit for bit. Returns the pixels done and whether any lies
-    /// below the table. Needs a non-empty table.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(unsafe_code)]
-    pub(super) fn moments_avx2(
-        &self,
-        v: &[f32],
-        add: &[f32],
-        (nf, b, f2): (f64, f64, f64),
-        lanes: &mut ([f64; 4], [f64; 4]),
-    ) -> (usize, bool) {
-        use std::arch::x86_64::*;
-        let n = v.len().min(add.len());
-        if self.cells.is_empty() || self.cells.len() >= (1 << (31 - DEV_FRAC_BITS)) {
-            return (0, false);
-        }
-        let cs = _mm256_set1_ps;
-        let (nf8, b8, f8, eps8) = (cs(nf as f32), cs(b as f32), cs(f2 as f32), cs(1e-9));
-        let (lo8, top8) = (
-            _mm256_set1_epi32(self.lo_bits),
-            _mm256_set1_epi32(self.top_rel()),
-        );
-        let fmask8 = _mm256_set1_epi32((1 << DEV_FRAC_BITS) - 1);
-        let scale8 = cs(1.0 / (1u32 << DEV_FRAC_BITS) as f32);
-        let zero8 = _mm256_setzero_si256();
-        let cells = self.cells.as_ptr().cast::<f32>();
-        // SAFETY: the lane arrays hold exactly 4 f64.
-        let (mut se, mut sv) = unsafe {
-            (
-                _mm256_loadu_pd(lanes.0.as_ptr()),
-                _mm256_loadu_pd(lanes.1.as_ptr()),
-            )
-        };
-        let mut neg = _mm256_setzero_si256();
-        let m = n / 8 * 8;
-        let mut ix = [0i32; 8];
-        for k in (0..m).step_by(8) {
-            // SAFETY: k + 7 < m ≤ both slices' lengths; each cell index is in 0 … len − 1 (the clamp to
-            // `top_rel`), so its 4 values lie inside `cells`.
-            unsafe {
-                let x8 = _mm256_add_ps(_mm256_mul_ps(nf8, _mm256_loadu_ps(v.as_ptr().add(k))), b8);
-                let mu8 = _mm256_mul_ps(
-                    _mm256_max_ps(
-                        _mm256_add_ps(x8, _mm256_loadu_ps(add.as_ptr().add(k))),
-                        eps8,
-                    ),
-                    f8,
-                );
-                let rel = _mm256_sub_epi32(_mm256_castps_si256(mu8), lo8);
-                let low = _mm256_cmpgt_epi32(zero8, rel);
-                neg = _mm256_or_si256(neg, low);
-                let r = _mm256_min_epi32(_mm256_max_epi32(rel, zero8), top8);
-                let t = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(r, fmask8)), scale8);
-                _mm256_storeu_si256(
-                    ix.as_mut_ptr().cast(),
-                    _mm256_srli_epi32::<{ DEV_FRAC_BITS as i32 }>(r),
-                );
-                let row = |j: usize| _mm_loadu_ps(cells.add(4 * ix[j] as usize));
-                // [E, ΔE, V, ΔV] of pixels j and j + 4 in one register, then a 4 × 4 transpose per half.
-                let a0 = _mm256_set_m128(row(4), row(0));
-                let a1 = _mm256_set_m128(row(5), row(1));
-                let a2 = _mm256_set_m128(row(6), row(2));
-                let a3 = _mm256_set_m128(row(7), row(3));
-                let (u0, u1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
-                let (u2, u3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
-                let e0 = _mm256_shuffle_ps::<0x44>(u0, u2);
-                let de = _mm256_shuffle_ps::<0xEE>(u0, u2);
-                let v0 = _mm256_shuffle_ps::<0x44>(u1, u3);
-                let dv = _mm256_shuffle_ps::<0xEE>(u1, u3);
-                let keep = _mm256_castsi256_ps(low);
-                let e = _mm256_andnot_ps(keep, _mm256_add_ps(e0, _mm256_mul_ps(t, de)));
-                let var = _mm256_andnot_ps(keep, _mm256_add_ps(v0, _mm256_mul_ps(t, dv)));
-                se = _mm256_add_pd(se, _mm256_cvtps_pd(_mm256_castps256_ps128(e)));
-                se = _mm256_add_pd(se, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(e)));
-                sv = _mm256_add_pd(sv, _mm256_cvtps_pd(_mm256_castps256_ps128(var)));
-                sv = _mm256_add_pd(sv, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(var)));
-            }
-        }
-        // SAFETY: as above.
-        unsafe {
-            _mm256_storeu_pd(lanes.0.as_mut_ptr(), se);
-            _mm256_storeu_pd(lanes.1.as_mut_ptr(), sv);
-        }
-        (m, _mm256_movemask_ps(_mm256_castsi256_ps(neg)) != 0)
     }
 }
 

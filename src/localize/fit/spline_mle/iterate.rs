@@ -196,14 +196,14 @@ impl<G: ChannelGeometry> JointFitter<G> {
     /// Fit from a start `(x px, y px, z nm)` (photons and backgrounds are solved linearly there); falls
     /// back to a coarse z search when that fit does not converge or ends at the end of the z range.
     pub fn fit(&self, w: &JointWindows, start: (f64, f64, f64), s: &mut MleScratch) -> MleFit {
-        #[cfg(target_arch = "x86_64")]
-        if crate::util::simd::simd_active() {
-            return crate::localize::fit::simd::joint_fit_avx2(self, w, start, s);
-        }
-        self.fit_impl(w, start, s)
+        crate::util::simd::dispatch(
+            #[inline(always)]
+            || self.fit_impl(w, start, s),
+        )
     }
 
-    /// The body of [`Self::fit`], inlined into each instruction-set variant (see `crate::localize::fit`'s `simd`).
+    /// The body of [`Self::fit`], inlined into each instruction-set instance (`util::simd::dispatch`: the
+    /// spline evaluation, the Fisher sums and the deviance are compiled for AVX2 there).
     #[inline(always)]
     pub(crate) fn fit_impl(
         &self,

@@ -9,6 +9,7 @@ use super::masks::MaskTemplates;
 use super::sums::{fisher_sums, nll_sum};
 use super::{ChannelGeometry, JointWindows, MleError, MleOptions, MleScratch, N_PARAMS};
 use crate::profile::spline::{full_runs, Run, SplineModel};
+use crate::util::simd::hsum4;
 
 /// A planned joint fitter: spline model, geometry and options (immutable, shared across threads).
 pub struct JointFitter<G: ChannelGeometry> {
@@ -220,12 +221,11 @@ impl<G: ChannelGeometry> JointFitter<G> {
                 sud[0] += u * d;
                 sd[0] += d;
             }
-            let sum = |x: [f64; 4]| (x[0] + x[2]) + (x[1] + x[3]);
-            a[(0, 0)] += sum(suu);
-            a[(0, 1 + c)] += sum(su);
+            a[(0, 0)] += hsum4(suu);
+            a[(0, 1 + c)] += hsum4(su);
             a[(1 + c, 1 + c)] += n as f64;
-            r[0] += sum(sud);
-            r[1 + c] += sum(sd);
+            r[0] += hsum4(sud);
+            r[1 + c] += hsum4(sd);
         }
         a[(1, 0)] = a[(0, 1)];
         a[(2, 0)] = a[(0, 2)];

@@ -115,7 +115,8 @@ fn vectorised_sums_match_plain_loops() {
         let (nll, g, h) = fisher_sums(&ps, [&dd, &add], [&dd32, &add32], nf, b, n);
         // The dispatching call (AVX2 kernel on this CPU when it has it) equals the portable chunks
         // bit for bit.
-        let lanes = fisher_chunks(&ps, [&dd32, &add32], nf, b, n);
+        let psf = [&ps.v[..], &ps.dx[..], &ps.dy[..], &ps.dz[..]];
+        let lanes = crate::util::simd::fisher_chunks(psf, [&dd32, &add32], nf, b, n);
         let (pn, pg, ph) = fisher_tail(&ps, [&dd, &add], nf, b, n, lanes);
         assert_eq!(nll.to_bits(), pn.to_bits(), "n {n}: nll");
         assert!(
