@@ -4,6 +4,7 @@
 //! outcome of one fit, shared by both.
 
 pub mod gaussian;
+pub(crate) mod lm;
 pub mod spline_mle;
 
 use serde::{Deserialize, Serialize};

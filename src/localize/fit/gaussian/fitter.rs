@@ -5,27 +5,8 @@ use super::grid::{planes, FitScratch};
 use super::{
     fastmath, linalg, FitError, FitModel, FitOptions, FitResult, FitStatus, LsErrorModel, Objective,
 };
+use crate::localize::fit::lm::{self, Eval, LmProblem, LmRules, Stopping};
 use crate::util::simd;
-
-/// Objective, gradient and Gauss–Newton/Fisher Hessian at one parameter vector.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Eval<const N: usize> {
-    /// χ² (LS) or deviance (MLE).
-    pub(crate) obj: f64,
-    /// Gradient `J̃ᵀr̃` (half the gradient of the objective).
-    pub(crate) g: [f64; N],
-    /// `J̃ᵀJ̃`.
-    pub(crate) h: [[f64; N]; N],
-}
-
-impl<const N: usize> Eval<N> {
-    /// All zeros.
-    const ZERO: Self = Self {
-        obj: 0.0,
-        g: [0.0; N],
-        h: [[0.0; N]; N],
-    };
-}
 
 /// Dot product of two slices whose length is a multiple of 8 (8 partial sums, so it vectorises).
 #[inline(always)]
@@ -390,133 +371,112 @@ pub(crate) fn start_point<M: FitModel<N>, const N: usize>(
     Some(p)
 }
 
-/// The Levenberg–Marquardt iteration (module docs) from the constrained start `p` on a `width × height`
-/// window of `n` pixels whose data the backend holds; standard errors and status as documented on
-/// [`Fitter::fit`]. `g` and `H` are computed only at accepted points.
+/// The Gaussian fit as a problem of the shared Levenberg–Marquardt loop: a backend's model evaluation and
+/// normal equations, the model's constraint, the hand-written Cholesky of `util::linalg`, and the runaway
+/// test of the position.
+struct GaussianProblem<'a, M, B> {
+    model: &'a M,
+    backend: &'a mut B,
+    width: usize,
+    height: usize,
+    objective: Objective,
+    /// A position this far outside the window (px) ends the fit as [`FitStatus::OutOfWindow`].
+    runaway: f64,
+}
+
+impl<M: FitModel<N>, B: Backend<N>, const N: usize> LmProblem<N> for GaussianProblem<'_, M, B> {
+    #[inline(always)]
+    fn objective(&mut self, p: &[f64; N]) -> Option<f64> {
+        self.backend.evaluate(p)
+    }
+
+    #[inline(always)]
+    fn derivatives(&mut self, out: &mut Eval<N>) -> bool {
+        self.backend.normal_equations(out)
+    }
+
+    #[inline(always)]
+    fn constrain(&self, p: &mut [f64; N]) {
+        self.model
+            .constrain(p, self.width, self.height, self.objective);
+    }
+
+    #[inline(always)]
+    fn damped_step(&mut self, at: &Eval<N>, lambda: f64) -> Option<[f64; N]> {
+        let mut chol = [[0.0; N]; N];
+        if !linalg::cholesky_damped(&at.h, lambda, &mut chol) {
+            return None;
+        }
+        Some(linalg::cholesky_solve(&chol, &at.g.map(|v| -v)))
+    }
+
+    #[inline(always)]
+    fn stop_at(&self, p: &[f64; N]) -> Option<FitStatus> {
+        outside(
+            self.model.position(p),
+            self.width,
+            self.height,
+            self.runaway,
+        )
+        .then_some(FitStatus::OutOfWindow)
+    }
+}
+
+/// The Levenberg–Marquardt fit (module docs) from the constrained start `p` on a `width × height` window
+/// of `n` pixels whose data the backend holds, by the shared loop ([`lm::minimize`] with the relative
+/// rules); standard errors and status as documented on [`Fitter::fit`]. `g` and `H` are computed only at
+/// accepted points.
 #[inline(always)]
 pub(crate) fn lm_loop<M: FitModel<N>, B: Backend<N>, const N: usize>(
     model: &M,
     opts: &FitOptions,
     backend: &mut B,
-    mut p: [f64; N],
+    p: [f64; N],
     width: usize,
     height: usize,
     n: usize,
 ) -> FitResult<N> {
     let objective = opts.objective;
-    let tol = opts.tolerance;
-    // Two evaluation slots: `evals[cur]` is at `p`, the other receives trials (no copies).
-    let mut evals = [Eval::<N>::ZERO; 2];
-    let mut cur = 0;
+    let mut e0 = Eval::<N>::ZERO;
     match backend.evaluate(&p) {
-        Some(obj) => evals[0].obj = obj,
+        Some(obj) => e0.obj = obj,
         None => return FitResult::invalid(),
     }
-    if !backend.normal_equations(&mut evals[0]) {
+    if !backend.normal_equations(&mut e0) {
         return FitResult::invalid();
     }
-    // True while the backend's buffers (Jacobian, residuals) hold the evaluation at `p`.
-    let mut scratch_at_p = true;
-
-    let runaway = width.max(height) as f64;
-    let mut lambda = opts.lambda_init;
-    let mut status = FitStatus::MaxIterations;
-    let mut iterations = 0;
-    let mut chol = [[0.0; N]; N];
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        let (lo, hi) = evals.split_at_mut(1);
-        let (at_p, trial_eval) = if cur == 0 {
-            (&lo[0], &mut hi[0])
-        } else {
-            (&hi[0], &mut lo[0])
-        };
-        if !linalg::cholesky_damped(&at_p.h, lambda, &mut chol) {
-            status = FitStatus::Singular;
-            break;
-        }
-        let delta = linalg::cholesky_solve(&chol, &at_p.g.map(|v| -v));
-        let mut trial = p;
-        for (t, d) in trial.iter_mut().zip(&delta) {
-            *t += d;
-        }
-        model.constrain(&mut trial, width, height, objective);
-        if !trial.iter().all(|v| v.is_finite()) {
-            status = FitStatus::Singular;
-            break;
-        }
-        let step: [f64; N] = std::array::from_fn(|k| trial[k] - p[k]);
-        if step
-            .iter()
-            .zip(&p)
-            .all(|(d, q)| d.abs() <= tol * (q.abs() + tol))
-        {
-            // Negligible step: p is the minimum to within the tolerance.
-            status = FitStatus::Converged;
-            break;
-        }
-        if lambda <= PREDICT_LAMBDA_MAX {
-            // Decrease predicted by the quadratic model, obj(p + d) ≈ obj + 2gᵀd + dᵀHd (LS: χ² with
-            // g = Jᵀr, H = JᵀJ; MLE: the deviance's Fisher-scoring model). Below the tolerance, the
-            // step is not worth evaluating.
-            let mut pred = 0.0;
-            for k in 0..N {
-                let hd: f64 = (0..N).map(|l| at_p.h[k][l] * step[l]).sum();
-                pred -= step[k] * (2.0 * at_p.g[k] + hd);
-            }
-            if pred >= 0.0 && pred <= tol * at_p.obj {
-                status = FitStatus::Converged;
-                break;
-            }
-        }
-        let trial_obj = backend.evaluate(&trial);
-        scratch_at_p = false;
-        let accepted = match trial_obj {
-            Some(obj) if obj <= at_p.obj => {
-                trial_eval.obj = obj;
-                backend.normal_equations(trial_eval)
-            }
-            _ => false,
-        };
-        if accepted {
-            let small_change = at_p.obj - trial_eval.obj <= tol * trial_eval.obj;
-            p = trial;
-            cur = 1 - cur;
-            scratch_at_p = true;
-            lambda = (lambda * 0.1).max(LAMBDA_MIN);
-            if small_change {
-                status = FitStatus::Converged;
-                break;
-            }
-            if outside(model.position(&p), width, height, runaway) {
-                status = FitStatus::OutOfWindow;
-                break;
-            }
-        } else {
-            lambda = (lambda * 10.0).min(LAMBDA_MAX);
-            if let Some(obj) = trial_obj {
-                if obj > at_p.obj && obj - at_p.obj <= tol * at_p.obj {
-                    // The objective is flat to within the tolerance around p.
-                    status = FitStatus::Converged;
-                    break;
-                }
-            }
-        }
-    }
-
+    let rules = LmRules {
+        max_iterations: opts.max_iterations,
+        lambda_init: opts.lambda_init,
+        stopping: Stopping::Relative {
+            tolerance: opts.tolerance,
+            predict_lambda_max: PREDICT_LAMBDA_MAX,
+            lambda_bounds: (LAMBDA_MIN, LAMBDA_MAX),
+        },
+    };
+    let mut problem = GaussianProblem {
+        model,
+        backend: &mut *backend,
+        width,
+        height,
+        objective,
+        runaway: width.max(height) as f64,
+    };
+    let out = lm::minimize(&mut problem, &rules, p, e0);
+    let (p, mut status) = (out.p, out.status);
     let mut std_errors = [f64::NAN; N];
     if matches!(status, FitStatus::Converged | FitStatus::MaxIterations) {
-        let h = &evals[cur].h;
+        let h = &out.eval.h;
         let errors = match (objective, opts.ls_errors) {
             (Objective::PoissonMle, _) => linalg::inverse_diagonal(h).map(|d| d.map(f64::sqrt)),
             (Objective::LeastSquares, LsErrorModel::Homoscedastic) => {
-                let var = evals[cur].obj / (n - N) as f64;
+                let var = out.eval.obj / (n - N) as f64;
                 linalg::inverse_diagonal(h).map(|d| d.map(|v| (v * var).sqrt()))
             }
             (Objective::LeastSquares, LsErrorModel::Sandwich) => {
                 // The buffers may hold the last (rejected) trial: re-evaluate at the result (it was
                 // evaluated before, so this succeeds).
-                if scratch_at_p || backend.evaluate(&p).is_some() {
+                if out.buffers_at || backend.evaluate(&p).is_some() {
                     backend.sandwich_std_errors(h)
                 } else {
                     None
@@ -535,7 +495,7 @@ pub(crate) fn lm_loop<M: FitModel<N>, B: Backend<N>, const N: usize>(
         params: p,
         std_errors,
         status,
-        chi2: evals[cur].obj,
-        iterations,
+        chi2: out.eval.obj,
+        iterations: out.iterations,
     }
 }

@@ -117,7 +117,8 @@ pub use moments::{AMPLITUDE_MIN, MLE_BACKGROUND_MIN, SIGMA_MIN_PX};
 pub use single::SingleScratch;
 pub use symmetric::SymmetricGaussian;
 
-use fitter::{lm_loop, start_point, Backend, Eval};
+use super::lm::Eval;
+use fitter::{lm_loop, start_point, Backend};
 use grid::{planes, separable_exps, SEPARABLE_MAX};
 use moments::{constrain_gaussian, SpotMoments};
 use serde::{Deserialize, Serialize};

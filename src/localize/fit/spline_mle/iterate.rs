@@ -5,6 +5,7 @@ use nalgebra::{Matrix6, Vector6};
 
 use super::model::Eval;
 use super::{ChannelGeometry, JointFitter, JointWindows, MleFit, MleScratch, N_PARAMS};
+use crate::localize::fit::lm::{self, LmProblem, LmRules, Stopping};
 use crate::localize::fit::FitStatus;
 use crate::profile::spline::full_runs;
 
@@ -67,121 +68,49 @@ impl<G: ChannelGeometry> JointFitter<G> {
         (a0.max(b0), a1.min(b1))
     }
 
-    /// LM from `p` (photons and backgrounds already set); `fresh`: the model windows hold the model and its
-    /// derivatives at `p`'s position (from [`Self::linear_init`]).
+    /// LM from `p` (photons and backgrounds already set) by the shared loop ([`lm::minimize`] with the
+    /// Newton-decrement rules); `fresh`: the model windows hold the model and its derivatives at `p`'s
+    /// position (from [`Self::linear_init`]).
     #[inline(always)]
     pub(super) fn lm(
         &self,
         w: &JointWindows,
-        mut p: [f64; N_PARAMS],
+        p: [f64; N_PARAMS],
         fresh: bool,
         s: &mut MleScratch,
     ) -> (MleFit, Eval) {
-        let mut cur = self.evaluate(w, &p, true, fresh, s);
-        // The system of the free parameters at `cur` (recomputed when the point changes).
-        let mut free = self.free_system(&p, &cur);
-        s.psf_at_fit = true;
-        let mut lambda = self.opts.lambda_init;
-        let mut status = FitStatus::MaxIterations;
-        let mut it = 0u32;
-        // Whether `cur` changed since its Newton decrement was tested.
-        let mut new_point = true;
-        while it < self.opts.max_iterations {
-            if new_point {
-                new_point = false;
-                // Newton decrement gᵀH⁻¹g/2: the decrease of −ln L that the quadratic model predicts for
-                // a full Newton step, and the squared Fisher-metric distance to its optimum over 2. Below
-                // the tolerance, a further step would move every parameter by less than √(2·tol) of its
-                // CRLB (0.045 σ at 1e-3): stop without evaluating it.
-                let (h, g) = &free;
-                if let Some(ch) = h.cholesky() {
-                    let step = ch.solve(&(-g));
-                    let nd = -g.dot(&step);
-                    if nd.is_finite() && 0.5 * nd < self.opts.tolerance {
-                        status = FitStatus::Converged;
-                        break;
-                    }
-                    if nd.is_finite() && 0.5 * nd < self.opts.final_step {
-                        // The quadratic model is accurate this close to the optimum: take its step
-                        // without evaluating it (`finish` moves the statistics by the gain the model
-                        // predicts for the step as constrained, ≤ nd/2).
-                        let mut q = p;
-                        for k in 0..N_PARAMS {
-                            q[k] += step[k];
-                        }
-                        self.constrain(&mut q);
-                        if q.iter().all(|v| v.is_finite()) {
-                            p = q;
-                            status = FitStatus::Converged;
-                            break;
-                        }
-                    }
-                }
-            }
-            it += 1;
-            let (mut a, g) = free;
-            for k in 0..N_PARAMS {
-                a[(k, k)] *= 1.0 + lambda;
-            }
-            let Some(ch) = a.cholesky() else {
-                lambda *= 10.0;
-                if lambda > 1e10 {
-                    status = FitStatus::Singular;
-                    break;
-                }
-                continue;
-            };
-            let mut d = ch.solve(&(-g));
-            // Trust limits: 1 px laterally, 250 nm in z.
-            let lat = d[0].abs().max(d[1].abs());
-            if lat > 1.0 {
-                d[0] /= lat;
-                d[1] /= lat;
-            }
-            d[2] = d[2].clamp(-250.0, 250.0);
-            let mut q = p;
-            for k in 0..N_PARAMS {
-                q[k] += d[k];
-            }
-            self.constrain(&mut q);
-            if !q.iter().all(|v| v.is_finite()) {
-                status = FitStatus::InvalidInput;
-                break;
-            }
-            let next = self.evaluate(w, &q, true, false, s);
-            let accept = next.nll.is_finite() && next.nll <= cur.nll;
-            s.psf_at_fit = accept;
-            if accept {
-                let dec = cur.nll - next.nll;
-                p = q;
-                cur = next;
-                free = self.free_system(&p, &cur);
-                new_point = true;
-                lambda = (lambda * 0.1).max(1e-9);
-                if dec < self.opts.tolerance {
-                    status = FitStatus::Converged;
-                    break;
-                }
-            } else {
-                lambda *= 10.0;
-                let small = d[0].abs() < 1e-5 && d[1].abs() < 1e-5 && d[2].abs() < 1e-3;
-                if (next.nll.is_finite() && next.nll - cur.nll < self.opts.tolerance && small)
-                    || lambda > 1e10
-                {
-                    status = if lambda > 1e10 {
-                        FitStatus::Singular
-                    } else {
-                        FitStatus::Converged
-                    };
-                    break;
-                }
-            }
-        }
+        let start = Eval::zero(p);
+        let mut problem = JointProblem {
+            f: self,
+            w,
+            s,
+            fresh,
+            last: start,
+            cur: start,
+            free: (Matrix6::zeros(), Vector6::zeros()),
+        };
+        // The start's objective as it is (the loop compares the steps' with it, finite or not).
+        let _ = problem.objective(&p);
+        let mut e0 = lm::Eval::ZERO;
+        e0.obj = problem.last.nll;
+        problem.derivatives(&mut e0);
+        let rules = LmRules {
+            max_iterations: self.opts.max_iterations,
+            lambda_init: self.opts.lambda_init,
+            stopping: Stopping::NewtonDecrement {
+                tolerance: self.opts.tolerance,
+                final_step: self.opts.final_step,
+                lambda_min: 1e-9,
+                lambda_max: 1e10,
+            },
+        };
+        let out = lm::minimize(&mut problem, &rules, p, e0);
+        problem.s.psf_at_fit = out.buffers_at;
         let fit = MleFit {
-            params: p,
+            params: out.p,
             crlb: [f64::NAN; N_PARAMS],
-            status,
-            iterations: it,
+            status: out.status,
+            iterations: out.iterations,
             log_likelihood: f64::NAN,
             deviance: f64::NAN,
             gof_z: f64::NAN,
@@ -190,7 +119,7 @@ impl<G: ChannelGeometry> JointFitter<G> {
             searched: false,
             llr: f64::NAN,
         };
-        (fit, cur)
+        (fit, problem.cur)
     }
 
     /// Fit from a start `(x px, y px, z nm)` (photons and backgrounds are solved linearly there); falls
@@ -318,5 +247,89 @@ impl<G: ChannelGeometry> JointFitter<G> {
             searched: false,
             llr: f64::NAN,
         }
+    }
+}
+
+/// The joint fit as a problem of the shared Levenberg–Marquardt loop: the objective with its gradient and
+/// Fisher matrix ([`JointFitter::evaluate`], always with derivatives), the parameters held at their bounds
+/// ([`JointFitter::free_system`], whose system both the Newton decrement and the damped step solve, with
+/// nalgebra's Cholesky), the constraint, and the trust limits of a step (1 px laterally, 250 nm in z).
+struct JointProblem<'a, 'w, G: ChannelGeometry> {
+    f: &'a JointFitter<G>,
+    w: &'a JointWindows<'w>,
+    s: &'a mut MleScratch,
+    /// The model windows hold the model and its derivatives at the first evaluation's position.
+    fresh: bool,
+    /// The last evaluation.
+    last: Eval,
+    /// The evaluation at the current point, and its system of the free parameters.
+    cur: Eval,
+    free: (Matrix6<f64>, Vector6<f64>),
+}
+
+impl<G: ChannelGeometry> LmProblem<N_PARAMS> for JointProblem<'_, '_, G> {
+    #[inline(always)]
+    fn objective(&mut self, p: &[f64; N_PARAMS]) -> Option<f64> {
+        let fresh = std::mem::replace(&mut self.fresh, false);
+        self.last = self.f.evaluate(self.w, p, true, fresh, self.s);
+        self.last.nll.is_finite().then_some(self.last.nll)
+    }
+
+    #[inline(always)]
+    fn derivatives(&mut self, out: &mut lm::Eval<N_PARAMS>) -> bool {
+        for i in 0..N_PARAMS {
+            out.g[i] = self.last.g[i];
+            for j in 0..N_PARAMS {
+                out.h[i][j] = self.last.h[(i, j)];
+            }
+        }
+        true
+    }
+
+    #[inline(always)]
+    fn constrain(&self, p: &mut [f64; N_PARAMS]) {
+        self.f.constrain(p);
+    }
+
+    #[inline(always)]
+    fn new_point(&mut self, p: &[f64; N_PARAMS], _at: &lm::Eval<N_PARAMS>) {
+        self.cur = self.last;
+        self.free = self.f.free_system(p, &self.cur);
+    }
+
+    /// The Newton step of the free system and its decrement `gᵀH⁻¹g`: twice the decrease of −ln L that the
+    /// quadratic model predicts for the step, and the squared Fisher-metric distance to its optimum.
+    #[inline(always)]
+    fn newton_step(&mut self, _at: &lm::Eval<N_PARAMS>) -> Option<([f64; N_PARAMS], f64)> {
+        let (h, g) = &self.free;
+        let ch = h.cholesky()?;
+        let step = ch.solve(&(-g));
+        let nd = -g.dot(&step);
+        Some((step.into(), nd))
+    }
+
+    #[inline(always)]
+    fn damped_step(&mut self, _at: &lm::Eval<N_PARAMS>, lambda: f64) -> Option<[f64; N_PARAMS]> {
+        let (mut a, g) = self.free;
+        for k in 0..N_PARAMS {
+            a[(k, k)] *= 1.0 + lambda;
+        }
+        let ch = a.cholesky()?;
+        Some(ch.solve(&(-g)).into())
+    }
+
+    #[inline(always)]
+    fn limit_step(&self, d: &mut [f64; N_PARAMS]) {
+        let lat = d[0].abs().max(d[1].abs());
+        if lat > 1.0 {
+            d[0] /= lat;
+            d[1] /= lat;
+        }
+        d[2] = d[2].clamp(-250.0, 250.0);
+    }
+
+    #[inline(always)]
+    fn step_is_small(&self, d: &[f64; N_PARAMS]) -> bool {
+        d[0].abs() < 1e-5 && d[1].abs() < 1e-5 && d[2].abs() < 1e-3
     }
 }

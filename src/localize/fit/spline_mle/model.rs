@@ -34,6 +34,7 @@ pub(super) fn chain_rule(nf: f64, fc: f64, jac: &[[f64; 3]; 2]) -> [[f64; 5]; 5]
 }
 
 /// Objective state at one parameter vector.
+#[derive(Debug, Clone, Copy)]
 pub(super) struct Eval {
     /// Parameters of the evaluation.
     pub(super) at: [f64; N_PARAMS],
@@ -43,6 +44,19 @@ pub(super) struct Eval {
     pub(super) hd: [f64; 2],
     pub(super) g: Vector6<f64>,
     pub(super) h: Matrix6<f64>,
+}
+
+impl Eval {
+    /// A zero evaluation at `at` (before the first one).
+    pub(super) fn zero(at: [f64; N_PARAMS]) -> Self {
+        Self {
+            at,
+            nll: 0.0,
+            hd: [0.0; 2],
+            g: Vector6::zeros(),
+            h: Matrix6::zeros(),
+        }
+    }
 }
 
 impl<G: ChannelGeometry> JointFitter<G> {
