@@ -8,7 +8,7 @@
 
 use super::spots::SpotFit;
 use super::{LateralMode, Localizer};
-use crate::io::table::Localization;
+use crate::io::table::{Localization, RowStatus};
 use crate::profile::ztable::ZLookup;
 
 impl Localizer {
@@ -111,10 +111,11 @@ impl Localizer {
         };
         let nsr = self.profile.psf.nsr;
         let status = if zl.clamped {
-            5
+            RowStatus::ZClamped.code()
         } else if !inside {
-            6
+            RowStatus::OutsideMap.code()
         } else {
+            // The worse of the two fits (both converged or at their iteration limit: the codes are equal).
             f1.status.code().max(f2.status.code())
         };
         let (ux, uy) = (sx_px * pix, sy_px * pix);

@@ -1,18 +1,19 @@
 //! The steps of one frame ([`Localizer::frame`]): photoelectrons, deconvolution, detection, pairing, the
-//! Gaussian estimates and their rows, and the spline MLE's refinement.
+//! Gaussian estimates, and the method's fitter with residual detection, whose results become the rows.
 
 use ndarray::ArrayView2;
 
-use super::joint::{added_row_ok, duplicate_of, JointSource};
+use super::joint::JointSource;
+use super::rows::write_rows;
 use super::{FrameResult, FrameStats, LocalizeError, LocalizeScratch, Localizer};
-use crate::io::table::Localization;
+use crate::io::table::{Localization, RowStatus};
 use crate::localize::detect::{Candidate, DetectParams};
-use crate::localize::fit::FitStatus;
+use crate::localize::fit::{FitCounts, FitStatus, FrameData};
 
 impl Localizer {
     /// Localise one frame (ADU, full frame, rows = y); `frame` is the 0-based frame number: photoelectrons,
-    /// then per channel deconvolution and detection, pairing, the Gaussian estimate of every pair and its
-    /// row, and with the spline MLE the refinement of those rows.
+    /// then per channel deconvolution and detection, pairing, the Gaussian estimate of every pair (fits of
+    /// both channels converted to a row), and the method's fitter turning the estimates into rows.
     ///
     /// # Errors
     /// A frame whose size does not match the calibration, or non-finite pixels.
@@ -36,20 +37,18 @@ impl Localizer {
         }
         let mut pairs = self.pair_detections(&found, border, s, &mut stats)?;
         let mut locs = self.estimate(frame, &pairs, found.noise, s, &mut stats);
-        if let Some(m) = &self.mle {
-            self.refine(
-                m,
-                frame,
-                border,
-                found.noise,
-                &mut pairs,
-                &mut locs,
-                s,
-                &mut stats,
-            )?;
-        }
+        self.fit_rows(
+            frame,
+            border,
+            found.noise,
+            &mut pairs,
+            &mut locs,
+            s,
+            &mut stats,
+        )?;
         s.shape.clear();
-        stats.z_clamped += locs.iter().filter(|l| l.status == 5).count();
+        let clamped = RowStatus::ZClamped.code();
+        stats.z_clamped += locs.iter().filter(|l| l.status == clamped).count();
         stats.localizations = locs.len();
         Ok(FrameResult { locs, stats })
     }
@@ -171,8 +170,8 @@ impl Localizer {
     }
 
     /// The Gaussian estimate of every pair (both channels fitted, converted to a row; `s.shape` the width
-    /// test of each row). Without the spline MLE the rows failing the width test are dropped; with it, a
-    /// joint pair whose Gaussian fits fail still gets a row, from the detection's positions.
+    /// test of each). A pair whose Gaussian fits fail gets no estimate, except a joint pair when the fitter
+    /// takes unfitted pairs (then from the detection's positions; its widths fail the width test).
     fn estimate(
         &self,
         frame: u32,
@@ -183,13 +182,13 @@ impl Localizer {
     ) -> Vec<Localization> {
         let mut locs = Vec::with_capacity(pairs.len());
         for &(a, b, joint) in pairs {
-            let f1 = self.fit(
+            let f1 = self.fit_spot(
                 0,
                 (s.cands[0][a].x_px, s.cands[0][a].y_px),
                 noise[0] as f64,
                 s,
             );
-            let f2 = self.fit(
+            let f2 = self.fit_spot(
                 1,
                 (s.cands[1][b].x_px, s.cands[1][b].y_px),
                 noise[1] as f64,
@@ -207,11 +206,11 @@ impl Localizer {
                 (Err(e), _) | (_, Err(e)) => e,
             };
             stats.fits_by_status[worst.code() as usize] += 1;
-            // A joint pair whose Gaussian fits fail still goes to the spline MLE, from the detection's
-            // positions (its widths judged by the MLE's significance and fit, not by the width test).
-            let (f1, f2, fitted) = match (f1, f2, joint, &self.mle) {
+            // A joint pair whose Gaussian fits fail still goes to a fitter that judges rows by its own fits,
+            // from the detection's positions.
+            let (f1, f2, fitted) = match (f1, f2, joint, self.fitter.takes_unfitted()) {
                 (Ok(f1), Ok(f2), _, _) => (f1, f2, true),
-                (f1, f2, Some(k), Some(_)) => {
+                (f1, f2, Some(k), true) => {
                     stats.joint_unfitted += 1;
                     let z = self.joint.as_ref().map_or(0.0, |j| j.z_nm[k]);
                     let f1 = f1.unwrap_or_else(|_| self.unfitted(0, &s.cands[0][a], z));
@@ -222,25 +221,20 @@ impl Localizer {
             };
             let bkgstd = 0.5 * (noise[0] + noise[1]) as f64;
             let l = self.assemble(frame, &f1, &f2, bkgstd);
-            let shape = fitted && self.shape_ok(l.z_nm, &f1, &f2);
-            if self.mle.is_none() && !shape {
-                stats.rejected_shape += 1;
-                continue;
-            }
-            s.shape.push(shape);
+            s.shape.push(fitted && self.shape_ok(l.z_nm, &f1, &f2));
             locs.push(l);
         }
         locs
     }
 
-    /// The spline MLE's refinement of the frame's rows (`locs`, aligned with `s.shape`): the rows refined,
-    /// residual detection, the neighbour-aware refits, and the rows judged by their significance and fit.
+    /// The method's fitter on the frame's estimates (`locs`, aligned with `s.shape`), which become the
+    /// frame's rows: [`FrameFitter::begin`](crate::localize::fit::FrameFitter::begin); with residual
+    /// detection (a fitter with a frame model) the candidates found in the residual of its model, each
+    /// offered to it; [`FrameFitter::finish`](crate::localize::fit::FrameFitter::finish); then the rows
+    /// written from its results.
     #[allow(clippy::too_many_arguments)]
-    fn refine(
+    fn fit_rows(
         &self,
-        m: &crate::localize::fit::spline_mle::JointFitter<
-            crate::localize::fit::spline_mle::ProfileGeometry,
-        >,
         frame: u32,
         border: usize,
         noise: [f32; 2],
@@ -249,129 +243,63 @@ impl Localizer {
         s: &mut LocalizeScratch,
         stats: &mut FrameStats,
     ) -> Result<(), LocalizeError> {
-        let zoff = if self.params.z_relative_to_focus {
-            self.focus_z
-        } else {
-            0.0
+        let Some(mut fs) = s.fit.take() else {
+            return Err(LocalizeError::Input(
+                "localisation scratch without its fitter's buffers".into(),
+            ));
         };
-        // The Gaussian width test alone rejects many faint true emitters whose Gaussian widths are noisy,
-        // so a pair failing it is kept when the MLE explains its windows as a single emitter: before the
-        // neighbour-aware refits it must be significant (`min_llr`; its goodness of fit is not judged
-        // yet, unmodelled neighbours inflate it) and is refitted tentatively — never a neighbour of the
-        // others, which a spurious row would corrupt — and after them `gof_z ≤ shape_gof_z`. A Gaussian
-        // row kept because its MLE failed (status 8) must pass the width test.
-        let o = &self.params.mle;
-        let shapes = std::mem::take(&mut s.shape);
-        let mut kept_shape = std::mem::take(&mut s.kept_shape);
-        kept_shape.clear();
-
-        let (mut bad_shape, mut bad_llr) = (0, 0);
-        // (`res_kernel` exists only with joint detection.)
-        let with_model = self.res_kernel.is_some();
-        m.begin_frame(
+        let mut counts = FitCounts::default();
+        // (`res_kernel` exists only with joint detection and a fitter with a frame model.)
+        let residual = self.res_kernel.is_some();
+        self.fitter.begin(
+            &self.frame_data(s),
             locs,
-            &s.chan,
-            [self.read_var_e2; 2],
-            zoff,
-            with_model,
-            |i, l, f| {
-                if shapes[i] {
-                    kept_shape.push(true);
-                    Some(true)
-                } else if l.status != 8 && f.llr >= o.min_llr {
-                    kept_shape.push(false);
-                    Some(false)
-                } else {
-                    bad_shape += 1;
-                    None
-                }
-            },
-            &mut s.mle,
+            &s.shape,
+            residual,
+            &mut fs,
+            &mut counts,
         );
-        // Residual detection adds rows (after these, in `locs` and in the frame's rows) before the
-        // neighbour-aware refits, which then refit every row with all the others known.
-        let first_added = locs.len();
-        if let (Some(j), true) = (&self.joint, with_model) {
-            let tried = self.residual_pass(m, j, frame, zoff, border, noise, pairs, locs, s);
-            match tried {
+        s.added.clear();
+        if let (Some(j), true) = (&self.joint, residual) {
+            let model = self.fitter.frame_model(&fs);
+            match self.residual_estimates(j, frame, border, noise, model, pairs, s) {
                 Ok(n) => stats.residual[0] += n,
                 Err(e) => {
-                    m.clear_model(&s.chan, &mut s.mle);
+                    self.fitter.abandon(&self.frame_data(s), &mut fs);
+                    s.fit = Some(fs);
                     return Err(e);
                 }
             }
-        }
-        let refits = m.neighbour_refits(locs, &s.chan, [self.read_var_e2; 2], zoff, &mut s.mle);
-        // Then every MLE row must be significant (`min_llr`: side lobes and ghosts of bright neighbours,
-        // which the neighbour-aware refit explains, fall below it), and a pair failing the width test
-        // must fit well; an added row must pass that too and lie inside the calibrated range.
-        let fits = s.mle.last_fits();
-        // An added row that the refits moved onto another row's emitter.
-        let mut dup = std::mem::take(&mut s.duplicate);
-        dup.clear();
-        let pix = self.profile.setup.pixel_size_nm;
-        dup.extend((first_added..locs.len()).map(|i| duplicate_of(&locs[i], &locs[..i], pix)));
-        let mut k = 0;
-        let (mut gn, mut gs, mut gq) = (0usize, 0.0f64, 0.0f64);
-        let (mut sn, mut ss, mut sq) = (0usize, 0.0f64, 0.0f64);
-        let mut added_kept = 0;
-        locs.retain(|l| {
-            let f = &fits[k];
-            let (added, shape) = (
-                k >= first_added,
-                kept_shape.get(k).copied().unwrap_or(false),
-            );
-            k += 1;
-            let keep = if added {
-                let ok = added_row_ok(l, f, o) && !dup[k - 1 - first_added];
-                added_kept += usize::from(ok);
-                ok
-            } else if l.status == 8 {
-                true
-            } else if f.llr < o.min_llr {
-                bad_llr += 1;
-                false
-            } else if !shape && (f.gof_z.is_nan() || f.gof_z > o.shape_gof_z) {
-                bad_shape += 1;
-                false
-            } else {
-                true
-            };
-            if !keep {
-                false
-            } else if l.status == 8 {
-                true
-            } else {
-                // Rows failing the width test are kept only with a small gof_z: they would bias the
-                // dataset's mean downwards, so only the others enter the model check.
-                if f.gof_z.is_finite() && shape {
-                    gn += 1;
-                    gs += f.gof_z;
-                    gq += f.gof_z * f.gof_z;
-                    if f.shape_z.is_finite() {
-                        sn += 1;
-                        ss += f.shape_z;
-                        sq += f.shape_z * f.shape_z;
-                    }
+            let candidates = std::mem::take(&mut s.candidates);
+            for c in &candidates {
+                if self.fitter.add(&self.frame_data(s), c, &mut fs) {
+                    s.added.push(c.clone());
                 }
-                true
             }
-        });
-        s.duplicate = dup;
-        stats.residual[1] += added_kept;
-        stats.gof_n += gn;
-        stats.gof_sum += gs;
-        stats.gof_sum_sq += gq;
-        stats.shape_n += sn;
-        stats.shape_sum += ss;
-        stats.shape_sum_sq += sq;
-        s.shape = shapes;
-        s.kept_shape = kept_shape;
-        stats.rejected_shape += bad_shape;
-        stats.rejected_significance += bad_llr;
-        stats.neighbour_refits[0] += refits[0];
-        stats.neighbour_refits[1] += refits[1];
+            s.candidates = candidates;
+        }
+        let mut rows = std::mem::take(&mut s.row_fits);
+        self.fitter
+            .finish(&self.frame_data(s), &mut rows, &mut fs, &mut counts);
+        s.fit = Some(fs);
+        locs.extend_from_slice(&s.added);
+        write_rows(locs, &rows);
+        s.row_fits = rows;
+        stats.add_fit_counts(&counts);
         Ok(())
+    }
+
+    /// What the fitter is given of the current frame.
+    fn frame_data<'s>(&self, s: &'s LocalizeScratch) -> FrameData<'s> {
+        FrameData {
+            chan: &s.chan,
+            read_var_e2: [self.read_var_e2; 2],
+            z_offset_nm: if self.params.z_relative_to_focus {
+                self.focus_z
+            } else {
+                0.0
+            },
+        }
     }
 
     /// Mutual-best pairs (indices) by distance from the disparity segment.

@@ -101,7 +101,7 @@ impl Localizer {
                         at = (q as f64 + 0.5, r as f64 + 0.5);
                     }
                 }
-                if let Ok(f) = self.fit(c, at, 1.0, &mut s) {
+                if let Ok(f) = self.fit_spot(c, at, 1.0, &mut s) {
                     if placed > 0.0 {
                         ratio[c] = f.flux(nsr) / placed;
                     }
@@ -210,7 +210,7 @@ pub fn model_lateral_offset_nm(profile: &Profile) -> Result<[f64; 2], LocalizeEr
                     }
                 }
             }
-            if let Ok(f) = loc.fit(0, at, 1.0, &mut s) {
+            if let Ok(f) = loc.fit_spot(0, at, 1.0, &mut s) {
                 let sh = profile.lateral[0].shift_px(z);
                 sx += (f.x - sh.0 - px) * pix;
                 sy += (f.y - sh.1 - py) * pix;

@@ -14,41 +14,18 @@
 //! their model images are subtracted from the raw channels, the residual is filtered with a near-matched
 //! Wiener filter (`residual_nsr`; the deconvolution at the fitting NSR keeps only ≈ 60 % of the matched
 //! filter's signal-to-noise ratio for the cubic PSF), normalised by the camera's noise and searched with the
-//! joint statistic at `residual_threshold_sigma`; each new pair is fitted by the MLE with the others' images
-//! known and added when significant and fitting well; the neighbour-aware refits then judge the added rows
-//! again (and drop those within 1 px of another row: two rows on one emitter).
+//! joint statistic at `residual_threshold_sigma`; each new pair's Gaussian estimate goes to the fitter, which
+//! fits it with the others' images known (see the spline-MLE method for which it keeps).
 
 use ndarray::Array2;
 
 use super::{LocalizeError, LocalizeScratch, Localizer};
-use crate::io::table::Localization;
 use crate::localize::detect::Candidate;
 use crate::profile::channel_map::PiecewiseAffine;
 use crate::profile::Profile;
 
 /// Factor on `ghost_margin` in the side-lobe test among residual candidates.
 const RESIDUAL_GHOST_FACTOR: f64 = 1.0;
-/// A row added by residual detection closer than this (px, lateral) to another row of the frame fits the
-/// same emitter (the residual of a first fit not yet corrected for its neighbours) and is dropped.
-const RESIDUAL_DUPLICATE_PX: f64 = 1.0;
-
-/// The tests of a row added by residual detection (those of a first-pass row that failed the width
-/// test, and inside the calibrated range): its MLE did not fail, no clamped z, significant, fitting well.
-pub(super) fn added_row_ok(
-    l: &Localization,
-    f: &crate::localize::fit::spline_mle::MleFit,
-    o: &crate::localize::fit::spline_mle::MleOptions,
-) -> bool {
-    l.status != 8 && l.status != 5 && f.llr >= o.min_llr && f.gof_z <= o.shape_gof_z
-}
-
-/// Whether `l` lies within [`RESIDUAL_DUPLICATE_PX`] (`pixel_nm` per px) of one of `others`.
-pub(super) fn duplicate_of(l: &Localization, others: &[Localization], pixel_nm: f64) -> bool {
-    let d = RESIDUAL_DUPLICATE_PX * pixel_nm;
-    others
-        .iter()
-        .any(|o| (o.x_nm - l.x_nm).powi(2) + (o.y_nm - l.y_nm).powi(2) < d * d)
-}
 /// Factor on `ghost_margin` in the side-lobe test of joint candidates.
 const JOINT_GHOST_FACTOR: f64 = 3.0;
 /// Each channel's least normalised peak (σ) for joint detection.
@@ -148,38 +125,32 @@ impl JointDetection {
 }
 
 impl Localizer {
-    /// Residual detection (`residual_detection`): the frame model of the first spline-MLE fits
-    /// (`begin_frame`, the rows kept tentatively included) subtracted from each raw
-    /// channel, the residual filtered with the residual filter, normalised by the camera's noise at its
-    /// robust background level, the joint statistic thresholded at `residual_threshold_sigma` and its peaks
-    /// not near a detection of the first pass (either channel within 3 px) nor a side lobe of a brighter
-    /// residual peak paired as in joint detection; each is started from the Gaussian fits (or the detection),
-    /// fitted by the MLE with the frame model as known counts and, when significant (`mle.min_llr`), fitting
-    /// well (`gof_z ≤ mle.shape_gof_z`) and inside the calibrated range, added to the model and appended to
-    /// `locs` (the neighbour-aware refits then refit it with the others and judge it again). Returns the
-    /// candidates tried.
+    /// Residual detection (`residual_detection`): the fitter's model of the frame's fitted emitters
+    /// (`model`) subtracted from each raw channel, the residual filtered with the residual filter,
+    /// normalised by the camera's noise at its robust background level, the joint statistic thresholded at
+    /// `residual_threshold_sigma` and its peaks not near a detection of the first pass (either channel within
+    /// 3 px) nor a side lobe of a brighter residual peak paired as in joint detection; each new pair's
+    /// Gaussian estimate (from the Gaussian fits, or the detection where they fail) into `s.candidates`, for
+    /// the fitter to fit with the others' model known. Returns the candidates found.
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn residual_pass(
+    pub(super) fn residual_estimates(
         &self,
-        m: &crate::localize::fit::spline_mle::JointFitter<
-            crate::localize::fit::spline_mle::ProfileGeometry,
-        >,
         j: &JointDetection,
         frame: u32,
-        zoff: f64,
         border: usize,
         noise: [f32; 2],
+        model: Option<&[Vec<f32>; 2]>,
         pairs: &mut Vec<(usize, usize, Option<usize>)>,
-        locs: &mut Vec<Localization>,
         s: &mut LocalizeScratch,
     ) -> Result<usize, LocalizeError> {
+        s.candidates.clear();
         let Some(kernel) = &self.res_kernel else {
             return Ok(0);
         };
         let mut bg_noise = [(0.0f32, 0.0f32); 2];
         for c in 0..2 {
             s.res[c].assign(&s.chan[c]);
-            if let (Some(model), Some(r)) = (s.mle.frame_model(), s.res[c].as_slice_mut()) {
+            if let (Some(model), Some(r)) = (model, s.res[c].as_slice_mut()) {
                 if model[c].len() == r.len() {
                     for (v, &k) in r.iter_mut().zip(&model[c]) {
                         *v -= k;
@@ -190,8 +161,8 @@ impl Localizer {
                 .apply_into(s.res[c].view(), s.rdet[c].view_mut())
                 .map_err(|e| LocalizeError::Input(format!("deconvolution: {e}")))?;
             // The background level from the residual's robust statistics; its noise from the camera model
-            // (a robust σ would count the residual's faint emitters as noise: with many of them missed by
-            // the first pass it was 1.1–1.5× the model's and hid them).
+            // (a robust σ would count the residual's faint emitters, many of them missed by the first
+            // pass, as noise and hide them).
             let (b, _) = s.detector.background_noise(s.rdet[c].view());
             // The camera's noise at the background (the filter's DC gain is 1 / (1 + NSR)).
             let be = f64::from(b) * (1.0 + self.params.residual_nsr);
@@ -201,35 +172,18 @@ impl Localizer {
         }
         let first = pairs.len();
         self.joint_pairs(j, JointSource::Residual, bg_noise, border, pairs, s)?;
-        let o = &self.params.mle;
-        let pix = self.profile.setup.pixel_size_nm;
         for i in first..pairs.len() {
             let (a, b, k) = pairs[i];
             let z = k.map_or(0.0, |k| j.z_nm.get(k).copied().unwrap_or(0.0));
             let (d1, d2) = (s.cands[0][a], s.cands[1][b]);
             let f1 = self
-                .fit(0, (d1.x_px, d1.y_px), f64::from(noise[0]), s)
+                .fit_spot(0, (d1.x_px, d1.y_px), f64::from(noise[0]), s)
                 .unwrap_or_else(|_| self.unfitted(0, &d1, z));
             let f2 = self
-                .fit(1, (d2.x_px, d2.y_px), f64::from(noise[1]), s)
+                .fit_spot(1, (d2.x_px, d2.y_px), f64::from(noise[1]), s)
                 .unwrap_or_else(|_| self.unfitted(1, &d2, z));
-            let mut l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
-            let rows = &locs[..];
-            let accept = |l: &Localization, f: &crate::localize::fit::spline_mle::MleFit| {
-                added_row_ok(l, f, o) && !duplicate_of(l, rows, pix)
-            };
-            if m.add_frame_row(
-                &mut l,
-                &s.chan,
-                [self.read_var_e2; 2],
-                zoff,
-                accept,
-                &mut s.mle,
-            )
-            .is_some()
-            {
-                locs.push(l);
-            }
+            let l = self.assemble(frame, &f1, &f2, 0.5 * f64::from(noise[0] + noise[1]));
+            s.candidates.push(l);
         }
         Ok(pairs.len() - first)
     }

@@ -12,7 +12,9 @@ use crate::instrument::camera::Camera;
 use crate::io::table::Localization;
 use crate::localize::deconvolve::Wiener;
 use crate::localize::detect::{Candidate, Detector};
-use crate::localize::fit::gaussian::{EllipticalGaussian, FitOptions, Fitter};
+use crate::localize::fit::gaussian::{EllipticalGaussian, FitOptions, Fitter, GaussianEstimate};
+use crate::localize::fit::spline_mle::SplineMle;
+use crate::localize::fit::{FitterScratch, FrameFitter, RowFit};
 use crate::profile::channel_map::PiecewiseAffine;
 use crate::profile::Profile;
 use crate::util::geometry::{Affine2, Rect};
@@ -55,12 +57,8 @@ pub struct Localizer {
     pub(super) excess: f64,
     /// Read-noise variance (e⁻²).
     pub(super) read_var_e2: f64,
-    /// The joint spline MLE (method `SplineMle`).
-    pub(super) mle: Option<
-        crate::localize::fit::spline_mle::JointFitter<
-            crate::localize::fit::spline_mle::ProfileGeometry,
-        >,
-    >,
+    /// The fitter of the method ([`LocalizeMethod`]), which turns the Gaussian estimates into rows.
+    pub(super) fitter: Box<dyn FrameFitter>,
     /// Joint biplane detection (`joint_detection`).
     pub(super) joint: Option<JointDetection>,
     /// Per channel: the noise kernel of the residual detection filter (`residual_detection` with the
@@ -89,13 +87,15 @@ pub struct LocalizeScratch {
     pub(super) window: Vec<f32>,
     /// Model Jacobian of the current fit window (coloured-noise errors), reused across fits.
     pub(super) jac: Vec<[f64; 6]>,
-    /// Width-test outcome of each localisation of the current frame (spline MLE).
+    /// Width-test outcome of each estimate of the current frame.
     pub(super) shape: Vec<bool>,
-    /// The same for the localisations the spline MLE kept after its first pass.
-    pub(super) kept_shape: Vec<bool>,
-    /// Which rows added by residual detection duplicate another row after the refits.
-    pub(super) duplicate: Vec<bool>,
-    pub(super) mle: crate::localize::fit::spline_mle::MleScratch,
+    /// The fitter's buffers (taken out while it runs).
+    pub(super) fit: Option<FitterScratch>,
+    /// The fitter's rows of the current frame.
+    pub(super) row_fits: Vec<RowFit>,
+    /// Residual detection: the estimates of its candidates, and those the fitter accepted.
+    pub(super) candidates: Vec<Localization>,
+    pub(super) added: Vec<Localization>,
     /// Joint detection: the channels' noise-normalised detection images (empty without joint detection).
     pub(super) norm: [Array2<f32>; 2],
     /// Joint detection statistic on the channel-1 grid, its best depth per pixel and its peaks.
@@ -169,22 +169,19 @@ impl Localizer {
                 det_nsr,
             )?,
         ];
-        let mle = match params.method {
-            LocalizeMethod::Gaussian => None,
-            LocalizeMethod::SplineMle => Some(
-                crate::localize::fit::spline_mle::JointFitter::for_profile(
-                    profile,
-                    &params.mle,
-                    camera.em_excess_noise(),
-                )
-                .map_err(|e| LocalizeError::Profile(e.to_string()))?,
+        // The method's fitter: one line per method.
+        let fitter: Box<dyn FrameFitter> = match params.method {
+            LocalizeMethod::Gaussian => Box::new(GaussianEstimate),
+            LocalizeMethod::SplineMle => Box::new(
+                SplineMle::for_profile(profile, &params.mle, camera.em_excess_noise())
+                    .map_err(|e| LocalizeError::Profile(e.to_string()))?,
             ),
         };
         let joint = params
             .joint_detection
             .then(|| JointDetection::new(profile, &map));
         let (res_kernel, res_envelope) =
-            if params.residual_detection && joint.is_some() && mle.is_some() {
+            if params.residual_detection && joint.is_some() && fitter.models_frame() {
                 let nsr = params.residual_nsr;
                 let (focus, origin) = (&profile.psf_focus, profile.psf.origin_px);
                 let kernel = |c: usize| NoiseKernel::new(&focus[c], origin[c], nsr);
@@ -205,7 +202,7 @@ impl Localizer {
                 .intensity_scale
                 .clone()
                 .unwrap_or_else(crate::profile::IntensityScale::identity),
-            mle,
+            fitter,
             joint,
             res_kernel,
             res_envelope,
@@ -353,9 +350,10 @@ impl Localizer {
             window: Vec::with_capacity(self.fit_window * self.fit_window),
             jac: vec![[0.0; 6]; self.fit_window * self.fit_window],
             shape: Vec::new(),
-            kept_shape: Vec::new(),
-            duplicate: Vec::new(),
-            mle: self.mle.as_ref().map(|m| m.scratch()).unwrap_or_default(),
+            fit: Some(self.fitter.scratch()),
+            row_fits: Vec::new(),
+            candidates: Vec::new(),
+            added: Vec::new(),
             norm: if self.joint.is_some() {
                 [z(&self.rects[0]), z(&self.rects[1])]
             } else {

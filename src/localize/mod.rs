@@ -36,6 +36,7 @@ mod joint;
 mod localizer;
 mod noise;
 mod params;
+mod rows;
 mod run;
 mod spots;
 mod stats;

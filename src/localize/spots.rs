@@ -33,7 +33,7 @@ impl SpotFit {
 
 impl Localizer {
     /// Fit channel `c` around `pos` (px); Err(status) when the fit gives no position.
-    pub(super) fn fit(
+    pub(super) fn fit_spot(
         &self,
         c: usize,
         pos: (f64, f64),

@@ -151,6 +151,21 @@ impl FrameStats {
         self.shape_sum_sq += o.shape_sum_sq;
     }
 
+    /// Add the counts of a frame's fitting step.
+    pub fn add_fit_counts(&mut self, c: &crate::localize::fit::FitCounts) {
+        self.rejected_shape += c.rejected_shape;
+        self.rejected_significance += c.rejected_significance;
+        self.neighbour_refits[0] += c.neighbour_refits[0];
+        self.neighbour_refits[1] += c.neighbour_refits[1];
+        self.residual[1] += c.residual_kept;
+        self.gof_n += c.gof.0;
+        self.gof_sum += c.gof.1;
+        self.gof_sum_sq += c.gof.2;
+        self.shape_n += c.shape.0;
+        self.shape_sum += c.shape.1;
+        self.shape_sum_sq += c.shape.2;
+    }
+
     /// The dataset-level model check of the spline-MLE rows, `None` without at least 3 of them.
     pub fn model_check(&self) -> Option<ModelCheck> {
         if self.gof_n < 3 {

@@ -1,11 +1,16 @@
 //! The fitters of the localisation pipeline, one module per fitter: [`gaussian`] (elliptical Gaussians by
-//! Levenberg–Marquardt on the deconvolved frames: the estimate every method starts from) and [`spline_mle`]
-//! (the joint biplane Poisson MLE with the calibrated spline PSFs on the raw frames). [`FitStatus`] is the
-//! outcome of one fit, shared by both.
+//! Levenberg–Marquardt on the deconvolved frames: the estimate every method starts from, and the Gaussian
+//! method) and [`spline_mle`] (the joint biplane Poisson MLE with the calibrated spline PSFs on the raw
+//! frames). Both implement [`FrameFitter`], the interface the pipeline calls (`method`), and both iterate
+//! with the one Levenberg–Marquardt loop (`lm`) over their own problem. [`FitStatus`] is the outcome of one
+//! fit, shared by both.
 
 pub mod gaussian;
 pub(crate) mod lm;
+mod method;
 pub mod spline_mle;
+
+pub use method::{EmitterFit, FitCounts, FitterScratch, FrameData, FrameFitter, RowFit};
 
 use serde::{Deserialize, Serialize};
 

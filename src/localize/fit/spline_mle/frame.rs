@@ -1,5 +1,6 @@
-//! Frame-level fitting: every localisation of a frame refined from the Gaussian pipeline's row, then
-//! refitted with its neighbours' fitted images as known counts; rows added by residual detection in between.
+//! Frame-level fitting: every localisation of a frame refined from the Gaussian pipeline's estimate, then
+//! refitted with its neighbours' fitted images as known counts; emitters added by residual detection in
+//! between. Returns fits; the pipeline writes the rows.
 
 use super::canvas::{CanvasReads, FitImage, RowReads};
 use super::{
@@ -18,7 +19,56 @@ pub(super) fn fit_ok(f: &MleFit) -> bool {
         && f.params.iter().all(|v| v.is_finite())
 }
 
+/// Where a fit of the frame starts: a position as the localisation table reports it (x, y nm in the
+/// reference channel; z nm, to which `z_offset_nm` is added to get the calibration's z). Refits start from
+/// the last fit read back in these units, as the table would report it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Start {
+    /// x (nm).
+    pub x_nm: f64,
+    /// y (nm).
+    pub y_nm: f64,
+    /// z (nm, as reported).
+    pub z_nm: f64,
+}
+
+impl Start {
+    /// The start at a table row's position.
+    pub fn of_row(l: &crate::io::table::Localization) -> Self {
+        Self {
+            x_nm: l.x_nm,
+            y_nm: l.y_nm,
+            z_nm: l.z_nm,
+        }
+    }
+
+    /// The start at a fit's position (`pixel_nm` per px; `z_offset_nm` as in [`JointFitter::refine`]).
+    pub fn of_fit(f: &MleFit, pixel_nm: f64, z_offset_nm: f64) -> Self {
+        let p = f.params;
+        Self {
+            x_nm: p[0] * pixel_nm,
+            y_nm: p[1] * pixel_nm,
+            z_nm: p[2] - z_offset_nm,
+        }
+    }
+}
+
 impl MleScratch {
+    /// For each fit of [`Self::last_fits`] that [`JointFitter::begin_frame`] kept, the index of its start.
+    pub fn kept(&self) -> &[usize] {
+        &self.kept
+    }
+
+    /// For each fit of [`Self::last_fits`], whether a neighbour-aware refit replaced the first one.
+    pub fn changed(&self) -> &[bool] {
+        &self.changed
+    }
+
+    /// For each fit of [`Self::last_fits`], where its refits started (or start).
+    pub fn starts(&self) -> &[Start] {
+        &self.rows
+    }
+
     /// The fits of the frame's last stage ([`JointFitter::begin_frame`], [`JointFitter::neighbour_refits`]),
     /// one per localisation, in order.
     pub fn last_fits(&self) -> &[MleFit] {
@@ -86,57 +136,57 @@ impl JointFitter<ProfileGeometry> {
         Self::new(model, ProfileGeometry::new(profile)?, opts)
     }
 
-    /// Refine a localisation of the Gaussian pipeline in place with the joint MLE on the channels'
-    /// photoelectron images `chan` (rows = y), uniform read-noise variance `var_e2` (e⁻²) per channel;
-    /// `z_offset_nm` is added to the row's z to get calibration z (the nominal focus when z is reported
-    /// relative to focus). Position, z, photons, background, uncertainties (the CRLB), `chi2` (deviance) and
-    /// status are replaced: status 7 when the goodness-of-fit flag is raised, 1 at the iteration limit, the
-    /// row's own code otherwise; when the MLE fails the Gaussian row is kept with status 8.
+    /// Refine one localisation of the Gaussian pipeline with the joint MLE on the channels' photoelectron
+    /// images `chan` (rows = y), uniform read-noise variance `var_e2` (e⁻²) per channel, from `start` (its
+    /// position as the table reports it; `z_offset_nm` is added to its z to get calibration z: the nominal
+    /// focus when z is reported relative to focus). A window outside the channel regions gives
+    /// [`FitStatus::OutOfWindow`].
     pub fn refine(
         &self,
-        l: &mut crate::io::table::Localization,
+        start: &Start,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
         s: &mut MleScratch,
     ) -> MleFit {
-        self.refine_with(l, chan, var_e2, z_offset_nm, None, s)
+        self.refine_with(start, chan, var_e2, z_offset_nm, None, s)
     }
 
     /// Refine all localisations of one frame (as [`Self::refine`]) and refit them with their neighbours
     /// known: [`Self::begin_frame`] then [`Self::neighbour_refits`] (see there; `keep` as in
-    /// `begin_frame`). Returns the refits done and skipped. Allocation-free once the scratch has grown to
-    /// the frame's size.
+    /// `begin_frame`). Returns the refits done and skipped; [`MleScratch::last_fits`] holds the fits of the
+    /// rows kept ([`MleScratch::kept`]). Allocation-free once the scratch has grown to the frame's size.
     pub fn refine_frame(
         &self,
-        locs: &mut Vec<crate::io::table::Localization>,
+        starts: &[Start],
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        keep: impl FnMut(usize, &crate::io::table::Localization, &MleFit) -> Option<bool>,
+        keep: impl FnMut(usize, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
     ) -> [usize; 2] {
-        self.begin_frame(locs, chan, var_e2, z_offset_nm, false, keep, s);
-        self.neighbour_refits(locs, chan, var_e2, z_offset_nm, s)
+        self.begin_frame(starts, chan, var_e2, z_offset_nm, false, keep, s);
+        self.neighbour_refits(chan, var_e2, z_offset_nm, s)
     }
 
-    /// First stage of a frame: refine all its localisations (as [`Self::refine`]), then
-    /// `keep(index, refined row, fit)` removes a row (`None`; it is not a neighbour below), keeps it
+    /// First stage of a frame: refine all its localisations from their `starts` (as [`Self::refine`]),
+    /// then `keep(index, fit)` removes a row (`None`; it is not a neighbour below), keeps it
     /// (`Some(true)`) or keeps it tentatively (`Some(false)`: refitted by [`Self::neighbour_refits`], but
     /// never a neighbour of the others). The trusted fits' images are summed into the frame's canvas (each
     /// fit's image evaluated once) when neighbour refits will follow; with `model` always, and the
     /// tentative rows' images too: [`MleScratch::frame_model`] is then the model of every fitted row (for
     /// residual detection and [`Self::add_frame_row`]) until [`Self::neighbour_refits`], which takes the
-    /// tentative images out again. [`MleScratch::last_fits`] holds one fit per remaining row.
+    /// tentative images out again. [`MleScratch::last_fits`] holds one fit per remaining row, and
+    /// [`MleScratch::kept`] the index in `starts` of each.
     #[allow(clippy::too_many_arguments)]
     pub fn begin_frame(
         &self,
-        locs: &mut Vec<crate::io::table::Localization>,
+        starts: &[Start],
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
         model: bool,
-        mut keep: impl FnMut(usize, &crate::io::table::Localization, &MleFit) -> Option<bool>,
+        mut keep: impl FnMut(usize, &MleFit) -> Option<bool>,
         s: &mut MleScratch,
     ) {
         self.clear_model(chan, s);
@@ -144,28 +194,29 @@ impl JointFitter<ProfileGeometry> {
         let mut fits = std::mem::take(&mut s.fits);
         let mut trusted = std::mem::take(&mut s.trusted);
         trusted.clear();
+        let mut index = std::mem::take(&mut s.kept);
+        let mut changed = std::mem::take(&mut s.changed);
         rows.clear();
-        rows.extend_from_slice(locs);
         fits.clear();
-        for l in locs.iter_mut() {
-            let f = self.refine_with(l, chan, var_e2, z_offset_nm, None, s);
+        index.clear();
+        changed.clear();
+        for st in starts {
+            let f = self.refine_with(st, chan, var_e2, z_offset_nm, None, s);
             fits.push(f);
         }
         // Drop rejected rows (order kept) before they can act as neighbours.
-        let mut kept = 0;
-        for i in 0..locs.len() {
-            if let Some(t) = keep(i, &locs[i], &fits[i]) {
+        for (i, st) in starts.iter().enumerate() {
+            if let Some(t) = keep(i, &fits[i]) {
                 trusted.push(t);
-                locs.swap(kept, i);
-                rows.swap(kept, i);
-                fits.swap(kept, i);
-                kept += 1;
+                rows.push(*st);
+                fits[index.len()] = fits[i];
+                index.push(i);
+                changed.push(false);
             }
         }
-        locs.truncate(kept);
-        rows.truncate(kept);
-        fits.truncate(kept);
-        if model || (self.opts.neighbour_passes > 0 && locs.len() > 1) {
+        fits.truncate(index.len());
+        let kept = index.len();
+        if model || (self.opts.neighbour_passes > 0 && kept > 1) {
             // The known term of a refit is the sum of the other trusted fits' images: kept as one canvas
             // per channel region (each fit's image evaluated once, then only after its own refit) instead
             // of evaluating every neighbour on every window (quadratic in the emitters per frame).
@@ -176,8 +227,8 @@ impl JointFitter<ProfileGeometry> {
             let mut touched = std::mem::take(&mut s.touched);
             touched.clear();
             Self::size_canvas(&mut canvas, &mut s.canvas_dims, chan);
-            images.resize_with(locs.len().max(images.len()), FitImage::default);
-            for i in 0..locs.len() {
+            images.resize_with(kept.max(images.len()), FitImage::default);
+            for i in 0..kept {
                 if (trusted[i] || model) && fit_ok(&fits[i]) {
                     self.fit_image(&fits[i], chan, &mut images[i], s);
                     images[i].add_to(&mut canvas, chan, 1.0);
@@ -193,6 +244,8 @@ impl JointFitter<ProfileGeometry> {
         s.rows = rows;
         s.fits = fits;
         s.trusted = trusted;
+        s.kept = index;
+        s.changed = changed;
     }
 
     /// Second stage of a frame ([`Self::begin_frame`], then any [`Self::add_frame_row`]):
@@ -200,19 +253,18 @@ impl JointFitter<ProfileGeometry> {
     /// model window reaches its fit windows) added to the model as known expected counts: a neighbour's
     /// tails inside the window are then explained instead of biasing the fit and inflating its goodness of
     /// fit. A refit that fails keeps the previous pass's result; a refit whose neighbours' counts could not
-    /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. `locs`
-    /// must be aligned with the stage's rows. Returns the refits done and skipped; the frame's model is
-    /// dropped afterwards. [`MleScratch::last_fits`] then holds one fit per row.
+    /// move the fit (`Σ k²/μ` over its windows below 1e-3, see `known_is_negligible`) is skipped. Returns
+    /// the refits done and skipped; the frame's model is dropped afterwards. [`MleScratch::last_fits`] then
+    /// holds one fit per row, and [`MleScratch::changed`] whether a refit replaced it.
     pub fn neighbour_refits(
         &self,
-        locs: &mut [crate::io::table::Localization],
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
         s: &mut MleScratch,
     ) -> [usize; 2] {
         let mut refits = [0usize; 2];
-        let n = locs.len().min(s.fits.len());
+        let n = s.fits.len();
         if !s.model_kept {
             return refits;
         }
@@ -270,19 +322,17 @@ impl JointFitter<ProfileGeometry> {
                     refits[1] += 1;
                     continue;
                 }
-                let mut l = rows[i].clone();
-                if fit_ok(&fits[i]) {
-                    let p = fits[i].params;
-                    l.x_nm = p[0] * pix;
-                    l.y_nm = p[1] * pix;
-                    l.z_nm = p[2] - z_offset_nm;
-                }
-                let f = self.refine_with(&mut l, chan, var_e2, z_offset_nm, Some(&canvas), s);
+                let start = if fit_ok(&fits[i]) {
+                    Start::of_fit(&fits[i], pix, z_offset_nm)
+                } else {
+                    rows[i]
+                };
+                let f = self.refine_with(&start, chan, var_e2, z_offset_nm, Some(&canvas), s);
                 refits[0] += 1;
                 let accepted = fit_ok(&f) || !fit_ok(&fits[i]);
                 if accepted {
-                    locs[i] = l;
                     fits[i] = f;
+                    s.changed[i] = true;
                 }
                 if trusted[i] && fit_ok(&fits[i]) {
                     if last && (accepted || !own) {
@@ -335,26 +385,25 @@ impl JointFitter<ProfileGeometry> {
     }
 
     /// Add one more emitter to the frame (residual detection), between [`Self::begin_frame`] and
-    /// [`Self::neighbour_refits`]: `l` (the start) is fitted with the frame's model as known counts; when
-    /// `accept(row, fit)` holds, its image joins the model, it becomes a trusted row of the frame (after
-    /// the others; the caller appends `l` to its rows likewise) and its fit is returned (`l` updated).
-    /// `None` (nothing changed) when rejected or without a frame model.
+    /// [`Self::neighbour_refits`]: it is fitted from `start` with the frame's model as known counts; when
+    /// `accept(fit)` holds, its image joins the model, it becomes a trusted row of the frame (after the
+    /// others) and its fit is returned. `None` (nothing changed) when rejected or without a frame model.
     #[allow(clippy::too_many_arguments)]
     pub fn add_frame_row(
         &self,
-        l: &mut crate::io::table::Localization,
+        start: &Start,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
-        accept: impl Fn(&crate::io::table::Localization, &MleFit) -> bool,
+        accept: impl Fn(&MleFit) -> bool,
         s: &mut MleScratch,
     ) -> Option<MleFit> {
         if !s.model_kept {
             return None;
         }
         let mut canvas = std::mem::take(&mut s.canvas);
-        let f = self.refine_with(l, chan, var_e2, z_offset_nm, Some(&canvas), s);
-        if fit_ok(&f) && accept(l, &f) {
+        let f = self.refine_with(start, chan, var_e2, z_offset_nm, Some(&canvas), s);
+        if fit_ok(&f) && accept(&f) {
             let n = s.fits.len();
             let mut images = std::mem::take(&mut s.images);
             images.resize_with(images.len().max(n + 1), FitImage::default);
@@ -362,9 +411,12 @@ impl JointFitter<ProfileGeometry> {
             images[n].add_to(&mut canvas, chan, 1.0);
             s.touched.push(images[n].rect);
             s.images = images;
-            s.rows.push(l.clone());
+            // Its refits start from the fit, as the table reports it.
+            s.rows
+                .push(Start::of_fit(&f, self.geometry.pixel_nm, z_offset_nm));
             s.fits.push(f);
             s.trusted.push(true);
+            s.changed.push(false);
             s.canvas = canvas;
             Some(f)
         } else {
@@ -423,12 +475,12 @@ impl JointFitter<ProfileGeometry> {
         true
     }
 
-    /// The windows (per channel, up to two corners) that a neighbour refit of the row with Gaussian row
-    /// `row` and last fit `fit` reads from the canvas: its start's (as [`Self::refine_with`] derives it)
+    /// The windows (per channel, up to two corners) that a neighbour refit of the row with start `row`
+    /// and last fit `fit` reads from the canvas: its start's (as [`Self::refine_with`] derives it)
     /// and, for a `trusted` fit, the fit's own ([`Self::known_is_negligible`]).
     pub(super) fn read_windows(
         &self,
-        row: &crate::io::table::Localization,
+        row: &Start,
         fit: &MleFit,
         trusted: bool,
         chan: &[ndarray::Array2<f32>; 2],
@@ -459,9 +511,11 @@ impl JointFitter<ProfileGeometry> {
         })
     }
 
+    /// The joint fit of the row starting at `start` (as the table reports it), with `canvas` (the other
+    /// fits' images) as known counts when given.
     pub(super) fn refine_with(
         &self,
-        l: &mut crate::io::table::Localization,
+        start: &Start,
         chan: &[ndarray::Array2<f32>; 2],
         var_e2: [f64; 2],
         z_offset_nm: f64,
@@ -469,7 +523,7 @@ impl JointFitter<ProfileGeometry> {
         s: &mut MleScratch,
     ) -> MleFit {
         let pix = self.geometry.pixel_nm;
-        let start = (l.x_nm / pix, l.y_nm / pix, l.z_nm + z_offset_nm);
+        let start = (start.x_nm / pix, start.y_nm / pix, start.z_nm + z_offset_nm);
         let side = self.opts.window_px;
         let mut corner = [(0i64, 0i64); 2];
         let mut bufs = std::mem::take(&mut s.win);
@@ -477,7 +531,6 @@ impl JointFitter<ProfileGeometry> {
             let (h, w) = chan[c].dim();
             let Some(cr) = self.window_corner(c, start.0, start.1, start.2, w, h) else {
                 s.win = bufs;
-                l.status = 8;
                 return self.failed(start, FitStatus::OutOfWindow);
             };
             corner[c] = cr;
@@ -523,32 +576,6 @@ impl JointFitter<ProfileGeometry> {
         };
         s.win = bufs;
         s.known = known;
-        match f.status {
-            FitStatus::Converged | FitStatus::MaxIterations => {
-                let p = f.params;
-                l.x_nm = p[0] * pix;
-                l.y_nm = p[1] * pix;
-                l.z_nm = p[2] - z_offset_nm;
-                l.intensity = p[3];
-                l.offset = 0.5 * (p[4] + p[5]);
-                l.chi2 = f.deviance;
-                let (ux, uy) = (f.crlb[0] * pix, f.crlb[1] * pix);
-                l.uncertainty_x_nm = ux;
-                l.uncertainty_y_nm = uy;
-                l.uncertainty_xy_nm = (0.5 * (ux * ux + uy * uy)).sqrt();
-                l.uncertainty_z_nm = f.crlb[2];
-                if f.gof_flag {
-                    l.status = 7;
-                } else if f.status == FitStatus::MaxIterations {
-                    l.status = 1;
-                } else if l.status == 5 || l.status == 1 {
-                    // The disparity was outside the table (or a Gaussian fit hit its limit) but the MLE
-                    // converged inside the model's range.
-                    l.status = 0;
-                }
-            }
-            _ => l.status = 8,
-        }
         f
     }
 }

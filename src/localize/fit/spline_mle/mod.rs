@@ -49,7 +49,7 @@
 //! dilation `s` of both channels' PSFs about their image centres, `μ_s(X) = N f P(p + (X − p)/s) + b`,
 //! with the fitted parameters projected out through the Fisher matrix (`JointFitter::shape_score`). It is
 //! ≈ N(0, 1) for a right model (sd ≈ 1.03), positive when the spots are wider than the model.
-//! A fit is flagged (`gof_flag`, table status 7) when `gof_z > gof_max_z` or `|shape_z| > shape_max_z`;
+//! A fit is flagged (`gof_flag`, the table's `RowStatus::ModelFlag`) when `gof_z > gof_max_z` or `|shape_z| > shape_max_z`;
 //! the dataset-level model check ([`crate::localize::ModelCheck`]) also reports the mean `shape_z`, which
 //! detects a 3 % α error at 4,000 photons where the mean deviance does not move.
 //!
@@ -57,7 +57,8 @@
 //! `geometry` (channel images of an emitter), `model` (the planned fitter, fit pixels, objective, gradient,
 //! Fisher matrix), `masks` (the informative pixels), `sums` (the vectorised per-pixel sums), `iterate` (the
 //! Levenberg–Marquardt iteration and the z search), `gof` (CRLB, significance, deviance and PSF-scale tests),
-//! `frame` and `canvas` (a frame's fits with their neighbours known, rows added by residual detection).
+//! `frame` and `canvas` (a frame's fits with their neighbours known, emitters added by residual detection),
+//! `method` (the pipeline's spline-MLE method: which fits become rows).
 
 // Per-channel arrays ([0] = reference channel, [1] = second) are indexed together.
 #![allow(clippy::needless_range_loop)]
@@ -68,12 +69,15 @@ mod geometry;
 mod gof;
 mod iterate;
 mod masks;
+mod method;
 mod model;
 mod sums;
 #[cfg(test)]
 mod tests;
 
+pub use frame::Start;
 pub use geometry::{Centre, ChannelGeometry, ProfileGeometry};
+pub use method::SplineMle;
 pub use model::JointFitter;
 
 use serde::{Deserialize, Serialize};
@@ -294,9 +298,13 @@ pub struct MleScratch {
     pub win: [Vec<f32>; 2],
     /// Known neighbour images of the current windows ([`JointFitter::refine_frame`]).
     known: [Vec<f32>; 2],
-    /// Per-frame buffers of [`JointFitter::begin_frame`] / [`JointFitter::neighbour_refits`]: the Gaussian
-    /// rows and the fits of the last pass.
-    rows: Vec<crate::io::table::Localization>,
+    /// Per-frame buffers of [`JointFitter::begin_frame`] / [`JointFitter::neighbour_refits`]: the rows'
+    /// starts and the fits of the last pass.
+    rows: Vec<Start>,
+    /// Per row of the frame, the index of its start in `begin_frame`'s (rows it kept), and whether a
+    /// neighbour-aware refit replaced its first fit.
+    kept: Vec<usize>,
+    changed: Vec<bool>,
     fits: Vec<MleFit>,
     /// Which rows of the frame may act as neighbours.
     trusted: Vec<bool>,
