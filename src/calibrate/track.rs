@@ -9,9 +9,10 @@ use crate::calibrate::psf::average_psf;
 use crate::calibrate::stats::{circular_median_pi, nearest_index, wrap_theta};
 use crate::calibrate::{failed, BeadFit, CalibrateError, CalibrateParams, Fits, Progress, Stage};
 use crate::localize::deconvolve::Wiener;
-use crate::localize::fit::{
-    EllipticalGaussian, EllipticalGaussianFreeTheta, FitOptions, FitStatus, Fitter,
+use crate::localize::fit::gaussian::{
+    EllipticalGaussian, EllipticalGaussianFreeTheta, FitOptions, Fitter,
 };
+use crate::localize::fit::FitStatus;
 
 /// Pass 1 (steps 3–4): each channel's PSF from the middle plane at the bead positions `beads` (per bead, per
 /// channel), every plane deconvolved with it, the beads tracked and fitted with free θ. `origin`: the
