@@ -1,4 +1,6 @@
-//! `ckm localize`.
+//! `ckm localize`: localise emitters in 3D in frame stacks with a calibration profile, streaming the rows
+//! into a CSV, JSON or NDJSON table that is renamed into place only when the run succeeds, with the run's
+//! metadata ([`ckm::localize::metadata`]) as a sidecar or inside the JSON table.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -9,6 +11,8 @@ use serde_json::json;
 
 use ckm::io::table::{CsvWriter, LocTable, Localization, TableFormat};
 use ckm::io::tiff::{FrameSource, MultiFileReader};
+use ckm::localize::metadata::run_metadata;
+use ckm::localize::mle::MleOptions;
 use ckm::localize::{
     run, FrameResult, LateralMode, LocalizeError, LocalizeMethod, LocalizeParams, Localizer,
     RunStats,
@@ -172,31 +176,6 @@ fn format_of(a: &LocalizeArgs) -> FormatArg {
         })
 }
 
-/// Metadata of a run (the CSV sidecar, embedded in JSON output).
-pub fn metadata(
-    profile: &Profile,
-    params: &LocalizeParams,
-    inputs: &[PathBuf],
-    stats: &RunStats,
-) -> serde_json::Value {
-    json!({
-        "ckm_version": env!("CARGO_PKG_VERSION"),
-        "calibration_id": profile.summary.id,
-        "calibration_source_sha256": profile.source_sha256,
-        "setup": serde_json::to_value(&profile.setup).unwrap_or_default(),
-        "inputs": inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
-        "params": params,
-        "counts": stats.totals,
-        "unpaired_per_frame": stats.unpaired_per_frame,
-        "seconds": stats.seconds,
-        "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
-        "status_codes": ckm::localize::status_codes_json(),
-        "model_check": stats.totals.model_check(),
-        "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
-        "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
-    })
-}
-
 /// Streaming writer into a temporary file next to the output; renamed into place only on success.
 struct Out {
     tmp: tempfile::NamedTempFile,
@@ -304,9 +283,55 @@ pub fn sidecar(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// Run `ckm localize`; returns the run statistics.
-pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
-    if let Some(t) = a.threads {
+impl TryFrom<&LocalizeArgs> for LocalizeParams {
+    type Error = anyhow::Error;
+
+    /// The localisation parameters of the options: the method's defaults for those not given, checked.
+    fn try_from(a: &LocalizeArgs) -> Result<Self> {
+        let method = match a.method {
+            MethodArg::Gaussian => LocalizeMethod::Gaussian,
+            MethodArg::SplineMle => LocalizeMethod::SplineMle,
+        };
+        let base = LocalizeParams::for_method(method);
+        let params = LocalizeParams {
+            threshold_sigma: a.threshold_sigma.unwrap_or(base.threshold_sigma),
+            pair_max_perp_px: a.pair_max_px,
+            z_relative_to_focus: a.z_relative_to_focus,
+            lateral: match a.lateral {
+                LateralArg::Weighted => LateralMode::Weighted,
+                LateralArg::Average => LateralMode::Average,
+                LateralArg::Reference => LateralMode::Reference,
+            },
+            max_width_ratio: a.max_width_ratio,
+            ghost_margin: a.ghost_margin,
+            min_variance_e2: a.min_variance_e2,
+            detect_nsr: a.detect_nsr,
+            joint_detection: a.joint_detection.unwrap_or(base.joint_detection),
+            joint_threshold_sigma: a
+                .joint_threshold_sigma
+                .unwrap_or(base.joint_threshold_sigma),
+            residual_detection: a.residual_detection.unwrap_or(base.residual_detection),
+            residual_threshold_sigma: a.residual_threshold_sigma,
+            residual_nsr: a.residual_nsr,
+            mle: MleOptions {
+                window_px: a.mle_window_px,
+                mask_pixels: a.mle_mask_pixels,
+                min_llr: a.mle_min_llr,
+                shape_gof_z: a.mle_shape_gof_z,
+                shape_max_z: a.mle_scale_max_z,
+                ..MleOptions::default()
+            },
+            method,
+            ..base
+        };
+        params.validate()?;
+        Ok(params)
+    }
+}
+
+/// Size rayon's global pool to `--threads` (all cores when not given).
+fn set_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(t) = threads {
         if t == 0 {
             bail!("--threads must be ≥ 1");
         }
@@ -315,45 +340,33 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             .num_threads(t)
             .build_global();
     }
+    Ok(())
+}
+
+/// Run `ckm localize`; returns the run statistics.
+pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
+    set_threads(a.threads)?;
     let profile = Profile::load(&a.calibration)?;
-    let method = match a.method {
-        MethodArg::Gaussian => LocalizeMethod::Gaussian,
-        MethodArg::SplineMle => LocalizeMethod::SplineMle,
-    };
-    let base = LocalizeParams::for_method(method);
-    let params = LocalizeParams {
-        threshold_sigma: a.threshold_sigma.unwrap_or(base.threshold_sigma),
-        pair_max_perp_px: a.pair_max_px,
-        z_relative_to_focus: a.z_relative_to_focus,
-        lateral: match a.lateral {
-            LateralArg::Weighted => LateralMode::Weighted,
-            LateralArg::Average => LateralMode::Average,
-            LateralArg::Reference => LateralMode::Reference,
-        },
-        max_width_ratio: a.max_width_ratio,
-        ghost_margin: a.ghost_margin,
-        min_variance_e2: a.min_variance_e2,
-        detect_nsr: a.detect_nsr,
-        joint_detection: a.joint_detection.unwrap_or(base.joint_detection),
-        joint_threshold_sigma: a
-            .joint_threshold_sigma
-            .unwrap_or(base.joint_threshold_sigma),
-        residual_detection: a.residual_detection.unwrap_or(base.residual_detection),
-        residual_threshold_sigma: a.residual_threshold_sigma,
-        residual_nsr: a.residual_nsr,
-        mle: ckm::localize::mle::MleOptions {
-            window_px: a.mle_window_px,
-            mask_pixels: a.mle_mask_pixels,
-            min_llr: a.mle_min_llr,
-            shape_gof_z: a.mle_shape_gof_z,
-            shape_max_z: a.mle_scale_max_z,
-            ..ckm::localize::mle::MleOptions::default()
-        },
-        method,
-        ..base
-    };
+    let params = LocalizeParams::try_from(&a)?;
     let loc = Localizer::new(&profile, &params)?;
     let mut source = MultiFileReader::open(&a.movie)?;
+    let mut out = Out::new(&a.out, format_of(&a))?;
+    // On an error the temporary output is removed when `out` is dropped: no partial file is left behind.
+    let stats = stream(&loc, &mut source, &a, &mut out)?;
+    let inputs: Vec<String> = a.movie.iter().map(|p| p.display().to_string()).collect();
+    let meta = run_metadata(&profile, &params, &stats, &inputs, None);
+    out.finish(&a.out, meta)?;
+    report(&stats, &a.out);
+    Ok(stats)
+}
+
+/// Localise the frames of `source` (the files `a.movie`, frames `a.frames`) into `out`, with a progress bar.
+fn stream(
+    loc: &Localizer,
+    source: &mut MultiFileReader,
+    a: &LocalizeArgs,
+    out: &mut Out,
+) -> Result<RunStats> {
     let total = a
         .movie
         .iter()
@@ -361,13 +374,11 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         .sum::<usize>();
     let (first, end) = a.frames.unwrap_or((0, usize::MAX));
     let n = end.min(total).saturating_sub(first);
-    let format = format_of(&a);
-    let mut out = Out::new(&a.out, format)?;
     let pb = super::progress(n as u64, "localize");
     let mut sink_err: Option<anyhow::Error> = None;
     let res = run(
-        &loc,
-        &mut source as &mut dyn FrameSource,
+        loc,
+        source as &mut dyn FrameSource,
         a.frames,
         &mut |_, r| {
             out.push(&r).map_err(|e| {
@@ -380,18 +391,15 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         &|| false,
     );
     pb.finish_and_clear();
-    let stats = match res {
-        Ok(s) => s,
-        Err(e) => {
-            // The temporary output is removed when `out` is dropped: no partial file is left behind.
-            if let Some(se) = sink_err {
-                return Err(se);
-            }
-            return Err(e.into());
-        }
-    };
-    let meta = metadata(&profile, &params, &a.movie, &stats);
-    out.finish(&a.out, meta)?;
+    match (res, sink_err) {
+        (Ok(s), _) => Ok(s),
+        (Err(_), Some(se)) => Err(se),
+        (Err(e), None) => Err(e.into()),
+    }
+}
+
+/// The run's summary on stderr: counts, then the spline MLE's refits, residual detection and model check.
+fn report(stats: &RunStats, out: &Path) {
     let t = &stats.totals;
     eprintln!(
         "{} localisations from {} frames in {:.2} s ({:.1} frames/s); detections {}/{}, pairs {}, unpaired {}/{}, \
@@ -413,7 +421,7 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
         t.fits_by_status[1],
         t.fits_by_status[2] + t.fits_by_status[3] + t.fits_by_status[4],
         t.z_clamped,
-        a.out.display()
+        out.display()
     );
     let [done, skipped] = t.neighbour_refits;
     if done + skipped > 0 {
@@ -446,5 +454,4 @@ pub fn run_cli(a: LocalizeArgs) -> Result<RunStats> {
             );
         }
     }
-    Ok(stats)
 }

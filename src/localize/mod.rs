@@ -50,6 +50,7 @@
 pub mod deconvolve;
 pub mod detect;
 pub mod fit;
+pub mod metadata;
 pub mod mle;
 pub mod pair;
 
