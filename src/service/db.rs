@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::sync::Mutex;
 
-use rusqlite::{params, Connection, OptionalExtension};
+use rusqlite::{params, Connection, OptionalExtension, ToSql};
 use serde::Serialize;
 
 use super::error::ApiError;
@@ -117,6 +117,25 @@ pub struct DepthmapRow {
     pub created_unix_s: i64,
 }
 
+/// A job to insert ([`Db::insert_job`]).
+#[derive(Debug, Clone, Copy)]
+pub struct NewJob<'a> {
+    /// Server-generated UUID.
+    pub id: &'a str,
+    /// `job` (uploaded movie) or `session` (closed live session).
+    pub kind: &'a str,
+    /// Calibration used.
+    pub calibration_id: &'a str,
+    /// Initial state: `queued`, or `done` for a closed session's table (then every frame counts as done).
+    pub state: &'a str,
+    /// Frames to localise (after the frame range).
+    pub frames_total: i64,
+    /// Localisations found so far.
+    pub localizations: i64,
+    /// Localisation options (JSON text).
+    pub params_json: &'a str,
+}
+
 /// The database handle (one connection behind a mutex; every statement is short).
 pub struct Db {
     conn: Mutex<Connection>,
@@ -199,18 +218,32 @@ impl Db {
         })
     }
 
+    /// Insert a row into `table` with `values` for `columns` and the creation time: the one `INSERT` of
+    /// the database (the table and column names are constants of this module, never user input).
+    fn insert(&self, table: &str, columns: &[&str], values: &[&dyn ToSql]) -> Result<(), ApiError> {
+        debug_assert_eq!(columns.len(), values.len());
+        let created = now();
+        let mut all: Vec<&dyn ToSql> = values.to_vec();
+        all.push(&created);
+        let marks: Vec<String> = (1..=all.len()).map(|i| format!("?{i}")).collect();
+        let sql = format!(
+            "INSERT INTO {table} ({}, created_unix_s) VALUES ({})",
+            columns.join(", "),
+            marks.join(", ")
+        );
+        self.with(|c| c.execute(&sql, all.as_slice()).map(drop))
+    }
+
     /// Insert a queued calibration.
     ///
     /// # Errors
     /// SQLite errors.
     pub fn insert_calibration(&self, id: &str, source_name: Option<&str>) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "INSERT INTO calibrations (id, state, created_unix_s, source_name) VALUES (?1, 'queued', ?2, ?3)",
-                params![id, now(), source_name],
-            )
-            .map(drop)
-        })
+        self.insert(
+            "calibrations",
+            &["id", "state", "source_name"],
+            params![id, state::QUEUED, source_name],
+        )
     }
 
     /// Insert a calibration that is already `done` (an imported profile, in place) with its summary JSON.
@@ -223,13 +256,28 @@ impl Db {
         source_name: Option<&str>,
         summary: &str,
     ) -> Result<(), ApiError> {
+        self.insert(
+            "calibrations",
+            &["id", "state", "source_name", "summary"],
+            params![id, state::DONE, source_name, summary],
+        )
+    }
+
+    /// Set the state, error and (if given) summary of row `id` of `table` (calibrations or depth maps).
+    fn set_outcome(
+        &self,
+        table: &str,
+        id: &str,
+        state: &str,
+        error: Option<&str>,
+        summary: Option<&str>,
+    ) -> Result<(), ApiError> {
+        let sql = format!(
+            "UPDATE {table} SET state=?2, error=?3, summary=COALESCE(?4, summary) WHERE id=?1"
+        );
         self.with(|c| {
-            c.execute(
-                "INSERT INTO calibrations (id, state, created_unix_s, source_name, summary) \
-                 VALUES (?1, 'done', ?2, ?3, ?4)",
-                params![id, now(), source_name, summary],
-            )
-            .map(drop)
+            c.execute(&sql, params![id, state, error, summary])
+                .map(drop)
         })
     }
 
@@ -244,13 +292,7 @@ impl Db {
         error: Option<&str>,
         summary: Option<&str>,
     ) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "UPDATE calibrations SET state=?2, error=?3, summary=COALESCE(?4, summary) WHERE id=?1",
-                params![id, state, error, summary],
-            )
-            .map(drop)
-        })
+        self.set_outcome("calibrations", id, state, error, summary)
     }
 
     /// One calibration.
@@ -291,39 +333,39 @@ impl Db {
         self.with(|c| Ok(c.execute("DELETE FROM calibrations WHERE id=?1", params![id])? > 0))
     }
 
-    /// Insert a job in `state`.
+    /// Insert a job (a `done` job has all its frames done).
     ///
     /// # Errors
     /// SQLite errors.
-    #[allow(clippy::too_many_arguments)]
-    pub fn insert_job(
-        &self,
-        id: &str,
-        kind: &str,
-        calibration_id: &str,
-        state: &str,
-        frames_total: i64,
-        localizations: i64,
-        params_json: &str,
-    ) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "INSERT INTO jobs (id, kind, calibration_id, state, frames_total, frames_done, localizations, \
-                 params, created_unix_s) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
-                params![
-                    id,
-                    kind,
-                    calibration_id,
-                    state,
-                    frames_total,
-                    if state == state::DONE { frames_total } else { 0 },
-                    localizations,
-                    params_json,
-                    now()
-                ],
-            )
-            .map(drop)
-        })
+    pub fn insert_job(&self, job: &NewJob<'_>) -> Result<(), ApiError> {
+        let frames_done = if job.state == state::DONE {
+            job.frames_total
+        } else {
+            0
+        };
+        self.insert(
+            "jobs",
+            &[
+                "id",
+                "kind",
+                "calibration_id",
+                "state",
+                "frames_total",
+                "frames_done",
+                "localizations",
+                "params",
+            ],
+            params![
+                job.id,
+                job.kind,
+                job.calibration_id,
+                job.state,
+                job.frames_total,
+                frames_done,
+                job.localizations,
+                job.params_json
+            ],
+        )
     }
 
     /// Update a job's state, counts and error.
@@ -442,14 +484,11 @@ impl Db {
         calibration_id: &str,
         params_json: &str,
     ) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "INSERT INTO sessions (id, calibration_id, state, params, created_unix_s) \
-                 VALUES (?1, ?2, 'open', ?3, ?4)",
-                params![id, calibration_id, params_json, now()],
-            )
-            .map(drop)
-        })
+        self.insert(
+            "sessions",
+            &["id", "calibration_id", "state", "params"],
+            params![id, calibration_id, state::OPEN, params_json],
+        )
     }
 
     /// Update a session's counts, state and job.
@@ -512,14 +551,11 @@ impl Db {
         calibration_id: &str,
         params_json: &str,
     ) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "INSERT INTO depthmaps (id, calibration_id, state, params, created_unix_s) \
-                 VALUES (?1, ?2, 'queued', ?3, ?4)",
-                params![id, calibration_id, params_json, now()],
-            )
-            .map(drop)
-        })
+        self.insert(
+            "depthmaps",
+            &["id", "calibration_id", "state", "params"],
+            params![id, calibration_id, state::QUEUED, params_json],
+        )
     }
 
     /// Set a depth map's state (and error, summary JSON).
@@ -533,13 +569,7 @@ impl Db {
         error: Option<&str>,
         summary: Option<&str>,
     ) -> Result<(), ApiError> {
-        self.with(|c| {
-            c.execute(
-                "UPDATE depthmaps SET state=?2, error=?3, summary=COALESCE(?4, summary) WHERE id=?1",
-                params![id, state, error, summary],
-            )
-            .map(drop)
-        })
+        self.set_outcome("depthmaps", id, state, error, summary)
     }
 
     /// Delete a depth-map row; true if it existed.
@@ -615,11 +645,20 @@ mod tests {
         db.insert_calibration("c2", Some("s.tif")).unwrap();
         db.set_calibration("c2", state::DONE, None, Some("{\"a\":1}"))
             .unwrap();
-        db.insert_job("j1", "job", "c2", state::QUEUED, 10, 0, "{}")
+        let job = |id, kind, state, frames_total, localizations| NewJob {
+            id,
+            kind,
+            calibration_id: "c2",
+            state,
+            frames_total,
+            localizations,
+            params_json: "{}",
+        };
+        db.insert_job(&job("j1", "job", state::QUEUED, 10, 0))
             .unwrap();
-        db.insert_job("j2", "job", "c2", state::RUNNING, 10, 0, "{}")
+        db.insert_job(&job("j2", "job", state::RUNNING, 10, 0))
             .unwrap();
-        db.insert_job("j3", "session", "c2", state::DONE, 4, 7, "{}")
+        db.insert_job(&job("j3", "session", state::DONE, 4, 7))
             .unwrap();
         db.insert_depthmap("d1", "c2", "{}").unwrap();
         db.insert_depthmap("d2", "c2", "{}").unwrap();

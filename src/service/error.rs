@@ -122,6 +122,17 @@ impl From<crate::io::tiff::TiffError> for ApiError {
     }
 }
 
+impl From<crate::depthmap::output::DepthIoError> for ApiError {
+    /// 422 for problems of the input (frame, options), 500 for server faults.
+    fn from(e: crate::depthmap::output::DepthIoError) -> Self {
+        if e.is_input_error() {
+            ApiError::Unprocessable(e.to_string())
+        } else {
+            ApiError::internal(e)
+        }
+    }
+}
+
 impl From<crate::localize::LocalizeError> for ApiError {
     fn from(e: crate::localize::LocalizeError) -> Self {
         use crate::localize::LocalizeError as L;
@@ -172,3 +183,16 @@ impl IntoResponse for ApiError {
 
 /// Result of a handler.
 pub type ApiResult<T> = Result<T, ApiError>;
+
+/// 413 for a body over the server's limit of `limit` bytes.
+pub(crate) fn too_large(limit: usize) -> ApiError {
+    ApiError::PayloadTooLarge(format!(
+        "the request body exceeds the server's limit of {} MiB",
+        limit / (1024 * 1024)
+    ))
+}
+
+/// 500 for a poisoned lock (a worker panicked while holding it).
+pub(crate) fn poison<T>(_: T) -> ApiError {
+    ApiError::Internal("lock poisoned".into())
+}

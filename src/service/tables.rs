@@ -1,16 +1,16 @@
-//! Streaming localisation tables out of finished result files, and the metadata of a run.
+//! Localisation tables in responses: one writer for every format ([`TableWriter`]), a finished job's result
+//! file converted and filtered by frame while it streams ([`write_table`]), and response bodies produced
+//! on a blocking thread in 64 KiB chunks ([`stream_body`]).
 
 use std::io::{self, BufRead, BufReader, Write};
 use std::path::Path;
 
 use axum::body::Body;
 use bytes::Bytes;
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio::sync::mpsc;
 
-use crate::io::table::{CsvWriter, JsonWriter, NdjsonWriter, TableFormat};
-use crate::localize::{LocalizeParams, RunStats};
-use crate::profile::Profile;
+use crate::io::table::{CsvWriter, JsonWriter, Localization, NdjsonWriter, TableFormat};
 
 /// Chunk size of streamed bodies (bytes).
 const CHUNK: usize = 64 * 1024;
@@ -71,6 +71,54 @@ where
     Body::from_stream(stream)
 }
 
+/// A table written row by row in one format: CSV (header first), JSON (header first, metadata at the end)
+/// or NDJSON.
+pub(crate) enum TableWriter<W: Write> {
+    /// ThunderSTORM CSV.
+    Csv(CsvWriter<W>),
+    /// `{columns, units, rows, metadata}`.
+    Json(JsonWriter<W>),
+    /// One object per row.
+    Ndjson(NdjsonWriter<W>),
+}
+
+impl<W: Write> TableWriter<W> {
+    /// Start a table in `format` on `out` (formats other than CSV and JSON are written as NDJSON).
+    pub(crate) fn begin(format: TableFormat, out: W) -> io::Result<Self> {
+        Ok(match format {
+            TableFormat::Csv => {
+                let mut w = CsvWriter::new(out);
+                w.write_header()?;
+                TableWriter::Csv(w)
+            }
+            TableFormat::Json => {
+                let mut w = JsonWriter::new(out);
+                w.write_header()?;
+                TableWriter::Json(w)
+            }
+            _ => TableWriter::Ndjson(NdjsonWriter::new(out)),
+        })
+    }
+
+    /// Write one row with its id.
+    pub(crate) fn row(&mut self, loc: &Localization, id: u64) -> io::Result<()> {
+        match self {
+            TableWriter::Csv(w) => w.write_row(loc, id),
+            TableWriter::Json(w) => w.write_row(loc, id),
+            TableWriter::Ndjson(w) => w.write_row(loc, id),
+        }
+    }
+
+    /// End the table (JSON: with `metadata`; the other formats carry none) and flush it.
+    pub(crate) fn finish(self, metadata: &Value) -> io::Result<()> {
+        match self {
+            TableWriter::Csv(w) => w.into_inner().map(drop),
+            TableWriter::Json(w) => w.finish(metadata).map(drop),
+            TableWriter::Ndjson(w) => w.into_inner().map(drop),
+        }
+    }
+}
+
 /// Copy the result table at `csv` (ThunderSTORM CSV as written by the job) to `out` in `format`, keeping
 /// only rows whose 0-based frame is in `frames` = [first, end). Row ids are the rows' ids in the full table.
 /// Memory is bounded by a chunk of rows.
@@ -90,24 +138,7 @@ pub(crate) fn write_table(
     let mut r = BufReader::with_capacity(CHUNK, file);
     let mut header = String::new();
     r.read_line(&mut header)?;
-    enum W<'a> {
-        Csv(CsvWriter<&'a mut dyn Write>),
-        Json(JsonWriter<&'a mut dyn Write>),
-        Nd(NdjsonWriter<&'a mut dyn Write>),
-    }
-    let mut w = match format {
-        TableFormat::Csv => {
-            let mut w = CsvWriter::new(out);
-            w.write_header()?;
-            W::Csv(w)
-        }
-        TableFormat::Json => {
-            let mut w = JsonWriter::new(out);
-            w.write_header()?;
-            W::Json(w)
-        }
-        _ => W::Nd(NdjsonWriter::new(out)),
-    };
+    let mut w = TableWriter::begin(format, out)?;
     let (lo, hi) = frames.unwrap_or((0, u32::MAX));
     let mut id = 0u64;
     let mut chunk = String::with_capacity(CHUNK * 2);
@@ -139,51 +170,17 @@ pub(crate) fn write_table(
             if loc.frame < lo || loc.frame >= hi {
                 continue;
             }
-            match &mut w {
-                W::Csv(w) => w.write_row(loc, id)?,
-                W::Json(w) => w.write_row(loc, id)?,
-                W::Nd(w) => w.write_row(loc, id)?,
-            }
+            w.row(loc, id)?;
         }
     }
-    match w {
-        W::Csv(w) => w.into_inner().map(drop),
-        W::Json(w) => w.finish(metadata).map(drop),
-        W::Nd(w) => w.into_inner().map(drop),
-    }
-}
-
-/// Metadata of a job's run (same keys as the sidecar of `ckm localize`).
-pub(crate) fn metadata(
-    profile: &Profile,
-    calibration_id: &str,
-    params: &LocalizeParams,
-    input: &str,
-    stats: &RunStats,
-) -> Value {
-    json!({
-        "ckm_version": env!("CARGO_PKG_VERSION"),
-        "calibration_id": profile.summary.id,
-        "server_calibration_id": calibration_id,
-        "calibration_source_sha256": profile.source_sha256,
-        "setup": serde_json::to_value(&profile.setup).unwrap_or_default(),
-        "inputs": [input],
-        "params": params,
-        "counts": stats.totals,
-        "unpaired_per_frame": stats.unpaired_per_frame,
-        "seconds": stats.seconds,
-        "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
-        "status_codes": crate::localize::status_codes_json(),
-        "model_check": stats.totals.model_check(),
-        "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
-        "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
-    })
+    w.finish(metadata)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::table::{LocTable, Localization};
+    use crate::io::table::LocTable;
+    use serde_json::json;
 
     fn table(n: usize) -> LocTable {
         LocTable::new(

@@ -1,34 +1,28 @@
-//! Background work: calibrations and localisation jobs run on worker threads behind the semaphore; live
-//! sessions keep a localiser and its scratch between batches.
+//! Background work: calibrations, localisation jobs and depth maps run on blocking threads behind the worker
+//! semaphore ([`background`]), and each records its outcome in the database only after its files are in
+//! place; a closed live session's table is written as a job result.
 
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
+use ndarray::Array2;
+use tokio::task::JoinError;
 use uuid::Uuid;
 
 use super::db::state;
-use super::{AppState, JobCtl};
+use super::error::ApiError;
+use super::state::{AppState, JobCtl, Session};
 use crate::calibrate::{calibrate, CalibrateParams, ZAxis};
+use crate::depthmap::output::{self, DepthOptions};
+use crate::depthmap::DepthCalibration;
 use crate::instrument::setup::Setup;
-use crate::io::table::{CsvWriter, Localization};
+use crate::io::table::CsvWriter;
 use crate::io::tiff::{FrameReader, FrameSource};
-use crate::localize::{
-    run, FrameResult, LocalizeError, LocalizeParams, LocalizeScratch, Localizer,
-};
-
-/// A live session: the localiser, its buffers (one per rayon thread) and the table so far.
-/// (crate-internal)
-pub struct Session {
-    pub(crate) loc: Localizer,
-    /// One scratch per rayon thread that has worked on this session (frames of a batch run in parallel).
-    pub(crate) scratch: Vec<std::sync::Mutex<LocalizeScratch>>,
-    pub(crate) rows: Vec<Localization>,
-    pub(crate) frames: u32,
-    pub(crate) calibration_id: Uuid,
-    pub(crate) params: LocalizeParams,
-}
+use crate::localize::metadata::run_metadata;
+use crate::localize::{run, FrameResult, LocalizeError, LocalizeParams, Localizer};
+use crate::profile::Profile;
 
 /// Why a background task failed.
 enum WorkError {
@@ -53,6 +47,25 @@ fn internal(e: impl std::fmt::Display) -> WorkError {
     WorkError::Internal(e.to_string())
 }
 
+/// Run `work` on a blocking thread once a worker permit is free, counted as a busy worker while it runs.
+/// `start` is called with the permit held and may decline the work (`false`). `None` when the semaphore
+/// is closed or `start` declined.
+async fn background<T: Send + 'static>(
+    st: &AppState,
+    start: impl FnOnce() -> bool,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> Option<Result<T, JoinError>> {
+    let permit = st.sem.clone().acquire_owned().await.ok()?;
+    if !start() {
+        return None;
+    }
+    st.metrics.busy_workers.fetch_add(1, Ordering::Relaxed);
+    let res = tokio::task::spawn_blocking(work).await;
+    st.metrics.busy_workers.fetch_sub(1, Ordering::Relaxed);
+    drop(permit);
+    Some(res)
+}
+
 /// Start a calibration in the background.
 pub(crate) fn spawn_calibration(
     st: AppState,
@@ -64,17 +77,15 @@ pub(crate) fn spawn_calibration(
 ) {
     tokio::spawn(async move {
         let ids = id.to_string();
-        let permit = match st.sem.clone().acquire_owned().await {
-            Ok(p) => p,
-            Err(_) => return,
+        let running = || {
+            if let Err(e) = st.db.set_calibration(&ids, state::RUNNING, None, None) {
+                tracing::error!(error = %e, "db");
+            }
+            true
         };
-        if let Err(e) = st.db.set_calibration(&ids, state::RUNNING, None, None) {
-            tracing::error!(error = %e, "db");
-        }
-        st.metrics.busy_workers.fetch_add(1, Ordering::Relaxed);
         let st2 = st.clone();
         let up = upload.clone();
-        let res = tokio::task::spawn_blocking(move || -> Result<String, WorkError> {
+        let work = move || -> Result<String, WorkError> {
             let frames =
                 crate::io::tiff::read_stack_with_limits(&up, &st2.cfg.limits).map_err(|e| {
                     if e.is_data_error() {
@@ -97,10 +108,10 @@ pub(crate) fn spawn_calibration(
             let dir = st2.path("calibrations", &id, "");
             profile.save(&dir, false).map_err(internal)?;
             serde_json::to_string(&profile.summary).map_err(internal)
-        })
-        .await;
-        st.metrics.busy_workers.fetch_sub(1, Ordering::Relaxed);
-        drop(permit);
+        };
+        let Some(res) = background(&st, running, work).await else {
+            return;
+        };
         let _ = std::fs::remove_file(&upload);
         let r = match res {
             Ok(Ok(summary)) => st
@@ -143,29 +154,25 @@ pub(crate) fn spawn_job(
                 m.remove(&ids);
             }
         };
-        let permit = match st.sem.clone().acquire_owned().await {
-            Ok(p) => p,
-            Err(_) => return,
+        let running = || {
+            if ctl.cancel.load(Ordering::SeqCst)
+                || !st
+                    .db
+                    .transition_job(&ids, state::QUEUED, state::RUNNING)
+                    .unwrap_or(false)
+            {
+                // Cancelled while queued (the DELETE handler already recorded it).
+                finish(&st);
+                return false;
+            }
+            true
         };
-        if ctl.cancel.load(Ordering::SeqCst)
-            || !st
-                .db
-                .transition_job(&ids, state::QUEUED, state::RUNNING)
-                .unwrap_or(false)
-        {
-            // Cancelled while queued (the DELETE handler already recorded it).
-            finish(&st);
-            return;
-        }
-        st.metrics.busy_workers.fetch_add(1, Ordering::Relaxed);
         let st2 = st.clone();
         let ctl2 = ctl.clone();
-        let res = tokio::task::spawn_blocking(move || {
-            localize_job(&st2, id, calibration, &params, range, &ctl2)
-        })
-        .await;
-        st.metrics.busy_workers.fetch_sub(1, Ordering::Relaxed);
-        drop(permit);
+        let work = move || localize_job(&st2, id, calibration, &params, range, &ctl2);
+        let Some(res) = background(&st, running, work).await else {
+            return;
+        };
         let done = ctl.frames_done.load(Ordering::Relaxed) as i64;
         let r = match res {
             Ok(Ok(n)) => st.db.set_job(&ids, state::DONE, None, done, n as i64),
@@ -255,8 +262,13 @@ fn localize_job(
     inner.flush().map_err(internal)?;
     drop(inner);
     tmp.as_file().sync_all().map_err(internal)?;
-    let meta =
-        super::tables::metadata(&profile, &calibration.to_string(), params, "upload", &stats);
+    let meta = run_metadata(
+        &profile,
+        params,
+        &stats,
+        &["upload".to_string()],
+        Some(&calibration.to_string()),
+    );
     let side = st.path("results", &id, ".json");
     let text = serde_json::to_string_pretty(&meta).map_err(internal)?;
     crate::util::write_atomic(&side, text.as_bytes()).map_err(internal)?;
@@ -266,11 +278,7 @@ fn localize_job(
 }
 
 /// Write a closed session's table to `results/<job>.csv` (+ sidecar) atomically.
-pub(crate) fn save_session_table(
-    st: &AppState,
-    job: &Uuid,
-    s: &Session,
-) -> Result<(), super::ApiError> {
+pub(crate) fn save_session_table(st: &AppState, job: &Uuid, s: &Session) -> Result<(), ApiError> {
     let tmp = tempfile::Builder::new()
         .prefix(".session-")
         .tempfile_in(st.tmp_dir())?;
@@ -291,9 +299,61 @@ pub(crate) fn save_session_table(
         "source": "live session",
         "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
     });
-    let text = serde_json::to_string_pretty(&meta).map_err(super::ApiError::internal)?;
+    let text = serde_json::to_string_pretty(&meta).map_err(ApiError::internal)?;
     crate::util::write_atomic(&st.path("results", job, ".json"), text.as_bytes())?;
     tmp.persist(st.path("results", job, ".csv"))
-        .map_err(|e| super::ApiError::internal(e.error))?;
+        .map_err(|e| ApiError::internal(e.error))?;
     Ok(())
+}
+
+/// Run a queued depth map on a worker and record the outcome.
+pub(crate) fn spawn_depthmap(
+    st: AppState,
+    id: Uuid,
+    profile: Arc<Profile>,
+    cal: DepthCalibration,
+    frame: Array2<f32>,
+    opts: DepthOptions,
+) {
+    tokio::spawn(async move {
+        let ids = id.to_string();
+        let running = || {
+            if let Err(e) = st.db.set_depthmap(&ids, state::RUNNING, None, None) {
+                tracing::error!(error = %e, "db");
+            }
+            true
+        };
+        let st2 = st.clone();
+        let work = move || -> Result<String, ApiError> {
+            let run = output::run(&profile, &cal, frame.view(), &opts)?;
+            let summary = output::summary_json(&run.result, &run.params, run.seconds);
+            let part = st2.tmp_dir().join(format!("{id}.depthmap"));
+            output::write_outputs(&part, &run.result, &summary)?;
+            std::fs::rename(&part, st2.path("depthmaps", &id, ""))?;
+            serde_json::to_string(&summary).map_err(ApiError::internal)
+        };
+        let Some(res) = background(&st, running, work).await else {
+            return;
+        };
+        let r = match res {
+            Ok(Ok(summary)) => st.db.set_depthmap(&ids, state::DONE, None, Some(&summary)),
+            Ok(Err(e)) => {
+                let msg = if e.status().is_server_error() {
+                    tracing::error!(depthmap = %ids, error = %e, "depth map failed");
+                    "internal error (see the server log)".to_string()
+                } else {
+                    e.to_string()
+                };
+                st.db.set_depthmap(&ids, state::FAILED, Some(&msg), None)
+            }
+            Err(e) => {
+                tracing::error!(depthmap = %ids, error = %e, "depth-map task panicked");
+                st.db
+                    .set_depthmap(&ids, state::FAILED, Some("internal error"), None)
+            }
+        };
+        if let Err(e) = r {
+            tracing::error!(error = %e, "db");
+        }
+    });
 }

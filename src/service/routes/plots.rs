@@ -2,15 +2,16 @@
 //! ([`crate::analysis::calibration_plots`]), rendered on a worker the first time any of them is asked for and cached
 //! as `calibrations/<id>/plots/<name>.png` (each written to a temporary file and renamed).
 
-use axum::body::Body;
 use axum::extract::{Path as UrlPath, State};
-use axum::http::{header, HeaderValue};
 use axum::response::Response;
 
-use super::db::state;
-use super::{parse_id, ApiError, ApiResult, AppState};
 use crate::analysis::calibration_plots::{calibration_figures, read_fiducials, CALIBRATION_PLOTS};
 use crate::io::plot::DEFAULT_SIZE_PX;
+use crate::service::db::state;
+use crate::service::error::{ApiError, ApiResult};
+use crate::service::reply::typed;
+use crate::service::request::parse_id;
+use crate::service::state::AppState;
 
 /// Handler of `GET /v1/calibrations/{id}/plots/{file}` (`file` = a name of [`CALIBRATION_PLOTS`] + `.png`).
 pub(crate) async fn calibration_plot(
@@ -42,25 +43,13 @@ pub(crate) async fn calibration_plot(
     let png = match tokio::fs::read(&cached).await {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            let permit = st
-                .sem
-                .clone()
-                .acquire_owned()
-                .await
-                .map_err(ApiError::internal)?;
             let st2 = st.clone();
-            tokio::task::spawn_blocking(move || -> ApiResult<Vec<u8>> {
-                let _permit = permit;
-                render_and_cache(&st2, &id, &dir, name)
-            })
-            .await??
+            st.on_worker(move || render_and_cache(&st2, &id, &dir, name))
+                .await?
         }
         Err(e) => return Err(e.into()),
     };
-    let mut r = Response::new(Body::from(png));
-    r.headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
-    Ok(r)
+    Ok(typed("image/png", png))
 }
 
 /// Render every figure of the calibration, cache them all (atomically, one by one) and return `name`'s PNG.
