@@ -1,6 +1,8 @@
 //! Calibration acceptance (issue 3) on stacks from the simulator with the non-linear channel distortion on.
 use std::sync::OnceLock;
 
+mod common;
+
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
 use ckm::instrument::psf::{predicted_cubic_shift_nm, PsfModel};
 use ckm::instrument::setup::Setup;
@@ -9,6 +11,7 @@ use ckm::instrument::simulate::{
 };
 use ckm::localize::{LocalizeParams, Localizer};
 use ckm::profile::Profile;
+use common::frames;
 
 const Z0: f64 = -8000.0;
 const DZ: f64 = 100.0;
@@ -31,28 +34,10 @@ fn stack(seed: u64, beads: usize, z_step: f64, z_count: usize) -> Simulated {
     simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate")
 }
 
-fn frames(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
-    s.frames.iter().map(|f| f.mapv(|v| v as f32)).collect()
-}
-
 /// One calibration shared by the tests of this file.
 fn profile() -> &'static Profile {
     static P: OnceLock<Profile> = OnceLock::new();
-    P.get_or_init(|| {
-        let s = stack(11, 30, DZ, NZ);
-        calibrate(
-            &Setup::demo(),
-            &frames(&s),
-            &ZAxis::Uniform {
-                start_nm: Z0,
-                step_nm: DZ,
-            },
-            &CalibrateParams::default(),
-            (None, None),
-            &|_, _, _| {},
-        )
-        .expect("calibrate")
-    })
+    P.get_or_init(common::bead_profile)
 }
 
 #[test]

@@ -1,20 +1,17 @@
 //! End-to-end runs of the `ckm` binary's tools on small generated inputs: `fit-rois`, `precision`,
 //! `calibration plots`, and their error paths.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, Poisson};
 
-fn ckm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ckm"))
-        .args(args)
-        .output()
-        .expect("run ckm")
-}
+use common::ckm;
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()

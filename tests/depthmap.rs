@@ -1,6 +1,7 @@
 //! Dense depth maps (issue 8, thesis §2.6.1, §2.7.1) on simulated extended scenes with the demo calibration
 //! profile (`calib/demo`, 2 × 128 × 128 px, 41 planes from −6 to +6 µm, calibrated by `ckm calibrate`).
-use std::path::Path;
+mod common;
+
 use std::sync::OnceLock;
 
 use ckm::depthmap::{
@@ -13,9 +14,7 @@ use ndarray::Array2;
 
 fn profile() -> &'static Profile {
     static P: OnceLock<Profile> = OnceLock::new();
-    P.get_or_init(|| {
-        Profile::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/demo")).expect("demo")
-    })
+    P.get_or_init(common::demo_profile)
 }
 
 fn cal() -> &'static DepthCalibration {

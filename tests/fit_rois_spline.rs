@@ -2,8 +2,10 @@
 //! model at known parameters, fitted by the binary; the CLI must read the pair format, place the windows
 //! by `--corners`, and return unbiased fits whose spread matches the reported CRLB.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+
+use std::path::Path;
+use std::process::Output;
 
 use ckm::localize::mle::{JointFitter, MleOptions};
 use ndarray::Array2;
@@ -11,20 +13,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson};
 
+use common::{ckm, demo_dir as demo};
+
 const SIDE: usize = 31;
 const OFFSET_ADU: f64 = 100.0;
 const E_PER_ADU: f64 = 0.5;
-
-fn ckm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ckm"))
-        .args(args)
-        .output()
-        .expect("run ckm")
-}
-
-fn demo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/demo")
-}
 
 /// Writes `rois.tif` + `corners.csv` for `n` pairs at each depth; returns the truths `[x, y, z]`.
 fn write_pairs(dir: &Path, depths: &[f64], n: usize, seed: u64) -> Vec<[f64; 3]> {

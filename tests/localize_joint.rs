@@ -1,16 +1,14 @@
 //! Joint biplane detection (issue 7) against simulator truth: faint beads that the per-channel threshold misses
 //! in one or both channels are found when both channels' evidence is summed along the disparity segment.
-use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
+mod common;
+
 use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Simulated};
 use ckm::localize::{LocalizeMethod, LocalizeParams, Localizer};
+use common::{bead_profile as profile, frames};
 
 fn stack(p: &CalibrationSim) -> Simulated {
     simulate_calibration(&Setup::demo(), p, None, &|_| {}).expect("simulate")
-}
-
-fn frames(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
-    s.frames.iter().map(|f| f.mapv(|v| v as f32)).collect()
 }
 
 /// (beads found within 250 nm laterally, rows without a bead there, joint pairs) over all frames.
@@ -35,35 +33,6 @@ fn score(loc: &Localizer, s: &Simulated) -> (usize, usize, usize) {
         }
     }
     (tp, rows, joint)
-}
-
-/// The calibration of both tests: 30 beads at 10⁶ photons, background 5, −8 … +8 µm.
-fn profile() -> ckm::profile::Profile {
-    let cal = stack(&CalibrationSim {
-        channel_px: (256, 256),
-        beads: 30,
-        z_start_nm: -8000.0,
-        z_step_nm: 100.0,
-        z_count: 161,
-        photons: 1e6,
-        background: 5.0,
-        min_separation_px: 40.0,
-        margin_px: 26.0,
-        seed: 11,
-        noise_seed: None,
-    });
-    calibrate(
-        &Setup::demo(),
-        &frames(&cal),
-        &ZAxis::Uniform {
-            start_nm: -8000.0,
-            step_nm: 100.0,
-        },
-        &CalibrateParams::default(),
-        (None, None),
-        &|_, _, _| {},
-    )
-    .expect("calibrate")
 }
 
 /// Faint beads (`photons` over both channels, background `background` e⁻/px) at 1 µm steps over −5 … +5 µm.

@@ -1,14 +1,14 @@
 //! The streaming run (`ckm::localize::run`): frames reach the sink in order and equal to frame-by-frame
 //! localisation whatever the number of workers, a range selects frames, and a read error, a bad frame, a
 //! failing sink or a cancellation stop the run with the frames before them delivered and nothing after.
-use std::path::Path;
+mod common;
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{simulate_calibration, CalibrationSim};
 use ckm::io::tiff::{FrameSource, TiffError};
 use ckm::localize::{run, FrameResult, LocalizeError, LocalizeMethod, LocalizeParams, Localizer};
-use ckm::profile::Profile;
 use ndarray::Array2;
 
 /// Frames of a bead layer stepping through focus (demo instrument, 2 × 128² px): different beads'
@@ -34,8 +34,7 @@ fn movie(n: usize) -> Vec<Array2<f32>> {
 }
 
 fn localizer() -> Localizer {
-    let p =
-        Profile::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/demo")).expect("profile");
+    let p = common::demo_profile();
     Localizer::new(&p, &LocalizeParams::for_method(LocalizeMethod::Gaussian)).expect("localizer")
 }
 

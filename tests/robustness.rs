@@ -9,27 +9,17 @@
 
 use std::f64::consts::PI;
 
+mod common;
+
 use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
 use ckm::instrument::psf::Deriv;
-use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{
     simulate_calibration, BiplaneRenderer, CalibrationSim, ChannelTransform, Simulated,
 };
 use ckm::localize::{LocalizeMethod, LocalizeParams, Localizer};
 use ckm::util::geometry::Rect;
+use common::{frames, shot_noise_setup as nominal};
 use rustfft::num_complex::Complex64;
-
-/// The instrument of the experiment: the thesis setup with shot noise only (QE 1, no read noise).
-fn nominal() -> Setup {
-    let mut s = Setup::demo();
-    s.camera.quantum_efficiency = 1.0;
-    s.camera.read_noise_e = 0.0;
-    s
-}
-
-fn frames(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
-    s.frames.iter().map(|f| f.mapv(|v| v as f32)).collect()
-}
 
 /// `J₀(x)` by the trapezoid rule on its integral `(1/π)∫₀^π cos(x·sin t) dt` (spectrally accurate: the
 /// integrand is smooth and π-periodic; 96 nodes are exact to rounding for the `x ≤ 25` used here).

@@ -1,4 +1,6 @@
 //! Simulator acceptance: frames agree with the truth and the camera model; biplane disparity is linear in z.
+mod common;
+
 use ckm::instrument::psf::{predicted_cubic_shift_nm, Deriv, PsfModel};
 use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{
@@ -6,13 +8,7 @@ use ckm::instrument::simulate::{
     MovieSim,
 };
 use ckm::util::geometry::Rect;
-
-fn shot_noise_setup() -> Setup {
-    let mut s = Setup::demo();
-    s.camera.quantum_efficiency = 1.0;
-    s.camera.read_noise_e = 0.0;
-    s
-}
+use common::shot_noise_setup;
 
 #[test]
 fn frame_photons_match_truth_and_psf_energy() {

@@ -1,5 +1,5 @@
 """Fixtures: the real ``ckm`` binary (env CKM_BIN, else target/debug/ckm) serving on a free loopback port,
-and small simulated inputs made with ``ckm simulate`` (the parameters of tests/api.rs)."""
+and small simulated inputs made with ``ckm simulate`` (the parameters of tests/api/fixtures.rs)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,90 @@
+//! Fixtures shared by the integration tests: the `ckm` binary, the demo profile, frames of simulated stacks,
+//! the shot-noise-only instrument, and the 30-bead calibration most localisation tests start from. A test
+//! file takes what it needs with `mod common;` (a test folder with `#[path = "../common/mod.rs"]`).
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use ckm::calibrate::{calibrate, CalibrateParams, ZAxis};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Simulated};
+use ckm::profile::Profile;
+
+/// The `ckm` binary of this build.
+pub const BIN: &str = env!("CARGO_BIN_EXE_ckm");
+
+/// Run the `ckm` binary with `args`; its exit status and output.
+pub fn ckm(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).output().expect("run ckm")
+}
+
+/// Run the `ckm` binary with `args` and fail the test, showing its stderr, unless it succeeds.
+pub fn ckm_ok(args: &[&str]) {
+    let out = ckm(args);
+    assert!(
+        out.status.success(),
+        "ckm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The demo calibration profile in the repository (`calib/demo`: 2 × 128 × 128 px, 41 planes from −6 to
+/// +6 µm).
+pub fn demo_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/demo")
+}
+
+/// The demo calibration profile, loaded.
+pub fn demo_profile() -> Profile {
+    Profile::load(&demo_dir()).expect("demo profile")
+}
+
+/// The frames of a simulated stack (ADU) as `f32`.
+pub fn frames(s: &Simulated) -> Vec<ndarray::Array2<f32>> {
+    s.frames.iter().map(|f| f.mapv(|v| v as f32)).collect()
+}
+
+/// The thesis instrument with shot noise only (quantum efficiency 1, no read noise).
+pub fn shot_noise_setup() -> Setup {
+    let mut s = Setup::demo();
+    s.camera.quantum_efficiency = 1.0;
+    s.camera.read_noise_e = 0.0;
+    s
+}
+
+/// The calibration stack of the localisation tests: 30 beads at 10⁶ photons, background 5 e⁻/px, two
+/// 256 × 256 px channels, −8 … +8 µm in 100 nm steps (161 planes), layout seed 11, noise-free.
+pub fn bead_stack_sim() -> CalibrationSim {
+    CalibrationSim {
+        channel_px: (256, 256),
+        beads: 30,
+        z_start_nm: -8000.0,
+        z_step_nm: 100.0,
+        z_count: 161,
+        photons: 1e6,
+        background: 5.0,
+        min_separation_px: 40.0,
+        margin_px: 26.0,
+        seed: 11,
+        noise_seed: None,
+    }
+}
+
+/// The profile `ckm calibrate` makes (default parameters) from [`bead_stack_sim`] on the demo instrument.
+pub fn bead_profile() -> Profile {
+    let p = bead_stack_sim();
+    let stack = simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate");
+    calibrate(
+        &Setup::demo(),
+        &frames(&stack),
+        &ZAxis::Uniform {
+            start_nm: p.z_start_nm,
+            step_nm: p.z_step_nm,
+        },
+        &CalibrateParams::default(),
+        (None, None),
+        &|_, _, _| {},
+    )
+    .expect("calibrate")
+}
