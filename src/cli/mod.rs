@@ -91,7 +91,7 @@ pub fn run(cli: Cli) -> Result<()> {
 /// The `--setup` option shared by commands that need the instrument.
 #[derive(Args, Debug, Clone)]
 pub struct SetupArg {
-    /// Instrument setup file (`setup.json`, CONVENTIONS.md). Default: the built-in thesis instrument
+    /// Instrument setup file (`setup.json`, docs/conventions.md). Default: the built-in thesis instrument
     /// (40×, 0.5 NA, 532 nm, 162.5 nm pixels, α = 3 waves, channels at ∓3850 nm).
     #[arg(long, value_name = "FILE")]
     pub setup: Option<PathBuf>,

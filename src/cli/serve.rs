@@ -1,10 +1,13 @@
-//! `ckm serve`: the HTTP service (see `ckm::service`).
+//! `ckm serve`: run the HTTP service ([`ckm::service`]) on a local address until SIGTERM or Ctrl-C, with
+//! its options checked and turned into a [`Config`] first.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+
+use ckm::service::Config;
 
 /// Options of `ckm serve`.
 #[derive(Args, Debug, Clone)]
@@ -44,60 +47,75 @@ pub struct ServeArgs {
 
 /// Run `ckm serve` until SIGTERM / Ctrl-C.
 pub fn run(a: ServeArgs) -> Result<()> {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let sub = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    let _ = if a.log_json {
-        sub.json().try_init()
-    } else {
-        sub.try_init()
-    };
-    let token = match &a.token_file {
-        Some(p) => {
-            let t = std::fs::read_to_string(p)
-                .with_context(|| format!("reading the token file {}", p.display()))?;
-            let t = t.trim().to_string();
-            if t.len() < 8 {
-                bail!(
-                    "the token in {} must have at least 8 characters",
-                    p.display()
-                );
-            }
-            Some(t)
-        }
-        None => None,
-    };
-    if a.max_upload_mb == 0 {
-        bail!("--max-upload-mb must be ≥ 1");
-    }
-    if !(a.request_timeout_s.is_finite()
-        && a.request_timeout_s > 0.0
-        && a.request_timeout_s <= 86_400.0)
-    {
-        bail!("--request-timeout-s must be in (0, 86400] s");
-    }
-    let workers = match a.workers {
-        Some(0) => bail!("--workers must be ≥ 1"),
-        Some(w) => w,
-        None => std::thread::available_parallelism()
-            .map(|n| n.get().clamp(1, 2))
-            .unwrap_or(1),
-    };
-    let mut cfg = ckm::service::Config::new(&a.data);
-    cfg.max_upload_bytes = a.max_upload_mb.saturating_mul(1024 * 1024);
-    cfg.workers = workers;
-    cfg.max_queued = a.max_queued;
-    cfg.token = token;
-    cfg.limits.max_width = a.max_frame_px;
-    cfg.limits.max_height = a.max_frame_px;
-    cfg.limits.max_frames = a.max_frames;
-    cfg.request_timeout = std::time::Duration::from_secs_f64(a.request_timeout_s);
+    init_logging(a.log_json);
+    let cfg = Config::try_from(&a)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
     rt.block_on(ckm::service::serve(a.addr, cfg))
         .map_err(|e| anyhow::anyhow!("ckm serve: {e}"))
+}
+
+/// Log to stderr, as text or JSON lines, filtered by `RUST_LOG` (default `info`).
+fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let sub = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if json {
+        sub.json().try_init()
+    } else {
+        sub.try_init()
+    };
+}
+
+impl TryFrom<&ServeArgs> for Config {
+    type Error = anyhow::Error;
+
+    /// The server configuration of the options (the token read from its file), checked.
+    fn try_from(a: &ServeArgs) -> Result<Self> {
+        let token = match &a.token_file {
+            Some(p) => {
+                let t = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading the token file {}", p.display()))?;
+                let t = t.trim().to_string();
+                if t.len() < 8 {
+                    bail!(
+                        "the token in {} must have at least 8 characters",
+                        p.display()
+                    );
+                }
+                Some(t)
+            }
+            None => None,
+        };
+        if a.max_upload_mb == 0 {
+            bail!("--max-upload-mb must be ≥ 1");
+        }
+        if !(a.request_timeout_s.is_finite()
+            && a.request_timeout_s > 0.0
+            && a.request_timeout_s <= 86_400.0)
+        {
+            bail!("--request-timeout-s must be in (0, 86400] s");
+        }
+        let workers = match a.workers {
+            Some(0) => bail!("--workers must be ≥ 1"),
+            Some(w) => w,
+            None => std::thread::available_parallelism()
+                .map(|n| n.get().clamp(1, 2))
+                .unwrap_or(1),
+        };
+        let mut cfg = Config::new(&a.data);
+        cfg.max_upload_bytes = a.max_upload_mb.saturating_mul(1024 * 1024);
+        cfg.workers = workers;
+        cfg.max_queued = a.max_queued;
+        cfg.token = token;
+        cfg.limits.max_width = a.max_frame_px;
+        cfg.limits.max_height = a.max_frame_px;
+        cfg.limits.max_frames = a.max_frames;
+        cfg.request_timeout = std::time::Duration::from_secs_f64(a.request_timeout_s);
+        Ok(cfg)
+    }
 }
