@@ -27,6 +27,7 @@
 pub mod deconvolve;
 pub mod detect;
 pub mod fit;
+pub mod metadata;
 pub mod pair;
 
 mod convert;

@@ -1,16 +1,16 @@
-//! Streaming localisation tables out of finished result files, and the metadata of a run.
+//! Localisation tables in responses: one writer for every format (`io::table::TableWriter`), a finished job's result
+//! file converted and filtered by frame while it streams ([`write_table`]), and response bodies produced
+//! on a blocking thread in 64 KiB chunks ([`stream_body`]).
 
 use std::io::{self, BufRead, BufReader, Write};
 use std::path::Path;
 
 use axum::body::Body;
 use bytes::Bytes;
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio::sync::mpsc;
 
 use crate::io::table::{TableFormat, TableWriter};
-use crate::localize::{LocalizeParams, RunStats};
-use crate::profile::Profile;
 
 /// Chunk size of streamed bodies (bytes).
 const CHUNK: usize = 64 * 1024;
@@ -128,37 +128,12 @@ pub(crate) fn write_table(
     w.finish(metadata).map(drop)
 }
 
-/// Metadata of a job's run (same keys as the sidecar of `ckm localize`).
-pub(crate) fn metadata(
-    profile: &Profile,
-    calibration_id: &str,
-    params: &LocalizeParams,
-    input: &str,
-    stats: &RunStats,
-) -> Value {
-    json!({
-        "ckm_version": env!("CARGO_PKG_VERSION"),
-        "calibration_id": profile.summary.id,
-        "server_calibration_id": calibration_id,
-        "calibration_source_sha256": profile.source_sha256,
-        "setup": serde_json::to_value(&profile.setup).unwrap_or_default(),
-        "inputs": [input],
-        "params": params,
-        "counts": stats.totals,
-        "unpaired_per_frame": stats.unpaired_per_frame,
-        "seconds": stats.seconds,
-        "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
-        "status_codes": crate::localize::status_codes_json(),
-        "model_check": stats.totals.model_check(),
-        "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
-        "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::table::{LocTable, Localization};
+    use crate::io::table::LocTable;
+    use crate::io::table::Localization;
+    use serde_json::json;
 
     fn table(n: usize) -> LocTable {
         LocTable::new(
