@@ -27,8 +27,8 @@ pub(super) struct Calibrated {
     pub(super) z: Vec<f64>,
     /// The beads found and the filters' counts.
     pub(super) beads: Beads,
-    /// Side (px) and origin (row, col px) of the PSF windows.
-    pub(super) window: (usize, (f64, f64)),
+    /// Side (px) of the PSF windows and each channel's origin in them (row, col px).
+    pub(super) window: (usize, [(f64, f64); 2]),
     /// The second pass: in-focus PSFs, orientations, deconvolution planes.
     pub(super) second: SecondPass,
     /// The final fits of the beads tracked in both channels.
@@ -119,7 +119,7 @@ pub(super) fn profile(
     let created = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    let (window, origin) = c.window;
+    let (window, origins) = c.window;
     let map = &c.focus_map.map;
     let psf_focus: Vec<Array2<f32>> = c.second.psf_focus;
     let mut profile = Profile {
@@ -136,7 +136,7 @@ pub(super) fn profile(
         z_nm: c.z,
         psf: PsfInfo {
             window_px: window,
-            origin_px: [origin, origin],
+            origin_px: origins,
             deconvolution_plane: c.second.deconv_plane,
             nsr: params.nsr,
             fit_window_px: params.fit_window_px,

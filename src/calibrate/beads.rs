@@ -150,6 +150,8 @@ pub(super) struct Beads {
     pub(super) rejected_neighbour: usize,
     /// Pairs rejected: too bright (aggregates).
     pub(super) rejected_aggregate: usize,
+    /// Linear part (row-major 2×2) of the coarse channel-1 → channel-2 map of the pairing.
+    pub(super) linear: [[f64; 2]; 2],
 }
 
 /// Step 2: the beads of the middle plane of `chans` (`[channel][plane]`, photoelectrons, `channel_px` =
@@ -184,7 +186,7 @@ pub(super) fn find_beads(
         min_pairs: 3,
         ..EstimateOptions::default()
     };
-    let (_coarse, pairing) = estimate_affine(&pts[0], &pts[1], &eo).map_err(|e| {
+    let (coarse, pairing) = estimate_affine(&pts[0], &pts[1], &eo).map_err(|e| {
         CalibrateError::Failed(format!("could not pair beads across channels: {e}"))
     })?;
     let paired = pairing.pairs.len();
@@ -210,6 +212,10 @@ pub(super) fn find_beads(
         rejected_edge: rej_edge,
         rejected_neighbour: rej_nb,
         rejected_aggregate: rej_agg,
+        linear: [
+            [coarse.m[0][0], coarse.m[0][1]],
+            [coarse.m[1][0], coarse.m[1][1]],
+        ],
     })
 }
 
@@ -253,13 +259,126 @@ fn matched_filter_candidates(
             min_noise: 0.0,
         };
         let mut v = detect::candidates(out.view(), &dp);
-        // The cubic PSF's side lobes survive the matched filter as weaker peaks: keep candidates within a
-        // factor 5 of the brightest (calibration beads have similar brightness; aggregates are at most a few ×).
-        let top = v.iter().map(|c| c.peak).fold(0.0f32, f32::max);
-        v.retain(|c| c.peak >= 0.3 * top);
+        // The cubic PSF's side lobes survive the matched filter as weaker peaks: drop candidates inside a
+        // brighter candidate's lobe envelope (before pairing and the isolation test, so that a bead is
+        // neither paired with nor rejected for its own lobes).
+        let env = LobeEnvelope::new(&mut w, tpl, *origin, (ch, cw))?;
+        drop_lobes(&mut v, &env);
         cands.push(v);
     }
     Ok(cands)
+}
+
+/// A candidate is a side lobe of a brighter one when its peak above background is at most this factor ×
+/// the lobe envelope at its offset × the brighter one's peak (the factor leaves room for noise and for
+/// beads a little brighter than the template's shape predicts; as localisation's default ghost margin).
+const LOBE_MARGIN: f64 = 1.5;
+
+/// Pixels by which the lobe envelope is dilated: a bead's response differs from the template's at
+/// sub-pixel offsets and, in channel 2, by the relay's small rotation and scale.
+const LOBE_DILATE_PX: usize = 1;
+
+/// The matched filter's response to one isolated bead relative to its peak, on a grid of offsets (rows,
+/// cols) from the peak: how bright a side lobe of a bead can be.
+struct LobeEnvelope {
+    /// Half side of the grid (px): offsets −half…half.
+    half: i64,
+    /// `(2·half+1)²` values, row-major, zero offset in the middle.
+    values: Vec<f32>,
+}
+
+impl LobeEnvelope {
+    /// The filter `w` (planned for `(rows, cols)` channel images) applied to the template `tpl` (emitter at
+    /// `origin`, row/col px) alone in a channel image; the positive response over its peak, dilated by
+    /// [`LOBE_DILATE_PX`].
+    fn new(
+        w: &mut Wiener,
+        tpl: &Array2<f32>,
+        origin: (f64, f64),
+        (rows, cols): (usize, usize),
+    ) -> Result<Self, CalibrateError> {
+        let (th, tw) = tpl.dim();
+        let mut img = Array2::<f32>::zeros((rows, cols));
+        // Emitter at the image centre, the template clipped to the image.
+        let (r0, c0) = (
+            (rows / 2) as i64 - origin.0.floor() as i64,
+            (cols / 2) as i64 - origin.1.floor() as i64,
+        );
+        for ((r, c), &v) in tpl.indexed_iter() {
+            let (fr, fc) = (r0 + r as i64, c0 + c as i64);
+            if fr >= 0 && fc >= 0 && (fr as usize) < rows && (fc as usize) < cols {
+                img[(fr as usize, fc as usize)] = v;
+            }
+        }
+        let mut out = Array2::<f32>::zeros((rows, cols));
+        w.apply_into(img.view(), out.view_mut())
+            .map_err(|e| CalibrateError::Failed(format!("matched filter: {e}")))?;
+        let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
+        for ((r, c), &v) in out.indexed_iter() {
+            if v > pk {
+                (pk, pr, pc) = (v, r as i64, c as i64);
+            }
+        }
+        let half = th.max(tw) as i64;
+        let side = (2 * half + 1) as usize;
+        let mut raw = vec![0.0f32; side * side];
+        if pk.is_finite() && pk > 0.0 {
+            for ((r, c), &v) in out.indexed_iter() {
+                let (dr, dc) = (r as i64 - pr, c as i64 - pc);
+                if dr.abs() <= half && dc.abs() <= half {
+                    raw[((dr + half) as usize) * side + (dc + half) as usize] = (v / pk).max(0.0);
+                }
+            }
+        }
+        let d = LOBE_DILATE_PX as i64;
+        let mut values = vec![0.0f32; side * side];
+        for r in 0..side as i64 {
+            for c in 0..side as i64 {
+                let mut m = 0.0f32;
+                for rr in (r - d).max(0)..=(r + d).min(side as i64 - 1) {
+                    for cc in (c - d).max(0)..=(c + d).min(side as i64 - 1) {
+                        m = m.max(raw[rr as usize * side + cc as usize]);
+                    }
+                }
+                values[r as usize * side + c as usize] = m;
+            }
+        }
+        Ok(Self { half, values })
+    }
+
+    /// Envelope at offset `(dr, dc)` px; 0 outside the grid.
+    fn at(&self, dr: i64, dc: i64) -> f64 {
+        if dr.abs() > self.half || dc.abs() > self.half {
+            return 0.0;
+        }
+        let side = 2 * self.half + 1;
+        f64::from(self.values[((dr + self.half) * side + dc + self.half) as usize])
+    }
+}
+
+/// Remove the candidates of `v` inside a brighter candidate's lobe envelope `env` ([`LOBE_MARGIN`]). The
+/// zero offset is the main lobe itself and is not a side lobe.
+fn drop_lobes(v: &mut Vec<Candidate>, env: &LobeEnvelope) {
+    let n = v.len();
+    let height = |c: &Candidate| f64::from(c.peak - c.background);
+    let keep: Vec<bool> = (0..n)
+        .map(|i| {
+            let hi = height(&v[i]);
+            !(0..n).any(|j| {
+                let hj = height(&v[j]);
+                let (dr, dc) = (
+                    v[i].row as i64 - v[j].row as i64,
+                    v[i].col as i64 - v[j].col as i64,
+                );
+                i != j && hj > hi && hi <= LOBE_MARGIN * env.at(dr, dc) * hj
+            })
+        })
+        .collect();
+    let mut k = 0;
+    v.retain(|_| {
+        k += 1;
+        keep[k - 1]
+    });
 }
 
 /// The filters of step 2 over the paired candidates (`pairs` index `pts[0]`, `pts[1]`; `sums` their

@@ -38,6 +38,7 @@
 
 mod assemble;
 mod beads;
+mod centre;
 mod focus;
 mod map;
 mod precision;
@@ -55,6 +56,7 @@ use crate::profile::ztable::{default_table_specs, CurveSpec};
 use crate::profile::Profile;
 use crate::util::geometry::Rect;
 
+pub use centre::model_energy_in_window;
 pub use psf::NEIGHBOUR_PASSES;
 
 /// Errors of the calibration.
@@ -268,9 +270,16 @@ pub fn calibrate(
         )
     });
 
+    // Every window on the PSF's bulk (its light lies far to one side of the bead), per channel.
+    let origins = centre::bulk_origins(setup, window, beads.linear)?;
+    let spline_origins = if spline_window > window {
+        centre::bulk_origins(setup, spline_window, beads.linear)?
+    } else {
+        origins
+    };
+
     // 3.–4. Pass 1: PSF from the middle plane at the candidate positions, deconvolve, track and fit (free θ).
-    let origin = (window as f64 / 2.0, window as f64 / 2.0);
-    let first = track::first_pass(&chans, &beads.positions, window, origin, params, progress)?;
+    let first = track::first_pass(&chans, &beads.positions, window, origins, params, progress)?;
 
     // 5. Turning points from pass 1.
     let tp = [
@@ -280,7 +289,7 @@ pub fn calibrate(
 
     // 6. Pass 2: PSF at each channel's turning point, θ fixed; the beads tracked in both channels; the final
     // translations and turning points; the PSF stacks and the spline model.
-    let second = track::second_pass(&chans, &z, tp, &first, window, origin, params, progress)?;
+    let second = track::second_pass(&chans, &z, tp, &first, window, origins, params, progress)?;
     let fits = track::tracked_in_both(&second.fits, np)?;
     let (tp0, shift0) = focus::channel_focus(&z, &fits[0])?;
     let (tp1, shift1) = focus::channel_focus(&z, &fits[1])?;
@@ -289,7 +298,7 @@ pub fn calibrate(
     let k_f = stats::nearest_index(&z, z_nom);
     let mut psf_stacks: PsfStacks = Vec::new();
     for c in 0..2 {
-        psf_stacks.push(psf::psf_stack(&chans[c], &fits[c], window, origin));
+        psf_stacks.push(psf::psf_stack(&chans[c], &fits[c], window, origins[c]));
         progress(Stage::PsfStacks, c + 1, 2);
     }
     let spline = psf::spline_model(
@@ -298,9 +307,8 @@ pub fn calibrate(
         &z,
         k_f,
         &psf_stacks,
-        window,
-        origin,
-        spline_window,
+        (window, origins),
+        (spline_window, spline_origins),
     );
 
     // 7. Channel map at the nominal focus from positions averaged over nearby planes.
@@ -326,7 +334,7 @@ pub fn calibrate(
         rects,
         z,
         beads,
-        window: (window, origin),
+        window: (window, origins),
         second,
         fits,
         turning_points_nm: tp,

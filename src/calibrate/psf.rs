@@ -249,20 +249,19 @@ pub(super) fn psf_stack(
         .collect()
 }
 
-/// Spline PSF model of both channels (for the joint MLE) from `stacks` (origin `origin`) or, when
-/// `spline_window` is larger than their `window`, from stacks of that side built here; the photon split is
+/// Spline PSF model of both channels (for the joint MLE) from `stacks` (origins `origins`) or, when
+/// `spline_window` is larger than their `window`, from stacks of that side built here with origins
+/// `spline_origins` (`(side, origins)`); the photon split is
 /// measured on the beads as the raw window sums of the same bead in both channels at the planes within
 /// ±1 µm of the nominal focus plane `k_f`. `None` if the stacks cannot be interpolated.
-#[allow(clippy::too_many_arguments)]
 pub(super) fn spline_model(
     chans: &[Vec<Array2<f32>>],
     fits: &[Fits; 2],
     z: &[f64],
     k_f: usize,
     stacks: &PsfStacks,
-    window: usize,
-    origin: (f64, f64),
-    spline_window: usize,
+    (window, origins): (usize, [(f64, f64); 2]),
+    (spline_window, spline_origins): (usize, [(f64, f64); 2]),
 ) -> Option<Arc<SplineModel>> {
     let np = z.len();
     let mut sums = Vec::new();
@@ -285,20 +284,16 @@ pub(super) fn spline_model(
     }
     let frac = spline::channel_fraction_from_sums(&sums).unwrap_or(0.5);
     // Stacks of a larger window for the spline only, if asked for.
-    let wide: Option<(PsfStacks, (f64, f64))> = (spline_window > window).then(|| {
-        let o = (spline_window as f64 / 2.0, spline_window as f64 / 2.0);
-        (
-            (0..2)
-                .map(|c| psf_stack(&chans[c], &fits[c], spline_window, o))
-                .collect(),
-            o,
-        )
+    let wide: Option<PsfStacks> = (spline_window > window).then(|| {
+        (0..2)
+            .map(|c| psf_stack(&chans[c], &fits[c], spline_window, spline_origins[c]))
+            .collect()
     });
     let (stacks, so) = match &wide {
-        Some((st, o)) => (st, *o),
-        None => (stacks, origin),
+        Some(st) => (st, spline_origins),
+        None => (stacks, origins),
     };
-    SplineModel::build(stacks, z, [so, so], frac, spline::DEFAULT_Z_SMOOTH_NM)
+    SplineModel::build(stacks, z, so, frac, spline::DEFAULT_Z_SMOOTH_NM)
         .ok()
         .map(Arc::new)
 }

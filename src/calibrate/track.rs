@@ -6,7 +6,7 @@ use ndarray::Array2;
 use rayon::prelude::*;
 
 use crate::calibrate::psf::average_psf;
-use crate::calibrate::stats::{circular_median_pi, nearest_index, wrap_theta};
+use crate::calibrate::stats::{circular_median_pi, median, nearest_index, wrap_theta};
 use crate::calibrate::{failed, BeadFit, CalibrateError, CalibrateParams, Fits, Progress, Stage};
 use crate::localize::deconvolve::Wiener;
 use crate::localize::fit::gaussian::{
@@ -15,8 +15,8 @@ use crate::localize::fit::gaussian::{
 use crate::localize::fit::FitStatus;
 
 /// Pass 1 (steps 3–4): each channel's PSF from the middle plane at the bead positions `beads` (per bead, per
-/// channel), every plane deconvolved with it, the beads tracked and fitted with free θ. `origin`: the
-/// beads' reference point in the PSF windows of side `window` (row, col px).
+/// channel), every plane deconvolved with it, the beads tracked and fitted with free θ. `origins`: each
+/// channel's bead reference point in the PSF windows of side `window` (row, col px).
 ///
 /// # Errors
 /// No usable PSF, deconvolution errors.
@@ -24,7 +24,7 @@ pub(super) fn first_pass(
     chans: &[Vec<Array2<f32>>],
     beads: &[[(f64, f64); 2]],
     window: usize,
-    origin: (f64, f64),
+    origins: [(f64, f64); 2],
     params: &CalibrateParams,
     progress: Progress<'_>,
 ) -> Result<[Fits; 2], CalibrateError> {
@@ -34,13 +34,13 @@ pub(super) fn first_pass(
         .collect();
     let mut psf_mid: Vec<Array2<f32>> = Vec::new();
     for c in 0..2 {
-        let psf = average_psf(&chans[c][k_mid], &start[c], window, origin)
+        let psf = average_psf(&chans[c][k_mid], &start[c], window, origins[c])
             .ok_or_else(|| CalibrateError::Failed("could not build the initial PSF".into()))?;
         psf_mid.push(psf);
     }
     let mut fits: [Fits; 2] = [Vec::new(), Vec::new()];
     for c in 0..2 {
-        let decon = deconvolve_all(&chans[c], &psf_mid[c], origin, params.nsr, 1, progress)?;
+        let decon = deconvolve_all(&chans[c], &psf_mid[c], origins[c], params.nsr, 1, progress)?;
         fits[c] = track_and_fit_from(&decon, &start[c], k_mid, None, params.fit_window_px);
         progress(Stage::Fit(1), c + 1, 2);
     }
@@ -72,7 +72,7 @@ pub(super) fn second_pass(
     tp: [f64; 2],
     first: &[Fits; 2],
     window: usize,
-    origin: (f64, f64),
+    origins: [(f64, f64); 2],
     params: &CalibrateParams,
     progress: Progress<'_>,
 ) -> Result<SecondPass, CalibrateError> {
@@ -84,11 +84,14 @@ pub(super) fn second_pass(
     for c in 0..2 {
         let k_tp = nearest_index(z, tp[c]);
         deconv_plane[c] = k_tp;
-        let pos: Vec<(f64, f64)> = first[c]
+        let at_tp: Vec<(f64, f64)> = first[c]
             .iter()
-            .map(|f| f[k_tp].map_or((f64::NAN, f64::NAN), |b| (b.x, b.y)))
+            .filter_map(|f| f[k_tp].map(|b| (b.x, b.y)))
             .collect();
-        let good: Vec<(f64, f64)> = pos.iter().copied().filter(|p| p.0.is_finite()).collect();
+        // The PSF from the beads fitted at the turning point; the tracking also from the others' predicted
+        // positions there (a bead lost near focus in pass 1 is otherwise lost for good).
+        let pos = start_positions(&first[c], k_tp);
+        let good = at_tp;
         if good.len() < 3 {
             return failed(format!(
                 "channel {}: fewer than 3 beads fitted at its turning point (z = {:.0} nm)",
@@ -97,11 +100,11 @@ pub(super) fn second_pass(
             ));
         }
         psf_focus.push(
-            average_psf(&chans[c][k_tp], &good, window, origin)
+            average_psf(&chans[c][k_tp], &good, window, origins[c])
                 .ok_or_else(|| CalibrateError::Failed("could not build the in-focus PSF".into()))?,
         );
         theta[c] = orientation_near(&first[c], k_tp, np);
-        let decon = deconvolve_all(&chans[c], &psf_focus[c], origin, params.nsr, 2, progress)?;
+        let decon = deconvolve_all(&chans[c], &psf_focus[c], origins[c], params.nsr, 2, progress)?;
         fits[c] = track_and_fit_from(&decon, &pos, k_tp, Some(theta[c]), params.fit_window_px);
         progress(Stage::Fit(2), c + 1, 2);
     }
@@ -111,6 +114,42 @@ pub(super) fn second_pass(
         deconv_plane,
         fits,
     })
+}
+
+/// Each bead's start for tracking from plane `k_tp`: its pass-1 fit there, else its fit at the nearest
+/// plane where it was fitted moved by the median translation, between that plane and `k_tp`, of the beads
+/// fitted at both (the beads share the PSF's translation with depth; the bead's own fit alone when no bead
+/// was fitted at both); NaN for a bead never fitted.
+pub(super) fn start_positions(fits: &Fits, k_tp: usize) -> Vec<(f64, f64)> {
+    let np = fits.first().map_or(0, Vec::len);
+    fits.iter()
+        .map(|f| {
+            if let Some(b) = f.get(k_tp).copied().flatten() {
+                return (b.x, b.y);
+            }
+            let nearest = (1..np).find_map(|d| {
+                [k_tp.checked_sub(d), Some(k_tp + d)]
+                    .into_iter()
+                    .flatten()
+                    .filter(|&k| k < np)
+                    .find_map(|k| f[k].map(|b| (k, b)))
+            });
+            let Some((k, b)) = nearest else {
+                return (f64::NAN, f64::NAN);
+            };
+            let (dx, dy): (Vec<f64>, Vec<f64>) = fits
+                .iter()
+                .filter_map(|g| match (g[k], g[k_tp]) {
+                    (Some(a), Some(t)) => Some((t.x - a.x, t.y - a.y)),
+                    _ => None,
+                })
+                .unzip();
+            if dx.is_empty() {
+                return (b.x, b.y);
+            }
+            (b.x + median(&dx), b.y + median(&dy))
+        })
+        .collect()
 }
 
 /// Orientation (rad) of a channel's deconvolved spots: the circular median of the free-θ fits of the planes

@@ -109,7 +109,9 @@ impl<G: ChannelGeometry> JointFitter<G> {
     }
 
     /// Corner (col, row) of the fit window of channel `c` for an emitter at reference `(x, y)`, depth `z`, in
-    /// a channel region of `width × height` px: centred on the predicted image, moved inside the region.
+    /// a channel region of `width × height` px: centred on the spline's sample box placed at the predicted
+    /// image (the box sits on the PSF's bulk, which for a cubic mask lies far to one side of the emitter;
+    /// the box's centre is the emitter when its origin is the box centre), moved inside the region.
     /// `None` if the region is smaller than the window.
     pub fn window_corner(
         &self,
@@ -128,9 +130,12 @@ impl<G: ChannelGeometry> JointFitter<G> {
         if !(p.0.is_finite() && p.1.is_finite()) {
             return None;
         }
+        let (nx, ny) = self.model.psf[c].window_px();
+        let (oy, ox) = self.model.psf[c].origin_px();
+        let (bx, by) = (p.0 + 0.5 * nx as f64 - ox, p.1 + 0.5 * ny as f64 - oy);
         let half = (w / 2) as i64;
-        let col = (p.0.floor() as i64 - half).clamp(0, (width - w) as i64);
-        let row = (p.1.floor() as i64 - half).clamp(0, (height - w) as i64);
+        let col = (bx.floor() as i64 - half).clamp(0, (width - w) as i64);
+        let row = (by.floor() as i64 - half).clamp(0, (height - w) as i64);
         Some((col, row))
     }
 
