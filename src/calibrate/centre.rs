@@ -134,7 +134,8 @@ impl ModelImage {
         let energy = |c0: i64, r0: i64| {
             let (a, b) = (clamp(c0), clamp(c0 + window as i64));
             let (u, d) = (clamp(r0), clamp(r0 + window as i64));
-            sat[d * (n + 1) + b] - sat[u * (n + 1) + b] - sat[d * (n + 1) + a] + sat[u * (n + 1) + a]
+            sat[d * (n + 1) + b] - sat[u * (n + 1) + b] - sat[d * (n + 1) + a]
+                + sat[u * (n + 1) + a]
         };
         // The emitter's pixel is (ex, ey); the window's first pixel ranges so that it lies ≥ 1 px inside.
         let (ex, ey) = (self.emitter.0.floor() as i64, self.emitter.1.floor() as i64);
@@ -150,15 +151,17 @@ impl ModelImage {
             }
         }
         let half = 0.5 * window as f64;
-        let dist = |c0: i64, r0: i64| {
-            (c0 as f64 + half - centroid.0).hypot(r0 as f64 + half - centroid.1)
-        };
+        let dist =
+            |c0: i64, r0: i64| (c0 as f64 + half - centroid.0).hypot(r0 as f64 + half - centroid.1);
         let pick = all
             .iter()
             .filter(|t| t.0 >= best - ENERGY_TIE)
             .min_by(|a, b| dist(a.1, a.2).total_cmp(&dist(b.1, b.2)))
             .map_or((ex - w / 2, ey - w / 2), |t| (t.1, t.2));
-        (self.emitter.1 - pick.1 as f64, self.emitter.0 - pick.0 as f64)
+        (
+            self.emitter.1 - pick.1 as f64,
+            self.emitter.0 - pick.0 as f64,
+        )
     }
 }
 
@@ -209,8 +212,16 @@ pub fn model_energy_in_window(
         height: window,
     };
     let mut v = vec![0.0; window * window];
-    m.render_roi(&spec, origin.1 * p, origin.0 * p, &roi, Deriv::Value, &mut s, &mut v)
-        .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))
+    m.render_roi(
+        &spec,
+        origin.1 * p,
+        origin.0 * p,
+        &roi,
+        Deriv::Value,
+        &mut s,
+        &mut v,
+    )
+    .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))
 }
 
 #[cfg(test)]
@@ -227,15 +238,38 @@ mod tests {
             let centred = (window as f64 / 2.0, window as f64 / 2.0);
             let e_bulk = model_energy_in_window(&setup, window, o).expect("energy");
             let e_centred = model_energy_in_window(&setup, window, centred).expect("energy");
-            // No whole-pixel move of the window holds more light (rendered independently of the search).
-            for (dr, dc) in [(-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0), (-3.0, -3.0), (3.0, 3.0)] {
-                let e = model_energy_in_window(&setup, window, (o.0 + dr, o.1 + dc)).expect("energy");
+            // No whole-pixel move of the window that keeps the emitter ≥ 1 px inside holds more light
+            // (rendered independently of the search).
+            let inside = |v: f64| (1.5..=window as f64 - 1.5).contains(&v);
+            for (dr, dc) in [
+                (-1.0, 0.0),
+                (1.0, 0.0),
+                (0.0, -1.0),
+                (0.0, 1.0),
+                (-3.0, -3.0),
+                (3.0, 3.0),
+            ] {
+                let moved = (o.0 + dr, o.1 + dc);
+                if !(inside(moved.0) && inside(moved.1)) {
+                    continue;
+                }
+                let e = model_energy_in_window(&setup, window, moved).expect("energy");
                 assert!(e <= e_bulk + 2.0 * ENERGY_TIE, "w {window}: {e} > {e_bulk}");
             }
-            assert!(e_bulk > e_centred + 0.05, "w {window}: {e_bulk} vs centred {e_centred}");
+            assert!(
+                e_bulk > e_centred + 0.1,
+                "w {window}: {e_bulk} vs centred {e_centred}"
+            );
+            // A 63 px window on the bulk holds nearly all of the thesis instrument's light (≈ 70 % centred).
+            if window == 63 {
+                assert!(e_bulk > 0.95, "w 63: {e_bulk}");
+            }
             // The light lies up-left of the emitter (the mask's rays land at negative x and y): the emitter
             // sits right of and below the window centre.
-            assert!(o.0 > centred.0 && o.1 > centred.1, "w {window}: origin {o:?}");
+            assert!(
+                o.0 > centred.0 && o.1 > centred.1,
+                "w {window}: origin {o:?}"
+            );
         }
     }
 
@@ -246,7 +280,10 @@ mod tests {
         let w = 63;
         let [o1, o2] = bulk_origins(&setup, w, [[-1.0, 0.0], [0.0, 1.0]]).expect("origins");
         assert!((o2.0 - o1.0).abs() < 1.01, "rows {o1:?} {o2:?}");
-        assert!((o2.1 - (w as f64 - o1.1)).abs() < 1.01, "cols {o1:?} {o2:?}");
+        assert!(
+            (o2.1 - (w as f64 - o1.1)).abs() < 1.01,
+            "cols {o1:?} {o2:?}"
+        );
         // The identity gives the same origin in both channels.
         let [a, b] = bulk_origins(&setup, w, IDENTITY).expect("origins");
         assert_eq!(a, b);

@@ -104,7 +104,14 @@ pub(super) fn second_pass(
                 .ok_or_else(|| CalibrateError::Failed("could not build the in-focus PSF".into()))?,
         );
         theta[c] = orientation_near(&first[c], k_tp, np);
-        let decon = deconvolve_all(&chans[c], &psf_focus[c], origins[c], params.nsr, 2, progress)?;
+        let decon = deconvolve_all(
+            &chans[c],
+            &psf_focus[c],
+            origins[c],
+            params.nsr,
+            2,
+            progress,
+        )?;
         fits[c] = track_and_fit_from(&decon, &pos, k_tp, Some(theta[c]), params.fit_window_px);
         progress(Stage::Fit(2), c + 1, 2);
     }
