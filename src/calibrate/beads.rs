@@ -238,10 +238,12 @@ fn matched_filter_candidates(
         setup.channels[1].focus_offset_nm,
     ];
     let mut templates = Vec::new();
+    let mut models = Vec::new();
     for c in 0..2 {
         let m = PsfModel::new(&base, pix, z_lo - offsets[c], z_hi - offsets[c], 0)
             .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))?;
         templates.push(model_template(&m, z[k_mid] - offsets[c], window));
+        models.push(m);
     }
     let mut cands: Vec<Vec<Candidate>> = Vec::new();
     for c in 0..2 {
@@ -262,7 +264,7 @@ fn matched_filter_candidates(
         // The cubic PSF's side lobes survive the matched filter as weaker peaks: drop candidates inside a
         // brighter candidate's lobe envelope (before pairing and the isolation test, so that a bead is
         // neither paired with nor rejected for its own lobes).
-        let env = LobeEnvelope::new(&mut w, tpl, *origin, (ch, cw))?;
+        let env = LobeEnvelope::new(&mut w, &models[c], z[k_mid] - offsets[c], (ch, cw))?;
         drop_lobes(&mut v, &env);
         cands.push(v);
     }
@@ -274,8 +276,11 @@ fn matched_filter_candidates(
 /// beads a little brighter than the template's shape predicts; as localisation's default ghost margin).
 const LOBE_MARGIN: f64 = 1.5;
 
+/// Sub-pixel positions (x, y; fractions of a pixel) of the model bead the lobe envelope is the largest over.
+const LOBE_PHASES: [(f64, f64); 4] = [(0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75)];
+
 /// Pixels by which the lobe envelope is dilated: a bead's response differs from the template's at
-/// sub-pixel offsets and, in channel 2, by the relay's small rotation and scale.
+/// positions between the model's and, in channel 2, by the relay's small rotation and scale.
 const LOBE_DILATE_PX: usize = 1;
 
 /// The matched filter's response to one isolated bead relative to its peak, on a grid of offsets (rows,
@@ -288,45 +293,58 @@ struct LobeEnvelope {
 }
 
 impl LobeEnvelope {
-    /// The filter `w` (planned for `(rows, cols)` channel images) applied to the template `tpl` (emitter at
-    /// `origin`, row/col px) alone in a channel image; the positive response over its peak, dilated by
-    /// [`LOBE_DILATE_PX`].
+    /// The filter `w` (planned for `(rows, cols)` channel images) applied to the model PSF `m` at
+    /// `defocus_nm`, whole (a bead's light reaches far beyond the template window, and that light makes
+    /// lobes too), alone in a channel image at [`LOBE_PHASES`] sub-pixel positions; the positive response
+    /// over its peak, the largest over the positions, dilated by [`LOBE_DILATE_PX`].
     fn new(
         w: &mut Wiener,
-        tpl: &Array2<f32>,
-        origin: (f64, f64),
+        m: &PsfModel,
+        defocus_nm: f64,
         (rows, cols): (usize, usize),
     ) -> Result<Self, CalibrateError> {
-        let (th, tw) = tpl.dim();
-        let mut img = Array2::<f32>::zeros((rows, cols));
-        // Emitter at the image centre, the template clipped to the image.
-        let (r0, c0) = (
-            (rows / 2) as i64 - origin.0.floor() as i64,
-            (cols / 2) as i64 - origin.1.floor() as i64,
-        );
-        for ((r, c), &v) in tpl.indexed_iter() {
-            let (fr, fc) = (r0 + r as i64, c0 + c as i64);
-            if fr >= 0 && fc >= 0 && (fr as usize) < rows && (fc as usize) < cols {
-                img[(fr as usize, fc as usize)] = v;
-            }
-        }
-        let mut out = Array2::<f32>::zeros((rows, cols));
-        w.apply_into(img.view(), out.view_mut())
-            .map_err(|e| CalibrateError::Failed(format!("matched filter: {e}")))?;
-        let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
-        for ((r, c), &v) in out.indexed_iter() {
-            if v > pk {
-                (pk, pr, pc) = (v, r as i64, c as i64);
-            }
-        }
-        let half = th.max(tw) as i64;
+        let mut s = m.scratch();
+        let spec = m.spectrum(defocus_nm, false, &mut s);
+        let p = m.pixel_nm();
+        let roi = Rect {
+            x: 0,
+            y: 0,
+            width: cols,
+            height: rows,
+        };
+        let half = (rows.min(cols) / 2) as i64;
         let side = (2 * half + 1) as usize;
         let mut raw = vec![0.0f32; side * side];
-        if pk.is_finite() && pk > 0.0 {
+        let mut buf = vec![0.0; rows * cols];
+        let mut img = Array2::<f32>::zeros((rows, cols));
+        let mut out = Array2::<f32>::zeros((rows, cols));
+        for &(fx, fy) in &LOBE_PHASES {
+            // The emitter near the middle, placed so that its light (offset by the ray-box centre) stays in
+            // the image.
+            let (cx, cy) = m.centre_offset_nm();
+            let xe = ((0.5 * cols as f64 - cx / p).floor() + fx) * p;
+            let ye = ((0.5 * rows as f64 - cy / p).floor() + fy) * p;
+            m.render_roi(&spec, xe, ye, &roi, Deriv::Value, &mut s, &mut buf)
+                .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))?;
+            for (o, &v) in img.iter_mut().zip(&buf) {
+                *o = v as f32;
+            }
+            w.apply_into(img.view(), out.view_mut())
+                .map_err(|e| CalibrateError::Failed(format!("matched filter: {e}")))?;
+            let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
+            for ((r, c), &v) in out.indexed_iter() {
+                if v > pk {
+                    (pk, pr, pc) = (v, r as i64, c as i64);
+                }
+            }
+            if !(pk.is_finite() && pk > 0.0) {
+                continue;
+            }
             for ((r, c), &v) in out.indexed_iter() {
                 let (dr, dc) = (r as i64 - pr, c as i64 - pc);
                 if dr.abs() <= half && dc.abs() <= half {
-                    raw[((dr + half) as usize) * side + (dc + half) as usize] = (v / pk).max(0.0);
+                    let k = ((dr + half) as usize) * side + (dc + half) as usize;
+                    raw[k] = raw[k].max((v / pk).max(0.0));
                 }
             }
         }

@@ -1,0 +1,167 @@
+//! Calibration windows and bead bookkeeping against the simulator's truth: the PSF and spline windows sit on
+//! the cubic PSF's bulk (their light from the PSF model, in closed form), and a crowded bead slide keeps
+//! its beads.
+
+mod common;
+
+use ckm::calibrate::{calibrate, model_energy_in_window, CalibrateParams, ZAxis};
+use ckm::instrument::setup::Setup;
+use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Simulated};
+use ckm::profile::Profile;
+use common::frames;
+
+/// A 128 × 128 px bead slide of the demo instrument, −10 … +10 µm in 250 nm steps.
+fn slide(beads: usize, min_separation_px: f64, seed: u64) -> (CalibrationSim, Simulated) {
+    let p = CalibrationSim {
+        channel_px: (128, 128),
+        beads,
+        z_start_nm: -10000.0,
+        z_step_nm: 250.0,
+        z_count: 81,
+        photons: 50000.0,
+        background: 5.0,
+        min_separation_px,
+        margin_px: 8.0,
+        seed,
+        noise_seed: None,
+    };
+    let s = simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate");
+    (p, s)
+}
+
+fn calibrated(p: &CalibrationSim, s: &Simulated) -> Profile {
+    calibrate(
+        &Setup::demo(),
+        &frames(s),
+        &ZAxis::Uniform {
+            start_nm: p.z_start_nm,
+            step_nm: p.z_step_nm,
+        },
+        &CalibrateParams::default(),
+        (None, None),
+        &|_, _, _| {},
+    )
+    .expect("calibrate")
+}
+
+/// Centroid (row, col px) of a window's positive values.
+fn centroid(a: &ndarray::Array2<f32>) -> (f64, f64) {
+    let (mut s, mut sr, mut sc) = (0.0, 0.0, 0.0);
+    for ((r, c), &v) in a.indexed_iter() {
+        let v = f64::from(v.max(0.0));
+        s += v;
+        sr += v * (r as f64 + 0.5);
+        sc += v * (c as f64 + 0.5);
+    }
+    (sr / s, sc / s)
+}
+
+#[test]
+fn psf_and_spline_windows_hold_the_psf_bulk() {
+    let setup = Setup::demo();
+    let (p, s) = slide(10, 34.0, 7);
+    let prof = calibrated(&p, &s);
+    let w = prof.psf.window_px;
+    let centred = (w as f64 / 2.0, w as f64 / 2.0);
+    let e_centred = model_energy_in_window(&setup, w, centred).expect("energy");
+    for c in 0..2 {
+        let o = prof.psf.origin_px[c];
+        let e = model_energy_in_window(&setup, w, o).expect("energy");
+        // The model's light in the profile's window (closed form at focus): far more than a bead-centred
+        // window holds. Channel 2's PSF is the simulator's rotated and scaled one, hence the looser bound.
+        assert!(
+            e > 0.9 && e > e_centred + 0.1,
+            "channel {}: window {w} px, origin {o:?}: {e:.3} of the light (bead-centred {e_centred:.3})",
+            c + 1
+        );
+    }
+    // The data were registered with that origin: the in-focus PSF's centroid is the model's at the same
+    // placement (a window registered elsewhere moves it by the difference).
+    let o = prof.psf.origin_px[0];
+    let m = ckm::instrument::psf::PsfModel::new(
+        &ckm::instrument::simulate::pupil_from_setup(&setup),
+        setup.pixel_size_nm,
+        -1.0,
+        1.0,
+        0,
+    )
+    .expect("model");
+    let mut sc = m.scratch();
+    let spec = m.spectrum(0.0, false, &mut sc);
+    let roi = ckm::util::geometry::Rect {
+        x: 0,
+        y: 0,
+        width: w,
+        height: w,
+    };
+    let mut v = vec![0.0; w * w];
+    let pix = setup.pixel_size_nm;
+    m.render_roi(
+        &spec,
+        o.1 * pix,
+        o.0 * pix,
+        &roi,
+        ckm::instrument::psf::Deriv::Value,
+        &mut sc,
+        &mut v,
+    )
+    .expect("render");
+    let model = ndarray::Array2::from_shape_fn((w, w), |(r, c)| v[r * w + c] as f32);
+    let (cm, cd) = (centroid(&model), centroid(&prof.psf_focus[0]));
+    assert!(
+        (cm.0 - cd.0).hypot(cm.1 - cd.1) < 1.0,
+        "in-focus PSF centroid {cd:?} vs the model's {cm:?}"
+    );
+    // The spline's sample box sits on the same side of the emitter.
+    let sp = prof.spline.as_ref().expect("spline");
+    for c in 0..2 {
+        let (nx, ny) = sp.psf[c].window_px();
+        let (oy, ox) = sp.psf[c].origin_px();
+        assert!(
+            ox > nx as f64 / 2.0 + 5.0 && oy > ny as f64 / 2.0 + 5.0,
+            "channel {}: spline origin ({oy}, {ox}) in a {nx}×{ny} box",
+            c + 1
+        );
+    }
+}
+
+#[test]
+fn crowded_slide_keeps_its_beads() {
+    // 40 beads down to 16 px (2.6 µm) apart in 128 × 128 px: every bead is isolated by the calibration's
+    // 8 px rule and inside the 8 px margin, so all of them are usable.
+    let (p, s) = slide(40, 16.0, 3);
+    let n = s.truth[0].len();
+    let prof = calibrated(&p, &s);
+    let sm = &prof.summary;
+    // Channel 2 through the simulator's transform may carry a bead within the fit window of the edge.
+    let pix = Setup::demo().pixel_size_nm;
+    let margin = (CalibrateParams::default().fit_window_px / 2 + 2) as f64;
+    let r2 = s.rects[1];
+    let near_edge = s.truth[0]
+        .iter()
+        .filter(|e| {
+            let (x, y) = s.transform.apply(e.x_nm, e.y_nm);
+            let (x, y) = (x / pix, y / pix);
+            x < margin
+                || y < margin
+                || x > r2.width as f64 - margin
+                || y > r2.height as f64 - margin
+        })
+        .count();
+    assert!(
+        sm.beads_used + near_edge + 2 >= n,
+        "{} of {n} beads used ({near_edge} near channel 2's edge); detected {:?}, paired {}, rejected {} \
+         edge / {} crowded / {} aggregates",
+        sm.beads_used,
+        sm.beads_detected,
+        sm.beads_paired,
+        sm.beads_rejected_edge,
+        sm.beads_rejected_neighbour,
+        sm.beads_rejected_aggregate
+    );
+    assert!(
+        sm.map_loo_residual_nm < 25.0,
+        "map leave-one-out {:.1} nm",
+        sm.map_loo_residual_nm
+    );
+}
