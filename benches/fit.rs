@@ -8,7 +8,7 @@
 //! errors, least squares with the cheaper homoscedastic errors, and Poisson MLE. The throughput
 //! criterion prints is in fits (elements) per second.
 //!
-//! Run: `CARGO_TARGET_DIR=/work/target-shared cargo bench --bench fit`.
+//! Run: `cargo bench --bench fit`.
 
 // `criterion_group!` expands to an undocumented `pub fn`.
 #![allow(missing_docs)]

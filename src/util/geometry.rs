@@ -1,6 +1,6 @@
 //! Small geometric types shared by every stage: pixel rectangles and 2D affine maps.
 //!
-//! Coordinates follow `CONVENTIONS.md`: inside a channel region, pixel (row r, column c) covers
+//! Coordinates follow `docs/conventions.md`: inside a channel region, pixel (row r, column c) covers
 //! `x ∈ [c·p, (c+1)·p)`, `y ∈ [r·p, (r+1)·p)`; so the centre of the first pixel is `(p/2, p/2)`.
 //! Functions here are unit-agnostic unless a name says otherwise (affine maps work in nm or px alike).
 

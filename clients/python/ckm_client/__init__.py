@@ -8,7 +8,7 @@
 >>> dm = c.depthmap("scene.tif", cal, z_step_nm=100).wait()
 >>> depth_nm, conf = dm.depth(), dm.confidence()                  # float32 (height, width)
 
-Units and columns follow CONVENTIONS.md (see :mod:`ckm_client.table`).
+Units and columns follow docs/conventions.md in the CKM repository (see :mod:`ckm_client.table`).
 """
 
 from .client import Calibration, CkmError, Client, Depthmap, Job, Session

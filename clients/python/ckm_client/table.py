@@ -1,4 +1,4 @@
-"""The CKM localisation table as a pandas DataFrame (CONVENTIONS.md).
+"""The CKM localisation table as a pandas DataFrame (docs/conventions.md).
 
 One row per localisation; columns (units): ``id`` (1-based row id), ``frame`` (**0-based**, as Picasso and
 trackpy count), ``x, y, z`` (nm, object side; x, y in the reference channel, z in the calibration stack's
@@ -16,7 +16,7 @@ from typing import Any, Dict, Iterable, List, Mapping
 import numpy as np
 import pandas as pd
 
-#: Column names of the localisation table, in order (CONVENTIONS.md).
+#: Column names of the localisation table, in order (docs/conventions.md).
 COLUMNS: List[str] = [
     "id",
     "frame",

@@ -49,7 +49,7 @@ def _is_number(v: Any) -> bool:
 
 
 def to_thunderstorm_csv(df: pd.DataFrame, path: PathLike) -> None:
-    """Write a localisation table as ThunderSTORM CSV (CONVENTIONS.md headers, frames **1-based**).
+    """Write a localisation table as ThunderSTORM CSV (docs/conventions.md headers, frames **1-based**).
 
     ``df`` is a table as returned by :meth:`Job.localizations` (frames 0-based); columns not in the CKM
     table follow under their own names. Written to ``path + ".tmp"`` and renamed into place.
@@ -84,7 +84,7 @@ def picasso_locs(df: pd.DataFrame, pixel_size_nm: float) -> np.ndarray:
     """The table as a Picasso ``locs`` record array (:data:`PICASSO_DTYPE`), rows with non-finite x, y or z
     dropped (Picasso drops them on load too).
 
-    Picasso puts pixel centres at integer coordinates, CKM at (c + ½)·p (CONVENTIONS.md), so
+    Picasso puts pixel centres at integer coordinates, CKM at (c + ½)·p (docs/conventions.md), so
     ``x_px = x_nm / p − ½``. Frames stay 0-based; photons, bg in photoelectrons; lpx = uncertainty_x / p,
     lpy = uncertainty_y / p, lpz = uncertainty_z (nm); ellipticity = 1 − min(σ1, σ2) / max(σ1, σ2).
     """
