@@ -436,3 +436,81 @@ fn calibration_plots_writes_decodable_pngs() {
     ]);
     assert!(!o.status.success());
 }
+
+/// The JSON of `ckm crlb` with `args` (fails the test unless it succeeds).
+fn crlb_json(args: &[&str]) -> serde_json::Value {
+    let mut all = vec![
+        "crlb",
+        "--json",
+        "--z-min-nm",
+        "-4000",
+        "--z-max-nm",
+        "4000",
+    ];
+    all.extend_from_slice(&["--z-step-nm", "4000", "--photons", "3000"]);
+    all.extend_from_slice(args);
+    let out = ckm(&all);
+    assert!(out.status.success(), "ckm {all:?}: {}", stderr(&out));
+    serde_json::from_slice(&out.stdout).expect("crlb JSON")
+}
+
+#[test]
+fn crlb_includes_the_setup_cameras_read_noise_and_adu_rounding() {
+    // The built-in setup reads 1.5 e⁻ rms at 0.5 e⁻/ADU: σ² = 2.25 + 0.25/12 e⁻². Without nuisance
+    // parameters, that bound at background 0 is the Poisson bound at background σ² (shifted Poisson).
+    let cam = crlb_json(&["--background", "0"]);
+    let var = 2.25 + 0.25 / 12.0;
+    assert!((cam["noise"]["added_variance_e2"].as_f64().unwrap() - var).abs() < 1e-12);
+    let shifted = crlb_json(&["--poisson-only", "--background", &format!("{var}")]);
+    let poisson = crlb_json(&["--poisson-only", "--background", "0"]);
+    assert_eq!(poisson["noise"]["added_variance_e2"].as_f64(), Some(0.0));
+    for axis in ["sigma_x_nm", "sigma_y_nm", "sigma_z_nm"] {
+        let (a, b, p) = (&cam[axis], &shifted[axis], &poisson[axis]);
+        for i in 0..3 {
+            let (a, b, p) = (
+                a[i].as_f64().unwrap(),
+                b[i].as_f64().unwrap(),
+                p[i].as_f64().unwrap(),
+            );
+            assert!((a / b - 1.0).abs() < 1e-9, "{axis}[{i}]: {a} vs {b}");
+            assert!(a > 1.3 * p, "{axis}[{i}]: read noise {a} vs Poisson {p}");
+        }
+    }
+    // Overrides: no read noise and no rounding is the Poisson bound.
+    let off = crlb_json(&[
+        "--background",
+        "0",
+        "--read-noise-e",
+        "0",
+        "--adu-step-e",
+        "0",
+    ]);
+    assert_eq!(off["sigma_z_nm"], poisson["sigma_z_nm"]);
+    let bad = ckm(&["crlb", "--read-noise-e=-1"]);
+    assert!(!bad.status.success());
+    assert!(stderr(&bad).contains("read noise"), "{}", stderr(&bad));
+}
+
+#[test]
+fn printing_into_a_closed_pipe_exits_quietly() {
+    // `ckm crlb | head -0`: the reader closes the pipe before ckm writes its table.
+    let mut child = std::process::Command::new(common::BIN)
+        .args([
+            "crlb",
+            "--z-min-nm",
+            "-2000",
+            "--z-max-nm",
+            "2000",
+            "--z-step-nm",
+            "2000",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn ckm");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("wait for ckm");
+    let err = stderr(&out);
+    assert!(out.status.success(), "status {:?}: {err}", out.status);
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -1,6 +1,8 @@
 //! Acceptance of the Cramér–Rao bound against thesis Table 2.1 (40×, 0.50 NA, 530 nm, 162.5 nm pixels,
 //! 4,000 photons, 5 background photons per pixel).
-use ckm::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams, CrlbReport};
+use ckm::instrument::crlb::{
+    channels_for, compute, CrlbConfig, CrlbParams, CrlbReport, PixelNoise,
+};
 use ckm::instrument::psf::PupilParams;
 
 fn thesis(config: CrlbConfig, z: f64, step: f64) -> CrlbReport {
@@ -15,6 +17,8 @@ fn thesis(config: CrlbConfig, z: f64, step: f64) -> CrlbReport {
         z_step_nm: step,
         roi_px: None,
         nuisance: false,
+        // Table 2.1 is the Poisson bound.
+        noise: PixelNoise::POISSON,
     };
     compute(config.name(), &ch, &p).expect("crlb")
 }

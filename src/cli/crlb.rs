@@ -4,7 +4,9 @@ use anyhow::Result;
 use clap::{Args, ValueEnum};
 use serde_json::json;
 
-use ckm::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams, CrlbReport};
+use ckm::instrument::crlb::{
+    channels_for, compute, CrlbConfig, CrlbParams, CrlbReport, PixelNoise,
+};
 use ckm::instrument::simulate::pupil_from_setup;
 
 use super::{finite, SetupArg};
@@ -64,6 +66,17 @@ pub struct CrlbArgs {
     /// Treat photons and per-channel backgrounds as unknown nuisance parameters.
     #[arg(long)]
     pub nuisance: bool,
+    /// Camera read noise (e⁻ rms) in the bound. Default: the setup's `camera.read_noise_e`.
+    #[arg(long, value_parser = finite)]
+    pub read_noise_e: Option<f64>,
+    /// Size of one ADU step (e⁻); rounding to whole ADU adds step²/12 e⁻² per pixel; 0 leaves it out.
+    /// Default: the setup's `camera.sensitivity_e_per_adu`.
+    #[arg(long, value_parser = finite)]
+    pub adu_step_e: Option<f64>,
+    /// Shot noise only: leave out the camera's read noise, ADU rounding and EM excess noise (the Poisson
+    /// bound of thesis §2.5 and Table 2.1).
+    #[arg(long, conflicts_with_all = ["read_noise_e", "adu_step_e"])]
+    pub poisson_only: bool,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -90,6 +103,25 @@ pub fn report(a: &CrlbArgs) -> Result<CrlbReport> {
         setup.channels[1].focus_offset_nm,
     ];
     let channels = channels_for(config, &base, offsets);
+    let noise = if a.poisson_only {
+        PixelNoise::POISSON
+    } else {
+        if setup.camera.variance_map.is_some() && a.read_noise_e.is_none() {
+            eprintln!(
+                "note: the bound uses the uniform camera.read_noise_e ({} e⁻), not the sCMOS variance map \
+                 (pass --read-noise-e for another value)",
+                setup.camera.read_noise_e
+            );
+        }
+        let mut n = PixelNoise::from_camera(&setup.camera);
+        if let Some(r) = a.read_noise_e {
+            n.read_noise_e = r;
+        }
+        if let Some(q) = a.adu_step_e {
+            n.adu_step_e = q;
+        }
+        n
+    };
     let params = CrlbParams {
         pixel_nm: setup.pixel_size_nm,
         photons: a.photons,
@@ -99,6 +131,7 @@ pub fn report(a: &CrlbArgs) -> Result<CrlbReport> {
         z_step_nm: a.z_step_nm,
         roi_px: a.roi_px,
         nuisance: a.nuisance,
+        noise,
     };
     Ok(compute(config.name(), &channels, &params)?)
 }
@@ -113,6 +146,12 @@ pub fn to_json(r: &CrlbReport) -> serde_json::Value {
         "sigma_z_nm": r.sigma_z_nm,
         "mean": r.mean,
         "roi_px": r.roi_px,
+        "noise": {
+            "read_noise_e": r.noise.read_noise_e,
+            "adu_step_e": r.noise.adu_step_e,
+            "em_excess_factor": r.noise.excess_factor,
+            "added_variance_e2": r.noise.added_variance_e2(),
+        },
     })
 }
 

@@ -164,6 +164,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         aperture_shift_angle_deg: 45.0,
         roi_px: None,
         nuisance: false,
+        read_noise_e: None,
+        adu_step_e: None,
+        poisson_only: false,
         json: false,
     };
     let r = super::crlb::report(&cr)?;

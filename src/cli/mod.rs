@@ -40,7 +40,8 @@ pub enum Command {
     /// Simulate the instrument (calibration z-stacks, movies of blinking emitters).
     #[command(subcommand)]
     Simulate(simulate::SimulateCommand),
-    /// Cramér–Rao lower bound of 3D localisation per depth (Poisson data model, thesis §2.5).
+    /// Cramér–Rao lower bound of 3D localisation per depth (shot noise plus the setup camera's read noise and
+    /// ADU rounding, thesis §2.5).
     Crlb(crlb::CrlbArgs),
     /// Calibrate from a through-focus bead stack: PSFs, channel maps, disparity→z and lateral tables.
     Calibrate(calibrate::CalibrateArgs),

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use ckm::analysis::render::{render_png, RenderOptions};
-use ckm::analysis::score::{ideal_scores_for_setup, score, ScoreError, ScoreParams, ScoreReport};
+use ckm::analysis::score::{ideal_scores_for_setup, score, ScoreParams, ScoreReport};
 
 use super::finite;
 
@@ -30,30 +30,14 @@ pub struct ScoreArgs {
     #[arg(long)]
     pub converged_only: bool,
     /// Also report the ideal scores of a CRLB-efficient estimator that finds every emitter, from the bound of
-    /// this setup (biplane, photons and backgrounds as nuisance parameters) at each true emitter's photons,
-    /// background and z (read noise enters as extra background; an EM excess factor is not modelled).
+    /// this setup (biplane, photons and backgrounds as nuisance parameters, the camera's read noise, ADU
+    /// rounding and EM excess noise as in `ckm crlb`) at each true emitter's photons, background and z; with
+    /// more than 8 distinct backgrounds the bound is interpolated between 8 levels over their range.
     #[arg(long, value_name = "SETUP")]
     pub ideal_setup: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Ideal scores of `truth` for the biplane CRLB of `setup`
-/// ([`ckm::analysis::score::ideal_scores_for_setup`]).
-pub fn ideal(
-    truth: &[ckm::io::table::TruthRow],
-    setup: &ckm::instrument::setup::Setup,
-    p: &ScoreParams,
-) -> Result<ckm::analysis::score::IdealScores> {
-    match ideal_scores_for_setup(truth, setup, p) {
-        Err(ScoreError::TooManyBackgrounds { found, max }) => {
-            anyhow::bail!(
-                "--ideal-setup supports up to {max} distinct backgrounds, the truth has {found}"
-            )
-        }
-        r => Ok(r?),
-    }
 }
 
 /// Score a localisation table against ground truth.
@@ -89,7 +73,7 @@ pub fn run(a: ScoreArgs) -> Result<()> {
                 max_axial_nm: Some(a.max_axial_nm),
                 ..ScoreParams::default()
             };
-            Some(ideal(&truth, &setup, &p)?)
+            Some(ideal_scores_for_setup(&truth, &setup, &p)?)
         }
         None => None,
     };

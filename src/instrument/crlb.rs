@@ -1,8 +1,11 @@
 //! Cramér–Rao lower bound of 3D localisation (thesis §2.5, Eq. 2.71–2.75).
 //!
-//! Poisson data model: pixel `k` of channel `c` has expectation `ν = μ + β` with `μ = N_c·PSF_c(x, y, z)` the
-//! pixel-integrated signal ([`crate::instrument::psf`]) and `β` the background (photons per pixel, per channel). The Fisher
-//! matrix of one channel is `I = Σ_k (1/ν_k)·∂ν_k/∂θ·∂ν_k/∂θᵀ` with θ = (x, y, z) and, optionally, the photon
+//! Data model: pixel `k` of channel `c` has expectation `ν = μ + β` with `μ = N_c·PSF_c(x, y, z)` the
+//! pixel-integrated signal ([`crate::instrument::psf`]) and `β` the background (photons per pixel, per channel),
+//! read with the camera's noise ([`PixelNoise`]: shot noise, read noise σ_r, ADU rounding q²/12, EM excess F²).
+//! The Fisher matrix of one channel is `I = Σ_k ∂ν_k/∂θ·∂ν_k/∂θᵀ / (F²·ν_k + σ_r² + q²/12)` (the
+//! shifted-Poisson approximation of Smith et al. 2010 / Huang et al. 2013; [`PixelNoise::POISSON`] gives the
+//! Poisson information `Σ_k (1/ν_k)·∂ν_k ∂ν_kᵀ` exactly) with θ = (x, y, z) and, optionally, the photon
 //! count and each channel's background as nuisance parameters. Channels are independent, so their Fisher
 //! matrices add; photons are split between channels by their share. The bound on each parameter is
 //! `sqrt((I⁻¹)_ii)`; where `I` is singular (e.g. σz of a z-symmetric PSF at focus) the bound is `None`.
@@ -23,6 +26,9 @@ use crate::instrument::psf::{
     effective_defocus_coefficient, Deriv, PsfError, PsfModel, PupilParams,
 };
 use crate::util::geometry::Rect;
+
+mod noise;
+pub use noise::{fisher_information, PixelNoise};
 
 /// Errors of the CRLB computation.
 #[derive(Debug, thiserror::Error)]
@@ -164,6 +170,9 @@ pub struct CrlbParams {
     pub roi_px: Option<usize>,
     /// Treat photons and per-channel backgrounds as unknown nuisance parameters.
     pub nuisance: bool,
+    /// Camera noise on top of the shot noise ([`PixelNoise::from_camera`] for a setup's camera,
+    /// [`PixelNoise::POISSON`] for the shot-noise-only bound).
+    pub noise: PixelNoise,
 }
 
 /// The bound per depth and its means over the range (nm).
@@ -183,6 +192,8 @@ pub struct CrlbReport {
     pub mean: CrlbMean,
     /// Window side used (px).
     pub roi_px: usize,
+    /// Pixel noise model of the bound.
+    pub noise: PixelNoise,
 }
 
 /// Mean bounds over a depth range (nm); `None` if no depth had a finite bound.
@@ -196,32 +207,11 @@ pub struct CrlbMean {
     pub sigma_z_nm: Option<f64>,
 }
 
-/// Fisher information of Poisson pixels: `Σ_k ∂ν_k ∂ν_kᵀ / ν_k` for expectations `nu` and derivative images
-/// `dnu[j]` (same length as `nu`). Pixels with `ν ≤ 0` carry no information and are skipped.
+/// Fisher information of Poisson pixels: `Σ_k ∂ν_k ∂ν_kᵀ / ν_k` for expectations `nu` (e⁻) and derivative
+/// images `dnu[j]` (same length as `nu`); [`fisher_information`] with [`PixelNoise::POISSON`]. Pixels with
+/// `ν ≤ 0` carry no information and are skipped.
 pub fn fisher_poisson(nu: &[f64], dnu: &[&[f64]]) -> DMatrix<f64> {
-    let p = dnu.len();
-    let mut m = DMatrix::zeros(p, p);
-    for k in 0..nu.len() {
-        let v = nu[k];
-        if v <= 0.0 || !v.is_finite() {
-            continue;
-        }
-        for i in 0..p {
-            let di = dnu[i][k] / v;
-            if di == 0.0 {
-                continue;
-            }
-            for j in i..p {
-                m[(i, j)] += di * dnu[j][k];
-            }
-        }
-    }
-    for i in 0..p {
-        for j in 0..i {
-            m[(i, j)] = m[(j, i)];
-        }
-    }
-    m
+    fisher_information(nu, dnu, &PixelNoise::POISSON)
 }
 
 /// Square roots of the diagonal of `I⁻¹`, `None` for parameters that are not identifiable (singular or
@@ -387,9 +377,9 @@ fn bound_at(
             for j in 0..nch {
                 cols.push(if j == c { &ones } else { &zeros });
             }
-            fisher_poisson(&nu, &cols)
+            fisher_information(&nu, &cols, &params.noise)
         } else {
-            fisher_poisson(&nu, &[&dx, &dy, &dz])
+            fisher_information(&nu, &[&dx, &dy, &dz], &params.noise)
         };
         fisher += f;
     }
@@ -400,7 +390,8 @@ fn bound_at(
 /// Compute the bound over the depth range for the given channels.
 ///
 /// # Errors
-/// Invalid parameters (non-finite, step ≤ 0, photons ≤ 0, background < 0, empty range) or PSF planning errors.
+/// Invalid parameters (non-finite, step ≤ 0, photons ≤ 0, background < 0, empty range, invalid noise) or PSF
+/// planning errors.
 pub fn compute(
     config_name: &str,
     channels: &[ChannelOptics],
@@ -434,8 +425,8 @@ pub fn compute(
             ),
         );
     }
-    if params.background == 0.0 {
-        // Zero background is allowed, but pixels with ν = 0 carry no information (skipped).
+    if let Err(problem) = params.noise.validate() {
+        return bad("camera noise", problem);
     }
     let count =
         ((params.z_max_nm - params.z_min_nm) / params.z_step_nm + 1e-9).floor() as usize + 1;
@@ -497,6 +488,7 @@ pub fn compute(
         sigma_y_nm: sy,
         sigma_z_nm: sz,
         roi_px: roi,
+        noise: params.noise,
     })
 }
 
@@ -505,8 +497,10 @@ impl CrlbReport {
     pub fn to_text(&self) -> String {
         let f = |v: Option<f64>| v.map_or("       –".to_string(), |x| format!("{x:8.2}"));
         let mut s = format!(
-            "CRLB, config {} (window {} px)\n    z [nm]   σx [nm]  σy [nm]  σz [nm]\n",
-            self.config, self.roi_px
+            "CRLB, config {} (window {} px; noise: {})\n    z [nm]   σx [nm]  σy [nm]  σz [nm]\n",
+            self.config,
+            self.roi_px,
+            self.noise.describe()
         );
         for i in 0..self.z_nm.len() {
             s += &format!(
@@ -611,6 +605,7 @@ mod tests {
             z_step_nm: 6000.0,
             roi_px,
             nuisance: false,
+            noise: PixelNoise::POISSON,
         }
     }
 
@@ -709,6 +704,51 @@ mod tests {
     }
 
     #[test]
+    fn poisson_bound_is_unchanged_by_the_noise_model() {
+        // Numbers of the Poisson-only implementation before camera noise was added (built-in setup, 4000
+        // photons, background 1): with PixelNoise::POISSON the bound must be the same to the last digits.
+        let setup = crate::instrument::setup::Setup::demo();
+        let offsets = [
+            setup.channels[0].focus_offset_nm,
+            setup.channels[1].focus_offset_nm,
+        ];
+        let pupil = crate::instrument::simulate::pupil_from_setup(&setup);
+        let ch = channels_for(CrlbConfig::Biplane, &pupil, offsets);
+        let window = compute("biplane", &ch, &thesis_params(-6000.0, 6000.0, Some(31))).unwrap();
+        let mut p = thesis_params(-6000.0, 6000.0, None);
+        p.nuisance = true;
+        let nuisance = compute("biplane", &ch, &p).unwrap();
+        let before = [
+            (&window, 15.20415825197634, 10.170733509586656),
+            (&window, 126.11990238161258, 112.84147993170801),
+            (&nuisance, 9.127223228172987, 6.484429949676598),
+            (&nuisance, 90.31585977634805, 76.11287602299475),
+        ];
+        for (i, (r, at_6um, at_0)) in before.into_iter().enumerate() {
+            let got = if i % 2 == 0 {
+                &r.sigma_x_nm
+            } else {
+                &r.sigma_z_nm
+            };
+            for (g, e) in [(got[0], at_6um), (got[1], at_0)] {
+                let g = g.expect("finite bound");
+                assert!((g / e - 1.0).abs() < 1e-13, "{g} vs {e}");
+            }
+        }
+        // Camera noise only adds variance: every bound grows.
+        let mut p = thesis_params(-6000.0, 6000.0, Some(31));
+        p.noise = PixelNoise::from_camera(&setup.camera);
+        let noisy = compute("biplane", &ch, &p).unwrap();
+        for i in 0..3 {
+            let (a, b) = (axes(&noisy, i), axes(&window, i));
+            assert!((0..3).all(|k| a[k] > b[k]), "{a:?} vs {b:?}");
+        }
+        let mut p = thesis_params(0.0, 0.0, None);
+        p.noise.read_noise_e = f64::NAN;
+        assert!(compute("biplane", &ch, &p).is_err());
+    }
+
+    #[test]
     fn clear_aperture_sigma_z_singular_at_focus() {
         let base = PupilParams::cubic(0.5, 1.0, 530.0, 3.0, 0.0);
         let ch = channels_for(CrlbConfig::Clear, &base, [0.0, 0.0]);
@@ -721,6 +761,7 @@ mod tests {
             z_step_nm: 1000.0,
             roi_px: None,
             nuisance: false,
+            noise: PixelNoise::POISSON,
         };
         let r = compute("clear", &ch, &params).unwrap();
         assert!(r.sigma_z_nm[1].is_none(), "{:?}", r.sigma_z_nm);

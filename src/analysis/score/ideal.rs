@@ -6,7 +6,7 @@
 use serde::Serialize;
 
 use super::{ScoreError, ScoreParams};
-use crate::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams};
+use crate::instrument::crlb::{channels_for, compute, CrlbConfig, CrlbParams, PixelNoise};
 use crate::instrument::setup::Setup;
 use crate::instrument::simulate::pupil_from_setup;
 use crate::io::table::TruthRow;
@@ -73,25 +73,55 @@ pub fn ideal_scores(
 /// The bound on a depth grid: (z in nm, [σx, σy, σz] in nm where the Fisher matrix is regular).
 type BoundTable = (Vec<f64>, Vec<Option<[f64; 3]>>);
 
-/// Most distinct backgrounds [`ideal_scores_for_setup`] tabulates the bound for.
+/// Most background levels [`ideal_scores_for_setup`] tabulates the bound at. A truth with at most this many
+/// distinct backgrounds is tabulated at each of them (exact in the background); with more, the bound is
+/// tabulated at this many levels spread evenly over the truth's range and interpolated linearly between them.
 pub const MAX_IDEAL_BACKGROUNDS: usize = 8;
 
+/// Background levels (photons per pixel, per channel; ascending) to tabulate the bound of `backgrounds` at:
+/// the distinct values when there are at most `max_levels` of them, else `max_levels` (≥ 2) evenly spaced
+/// levels from the smallest to the largest.
+fn background_levels(backgrounds: &[f64], max_levels: usize) -> Vec<f64> {
+    let mut distinct: Vec<f64> = Vec::new();
+    for &b in backgrounds {
+        if !distinct.iter().any(|d| same_background(*d, b)) {
+            distinct.push(b);
+        }
+    }
+    distinct.sort_by(f64::total_cmp);
+    let max_levels = max_levels.max(2);
+    if distinct.len() <= max_levels {
+        return distinct;
+    }
+    let (lo, hi) = (distinct[0], distinct[distinct.len() - 1]);
+    (0..max_levels)
+        .map(|i| lo + (hi - lo) * i as f64 / (max_levels - 1) as f64)
+        .collect()
+}
+
+/// Whether two backgrounds are the same level (relative tolerance 1e-9).
+fn same_background(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * (1.0 + a.abs())
+}
+
 /// The biplane bound of a setup tabulated over the photon counts, backgrounds and depths of a truth table:
-/// photons log-spaced over the truth's range (7 values), each distinct background, depths every 250 nm.
+/// photons log-spaced over the truth's range (7 values), background levels from [`background_levels`],
+/// depths every 250 nm.
 struct BoundGrid {
     photon_grid: Vec<f64>,
+    /// Ascending.
     backgrounds: Vec<f64>,
     /// `tables[background][photons]`.
     tables: Vec<Vec<BoundTable>>,
 }
 
 impl BoundGrid {
-    /// Computes the grid for `truth` (photons > 0, finite z, background ≥ 0 in every row).
-    fn new(truth: &[TruthRow], setup: &Setup) -> Result<Self, ScoreError> {
+    /// Computes the grid for `truth` (photons > 0, finite z, background ≥ 0 in every row) with at most
+    /// `max_levels` background levels.
+    fn new(truth: &[TruthRow], setup: &Setup, max_levels: usize) -> Result<Self, ScoreError> {
         let fin = |v: f64| v.is_finite();
         let (mut nmin, mut nmax, mut zmin, mut zmax) =
             (f64::INFINITY, 0.0f64, f64::INFINITY, f64::NEG_INFINITY);
-        let mut backgrounds: Vec<f64> = Vec::new();
         for t in truth {
             if !(fin(t.photons)
                 && t.photons > 0.0
@@ -105,19 +135,9 @@ impl BoundGrid {
             nmax = nmax.max(t.photons);
             zmin = zmin.min(t.z_nm);
             zmax = zmax.max(t.z_nm);
-            if !backgrounds
-                .iter()
-                .any(|b| (b - t.background).abs() <= 1e-9 * (1.0 + b))
-            {
-                backgrounds.push(t.background);
-            }
         }
-        if backgrounds.len() > MAX_IDEAL_BACKGROUNDS {
-            return Err(ScoreError::TooManyBackgrounds {
-                found: backgrounds.len(),
-                max: MAX_IDEAL_BACKGROUNDS,
-            });
-        }
+        let bgs: Vec<f64> = truth.iter().map(|t| t.background).collect();
+        let backgrounds = background_levels(&bgs, max_levels);
         let photon_grid: Vec<f64> = if nmax / nmin < 1.0001 {
             vec![nmin]
         } else {
@@ -134,8 +154,7 @@ impl BoundGrid {
             setup.channels[1].focus_offset_nm,
         ];
         let channels = channels_for(CrlbConfig::Biplane, &base, offsets);
-        // Read noise as extra Poisson-like background (the usual shifted-Poisson approximation).
-        let read_var = setup.camera.read_noise_e * setup.camera.read_noise_e;
+        let noise = PixelNoise::from_camera(&setup.camera);
         let mut tables: Vec<Vec<BoundTable>> = Vec::new();
         for &b in &backgrounds {
             let mut row = Vec::new();
@@ -146,12 +165,13 @@ impl BoundGrid {
                     &CrlbParams {
                         pixel_nm: setup.pixel_size_nm,
                         photons: n,
-                        background: b + read_var,
+                        background: b,
                         z_min_nm: z0,
                         z_max_nm: z1,
                         z_step_nm: step,
                         roi_px: None,
                         nuisance: true,
+                        noise,
                     },
                 )?;
                 let s: Vec<Option<[f64; 3]>> = (0..r.z_nm.len())
@@ -187,13 +207,8 @@ impl BoundGrid {
         Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
     }
 
-    /// The bound [σx, σy, σz] (nm) at (photons, background, z), bilinear in (ln photons, z); `None` for a
-    /// background not in the grid or where the bound is undefined.
-    fn sigma(&self, photons: f64, background: f64, z: f64) -> Option<[f64; 3]> {
-        let bi = self
-            .backgrounds
-            .iter()
-            .position(|b| (b - background).abs() <= 1e-9 * (1.0 + b))?;
+    /// The bound [σx, σy, σz] (nm) of background level `bi` at (photons, z), bilinear in (ln photons, z).
+    fn at_level(&self, bi: usize, photons: f64, z: f64) -> Option<[f64; 3]> {
         let row = &self.tables[bi];
         if row.len() == 1 {
             return Self::at(&row[0], z);
@@ -201,30 +216,168 @@ impl BoundGrid {
         let pg = &self.photon_grid;
         let ln = |v: f64| v.ln();
         let u = (ln(photons) - ln(pg[0])) / (ln(pg[1]) - ln(pg[0]));
-        let j = (u.floor() as usize).min(row.len() - 2);
+        let j = (u.floor().max(0.0) as usize).min(row.len() - 2);
         let t = (u - j as f64).clamp(0.0, 1.0);
         let (a, b) = (Self::at(&row[j], z)?, Self::at(&row[j + 1], z)?);
+        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
+    }
+
+    /// The bound [σx, σy, σz] (nm) at (photons, background, z): at a tabulated background level bilinear in
+    /// (ln photons, z), between two levels also linear in the background; `None` outside the levels' range
+    /// or where the bound is undefined.
+    fn sigma(&self, photons: f64, background: f64, z: f64) -> Option<[f64; 3]> {
+        let lv = &self.backgrounds;
+        if let Some(bi) = lv.iter().position(|&b| same_background(b, background)) {
+            return self.at_level(bi, photons, z);
+        }
+        let hi = lv.partition_point(|&b| b < background);
+        if hi == 0 || hi == lv.len() {
+            return None;
+        }
+        let t = (background - lv[hi - 1]) / (lv[hi] - lv[hi - 1]);
+        let (a, b) = (
+            self.at_level(hi - 1, photons, z)?,
+            self.at_level(hi, photons, z)?,
+        );
         Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
     }
 }
 
 /// [`IdealScores`] of `truth` for the biplane Cramér–Rao bound of `setup` (photons and backgrounds as
-/// nuisance parameters; read noise enters as extra background, an EM excess factor is not modelled). The
-/// bound is computed on a grid of photon counts (log-spaced over the truth's range), each distinct
-/// background and depths every 250 nm over the truth's range, then interpolated bilinearly in
-/// (ln photons, z).
+/// nuisance parameters; the camera's read noise, ADU rounding and EM excess noise as in
+/// [`PixelNoise::from_camera`]). The bound is computed on a grid of photon counts (log-spaced over the
+/// truth's range), background levels (the distinct backgrounds, or [`MAX_IDEAL_BACKGROUNDS`] levels spread
+/// over their range when there are more) and depths every 250 nm over the truth's range, then interpolated
+/// in (ln photons, background, z). The bound varies slowly with the background (through the pixel variance
+/// `b + σ_r² + q²/12`), so the interpolation moves the ideal Jaccard by a small fraction of a point
+/// (a test compares it with the per-background computation).
 ///
 /// # Errors
-/// An empty truth table, a row with invalid photons / z / background, more than
-/// [`MAX_IDEAL_BACKGROUNDS`] distinct backgrounds, invalid gates, or a failing bound computation.
+/// An empty truth table, a row with invalid photons / z / background, invalid gates, or a failing bound
+/// computation.
 pub fn ideal_scores_for_setup(
     truth: &[TruthRow],
     setup: &Setup,
     p: &ScoreParams,
 ) -> Result<IdealScores, ScoreError> {
+    ideal_scores_with_levels(truth, setup, p, MAX_IDEAL_BACKGROUNDS)
+}
+
+/// [`ideal_scores_for_setup`] with at most `max_levels` background levels in the grid.
+fn ideal_scores_with_levels(
+    truth: &[TruthRow],
+    setup: &Setup,
+    p: &ScoreParams,
+    max_levels: usize,
+) -> Result<IdealScores, ScoreError> {
     if truth.is_empty() {
         return Err(ScoreError::Empty("truth"));
     }
-    let grid = BoundGrid::new(truth, setup)?;
+    p.validate()?;
+    let grid = BoundGrid::new(truth, setup, max_levels)?;
     ideal_scores(truth, p, |n, b, z| grid.sigma(n, b, z))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn background_levels_are_exact_up_to_the_limit_then_even() {
+        let b = [5.0, 2.0, 5.0 + 1e-12, 3.0];
+        assert_eq!(background_levels(&b, 8), vec![2.0, 3.0, 5.0]);
+        let many: Vec<f64> = (0..95).map(|i| 2.0 + 8.0 * f64::from(i) / 94.0).collect();
+        let lv = background_levels(&many, 8);
+        assert_eq!(lv.len(), 8);
+        assert_eq!((lv[0], lv[7]), (2.0, 10.0));
+        assert!(lv
+            .windows(2)
+            .all(|w| (w[1] - w[0] - 8.0 / 7.0).abs() < 1e-12));
+    }
+
+    /// The interpolated grid against the bound computed at each emitter's own photons, background and depth
+    /// (no grid at all): a truth with 12 distinct backgrounds over 0.3 … 10 e⁻/px (no read noise, where
+    /// the bound bends most near b = 0), gates tight enough that every emitter's gate probability is
+    /// between 0.2 and 0.95, so the Jaccard is sensitive to the bound.
+    #[test]
+    fn interpolated_backgrounds_move_the_ideal_jaccard_by_less_than_a_point() {
+        let mut setup = Setup::demo();
+        setup.camera.read_noise_e = 0.0;
+        let truth: Vec<TruthRow> = (0..12u32)
+            .map(|i| {
+                let f = f64::from(i) / 11.0;
+                TruthRow {
+                    frame: i,
+                    x_nm: 5000.0,
+                    y_nm: 5000.0,
+                    z_nm: -1100.0 + 2100.0 * f,
+                    photons: 2000.0,
+                    background: 0.3 + 9.7 * f * f,
+                }
+            })
+            .collect();
+        let p = ScoreParams {
+            max_lateral_nm: 12.0,
+            max_axial_nm: Some(110.0),
+            ..ScoreParams::default()
+        };
+        let channels = channels_for(
+            CrlbConfig::Biplane,
+            &pupil_from_setup(&setup),
+            [
+                setup.channels[0].focus_offset_nm,
+                setup.channels[1].focus_offset_nm,
+            ],
+        );
+        let exact_bound = |n: f64, b: f64, z: f64| -> Option<[f64; 3]> {
+            let r = compute(
+                "biplane",
+                &channels,
+                &CrlbParams {
+                    pixel_nm: setup.pixel_size_nm,
+                    photons: n,
+                    background: b,
+                    z_min_nm: z,
+                    z_max_nm: z,
+                    z_step_nm: 1.0,
+                    roi_px: None,
+                    nuisance: true,
+                    noise: PixelNoise::from_camera(&setup.camera),
+                },
+            )
+            .ok()?;
+            Some([r.sigma_x_nm[0]?, r.sigma_y_nm[0]?, r.sigma_z_nm[0]?])
+        };
+        let mut probs = Vec::new();
+        let exact = ideal_scores(&truth, &p, |n, b, z| {
+            let s = exact_bound(n, b, z)?;
+            probs.push(gate_probability(s, p.max_lateral_nm, p.max_axial_nm));
+            Some(s)
+        })
+        .unwrap();
+        assert!(
+            probs.iter().all(|&q| (0.2..0.95).contains(&q)),
+            "gate probabilities {probs:?}"
+        );
+        let binned = ideal_scores_for_setup(&truth, &setup, &p).unwrap();
+        assert_eq!(binned.n_with_bound, truth.len());
+        assert!(
+            (binned.jaccard - exact.jaccard).abs() < 1.0,
+            "interpolated {} vs exact {}",
+            binned.jaccard,
+            exact.jaccard
+        );
+        // Per emitter, the interpolated bound is within 3 % of the exact one.
+        let grid = BoundGrid::new(&truth, &setup, MAX_IDEAL_BACKGROUNDS).unwrap();
+        assert_eq!(grid.backgrounds.len(), MAX_IDEAL_BACKGROUNDS);
+        for t in &truth {
+            let (g, e) = (
+                grid.sigma(t.photons, t.background, t.z_nm).unwrap(),
+                exact_bound(t.photons, t.background, t.z_nm).unwrap(),
+            );
+            for k in 0..3 {
+                assert!((g[k] / e[k] - 1.0).abs() < 0.03, "{t:?}: {g:?} vs {e:?}");
+            }
+        }
+    }
 }

@@ -53,14 +53,6 @@ pub enum ScoreError {
     /// A truth row cannot be used for the ideal scores (photons ≤ 0, non-finite z, negative background).
     #[error("truth row with invalid photons / z / background: {0}")]
     InvalidTruth(String),
-    /// The truth has more distinct backgrounds than the ideal scores tabulate the bound for.
-    #[error("the ideal scores support up to {max} distinct backgrounds, the truth has {found}")]
-    TooManyBackgrounds {
-        /// Distinct backgrounds in the truth.
-        found: usize,
-        /// The limit ([`MAX_IDEAL_BACKGROUNDS`]).
-        max: usize,
-    },
     /// The Cramér–Rao bound could not be computed.
     #[error(transparent)]
     Bound(#[from] crate::instrument::crlb::CrlbError),
