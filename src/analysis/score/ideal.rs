@@ -75,13 +75,17 @@ type BoundTable = (Vec<f64>, Vec<Option<[f64; 3]>>);
 
 /// Most background levels [`ideal_scores_for_setup`] tabulates the bound at. A truth with at most this many
 /// distinct backgrounds is tabulated at each of them (exact in the background); with more, the bound is
-/// tabulated at this many levels spread evenly over the truth's range and interpolated linearly between them.
+/// tabulated at this many levels over the truth's range and interpolated between them
+/// ([`background_levels`]).
 pub const MAX_IDEAL_BACKGROUNDS: usize = 8;
 
 /// Background levels (photons per pixel, per channel; ascending) to tabulate the bound of `backgrounds` at:
-/// the distinct values when there are at most `max_levels` of them, else `max_levels` (≥ 2) evenly spaced
-/// levels from the smallest to the largest.
-fn background_levels(backgrounds: &[f64], max_levels: usize) -> Vec<f64> {
+/// the distinct values when there are at most `max_levels` of them, else `max_levels` (≥ 2) levels from the
+/// smallest to the largest, evenly spaced in `√(b + added_var_e2)` (`added_var_e2`: the camera's variance
+/// `σ_r² + q²/12`). The bound's variance is close to linear in the pixel variance `b + σ²` (Thompson et al.
+/// 2002) and bends like a square root only where `b + σ²` is small (Mortensen et al. 2010), so this spacing
+/// puts the levels where the interpolation needs them.
+fn background_levels(backgrounds: &[f64], max_levels: usize, added_var_e2: f64) -> Vec<f64> {
     let mut distinct: Vec<f64> = Vec::new();
     for &b in backgrounds {
         if !distinct.iter().any(|d| same_background(*d, b)) {
@@ -94,9 +98,17 @@ fn background_levels(backgrounds: &[f64], max_levels: usize) -> Vec<f64> {
         return distinct;
     }
     let (lo, hi) = (distinct[0], distinct[distinct.len() - 1]);
-    (0..max_levels)
-        .map(|i| lo + (hi - lo) * i as f64 / (max_levels - 1) as f64)
-        .collect()
+    let v = added_var_e2.max(0.0);
+    let (u0, u1) = ((lo + v).sqrt(), (hi + v).sqrt());
+    let mut levels: Vec<f64> = (0..max_levels)
+        .map(|i| {
+            let u = u0 + (u1 - u0) * i as f64 / (max_levels - 1) as f64;
+            (u * u - v).clamp(lo, hi)
+        })
+        .collect();
+    levels[0] = lo;
+    levels[max_levels - 1] = hi;
+    levels
 }
 
 /// Whether two backgrounds are the same level (relative tolerance 1e-9).
@@ -136,8 +148,9 @@ impl BoundGrid {
             zmin = zmin.min(t.z_nm);
             zmax = zmax.max(t.z_nm);
         }
+        let noise = PixelNoise::from_camera(&setup.camera);
         let bgs: Vec<f64> = truth.iter().map(|t| t.background).collect();
-        let backgrounds = background_levels(&bgs, max_levels);
+        let backgrounds = background_levels(&bgs, max_levels, noise.added_variance_e2());
         let photon_grid: Vec<f64> = if nmax / nmin < 1.0001 {
             vec![nmin]
         } else {
@@ -154,7 +167,6 @@ impl BoundGrid {
             setup.channels[1].focus_offset_nm,
         ];
         let channels = channels_for(CrlbConfig::Biplane, &base, offsets);
-        let noise = PixelNoise::from_camera(&setup.camera);
         let mut tables: Vec<Vec<BoundTable>> = Vec::new();
         for &b in &backgrounds {
             let mut row = Vec::new();
@@ -223,8 +235,8 @@ impl BoundGrid {
     }
 
     /// The bound [σx, σy, σz] (nm) at (photons, background, z): at a tabulated background level bilinear in
-    /// (ln photons, z), between two levels also linear in the background; `None` outside the levels' range
-    /// or where the bound is undefined.
+    /// (ln photons, z), between two levels with the variance σ² linear in the background; `None` outside the
+    /// levels' range or where the bound is undefined.
     fn sigma(&self, photons: f64, background: f64, z: f64) -> Option<[f64; 3]> {
         let lv = &self.backgrounds;
         if let Some(bi) = lv.iter().position(|&b| same_background(b, background)) {
@@ -239,18 +251,20 @@ impl BoundGrid {
             self.at_level(hi - 1, photons, z)?,
             self.at_level(hi, photons, z)?,
         );
-        Some(std::array::from_fn(|k| a[k] + t * (b[k] - a[k])))
+        Some(std::array::from_fn(|k| {
+            (a[k] * a[k] + t * (b[k] * b[k] - a[k] * a[k])).sqrt()
+        }))
     }
 }
 
 /// [`IdealScores`] of `truth` for the biplane Cramér–Rao bound of `setup` (photons and backgrounds as
 /// nuisance parameters; the camera's read noise, ADU rounding and EM excess noise as in
 /// [`PixelNoise::from_camera`]). The bound is computed on a grid of photon counts (log-spaced over the
-/// truth's range), background levels (the distinct backgrounds, or [`MAX_IDEAL_BACKGROUNDS`] levels spread
-/// over their range when there are more) and depths every 250 nm over the truth's range, then interpolated
-/// in (ln photons, background, z). The bound varies slowly with the background (through the pixel variance
-/// `b + σ_r² + q²/12`), so the interpolation moves the ideal Jaccard by a small fraction of a point
-/// (a test compares it with the per-background computation).
+/// truth's range), background levels (the distinct backgrounds, or [`MAX_IDEAL_BACKGROUNDS`] levels over
+/// their range when there are more, see [`background_levels`]) and depths every 250 nm over the truth's
+/// range, then interpolated in (ln photons, background, z). The bound varies smoothly with the background
+/// (through the pixel variance `b + σ_r² + q²/12`), so the interpolation moves the ideal Jaccard by a small
+/// fraction of a point (a test compares it with the bound at every emitter's own background).
 ///
 /// # Errors
 /// An empty truth table, a row with invalid photons / z / background, invalid gates, or a failing bound
@@ -283,22 +297,24 @@ mod tests {
     use super::*;
 
     #[test]
-    fn background_levels_are_exact_up_to_the_limit_then_even() {
+    fn background_levels_are_exact_up_to_the_limit_then_spread() {
         let b = [5.0, 2.0, 5.0 + 1e-12, 3.0];
-        assert_eq!(background_levels(&b, 8), vec![2.0, 3.0, 5.0]);
+        assert_eq!(background_levels(&b, 8, 2.25), vec![2.0, 3.0, 5.0]);
         let many: Vec<f64> = (0..95).map(|i| 2.0 + 8.0 * f64::from(i) / 94.0).collect();
-        let lv = background_levels(&many, 8);
+        let lv = background_levels(&many, 8, 2.25);
         assert_eq!(lv.len(), 8);
         assert_eq!((lv[0], lv[7]), (2.0, 10.0));
-        assert!(lv
-            .windows(2)
-            .all(|w| (w[1] - w[0] - 8.0 / 7.0).abs() < 1e-12));
+        // Even in √(b + σ²), hence closer together at low background.
+        let u: Vec<f64> = lv.iter().map(|b| (b + 2.25).sqrt()).collect();
+        let du = (u[7] - u[0]) / 7.0;
+        assert!(u.windows(2).all(|w| (w[1] - w[0] - du).abs() < 1e-12));
+        assert!(lv[1] - lv[0] < lv[7] - lv[6]);
     }
 
     /// The interpolated grid against the bound computed at each emitter's own photons, background and depth
     /// (no grid at all): a truth with 12 distinct backgrounds over 0.3 … 10 e⁻/px (no read noise, where
     /// the bound bends most near b = 0), gates tight enough that every emitter's gate probability is
-    /// between 0.2 and 0.95, so the Jaccard is sensitive to the bound.
+    /// between 0.1 and 0.99, so the Jaccard is sensitive to the bound.
     #[test]
     fn interpolated_backgrounds_move_the_ideal_jaccard_by_less_than_a_point() {
         let mut setup = Setup::demo();
@@ -317,8 +333,8 @@ mod tests {
             })
             .collect();
         let p = ScoreParams {
-            max_lateral_nm: 12.0,
-            max_axial_nm: Some(110.0),
+            max_lateral_nm: 25.0,
+            max_axial_nm: Some(250.0),
             ..ScoreParams::default()
         };
         let channels = channels_for(
@@ -351,12 +367,12 @@ mod tests {
         let mut probs = Vec::new();
         let exact = ideal_scores(&truth, &p, |n, b, z| {
             let s = exact_bound(n, b, z)?;
-            probs.push(gate_probability(s, p.max_lateral_nm, p.max_axial_nm));
+            probs.push((gate_probability(s, p.max_lateral_nm, p.max_axial_nm), s));
             Some(s)
         })
         .unwrap();
         assert!(
-            probs.iter().all(|&q| (0.2..0.95).contains(&q)),
+            probs.iter().all(|&(q, _)| (0.1..0.99).contains(&q)),
             "gate probabilities {probs:?}"
         );
         let binned = ideal_scores_for_setup(&truth, &setup, &p).unwrap();
@@ -367,7 +383,7 @@ mod tests {
             binned.jaccard,
             exact.jaccard
         );
-        // Per emitter, the interpolated bound is within 3 % of the exact one.
+        // Per emitter, the interpolated bound is within 1 % of the exact one.
         let grid = BoundGrid::new(&truth, &setup, MAX_IDEAL_BACKGROUNDS).unwrap();
         assert_eq!(grid.backgrounds.len(), MAX_IDEAL_BACKGROUNDS);
         for t in &truth {
@@ -376,7 +392,7 @@ mod tests {
                 exact_bound(t.photons, t.background, t.z_nm).unwrap(),
             );
             for k in 0..3 {
-                assert!((g[k] / e[k] - 1.0).abs() < 0.03, "{t:?}: {g:?} vs {e:?}");
+                assert!((g[k] / e[k] - 1.0).abs() < 0.01, "{t:?}: {g:?} vs {e:?}");
             }
         }
     }

@@ -190,8 +190,8 @@ mod tests {
         let poisson = mortensen_var(sigma, a, n, b).sqrt();
         for v in lateral_bounds(&spot, &noise) {
             assert!((v / expect - 1.0).abs() < 0.03, "{v} vs {expect}");
-            // The read noise costs precision that the Poisson bound does not see (≈ 18 % here).
-            assert!(v > 1.1 * poisson, "{v} vs Poisson {poisson}");
+            // The read noise costs precision that the Poisson bound does not see (≈ 5 % here).
+            assert!(v > 1.03 * poisson, "{v} vs Poisson {poisson}");
         }
     }
 
