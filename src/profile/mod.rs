@@ -15,6 +15,7 @@
 //! The directory is written to a temporary sibling and renamed into place, so a reader never sees half a profile.
 
 pub mod channel_map;
+pub mod smooth_map;
 pub mod spline;
 pub mod ztable;
 
