@@ -1,21 +1,32 @@
 //! Step 7: the channel map at the nominal focus — bead positions averaged over the planes near focus after
-//! removing each channel's common translation, a global affine and a piecewise-affine map over their Delaunay
-//! triangulation, with re-localisation and leave-one-out residuals; and the per-plane maps of the dense
-//! depth-map mode.
+//! removing each channel's common translation, the map model chosen among the piecewise-affine map over their
+//! Delaunay triangulation and smooth global maps by leave-one-out cross-validation
+//! ([`crate::profile::map_model::choose`]), with re-localisation and leave-one-out residuals; and the
+//! per-plane maps of the dense depth-map mode.
 
 use rayon::prelude::*;
 
 use crate::calibrate::focus::Shifts;
 use crate::calibrate::{failed, CalibrateError, Fits};
 use crate::profile::channel_map::{summarize_loo, PiecewiseAffine, PiecewiseParts};
+use crate::profile::map_model::{self, CandidateScore, ChannelMap};
+use crate::profile::smooth_map::SmoothMapParts;
 
 /// The channel map at the nominal focus and its residuals.
 pub(super) struct FocusMap {
-    /// Channel-1 px → channel-2 px at the nominal focus.
-    pub(super) map: PiecewiseAffine,
+    /// Channel-1 px → channel-2 px at the nominal focus (the chosen model).
+    pub(super) map: ChannelMap,
+    /// The piecewise-affine map of the same fiducials (always stored in the profile).
+    pub(super) piecewise: PiecewiseAffine,
+    /// The stored form of the chosen map when it is smooth.
+    pub(super) smooth: Option<SmoothMapParts>,
+    /// Every candidate's leave-one-out scores (px).
+    pub(super) candidates: Vec<CandidateScore>,
+    /// RMS leave-one-out residual of the chosen map on beads on the hull of the others (px).
+    pub(super) loo_hull_rms_px: f64,
     /// The fiducials: per bead, its channel-1 and channel-2 positions at the nominal focus (px).
     pub(super) fiducials: Vec<[(f64, f64); 2]>,
-    /// RMS leave-one-out residual of the piecewise map (px).
+    /// RMS leave-one-out residual of the chosen map on beads inside the hull of the others (px).
     pub(super) loo_rms_px: f64,
     /// RMS leave-one-out residual of the global affine on the same beads (px).
     pub(super) affine_loo_rms_px: f64,
@@ -70,20 +81,33 @@ pub(super) fn focus_map(
     if p1f.len() < 3 {
         return failed("fewer than 3 beads at the nominal focus for the channel map");
     }
-    let map = PiecewiseAffine::fit(&p1f, &p2f)
+    let choice = map_model::choose(&p1f, &p2f)
         .map_err(|e| CalibrateError::Failed(format!("channel map: {e}")))?;
-    let loo = PiecewiseAffine::leave_one_out_residuals(&p1f, &p2f)
-        .map_err(|e| CalibrateError::Failed(format!("channel map LOO: {e}")))?;
+    let piecewise = PiecewiseAffine::fit(&p1f, &p2f)
+        .map_err(|e| CalibrateError::Failed(format!("channel map: {e}")))?;
     let aloo = PiecewiseAffine::affine_leave_one_out_residuals(&p1f, &p2f)
         .map_err(|e| CalibrateError::Failed(format!("affine LOO: {e}")))?;
-    let loo_s = summarize_loo(&loo);
-    // Compare the affine on the same (interior) beads as the piecewise map.
+    // Interior beads (inside the hull of the others) and hull beads apart; the affine on the same interior
+    // beads as the chosen map.
+    let interior: Vec<Option<f64>> = choice
+        .loo
+        .iter()
+        .map(|&(e, inside)| inside.then_some(e))
+        .collect();
+    let hull: Vec<Option<f64>> = choice
+        .loo
+        .iter()
+        .map(|&(e, inside)| (!inside).then_some(e))
+        .collect();
     let aloo_same: Vec<Option<f64>> = aloo
         .iter()
-        .zip(&loo)
+        .zip(&interior)
         .map(|(a, p)| if p.is_some() { *a } else { None })
         .collect();
+    let loo_s = summarize_loo(&interior);
+    let hull_s = summarize_loo(&hull);
     let aloo_s = summarize_loo(&aloo_same);
+    let map = choice.map;
     // Per-plane re-localisation residual of the map.
     let mut rs = Vec::new();
     for &i in &fid_idx {
@@ -105,6 +129,10 @@ pub(super) fn focus_map(
     let residual_nm = (rs.iter().sum::<f64>() / rs.len().max(1) as f64).sqrt() * pix;
     Ok(FocusMap {
         map,
+        piecewise,
+        smooth: choice.smooth_parts,
+        candidates: choice.scores,
+        loo_hull_rms_px: hull_s.rms,
         fiducials: p1f.into_iter().zip(p2f).map(|(a, b)| [a, b]).collect(),
         loo_rms_px: loo_s.rms,
         affine_loo_rms_px: aloo_s.rms,

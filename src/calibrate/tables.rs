@@ -8,7 +8,7 @@
 use crate::calibrate::focus::Shifts;
 use crate::calibrate::stats::slope;
 use crate::calibrate::{failed, CalibrateError, CalibrateParams, Fits, MIN_PLANES};
-use crate::profile::channel_map::PiecewiseAffine;
+use crate::profile::map_model::ChannelMap;
 use crate::profile::ztable::{
     default_table_specs, fit_table, select_curve, Curve, CurveSpec, LateralTable, SectionTables,
     ZTable,
@@ -17,7 +17,7 @@ use crate::profile::ztable::{
 /// The beads' disparities: channel 2's position minus the focus map's image of channel 1's.
 pub(super) struct Disparity<'a> {
     fits: &'a [Fits; 2],
-    map: &'a PiecewiseAffine,
+    map: &'a ChannelMap,
     /// Unit vector (channel-1 px axes) of the disparity direction, oriented so that disparity grows with z.
     pub(super) u: (f64, f64),
     pix: f64,
@@ -26,7 +26,7 @@ pub(super) struct Disparity<'a> {
 /// Disparity vector (px) of bead `i` at plane `k`, if it was fitted there in both channels.
 fn disparity_vector(
     fits: &[Fits; 2],
-    map: &PiecewiseAffine,
+    map: &ChannelMap,
     i: usize,
     k: usize,
 ) -> Option<(f64, f64)> {
@@ -44,7 +44,7 @@ impl<'a> Disparity<'a> {
     /// Too few planes with beads in both channels; a disparity that does not change with z.
     pub(super) fn new(
         fits: &'a [Fits; 2],
-        map: &'a PiecewiseAffine,
+        map: &'a ChannelMap,
         z: &[f64],
         pix: f64,
     ) -> Result<Self, CalibrateError> {

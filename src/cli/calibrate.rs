@@ -136,7 +136,8 @@ pub fn summary_text(p: &Profile) -> String {
          {re} edge, {rn} crowded, {ra} aggregates)\n\
          turning points: {t0:.0} nm, {t1:.0} nm (separation {sep:.0} nm); nominal focus {zf:.0} nm\n\
          responsivity: {r:.4} nm/nm = {rp:.3} px/µm; usable z range {lo:.0} … {hi:.0} nm\n\
-         channel map: per-plane residual {mr:.2} nm, leave-one-out {ml:.2} nm (global affine {al:.2} nm)\n\
+         channel map: {mm} (chosen by leave-one-out); per-plane residual {mr:.2} nm, leave-one-out {ml:.2} nm \
+         inside the beads' hull, {mh:.2} nm on it (global affine {al:.2} nm)\n\
          disparity table: {deg}, residual {lr:.1} nm rms on the beads (slope {ls:.4}); {sec} sections \
          with their own table\n",
         id = s.id,
@@ -157,7 +158,9 @@ pub fn summary_text(p: &Profile) -> String {
         lo = s.usable_z_range_nm[0],
         hi = s.usable_z_range_nm[1],
         mr = s.map_residual_nm,
+        mm = s.map_model,
         ml = s.map_loo_residual_nm,
+        mh = s.map_loo_hull_nm,
         al = s.affine_loo_residual_nm,
         deg = s.z_table_curve,
         lr = s.lut_residual_nm,

@@ -21,7 +21,7 @@ use ndarray::Array2;
 
 use super::{LocalizeError, LocalizeScratch, Localizer};
 use crate::localize::detect::Candidate;
-use crate::profile::channel_map::PiecewiseAffine;
+use crate::profile::map_model::ChannelMap;
 use crate::profile::Profile;
 
 /// Factor on `ghost_margin` in the side-lobe test among residual candidates.
@@ -74,7 +74,7 @@ impl JointDetection {
     /// prediction (an emitter at reference position `a` is imaged at `p₁ = a + s₁(z)` and
     /// `p₂ = F(a + s₁(z_f)) + s₂(z) − s₂(z_f)`, so `p₂ − F(p₁) ≈ A·(s₁(z_f) − s₁(z)) + s₂(z) − s₂(z_f)` with
     /// `A` the map's linear part, as the pairing chain inverts it).
-    pub(super) fn new(profile: &Profile, map: &PiecewiseAffine) -> Self {
+    pub(super) fn new(profile: &Profile, map: &ChannelMap) -> Self {
         let pix = profile.setup.pixel_size_nm;
         let t = &profile.z_table;
         let (zlo, zhi) = t.z_range_nm;

@@ -15,7 +15,7 @@ use crate::localize::detect::{Candidate, Detector};
 use crate::localize::fit::gaussian::{EllipticalGaussian, FitOptions, Fitter, GaussianEstimate};
 use crate::localize::fit::spline_mle::SplineMle;
 use crate::localize::fit::{FitterScratch, FrameFitter, RowFit};
-use crate::profile::channel_map::PiecewiseAffine;
+use crate::profile::map_model::ChannelMap;
 use crate::profile::Profile;
 use crate::util::geometry::{Affine2, Rect};
 
@@ -33,7 +33,7 @@ pub struct Localizer {
     pub(super) profile: Profile,
     pub(super) params: LocalizeParams,
     pub(super) camera: Camera,
-    pub(super) map: PiecewiseAffine,
+    pub(super) map: ChannelMap,
     pub(super) map_inv_affine: Affine2,
     pub(super) rects: [Rect; 2],
     pub(super) pixel_nm: f64,

@@ -90,6 +90,9 @@ pub enum RegisterError {
     /// The Delaunay triangulation rejected a coordinate (too large or too small in magnitude).
     #[error("triangulation failed: {0}")]
     Triangulation(String),
+    /// A smooth map could not be fitted (degenerate geometry or malformed stored map).
+    #[error("smooth map: {0}")]
+    Smooth(String),
     /// No usable triangle is left after removing degenerate hull triangles.
     #[error("no usable triangle left after removing degenerate hull triangles")]
     NoTriangles,

@@ -15,6 +15,7 @@
 //! The directory is written to a temporary sibling and renamed into place, so a reader never sees half a profile.
 
 pub mod channel_map;
+pub mod map_model;
 pub mod smooth_map;
 pub mod spline;
 pub mod ztable;
@@ -26,6 +27,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::instrument::setup::Setup;
 use crate::profile::channel_map::{PiecewiseAffine, PiecewiseParts};
+use crate::profile::map_model::{CandidateScore, ChannelMap};
+use crate::profile::smooth_map::{SmoothMap, SmoothMapParts};
 use crate::profile::ztable::{LateralTable, SectionTables, ZTable};
 use crate::util::geometry::{Affine2, Rect};
 
@@ -77,6 +80,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ProfileError + '_ {
     }
 }
 
+fn piecewise_name() -> String {
+    map_model::PIECEWISE.into()
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
 /// The summary printed by `ckm calibrate --json` and `ckm calibration show`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationSummary {
@@ -115,12 +126,22 @@ pub struct CalibrationSummary {
     /// Per-plane re-localisation rms error of the focus channel map (nm).
     #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub map_residual_nm: f64,
-    /// Leave-one-out rms error of the piecewise-affine map on interior beads (nm).
+    /// Leave-one-out rms error of the chosen focus map on beads inside the hull of the others (nm).
     #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub map_loo_residual_nm: f64,
     /// The same leave-one-out test with a single global affine (nm).
     #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub affine_loo_residual_nm: f64,
+    /// Model of the focus map, chosen by leave-one-out cross-validation (`piecewise-affine`, `affine`,
+    /// `polynomial-2`, `polynomial-3`, `thin-plate(λ=…)`).
+    #[serde(default = "piecewise_name")]
+    pub map_model: String,
+    /// Leave-one-out rms error of the chosen map on beads on the hull of the others (extrapolation; nm).
+    #[serde(default = "nan", deserialize_with = "crate::util::nan_serde::f64")]
+    pub map_loo_hull_nm: f64,
+    /// Every candidate map's leave-one-out errors (px), as scored by the model choice.
+    #[serde(default)]
+    pub map_candidates: Vec<CandidateScore>,
     /// Rms z error of the tables on the calibration beads over the usable range (nm).
     #[serde(deserialize_with = "crate::util::nan_serde::f64")]
     pub lut_residual_nm: f64,
@@ -217,6 +238,10 @@ pub struct ChannelMaps {
     pub affine: Affine2,
     /// Piecewise-affine map at focus (Delaunay over the fiducials).
     pub piecewise: PiecewiseParts,
+    /// The smooth map at focus when calibration chose one over the piecewise map (see
+    /// [`map_model::choose`]); absent: the piecewise map is used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smooth: Option<SmoothMapParts>,
     /// Unit vector (channel-1 px axes) of the disparity direction, oriented so disparity grows with z.
     pub disparity_dir: (f64, f64),
 }
@@ -302,13 +327,20 @@ impl Profile {
     ///
     /// # Errors
     /// Malformed stored map.
-    pub fn focus_map(&self) -> Result<PiecewiseAffine, ProfileError> {
-        PiecewiseAffine::from_parts(self.maps.piecewise.clone()).map_err(|e| {
-            ProfileError::Malformed {
-                path: PathBuf::from("profile.json"),
-                problem: format!("maps.piecewise: {e}"),
+    pub fn focus_map(&self) -> Result<ChannelMap, ProfileError> {
+        let malformed = |key: &str, e: String| ProfileError::Malformed {
+            path: PathBuf::from("profile.json"),
+            problem: format!("maps.{key}: {e}"),
+        };
+        match &self.maps.smooth {
+            Some(parts) => {
+                let m = SmoothMap::from_parts(parts).map_err(|e| malformed("smooth", e.to_string()))?;
+                ChannelMap::smooth(m).map_err(|e| malformed("smooth", e.to_string()))
             }
-        })
+            None => PiecewiseAffine::from_parts(self.maps.piecewise.clone())
+                .map(ChannelMap::Piecewise)
+                .map_err(|e| malformed("piecewise", e.to_string())),
+        }
     }
 
     /// Write the profile to `dir` atomically (temporary sibling directory, then rename). With `force`, an

@@ -415,15 +415,62 @@ impl SmoothMap {
         basis(&self.model, &self.frame, &self.src, u, v, out, d);
     }
 
+    /// Value and (with `grad`) normalised-coordinate derivatives of the map at `(x, y)`, evaluated term by
+    /// term without buffers: `(x', y', ∂(x', y')/∂u, ∂(x', y')/∂v)`.
+    fn eval(&self, x: f64, y: f64, grad: bool) -> ((f64, f64), (f64, f64), (f64, f64)) {
+        let (u, v) = self.frame.norm(x, y);
+        let (mut f, mut fu, mut fv) = ((0.0, 0.0), (0.0, 0.0), (0.0, 0.0));
+        let mut add = |k: usize, b: f64, bu: f64, bv: f64| {
+            let (cx, cy) = (self.coef[(k, 0)], self.coef[(k, 1)]);
+            f.0 += b * cx;
+            f.1 += b * cy;
+            fu.0 += bu * cx;
+            fu.1 += bu * cy;
+            fv.0 += bv * cx;
+            fv.1 += bv * cy;
+        };
+        match self.model {
+            MapModel::Polynomial { degree } => {
+                let mut k = 0;
+                for total in 0..=degree as i32 {
+                    for j in 0..=total {
+                        let i = total - j;
+                        let b = u.powi(i) * v.powi(j);
+                        let (bu, bv) = if grad {
+                            (
+                                if i > 0 { i as f64 * u.powi(i - 1) * v.powi(j) } else { 0.0 },
+                                if j > 0 { j as f64 * u.powi(i) * v.powi(j - 1) } else { 0.0 },
+                            )
+                        } else {
+                            (0.0, 0.0)
+                        };
+                        add(k, b, bu, bv);
+                        k += 1;
+                    }
+                }
+            }
+            MapModel::ThinPlate { .. } => {
+                let n = self.src.len();
+                for (k, &(px, py)) in self.src.iter().enumerate() {
+                    let (pu, pv) = self.frame.norm(px, py);
+                    let (du, dv) = (u - pu, v - pv);
+                    let r2 = du * du + dv * dv;
+                    if r2 > 0.0 {
+                        let l = r2.ln();
+                        add(k, 0.5 * r2 * l, du * (l + 1.0), dv * (l + 1.0));
+                    }
+                }
+                add(n, 1.0, 0.0, 0.0);
+                add(n + 1, u, 1.0, 0.0);
+                add(n + 2, v, 0.0, 1.0);
+            }
+        }
+        (f, fu, fv)
+    }
+
     /// Map a source point (px).
     pub fn apply(&self, x: f64, y: f64) -> SmoothPoint {
-        let mut b = Vec::with_capacity(self.coef.nrows());
-        self.basis_at(x, y, &mut b, None);
-        let (mut mx, mut my) = (0.0, 0.0);
-        for (j, v) in b.iter().enumerate() {
-            mx += v * self.coef[(j, 0)];
-            my += v * self.coef[(j, 1)];
-        }
+        let ((mx, my), _, _) = self.eval(x, y, false);
         SmoothPoint {
             x: mx,
             y: my,
@@ -433,18 +480,22 @@ impl SmoothMap {
 
     /// Jacobian `[[∂x'/∂x, ∂x'/∂y], [∂y'/∂x, ∂y'/∂y]]` at a source point.
     pub fn jacobian(&self, x: f64, y: f64) -> [[f64; 2]; 2] {
-        let (mut b, mut dx, mut dy) = (Vec::new(), Vec::new(), Vec::new());
-        self.basis_at(x, y, &mut b, Some((&mut dx, &mut dy)));
-        let mut j = [[0.0; 2]; 2];
-        for k in 0..b.len() {
-            j[0][0] += dx[k] * self.coef[(k, 0)];
-            j[0][1] += dy[k] * self.coef[(k, 0)];
-            j[1][0] += dx[k] * self.coef[(k, 1)];
-            j[1][1] += dy[k] * self.coef[(k, 1)];
-        }
+        let (_, fu, fv) = self.eval(x, y, true);
         // Derivatives were taken in normalised coordinates.
         let s = self.frame.s;
-        j.map(|r| r.map(|v| v / s))
+        [[fu.0 / s, fv.0 / s], [fu.1 / s, fv.1 / s]]
+    }
+
+    /// Set the per-point noise of [`Self::predicted_error`] from leave-one-out errors of this model on its
+    /// control points: `noise² = mean(errᵢ² / (2·(1 + gainᵢ)))` (two coordinates per error; `gainᵢ` the
+    /// left-out prediction's noise gain).
+    pub fn set_noise_from_loo(&mut self, points: &[LooPoint]) {
+        let noise2 = points
+            .iter()
+            .map(|p| p.error_px * p.error_px / (2.0 * (1.0 + p.gain)))
+            .sum::<f64>()
+            / points.len().max(1) as f64;
+        self.noise_px = noise2.sqrt();
     }
 
     /// Weights `sᵢ(p)` of each control point in the prediction at `(x, y)`.
@@ -613,13 +664,7 @@ pub fn select(
         .cloned()
         .unwrap_or_else(|| scores[0].clone());
     let mut map = SmoothMap::fit(chosen.model, src, dst)?;
-    let noise2 = chosen
-        .points
-        .iter()
-        .map(|p| p.error_px * p.error_px / (2.0 * (1.0 + p.gain)))
-        .sum::<f64>()
-        / chosen.points.len() as f64;
-    map.noise_px = noise2.sqrt();
+    map.set_noise_from_loo(&chosen.points);
     scores.sort_by(|a, b| a.loo_rms_px.total_cmp(&b.loo_rms_px));
     Ok((map, scores))
 }

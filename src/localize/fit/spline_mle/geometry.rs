@@ -2,7 +2,7 @@
 //! profile ([`ProfileGeometry`]: lateral tables, piecewise-affine focus map, centring offset).
 
 use super::MleError;
-use crate::profile::channel_map::PiecewiseAffine;
+use crate::profile::map_model::ChannelMap;
 use crate::profile::ztable::LateralTable;
 use crate::profile::Profile;
 
@@ -22,7 +22,7 @@ pub trait ChannelGeometry: Send + Sync {
 pub struct ProfileGeometry {
     pub(super) pixel_nm: f64,
     pub(super) lateral: [LateralTable; 2],
-    pub(super) map: PiecewiseAffine,
+    pub(super) map: ChannelMap,
     pub(super) s1f: (f64, f64),
     pub(super) s2f: (f64, f64),
     /// Centring offset (px): the spline's reference point (the calibration beads' Gaussian-fit position)
