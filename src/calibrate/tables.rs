@@ -24,12 +24,7 @@ pub(super) struct Disparity<'a> {
 }
 
 /// Disparity vector (px) of bead `i` at plane `k`, if it was fitted there in both channels.
-fn disparity_vector(
-    fits: &[Fits; 2],
-    map: &ChannelMap,
-    i: usize,
-    k: usize,
-) -> Option<(f64, f64)> {
+fn disparity_vector(fits: &[Fits; 2], map: &ChannelMap, i: usize, k: usize) -> Option<(f64, f64)> {
     let a = fits[0][i][k]?;
     let b = fits[1][i][k]?;
     let m = map.apply(a.x, a.y);

@@ -214,7 +214,8 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
                 models.push(Some((m, s.points)));
             }
             // A candidate that needs more beads than there are, or is degenerate here, is not a choice.
-            Ok(_) | Err(SmoothMapError::TooFewPoints { .. }) | Err(SmoothMapError::Singular(_)) => {}
+            Ok(_) | Err(SmoothMapError::TooFewPoints { .. }) | Err(SmoothMapError::Singular(_)) => {
+            }
             Err(SmoothMapError::Input(e)) => return Err(RegisterError::Smooth(e)),
         }
     }
@@ -249,8 +250,8 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
     let (map, smooth_parts) = match &models[chosen] {
         None => (ChannelMap::Piecewise(piecewise), None),
         Some((m, points)) => {
-            let mut fitted = SmoothMap::fit(*m, src, dst)
-                .map_err(|e| RegisterError::Smooth(e.to_string()))?;
+            let mut fitted =
+                SmoothMap::fit(*m, src, dst).map_err(|e| RegisterError::Smooth(e.to_string()))?;
             fitted.set_noise_from_loo(points);
             let parts = fitted.to_parts();
             (ChannelMap::smooth(fitted)?, Some(parts))
@@ -283,7 +284,9 @@ mod tests {
         )
     }
 
-    fn grid(n: usize, noise: f64, seed: u64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    type Points = Vec<(f64, f64)>;
+
+    fn grid(n: usize, noise: f64, seed: u64) -> (Points, Points) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let src: Vec<(f64, f64)> = (0..n)
             .map(|_| (rng.gen_range(6.0..122.0), rng.gen_range(6.0..122.0)))
@@ -313,7 +316,10 @@ mod tests {
         for &(x, y) in &[(10.0, 10.0), (64.0, 64.0), (118.0, 30.0), (40.0, 118.0)] {
             let (tx, ty) = distort((x, y));
             let p = c.map.apply(x, y);
-            assert!((p.x - tx).hypot(p.y - ty) < 0.05, "({x},{y}): {p:?} vs ({tx},{ty})");
+            assert!(
+                (p.x - tx).hypot(p.y - ty) < 0.05,
+                "({x},{y}): {p:?} vs ({tx},{ty})"
+            );
         }
         assert!(c.smooth_parts.is_some());
     }

@@ -334,7 +334,8 @@ impl Profile {
         };
         match &self.maps.smooth {
             Some(parts) => {
-                let m = SmoothMap::from_parts(parts).map_err(|e| malformed("smooth", e.to_string()))?;
+                let m =
+                    SmoothMap::from_parts(parts).map_err(|e| malformed("smooth", e.to_string()))?;
                 ChannelMap::smooth(m).map_err(|e| malformed("smooth", e.to_string()))
             }
             None => PiecewiseAffine::from_parts(self.maps.piecewise.clone())

@@ -438,8 +438,16 @@ impl SmoothMap {
                         let b = u.powi(i) * v.powi(j);
                         let (bu, bv) = if grad {
                             (
-                                if i > 0 { i as f64 * u.powi(i - 1) * v.powi(j) } else { 0.0 },
-                                if j > 0 { j as f64 * u.powi(i) * v.powi(j - 1) } else { 0.0 },
+                                if i > 0 {
+                                    i as f64 * u.powi(i - 1) * v.powi(j)
+                                } else {
+                                    0.0
+                                },
+                                if j > 0 {
+                                    j as f64 * u.powi(i) * v.powi(j - 1)
+                                } else {
+                                    0.0
+                                },
                             )
                         } else {
                             (0.0, 0.0)
