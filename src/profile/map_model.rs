@@ -5,7 +5,7 @@
 //! and the smooth global maps of [`crate::profile::smooth_map`] (polynomials of degree 1–3, thin-plate
 //! splines). [`choose`] scores every candidate by leave-one-out cross-validation on the same beads and keeps
 //! the one that predicts a left-out bead best, preferring the simpler model when it is within
-//! [`SIMPLER_WITHIN`] of the best. The piecewise map's leave-one-out error at a bead on the hull of the others
+//! [`SIMPLER_WITHIN`] of the best (or within [`TIE_PX`] of it). The piecewise map's leave-one-out error at a bead on the hull of the others
 //! is that of its fallback, the global affine, so that every model is scored on every bead. Errors inside the
 //! hull (interpolation) and on it (extrapolation) are reported apart.
 //!
@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::profile::channel_map::{MappedPoint, PiecewiseAffine, RegisterError};
 use crate::profile::smooth_map::{
     cross_validate, default_candidates, LooPoint, SmoothMap, SmoothMapError, SmoothMapParts,
-    SIMPLER_WITHIN,
+    SIMPLER_WITHIN, TIE_PX,
 };
 use crate::util::geometry::Affine2;
 
@@ -234,7 +234,7 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
         .map(|s| s.loo_rms_px)
         .fold(f64::INFINITY, f64::min);
     let chosen = (0..scores.len())
-        .filter(|&i| scores[i].loo_rms_px <= SIMPLER_WITHIN * best)
+        .filter(|&i| scores[i].loo_rms_px <= SIMPLER_WITHIN * best + TIE_PX)
         .min_by_key(|&i| complexity(&scores[i].model))
         // With too few beads for any cross-validation, the piecewise map (exact at the beads) is the map.
         .unwrap_or(usize::MAX);

@@ -28,6 +28,10 @@ use serde::{Deserialize, Serialize};
 /// A simpler model is chosen over the best one when its LOO rms is within this factor of the best's.
 pub const SIMPLER_WITHIN: f64 = 1.05;
 
+/// Leave-one-out errors within this of each other are ties whatever their ratio (px; rounding-level
+/// differences on exact data must not pick a more complex model).
+pub const TIE_PX: f64 = 1e-6;
+
 /// Smoothing weights tried for thin-plate splines (relative to the mean kernel magnitude; 0 = interpolate).
 const TPS_LAMBDAS: [f64; 7] = [0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1];
 
@@ -664,7 +668,7 @@ pub fn select(
         .fold(f64::INFINITY, f64::min);
     let chosen = scores
         .iter()
-        .filter(|s| s.loo_rms_px <= SIMPLER_WITHIN * best)
+        .filter(|s| s.loo_rms_px <= SIMPLER_WITHIN * best + TIE_PX)
         .min_by(|a, b| {
             let (ca, cb) = (a.model.complexity(), b.model.complexity());
             ca.0.cmp(&cb.0).then(ca.1.total_cmp(&cb.1))
