@@ -76,7 +76,7 @@ type BoundTable = (Vec<f64>, Vec<Option<[f64; 3]>>);
 /// Most background levels [`ideal_scores_for_setup`] tabulates the bound at. A truth with at most this many
 /// distinct backgrounds is tabulated at each of them (exact in the background); with more, the bound is
 /// tabulated at this many levels over the truth's range and interpolated between them
-/// ([`background_levels`]).
+/// (`background_levels`).
 pub const MAX_IDEAL_BACKGROUNDS: usize = 8;
 
 /// Background levels (photons per pixel, per channel; ascending) to tabulate the bound of `backgrounds` at:
@@ -261,7 +261,7 @@ impl BoundGrid {
 /// nuisance parameters; the camera's read noise, ADU rounding and EM excess noise as in
 /// [`PixelNoise::from_camera`]). The bound is computed on a grid of photon counts (log-spaced over the
 /// truth's range), background levels (the distinct backgrounds, or [`MAX_IDEAL_BACKGROUNDS`] levels over
-/// their range when there are more, see [`background_levels`]) and depths every 250 nm over the truth's
+/// their range when there are more, see `background_levels`) and depths every 250 nm over the truth's
 /// range, then interpolated in (ln photons, background, z). The bound varies smoothly with the background
 /// (through the pixel variance `b + σ_r² + q²/12`), so the interpolation moves the ideal Jaccard by a small
 /// fraction of a point (a test compares it with the bound at every emitter's own background).

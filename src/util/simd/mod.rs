@@ -6,17 +6,17 @@
 //! # Why
 //! The default build targets baseline x86-64 (SSE2: two `f64` or four `f32` lanes per instruction). On CPUs
 //! with AVX2 and FMA the hot loops run the same code compiled for those features (four `f64` / eight `f32`
-//! lanes) — [`dispatch`] runs a body's AVX2 + FMA instance, into which the fitters inline their whole fit —
+//! lanes) — `dispatch` runs a body's AVX2 + FMA instance, into which the fitters inline their whole fit —
 //! and a few kernels the compiler does not vectorise well are written with intrinsics. Results are the same
 //! bit for bit either way: Rust never contracts `a·b + c` into a fused multiply–add, the intrinsics kernels
 //! do the portable code's operations in its order on the same lanes, and every lane sum has a fixed order
-//! ([`hsum4`], [`hsum8`]). The switch is one cached CPU feature test and one process-wide flag
+//! (`hsum4`, `hsum8`). The switch is one cached CPU feature test and one process-wide flag
 //! (`CKM_NO_SIMD` or [`set_simd_enabled`], for A/B benchmarks and as an escape hatch).
 //!
 //! # Safety
 //! Two kinds of `unsafe`, both only here:
 //! * calling a `#[target_feature(enable = "avx2,fma")]` function, which is undefined behaviour on a CPU
-//!   without those features: every such call happens with an [`Avx2Fma`] token in hand, and a token is only
+//!   without those features: every such call happens with an `Avx2Fma` token in hand, and a token is only
 //!   made after the CPU reported both features (`is_x86_feature_detected!`), so the call is sound;
 //! * the intrinsics kernels' unaligned loads, stores and gathers through raw pointers: each stays inside a
 //!   slice whose length the kernel checked (the `SAFETY` comment at each says why).

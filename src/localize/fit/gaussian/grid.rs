@@ -124,9 +124,9 @@ pub(crate) fn separable_exps(
     Some((ex, ey))
 }
 
-/// Reusable buffers of a [`Fitter`]: pixel grid, data, model values, weights, residuals, the Jacobian
-/// planes and a second set of planes for the standard errors. Sized on the first window of a given shape; fitting further windows of that shape allocates
-/// nothing.
+/// Reusable buffers of a [`Fitter`](super::Fitter): pixel grid, data, model values, weights, residuals, the
+/// Jacobian planes and a second set of planes for the standard errors. Sized on the first window of a given
+/// shape; fitting further windows of that shape allocates nothing.
 #[derive(Debug, Clone, Default)]
 pub struct FitScratch {
     pub(super) grid: PixelGrid,
