@@ -83,10 +83,6 @@ pub(super) fn focus_map(
     }
     let choice = map_model::choose(&p1f, &p2f)
         .map_err(|e| CalibrateError::Failed(format!("channel map: {e}")))?;
-    let piecewise = PiecewiseAffine::fit(&p1f, &p2f)
-        .map_err(|e| CalibrateError::Failed(format!("channel map: {e}")))?;
-    let aloo = PiecewiseAffine::affine_leave_one_out_residuals(&p1f, &p2f)
-        .map_err(|e| CalibrateError::Failed(format!("affine LOO: {e}")))?;
     // Interior beads (inside the hull of the others) and hull beads apart; the affine on the same interior
     // beads as the chosen map.
     let interior: Vec<Option<f64>> = choice
@@ -99,7 +95,8 @@ pub(super) fn focus_map(
         .iter()
         .map(|&(e, inside)| (!inside).then_some(e))
         .collect();
-    let aloo_same: Vec<Option<f64>> = aloo
+    let aloo_same: Vec<Option<f64>> = choice
+        .affine_loo
         .iter()
         .zip(&interior)
         .map(|(a, p)| if p.is_some() { *a } else { None })
@@ -129,7 +126,7 @@ pub(super) fn focus_map(
     let residual_nm = (rs.iter().sum::<f64>() / rs.len().max(1) as f64).sqrt() * pix;
     Ok(FocusMap {
         map,
-        piecewise,
+        piecewise: choice.piecewise,
         smooth: choice.smooth_parts,
         candidates: choice.scores,
         loo_hull_rms_px: hull_s.rms,

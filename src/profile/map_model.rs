@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::profile::channel_map::{MappedPoint, PiecewiseAffine, RegisterError};
 use crate::profile::smooth_map::{
-    cross_validate, default_candidates, LooPoint, SmoothMap, SmoothMapError, SmoothMapParts,
-    SIMPLER_WITHIN, TIE_PX,
+    cross_validate, default_candidates, rms, LooPoint, MapModel, SmoothMap, SmoothMapError,
+    SmoothMapParts, SIMPLER_WITHIN, TIE_PX,
 };
 use crate::util::geometry::Affine2;
 
@@ -154,30 +154,16 @@ pub struct MapChoice {
     pub loo: Vec<(f64, bool)>,
     /// The stored form of a chosen smooth map (`None` for the piecewise map).
     pub smooth_parts: Option<SmoothMapParts>,
+    /// The piecewise-affine map of the same fiducials (whichever model was chosen).
+    pub piecewise: PiecewiseAffine,
+    /// Per bead: the global affine's leave-one-out error (px), `None` where the others do not determine one.
+    pub affine_loo: Vec<Option<f64>>,
 }
 
-fn rms(v: impl Iterator<Item = f64>) -> f64 {
-    let (mut s, mut n) = (0.0, 0usize);
-    for e in v {
-        s += e * e;
-        n += 1;
-    }
-    if n == 0 {
-        f64::NAN
-    } else {
-        (s / n as f64).sqrt()
-    }
-}
-
-/// Complexity rank for preferring simpler models: affine < quadratic < cubic < thin-plate < piecewise.
-fn complexity(name: &str) -> u8 {
-    match name {
-        "affine" => 1,
-        "polynomial-2" => 2,
-        "polynomial-3" => 3,
-        PIECEWISE => 5,
-        _ => 4,
-    }
+/// Complexity rank for preferring simpler models: the smooth models' own order (affine < quadratic < cubic <
+/// thin-plate, more smoothing simpler), then the piecewise map (`None`), which has the most parameters.
+fn complexity(model: Option<&MapModel>) -> (u8, f64) {
+    model.map_or((5, 0.0), MapModel::complexity)
 }
 
 /// Choose the channel map for fiducials `src → dst` (px) among the piecewise-affine map and the smooth
@@ -200,7 +186,7 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
     }
     let mut scores = Vec::new();
     let mut loos: Vec<Vec<(f64, bool)>> = Vec::new();
-    let mut models: Vec<Option<(_, Vec<LooPoint>)>> = Vec::new();
+    let mut models: Vec<Option<(MapModel, Vec<LooPoint>)>> = Vec::new();
     for m in default_candidates() {
         match cross_validate(m, src, dst) {
             Ok(s) if s.loo_rms_px.is_finite() => {
@@ -235,20 +221,28 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
         .fold(f64::INFINITY, f64::min);
     let chosen = (0..scores.len())
         .filter(|&i| scores[i].loo_rms_px <= SIMPLER_WITHIN * best + TIE_PX)
-        .min_by_key(|&i| complexity(&scores[i].model))
+        .min_by(|&i, &j| {
+            let (ci, cj) = (
+                complexity(models[i].as_ref().map(|m| &m.0)),
+                complexity(models[j].as_ref().map(|m| &m.0)),
+            );
+            ci.0.cmp(&cj.0).then(ci.1.total_cmp(&cj.1))
+        })
         // With too few beads for any cross-validation, the piecewise map (exact at the beads) is the map.
         .unwrap_or(usize::MAX);
     if chosen == usize::MAX {
         return Ok(MapChoice {
-            map: ChannelMap::Piecewise(piecewise),
+            map: ChannelMap::Piecewise(piecewise.clone()),
             chosen: 0,
             scores: Vec::new(),
             loo: Vec::new(),
             smooth_parts: None,
+            piecewise,
+            affine_loo: af,
         });
     }
     let (map, smooth_parts) = match &models[chosen] {
-        None => (ChannelMap::Piecewise(piecewise), None),
+        None => (ChannelMap::Piecewise(piecewise.clone()), None),
         Some((m, points)) => {
             let mut fitted =
                 SmoothMap::fit(*m, src, dst).map_err(|e| RegisterError::Smooth(e.to_string()))?;
@@ -263,6 +257,8 @@ pub fn choose(src: &[(f64, f64)], dst: &[(f64, f64)]) -> Result<MapChoice, Regis
         scores,
         loo: loos.swap_remove(chosen),
         smooth_parts,
+        piecewise,
+        affine_loo: af,
     })
 }
 

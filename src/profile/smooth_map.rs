@@ -103,7 +103,7 @@ impl MapModel {
 
     /// Complexity rank for preferring simpler models (affine < quadratic < cubic < spline; more
     /// smoothing is simpler).
-    fn complexity(&self) -> (u8, f64) {
+    pub(crate) fn complexity(&self) -> (u8, f64) {
         match self {
             Self::Polynomial { degree } => (*degree, 0.0),
             Self::ThinPlate { lambda } => (4, -lambda),
@@ -559,7 +559,8 @@ pub struct ModelScore {
     pub points: Vec<LooPoint>,
 }
 
-fn rms(v: impl Iterator<Item = f64>) -> f64 {
+/// Root mean square of `v` (NaN when empty).
+pub(crate) fn rms(v: impl Iterator<Item = f64>) -> f64 {
     let (mut s, mut n) = (0.0, 0usize);
     for x in v {
         s += x * x;
