@@ -331,7 +331,7 @@ fn bad_inputs_give_clear_errors() {
     }
 }
 
-/// A spline window larger than the PSF window gives the spline model that window (centred origin) and
+/// A spline window larger than the PSF window gives the spline model that window (on the PSF's bulk) and
 /// leaves the Gaussian pipeline's PSFs alone.
 #[test]
 fn spline_window_is_independent_of_the_psf_window() {
@@ -357,7 +357,17 @@ fn spline_window_is_independent_of_the_psf_window() {
     assert_eq!(prof.psf_focus[0].dim(), (41, 41));
     let sp = prof.spline.as_ref().expect("spline");
     assert_eq!(sp.psf[0].window_px(), (61, 61));
-    assert_eq!(sp.psf[1].origin_px(), (30.5, 30.5));
+    // The spline's own window sits on the PSF's bulk like the PSF windows do: the origin is the one that
+    // holds the most of the setup's model light in a 61 px window, not the window's centre.
+    let o = sp.psf[1].origin_px();
+    let setup = Setup::demo();
+    let e = ckm::calibrate::model_energy_in_window(&setup, 61, o).expect("energy");
+    let centred = ckm::calibrate::model_energy_in_window(&setup, 61, (30.5, 30.5)).expect("energy");
+    assert!(e > centred + 0.1, "origin {o:?}: {e} vs centred {centred}");
+    assert_ne!(
+        o, prof.psf.origin_px[1],
+        "the 41 px PSF window has its own origin"
+    );
 }
 
 /// Reported uncertainties are calibrated (error / uncertainty has a standard deviation of 0.8–1.25

@@ -6,7 +6,9 @@
 //! every reader of the windows uses.
 
 use crate::calibrate::CalibrateError;
-use crate::instrument::psf::{Deriv, PsfModel};
+use rayon::prelude::*;
+
+use crate::instrument::psf::{predicted_cubic_shift_nm, Deriv, PsfModel};
 use crate::instrument::setup::Setup;
 use crate::instrument::simulate::pupil_from_setup;
 use crate::util::geometry::Rect;
@@ -31,8 +33,14 @@ struct ModelImage {
 fn model_image(setup: &Setup) -> Result<ModelImage, CalibrateError> {
     let m = PsfModel::new(&pupil_from_setup(setup), setup.pixel_size_nm, -1.0, 1.0, 0)
         .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))?;
+    model_image_at(&m, 0.0)
+}
+
+/// The model PSF `m` at `defocus_nm` on a square grid holding its whole domain, the emitter at a pixel
+/// centre.
+fn model_image_at(m: &PsfModel, defocus_nm: f64) -> Result<ModelImage, CalibrateError> {
     let mut s = m.scratch();
-    let spec = m.spectrum(0.0, false, &mut s);
+    let spec = m.spectrum(defocus_nm, false, &mut s);
     let p = m.pixel_nm();
     let (cx, cy) = m.centre_offset_nm();
     // The domain (side n, centred on emitter + ray-box centre) inside a grid with 2 px to spare.
@@ -56,6 +64,27 @@ fn model_image(setup: &Setup) -> Result<ModelImage, CalibrateError> {
 }
 
 impl ModelImage {
+    /// Sum of the pixels of the `window × window` box whose first pixel is (col `c0`, row `r0`); pixels
+    /// outside the grid hold no light.
+    fn box_sum(&self, c0: i64, r0: i64, window: usize) -> f64 {
+        let n = self.side as i64;
+        let (ca, cb) = (
+            c0.clamp(0, n) as usize,
+            (c0 + window as i64).clamp(0, n) as usize,
+        );
+        let (ra, rb) = (
+            r0.clamp(0, n) as usize,
+            (r0 + window as i64).clamp(0, n) as usize,
+        );
+        (ra..rb)
+            .map(|r| {
+                self.v[r * self.side + ca..r * self.side + cb]
+                    .iter()
+                    .sum::<f64>()
+            })
+            .sum()
+    }
+
     /// The image as it appears through the linear map `a` (row-major 2×2, channel-1 px → this channel's px,
     /// about the emitter): a grid twice as large, the emitter at the same place relative to its centre,
     /// each pixel sampled bilinearly at its pre-image. The identity returns the image itself.
@@ -224,6 +253,92 @@ pub fn model_energy_in_window(
     .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))
 }
 
+/// Depths at which [`window_energy`] renders the model PSF; energies between them are interpolated
+/// linearly (the fraction changes by ≲ 1 % per µm of defocus).
+const ENERGY_DEPTHS: usize = 25;
+
+/// Fraction of an emitter's light inside each channel's `window × window` window (origin `origins[c]`,
+/// row/col px) at each defocus of `defocus_nm[c]` (nm, object side), from the setup's model PSF: the window
+/// follows the PSF's translation with defocus (the quadratic law, through `linear` in channel 2) as the
+/// calibration's windows follow the tracked bead. These are the sums the spline model's planes are given,
+/// so that its fitted photon count is the emitter's light, not the part of it inside the window.
+///
+/// # Errors
+/// Setup optics the PSF model rejects; an empty defocus list.
+pub(super) fn window_energy(
+    setup: &Setup,
+    window: usize,
+    origins: [(f64, f64); 2],
+    linear: [[f64; 2]; 2],
+    defocus_nm: [&[f64]; 2],
+) -> Result<[Vec<f64>; 2], CalibrateError> {
+    let all = defocus_nm.iter().flat_map(|d| d.iter().copied());
+    let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
+        (a.min(d), b.max(d))
+    });
+    if !(lo.is_finite() && hi.is_finite()) {
+        return Err(CalibrateError::Input(
+            "no finite defocus for the window energy".into(),
+        ));
+    }
+    let pupil = pupil_from_setup(setup);
+    let m = PsfModel::new(&pupil, setup.pixel_size_nm, lo - 1.0, hi + 1.0, 0)
+        .map_err(|e| CalibrateError::Input(format!("setup optics: {e}")))?;
+    let p = m.pixel_nm();
+    let n = if hi > lo { ENERGY_DEPTHS } else { 1 };
+    let depths: Vec<f64> = (0..n)
+        .map(|i| {
+            if n == 1 {
+                lo
+            } else {
+                lo + (hi - lo) * i as f64 / (n - 1) as f64
+            }
+        })
+        .collect();
+    let samples: Vec<Result<[f64; 2], CalibrateError>> = depths
+        .par_iter()
+        .map(|&d| {
+            let img = model_image_at(&m, d)?;
+            let (sx, sy) = predicted_cubic_shift_nm(&pupil, d);
+            let (sx, sy) = (sx / p, sy / p);
+            let mut e = [0.0; 2];
+            for (c, out) in e.iter_mut().enumerate() {
+                let (im, (dx, dy)) = if c == 0 {
+                    (img.mapped([[1.0, 0.0], [0.0, 1.0]]), (sx, sy))
+                } else {
+                    (
+                        img.mapped(linear),
+                        (
+                            linear[0][0] * sx + linear[0][1] * sy,
+                            linear[1][0] * sx + linear[1][1] * sy,
+                        ),
+                    )
+                };
+                let o = origins[c];
+                let c0 = (im.emitter.0 + dx - o.1).round() as i64;
+                let r0 = (im.emitter.1 + dy - o.0).round() as i64;
+                *out = im.box_sum(c0, r0, window);
+            }
+            Ok(e)
+        })
+        .collect();
+    let samples: Vec<[f64; 2]> = samples.into_iter().collect::<Result<_, _>>()?;
+    let at = |c: usize, d: f64| -> f64 {
+        if n == 1 {
+            return samples[0][c];
+        }
+        let t = ((d - lo) / (hi - lo) * (n - 1) as f64).clamp(0.0, (n - 1) as f64);
+        let i = (t.floor() as usize).min(n - 2);
+        let f = t - i as f64;
+        let v = (1.0 - f) * samples[i][c] + f * samples[i + 1][c];
+        v.clamp(1e-6, 1.0)
+    };
+    Ok([
+        defocus_nm[0].iter().map(|&d| at(0, d)).collect(),
+        defocus_nm[1].iter().map(|&d| at(1, d)).collect(),
+    ])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -271,6 +386,27 @@ mod tests {
                 "w {window}: origin {o:?}"
             );
         }
+    }
+
+    #[test]
+    fn window_energy_follows_the_translating_psf_and_falls_with_defocus() {
+        let setup = Setup::demo();
+        let w = 63;
+        let [o, _] = bulk_origins(&setup, w, IDENTITY).expect("origins");
+        let d = [-8000.0, -4000.0, 0.0, 4000.0, 8000.0];
+        let [e, e2] = window_energy(&setup, w, [o, o], IDENTITY, [&d, &d]).expect("energy");
+        assert_eq!(e, e2, "identity map: both channels alike");
+        // At focus: the same light as the in-focus window rendered directly.
+        let direct = model_energy_in_window(&setup, w, o).expect("energy");
+        assert!((e[2] - direct).abs() < 2e-3, "{} vs {direct}", e[2]);
+        // The cubic PSF widens slowly with defocus, so a window that follows it loses light slowly and
+        // symmetrically; a window that stayed put would lose the PSF (it moves ≈ 10 px at 8 µm).
+        assert!(e[1] < e[2] && e[0] < e[1], "{e:?}");
+        assert!(
+            (e[0] - e[4]).abs() < 0.02 && (e[1] - e[3]).abs() < 0.02,
+            "{e:?}"
+        );
+        assert!(e[0] > 0.75, "{e:?}");
     }
 
     #[test]

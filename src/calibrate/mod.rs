@@ -301,6 +301,18 @@ pub fn calibrate(
         psf_stacks.push(psf::psf_stack(&chans[c], &fits[c], window, origins[c]));
         progress(Stage::PsfStacks, c + 1, 2);
     }
+    // Each spline plane sums to the light its window holds at that plane's defocus in its channel.
+    let (sw, so) = if spline_window > window {
+        (spline_window, spline_origins)
+    } else {
+        (window, origins)
+    };
+    let defocus: [Vec<f64>; 2] = [
+        z.iter().map(|&zk| zk - tp0).collect(),
+        z.iter().map(|&zk| zk - tp1).collect(),
+    ];
+    let spline_energy =
+        centre::window_energy(setup, sw, so, beads.linear, [&defocus[0], &defocus[1]])?;
     let spline = psf::spline_model(
         &chans,
         &fits,
@@ -309,6 +321,7 @@ pub fn calibrate(
         &psf_stacks,
         (window, origins),
         (spline_window, spline_origins),
+        &spline_energy,
     );
 
     // 7. Channel map at the nominal focus from positions averaged over nearby planes.

@@ -253,7 +253,9 @@ pub(super) fn psf_stack(
 /// `spline_window` is larger than their `window`, from stacks of that side built here with origins
 /// `spline_origins` (`(side, origins)`); the photon split is
 /// measured on the beads as the raw window sums of the same bead in both channels at the planes within
-/// ±1 µm of the nominal focus plane `k_f`. `None` if the stacks cannot be interpolated.
+/// ±1 µm of the nominal focus plane `k_f`; `energy[c][k]` is the fraction of an emitter's light inside the
+/// spline's window at plane `k` (each plane's sum). `None` if the stacks cannot be interpolated.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn spline_model(
     chans: &[Vec<Array2<f32>>],
     fits: &[Fits; 2],
@@ -262,6 +264,7 @@ pub(super) fn spline_model(
     stacks: &PsfStacks,
     (window, origins): (usize, [(f64, f64); 2]),
     (spline_window, spline_origins): (usize, [(f64, f64); 2]),
+    energy: &[Vec<f64>; 2],
 ) -> Option<Arc<SplineModel>> {
     let np = z.len();
     let mut sums = Vec::new();
@@ -293,9 +296,16 @@ pub(super) fn spline_model(
         Some(st) => (st, spline_origins),
         None => (stacks, origins),
     };
-    SplineModel::build(stacks, z, so, frac, spline::DEFAULT_Z_SMOOTH_NM)
-        .ok()
-        .map(Arc::new)
+    SplineModel::build_with_energy(
+        stacks,
+        z,
+        so,
+        frac,
+        spline::DEFAULT_Z_SMOOTH_NM,
+        Some(energy),
+    )
+    .ok()
+    .map(Arc::new)
 }
 
 /// Default spline window per PSF window: 2.5 × holds the cubic PSF's halo over the whole depth range

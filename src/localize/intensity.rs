@@ -11,10 +11,11 @@ use crate::profile::Profile;
 impl Localizer {
     /// The Gaussian method's flux per photon of each channel's calibrated PSF at up to
     /// [`INTENSITY_SCALE_DEPTHS`] depths over the disparity table's range: the calibrated PSF at that depth
-    /// (the spline model's window when the profile has one — the light the spline MLE counts — else the PSF
-    /// stack's plane; unit sum × 10⁶ photons) alone in an empty channel, Wiener-deconvolved and fitted at the
-    /// deconvolved peak exactly as in [`Localizer::frame`]; flux = the fit's volume × (1 + NSR), as the table
-    /// reports before the scale is applied, divided by the photons placed in the channel.
+    /// (the spline model's window of an emitter of 10⁶ photons when the profile has one — the photons the
+    /// spline MLE counts — else the PSF stack's plane, unit sum × 10⁶ photons) alone in an empty channel,
+    /// Wiener-deconvolved and fitted at the deconvolved peak exactly as in [`Localizer::frame`]; flux = the
+    /// fit's volume × (1 + NSR), as the table reports before the scale is applied, divided by the emitter's
+    /// photons.
     pub(super) fn measure_intensity_scale(
         &self,
     ) -> Result<crate::profile::IntensityScale, LocalizeError> {
@@ -73,11 +74,12 @@ impl Localizer {
                         &mut win,
                         &mut ss,
                     );
+                    // The window's sum is the fraction of the emitter's light inside it (1 for a spline
+                    // of unit-sum planes): the emitter has PHOTONS photons either way.
                     for (o, &v) in s.chan[c].iter_mut().zip(&win.v) {
-                        let e = f64::from(v.max(0.0)) * PHOTONS;
-                        *o = e as f32;
-                        placed += e;
+                        *o = (f64::from(v.max(0.0)) * PHOTONS) as f32;
                     }
+                    placed = PHOTONS;
                 } else {
                     let plane = &p.psf_stacks[c][k];
                     let (ph, pw) = plane.dim();

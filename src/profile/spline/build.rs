@@ -10,6 +10,9 @@ impl SplinePsf {
     /// rectangular windows of one size, reference point `origin_px` (row, col)). Non-finite planes (no bead
     /// found at calibration) are filled by linear interpolation between the nearest finite planes.
     ///
+    /// Every plane has unit sum (the shape only); [`SplinePsf::build_with_energy`] gives each plane the
+    /// fraction of the emitter's light its window holds.
+    ///
     /// # Errors
     /// Fewer than 4 planes, windows smaller than 4 px, planes of different sizes, uneven z spacing, no finite
     /// plane.
@@ -19,7 +22,31 @@ impl SplinePsf {
         origin_px: (f64, f64),
         z_smooth_nm: f64,
     ) -> Result<Self, SplineError> {
+        Self::build_with_energy(planes, z_nm, origin_px, z_smooth_nm, None)
+    }
+
+    /// As [`SplinePsf::build`], with plane `k` cleaned to a sum of `energy[k]` instead of 1: the fraction
+    /// (0, 1] of an emitter's light that falls inside the window at that depth, so that the fitted photon
+    /// count is the emitter's whole light rather than the light inside the window.
+    ///
+    /// # Errors
+    /// As [`SplinePsf::build`]; an `energy` of another length than the planes, or a value outside (0, 1].
+    pub fn build_with_energy(
+        planes: &[Array2<f32>],
+        z_nm: &[f64],
+        origin_px: (f64, f64),
+        z_smooth_nm: f64,
+        energy: Option<&[f64]>,
+    ) -> Result<Self, SplineError> {
         let nz = planes.len();
+        if let Some(e) = energy {
+            if e.len() != nz || e.iter().any(|v| !(v.is_finite() && *v > 0.0 && *v <= 1.0)) {
+                return Err(SplineError::Input(format!(
+                    "{} window energies for {nz} planes, each must be in (0, 1]",
+                    e.len()
+                )));
+            }
+        }
         if !(z_smooth_nm.is_finite() && z_smooth_nm >= 0.0) {
             return Err(SplineError::Input(format!(
                 "z smoothing must be finite and ≥ 0 nm, got {z_smooth_nm}"
@@ -78,6 +105,11 @@ impl SplinePsf {
                 f[k * plane + r * nx + c] = (1.0 - w) * f64::from(va) + w * f64::from(vb);
             }
             clean_plane(&mut f[k * plane..(k + 1) * plane], nx, ny);
+            if let Some(e) = energy {
+                f[k * plane..(k + 1) * plane]
+                    .iter_mut()
+                    .for_each(|v| *v *= e[k]);
+            }
         }
         smooth_along_z(&mut f, plane, nz, z_smooth_nm / dz);
         let (ex, ey, ez) = (nx + 2, ny + 2, nz + 2);

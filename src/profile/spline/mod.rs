@@ -3,7 +3,7 @@
 //!
 //! # Model
 //! The calibration's PSF stack of a channel (`Profile::psf_stacks[c][k]`, sub-pixel registered and averaged
-//! beads, each plane of unit sum, bead reference point at window position `origin_px`) samples the
+//! beads, bead reference point at window position `origin_px`) samples the
 //! pixel-integrated PSF `P(Δx, Δy, z)` at offsets `Δ = pixel centre − emitter` on the pixel grid and at the
 //! calibration depths `z_k = z₀ + k·Δz`. Sample index coordinates are `u = Δx + ox − ½`, `v = Δy + oy − ½`,
 //! `w = (z − z₀)/Δz`. The interpolant is the tensor-product cubic B-spline
@@ -16,7 +16,10 @@
 //! Before interpolation every plane is cleaned of the calibration's noise and pedestal (`clean_plane`): the
 //! PSF's support is found on a blurred copy, the far field's median is removed as pedestal, pixels outside the
 //! support are set to 0 — noise left in the far field and clipped at 0 would otherwise act as a pedestal of a
-//! few % of the unit sum, which the fit would pay for in photons.
+//! few % of the unit sum, which the fit would pay for in photons. Each cleaned plane then sums to the fraction
+//! of an emitter's light inside the window at that depth when the calibration knows it (from the setup's
+//! model PSF, see `SplineModel::build_with_energy`), else to 1: the fitted photon count is then the emitter's
+//! whole light, not the part of it that the window holds.
 //!
 //! # Evaluation
 //! For one emitter on a `w × h` window every pixel shares the same fractional offset, so the 64-term
@@ -220,6 +223,22 @@ impl SplineModel {
         channel_fraction: f64,
         z_smooth_nm: f64,
     ) -> Result<Self, SplineError> {
+        Self::build_with_energy(stacks, z_nm, origin_px, channel_fraction, z_smooth_nm, None)
+    }
+
+    /// As [`SplineModel::build`], each channel's planes summing to `energy[c][k]`, the fraction of an
+    /// emitter's light inside the window at depth `z_nm[k]` (see [`SplinePsf::build_with_energy`]).
+    ///
+    /// # Errors
+    /// As [`SplinePsf::build_with_energy`]; a fraction outside (0, 1).
+    pub fn build_with_energy(
+        stacks: &[Vec<Array2<f32>>],
+        z_nm: &[f64],
+        origin_px: [(f64, f64); 2],
+        channel_fraction: f64,
+        z_smooth_nm: f64,
+        energy: Option<&[Vec<f64>; 2]>,
+    ) -> Result<Self, SplineError> {
         if stacks.len() != 2 {
             return Err(SplineError::Input(format!(
                 "{} PSF stacks, need 2",
@@ -233,8 +252,20 @@ impl SplineModel {
         }
         Ok(Self {
             psf: [
-                SplinePsf::build(&stacks[0], z_nm, origin_px[0], z_smooth_nm)?,
-                SplinePsf::build(&stacks[1], z_nm, origin_px[1], z_smooth_nm)?,
+                SplinePsf::build_with_energy(
+                    &stacks[0],
+                    z_nm,
+                    origin_px[0],
+                    z_smooth_nm,
+                    energy.map(|e| e[0].as_slice()),
+                )?,
+                SplinePsf::build_with_energy(
+                    &stacks[1],
+                    z_nm,
+                    origin_px[1],
+                    z_smooth_nm,
+                    energy.map(|e| e[1].as_slice()),
+                )?,
             ],
             channel_fraction,
             held_out_rms_rel: [None; 2],

@@ -255,3 +255,50 @@ fn derivatives_match_finite_differences() {
     }
     assert!(checked > 10);
 }
+
+#[test]
+fn planes_built_with_window_energies_sum_to_them() {
+    // A Gaussian spot moving along z; plane k must sum to energy[k] at the sample depths, and an energy of 1
+    // reproduces the unit-sum build.
+    let (n, nz) = (21usize, 6usize);
+    let planes: Vec<Array2<f32>> = (0..nz)
+        .map(|k| {
+            let (x0, y0) = (10.0 + 0.3 * k as f64, 9.5);
+            let a = Array2::from_shape_fn((n, n), |(r, c)| {
+                let (dx, dy) = (c as f64 + 0.5 - x0, r as f64 + 0.5 - y0);
+                (-(dx * dx + dy * dy) / 8.0).exp()
+            });
+            let s = a.sum();
+            a.mapv(|v| (v / s) as f32)
+        })
+        .collect();
+    let z: Vec<f64> = (0..nz).map(|k| 100.0 * k as f64).collect();
+    let energy: Vec<f64> = (0..nz).map(|k| 0.95 - 0.05 * k as f64).collect();
+    let unit = SplinePsf::build(&planes, &z, (10.5, 10.5), 0.0).unwrap();
+    let scaled =
+        SplinePsf::build_with_energy(&planes, &z, (10.5, 10.5), 0.0, Some(&energy)).unwrap();
+    let sum = |s: &SplinePsf, zk: f64| -> f64 {
+        let mut total = 0.0;
+        for r in 0..n {
+            for c in 0..n {
+                // Sample (c, r) sits at Δ = index + ½ − origin.
+                total += s.value(c as f64 - 10.0, r as f64 - 10.0, zk);
+            }
+        }
+        total
+    };
+    for k in 0..nz {
+        let (u, e) = (sum(&unit, z[k]), sum(&scaled, z[k]));
+        assert!((u - 1.0).abs() < 1e-5, "plane {k}: unit sum {u}");
+        assert!(
+            (e - energy[k]).abs() < 1e-5,
+            "plane {k}: {e} vs {}",
+            energy[k]
+        );
+    }
+    assert!(
+        SplinePsf::build_with_energy(&planes, &z, (10.5, 10.5), 0.0, Some(&energy[..3])).is_err()
+    );
+    let bad = vec![1.5; nz];
+    assert!(SplinePsf::build_with_energy(&planes, &z, (10.5, 10.5), 0.0, Some(&bad)).is_err());
+}
