@@ -153,8 +153,8 @@ fn residual_detection_finds_more_faint_beads_than_joint_detection() {
         tp0 < n * 9 / 10,
         "the beads are not faint enough: {tp0} of {n}"
     );
-    // With windows on the PSF's bulk, joint detection finds ≈ 23 % of these beads and residual detection
-    // ≈ 27 %: residual detection must find clearly more (≥ n/30) and at least a quarter of them.
+    // Residual detection must find clearly more than joint detection (≥ n/30) and at least a quarter of
+    // these beads.
     assert!(tp1 >= tp0 + n / 30, "residual {tp1} vs joint {tp0} of {n}");
     assert!(tp1 >= n / 4, "residual {tp1} of {n}");
     let extra_false = fp1.saturating_sub(fp0);
