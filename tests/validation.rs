@@ -206,7 +206,7 @@ fn calibration_sparse_uses_every_bead_and_maps_the_channels() {
     // The relay's distortion is smooth: a smooth map must be chosen and beat the affine clearly.
     assert_ne!(s["map_model"], "affine", "{s}");
     assert!(
-        loo <= 12.0 && loo < 0.6 * affine,
+        loo <= 11.0 && loo < 0.6 * affine,
         "map LOO {loo:.1} nm (affine {affine:.1} nm)"
     );
 }
@@ -279,7 +279,7 @@ fn repeat_beads_reach_the_bound() {
         .and_then(|v| v.parse().ok())
         .expect("photons column");
     let bound = crlb_rms(f, photons, 0.0, (depths[0], depths[depths.len() - 1], step));
-    for (method, limit) in [("spline-mle", 1.8), ("gaussian", 2.15)] {
+    for (method, limit) in [("spline-mle", 1.35), ("gaussian", 2.0)] {
         let locs = f.path(&format!("repeat_{method}.csv"));
         localise(f, "repeat_beads.tif", &profile, method, &locs);
         let report = json(&ckm(&[
@@ -319,10 +319,10 @@ fn movie_sparse_jaccard_with_either_calibration() {
                 num(&s, "/rmse_axial_nm")
             );
             let floor = match (cal, method) {
-                ("sparse", "spline-mle") => 56.0,
-                ("crowded", "spline-mle") => 33.0,
-                ("sparse", _) => 44.0,
-                _ => 31.0,
+                ("sparse", "spline-mle") => 60.0,
+                ("crowded", "spline-mle") => 48.0,
+                ("sparse", _) => 42.0,
+                _ => 37.0,
             };
             assert!(
                 num(&s, "/jaccard") >= floor,
@@ -337,13 +337,16 @@ fn calibration_crowded_uses_the_usable_beads_and_maps_the_channels() {
     let Some(f) = Fixture::get() else { return };
     let (s, truth_beads) = calibration_and_beads(f, "crowded");
     let used = num(s, "/beads_used") as usize;
-    // Close neighbours still cost beads (lost in tracking, or rejected next to their own side lobes) and
-    // bias the positions, which limits the map rather than its model.
+    // Windows on the PSF's bulk keep the beads whose neighbours overlap their halo (a bead at the edge may
+    // go); the neighbours still bias the positions, which limits the map rather than its model.
     assert!(
-        used * 2 >= truth_beads,
+        used + 3 >= truth_beads,
         "{used} of {truth_beads} beads used"
     );
     let loo = num(s, "/map_loo_residual_nm");
     let affine = num(s, "/affine_loo_residual_nm");
-    assert!(loo <= 100.0, "map LOO {loo:.1} nm (affine {affine:.1} nm)");
+    assert!(
+        loo <= 35.0 && loo <= affine,
+        "map LOO {loo:.1} nm (affine {affine:.1} nm)"
+    );
 }
