@@ -161,4 +161,8 @@ fn crowded_slide_keeps_its_beads() {
         sm.beads_rejected_neighbour,
         sm.beads_rejected_aggregate
     );
+    eprintln!(
+        "crowded slide: {} of {n} beads, map {} leave-one-out {:.2} nm inside / {:.2} nm on the hull (affine {:.2} nm)",
+        sm.beads_used, sm.map_model, sm.map_loo_residual_nm, sm.map_loo_hull_nm, sm.affine_loo_residual_nm
+    );
 }
