@@ -164,5 +164,12 @@ fn crowded_slide_keeps_its_beads() {
     eprintln!(
         "crowded slide: {} of {n} beads, map {} leave-one-out {:.2} nm inside / {:.2} nm on the hull (affine {:.2} nm)",
         sm.beads_used, sm.map_model, sm.map_loo_residual_nm, sm.map_loo_hull_nm, sm.affine_loo_residual_nm
+    ); // Neighbours this close still bias the beads' positions (their halos overlap on the deconvolved planes),
+       // which limits the channel map to tens of nm here against a few nm on sparse slides: a regression bound,
+       // not the target.
+    assert!(
+        sm.map_loo_residual_nm <= 90.0,
+        "map leave-one-out {:.1} nm",
+        sm.map_loo_residual_nm
     );
 }
