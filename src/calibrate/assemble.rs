@@ -118,7 +118,10 @@ pub(super) fn profile(
         planes: np,
         model_lateral_offset_nm: None,
         intensity_scale: None,
+        warnings: Vec::new(),
     };
+    let mut summary = summary;
+    summary.warnings = super::warnings::warnings(&summary);
     let created = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());

@@ -46,6 +46,7 @@ mod psf;
 mod stats;
 mod tables;
 mod track;
+pub mod warnings;
 
 use ndarray::Array2;
 use serde::{Deserialize, Serialize};

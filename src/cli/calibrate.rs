@@ -178,7 +178,11 @@ pub fn summary_text(p: &Profile) -> String {
             format!("spline PSF (--method spline-mle): {w}×{h} px window\n")
         }
         None => String::new(),
-    }
+    } + &s
+        .warnings
+        .iter()
+        .map(|w| format!("warning: {w}\n"))
+        .collect::<String>()
 }
 
 /// Run `ckm calibrate`; returns the profile.

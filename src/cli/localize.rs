@@ -452,5 +452,8 @@ fn report(stats: &RunStats, out: &Path) {
                 m.shape_t,
             );
         }
+        for w in m.warnings() {
+            eprintln!("warning: {w}");
+        }
     }
 }

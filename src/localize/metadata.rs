@@ -1,5 +1,6 @@
 //! The metadata of a localisation run: which calibration, instrument, inputs and parameters produced a table,
-//! what the run counted and how long it took, what the status codes mean, and the dataset-level model check.
+//! what the run counted and how long it took, what the status codes mean, the dataset-level model check and
+//! the warnings it gives (`warnings`, one sentence each with what to do; empty when there is nothing to say).
 //!
 //! `ckm localize` writes it as the `<out>.json` sidecar of a CSV/NDJSON table (or as the `metadata` object of
 //! a JSON table) and the HTTP service as a job's `metadata`; both call [`run_metadata`], so the two describe
@@ -33,6 +34,7 @@ pub fn run_metadata(
         "frames_per_second": if stats.seconds > 0.0 { stats.totals.frames as f64 / stats.seconds } else { 0.0 },
         "status_codes": status_codes_json(),
         "model_check": stats.totals.model_check(),
+        "warnings": stats.totals.model_check().map(|m| m.warnings()).unwrap_or_default(),
         "frame_numbering": "1-based in CSV, 0-based in JSON/NDJSON",
         "z_reference": if params.z_relative_to_focus { "relative to the calibrated nominal focus" } else { "calibration stack axial coordinates" },
     });

@@ -104,6 +104,56 @@ pub struct ModelCheck {
     pub shape_t: f64,
 }
 
+/// Mean score (deviance or PSF-scale z) from which [`ModelCheck::warnings`] warns: twice the spread a
+/// correct model's scores have, more than a good calibration's own imperfection gives (PSF tails beyond the
+/// spline window, a few neighbours: a mean of about +1), so the PSF model, not the photons, limits the
+/// precision.
+pub const MODEL_WARN_MEAN_Z: f64 = 2.0;
+/// Significance (`t`) a mean must also reach for [`ModelCheck::warnings`] to warn (not a fluctuation of a
+/// few spots).
+pub const MODEL_WARN_T: f64 = 5.0;
+
+impl ModelCheck {
+    /// What the check says to a user, one sentence each with what to do: empty when the calibrated PSF
+    /// explains the data (mean goodness-of-fit z below [`MODEL_WARN_MEAN_Z`] or not significant at
+    /// [`MODEL_WARN_T`], and likewise the PSF-scale z in either direction).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if self.mean_gof_z >= MODEL_WARN_MEAN_Z && self.t >= MODEL_WARN_T {
+            out.push(format!(
+                "the calibrated PSF does not explain these spots (mean goodness-of-fit z {:+.2} over {} \
+                 localisations, t = {:.1}; ≈ 0 when it does): precision and z are worse than the reported \
+                 uncertainties. Calibrate with a bead stack taken on this instrument with these optics and \
+                 focus offsets (check the calibration's warnings and map error with `ckm calibration show`), \
+                 or compare with --method gaussian; rows whose own fit fails the test have status 7",
+                self.mean_gof_z, self.localizations, self.t
+            ));
+        }
+        if self.shape_localizations >= 3
+            && self.mean_shape_z.abs() >= MODEL_WARN_MEAN_Z
+            && self.shape_t.abs() >= MODEL_WARN_T
+        {
+            let (how, why) = if self.mean_shape_z > 0.0 {
+                (
+                    "wider",
+                    "defocus beyond the calibrated range, sample-induced aberration or a calibration from other optics",
+                )
+            } else {
+                (
+                    "narrower",
+                    "a calibration PSF blurred by drift or vibration during the bead stack, or other optics",
+                )
+            };
+            out.push(format!(
+                "spots are {how} than the calibrated PSF (mean PSF-scale z {:+.2}, t = {:.1}), as from {why}: \
+                 recalibrate on this instrument, or restrict the analysis to rows with status 0",
+                self.mean_shape_z, self.shape_t
+            ));
+        }
+        out
+    }
+}
+
 /// Mean, standard deviation and `mean / (sd / √n)` of `n` values from their sum and sum of squares
 /// (NaN for fewer than 3 values).
 fn mean_sd_t(n: usize, sum: f64, sum_sq: f64) -> (f64, f64, f64) {

@@ -162,3 +162,39 @@ fn model_check_is_the_significance_of_the_mean_gof_z() {
     let m = s.model_check().expect("rows");
     assert!((m.sd_gof_z - 1.0).abs() < 1e-9 && (m.t - 0.3 * (n as f64).sqrt()).abs() < 1e-6);
 }
+
+#[test]
+fn model_check_warns_only_when_the_misfit_is_large_and_significant() {
+    let stats = |n: usize, mean: f64, shape_mean: f64| FrameStats {
+        gof_n: n,
+        gof_sum: mean * n as f64,
+        gof_sum_sq: mean * mean * n as f64 + (n as f64 - 1.0),
+        shape_n: n,
+        shape_sum: shape_mean * n as f64,
+        shape_sum_sq: shape_mean * shape_mean * n as f64 + (n as f64 - 1.0),
+        ..FrameStats::default()
+    };
+    // Small misfit, highly significant: no warning (a good calibration's own imperfection).
+    let m = stats(1000, 0.8, 0.1).model_check().expect("rows");
+    assert!(m.warnings().is_empty(), "{:?}", m.warnings());
+    // Large but from 3 spots (t = 2.5·√3 ≈ 4.3, below the bound): no warning.
+    let m = stats(3, 2.5, 0.0).model_check().expect("rows");
+    assert!(m.warnings().is_empty(), "{:?}", m.warnings());
+    // Large and significant: one warning that says what to do and names the flagged rows.
+    let m = stats(500, 3.0, 0.0).model_check().expect("rows");
+    let w = m.warnings();
+    assert_eq!(w.len(), 1, "{w:?}");
+    assert!(
+        w[0].contains("+3.00")
+            && w[0].contains("ckm calibration show")
+            && w[0].contains("status 7")
+    );
+    // Spots narrower than the model: the PSF-scale warning, in that direction.
+    let m = stats(500, 0.0, -2.5).model_check().expect("rows");
+    let w = m.warnings();
+    assert_eq!(w.len(), 1, "{w:?}");
+    assert!(w[0].contains("narrower"), "{w:?}");
+    let m = stats(500, 2.5, 2.5).model_check().expect("rows");
+    assert_eq!(m.warnings().len(), 2);
+    assert!(m.warnings()[1].contains("wider"));
+}

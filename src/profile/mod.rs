@@ -164,6 +164,11 @@ pub struct CalibrationSummary {
     /// Absent in profiles made before it existed (then computed when a localiser is built).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intensity_scale: Option<IntensityScale>,
+    /// What the calibration's user should know about it, one sentence each with what to do (too few beads, a
+    /// crowded slide, a channel map whose error costs z precision, poor extrapolation at the field's edges);
+    /// empty when there is nothing to say (see `calibrate::warnings`). Absent in older profiles.
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 /// Flux per photon (dimensionless) of the Gaussian method's fit on deconvolved frames, per channel, at depths
