@@ -51,7 +51,7 @@ pub use params::{
     RESIDUAL_THRESHOLD_SIGMA, SPLINE_MLE_JOINT_THRESHOLD_SIGMA,
 };
 pub use run::{run, RunStats, PIPELINE_FRAMES_PER_WORKER};
-pub use stats::{status_codes_json, FrameStats, ModelCheck};
+pub use stats::{status_codes_json, FrameStats, ModelCheck, MODEL_WARN_MEAN_Z, MODEL_WARN_T};
 
 /// Errors of localisation.
 #[derive(Debug, thiserror::Error)]
