@@ -17,7 +17,10 @@
 //!    fit `s` along its principal direction by a quadratic: its vertex is the channel's **turning point**
 //!    (focus); the nominal focus is the mean of both (thesis Eq. 4.3).
 //! 6. Rebuild each channel's PSF at its turning point (the in-focus PSF point localisation deconvolves with),
-//!    deconvolve and fit again with θ fixed to the calibrated orientation; build the PSF stacks of every plane.
+//!    deconvolve and fit again with θ fixed to the calibrated orientation. **6b.** Re-position every bead at
+//!    every plane against that plane's PSF on the raw plane with all other beads' models subtracted
+//!    (`refine.rs`: the neighbours' halos no longer pull the positions the maps and tables are built from);
+//!    build the PSF stacks of every plane from the beads tracked in both channels.
 //! 7. **Channel map** at the nominal focus: bead positions averaged over the planes within
 //!    `focus_average_nm` (after removing the common translation), a global affine and a piecewise-affine map
 //!    over their Delaunay triangulation; per-plane re-localisation residual, leave-one-out residuals for both.
@@ -28,7 +31,7 @@
 //!     consecutive planes, so localisation reports calibrated uncertainties.
 //!
 //! Each step has its file: `beads.rs` (1–2), `psf.rs` (3 and the PSF stacks of 6), `track.rs` (4 and 6),
-//! `focus.rs` (5), `map.rs` (7), `tables.rs` (8–9), `precision.rs` (10) and `assemble.rs` (the summary and
+//! `refine.rs` (6b), `focus.rs` (5), `map.rs` (7), `tables.rs` (8–9), `precision.rs` (10) and `assemble.rs` (the summary and
 //! the profile), with `stats.rs` for the small statistics they share; [`calibrate`] calls them in this order
 //! and reports its progress by [`Stage`]. The bead fits the steps pass along are `BeadFit`s, per bead per
 //! plane.
@@ -43,6 +46,7 @@ mod focus;
 mod map;
 mod precision;
 mod psf;
+mod refine;
 mod stats;
 mod tables;
 mod track;
@@ -291,17 +295,24 @@ pub fn calibrate(
     // 6. Pass 2: PSF at each channel's turning point, θ fixed; the beads tracked in both channels; the final
     // translations and turning points; the PSF stacks and the spline model.
     let second = track::second_pass(&chans, &z, tp, &first, window, origins, params, progress)?;
-    let fits = track::tracked_in_both(&second.fits, np)?;
-    let (tp0, shift0) = focus::channel_focus(&z, &fits[0])?;
-    let (tp1, shift1) = focus::channel_focus(&z, &fits[1])?;
-    let (tp, shifts) = ([tp0, tp1], [shift0, shift1]);
-    let z_nom = 0.5 * (tp[0] + tp[1]);
-    let k_f = stats::nearest_index(&z, z_nom);
+    // 6b. Positions free of the neighbours' light against each plane's PSF, every bead tracked in a channel
+    // modelled (also those the other channel lost), then the beads tracked in both and their stacks.
+    let mut tracked = second.fits.clone();
+    for c in 0..2 {
+        let stack = psf::psf_stack(&chans[c], &tracked[c], window, origins[c]);
+        refine::refine_positions(&chans[c], &mut tracked[c], &stack, origins[c]);
+    }
+    let fits = track::tracked_in_both(&tracked, np)?;
     let mut psf_stacks: PsfStacks = Vec::new();
     for c in 0..2 {
         psf_stacks.push(psf::psf_stack(&chans[c], &fits[c], window, origins[c]));
         progress(Stage::PsfStacks, c + 1, 2);
     }
+    let (tp0, shift0) = focus::channel_focus(&z, &fits[0])?;
+    let (tp1, shift1) = focus::channel_focus(&z, &fits[1])?;
+    let (tp, shifts) = ([tp0, tp1], [shift0, shift1]);
+    let z_nom = 0.5 * (tp[0] + tp[1]);
+    let k_f = stats::nearest_index(&z, z_nom);
     // Each spline plane sums to the light its window holds at that plane's defocus in its channel.
     let (sw, so) = if spline_window > window {
         (spline_window, spline_origins)

@@ -55,7 +55,7 @@ pub(super) fn average_psf(
     origin: (f64, f64),
 ) -> Option<Array2<f32>> {
     let (frame_bg, _) = detect::estimate_background_noise(img.view());
-    let n = fast_size(window + 2 * REGISTER_PAD);
+    let n = register_size(window);
     let mut planner = FftPlanner::new();
     let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
     let plans = (&*fwd, &*inv);
@@ -104,37 +104,7 @@ pub(super) fn average_psf(
                 s / pp
             })
             .collect();
-        // Model frame: every bead's PSF placed at its position (sub-pixel by the same Fourier shift).
-        let mut model = Array2::<f32>::zeros((h, w));
-        for (&(x, y), &a) in pos.iter().zip(&amp) {
-            if !(a.is_finite() && a > 0.0) {
-                continue;
-            }
-            let c0 = (x - origin.1).floor();
-            let r0 = (y - origin.0).floor();
-            let (gx, gy) = (x - origin.1 - c0, y - origin.0 - r0);
-            let patch = extract_registered(
-                &out,
-                origin.1 - gx,
-                origin.0 - gy,
-                window,
-                origin,
-                0.0,
-                plans,
-            );
-            for r in 0..window {
-                let fr = r0 as i64 + r as i64;
-                if fr < 0 || fr >= h as i64 {
-                    continue;
-                }
-                for c in 0..window {
-                    let fc = c0 as i64 + c as i64;
-                    if fc >= 0 && fc < w as i64 {
-                        model[(fr as usize, fc as usize)] += (a * f64::from(patch[(r, c)])) as f32;
-                    }
-                }
-            }
-        }
+        let model = model_frame(&out, &pos, &amp, (h, w), origin, plans);
         let resid = img - &model;
         bg = detect::estimate_background_noise(resid.view()).0;
         // Each bead's window without its neighbours: residual + its own model, normalised by its amplitude.
@@ -160,6 +130,59 @@ pub(super) fn average_psf(
     Some(out)
 }
 
+/// The frame (`h × w`) of every bead's image: `template` (bead reference point at window point `origin`)
+/// times its amplitude placed at its position, sub-pixel by the same Fourier shift as the registration;
+/// beads without a finite positive amplitude are left out.
+pub(super) fn model_frame(
+    template: &Array2<f32>,
+    pos: &[(f64, f64)],
+    amp: &[f64],
+    (h, w): (usize, usize),
+    origin: (f64, f64),
+    plans: Plans<'_>,
+) -> Array2<f32> {
+    let window = template.nrows();
+    let mut model = Array2::<f32>::zeros((h, w));
+    for (&(x, y), &a) in pos.iter().zip(amp) {
+        if !(a.is_finite() && a > 0.0) {
+            continue;
+        }
+        let c0 = (x - origin.1).floor();
+        let r0 = (y - origin.0).floor();
+        let (gx, gy) = (x - origin.1 - c0, y - origin.0 - r0);
+        let patch = extract_registered(
+            template,
+            origin.1 - gx,
+            origin.0 - gy,
+            window,
+            origin,
+            0.0,
+            plans,
+        );
+        for r in 0..window {
+            let fr = r0 as i64 + r as i64;
+            if fr < 0 || fr >= h as i64 {
+                continue;
+            }
+            for c in 0..window {
+                let fc = c0 as i64 + c as i64;
+                if fc >= 0 && fc < w as i64 {
+                    model[(fr as usize, fc as usize)] += (a * f64::from(patch[(r, c)])) as f32;
+                }
+            }
+        }
+    }
+    model
+}
+
+/// The forward and inverse FFT plans of the registration's padded patch.
+pub(super) type Plans<'a> = (&'a dyn rustfft::Fft<f64>, &'a dyn rustfft::Fft<f64>);
+
+/// The padded patch side of the registration of `window`-sided windows (the FFT plans' length).
+pub(super) fn register_size(window: usize) -> usize {
+    fast_size(window + 2 * REGISTER_PAD)
+}
+
 /// Scale `a` to unit sum; false if its sum is not finite and positive.
 fn normalise(a: &mut Array2<f32>) -> bool {
     let sum: f32 = a.iter().sum();
@@ -173,14 +196,14 @@ fn normalise(a: &mut Array2<f32>) -> bool {
 /// A `window × window` patch of `img − bg` in which image point `(x, y)` (px, centre convention) sits at window
 /// point `origin` (row, col); the fractional shift is applied exactly with a Fourier phase ramp on a padded
 /// patch. Pixels outside the image are 0.
-fn extract_registered(
+pub(super) fn extract_registered(
     img: &Array2<f32>,
     x: f64,
     y: f64,
     window: usize,
     origin: (f64, f64),
     bg: f32,
-    plans: (&dyn rustfft::Fft<f64>, &dyn rustfft::Fft<f64>),
+    plans: Plans<'_>,
 ) -> Array2<f32> {
     let pad = REGISTER_PAD;
     let n = fast_size(window + 2 * pad);
