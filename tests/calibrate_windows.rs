@@ -6,7 +6,7 @@ mod common;
 
 use ckm::calibrate::{calibrate, model_energy_in_window, CalibrateParams, ZAxis};
 use ckm::instrument::setup::Setup;
-use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Simulated};
+use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Emitter, Simulated};
 use ckm::profile::Profile;
 use common::frames;
 
@@ -164,12 +164,86 @@ fn crowded_slide_keeps_its_beads() {
     eprintln!(
         "crowded slide: {} of {n} beads, map {} leave-one-out {:.2} nm inside / {:.2} nm on the hull (affine {:.2} nm)",
         sm.beads_used, sm.map_model, sm.map_loo_residual_nm, sm.map_loo_hull_nm, sm.affine_loo_residual_nm
-    ); // Neighbours this close still bias the beads' positions (their halos overlap on the deconvolved planes),
-       // which limits the channel map to tens of nm here against a few nm on sparse slides: a regression bound,
-       // not the target.
+    );
+    let [e1, e2] = position_errors_px(&prof, &s);
+    eprintln!("crowded slide: positions vs truth {e1:.3} / {e2:.3} px rms (channel 1 / 2)");
+    // Neighbours this close still bias the beads' positions by tenths of a pixel, against hundredths on a
+    // sparse slide (below), which limits the channel map to tens of nm: regression bounds, not the target.
+    assert!(
+        e1 <= 0.55 && e2 <= 0.8,
+        "positions {e1} / {e2} px off the truth"
+    );
     assert!(
         sm.map_loo_residual_nm <= 90.0,
         "map leave-one-out {:.1} nm",
         sm.map_loo_residual_nm
+    );
+}
+
+/// A true position and the calibration's (px).
+type Pair = ((f64, f64), (f64, f64));
+
+/// Rms distance (px) between the calibration's bead positions at focus (`fiducials.focus_positions_px`) and the
+/// simulator's true positions in each channel, after the best affine map between them (the PSF's apparent
+/// offset at the channel's defocus and the pixel grid's origin are affine and do not count).
+fn position_errors_px(prof: &Profile, s: &Simulated) -> [f64; 2] {
+    let pix = Setup::demo().pixel_size_nm;
+    let mut pairs: [Vec<Pair>; 2] = Default::default();
+    for f in &prof.fiducials.focus_positions_px {
+        let d = |e: &Emitter| (e.x_nm / pix - f[0]).hypot(e.y_nm / pix - f[1]);
+        let t = s.truth[0]
+            .iter()
+            .min_by(|a, b| d(a).total_cmp(&d(b)))
+            .expect("truth");
+        let (x2, y2) = s.transform.apply(t.x_nm, t.y_nm);
+        pairs[0].push(((t.x_nm / pix, t.y_nm / pix), (f[0], f[1])));
+        pairs[1].push(((x2 / pix, y2 / pix), (f[2], f[3])));
+    }
+    pairs.map(|p| affine_rms(&p))
+}
+
+/// Rms residual (px) of the least-squares affine map `src → dst` over `pairs`.
+fn affine_rms(pairs: &[Pair]) -> f64 {
+    let n = pairs.len();
+    let a = nalgebra::DMatrix::<f64>::from_fn(n, 3, |i, j| match j {
+        0 => pairs[i].0 .0,
+        1 => pairs[i].0 .1,
+        _ => 1.0,
+    });
+    let svd = a.clone().svd(true, true);
+    let mut ss = 0.0;
+    for k in 0..2 {
+        let b = nalgebra::DVector::from_fn(
+            n,
+            |i, _| {
+                if k == 0 {
+                    pairs[i].1 .0
+                } else {
+                    pairs[i].1 .1
+                }
+            },
+        );
+        let x = svd.solve(&b, 1e-12).expect("least squares");
+        ss += (&a * x - b).norm_squared();
+    }
+    (ss / n as f64).sqrt()
+}
+
+#[test]
+fn sparse_slide_positions_match_the_truth() {
+    // 12 beads ≥ 40 px apart: positions at focus within a few hundredths of a pixel of the truth in both
+    // channels (each bead re-positioned against the plane's PSF with its neighbours' models removed).
+    let (p, s) = slide(12, 40.0, 3);
+    let prof = calibrated(&p, &s);
+    let [e1, e2] = position_errors_px(&prof, &s);
+    eprintln!(
+        "sparse slide: {} beads, positions vs truth {e1:.3} / {e2:.3} px rms, map LOO {:.2} nm",
+        prof.fiducials.focus_positions_px.len(),
+        prof.summary.map_loo_residual_nm
+    );
+    assert!(prof.fiducials.focus_positions_px.len() >= 6);
+    assert!(
+        e1 <= 0.03 && e2 <= 0.03,
+        "positions {e1} / {e2} px off the truth"
     );
 }
