@@ -174,7 +174,7 @@ fn crowded_slide_keeps_its_beads() {
         "positions {e1} / {e2} px off the truth"
     );
     assert!(
-        sm.map_loo_residual_nm <= 90.0,
+        sm.map_loo_residual_nm <= 70.0,
         "map leave-one-out {:.1} nm",
         sm.map_loo_residual_nm
     );

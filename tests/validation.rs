@@ -346,7 +346,7 @@ fn calibration_crowded_uses_the_usable_beads_and_maps_the_channels() {
     let loo = num(s, "/map_loo_residual_nm");
     let affine = num(s, "/affine_loo_residual_nm");
     assert!(
-        loo <= 35.0 && loo <= affine,
+        loo <= 30.0 && loo <= affine,
         "map LOO {loo:.1} nm (affine {affine:.1} nm)"
     );
 }

@@ -18,7 +18,8 @@
 //!    (focus); the nominal focus is the mean of both (thesis Eq. 4.3).
 //! 6. Rebuild each channel's PSF at its turning point (the in-focus PSF point localisation deconvolves with),
 //!    deconvolve and fit again with θ fixed to the calibrated orientation. **6b.** Re-position every bead at
-//!    every plane against that plane's PSF on the raw plane with all other beads' models subtracted
+//!    every plane against that plane's PSF (built with more neighbour corrections than the stored ones) on
+//!    the raw plane with all other beads' models subtracted
 //!    (`refine.rs`: the neighbours' halos no longer pull the positions the maps and tables are built from);
 //!    build the PSF stacks of every plane from the beads tracked in both channels.
 //! 7. **Channel map** at the nominal focus: bead positions averaged over the planes within
@@ -299,13 +300,25 @@ pub fn calibrate(
     // modelled (also those the other channel lost), then the beads tracked in both and their stacks.
     let mut tracked = second.fits.clone();
     for c in 0..2 {
-        let stack = psf::psf_stack(&chans[c], &tracked[c], window, origins[c]);
+        let stack = psf::psf_stack(
+            &chans[c],
+            &tracked[c],
+            window,
+            origins[c],
+            refine::TEMPLATE_PASSES,
+        );
         refine::refine_positions(&chans[c], &mut tracked[c], &stack, origins[c]);
     }
     let fits = track::tracked_in_both(&tracked, np)?;
     let mut psf_stacks: PsfStacks = Vec::new();
     for c in 0..2 {
-        psf_stacks.push(psf::psf_stack(&chans[c], &fits[c], window, origins[c]));
+        psf_stacks.push(psf::psf_stack(
+            &chans[c],
+            &fits[c],
+            window,
+            origins[c],
+            NEIGHBOUR_PASSES,
+        ));
         progress(Stage::PsfStacks, c + 1, 2);
     }
     let (tp0, shift0) = focus::channel_focus(&z, &fits[0])?;

@@ -42,7 +42,8 @@ fn trimmed_mean(wins: &[Array2<f32>], window: usize) -> Array2<f32> {
 }
 
 /// Empirical PSF of one plane: sub-pixel registered bead windows (the bead's reference point lands at
-/// `origin`, row/col px), trimmed mean, unit sum, refined by [`NEIGHBOUR_PASSES`] neighbour corrections:
+/// `origin`, row/col px), trimmed mean, unit sum, refined by `passes` neighbour corrections
+/// ([`NEIGHBOUR_PASSES`] for the PSFs the profile stores):
 /// every bead's image is modelled with the current PSF (its amplitude by least squares), the model frame is
 /// subtracted, the background is the residual frame's robust level, and each bead's window is rebuilt from
 /// the residual plus its own model — so the neighbours' light inside the window (beads are typically closer
@@ -53,6 +54,7 @@ pub(super) fn average_psf(
     pos: &[(f64, f64)],
     window: usize,
     origin: (f64, f64),
+    passes: usize,
 ) -> Option<Array2<f32>> {
     let (frame_bg, _) = detect::estimate_background_noise(img.view());
     let n = register_size(window);
@@ -90,7 +92,7 @@ pub(super) fn average_psf(
         return None;
     }
     let (h, w) = img.dim();
-    for _ in 0..NEIGHBOUR_PASSES {
+    for _ in 0..passes {
         // Amplitudes by least squares against the current PSF.
         let pp: f64 = out.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
         let amp: Vec<f64> = wins
@@ -252,12 +254,14 @@ pub(super) fn extract_registered(
 }
 
 /// The PSF of one channel at every plane: the beads fitted there (`fits`, per bead per plane) averaged in
-/// `window × window` windows with origin `origin` (row, col px); NaN where a plane has no usable bead.
+/// `window × window` windows with origin `origin` (row, col px), `passes` neighbour corrections each (see
+/// [`average_psf`]); NaN where a plane has no usable bead.
 pub(super) fn psf_stack(
     planes: &[Array2<f32>],
     fits: &Fits,
     window: usize,
     origin: (f64, f64),
+    passes: usize,
 ) -> Vec<Array2<f32>> {
     (0..planes.len())
         .into_par_iter()
@@ -266,7 +270,7 @@ pub(super) fn psf_stack(
                 .iter()
                 .filter_map(|f| f[k].map(|b| (b.x, b.y)))
                 .collect();
-            average_psf(&planes[k], &pos, window, origin)
+            average_psf(&planes[k], &pos, window, origin, passes)
                 .unwrap_or_else(|| Array2::<f32>::from_elem((window, window), f32::NAN))
         })
         .collect()
@@ -312,7 +316,15 @@ pub(super) fn spline_model(
     // Stacks of a larger window for the spline only, if asked for.
     let wide: Option<PsfStacks> = (spline_window > window).then(|| {
         (0..2)
-            .map(|c| psf_stack(&chans[c], &fits[c], spline_window, spline_origins[c]))
+            .map(|c| {
+                psf_stack(
+                    &chans[c],
+                    &fits[c],
+                    spline_window,
+                    spline_origins[c],
+                    NEIGHBOUR_PASSES,
+                )
+            })
             .collect()
     });
     let (stacks, so) = match &wide {

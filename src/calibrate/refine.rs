@@ -18,6 +18,12 @@ use crate::calibrate::psf::{extract_registered, model_frame, register_size};
 use crate::calibrate::Fits;
 use crate::localize::detect;
 
+/// Neighbour corrections of the PSF the beads are re-positioned against (the stored PSFs have
+/// [`crate::calibrate::NEIGHBOUR_PASSES`]): on a crowded slide every bead's window holds several neighbours'
+/// PSFs, and a template with fewer corrections keeps enough of their light to pull the positions by tenths
+/// of a pixel; more corrections than this amplify the trimmed mean's noise again.
+pub(super) const TEMPLATE_PASSES: usize = 8;
+
 /// Gauss–Newton passes of [`refine_positions`] per plane (each rebuilds the neighbours' models).
 pub(super) const REFINE_PASSES: usize = 3;
 

@@ -5,7 +5,7 @@
 use ndarray::Array2;
 use rayon::prelude::*;
 
-use crate::calibrate::psf::average_psf;
+use crate::calibrate::psf::{average_psf, NEIGHBOUR_PASSES};
 use crate::calibrate::stats::{circular_median_pi, median, nearest_index, wrap_theta};
 use crate::calibrate::{failed, BeadFit, CalibrateError, CalibrateParams, Fits, Progress, Stage};
 use crate::localize::deconvolve::Wiener;
@@ -34,8 +34,14 @@ pub(super) fn first_pass(
         .collect();
     let mut psf_mid: Vec<Array2<f32>> = Vec::new();
     for c in 0..2 {
-        let psf = average_psf(&chans[c][k_mid], &start[c], window, origins[c])
-            .ok_or_else(|| CalibrateError::Failed("could not build the initial PSF".into()))?;
+        let psf = average_psf(
+            &chans[c][k_mid],
+            &start[c],
+            window,
+            origins[c],
+            NEIGHBOUR_PASSES,
+        )
+        .ok_or_else(|| CalibrateError::Failed("could not build the initial PSF".into()))?;
         psf_mid.push(psf);
     }
     let mut fits: [Fits; 2] = [Vec::new(), Vec::new()];
@@ -100,7 +106,7 @@ pub(super) fn second_pass(
             ));
         }
         psf_focus.push(
-            average_psf(&chans[c][k_tp], &good, window, origins[c])
+            average_psf(&chans[c][k_tp], &good, window, origins[c], NEIGHBOUR_PASSES)
                 .ok_or_else(|| CalibrateError::Failed("could not build the in-focus PSF".into()))?,
         );
         theta[c] = orientation_near(&first[c], k_tp, np);
