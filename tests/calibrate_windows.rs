@@ -4,11 +4,11 @@
 
 mod common;
 
-use ckm::calibrate::{calibrate, model_energy_in_window, CalibrateParams, ZAxis};
+use ckm::calibrate::{model_energy_in_window, CalibrateParams};
 use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Emitter, Simulated};
 use ckm::profile::Profile;
-use common::frames;
+use common::calibrated;
 
 /// A 128 × 128 px bead slide of the demo instrument, −10 … +10 µm in 250 nm steps.
 fn slide(beads: usize, min_separation_px: f64, seed: u64) -> (CalibrationSim, Simulated) {
@@ -27,21 +27,6 @@ fn slide(beads: usize, min_separation_px: f64, seed: u64) -> (CalibrationSim, Si
     };
     let s = simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate");
     (p, s)
-}
-
-fn calibrated(p: &CalibrationSim, s: &Simulated) -> Profile {
-    calibrate(
-        &Setup::demo(),
-        &frames(s),
-        &ZAxis::Uniform {
-            start_nm: p.z_start_nm,
-            step_nm: p.z_step_nm,
-        },
-        &CalibrateParams::default(),
-        (None, None),
-        &|_, _, _| {},
-    )
-    .expect("calibrate")
 }
 
 /// Centroid (row, col px) of a window's positive values.

@@ -75,9 +75,14 @@ pub fn bead_stack_sim() -> CalibrationSim {
 pub fn bead_profile() -> Profile {
     let p = bead_stack_sim();
     let stack = simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate");
+    calibrated(&p, &stack)
+}
+
+/// The profile `ckm calibrate` makes (default parameters, demo instrument) from the stack `s` simulated with `p`.
+pub fn calibrated(p: &CalibrationSim, s: &Simulated) -> Profile {
     calibrate(
         &Setup::demo(),
-        &frames(&stack),
+        &frames(s),
         &ZAxis::Uniform {
             start_nm: p.z_start_nm,
             step_nm: p.z_step_nm,
