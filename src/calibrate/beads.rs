@@ -13,6 +13,7 @@ use crate::instrument::setup::Setup;
 use crate::instrument::simulate::pupil_from_setup;
 use crate::localize::deconvolve::Wiener;
 use crate::localize::detect::{self, Candidate, DetectParams};
+use crate::localize::fold_peak_envelope;
 use crate::localize::pair::{estimate_affine, EstimateOptions};
 use crate::util::geometry::Rect;
 
@@ -331,22 +332,8 @@ impl LobeEnvelope {
             }
             w.apply_into(img.view(), out.view_mut())
                 .map_err(|e| CalibrateError::Failed(format!("matched filter: {e}")))?;
-            let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
-            for ((r, c), &v) in out.indexed_iter() {
-                if v > pk {
-                    (pk, pr, pc) = (v, r as i64, c as i64);
-                }
-            }
-            if !(pk.is_finite() && pk > 0.0) {
-                continue;
-            }
-            for ((r, c), &v) in out.indexed_iter() {
-                let (dr, dc) = (r as i64 - pr, c as i64 - pc);
-                if dr.abs() <= half && dc.abs() <= half {
-                    let k = ((dr + half) as usize) * side + (dc + half) as usize;
-                    raw[k] = raw[k].max((v / pk).max(0.0));
-                }
-            }
+            // `raw` starts at 0, so it stays ≥ 0.
+            fold_peak_envelope(&out, half, &mut raw);
         }
         let d = LOBE_DILATE_PX as i64;
         let mut values = vec![0.0f32; side * side];

@@ -36,6 +36,7 @@ mod intensity;
 mod joint;
 mod localizer;
 mod noise;
+pub(crate) use noise::fold_peak_envelope;
 mod params;
 mod rows;
 mod run;

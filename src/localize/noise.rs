@@ -57,22 +57,7 @@ impl GhostEnvelope {
                     .assign(p);
                 w.apply_into(img.view(), out.view_mut())
                     .map_err(|e| LocalizeError::Profile(format!("Wiener filter: {e}")))?;
-                let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
-                for ((r, c), &v) in out.indexed_iter() {
-                    if v > pk {
-                        (pk, pr, pc) = (v, r as i64, c as i64);
-                    }
-                }
-                if !(pk.is_finite() && pk > 0.0) {
-                    continue;
-                }
-                for ((r, c), &v) in out.indexed_iter() {
-                    let (dr, dc) = (r as i64 - pr, c as i64 - pc);
-                    if dr.abs() <= half && dc.abs() <= half {
-                        let k = ((dr + half) as usize) * side + (dc + half) as usize;
-                        env[k] = env[k].max(v / pk);
-                    }
-                }
+                fold_peak_envelope(&out, half, &mut env);
             }
             Ok(env)
         };
@@ -367,4 +352,27 @@ pub(super) fn wiener_noise_correlation(psf: &Array2<f32>, nsr: f64, w: usize) ->
         }
     }
     out
+}
+
+/// Fold the response `out` around its peak into `env` (a `(2·half + 1)²` grid, row-major, offset (0, 0) at
+/// its centre): each cell keeps the maximum of itself and the response at that offset from the peak divided
+/// by the peak. A response without a positive finite peak leaves `env` as it is.
+pub(crate) fn fold_peak_envelope(out: &Array2<f32>, half: i64, env: &mut [f32]) {
+    let side = (2 * half + 1) as usize;
+    let (mut pk, mut pr, mut pc) = (f32::NEG_INFINITY, 0i64, 0i64);
+    for ((r, c), &v) in out.indexed_iter() {
+        if v > pk {
+            (pk, pr, pc) = (v, r as i64, c as i64);
+        }
+    }
+    if !(pk.is_finite() && pk > 0.0) {
+        return;
+    }
+    for ((r, c), &v) in out.indexed_iter() {
+        let (dr, dc) = (r as i64 - pr, c as i64 - pc);
+        if dr.abs() <= half && dc.abs() <= half {
+            let k = ((dr + half) as usize) * side + (dc + half) as usize;
+            env[k] = env[k].max(v / pk);
+        }
+    }
 }
