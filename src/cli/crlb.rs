@@ -7,6 +7,7 @@ use serde_json::json;
 use ckm::instrument::crlb::{
     channels_for, compute, CrlbConfig, CrlbParams, CrlbReport, PixelNoise,
 };
+use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::pupil_from_setup;
 
 use super::{finite, SetupArg};
@@ -103,25 +104,7 @@ pub fn report(a: &CrlbArgs) -> Result<CrlbReport> {
         setup.channels[1].focus_offset_nm,
     ];
     let channels = channels_for(config, &base, offsets);
-    let noise = if a.poisson_only {
-        PixelNoise::POISSON
-    } else {
-        if setup.camera.variance_map.is_some() && a.read_noise_e.is_none() {
-            eprintln!(
-                "note: the bound uses the uniform camera.read_noise_e ({} e⁻), not the sCMOS variance map \
-                 (pass --read-noise-e for another value)",
-                setup.camera.read_noise_e
-            );
-        }
-        let mut n = PixelNoise::from_camera(&setup.camera);
-        if let Some(r) = a.read_noise_e {
-            n.read_noise_e = r;
-        }
-        if let Some(q) = a.adu_step_e {
-            n.adu_step_e = q;
-        }
-        n
-    };
+    let noise = noise_for(&setup, a.poisson_only, a.read_noise_e, a.adu_step_e);
     let params = CrlbParams {
         pixel_nm: setup.pixel_size_nm,
         photons: a.photons,
@@ -134,6 +117,34 @@ pub fn report(a: &CrlbArgs) -> Result<CrlbReport> {
         noise,
     };
     Ok(compute(config.name(), &channels, &params)?)
+}
+
+/// Pixel noise of the bound: shot noise only with `poisson_only`, else the setup camera's with the read noise
+/// (e⁻) and ADU step (e⁻) overridden where given. Notes on stderr that an sCMOS variance map is not used.
+pub fn noise_for(
+    setup: &Setup,
+    poisson_only: bool,
+    read_noise_e: Option<f64>,
+    adu_step_e: Option<f64>,
+) -> PixelNoise {
+    if poisson_only {
+        return PixelNoise::POISSON;
+    }
+    if setup.camera.variance_map.is_some() && read_noise_e.is_none() {
+        eprintln!(
+            "note: the bound uses the uniform camera.read_noise_e ({} e⁻), not the sCMOS variance map \
+             (pass --read-noise-e for another value)",
+            setup.camera.read_noise_e
+        );
+    }
+    let mut n = PixelNoise::from_camera(&setup.camera);
+    if let Some(r) = read_noise_e {
+        n.read_noise_e = r;
+    }
+    if let Some(q) = adu_step_e {
+        n.adu_step_e = q;
+    }
+    n
 }
 
 /// JSON form of a report (as documented in `ckm crlb --help`).

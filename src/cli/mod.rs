@@ -11,6 +11,7 @@ mod bench;
 mod calibrate;
 mod crlb;
 mod demo;
+mod design;
 mod depthmap;
 mod fitrois;
 mod localize;
@@ -43,6 +44,9 @@ pub enum Command {
     /// Cramér–Rao lower bound of 3D localisation per depth (shot noise plus the setup camera's read noise and
     /// ADU rounding, thesis §2.5).
     Crlb(crlb::CrlbArgs),
+    /// Design the instrument: the Cramér–Rao bound over a grid of cubic-mask strengths × biplane plane
+    /// separations (mean per axis, disparity responsivity, usable depth range, optimum and Pareto front).
+    Design(design::DesignArgs),
     /// Calibrate from a through-focus bead stack: PSFs, channel maps, disparity→z and lateral tables.
     Calibrate(calibrate::CalibrateArgs),
     /// Localise emitters in 3D in frame stacks with a calibration profile.
@@ -76,6 +80,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Simulate(c) => simulate::run(c),
         Command::Crlb(a) => crlb::run(a),
+        Command::Design(a) => design::run(a),
         Command::Calibrate(a) => calibrate::run(a).map(|_| ()),
         Command::Calibration(c) => calibrate::run_calibration(c),
         Command::Localize(a) => localize::run_cli(a).map(|_| ()),

@@ -23,7 +23,7 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use crate::instrument::psf::{
-    effective_defocus_coefficient, Deriv, PsfError, PsfModel, PupilParams,
+    effective_defocus_coefficient, Deriv, PsfError, PsfModel, PsfScratch, PsfSpectrum, PupilParams,
 };
 use crate::util::geometry::Rect;
 
@@ -273,7 +273,7 @@ pub fn bounds_from_fisher(fisher: &DMatrix<f64>) -> Vec<Option<f64>> {
 /// Where the window of [`bound_at`] sits: the model's whole domain, or a `side × side` window centred on the
 /// brightest pixel of the emitter's image at its depth.
 #[derive(Debug, Clone, Copy)]
-enum Window {
+pub(crate) enum Window {
     /// A window of the given side (the largest channel domain) centred on the channel's periodic domain,
     /// which contains the PSF over the whole range (the infinite-plane bound).
     Domain(usize),
@@ -313,6 +313,77 @@ fn place_window(window: Window, origin: (i64, i64), n: usize, image: &[f64]) -> 
     }
 }
 
+/// Fisher information of one channel of a [`bound_at`] sum: `spec` is the channel's PSF spectrum (with its z
+/// derivative) at the emitter's defocus from the channel's focal plane, and the emitter sends `photons_c` photons into it, over `background` e⁻/px. `dom_px` is the largest channel
+/// domain of the sum (it places the emitter and sizes a [`Window::Domain`]). Parameters: (x, y, z) per nm
+/// (3 × 3), or with `nuisance = Some((share, channel, nch))` (x, y, z, N, b₁ … b_nch) where ∂ν/∂N = share·PSF and
+/// only this channel's background column is non-zero.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn channel_fisher(
+    model: &PsfModel,
+    spec: &PsfSpectrum,
+    photons_c: f64,
+    background: f64,
+    noise: &PixelNoise,
+    window: Window,
+    dom_px: usize,
+    nuisance: Option<(f64, usize, usize)>,
+    s: &mut PsfScratch,
+) -> DMatrix<f64> {
+    let roi = match window {
+        Window::Domain(side) | Window::OnImage(side) => side,
+    };
+    let npx = roi * roi;
+    let mut val = vec![0.0; npx];
+    let mut dx = vec![0.0; npx];
+    let mut dy = vec![0.0; npx];
+    let mut dz = vec![0.0; npx];
+    // Emitter at a pixel centre, far enough from the channel origin that every window lies at x, y ≥ 0.
+    let p = model.pixel_nm();
+    let base = 4.0 * (roi.max(dom_px)) as f64;
+    let xe = (base + 0.5) * p;
+    let ye = (base + 0.5) * p;
+    let n = model.domain_px();
+    let origin = model.domain_origin(xe, ye);
+    let rect = match window {
+        Window::Domain(_) => place_window(window, origin, n, &[]),
+        Window::OnImage(_) => {
+            let whole = Rect {
+                x: origin.0.max(0) as usize,
+                y: origin.1.max(0) as usize,
+                width: n,
+                height: n,
+            };
+            let mut image = vec![0.0; n * n];
+            let _ = model.render_roi(spec, xe, ye, &whole, Deriv::Value, s, &mut image);
+            place_window(window, origin, n, &image)
+        }
+    };
+    // The PSF calls cannot fail: buffers have the window's size.
+    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Value, s, &mut val);
+    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::X, s, &mut dx);
+    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Y, s, &mut dy);
+    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Z, s, &mut dz);
+    let nu: Vec<f64> = val.iter().map(|v| photons_c * v + background).collect();
+    for v in dx.iter_mut().chain(dy.iter_mut()).chain(dz.iter_mut()) {
+        *v *= photons_c;
+    }
+    match nuisance {
+        Some((share, c, nch)) => {
+            // ∂ν/∂N = share·PSF; ∂ν/∂b_c = 1 for this channel, 0 for the others.
+            let ones = vec![1.0; npx];
+            let zeros = vec![0.0; npx];
+            let dn: Vec<f64> = val.iter().map(|v| share * v).collect();
+            let mut cols: Vec<&[f64]> = vec![&dx, &dy, &dz, &dn];
+            for j in 0..nch {
+                cols.push(if j == c { &ones } else { &zeros });
+            }
+            fisher_information(&nu, &cols, noise)
+        }
+        None => fisher_information(&nu, &[&dx, &dy, &dz], noise),
+    }
+}
+
 /// Bound (σx, σy, σz in nm) of one emitter at depth `z_nm` seen by `channels`, with models planned beforehand.
 fn bound_at(
     models: &[PsfModel],
@@ -325,78 +396,31 @@ fn bound_at(
     let npar = if params.nuisance { 4 + nch } else { 3 };
     let mut fisher = DMatrix::zeros(npar, npar);
     let dom = models.iter().map(|m| m.domain_px()).max().unwrap_or(1);
-    let roi = match window {
-        Window::Domain(side) | Window::OnImage(side) => side,
-    };
-    let npx = roi * roi;
-    let mut val = vec![0.0; npx];
-    let mut dx = vec![0.0; npx];
-    let mut dy = vec![0.0; npx];
-    let mut dz = vec![0.0; npx];
-    let ones = vec![1.0; npx];
-    let zeros = vec![0.0; npx];
     for (c, (model, ch)) in models.iter().zip(channels).enumerate() {
         let mut s = model.scratch();
-        let d = z_nm - ch.focus_offset_nm;
-        let spec = model.spectrum(d, true, &mut s);
-        // Emitter at a pixel centre, far enough from the channel origin that every window lies at x, y ≥ 0.
-        let p = params.pixel_nm;
-        let base = 4.0 * (roi.max(dom)) as f64;
-        let xe = (base + 0.5) * p;
-        let ye = (base + 0.5) * p;
-        let n = model.domain_px();
-        let origin = model.domain_origin(xe, ye);
-        let rect = match window {
-            Window::Domain(_) => place_window(window, origin, n, &[]),
-            Window::OnImage(_) => {
-                let whole = Rect {
-                    x: origin.0.max(0) as usize,
-                    y: origin.1.max(0) as usize,
-                    width: n,
-                    height: n,
-                };
-                let mut image = vec![0.0; n * n];
-                let _ = model.render_roi(&spec, xe, ye, &whole, Deriv::Value, &mut s, &mut image);
-                place_window(window, origin, n, &image)
-            }
-        };
-        let n_c = params.photons * ch.photon_share;
-        // The PSF calls cannot fail: buffers have the window's size.
-        let _ = model.render_roi(&spec, xe, ye, &rect, Deriv::Value, &mut s, &mut val);
-        let _ = model.render_roi(&spec, xe, ye, &rect, Deriv::X, &mut s, &mut dx);
-        let _ = model.render_roi(&spec, xe, ye, &rect, Deriv::Y, &mut s, &mut dy);
-        let _ = model.render_roi(&spec, xe, ye, &rect, Deriv::Z, &mut s, &mut dz);
-        let nu: Vec<f64> = val.iter().map(|v| n_c * v + params.background).collect();
-        for v in dx.iter_mut().chain(dy.iter_mut()).chain(dz.iter_mut()) {
-            *v *= n_c;
-        }
-        let f = if params.nuisance {
-            // ∂ν/∂N = share·PSF; ∂ν/∂b_c = 1 for this channel, 0 for the others.
-            let dn: Vec<f64> = val.iter().map(|v| ch.photon_share * v).collect();
-            let mut cols: Vec<&[f64]> = vec![&dx, &dy, &dz, &dn];
-            for j in 0..nch {
-                cols.push(if j == c { &ones } else { &zeros });
-            }
-            fisher_information(&nu, &cols, &params.noise)
-        } else {
-            fisher_information(&nu, &[&dx, &dy, &dz], &params.noise)
-        };
-        fisher += f;
+        let nuisance = params.nuisance.then_some((ch.photon_share, c, nch));
+        let spec = model.spectrum(z_nm - ch.focus_offset_nm, true, &mut s);
+        fisher += channel_fisher(
+            model,
+            &spec,
+            params.photons * ch.photon_share,
+            params.background,
+            &params.noise,
+            window,
+            dom,
+            nuisance,
+            &mut s,
+        );
     }
     let b = bounds_from_fisher(&fisher);
     [b[0], b[1], b[2]]
 }
 
-/// Compute the bound over the depth range for the given channels.
+/// The depths of `params`' range (nm), after checking every condition of the bound.
 ///
 /// # Errors
-/// Invalid parameters (non-finite, step ≤ 0, photons ≤ 0, background < 0, empty range, invalid noise) or PSF
-/// planning errors.
-pub fn compute(
-    config_name: &str,
-    channels: &[ChannelOptics],
-    params: &CrlbParams,
-) -> Result<CrlbReport, CrlbError> {
+/// Non-finite values, step ≤ 0, photons ≤ 0, background < 0, min > max, invalid noise, > 100,000 depths.
+pub(crate) fn depths(params: &CrlbParams) -> Result<Vec<f64>, CrlbError> {
     let bad = |name, problem: String| Err(CrlbError::Parameter { name, problem });
     if !(params.photons.is_finite() && params.photons > 0.0) {
         return bad("--photons", format!("must be > 0, got {}", params.photons));
@@ -433,12 +457,58 @@ pub fn compute(
     if count > 100_000 {
         return bad("--z-step-nm", format!("{count} depths is too many"));
     }
-    if channels.is_empty() {
-        return bad("--config", "no channels".into());
-    }
-    let zs: Vec<f64> = (0..count)
+    Ok((0..count)
         .map(|i| params.z_min_nm + i as f64 * params.z_step_nm)
-        .collect();
+        .collect())
+}
+
+/// The window of a bound: `roi_px` (validated against [`MAX_ROI_PX`]) or, for `None`, the whole domain of
+/// `dom_px`; with its side (px).
+///
+/// # Errors
+/// A window side of 0 or above [`MAX_ROI_PX`].
+pub(crate) fn window_for(roi_px: Option<usize>, dom_px: usize) -> Result<(Window, usize), CrlbError> {
+    let bad = |problem: String| {
+        Err(CrlbError::Parameter {
+            name: "--roi-px",
+            problem,
+        })
+    };
+    match roi_px {
+        None => Ok((Window::Domain(dom_px), dom_px)),
+        Some(0) => bad("must be > 0".into()),
+        Some(side) if side > MAX_ROI_PX => bad(format!("must be ≤ {MAX_ROI_PX}, got {side}")),
+        Some(side) => Ok((Window::OnImage(side), side)),
+    }
+}
+
+/// Mean of the values that exist (the depths where the bound is finite); `None` if there are none.
+pub fn mean_defined(v: &[Option<f64>]) -> Option<f64> {
+    let f: Vec<f64> = v.iter().flatten().copied().collect();
+    if f.is_empty() {
+        None
+    } else {
+        Some(f.iter().sum::<f64>() / f.len() as f64)
+    }
+}
+
+/// Compute the bound over the depth range for the given channels.
+///
+/// # Errors
+/// Invalid parameters (non-finite, step ≤ 0, photons ≤ 0, background < 0, empty range, invalid noise) or PSF
+/// planning errors.
+pub fn compute(
+    config_name: &str,
+    channels: &[ChannelOptics],
+    params: &CrlbParams,
+) -> Result<CrlbReport, CrlbError> {
+    let zs = depths(params)?;
+    if channels.is_empty() {
+        return Err(CrlbError::Parameter {
+            name: "--config",
+            problem: "no channels".into(),
+        });
+    }
     let models = channels
         .iter()
         .map(|ch| {
@@ -451,37 +521,20 @@ pub fn compute(
             )
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let (window, roi) = match params.roi_px {
-        None => {
-            let n = models.iter().map(|m| m.domain_px()).max().unwrap_or(64);
-            (Window::Domain(n), n)
-        }
-        Some(0) => return bad("--roi-px", "must be > 0".into()),
-        Some(side) if side > MAX_ROI_PX => {
-            return bad("--roi-px", format!("must be ≤ {MAX_ROI_PX}, got {side}"))
-        }
-        Some(side) => (Window::OnImage(side), side),
-    };
+    let dom = models.iter().map(|m| m.domain_px()).max().unwrap_or(64);
+    let (window, roi) = window_for(params.roi_px, dom)?;
     let rows: Vec<[Option<f64>; 3]> = zs
         .par_iter()
         .map(|&z| bound_at(&models, channels, params, window, z))
         .collect();
     let col = |i: usize| rows.iter().map(|r| r[i]).collect::<Vec<_>>();
-    let mean = |v: &[Option<f64>]| {
-        let f: Vec<f64> = v.iter().flatten().copied().collect();
-        if f.is_empty() {
-            None
-        } else {
-            Some(f.iter().sum::<f64>() / f.len() as f64)
-        }
-    };
     let (sx, sy, sz) = (col(0), col(1), col(2));
     Ok(CrlbReport {
         config: config_name.to_string(),
         mean: CrlbMean {
-            sigma_x_nm: mean(&sx),
-            sigma_y_nm: mean(&sy),
-            sigma_z_nm: mean(&sz),
+            sigma_x_nm: mean_defined(&sx),
+            sigma_y_nm: mean_defined(&sy),
+            sigma_z_nm: mean_defined(&sz),
         },
         z_nm: zs,
         sigma_x_nm: sx,

@@ -3,6 +3,7 @@
 
 pub mod camera;
 pub mod crlb;
+pub mod design;
 pub mod psf;
 pub mod setup;
 pub mod simulate;

@@ -608,28 +608,54 @@ impl PsfModel {
         let mut s = self.scratch();
         let a = self.spectrum(d_nm, false, &mut s);
         let r = self.spectrum(d_ref_nm, false, &mut s);
-        let b = a.band as i64;
+        self.correlation_shift_between(&a, &r, guess)
+    }
+
+    /// [`PsfModel::correlation_shift_nm`] for spectra made beforehand by this model: the translation (nm) of
+    /// `a`'s PSF relative to `r`'s. `(NaN, NaN)` if the spectra come from models of different bands.
+    pub fn correlation_shift_between(
+        &self,
+        a: &PsfSpectrum,
+        r: &PsfSpectrum,
+        guess: (f64, f64),
+    ) -> (f64, f64) {
+        if a.band != r.band || a.g.len() != r.g.len() {
+            return (f64::NAN, f64::NAN);
+        }
         let w = 2 * a.band + 1;
+        let b = a.band as i64;
         let df = 1.0 / self.period_nm;
         let cross: Vec<Complex64> = a.g.iter().zip(&r.g).map(|(x, y)| x * y.conj()).collect();
-        let corr = |x: f64, y: f64| {
-            let mut acc = 0.0;
-            for my in -b..=b {
-                let ry = Complex64::from_polar(1.0, 2.0 * PI * df * my as f64 * y);
-                for mx in -b..=b {
-                    let k = (my + b) as usize * w + (mx + b) as usize;
-                    let ph = Complex64::from_polar(1.0, 2.0 * PI * df * mx as f64 * x);
-                    acc += (cross[k] * ph * ry).re;
-                }
-            }
-            acc
+        // corr(x, y) = Re Σ_my e^{2πi·df·my·y} Σ_mx cross[my, mx]·e^{2πi·df·mx·x}: separable, so a row of x
+        // values costs one pass over the spectrum and each y then a sum over rows.
+        let ramp = |t: f64| -> Vec<Complex64> {
+            (-b..=b)
+                .map(|m| Complex64::from_polar(1.0, 2.0 * PI * df * m as f64 * t))
+                .collect()
         };
+        let rows_at = |x: f64| -> Vec<Complex64> {
+            let ex = ramp(x);
+            cross
+                .chunks_exact(w)
+                .map(|row| row.iter().zip(&ex).map(|(c, e)| c * e).sum())
+                .collect()
+        };
+        let finish = |inner: &[Complex64], y: f64| -> f64 {
+            ramp(y)
+                .iter()
+                .zip(inner)
+                .map(|(e, v)| (e * v).re)
+                .sum()
+        };
+        let corr = |x: f64, y: f64| finish(&rows_at(x), y);
         let mut best = (guess.0, guess.1, f64::NEG_INFINITY);
         let step = 40.0;
         for i in -15..=15 {
+            let x = guess.0 + i as f64 * step;
+            let inner = rows_at(x);
             for j in -15..=15 {
-                let (x, y) = (guess.0 + i as f64 * step, guess.1 + j as f64 * step);
-                let c = corr(x, y);
+                let y = guess.1 + j as f64 * step;
+                let c = finish(&inner, y);
                 if c > best.2 {
                     best = (x, y, c);
                 }

@@ -14,6 +14,8 @@
 //!   is widened to ±1 (or ±10 % of the value).
 //! * [`grey_panels`] puts 2D arrays (rows = y, cols = x, e.g. PSFs) side by side as grey-scale images,
 //!   linearly or log-scaled, each magnified by an integer factor and captioned.
+//! * [`render_heatmap`] draws a value over a grid of two parameters with a colour bar ([`Heatmap`]), and
+//!   [`tile`] puts several figures into one image.
 //! * [`save_png`] / [`save_image_png`] encode to PNG and write atomically ([`crate::util::write_atomic`]).
 //!
 //! Text uses a built-in 5×8 bitmap font (printable ASCII plus `µ`, `σ`, `²`, `·`, `−`, `×`); other
@@ -40,6 +42,9 @@ use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
 use ndarray::ArrayView2;
+
+mod heatmap;
+pub use heatmap::{render_heatmap, tile, Heatmap};
 
 /// Errors writing figures.
 #[derive(Debug, thiserror::Error)]

@@ -488,6 +488,54 @@ class Depthmap(_Resource):
         return f"Depthmap(id={self.id!r}, state={self.state!r})"
 
 
+def design_frame(doc: Mapping[str, Any]) -> pd.DataFrame:
+    """The DataFrame of a ``ckm design --json`` / ``POST /v1/design`` document (see :meth:`Client.design`)."""
+    nan = float("nan")
+
+    def num(v: Any) -> float:
+        return nan if v is None else float(v)
+
+    rows = []
+    for g in doc.get("grid", []):
+        m = g.get("mean_crlb_nm") or {}
+        lo, hi = g.get("usable_range_nm") or (None, None)
+        rows.append(
+            {
+                "alpha_waves": float(g["alpha_waves"]),
+                "separation_nm": float(g["separation_nm"]),
+                "sigma_x_nm": num(m.get("x")),
+                "sigma_y_nm": num(m.get("y")),
+                "sigma_z_nm": num(m.get("z")),
+                "responsivity": num(g.get("responsivity")),
+                "usable_z_min_nm": num(lo),
+                "usable_z_max_nm": num(hi),
+            }
+        )
+    cols = ["alpha_waves", "separation_nm", "sigma_x_nm", "sigma_y_nm", "sigma_z_nm", "responsivity",
+            "usable_z_min_nm", "usable_z_max_nm"]
+    df = pd.DataFrame(rows, columns=cols)
+    opt = doc.get("optimum")
+    df["optimum"] = False
+    if opt is not None:
+        df["optimum"] = (df["alpha_waves"] == float(opt["alpha_waves"])) & (
+            df["separation_nm"] == float(opt["separation_nm"])
+        )
+    # Pareto front of mean σxy against mean σz (lower is better in both).
+    sxy = np.sqrt((df["sigma_x_nm"] ** 2 + df["sigma_y_nm"] ** 2) / 2.0)
+    pareto = np.zeros(len(df), dtype=bool)
+    order = np.lexsort((sxy.to_numpy(), df["sigma_z_nm"].to_numpy()))
+    best = np.inf
+    for i in order:
+        z, xy = df["sigma_z_nm"].iat[i], sxy.iat[i]
+        if np.isfinite(z) and np.isfinite(xy) and xy < best:
+            pareto[i] = True
+            best = xy
+    df["pareto"] = pareto
+    df.attrs["conditions"] = doc.get("conditions", {})
+    df.attrs["optimum"] = opt
+    return df
+
+
 class Client:
     """A CKM server at ``url`` (e.g. ``http://127.0.0.1:8571``), with an optional bearer ``token``."""
 
@@ -610,6 +658,38 @@ class Client:
         fields = [("calibration_id", cal_id)] + [(k, _form_value(v)) for k, v in params.items() if v is not None]
         d = Depthmap(self, self._post_multipart("/v1/depthmaps", fields, "frame", frame))
         return d.wait() if wait else d
+
+    def design(
+        self,
+        alpha_waves: Any = None,
+        separation_nm: Any = None,
+        setup: Union[None, str, "os.PathLike[str]", Mapping[str, Any]] = None,
+        **conditions: Any,
+    ) -> pd.DataFrame:
+        """The instrument-design sweep of ``ckm design`` (``POST /v1/design``) as a DataFrame.
+
+        ``alpha_waves`` (cubic mask strengths, waves) and ``separation_nm`` (distances between the two focal
+        planes, nm) are lists or arrays; ``setup`` a dict, JSON text or path to setup.json (default the built-in
+        instrument); ``conditions`` as for ``ckm design``: ``z_min_nm``, ``z_max_nm``, ``z_step_nm``,
+        ``photons``, ``background``, ``aperture`` (``"clear"`` | ``"shifted"``), ``aperture_shift``,
+        ``aperture_shift_angle_deg``, ``sigma_z_limit_nm``, ``roi_px``, ``poisson_only``.
+
+        One row per (α, δ) design, columns ``alpha_waves``, ``separation_nm``, ``sigma_x_nm``, ``sigma_y_nm``,
+        ``sigma_z_nm`` (mean CRLB over the depth range, nm), ``responsivity`` (nm of disparity per nm of z),
+        ``usable_z_min_nm``, ``usable_z_max_nm``, ``optimum`` (the design of least mean σz) and ``pareto``
+        (on the front of mean σxy = √((σx² + σy²)/2) against mean σz). ``df.attrs`` holds the server's
+        ``conditions`` and ``optimum``.
+        """
+        body: Dict[str, Any] = {k: v for k, v in conditions.items() if v is not None}
+        if alpha_waves is not None:
+            body["alpha_waves"] = [float(a) for a in np.atleast_1d(alpha_waves)]
+        if separation_nm is not None:
+            body["separation_nm"] = [float(d) for d in np.atleast_1d(separation_nm)]
+        text = _setup_text(setup)
+        if text is not None:
+            body["setup"] = json.loads(text)
+        doc = self._json("POST", "/v1/design", json=body)
+        return design_frame(doc)
 
     def import_calibration(self, directory: Union[str, "os.PathLike[str]"]) -> Calibration:
         """Upload an existing profile directory (e.g. ``calib/demo``) as a tarball; returns the done calibration."""

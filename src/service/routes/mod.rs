@@ -9,10 +9,12 @@
 //! - [`jobs`]: localising an uploaded movie in the background;
 //! - [`results`]: a finished job's table (CSV/JSON/NDJSON, filtered by frame) and its rendering;
 //! - [`sessions`]: live sessions that localise batches of frames as they arrive;
-//! - [`depthmaps`]: depth maps of extended scenes.
+//! - [`depthmaps`]: depth maps of extended scenes;
+//! - [`design`]: the instrument-design sweep of the Cramér–Rao bound.
 
 mod calibrations;
 mod depthmaps;
+mod design;
 mod health;
 mod import;
 mod jobs;
@@ -51,6 +53,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("GET", "/v1/depthmaps/{id}"),
     ("DELETE", "/v1/depthmaps/{id}"),
     ("GET", "/v1/depthmaps/{id}/{file}"),
+    ("POST", "/v1/design"),
 ];
 
 /// The method router of one (method, path) of [`ROUTES`].
@@ -78,6 +81,7 @@ pub(crate) fn handler(method: &str, path: &str) -> Option<MethodRouter<AppState>
         ("POST", "/v1/depthmaps") => post(depthmaps::post_depthmap),
         ("GET", "/v1/depthmaps/{id}") => get(depthmaps::get_depthmap),
         ("DELETE", "/v1/depthmaps/{id}") => delete(depthmaps::delete_depthmap),
+        ("POST", "/v1/design") => post(design::post_design),
         ("GET", "/v1/depthmaps/{id}/{file}") => get(depthmaps::depthmap_file),
         _ => return None,
     })
