@@ -483,6 +483,47 @@ paths:
         '400': {$ref: '#/components/responses/Problem'}
         '404': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
+  /v1/design:
+    post:
+      summary: Instrument design - the CRLB over a grid of cubic-mask strengths × biplane plane separations (as ckm design --json)
+      description: |
+        For every (alpha, separation) design: channel focal planes at -separation/2 and +separation/2 about the
+        nominal focus, photons split 50/50, the rest of the instrument from `setup` (default the built-in
+        instrument). Answered synchronously (the sweep runs on a worker thread behind the worker semaphore)
+        with the document `ckm design --json` prints. At most 400 designs per request.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                setup: {type: object, description: 'an inline setup.json object (docs/setup.md); default the built-in thesis instrument'}
+                alpha_waves: {type: array, items: {type: number, minimum: 0}, default: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10], description: 'cubic mask strengths (waves at the pupil edge)'}
+                separation_nm: {type: array, items: {type: number, minimum: 0}, description: 'distances between the two channel focal planes (nm); default 0, 1000, ..., 19000'}
+                z_min_nm: {type: number, default: -10000}
+                z_max_nm: {type: number, default: 10000}
+                z_step_nm: {type: number, default: 500}
+                photons: {type: number, default: 4000, description: 'signal photons, total over both channels'}
+                background: {type: number, default: 5, description: 'background photons per pixel, per channel'}
+                aperture: {type: string, enum: [clear, shifted], default: clear}
+                aperture_shift: {type: number, default: 0.52, description: 'aperture decentre (pupil radii), for aperture shifted'}
+                aperture_shift_angle_deg: {type: number, default: 45, description: 'direction of the decentre in the mask axes (degrees)'}
+                sigma_z_limit_nm: {type: number, default: 150, description: 'largest σz (nm) of a usable depth'}
+                roi_px: {type: integer, nullable: true, description: 'window side (px) on the main lobe; null = the infinite-plane bound'}
+                poisson_only: {type: boolean, default: false, description: 'shot noise only (else the setup camera read noise and ADU rounding)'}
+      responses:
+        '200':
+          description: the sweep
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Design'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+        '503': {$ref: '#/components/responses/Problem'}
 components:
   securitySchemes:
     bearer: {type: http, scheme: bearer}
@@ -558,6 +599,37 @@ components:
         summary: {type: object, description: 'summary.json of the run when done (schema ckm-depthmap/1)'}
         files: {type: object, additionalProperties: {type: string}, description: 'when done - output file name → URL'}
         created_unix_s: {type: integer}
+    Design:
+      type: object
+      required: [conditions, grid, optimum]
+      properties:
+        conditions: {type: object, description: 'the grid and conditions used (alpha_waves, separation_nm, aperture, aperture_shift, aperture_shift_angle_deg, z_min_nm, z_max_nm, z_step_nm, photons, background, pixel_nm, roi_px, noise, sigma_z_limit_nm)'}
+        grid:
+          type: array
+          description: one entry per design, alpha-major
+          items:
+            type: object
+            properties:
+              alpha_waves: {type: number}
+              separation_nm: {type: number}
+              mean_crlb_nm: {$ref: '#/components/schemas/AxisMeans'}
+              responsivity: {type: number, nullable: true, description: 'nm of disparity per nm of z'}
+              usable_range_nm: {type: array, nullable: true, items: {type: number}, minItems: 2, maxItems: 2, description: 'longest depth interval with monotonic disparity and σz ≤ sigma_z_limit_nm'}
+        optimum:
+          type: object
+          nullable: true
+          description: the design of least mean σz among those with a bound at every depth
+          properties:
+            alpha_waves: {type: number}
+            separation_nm: {type: number}
+            mean_crlb_nm: {$ref: '#/components/schemas/AxisMeans'}
+    AxisMeans:
+      type: object
+      description: mean CRLB per axis over the depth range (nm); null where no depth has a bound
+      properties:
+        x: {type: number, nullable: true}
+        y: {type: number, nullable: true}
+        z: {type: number, nullable: true}
     LocTable:
       type: object
       description: JSON table; rows are arrays in the order of columns; frame 0-based; null = non-finite

@@ -467,7 +467,10 @@ pub(crate) fn depths(params: &CrlbParams) -> Result<Vec<f64>, CrlbError> {
 ///
 /// # Errors
 /// A window side of 0 or above [`MAX_ROI_PX`].
-pub(crate) fn window_for(roi_px: Option<usize>, dom_px: usize) -> Result<(Window, usize), CrlbError> {
+pub(crate) fn window_for(
+    roi_px: Option<usize>,
+    dom_px: usize,
+) -> Result<(Window, usize), CrlbError> {
     let bad = |problem: String| {
         Err(CrlbError::Parameter {
             name: "--roi-px",

@@ -32,8 +32,8 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::instrument::crlb::{
-    bounds_from_fisher, channel_fisher, channels_for, compute, depths, mean_defined, window_for, CrlbConfig,
-    CrlbError, CrlbMean, CrlbParams, CrlbReport, PixelNoise,
+    bounds_from_fisher, channel_fisher, channels_for, compute, depths, mean_defined, window_for,
+    CrlbConfig, CrlbError, CrlbMean, CrlbParams, CrlbReport, PixelNoise,
 };
 use crate::instrument::psf::{predicted_cubic_shift_nm, PsfModel, PupilParams};
 
@@ -261,7 +261,8 @@ pub fn sweep(base: &PupilParams, params: &DesignParams) -> Result<DesignReport, 
                         s,
                     );
                     let g = predicted_cubic_shift_nm(&pupil, d);
-                    let t = model.correlation_shift_between(&spec, &reference, (0.9 * g.0, 0.9 * g.1));
+                    let t =
+                        model.correlation_shift_between(&spec, &reference, (0.9 * g.0, 0.9 * g.1));
                     (f, t)
                 },
             )
@@ -605,7 +606,10 @@ impl DesignReport {
         };
         match self.optimum {
             Some(i) => {
-                s += &format!("\nOptimum (least mean σz, limit {} nm for the usable range):\n", p.sigma_z_limit_nm);
+                s += &format!(
+                    "\nOptimum (least mean σz, limit {} nm for the usable range):\n",
+                    p.sigma_z_limit_nm
+                );
                 s += head;
                 s += &row(&self.points[i]);
             }

@@ -641,11 +641,7 @@ impl PsfModel {
                 .collect()
         };
         let finish = |inner: &[Complex64], y: f64| -> f64 {
-            ramp(y)
-                .iter()
-                .zip(inner)
-                .map(|(e, v)| (e * v).re)
-                .sum()
+            ramp(y).iter().zip(inner).map(|(e, v)| (e * v).re).sum()
         };
         let corr = |x: f64, y: f64| finish(&rows_at(x), y);
         let mut best = (guess.0, guess.1, f64::NEG_INFINITY);

@@ -12,6 +12,7 @@ mod wire;
 
 mod bad_input;
 mod depthmaps;
+mod design;
 mod import;
 mod jobs_sessions;
 mod load;

@@ -42,7 +42,7 @@ pub fn design_figure(report: &DesignReport, current: Option<&CrlbReport>) -> Rgb
     let sz = grid(&|i| report.points[i].mean.sigma_z_nm);
     let sxy = grid(&|i| report.points[i].mean_sigma_xy_nm);
     let head = format!(
-        "{} aperture, z {}…{} µm",
+        "{} aperture, z {} to {} µm",
         p.aperture.name(),
         p.z_min_nm / 1000.0,
         p.z_max_nm / 1000.0
@@ -116,5 +116,9 @@ pub fn design_figure(report: &DesignReport, current: Option<&CrlbReport>) -> Rgb
         w,
         h - top,
     );
-    tile(&[(0, 0, &left), (w / 2, 0, &right), (0, top, &curves)], w, h)
+    tile(
+        &[(0, 0, &left), (w / 2, 0, &right), (0, top, &curves)],
+        w,
+        h,
+    )
 }

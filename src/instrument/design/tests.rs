@@ -33,7 +33,11 @@ fn alpha_3_has_an_interior_optimum_separation_over_10_um() {
     // δ from 0 (both planes at focus: σz singular at z = 0) to 40 µm (each channel 20 µm out of focus at the
     // centre of the range); the optimum lies in between and both ends are clearly worse.
     let seps: Vec<f64> = (0..=10).map(|i| 4000.0 * i as f64).collect();
-    let r = sweep(&pupil(3.0), &params(&[3.0], &seps, (-10000.0, 10000.0, 2000.0), None)).unwrap();
+    let r = sweep(
+        &pupil(3.0),
+        &params(&[3.0], &seps, (-10000.0, 10000.0, 2000.0), None),
+    )
+    .unwrap();
     let sz: Vec<f64> = r
         .points
         .iter()
@@ -41,10 +45,16 @@ fn alpha_3_has_an_interior_optimum_separation_over_10_um() {
         .collect();
     let best = r.optimum.expect("optimum");
     println!("mean σz over δ = 0 … 40 µm: {sz:.1?}");
-    assert!(best > 0 && best < seps.len() - 1, "optimum at the grid's edge: {sz:?}");
+    assert!(
+        best > 0 && best < seps.len() - 1,
+        "optimum at the grid's edge: {sz:?}"
+    );
     assert!(!r.points[0].complete, "δ = 0 must be singular at z = 0");
     for end in [1, seps.len() - 1] {
-        assert!(sz[end] > 1.05 * sz[best], "end {end} not clearly worse: {sz:?}");
+        assert!(
+            sz[end] > 1.05 * sz[best],
+            "end {end} not clearly worse: {sz:?}"
+        );
     }
     // Shared work: δ/2 is on the depth grid, so the distinct defocus values are the depths extended by 20 µm.
     assert_eq!(r.defocus_evaluations, 31);
@@ -61,7 +71,12 @@ fn alpha_3_has_an_interior_optimum_separation_over_10_um() {
 fn thesis_setup_agrees_with_the_crlb_of_ckm_crlb() {
     // α = 3, planes at ∓3850 nm: the sweep's design δ = 7700 nm and `ckm crlb`'s biplane (the same channels,
     // computed by `crlb::compute` with one PSF model per channel).
-    let p = params(&[2.0, 3.0], &[3000.0, 7700.0], (-10000.0, 10000.0, 2500.0), None);
+    let p = params(
+        &[2.0, 3.0],
+        &[3000.0, 7700.0],
+        (-10000.0, 10000.0, 2500.0),
+        None,
+    );
     let r = sweep(&pupil(3.0), &p).unwrap();
     let crlb = current_setup(&pupil(3.0), [-3850.0, 3850.0], &p).unwrap();
     let q = &r.points[3];
@@ -75,7 +90,10 @@ fn thesis_setup_agrees_with_the_crlb_of_ckm_crlb() {
             (q.sigma_z_nm[i], crlb.sigma_z_nm[i]),
         ] {
             let (a, b) = (a.unwrap(), b.unwrap());
-            println!("z {z}: sweep {a:.4} crlb {b:.4} ({:+.3} %)", 100.0 * (a / b - 1.0));
+            println!(
+                "z {z}: sweep {a:.4} crlb {b:.4} ({:+.3} %)",
+                100.0 * (a / b - 1.0)
+            );
             assert!((a / b - 1.0).abs() < 1e-9, "z {z}: sweep {a} vs crlb {b}");
         }
     }
@@ -88,14 +106,22 @@ fn responsivity_follows_the_quadratic_shift_law() {
     // Thesis Eq. 2.16: each channel's image moves by λW²/(3αNA) per axis along the mask diagonal, W = c·d, so
     // the disparity t(z − δ/2) − t(z + δ/2) is −2λc²δz/(3αNA) per axis: ∝ δ/α, and √2 times that along the
     // diagonal. The measured correlation shifts follow it within 5 % at these mild defocus values.
-    let mut p = params(&[2.0, 4.0], &[4000.0, 8000.0], (-6000.0, 6000.0, 1000.0), None);
+    let mut p = params(
+        &[2.0, 4.0],
+        &[4000.0, 8000.0],
+        (-6000.0, 6000.0, 1000.0),
+        None,
+    );
     p.sigma_z_limit_nm = 1e6;
     let r = sweep(&pupil(3.0), &p).unwrap();
     let c = crate::instrument::psf::effective_defocus_coefficient(0.5, 1.0, 532.0);
     for q in &r.points {
         let law = 2.0 * 532.0 * c * c * q.separation_nm / (3.0 * q.alpha_waves * 0.5) * 2f64.sqrt();
         let got = q.responsivity.expect("responsivity");
-        println!("α {} δ {}: responsivity {got:.5}, law {law:.5}", q.alpha_waves, q.separation_nm);
+        println!(
+            "α {} δ {}: responsivity {got:.5}, law {law:.5}",
+            q.alpha_waves, q.separation_nm
+        );
         assert!(
             (got / law - 1.0).abs() < 0.05,
             "α {} δ {}: {got} vs law {law}",
@@ -110,23 +136,50 @@ fn responsivity_follows_the_quadratic_shift_law() {
     }
     // Twice δ, twice the responsivity; twice α, half.
     let resp = |i: usize| r.points[i].responsivity.unwrap();
-    assert!((resp(1) / resp(0) / 2.0 - 1.0).abs() < 0.03, "{} {}", resp(0), resp(1));
-    assert!((resp(0) / resp(2) / 2.0 - 1.0).abs() < 0.05, "{} {}", resp(0), resp(2));
+    assert!(
+        (resp(1) / resp(0) / 2.0 - 1.0).abs() < 0.03,
+        "{} {}",
+        resp(0),
+        resp(1)
+    );
+    assert!(
+        (resp(0) / resp(2) / 2.0 - 1.0).abs() < 0.05,
+        "{} {}",
+        resp(0),
+        resp(2)
+    );
 }
 
 #[test]
 fn usable_range_pareto_and_slope_on_synthetic_curves() {
     let zs = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-    let sz = [Some(50.0), Some(60.0), None, Some(10.0), Some(20.0), Some(30.0), Some(200.0)];
+    let sz = [
+        Some(50.0),
+        Some(60.0),
+        None,
+        Some(10.0),
+        Some(20.0),
+        Some(30.0),
+        Some(200.0),
+    ];
     let disp = [0.0, 1.0, 2.0, 3.0, 4.0, 3.5, 6.0];
     // Depth 2 has no bound, depth 6 is above the limit, 4 → 5 is not monotonic: the longest run is 0 … 1
     // and 3 … 4 (equal length: the first one stays).
-    assert_eq!(usable_range(&zs, &sz, &disp, Some(1.0), 100.0), Some([0.0, 1.0]));
+    assert_eq!(
+        usable_range(&zs, &sz, &disp, Some(1.0), 100.0),
+        Some([0.0, 1.0])
+    );
     let sz = [Some(5.0); 7];
-    assert_eq!(usable_range(&zs, &sz, &disp, Some(1.0), 100.0), Some([0.0, 4.0]));
+    assert_eq!(
+        usable_range(&zs, &sz, &disp, Some(1.0), 100.0),
+        Some([0.0, 4.0])
+    );
     // A falling disparity with a negative slope is monotonic too.
     let fall: Vec<f64> = disp.iter().map(|v| -v).collect();
-    assert_eq!(usable_range(&zs, &sz, &fall, Some(-1.0), 100.0), Some([0.0, 4.0]));
+    assert_eq!(
+        usable_range(&zs, &sz, &fall, Some(-1.0), 100.0),
+        Some([0.0, 4.0])
+    );
     assert_eq!(usable_range(&zs, &sz, &disp, Some(1.0), 1.0), None);
     let slope = ls_slope(&zs, &zs.map(|z| 3.0 * z - 1.0)).unwrap();
     assert!((slope - 3.0).abs() < 1e-12);
@@ -197,7 +250,9 @@ impl Brute {
         let (na, lambda) = (0.5, 532.0);
         let kna = na / lambda;
         let dk = 2.0 * kna / NK as f64;
-        let k = (0..NK).map(|i| (i as f64 + 0.5 - NK as f64 / 2.0) * dk).collect();
+        let k = (0..NK)
+            .map(|i| (i as f64 + 0.5 - NK as f64 / 2.0) * dk)
+            .collect();
         Brute {
             k,
             na,
@@ -218,7 +273,10 @@ impl Brute {
                 }
                 let (u, v) = (kx / kna, ky / kna);
                 let kz = (kn * kn - kx * kx - ky * ky).sqrt() - kn;
-                a[j * NK + i] = Complex64::from_polar(1.0, 2.0 * PI * (alpha * (u * u * u + v * v * v) + d * kz));
+                a[j * NK + i] = Complex64::from_polar(
+                    1.0,
+                    2.0 * PI * (alpha * (u * u * u + v * v * v) + d * kz),
+                );
             }
         }
         a
@@ -296,13 +354,19 @@ impl Brute {
                 best = (i, v);
             }
         }
-        let (col, row) = ((best.0 % search) as i64 - half_s, (best.0 / search) as i64 - half_s);
+        let (col, row) = (
+            (best.0 % search) as i64 - half_s,
+            (best.0 / search) as i64 - half_s,
+        );
         let w = 31usize;
         let (x0, y0) = (col - 15, row - 15);
         let f0 = self.image(&a, xe, ye, x0, y0, w);
         let (h, hz) = (1.0, 2.0);
         let diff = |plus: Vec<f64>, minus: Vec<f64>, step: f64| -> Vec<f64> {
-            plus.iter().zip(&minus).map(|(a, b)| nc * (a - b) / (2.0 * step)).collect()
+            plus.iter()
+                .zip(&minus)
+                .map(|(a, b)| nc * (a - b) / (2.0 * step))
+                .collect()
         };
         let dx = diff(
             self.image(&a, xe + h, ye, x0, y0, w),
@@ -335,7 +399,12 @@ impl Brute {
 
 #[test]
 fn grid_points_match_a_brute_force_fisher_matrix() {
-    let p = params(&[3.0, 5.0], &[7700.0, 12000.0], (-6000.0, 2000.0, 8000.0), Some(31));
+    let p = params(
+        &[3.0, 5.0],
+        &[7700.0, 12000.0],
+        (-6000.0, 2000.0, 8000.0),
+        Some(31),
+    );
     let r = sweep(&pupil(3.0), &p).unwrap();
     let brute = Brute::new();
     // (α, δ, depth index): (3, 7.7 µm, +2 µm) and (5, 12 µm, −6 µm).

@@ -127,7 +127,14 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
         let cy = y1 - ((r as f64 + 0.5) * ch).round() as i64;
         hline(&mut img, x0 - 5, x0, cy, BLACK);
         let tw = text_width(lab, S) as i64;
-        draw_text(&mut img, x0 - 8 - tw, cy - (7 * S / 2) as i64, lab, S, BLACK);
+        draw_text(
+            &mut img,
+            x0 - 8 - tw,
+            cy - (7 * S / 2) as i64,
+            lab,
+            S,
+            BLACK,
+        );
     }
     // Column labels.
     let xlabels: Vec<String> = h.x_values.iter().map(|&v| short(v)).collect();
@@ -144,7 +151,13 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
     let bw = 18;
     for y in y0..=y1 {
         let t = (y1 - y) as f64 / (y1 - y0).max(1) as f64;
-        hline(&mut img, bx0, bx0 + bw, y, Rgb(lut[(t * 255.0).round() as usize]));
+        hline(
+            &mut img,
+            bx0,
+            bx0 + bw,
+            y,
+            Rgb(lut[(t * 255.0).round() as usize]),
+        );
     }
     hline(&mut img, bx0, bx0 + bw, y0, BLACK);
     hline(&mut img, bx0, bx0 + bw, y1, BLACK);
@@ -154,7 +167,14 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
     for (&v, lab) in bar_ticks.iter().zip(&bar_labels) {
         let y = bar_y(v);
         hline(&mut img, bx0 + bw, bx0 + bw + 4, y, BLACK);
-        draw_text(&mut img, bx0 + bw + 7, y - (7 * S / 2) as i64, lab, S, BLACK);
+        draw_text(
+            &mut img,
+            bx0 + bw + 7,
+            y - (7 * S / 2) as i64,
+            lab,
+            S,
+            BLACK,
+        );
     }
     if saturated {
         draw_text(&mut img, bx0 + bw + 7, y0 - line_h - 2, ">=", S, BLACK);

@@ -111,7 +111,11 @@ impl DesignRequest {
                 shift: self.aperture_shift,
                 angle_rad: self.aperture_shift_angle_deg.to_radians(),
             },
-            other => return bad(format!("aperture: expected clear or shifted, got {other:?}")),
+            other => {
+                return bad(format!(
+                    "aperture: expected clear or shifted, got {other:?}"
+                ))
+            }
         };
         let n = self.alpha_waves.len() * self.separation_nm.len();
         if n > MAX_POINTS {
