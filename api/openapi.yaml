@@ -490,7 +490,7 @@ paths:
         For every (alpha, separation) design: channel focal planes at -separation/2 and +separation/2 about the
         nominal focus, photons split 50/50, the rest of the instrument from `setup` (default the built-in
         instrument). Answered synchronously (the sweep runs on a worker thread behind the worker semaphore)
-        with the document `ckm design --json` prints. At most 400 designs per request.
+        with the document `ckm design --json` prints. At most 400 designs and 2001 depths per request.
       requestBody:
         required: true
         content:

@@ -221,15 +221,16 @@ pub fn sweep(base: &PupilParams, params: &DesignParams) -> Result<DesignReport, 
                 defocus.entry(key(d)).or_insert(d);
             }
         }
-    }
-    if defocus.len() > MAX_DEFOCUS_VALUES {
-        return bad(
-            "--separation-nm",
-            format!(
-                "{} distinct channel defocus values (z ∓ δ/2) exceed {MAX_DEFOCUS_VALUES}; put δ/2 on the depth grid",
-                defocus.len()
-            ),
-        );
+        // Checked as the set grows, so that an oversized grid fails before it fills memory.
+        if defocus.len() > MAX_DEFOCUS_VALUES {
+            return bad(
+                "--separation-nm",
+                format!(
+                    "more than {MAX_DEFOCUS_VALUES} distinct channel defocus values (z ∓ δ/2); fewer depths or \
+                     separations, or δ/2 on the depth grid"
+                ),
+            );
+        }
     }
     let dvals: Vec<f64> = defocus.values().copied().collect();
     let (dmin, dmax) = (dvals[0], dvals[dvals.len() - 1]);

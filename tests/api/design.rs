@@ -55,6 +55,11 @@ fn design_route_equals_the_cli_and_rejects_bad_requests() {
         422,
         "too many designs",
     );
+    assert_problem(
+        post(json!({"z_min_nm": 0.0, "z_max_nm": 5000.0, "z_step_nm": 1.0})),
+        422,
+        "too many depths",
+    );
     assert_problem(post(json!({"alpha": [3.0]})), 400, "unknown key");
     let r = c.post(s.url("/v1/design")).body("{}").send().unwrap();
     assert_problem(r, 415, "no JSON content type");

@@ -224,6 +224,12 @@ fn invalid_grids_are_errors() {
         |p: &mut DesignParams| p.photons = 0.0,
         |p: &mut DesignParams| p.roi_px = Some(0),
         |p: &mut DesignParams| p.separations_nm = vec![1.0; MAX_SEPARATIONS + 1],
+        // 100,001 depths × 2 off-grid defocus values each: too many distinct values.
+        |p: &mut DesignParams| {
+            p.z_max_nm = 100_000.0;
+            p.z_step_nm = 1.0;
+            p.separations_nm = vec![0.3];
+        },
     ] {
         let mut p = ok.clone();
         change(&mut p);

@@ -5,7 +5,8 @@
 //! The request names the grid and conditions with the CLI's option names (`alpha_waves`, `separation_nm`
 //! as arrays, `z_min_nm`, …) and optionally an inline `setup` object (default: the built-in thesis
 //! instrument). The sweep runs on a worker thread behind the worker semaphore, like every CPU-heavy route;
-//! grids are limited to [`MAX_POINTS`] designs so that a request stays within the request timeout.
+//! grids are limited to [`MAX_POINTS`] designs and [`MAX_DEPTHS`] depths so that a request stays within the
+//! request timeout.
 
 use std::sync::atomic::Ordering;
 
@@ -27,6 +28,8 @@ use crate::service::state::AppState;
 
 /// Most (α, δ) designs one request may ask for.
 pub const MAX_POINTS: usize = 400;
+/// Most depths one request may ask for.
+pub const MAX_DEPTHS: usize = 2001;
 
 fn default_alphas() -> Vec<f64> {
     (1..=10).map(f64::from).collect()
@@ -121,6 +124,13 @@ impl DesignRequest {
         if n > MAX_POINTS {
             return bad(format!(
                 "{n} designs (alpha_waves × separation_nm) exceed the limit of {MAX_POINTS}"
+            ));
+        }
+        let depths = (self.z_max_nm - self.z_min_nm) / self.z_step_nm;
+        if depths.is_finite() && depths + 1.0 > MAX_DEPTHS as f64 + 1e-9 {
+            return bad(format!(
+                "{:.0} depths (z_min_nm … z_max_nm in steps of z_step_nm) exceed the limit of {MAX_DEPTHS}",
+                depths.floor() + 1.0
             ));
         }
         let noise = if self.poisson_only {
