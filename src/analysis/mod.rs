@@ -1,6 +1,8 @@
-//! What happens after localisation: scores against ground truth, super-resolution renders and the
-//! calibration profile's plots.
+//! What happens after localisation: drift correction and blink merging, scores against ground truth,
+//! super-resolution renders and the calibration profile's plots.
 
 pub mod calibration_plots;
+pub mod drift;
+pub mod merge;
 pub mod render;
 pub mod score;

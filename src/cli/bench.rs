@@ -21,6 +21,26 @@ pub enum BenchCommand {
     Mle(MleBench),
     /// Elliptical-Gaussian LM fitter: fits/s per thread (wall and thread CPU time), portable vs AVX2 path.
     Fit(FitBench),
+    /// `ckm drift --method auto` and `ckm merge` on simulated drifting DNA-PAINT tables: time, drift
+    /// residual against the truth, reported precision, merge scores.
+    Drift(DriftBench),
+}
+
+/// Options of `ckm bench drift`.
+#[derive(Args, Debug)]
+pub struct DriftBench {
+    /// Localisations per simulated table (one run each).
+    #[arg(long, value_delimiter = ',', default_value = "10000,100000,1000000")]
+    pub locs: Vec<usize>,
+    /// Frames per movie.
+    #[arg(long, default_value_t = 20000)]
+    pub frames: u32,
+    /// Random seed of the first table (the others use seed + 1, + 2, …).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Drift method.
+    #[arg(long, value_enum, default_value_t = super::drift::MethodArg::Auto)]
+    pub method: super::drift::MethodArg,
 }
 
 /// Options of `ckm bench fit`.
@@ -89,7 +109,75 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::Psf(a) => psf(a),
         BenchCommand::Mle(a) => mle(a),
         BenchCommand::Fit(a) => fit(a),
+        BenchCommand::Drift(a) => drift(a),
     }
+}
+
+fn drift(a: DriftBench) -> Result<()> {
+    use ckm::analysis::drift::{
+        estimate, residual_rms_nm, simulate, DriftMethod, DriftParams, SimParams,
+    };
+    use ckm::analysis::merge::{merge, MergeParams};
+    println!(
+        "| localisations | frames | time (s) | residual x / y / z (nm) | reported precision x / y / z (nm) | \
+         segments xy / z (frames) | merge: events merged / true | merge rms / ideal x, y, z | \
+         merge rms(err/unc) x, y, z |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for (k, &n) in a.locs.iter().enumerate() {
+        let sim = simulate(&SimParams::standard(n, a.frames, a.seed + k as u64))?;
+        let p = DriftParams {
+            method: match a.method {
+                super::drift::MethodArg::Auto => DriftMethod::Auto,
+                super::drift::MethodArg::Rcc => DriftMethod::Rcc,
+                super::drift::MethodArg::Fiducial => DriftMethod::Fiducial,
+            },
+            ..DriftParams::default()
+        };
+        let t = Instant::now();
+        let est = estimate(&sim.rows, &p);
+        let secs = t.elapsed().as_secs_f64();
+        let (res, prec, segs) = match &est {
+            Ok(e) => {
+                let r = residual_rms_nm(&e.drift, &sim.drift);
+                (
+                    format!("{:.2} / {:.2} / {:.2}", r[0], r[1], r[2]),
+                    format!(
+                        "{:.2} / {:.2} / {:.2}",
+                        e.precision_nm[0], e.precision_nm[1], e.precision_nm[2]
+                    ),
+                    format!(
+                        "{} / {}",
+                        e.choices.segment_frames_xy, e.choices.segment_frames_z
+                    ),
+                )
+            }
+            Err(e) => (format!("error: {e}"), String::new(), String::new()),
+        };
+        // Merge on the table with the true drift removed (merging is independent of the drift estimate).
+        let mut rows = sim.rows.clone();
+        ckm::analysis::drift::apply(&mut rows, &sim.drift)?;
+        let clean = ckm::analysis::drift::SimTable {
+            rows,
+            ..sim.clone()
+        };
+        let m = merge(&clean.rows, &MergeParams::default())?;
+        let sc = ckm::analysis::drift::merge_scores(&clean, &m);
+        let q: Vec<String> = (0..3)
+            .map(|a| format!("{:.3}", sc.rms_nm[a] / sc.ideal_rms_nm[a]))
+            .collect();
+        let c: Vec<String> = sc.calibration.iter().map(|v| format!("{v:.3}")).collect();
+        println!(
+            "| {} | {} | {secs:.2} | {res} | {prec} | {segs} | {} / {} | {} | {} |",
+            sim.rows.len(),
+            a.frames,
+            sc.merged_events,
+            sc.true_events,
+            q.join(", "),
+            c.join(", ")
+        );
+    }
+    Ok(())
 }
 
 fn fit(a: FitBench) -> Result<()> {

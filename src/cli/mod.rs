@@ -12,6 +12,7 @@ mod calibrate;
 mod crlb;
 mod demo;
 mod depthmap;
+mod drift;
 mod fitrois;
 mod localize;
 mod plots;
@@ -50,6 +51,11 @@ pub enum Command {
     /// Dense depth map, extended-depth-of-field intensity and confidence of an extended scene from one
     /// biplane frame (thesis §2.6.1): depth.tif, intensity.tif, confidence.tif, preview.png, summary.json.
     Depthmap(depthmap::DepthmapArgs),
+    /// Correct stage drift in 3D (fiducial-free from the localisations, or from fiducials); writes the
+    /// corrected table, drift.csv, a plot and the drift's own precision.
+    Drift(drift::DriftArgs),
+    /// Merge the repeated localisations of one blinking event into one row (precision-weighted means).
+    Merge(drift::MergeArgs),
     /// Score localisations against ground truth (SMLM Challenge 2016 metrics).
     Score(score::ScoreArgs),
     /// Render a super-resolution image (PNG) coloured by z.
@@ -80,6 +86,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Calibration(c) => calibrate::run_calibration(c),
         Command::Localize(a) => localize::run_cli(a).map(|_| ()),
         Command::Depthmap(a) => depthmap::run(a),
+        Command::Drift(a) => drift::run(a),
+        Command::Merge(a) => drift::run_merge(a),
         Command::Score(a) => score::run(a),
         Command::Render(a) => score::run_render(a),
         Command::Precision(a) => precision::run(a),

@@ -51,4 +51,4 @@ pub use read::{read, read_csv, read_json, read_ndjson, read_path};
 pub use row::{LocTable, Localization};
 pub use status::RowStatus;
 pub use truth::{read_truth, read_truth_csv, write_truth, write_truth_csv, TruthRow, TRUTH_HEADER};
-pub use write::{write, write_atomic, write_path, TableWriter};
+pub use write::{write, write_atomic, write_path, write_with_extra, TableWriter};

@@ -66,6 +66,8 @@ pub struct TableWriter<W: Write> {
     format: TableFormat,
     line: String,
     rows: u64,
+    /// Names of extra numeric columns written after [`COLUMNS`] (see [`TableWriter::with_extra`]).
+    extra: Vec<String>,
 }
 
 impl<W: Write> TableWriter<W> {
@@ -73,26 +75,45 @@ impl<W: Write> TableWriter<W> {
     ///
     /// # Errors
     /// I/O errors of `out`.
-    pub fn new(mut out: W, format: TableFormat) -> io::Result<Self> {
+    pub fn new(out: W, format: TableFormat) -> io::Result<Self> {
+        Self::with_extra(out, format, &[])
+    }
+
+    /// As [`TableWriter::new`], with extra dimensionless numeric columns `extra` after the standard ones
+    /// (CSV header and JSON key = the name; readers of CKM tables ignore them). Rows are then written
+    /// with [`TableWriter::write_row_extra`].
+    ///
+    /// # Errors
+    /// I/O errors of `out`.
+    pub fn with_extra(mut out: W, format: TableFormat, extra: &[&str]) -> io::Result<Self> {
         let mut line = String::with_capacity(512);
         match format {
             TableFormat::Csv => {
-                for (i, c) in COLUMNS.iter().enumerate() {
+                let headers = COLUMNS
+                    .iter()
+                    .map(|c| c.header)
+                    .chain(extra.iter().copied());
+                for (i, h) in headers.enumerate() {
                     if i > 0 {
                         line.push(',');
                     }
                     line.push('"');
-                    line.push_str(c.header);
+                    line.push_str(h);
                     line.push('"');
                 }
                 line.push('\n');
                 out.write_all(line.as_bytes())?;
             }
             TableFormat::Json => {
-                let names: Vec<&str> = COLUMNS.iter().map(|c| c.name).collect();
+                let names: Vec<&str> = COLUMNS
+                    .iter()
+                    .map(|c| c.name)
+                    .chain(extra.iter().copied())
+                    .collect();
                 let units: serde_json::Map<String, Value> = COLUMNS
                     .iter()
                     .map(|c| (c.name.to_owned(), Value::from(c.unit)))
+                    .chain(extra.iter().map(|n| ((*n).to_owned(), Value::from(""))))
                     .collect();
                 out.write_all(b"{\"columns\":")?;
                 serde_json::to_writer(&mut out, &names)?;
@@ -107,6 +128,7 @@ impl<W: Write> TableWriter<W> {
             format,
             line,
             rows: 0,
+            extra: extra.iter().map(|n| (*n).to_owned()).collect(),
         })
     }
 
@@ -126,6 +148,21 @@ impl<W: Write> TableWriter<W> {
     /// # Errors
     /// I/O errors of the inner writer.
     pub fn write_row(&mut self, loc: &Localization, id: u64) -> io::Result<()> {
+        self.write_row_extra(loc, id, &[])
+    }
+
+    /// Writes one localisation with the values of the extra columns (one per name given to
+    /// [`TableWriter::with_extra`]; missing values are written as non-finite).
+    ///
+    /// # Errors
+    /// I/O errors of the inner writer.
+    pub fn write_row_extra(
+        &mut self,
+        loc: &Localization,
+        id: u64,
+        extra: &[f64],
+    ) -> io::Result<()> {
+        let value = |k: usize| extra.get(k).copied().unwrap_or(f64::NAN);
         let line = &mut self.line;
         line.clear();
         match self.format {
@@ -136,6 +173,10 @@ impl<W: Write> TableWriter<W> {
                     }
                     push_cell(line, c, loc, id, 1, NonFinite::Java);
                 }
+                for k in 0..self.extra.len() {
+                    line.push(',');
+                    push_f64(line, value(k), NonFinite::Java);
+                }
                 line.push('\n');
             }
             TableFormat::Json => {
@@ -145,6 +186,10 @@ impl<W: Write> TableWriter<W> {
                         line.push(',');
                     }
                     push_cell(line, c, loc, id, 0, NonFinite::Null);
+                }
+                for k in 0..self.extra.len() {
+                    line.push(',');
+                    push_f64(line, value(k), NonFinite::Null);
                 }
                 line.push(']');
             }
@@ -158,6 +203,12 @@ impl<W: Write> TableWriter<W> {
                     line.push_str(c.name);
                     line.push_str("\":");
                     push_cell(line, c, loc, id, 0, NonFinite::Null);
+                }
+                for (k, name) in self.extra.iter().enumerate() {
+                    line.push_str(",\"");
+                    line.push_str(name);
+                    line.push_str("\":");
+                    push_f64(line, value(k), NonFinite::Null);
                 }
                 line.push_str("}\n");
             }
@@ -190,6 +241,29 @@ pub fn write<W: Write>(table: &LocTable, out: W, format: TableFormat) -> io::Res
     let mut w = TableWriter::new(out, format)?;
     for (i, loc) in table.rows.iter().enumerate() {
         w.write_row(loc, i as u64 + 1)?;
+    }
+    w.finish(&table.metadata).map(drop)
+}
+
+/// Writes `table` in `format` with extra numeric columns after the standard ones (`(name, one value per
+/// row)`), JSON with its metadata.
+///
+/// # Errors
+/// I/O errors of `out`.
+pub fn write_with_extra<W: Write>(
+    table: &LocTable,
+    out: W,
+    format: TableFormat,
+    extra: &[(&str, Vec<f64>)],
+) -> io::Result<()> {
+    let names: Vec<&str> = extra.iter().map(|(n, _)| *n).collect();
+    let mut w = TableWriter::with_extra(out, format, &names)?;
+    let mut vals = vec![f64::NAN; extra.len()];
+    for (i, loc) in table.rows.iter().enumerate() {
+        for (k, (_, v)) in extra.iter().enumerate() {
+            vals[k] = v.get(i).copied().unwrap_or(f64::NAN);
+        }
+        w.write_row_extra(loc, i as u64 + 1, &vals)?;
     }
     w.finish(&table.metadata).map(drop)
 }
