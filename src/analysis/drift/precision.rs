@@ -20,7 +20,7 @@ pub(super) fn split_half(
         });
     let width = ((hi - lo) / 16.0).max(1000.0);
     let stripe = |i: usize| (((cloud.pos[i][0] - lo) / width).floor() as i64) % 2 == 0;
-    let a = cloud.subset(&stripe);
+    let a = cloud.subset(stripe);
     let b = cloud.subset(|i| !stripe(i));
     if a.len() < cloud.len() / 5 || b.len() < cloud.len() / 5 {
         return Err(DriftError::TooSparse(
