@@ -157,7 +157,7 @@ paths:
         in: path
         required: true
         description: 'the figure (as drawn by ckm calibration plots); any other name → 404'
-        schema: {type: string, enum: [disparity_vs_z.png, z_residuals.png, lateral_shift.png, widths_vs_z.png, psf_focus.png, map_residuals.png]}
+        schema: {type: string, enum: [disparity_vs_z.png, z_residuals.png, lateral_shift.png, widths_vs_z.png, psf_focus.png, map_residuals.png, map_error.png]}
     get:
       summary: Diagnostic figure of a done calibration (rendered on a worker once, then cached in the profile)
       responses:

@@ -7,6 +7,7 @@ mod common;
 use ckm::calibrate::{model_energy_in_window, CalibrateParams};
 use ckm::instrument::setup::Setup;
 use ckm::instrument::simulate::{simulate_calibration, CalibrationSim, Emitter, Simulated};
+use ckm::profile::beads::BeadStatus;
 use ckm::profile::Profile;
 use common::calibrated;
 
@@ -150,6 +151,7 @@ fn crowded_slide_keeps_its_beads() {
         "crowded slide: {} of {n} beads, map {} leave-one-out {:.2} nm inside / {:.2} nm on the hull (affine {:.2} nm)",
         sm.beads_used, sm.map_model, sm.map_loo_residual_nm, sm.map_loo_hull_nm, sm.affine_loo_residual_nm
     );
+    check_ledger(&prof, &s);
     let [e1, e2] = position_errors_px(&prof, &s);
     eprintln!("crowded slide: positions vs truth {e1:.3} / {e2:.3} px rms (channel 1 / 2)");
     // Neighbours this close still bias the beads' positions by tenths of a pixel, against hundredths on a
@@ -163,6 +165,71 @@ fn crowded_slide_keeps_its_beads() {
         "map leave-one-out {:.1} nm",
         sm.map_loo_residual_nm
     );
+}
+
+/// The bead ledger agrees with the summary's counts and residuals, and every pair in it is a real bead.
+fn check_ledger(prof: &Profile, s: &Simulated) {
+    let sm = &prof.summary;
+    let b = &sm.beads;
+    let count = |st: BeadStatus| b.iter().filter(|e| e.status == st).count();
+    assert_eq!(b.len(), sm.beads_paired);
+    assert_eq!(count(BeadStatus::Edge), sm.beads_rejected_edge);
+    assert_eq!(count(BeadStatus::Crowded), sm.beads_rejected_neighbour);
+    assert_eq!(count(BeadStatus::Aggregate), sm.beads_rejected_aggregate);
+    assert_eq!(
+        count(BeadStatus::Used),
+        prof.fiducials.focus_positions_px.len()
+    );
+    assert_eq!(
+        count(BeadStatus::Used) + count(BeadStatus::NoFocus),
+        sm.beads_used
+    );
+    // The tracked beads are the rows of fiducials.csv, each once.
+    let mut fid: Vec<usize> = b.iter().filter_map(|e| e.fiducial).collect();
+    fid.sort_unstable();
+    assert_eq!(fid, (0..sm.beads_used).collect::<Vec<_>>());
+    for e in b {
+        match e.status {
+            BeadStatus::Lost => assert!(e.fiducial.is_none() && e.planes_tracked * 2 < sm.planes),
+            BeadStatus::Used => assert!(e.planes_tracked * 2 >= sm.planes && e.z_rms_nm.is_some()),
+            _ => {}
+        }
+        // Every tracked bead is a simulated bead (channel 1 within 1.5 px of one); a pair lost in tracking may
+        // be a spurious candidate (a far lobe of a bright bead).
+        if e.fiducial.is_none() {
+            continue;
+        }
+        let pix = Setup::demo().pixel_size_nm;
+        let d = s.truth[0]
+            .iter()
+            .map(|t| (t.x_nm / pix - e.p1_px[0]).hypot(t.y_nm / pix - e.p1_px[1]))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            d < 1.5,
+            "{:?} at {:?}: {d} px from the nearest bead",
+            e.status,
+            e.p1_px
+        );
+    }
+    // The per-bead leave-one-out errors make up the summary's rms values.
+    let rms = |inside: bool| {
+        let v: Vec<f64> = b
+            .iter()
+            .filter(|e| e.map_loo_interior == Some(inside))
+            .filter_map(|e| e.map_loo_nm)
+            .collect();
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+    };
+    assert!((rms(true) - sm.map_loo_residual_nm).abs() < 1e-6 * sm.map_loo_residual_nm.max(1.0));
+    if sm.map_loo_hull_nm.is_finite() {
+        assert!((rms(false) - sm.map_loo_hull_nm).abs() < 1e-6 * sm.map_loo_hull_nm.max(1.0));
+    }
+    // The overall depth rms lies within the beads' own.
+    let z: Vec<f64> = b.iter().filter_map(|e| e.z_rms_nm).collect();
+    let (lo, hi) = z
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
+    assert!(lo <= sm.lut_residual_nm + 1e-9 && sm.lut_residual_nm <= hi + 1e-9);
 }
 
 /// A true position and the calibration's (px).
@@ -220,6 +287,7 @@ fn sparse_slide_positions_match_the_truth() {
     // channels (each bead re-positioned against the plane's PSF with its neighbours' models removed).
     let (p, s) = slide(12, 40.0, 3);
     let prof = calibrated(&p, &s);
+    check_ledger(&prof, &s);
     let [e1, e2] = position_errors_px(&prof, &s);
     eprintln!(
         "sparse slide: {} beads, positions vs truth {e1:.3} / {e2:.3} px rms, map LOO {:.2} nm",

@@ -389,6 +389,7 @@ fn calibration_plots_writes_decodable_pngs() {
         "widths_vs_z.png",
         "psf_focus.png",
         "map_residuals.png",
+        "map_error.png",
     ] {
         let path = out.join(name);
         assert!(stdout.contains(p(&path)), "{name} not listed: {stdout}");
@@ -400,6 +401,36 @@ fn calibration_plots_writes_decodable_pngs() {
         let ink = img.pixels().filter(|q| q.0 != [255, 255, 255]).count();
         assert!(ink > 500, "{name}: {ink} non-white pixels");
     }
+    // The map-error heat map fills much of its plot with colour (8 isolated beads cover most of the field).
+    let heat = image::open(out.join("map_error.png")).unwrap().to_rgb8();
+    let coloured = heat
+        .pixels()
+        .filter(|q| q.0[0].abs_diff(q.0[1]) > 30 || q.0[1].abs_diff(q.0[2]) > 30)
+        .count();
+    assert!(
+        coloured * 5 > (heat.width() * heat.height()) as usize,
+        "map_error.png: {coloured} coloured pixels"
+    );
+    // `calibration show --beads` lists every bead pair with its status and the counts.
+    let o = ckm(&["calibration", "show", p(&cal), "--beads"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    let ledger = &profile.summary.beads;
+    assert!(!ledger.is_empty());
+    let rows = text
+        .lines()
+        .filter(|l| {
+            ckm::profile::beads::BeadStatus::ALL
+                .iter()
+                .any(|st| l.split_whitespace().nth(1) == Some(st.name()))
+        })
+        .count();
+    assert_eq!(rows, ledger.len(), "{text}");
+    assert!(
+        text.contains(&format!("{} bead pairs: ", ledger.len())),
+        "{text}"
+    );
+
     // The z residual recomputed from fiducials.csv matches the profile's own number.
     let line = stdout
         .lines()

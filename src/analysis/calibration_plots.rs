@@ -11,13 +11,21 @@
 //! * `widths_vs_z` — median fitted σx, σy (px) of each channel per plane;
 //! * `psf_focus` — the two in-focus PSFs side by side, log-scaled grey (three decades);
 //! * `map_residuals` — bead positions at the focus plane (channel 1, px) with the focus map's residual
-//!   vectors `p₂ − F(p₁)` (mean removed), magnified.
+//!   vectors `p₂ − F(p₁)` (mean removed), magnified;
+//! * `map_error` — the channel map's leave-one-out error across the channel-1 field (nm, a heat map; see
+//!   [`crate::analysis::calibration_report`]) with every bead pair the calibration found, marked by what
+//!   became of it (used, edge, crowded, aggregate, lost, no-focus).
 
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
-use crate::io::plot::{grey_panels, render, Plot, Series, Style, PALETTE};
+use crate::analysis::calibration_report::map_error_field;
+use crate::io::colormap::Colormap;
+use crate::io::plot::{
+    grey_panels, render, render_heat_map, HeatLayer, Plot, Series, Style, PALETTE,
+};
+use crate::profile::beads::BeadStatus;
 use crate::profile::{Profile, ProfileError};
 
 /// Errors drawing the calibration figures.
@@ -182,13 +190,14 @@ fn sample(lo: f64, hi: f64, n: usize, f: impl Fn(f64) -> f64) -> Vec<(f64, f64)>
 }
 
 /// Names (without `.png`) of the figures [`calibration_figures`] draws, in order.
-pub const CALIBRATION_PLOTS: [&str; 6] = [
+pub const CALIBRATION_PLOTS: [&str; 7] = [
     "disparity_vs_z",
     "z_residuals",
     "lateral_shift",
     "widths_vs_z",
     "psf_focus",
     "map_residuals",
+    "map_error",
 ];
 
 /// The diagnostic figures of a profile and the z-residual figure of merit they show.
@@ -234,6 +243,8 @@ pub fn calibration_figures(
     images.push(("widths_vs_z", render(&widths_plot(p), w, h)));
     images.push(("psf_focus", psf_panels(p)));
     images.push(("map_residuals", render(&map_residual_plot(p, rows)?, w, h)));
+    let (plot, heat) = map_error_plot(p);
+    images.push(("map_error", render_heat_map(&plot, &heat, w, h)));
     Ok(CalibrationFigures {
         images,
         z_residual_rms_nm: rms,
@@ -483,6 +494,65 @@ fn map_residual_plot(p: &Profile, rows: &[FiducialRow]) -> Result<Plot, Calibrat
             ),
         ],
     })
+}
+
+/// The channel map's error across the channel-1 field (the leave-one-out field of
+/// [`crate::analysis::calibration_report::map_error_field`], nm) with every bead pair of the ledger marked
+/// by its status.
+fn map_error_plot(p: &Profile) -> (Plot, HeatLayer) {
+    let (cw, ch) = (p.rects[0].width as f64, p.rects[0].height as f64);
+    let cell = (cw.max(ch) / 120.0).max(1.0);
+    let beads = &p.summary.beads;
+    let values = map_error_field(beads, cw, ch, cell);
+    let hi = values
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, |a, &v| a.max(v));
+    let mut series_list = Vec::new();
+    let colours = [
+        [0, 0, 0],
+        PALETTE[1],
+        PALETTE[3],
+        PALETTE[4],
+        PALETTE[5],
+        PALETTE[6],
+    ];
+    for (st, colour) in BeadStatus::ALL.iter().zip(colours) {
+        let pts: Vec<(f64, f64)> = beads
+            .iter()
+            .filter(|b| b.status == *st)
+            .map(|b| (b.p1_px[0], b.p1_px[1]))
+            .collect();
+        if !pts.is_empty() {
+            let name = format!("{} ({})", st.name(), pts.len());
+            series_list.push(series(&name, pts, Style::Points, colour));
+        }
+    }
+    let s = &p.summary;
+    let title = if beads.is_empty() {
+        "Channel-map error: no bead ledger in this profile (recalibrate)".to_string()
+    } else {
+        format!(
+            "Channel-map error ({}): leave-one-out {:.1} nm inside, {:.1} nm on the hull",
+            s.map_model, s.map_loo_residual_nm, s.map_loo_hull_nm
+        )
+    };
+    (
+        Plot {
+            title,
+            x_label: "x1 [px]".into(),
+            y_label: "y1 [px]".into(),
+            series: series_list,
+        },
+        HeatLayer {
+            values,
+            x_range: (0.0, cw),
+            y_range: (0.0, ch),
+            colormap: Colormap::Viridis,
+            value_range: Some((0.0, if hi > 0.0 { hi } else { 1.0 })),
+            label: "map error [nm]".into(),
+        },
+    )
 }
 
 /// Load the profile in `dir` and draw its figures ([`calibration_figures`]).

@@ -2,5 +2,6 @@
 //! calibration profile's plots.
 
 pub mod calibration_plots;
+pub mod calibration_report;
 pub mod render;
 pub mod score;

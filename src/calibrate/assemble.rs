@@ -9,6 +9,7 @@ use crate::calibrate::tables::DepthTables;
 use crate::calibrate::track::SecondPass;
 use crate::calibrate::{CalibrateParams, Fits, PsfStacks, ZAxis};
 use crate::instrument::setup::Setup;
+use crate::profile::beads::{BeadEntry, BeadStatus};
 use crate::profile::channel_map::PiecewiseParts;
 use crate::profile::spline::SplineModel;
 use crate::profile::ztable::LateralTable;
@@ -69,6 +70,7 @@ pub(super) fn profile(
     let pix = setup.pixel_size_nm;
     let np = c.z.len();
     let nbu = c.fits[0].len();
+    let beads = bead_ledger(&c, pix);
     let fc = &c.fits;
     let mut fiducial_rows = Vec::new();
     for i in 0..nbu {
@@ -119,6 +121,7 @@ pub(super) fn profile(
         model_lateral_offset_nm: None,
         intensity_scale: None,
         warnings: Vec::new(),
+        beads,
     };
     let mut summary = summary;
     summary.warnings = super::warnings::warnings(&summary);
@@ -180,4 +183,38 @@ pub(super) fn profile(
     // Photometry of the Gaussian method from the calibrated PSFs (a failure leaves it to be computed on load).
     profile.summary.intensity_scale = crate::localize::intensity_scale(&profile).ok();
     profile
+}
+
+/// The bead ledger of the summary: the filters' and the tracking's decisions (`c.beads.ledger`) with the
+/// focus map's leave-one-out errors and the tables' depth errors of each used bead (nm, `pix` nm per px).
+fn bead_ledger(c: &Calibrated, pix: f64) -> Vec<BeadEntry> {
+    let mut ledger = c.beads.ledger.clone();
+    let by_fiducial: Vec<Option<usize>> = {
+        let mut v = vec![None; c.fits[0].len()];
+        for (li, b) in ledger.iter().enumerate() {
+            if let Some(f) = b.fiducial.filter(|&f| f < v.len()) {
+                v[f] = Some(li);
+            }
+        }
+        v
+    };
+    let mut in_map = vec![false; c.fits[0].len()];
+    for &(f, err_px, interior, affine_px) in &c.focus_map.bead_loo {
+        let Some(li) = by_fiducial.get(f).copied().flatten() else {
+            continue;
+        };
+        in_map[f] = true;
+        let b = &mut ledger[li];
+        b.map_loo_nm = err_px.is_finite().then_some(err_px * pix);
+        b.map_loo_interior = Some(interior);
+        b.affine_loo_nm = affine_px.filter(|e| e.is_finite()).map(|e| e * pix);
+    }
+    for (f, li) in by_fiducial.iter().enumerate() {
+        let Some(li) = *li else { continue };
+        ledger[li].z_rms_nm = c.depth.bead_z_rms_nm.get(f).copied().flatten();
+        if !in_map[f] && ledger[li].status == BeadStatus::Used {
+            ledger[li].status = BeadStatus::NoFocus;
+        }
+    }
+    ledger
 }

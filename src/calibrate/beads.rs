@@ -15,6 +15,7 @@ use crate::localize::deconvolve::Wiener;
 use crate::localize::detect::{self, Candidate, DetectParams};
 use crate::localize::fold_peak_envelope;
 use crate::localize::pair::{estimate_affine, EstimateOptions};
+use crate::profile::beads::{BeadEntry, BeadStatus};
 use crate::util::geometry::Rect;
 
 /// Step 1: every plane of `frames` (ADU, full frames) in photoelectrons, cut into the channel regions `rects`;
@@ -151,6 +152,10 @@ pub(super) struct Beads {
     pub(super) rejected_neighbour: usize,
     /// Pairs rejected: too bright (aggregates).
     pub(super) rejected_aggregate: usize,
+    /// Every pair and what the filters decided (the later steps fill in the rest).
+    pub(super) ledger: Vec<BeadEntry>,
+    /// For each of `positions`, its entry in `ledger`.
+    pub(super) ledger_of: Vec<usize>,
     /// Linear part (row-major 2×2) of the coarse channel-1 → channel-2 map of the pairing.
     pub(super) linear: [[f64; 2]; 2],
 }
@@ -196,8 +201,23 @@ pub(super) fn find_beads(
         .iter()
         .map(|&(a, _)| cands[0][a].sum as f64)
         .collect();
-    let (positions, [rej_edge, rej_nb, rej_agg]) =
-        select_beads(&pairing.pairs, &pts, &sums, channel_px, params);
+    let ledger = select_beads(&pairing.pairs, &pts, &sums, channel_px, params);
+    let ledger_of: Vec<usize> = (0..ledger.len())
+        .filter(|&i| ledger[i].status == BeadStatus::Used)
+        .collect();
+    let positions: Vec<[(f64, f64); 2]> = ledger_of
+        .iter()
+        .map(|&i| {
+            let b = &ledger[i];
+            [(b.p1_px[0], b.p1_px[1]), (b.p2_px[0], b.p2_px[1])]
+        })
+        .collect();
+    let count = |st: BeadStatus| ledger.iter().filter(|b| b.status == st).count();
+    let (rej_edge, rej_nb, rej_agg) = (
+        count(BeadStatus::Edge),
+        count(BeadStatus::Crowded),
+        count(BeadStatus::Aggregate),
+    );
     if positions.len() < 3 {
         return failed(format!(
             "only {} usable beads after filtering ({} paired; {rej_edge} at the edge, {rej_nb} crowded, \
@@ -213,6 +233,8 @@ pub(super) fn find_beads(
         rejected_edge: rej_edge,
         rejected_neighbour: rej_nb,
         rejected_aggregate: rej_agg,
+        ledger,
+        ledger_of,
         linear: [
             [coarse.m[0][0], coarse.m[0][1]],
             [coarse.m[1][0], coarse.m[1][1]],
@@ -396,36 +418,38 @@ fn select_beads(
     sums: &[f64],
     (cw, ch): (usize, usize),
     params: &CalibrateParams,
-) -> (Vec<[(f64, f64); 2]>, [usize; 3]) {
+) -> Vec<BeadEntry> {
     let half_fit = (params.fit_window_px / 2 + 2) as f64;
     let med_sum = median(sums);
-    let (mut rej_edge, mut rej_nb, mut rej_agg) = (0, 0, 0);
-    let mut beads: Vec<[(f64, f64); 2]> = Vec::new();
-    for (i, &(a, b)) in pairs.iter().enumerate() {
-        let p = [pts[0][a], pts[1][b]];
-        let near_edge = p.iter().any(|&(x, y)| {
-            x < half_fit || y < half_fit || x > cw as f64 - half_fit || y > ch as f64 - half_fit
-        });
-        if near_edge {
-            rej_edge += 1;
-            continue;
-        }
-        let crowded = pairs.iter().any(|&(a2, b2)| {
-            a2 != a
-                && ((pts[0][a2].0 - p[0].0).hypot(pts[0][a2].1 - p[0].1) < params.isolation_px
-                    || (pts[1][b2].0 - p[1].0).hypot(pts[1][b2].1 - p[1].1) < params.isolation_px)
-        });
-        if crowded {
-            rej_nb += 1;
-            continue;
-        }
-        if med_sum > 0.0 && sums[i] > params.aggregate_factor * med_sum {
-            rej_agg += 1;
-            continue;
-        }
-        beads.push(p);
-    }
-    (beads, [rej_edge, rej_nb, rej_agg])
+    pairs
+        .iter()
+        .enumerate()
+        .map(|(i, &(a, b))| {
+            let p = [pts[0][a], pts[1][b]];
+            let near_edge = p.iter().any(|&(x, y)| {
+                x < half_fit || y < half_fit || x > cw as f64 - half_fit || y > ch as f64 - half_fit
+            });
+            let crowded = || {
+                pairs.iter().any(|&(a2, b2)| {
+                    a2 != a
+                        && ((pts[0][a2].0 - p[0].0).hypot(pts[0][a2].1 - p[0].1)
+                            < params.isolation_px
+                            || (pts[1][b2].0 - p[1].0).hypot(pts[1][b2].1 - p[1].1)
+                                < params.isolation_px)
+                })
+            };
+            let status = if near_edge {
+                BeadStatus::Edge
+            } else if crowded() {
+                BeadStatus::Crowded
+            } else if med_sum > 0.0 && sums[i] > params.aggregate_factor * med_sum {
+                BeadStatus::Aggregate
+            } else {
+                BeadStatus::Used
+            };
+            BeadEntry::found(status, p[0], p[1])
+        })
+        .collect()
 }
 
 /// Smallest distance (px) between two beads in either channel (∞ for fewer than two beads).

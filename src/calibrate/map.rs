@@ -26,6 +26,9 @@ pub(super) struct FocusMap {
     pub(super) loo_hull_rms_px: f64,
     /// The fiducials: per bead, its channel-1 and channel-2 positions at the nominal focus (px).
     pub(super) fiducials: Vec<[(f64, f64); 2]>,
+    /// Per fiducial: its bead index in the fits, the chosen map's leave-one-out error (px) and whether it is
+    /// inside the others' hull, and the global affine's leave-one-out error (px).
+    pub(super) bead_loo: Vec<(usize, f64, bool, Option<f64>)>,
     /// RMS leave-one-out residual of the chosen map on beads inside the hull of the others (px).
     pub(super) loo_rms_px: f64,
     /// RMS leave-one-out residual of the global affine on the same beads (px).
@@ -104,6 +107,12 @@ pub(super) fn focus_map(
     let loo_s = summarize_loo(&interior);
     let hull_s = summarize_loo(&hull);
     let aloo_s = summarize_loo(&aloo_same);
+    let bead_loo = fid_idx
+        .iter()
+        .zip(&choice.loo)
+        .zip(&choice.affine_loo)
+        .map(|((&i, &(e, inside)), &a)| (i, e, inside, a))
+        .collect();
     let map = choice.map;
     // Per-plane re-localisation residual of the map.
     let mut rs = Vec::new();
@@ -131,6 +140,7 @@ pub(super) fn focus_map(
         candidates: choice.scores,
         loo_hull_rms_px: hull_s.rms,
         fiducials: p1f.into_iter().zip(p2f).map(|(a, b)| [a, b]).collect(),
+        bead_loo,
         loo_rms_px: loo_s.rms,
         affine_loo_rms_px: aloo_s.rms,
         residual_nm,

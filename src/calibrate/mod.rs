@@ -58,6 +58,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::instrument::camera::Camera;
 use crate::instrument::setup::Setup;
+use crate::profile::beads::BeadStatus;
 use crate::profile::ztable::{default_table_specs, CurveSpec};
 use crate::profile::Profile;
 use crate::util::geometry::Rect;
@@ -267,7 +268,7 @@ pub fn calibrate(
     // 2. Beads in the middle plane: model-PSF matched filter, candidates, cross-channel pairing, filters.
     let window = beads::psf_window(setup, params, cw.min(ch))?;
     check_spline_window(params, window, cw.min(ch))?;
-    let beads = beads::find_beads(setup, &chans, &z, z_range, (cw, ch), window, params)?;
+    let mut beads = beads::find_beads(setup, &chans, &z, z_range, (cw, ch), window, params)?;
     let spline_window = params.spline_window_px.unwrap_or_else(|| {
         psf::default_spline_window(
             window,
@@ -309,7 +310,14 @@ pub fn calibrate(
         );
         refine::refine_positions(&chans[c], &mut tracked[c], &stack, origins[c]);
     }
-    let fits = track::tracked_in_both(&tracked, np)?;
+    let (fits, used) = track::tracked_in_both(&tracked, np)?;
+    for (j, &li) in beads.ledger_of.iter().enumerate() {
+        beads.ledger[li].planes_tracked = track::planes_in_both(&tracked, j);
+        beads.ledger[li].fiducial = used.iter().position(|&u| u == j);
+        if beads.ledger[li].fiducial.is_none() {
+            beads.ledger[li].status = BeadStatus::Lost;
+        }
+    }
     let mut psf_stacks: PsfStacks = Vec::new();
     for c in 0..2 {
         psf_stacks.push(psf::psf_stack(

@@ -116,6 +116,8 @@ pub(super) struct DepthTables {
     pub(super) lut_residual_nm: f64,
     /// Slope of table depth versus true depth on the calibration beads.
     pub(super) lut_slope: f64,
+    /// Per bead: RMS depth error of the tables over the usable range (nm; `None` if never measured there).
+    pub(super) bead_z_rms_nm: Vec<Option<f64>>,
 }
 
 /// Step 8: the global and per-section disparity tables of the beads `d` (planes at depths `z` spanning
@@ -168,12 +170,14 @@ pub(super) fn depth_tables(
         })
         .collect();
     let sections = section_tables(d, z, &table, z_nom, &bead_ref, channel_px, params);
-    let (lut_residual_nm, lut_slope) = lut_residual(d, z, &table, &sections, &bead_ref);
+    let (lut_residual_nm, lut_slope, bead_z_rms_nm) =
+        lut_residual(d, z, &table, &sections, &bead_ref);
     Ok(DepthTables {
         table,
         sections,
         responsivity,
         lut_residual_nm,
+        bead_z_rms_nm,
         lut_slope,
     })
 }
@@ -224,18 +228,20 @@ fn section_tables(
 }
 
 /// RMS error (nm) and slope of the tables' depths against the true depths of the calibration beads over the
-/// usable range.
+/// usable range, and each bead's own RMS error (nm).
 fn lut_residual(
     d: &Disparity<'_>,
     z: &[f64],
     table: &ZTable,
     sec: &SectionTables,
     bead_ref: &[(f64, f64)],
-) -> (f64, f64) {
+) -> (f64, f64, Vec<Option<f64>>) {
     let (ulo, uhi) = table.z_range_nm;
-    let mut errs = Vec::new();
+    let (mut sum2, mut n) = (0.0, 0usize);
     let mut pairs_zt = Vec::new();
+    let mut per_bead = Vec::with_capacity(bead_ref.len());
     for i in 0..bead_ref.len() {
+        let (mut b2, mut bn) = (0.0, 0usize);
         for k in 0..z.len() {
             if z[k] < ulo || z[k] > uhi {
                 continue;
@@ -243,14 +249,18 @@ fn lut_residual(
             if let Some(dn) = d.signed_nm(i, k) {
                 let r = sec.z_of(table, bead_ref[i].0, bead_ref[i].1, dn);
                 if r.z_nm.is_finite() {
-                    errs.push((r.z_nm - z[k]).powi(2));
+                    b2 += (r.z_nm - z[k]).powi(2);
+                    bn += 1;
                     pairs_zt.push((z[k], r.z_nm));
                 }
             }
         }
+        sum2 += b2;
+        n += bn;
+        per_bead.push((bn > 0).then(|| (b2 / bn as f64).sqrt()));
     }
-    let lut_residual_nm = (errs.iter().sum::<f64>() / errs.len().max(1) as f64).sqrt();
-    (lut_residual_nm, slope(&pairs_zt))
+    let lut_residual_nm = (sum2 / n.max(1) as f64).sqrt();
+    (lut_residual_nm, slope(&pairs_zt), per_bead)
 }
 
 /// Step 9: each channel's translation `shifts` versus z (planes at depths `z`) as a curve chosen by

@@ -188,19 +188,17 @@ fn orientation_near(fits: &Fits, k_tp: usize, np: usize) -> f64 {
     }
 }
 
-/// The beads tracked in both channels on at least half of the `np` planes, their fits per channel.
+/// The beads tracked in both channels on at least half of the `np` planes: their fits per channel and their
+/// indices in `fits`.
 ///
 /// # Errors
 /// Fewer than 3 such beads.
-pub(super) fn tracked_in_both(fits: &[Fits; 2], np: usize) -> Result<[Fits; 2], CalibrateError> {
+pub(super) fn tracked_in_both(
+    fits: &[Fits; 2],
+    np: usize,
+) -> Result<([Fits; 2], Vec<usize>), CalibrateError> {
     let nb = fits[0].len();
-    let mut keep = vec![true; nb];
-    for (i, k) in keep.iter_mut().enumerate() {
-        let both = (0..np)
-            .filter(|&p| fits[0][i][p].is_some() && fits[1][i][p].is_some())
-            .count();
-        *k = both * 2 >= np;
-    }
+    let keep: Vec<bool> = (0..nb).map(|i| planes_in_both(fits, i) * 2 >= np).collect();
     let used: Vec<usize> = (0..nb).filter(|&i| keep[i]).collect();
     if used.len() < 3 {
         return failed(format!(
@@ -210,7 +208,16 @@ pub(super) fn tracked_in_both(fits: &[Fits; 2], np: usize) -> Result<[Fits; 2], 
     }
     let f1: Fits = used.iter().map(|&i| fits[0][i].clone()).collect();
     let f2: Fits = used.iter().map(|&i| fits[1][i].clone()).collect();
-    Ok([f1, f2])
+    Ok(([f1, f2], used))
+}
+
+/// Planes on which both channels fitted bead `i` of `fits`.
+pub(super) fn planes_in_both(fits: &[Fits; 2], i: usize) -> usize {
+    fits[0][i]
+        .iter()
+        .zip(&fits[1][i])
+        .filter(|(a, b)| a.is_some() && b.is_some())
+        .count()
 }
 
 /// Deconvolve every plane with a Wiener filter (one planned filter per worker thread).

@@ -5,8 +5,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
+use ckm::analysis::calibration_report::bead_table;
 use ckm::calibrate::{calibrate, CalibrateParams, Stage, ZAxis};
 use ckm::instrument::setup::Setup;
+use ckm::profile::beads::{BeadEntry, BeadStatus};
 use ckm::profile::Profile;
 
 use super::finite;
@@ -91,6 +93,11 @@ pub struct ShowArgs {
     /// JSON instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Also list every bead pair the calibration found: what became of it (used, edge, crowded, aggregate,
+    /// lost, no-focus), where it is (px), on how many planes it was tracked, its channel-map leave-one-out
+    /// error and the global affine's (nm, inside or on the hull of the others) and its depth error (nm rms).
+    #[arg(long)]
+    pub beads: bool,
 }
 
 fn read_z_file(p: &Path) -> Result<Vec<f64>> {
@@ -133,7 +140,7 @@ pub fn summary_text(p: &Profile) -> String {
     let s = &p.summary;
     format!(
         "calibration {id} ({planes} planes, {beads} beads used; detected {d0}/{d1}, paired {pa}, rejected: \
-         {re} edge, {rn} crowded, {ra} aggregates)\n\
+         {re} edge, {rn} crowded, {ra} aggregates{lost})\n\
          turning points: {t0:.0} nm, {t1:.0} nm (separation {sep:.0} nm); nominal focus {zf:.0} nm\n\
          responsivity: {r:.4} nm/nm = {rp:.3} px/µm; usable z range {lo:.0} … {hi:.0} nm\n\
          channel map: {mm} (chosen by leave-one-out); per-plane residual {mr:.2} nm, leave-one-out {ml:.2} nm \
@@ -149,6 +156,7 @@ pub fn summary_text(p: &Profile) -> String {
         re = s.beads_rejected_edge,
         rn = s.beads_rejected_neighbour,
         ra = s.beads_rejected_aggregate,
+        lost = lost_text(&s.beads),
         t0 = s.channel_focus_nm[0],
         t1 = s.channel_focus_nm[1],
         sep = s.focus_separation_nm,
@@ -183,6 +191,19 @@ pub fn summary_text(p: &Profile) -> String {
         .iter()
         .map(|w| format!("warning: {w}\n"))
         .collect::<String>()
+}
+
+/// ", N lost in tracking, M without a focus position" from the bead ledger (empty when none).
+fn lost_text(beads: &[BeadEntry]) -> String {
+    let n = |st: BeadStatus| beads.iter().filter(|b| b.status == st).count();
+    let mut t = String::new();
+    if n(BeadStatus::Lost) > 0 {
+        t += &format!("; {} lost in tracking", n(BeadStatus::Lost));
+    }
+    if n(BeadStatus::NoFocus) > 0 {
+        t += &format!("; {} without a focus position", n(BeadStatus::NoFocus));
+    }
+    t
 }
 
 /// Run `ckm calibrate`; returns the profile.
@@ -242,6 +263,15 @@ pub fn run_calibration(c: CalibrationCommand) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&p.summary)?);
             } else {
                 print!("{}", summary_text(&p));
+                if a.beads {
+                    if p.summary.beads.is_empty() {
+                        println!(
+                            "no bead ledger in this profile (made before it existed): recalibrate"
+                        );
+                    } else {
+                        print!("{}", bead_table(&p.summary.beads));
+                    }
+                }
             }
             Ok(())
         }

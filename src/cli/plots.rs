@@ -10,7 +10,9 @@
 //! * `widths_vs_z.png` — median fitted σx, σy (px) of each channel per plane;
 //! * `psf_focus.png` — the two in-focus PSFs side by side, log-scaled grey (three decades);
 //! * `map_residuals.png` — bead positions at the focus plane (channel 1, px) with the focus map's residual
-//!   vectors `p₂ − F(p₁)` (mean removed), magnified.
+//!   vectors `p₂ − F(p₁)` (mean removed), magnified;
+//! * `map_error.png` — the channel map's leave-one-out error across the channel-1 field (nm, heat map) with
+//!   every bead pair the calibration found, marked by what became of it.
 
 use std::path::PathBuf;
 

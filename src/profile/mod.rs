@@ -14,6 +14,7 @@
 //!
 //! The directory is written to a temporary sibling and renamed into place, so a reader never sees half a profile.
 
+pub mod beads;
 pub mod channel_map;
 pub mod map_model;
 pub mod smooth_map;
@@ -169,6 +170,10 @@ pub struct CalibrationSummary {
     /// empty when there is nothing to say (see `calibrate::warnings`). Absent in older profiles.
     #[serde(default)]
     pub warnings: Vec<String>,
+    /// Every bead pair found in the middle plane, what became of it and its residuals (see
+    /// [`beads::BeadEntry`]). Absent in older profiles.
+    #[serde(default)]
+    pub beads: Vec<beads::BeadEntry>,
 }
 
 /// Flux per photon (dimensionless) of the Gaussian method's fit on deconvolved frames, per channel, at depths

@@ -123,6 +123,7 @@ fn profile_import_plots_and_unsafe_tarballs() {
         "widths_vs_z",
         "psf_focus",
         "map_residuals",
+        "map_error",
     ] {
         let r = c
             .get(s.url(&format!("/v1/calibrations/{cal}/plots/{name}.png")))

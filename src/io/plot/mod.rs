@@ -12,6 +12,8 @@
 //!   the top-right corner of the plot area listing every series with a non-empty name.
 //!   The axis ranges are the finite data's bounding box plus a 4 % margin; a degenerate range (one value)
 //!   is widened to ±1 (or ±10 % of the value).
+//! * [`render_heat_map`] draws a [`Plot`] over a [`HeatLayer`] (a grid of values in a colour map) with a
+//!   colour bar with ticks and its label on the right.
 //! * [`grey_panels`] puts 2D arrays (rows = y, cols = x, e.g. PSFs) side by side as grey-scale images,
 //!   linearly or log-scaled, each magnified by an integer factor and captioned.
 //! * [`save_png`] / [`save_image_png`] encode to PNG and write atomically ([`crate::util::write_atomic`]).
@@ -40,6 +42,13 @@ use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
 use ndarray::ArrayView2;
+
+mod font;
+mod heat;
+
+pub(crate) use font::draw_text;
+use font::{draw_text_up, text_width};
+pub use heat::{render_heat_map, HeatLayer};
 
 /// Errors writing figures.
 #[derive(Debug, thiserror::Error)]
@@ -120,9 +129,9 @@ const GRID: Rgb<u8> = Rgb([225, 225, 225]);
 /// Font scale (each glyph pixel is `S × S` image pixels).
 const S: u32 = 2;
 /// Glyph advance (px) at scale 1.
-const ADV: u32 = 6;
+pub(super) const ADV: u32 = 6;
 /// Glyph height (px) at scale 1 (including the descender row).
-const GH: u32 = 8;
+pub(super) const GH: u32 = 8;
 
 /// "Nice" tick positions covering `[lo, hi]`: multiples of a step of 1, 2 or 5 × 10ᵏ chosen so that there
 /// are at most `max_ticks` (≥ 2) ticks inside the interval. Returns an empty list for a non-finite or empty
@@ -209,6 +218,11 @@ fn axis_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
 
 /// Render `plot` into a `width × height` RGB image (each side clamped to [`MIN_SIDE_PX`]…[`MAX_SIDE_PX`]).
 pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
+    render_layers(plot, None, width, height)
+}
+
+/// [`render`], over a heat map when `heat` is given (axes = the grid's extent, colour bar on the right).
+fn render_layers(plot: &Plot, heat: Option<&HeatLayer>, width: u32, height: u32) -> RgbImage {
     let (w, h) = (
         width.clamp(MIN_SIDE_PX, MAX_SIDE_PX),
         height.clamp(MIN_SIDE_PX, MAX_SIDE_PX),
@@ -220,8 +234,13 @@ pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
             .flat_map(|s| s.points.iter())
             .filter(|p| p.0.is_finite() && p.1.is_finite())
     };
-    let (x0, x1) = axis_range(pts().map(|p| p.0));
-    let (y0, y1) = axis_range(pts().map(|p| p.1));
+    let ((x0, x1), (y0, y1)) = match heat {
+        Some(hm) => (hm.x_range, hm.y_range),
+        None => (
+            axis_range(pts().map(|p| p.0)),
+            axis_range(pts().map(|p| p.1)),
+        ),
+    };
     let xt = nice_ticks(x0, x1, 8);
     let yt = nice_ticks(y0, y1, 7);
     let xstep = if xt.len() > 1 { xt[1] - xt[0] } else { x1 - x0 };
@@ -232,7 +251,7 @@ pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
     // Layout: [y label][tick labels][axis] ... plot ... [margin].
     let line_h = GH * S;
     let left = (4 + line_h + 6 + ylab_w + 8).min(w / 2);
-    let right = 20u32;
+    let right = 20 + heat.map_or(0, HeatLayer::bar_width);
     let top = if plot.title.is_empty() {
         12
     } else {
@@ -252,11 +271,18 @@ pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
         y1,
     };
 
+    if let Some(hm) = heat {
+        hm.fill(&mut img, &area);
+        hm.draw_bar(&mut img, &area);
+    }
+
     // Grid, ticks and tick labels.
     for (&v, lab) in yt.iter().zip(&ylabels) {
         let (_, py) = area.to_px(x0, v);
         let py = py.round() as i64;
-        hline(&mut img, px0 as i64, px1 as i64, py, GRID);
+        if heat.is_none() {
+            hline(&mut img, px0 as i64, px1 as i64, py, GRID);
+        }
         hline(&mut img, px0 as i64 - 5, px0 as i64, py, BLACK);
         let tw = text_width(lab, S) as i64;
         draw_text(
@@ -271,7 +297,9 @@ pub fn render(plot: &Plot, width: u32, height: u32) -> RgbImage {
     for &v in &xt {
         let (px, _) = area.to_px(v, y0);
         let px = px.round() as i64;
-        vline(&mut img, px, py0 as i64, py1 as i64, GRID);
+        if heat.is_none() {
+            vline(&mut img, px, py0 as i64, py1 as i64, GRID);
+        }
         vline(&mut img, px, py1 as i64, py1 as i64 + 5, BLACK);
         let lab = tick_label(v, xstep);
         let tw = text_width(&lab, S) as i64;
@@ -479,7 +507,7 @@ fn vline(img: &mut RgbImage, x: i64, y0: i64, y1: i64, c: Rgb<u8>) {
     }
 }
 
-fn fill_rect(img: &mut RgbImage, x: i64, y: i64, w: i64, h: i64, c: Rgb<u8>) {
+pub(super) fn fill_rect(img: &mut RgbImage, x: i64, y: i64, w: i64, h: i64, c: Rgb<u8>) {
     for yy in y..y + h {
         hline(img, x, x + w - 1, yy, c);
     }
@@ -628,164 +656,6 @@ pub fn save_image_png(img: &RgbImage, path: &Path) -> Result<(), PlotError> {
 /// Encoding or I/O errors.
 pub fn save_png(plot: &Plot, path: &Path) -> Result<(), PlotError> {
     save_image_png(&render(plot, DEFAULT_SIZE_PX.0, DEFAULT_SIZE_PX.1), path)
-}
-
-// ---------------------------------------------------------------------------------------------------------
-// Bitmap font
-// ---------------------------------------------------------------------------------------------------------
-
-/// Printable ASCII 0x20–0x7E, 5 columns per glyph, bit 0 = top row, bit 7 = descender row.
-const FONT: [[u8; 5]; 95] = [
-    [0x00, 0x00, 0x00, 0x00, 0x00], // ' '
-    [0x00, 0x00, 0x5F, 0x00, 0x00], // !
-    [0x00, 0x07, 0x00, 0x07, 0x00], // "
-    [0x14, 0x7F, 0x14, 0x7F, 0x14], // #
-    [0x24, 0x2A, 0x7F, 0x2A, 0x12], // $
-    [0x23, 0x13, 0x08, 0x64, 0x62], // %
-    [0x36, 0x49, 0x56, 0x20, 0x50], // &
-    [0x00, 0x00, 0x07, 0x00, 0x00], // '
-    [0x00, 0x1C, 0x22, 0x41, 0x00], // (
-    [0x00, 0x41, 0x22, 0x1C, 0x00], // )
-    [0x2A, 0x1C, 0x7F, 0x1C, 0x2A], // *
-    [0x08, 0x08, 0x3E, 0x08, 0x08], // +
-    [0x00, 0x80, 0x60, 0x00, 0x00], // ,
-    [0x08, 0x08, 0x08, 0x08, 0x08], // -
-    [0x00, 0x60, 0x60, 0x00, 0x00], // .
-    [0x20, 0x10, 0x08, 0x04, 0x02], // /
-    [0x3E, 0x51, 0x49, 0x45, 0x3E], // 0
-    [0x00, 0x42, 0x7F, 0x40, 0x00], // 1
-    [0x62, 0x51, 0x49, 0x49, 0x46], // 2
-    [0x22, 0x41, 0x49, 0x49, 0x36], // 3
-    [0x18, 0x14, 0x12, 0x7F, 0x10], // 4
-    [0x27, 0x45, 0x45, 0x45, 0x39], // 5
-    [0x3C, 0x4A, 0x49, 0x49, 0x30], // 6
-    [0x01, 0x71, 0x09, 0x05, 0x03], // 7
-    [0x36, 0x49, 0x49, 0x49, 0x36], // 8
-    [0x06, 0x49, 0x49, 0x29, 0x1E], // 9
-    [0x00, 0x36, 0x36, 0x00, 0x00], // :
-    [0x00, 0x56, 0x36, 0x00, 0x00], // ;
-    [0x08, 0x14, 0x22, 0x41, 0x00], // <
-    [0x14, 0x14, 0x14, 0x14, 0x14], // =
-    [0x00, 0x41, 0x22, 0x14, 0x08], // >
-    [0x02, 0x01, 0x51, 0x09, 0x06], // ?
-    [0x32, 0x49, 0x79, 0x41, 0x3E], // @
-    [0x7E, 0x11, 0x11, 0x11, 0x7E], // A
-    [0x7F, 0x49, 0x49, 0x49, 0x36], // B
-    [0x3E, 0x41, 0x41, 0x41, 0x22], // C
-    [0x7F, 0x41, 0x41, 0x22, 0x1C], // D
-    [0x7F, 0x49, 0x49, 0x49, 0x41], // E
-    [0x7F, 0x09, 0x09, 0x09, 0x01], // F
-    [0x3E, 0x41, 0x49, 0x49, 0x7A], // G
-    [0x7F, 0x08, 0x08, 0x08, 0x7F], // H
-    [0x00, 0x41, 0x7F, 0x41, 0x00], // I
-    [0x20, 0x40, 0x41, 0x3F, 0x01], // J
-    [0x7F, 0x08, 0x14, 0x22, 0x41], // K
-    [0x7F, 0x40, 0x40, 0x40, 0x40], // L
-    [0x7F, 0x02, 0x0C, 0x02, 0x7F], // M
-    [0x7F, 0x04, 0x08, 0x10, 0x7F], // N
-    [0x3E, 0x41, 0x41, 0x41, 0x3E], // O
-    [0x7F, 0x09, 0x09, 0x09, 0x06], // P
-    [0x3E, 0x41, 0x51, 0x21, 0x5E], // Q
-    [0x7F, 0x09, 0x19, 0x29, 0x46], // R
-    [0x46, 0x49, 0x49, 0x49, 0x31], // S
-    [0x01, 0x01, 0x7F, 0x01, 0x01], // T
-    [0x3F, 0x40, 0x40, 0x40, 0x3F], // U
-    [0x1F, 0x20, 0x40, 0x20, 0x1F], // V
-    [0x3F, 0x40, 0x38, 0x40, 0x3F], // W
-    [0x63, 0x14, 0x08, 0x14, 0x63], // X
-    [0x07, 0x08, 0x70, 0x08, 0x07], // Y
-    [0x61, 0x51, 0x49, 0x45, 0x43], // Z
-    [0x00, 0x7F, 0x41, 0x41, 0x00], // [
-    [0x02, 0x04, 0x08, 0x10, 0x20], // backslash
-    [0x00, 0x41, 0x41, 0x7F, 0x00], // ]
-    [0x04, 0x02, 0x01, 0x02, 0x04], // ^
-    [0x80, 0x80, 0x80, 0x80, 0x80], // _
-    [0x00, 0x01, 0x02, 0x04, 0x00], // `
-    [0x20, 0x54, 0x54, 0x54, 0x78], // a
-    [0x7F, 0x48, 0x44, 0x44, 0x38], // b
-    [0x38, 0x44, 0x44, 0x44, 0x20], // c
-    [0x38, 0x44, 0x44, 0x48, 0x7F], // d
-    [0x38, 0x54, 0x54, 0x54, 0x18], // e
-    [0x08, 0x7E, 0x09, 0x01, 0x02], // f
-    [0x18, 0xA4, 0xA4, 0xA4, 0x7C], // g
-    [0x7F, 0x08, 0x04, 0x04, 0x78], // h
-    [0x00, 0x44, 0x7D, 0x40, 0x00], // i
-    [0x40, 0x80, 0x84, 0x7D, 0x00], // j
-    [0x7F, 0x10, 0x28, 0x44, 0x00], // k
-    [0x00, 0x41, 0x7F, 0x40, 0x00], // l
-    [0x7C, 0x04, 0x18, 0x04, 0x78], // m
-    [0x7C, 0x08, 0x04, 0x04, 0x78], // n
-    [0x38, 0x44, 0x44, 0x44, 0x38], // o
-    [0xFC, 0x24, 0x24, 0x24, 0x18], // p
-    [0x18, 0x24, 0x24, 0x24, 0xFC], // q
-    [0x7C, 0x08, 0x04, 0x04, 0x08], // r
-    [0x48, 0x54, 0x54, 0x54, 0x20], // s
-    [0x04, 0x3F, 0x44, 0x40, 0x20], // t
-    [0x3C, 0x40, 0x40, 0x20, 0x7C], // u
-    [0x1C, 0x20, 0x40, 0x20, 0x1C], // v
-    [0x3C, 0x40, 0x30, 0x40, 0x3C], // w
-    [0x44, 0x28, 0x10, 0x28, 0x44], // x
-    [0x1C, 0xA0, 0xA0, 0xA0, 0x7C], // y
-    [0x44, 0x64, 0x54, 0x4C, 0x44], // z
-    [0x00, 0x08, 0x36, 0x41, 0x00], // {
-    [0x00, 0x00, 0x7F, 0x00, 0x00], // |
-    [0x00, 0x41, 0x36, 0x08, 0x00], // }
-    [0x08, 0x04, 0x08, 0x10, 0x08], // ~
-];
-
-/// Column bits of the glyph for `c` (see [`FONT`]); `None` if the font has no glyph.
-fn glyph(c: char) -> Option<[u8; 5]> {
-    let g = match c {
-        ' '..='~' => FONT[c as usize - 0x20],
-        'µ' | 'μ' => [0xFC, 0x40, 0x40, 0x20, 0x7C],
-        'σ' => [0x38, 0x44, 0x44, 0x3C, 0x04],
-        '²' => [0x00, 0x19, 0x15, 0x12, 0x00],
-        '·' => [0x00, 0x00, 0x08, 0x00, 0x00],
-        '−' | '–' => [0x08, 0x08, 0x08, 0x08, 0x08],
-        '×' => [0x00, 0x14, 0x08, 0x14, 0x00],
-        _ => return None,
-    };
-    Some(g)
-}
-
-/// Width (px) of `text` at font scale `s`.
-fn text_width(text: &str, s: u32) -> u32 {
-    (text.chars().count() as u32)
-        .saturating_mul(ADV * s)
-        .saturating_sub(s)
-}
-
-/// Draw `text` left to right with its top-left corner at (x, y); clipped to the image.
-pub(crate) fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, s: u32, c: Rgb<u8>) {
-    let s = s as i64;
-    for (k, ch) in text.chars().enumerate() {
-        let Some(cols) = glyph(ch) else { continue };
-        let gx = x + k as i64 * ADV as i64 * s;
-        for (col, bits) in cols.iter().enumerate() {
-            for row in 0..GH as i64 {
-                if bits & (1 << row) != 0 {
-                    fill_rect(img, gx + col as i64 * s, y + row * s, s, s, c);
-                }
-            }
-        }
-    }
-}
-
-/// Draw `text` bottom to top (rotated 90° counter-clockwise) starting at (x, y_bottom); clipped.
-fn draw_text_up(img: &mut RgbImage, x: i64, y_bottom: i64, text: &str, s: u32, c: Rgb<u8>) {
-    let s = s as i64;
-    for (k, ch) in text.chars().enumerate() {
-        let Some(cols) = glyph(ch) else { continue };
-        let gy = y_bottom - k as i64 * ADV as i64 * s;
-        for (col, bits) in cols.iter().enumerate() {
-            for row in 0..GH as i64 {
-                if bits & (1 << row) != 0 {
-                    // Glyph column → upwards, glyph row → rightwards.
-                    fill_rect(img, x + row * s, gy - (col as i64 + 1) * s, s, s, c);
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
