@@ -530,10 +530,10 @@ fn map_error_plot(p: &Profile) -> (Plot, HeatLayer) {
     }
     let s = &p.summary;
     let title = if beads.is_empty() {
-        "Channel-map error: no bead ledger in this profile (recalibrate)".to_string()
+        "Map error: no bead ledger in this profile (recalibrate)".to_string()
     } else {
         format!(
-            "Channel-map error ({}): leave-one-out {:.1} nm inside, {:.1} nm on the hull",
+            "Map error ({}): leave-one-out {:.1} nm inside, {:.1} nm hull",
             s.map_model, s.map_loo_residual_nm, s.map_loo_hull_nm
         )
     };

@@ -18,9 +18,10 @@
 //!    (focus); the nominal focus is the mean of both (thesis Eq. 4.3).
 //! 6. Rebuild each channel's PSF at its turning point (the in-focus PSF point localisation deconvolves with),
 //!    deconvolve and fit again with θ fixed to the calibrated orientation. **6b.** Re-position every bead at
-//!    every plane against that plane's PSF (built with more neighbour corrections than the stored ones) on
-//!    the raw plane with all other beads' models subtracted
-//!    (`refine.rs`: the neighbours' halos no longer pull the positions the maps and tables are built from);
+//!    every plane against that plane's PSF solved jointly from all its beads (`joint_psf.rs`: least squares
+//!    over the whole plane, so neighbours' light does not stay in the template) on the raw plane with all
+//!    other beads' models subtracted (`refine.rs`: the neighbours' halos no longer pull the positions the
+//!    maps and tables are built from);
 //!    build the PSF stacks of every plane from the beads tracked in both channels.
 //! 7. **Channel map** at the nominal focus: bead positions averaged over the planes within
 //!    `focus_average_nm` (after removing the common translation), a global affine and a piecewise-affine map
@@ -32,7 +33,7 @@
 //!     consecutive planes, so localisation reports calibrated uncertainties.
 //!
 //! Each step has its file: `beads.rs` (1–2), `psf.rs` (3 and the PSF stacks of 6), `track.rs` (4 and 6),
-//! `refine.rs` (6b), `focus.rs` (5), `map.rs` (7), `tables.rs` (8–9), `precision.rs` (10) and `assemble.rs` (the summary and
+//! `joint_psf.rs` and `refine.rs` (6b), `focus.rs` (5), `map.rs` (7), `tables.rs` (8–9), `precision.rs` (10) and `assemble.rs` (the summary and
 //! the profile), with `stats.rs` for the small statistics they share; [`calibrate`] calls them in this order
 //! and reports its progress by [`Stage`]. The bead fits the steps pass along are `BeadFit`s, per bead per
 //! plane.
@@ -44,6 +45,7 @@ mod assemble;
 mod beads;
 mod centre;
 mod focus;
+mod joint_psf;
 mod map;
 mod precision;
 mod psf;
@@ -301,13 +303,8 @@ pub fn calibrate(
     // modelled (also those the other channel lost), then the beads tracked in both and their stacks.
     let mut tracked = second.fits.clone();
     for c in 0..2 {
-        let stack = psf::psf_stack(
-            &chans[c],
-            &tracked[c],
-            window,
-            origins[c],
-            refine::TEMPLATE_PASSES,
-        );
+        let start = psf::psf_stack(&chans[c], &tracked[c], window, origins[c], NEIGHBOUR_PASSES);
+        let stack = joint_psf::joint_psf_stack(&chans[c], &tracked[c], &start, origins[c]);
         refine::refine_positions(&chans[c], &mut tracked[c], &stack, origins[c]);
     }
     let (fits, used) = track::tracked_in_both(&tracked, np)?;

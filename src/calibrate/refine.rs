@@ -1,11 +1,11 @@
 //! Bead positions free of their neighbours' light (step 6b). The tracked positions are Gaussian fits on the
 //! deconvolved planes; on a crowded slide a neighbour's halo and deconvolution ringing overlap each bead and
 //! pull its fit, by tenths of a pixel at 2–3 µm spacings, which the channel map and the disparity tables then
-//! inherit. At every plane the beads are re-positioned against that plane's PSF (the stack built from them,
-//! its neighbour corrections included) on the raw plane with every other bead's model subtracted: each bead's
+//! inherit. At every plane the beads are re-positioned against that plane's PSF (solved jointly from them,
+//! [`crate::calibrate::joint_psf`]) on the raw plane with every other bead's model subtracted: each bead's
 //! window is the residual plus its own model, and its shift is the least-squares fit of the PSF, its
-//! amplitude, a background and a sub-pixel translation (linearised, [`REFINE_PASSES`] Gauss–Newton passes
-//! with the neighbours' models updated between them).
+//! amplitude, a background and a sub-pixel translation over the window's pixels inside the plane
+//! (linearised, [`REFINE_PASSES`] Gauss–Newton passes with the neighbours' models updated between them).
 //!
 //! The PSF of a plane is registered on the beads' fitted positions, so its reference point is their mean: an
 //! isolated bead keeps its position on average, and the tables stay consistent with the localiser's fits.
@@ -15,14 +15,9 @@ use rayon::prelude::*;
 use rustfft::FftPlanner;
 
 use crate::calibrate::psf::{extract_registered, model_frame, register_size};
+use crate::calibrate::track::start_positions;
 use crate::calibrate::Fits;
 use crate::localize::detect;
-
-/// Neighbour corrections of the PSF the beads are re-positioned against (the stored PSFs have
-/// [`crate::calibrate::NEIGHBOUR_PASSES`]): on a crowded slide every bead's window holds several neighbours'
-/// PSFs, and a template with fewer corrections keeps enough of their light to pull the positions by tenths
-/// of a pixel; more corrections than this amplify the trimmed mean's noise again.
-pub(super) const TEMPLATE_PASSES: usize = 8;
 
 /// Gauss–Newton passes of [`refine_positions`] per plane (each rebuilds the neighbours' models).
 pub(super) const REFINE_PASSES: usize = 3;
@@ -45,10 +40,12 @@ pub(super) fn refine_positions(
     let updates: Vec<Vec<(usize, f64, f64)>> = (0..np)
         .into_par_iter()
         .map(|k| {
-            let beads: Vec<(usize, (f64, f64))> = fits
-                .iter()
+            // Every bead is modelled, also where it was not fitted (at its position predicted from the
+            // nearest plane where it was; see `start_positions`), so its light does not pull its neighbours;
+            // only the fitted ones are re-positioned.
+            let beads: Vec<(usize, (f64, f64))> = start_positions(fits, k)
+                .into_iter()
                 .enumerate()
-                .filter_map(|(i, f)| f.get(k).copied().flatten().map(|b| (i, (b.x, b.y))))
                 .filter(|(_, p)| p.0.is_finite() && p.1.is_finite())
                 .collect();
             let t = &stack[k];
@@ -64,6 +61,7 @@ pub(super) fn refine_positions(
         })
         .collect();
     for (k, ups) in updates.into_iter().enumerate() {
+        // Beads not fitted at plane k stay unfitted there (`get_mut` finds `None`).
         for (i, x, y) in ups {
             if let Some(Some(b)) = fits.get_mut(i).and_then(|f| f.get_mut(k)) {
                 b.x = x;
@@ -121,10 +119,12 @@ fn refine_plane(
                 if !(a.is_finite() && a > 0.0) {
                     return None;
                 }
-                // The bead alone: the residual around it plus its own model (registered, bead at `origin`).
+                // The bead alone: the residual around it plus its own model (registered, bead at `origin`),
+                // fitted on the window's pixels that lie inside the plane.
                 let mut own = extract_registered(&resid, x, y, window, origin, bg, plans);
                 own.zip_mut_with(t, |v, &m| *v += (a * f64::from(m)) as f32);
-                let (dx, dy, a_fit) = shift_fit(&own, t, &grad)?;
+                let inside = inside_mask(img.dim(), x, y, window, origin);
+                let (dx, dy, a_fit) = shift_fit(&own, t, &grad, &inside)?;
                 (dx.abs() <= MAX_STEP_PX && dy.abs() <= MAX_STEP_PX)
                     .then_some(((x + dx, y + dy), a_fit))
             })
@@ -152,18 +152,44 @@ fn gradient(t: &Array2<f32>) -> [Array2<f64>; 2] {
     [gx, gy]
 }
 
+/// Which pixels of the `window`-sided window of a bead at `(x, y)` (reference point at `origin`, see
+/// [`extract_registered`]) sample the plane of size `(h, w)` at least one pixel inside its edge (the
+/// Fourier shift smears the edge's step over its neighbour).
+fn inside_mask(
+    (h, w): (usize, usize),
+    x: f64,
+    y: f64,
+    window: usize,
+    origin: (f64, f64),
+) -> Array2<bool> {
+    let (x0, y0) = (x - origin.1, y - origin.0);
+    Array2::from_shape_fn((window, window), |(r, c)| {
+        let (sc, sr) = (x0 + c as f64 + 0.5, y0 + r as f64 + 0.5);
+        sc >= 1.0 && sr >= 1.0 && sc <= w as f64 - 1.0 && sr <= h as f64 - 1.0
+    })
+}
+
 /// Translation (dx, dy; px) of the bead in `win` relative to the PSF `t` (its reference point at the same
-/// window point): the linear least-squares fit `win ≈ a·t + b − a·dx·∂t/∂x − a·dy·∂t/∂y`. `None` if the
-/// normal equations are singular or the amplitude is not positive; else `(dx, dy, a)`.
+/// window point): the linear least-squares fit `win ≈ a·t + b − a·dx·∂t/∂x − a·dy·∂t/∂y` over the pixels
+/// where `use_px` is true. `None` if the normal equations are singular or the amplitude is not positive;
+/// else `(dx, dy, a)`.
 fn shift_fit(
     win: &Array2<f32>,
     t: &Array2<f32>,
     grad: &[Array2<f64>; 2],
+    use_px: &Array2<bool>,
 ) -> Option<(f64, f64, f64)> {
     // Regressors: t, 1, −∂x t, −∂y t; unknowns a, b, a·dx, a·dy.
     let mut m = nalgebra::Matrix4::<f64>::zeros();
     let mut v = nalgebra::Vector4::<f64>::zeros();
-    for (((&d, &tv), &gx), &gy) in win.iter().zip(t.iter()).zip(&grad[0]).zip(&grad[1]) {
+    for ((((&d, &tv), &gx), &gy), _) in win
+        .iter()
+        .zip(t.iter())
+        .zip(&grad[0])
+        .zip(&grad[1])
+        .zip(use_px)
+        .filter(|(_, &u)| u)
+    {
         let f = nalgebra::Vector4::new(f64::from(tv), 1.0, -gx, -gy);
         m += f * f.transpose();
         v += f * f64::from(d);
@@ -202,7 +228,8 @@ mod tests {
         let grad = gradient(&t);
         for (dx, dy) in [(0.2, -0.1), (-0.3, 0.25)] {
             let win = psf(w, o, dx, dy).mapv(|v| 5000.0 * v + 3.0);
-            let (fx, fy, _) = shift_fit(&win, &t, &grad).expect("fit");
+            let all = Array2::from_elem((w, w), true);
+            let (fx, fy, _) = shift_fit(&win, &t, &grad, &all).expect("fit");
             // One linearised step: within 15 % of the shift.
             assert!((fx - dx).abs() < 0.15 * dx.abs().max(0.1), "{fx} vs {dx}");
             assert!((fy - dy).abs() < 0.15 * dy.abs().max(0.1), "{fy} vs {dy}");
@@ -249,7 +276,8 @@ mod tests {
         for (&(mut x, mut y), want) in start.iter().zip(&truth) {
             for _ in 0..REFINE_PASSES {
                 let win = extract_registered(&img, x, y, w, o, 10.0, (&*fwd, &*inv));
-                let (dx, dy, _) = shift_fit(&win, &t, &grad).expect("fit");
+                let all = Array2::from_elem((w, w), true);
+                let (dx, dy, _) = shift_fit(&win, &t, &grad, &all).expect("fit");
                 (x, y) = (x + dx, y + dy);
             }
             worst_alone = worst_alone.max((x - want.0).hypot(y - want.1));
@@ -258,6 +286,45 @@ mod tests {
         assert!(
             worst_alone > 3.0 * worst,
             "without the neighbours' models {worst_alone} px, with {worst} px"
+        );
+    }
+
+    #[test]
+    fn a_bead_at_the_edge_is_fitted_on_the_plane_only() {
+        // A bead 4 px from the left edge: the PSF's second lobe (6 px left of the peak) lies outside the
+        // plane. Fitted on the pixels inside, the refinement recovers the bead; with the window's outside
+        // pixels (zeros) in the fit it does not.
+        let (w, o) = (31, (15.5, 15.5));
+        let t = psf(w, o, 0.0, 0.0);
+        let truth = (4.3, 40.6);
+        let mut img = Array2::<f32>::from_elem((80, 80), 10.0);
+        for r in 0..80 {
+            for c in 0..80 {
+                let (u, v) = (c as f64 + 0.5 - truth.0, r as f64 + 0.5 - truth.1);
+                let val = (-(u * u + v * v) / 4.0).exp()
+                    + 0.5 * (-((u + 6.0).powi(2) + (v + 4.0).powi(2)) / 9.0).exp();
+                img[(r, c)] += (8000.0 * val / t_sum()) as f32;
+            }
+        }
+        let start = [(truth.0 + 0.25, truth.1 - 0.2)];
+        let (x, y) = refine_plane(&img, &start, &t, o)[0].expect("refined");
+        let err = (x - truth.0).hypot(y - truth.1);
+        assert!(err < 0.05, "edge bead refined {err} px off");
+        let n = register_size(w);
+        let mut planner = FftPlanner::new();
+        let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
+        let grad = gradient(&t);
+        let all = Array2::from_elem((w, w), true);
+        let (mut xa, mut ya) = start[0];
+        for _ in 0..REFINE_PASSES {
+            let win = extract_registered(&img, xa, ya, w, o, 10.0, (&*fwd, &*inv));
+            let (dx, dy, _) = shift_fit(&win, &t, &grad, &all).expect("fit");
+            (xa, ya) = (xa + dx, ya + dy);
+        }
+        let err_all = (xa - truth.0).hypot(ya - truth.1);
+        assert!(
+            err_all > 3.0 * err,
+            "with the outside pixels {err_all} px, without {err} px"
         );
     }
 
