@@ -19,7 +19,9 @@ use ndarray::Array2;
 use rayon::prelude::*;
 use rustfft::FftPlanner;
 
-use crate::calibrate::psf::{extract_registered, register_size, Plans};
+use crate::calibrate::psf::{
+    extract_registered, psf_stack, register_size, Plans, NEIGHBOUR_PASSES,
+};
 use crate::calibrate::track::start_positions;
 use crate::calibrate::Fits;
 use crate::localize::detect;
@@ -235,6 +237,18 @@ pub(super) fn joint_psf_stack(
             joint_psf(&planes[k], &pos, &init[k], origin).unwrap_or_else(|| init[k].clone())
         })
         .collect()
+}
+
+/// The PSF of every plane of one channel in `window × window` windows (origin `origin`): the averaged stack
+/// ([`psf_stack`], [`NEIGHBOUR_PASSES`]) refined by [`joint_psf_stack`].
+pub(super) fn clean_stack(
+    planes: &[Array2<f32>],
+    fits: &Fits,
+    window: usize,
+    origin: (f64, f64),
+) -> Vec<Array2<f32>> {
+    let start = psf_stack(planes, fits, window, origin, NEIGHBOUR_PASSES);
+    joint_psf_stack(planes, fits, &start, origin)
 }
 
 #[cfg(test)]

@@ -22,7 +22,8 @@
 //!    over the whole plane, so neighbours' light does not stay in the template) on the raw plane with all
 //!    other beads' models subtracted (`refine.rs`: the neighbours' halos no longer pull the positions the
 //!    maps and tables are built from);
-//!    build the PSF stacks of every plane from the beads tracked in both channels.
+//!    build the PSF stacks of every plane from the beads tracked in both channels (solved jointly the same
+//!    way, so the stacks and the spline built from them hold no neighbours' light).
 //! 7. **Channel map** at the nominal focus: bead positions averaged over the planes within
 //!    `focus_average_nm` (after removing the common translation), a global affine and a piecewise-affine map
 //!    over their Delaunay triangulation; per-plane re-localisation residual, leave-one-out residuals for both.
@@ -303,8 +304,7 @@ pub fn calibrate(
     // modelled (also those the other channel lost), then the beads tracked in both and their stacks.
     let mut tracked = second.fits.clone();
     for c in 0..2 {
-        let start = psf::psf_stack(&chans[c], &tracked[c], window, origins[c], NEIGHBOUR_PASSES);
-        let stack = joint_psf::joint_psf_stack(&chans[c], &tracked[c], &start, origins[c]);
+        let stack = joint_psf::clean_stack(&chans[c], &tracked[c], window, origins[c]);
         refine::refine_positions(&chans[c], &mut tracked[c], &stack, origins[c]);
     }
     let (fits, used) = track::tracked_in_both(&tracked, np)?;
@@ -317,12 +317,8 @@ pub fn calibrate(
     }
     let mut psf_stacks: PsfStacks = Vec::new();
     for c in 0..2 {
-        psf_stacks.push(psf::psf_stack(
-            &chans[c],
-            &fits[c],
-            window,
-            origins[c],
-            NEIGHBOUR_PASSES,
+        psf_stacks.push(joint_psf::clean_stack(
+            &chans[c], &fits[c], window, origins[c],
         ));
         progress(Stage::PsfStacks, c + 1, 2);
     }

@@ -313,7 +313,9 @@ pub(super) fn spline_model(
         }
     }
     let frac = spline::channel_fraction_from_sums(&sums).unwrap_or(0.5);
-    // Stacks of a larger window for the spline only, if asked for.
+    // Stacks of a larger window for the spline only, if asked for. They are averaged, not solved jointly:
+    // the window only exceeds the stacks' when the beads are far apart (it is capped by their spacing), and a
+    // joint solve in windows this large costs several times the rest of the calibration.
     let wide: Option<PsfStacks> = (spline_window > window).then(|| {
         (0..2)
             .map(|c| {
