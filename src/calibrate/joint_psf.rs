@@ -15,13 +15,15 @@
 //! components), alternated [`ROUNDS`] times with the amplitudes `a_b` (least squares, each bead against
 //! the plane without its neighbours' models) and the background `bg` (robust level of the residual).
 
+use std::f64::consts::PI;
+use std::sync::Arc;
+
 use ndarray::Array2;
 use rayon::prelude::*;
-use rustfft::FftPlanner;
+use rustfft::num_complex::Complex64;
+use rustfft::{Fft, FftPlanner};
 
-use crate::calibrate::psf::{
-    extract_registered, psf_stack, register_size, Plans, NEIGHBOUR_PASSES,
-};
+use crate::calibrate::psf::{psf_stack, register_size, NEIGHBOUR_PASSES, REGISTER_PAD};
 use crate::calibrate::track::start_positions;
 use crate::calibrate::Fits;
 use crate::localize::detect;
@@ -32,86 +34,259 @@ pub(super) const CG_ITERATIONS: usize = 12;
 /// Rounds of (amplitudes and background, then the template).
 pub(super) const ROUNDS: usize = 3;
 
-/// Where one bead's template lands in the frame: the window's integer offset and the fractional shift.
-#[derive(Debug, Clone, Copy)]
+/// Where one bead's template lands in the frame: the window's integer offset and the phase ramps of its
+/// fractional shift.
+#[derive(Debug, Clone)]
 struct Place {
     /// Frame row and column of the window's first pixel.
     r0: i64,
     c0: i64,
-    /// Fractional part of the reference point's position (px, x and y).
+    /// Fractional part of the reference point's position (px, x and y; the tests' reference).
+    #[cfg(test)]
     gx: f64,
+    #[cfg(test)]
     gy: f64,
+    /// `exp(+2πi k g / n)` over the padded patch's frequencies k, for the fractional part g of the
+    /// reference point's position along x (columns) and y (rows); the placement uses their conjugates.
+    ramp_x: Vec<Complex64>,
+    ramp_y: Vec<Complex64>,
 }
 
 impl Place {
-    fn new((x, y): (f64, f64), origin: (f64, f64)) -> Self {
+    fn new((x, y): (f64, f64), origin: (f64, f64), n: usize) -> Self {
         let c0 = (x - origin.1).floor();
         let r0 = (y - origin.0).floor();
+        let (gx, gy) = (x - origin.1 - c0, y - origin.0 - r0);
+        let ramp = |g: f64| -> Vec<Complex64> {
+            (0..n)
+                .map(|k| {
+                    let f = if k <= n / 2 {
+                        k as f64
+                    } else {
+                        k as f64 - n as f64
+                    };
+                    Complex64::from_polar(1.0, 2.0 * PI * f * g / n as f64)
+                })
+                .collect()
+        };
         Self {
             r0: r0 as i64,
             c0: c0 as i64,
-            gx: x - origin.1 - c0,
-            gy: y - origin.0 - r0,
+            #[cfg(test)]
+            gx,
+            #[cfg(test)]
+            gy,
+            ramp_x: ramp(gx),
+            ramp_y: ramp(gy),
+        }
+    }
+
+    /// Frame pixel of window pixel `(r, c)`, if inside a frame of `(h, w)`.
+    fn pixel(&self, r: usize, c: usize, (h, w): (usize, usize)) -> Option<(usize, usize)> {
+        let (fr, fc) = (self.r0 + r as i64, self.c0 + c as i64);
+        (fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w)
+            .then(|| (fr as usize, fc as usize))
+    }
+}
+
+/// The padded-patch FFTs of the operator with their buffers, allocated once per plane.
+///
+/// Spectra are kept transposed (`[kx · n + ky]`). Only the window's rows of an embedded patch are
+/// non-zero and only the window's rows of a placed patch are kept, so a 2-D transform costs `n + window`
+/// one-dimensional FFTs instead of `2n`. Hand-written rather than [`crate::util::fft::fft2_square`]
+/// because this runs ~100 times per bead per plane in the CG loop.
+struct Ffts {
+    n: usize,
+    window: usize,
+    fwd: Arc<dyn Fft<f64>>,
+    inv: Arc<dyn Fft<f64>>,
+    scratch: Vec<Complex64>,
+    a: Vec<Complex64>,
+    b: Vec<Complex64>,
+}
+
+impl Ffts {
+    fn new(window: usize) -> Self {
+        let n = register_size(window);
+        let mut planner = FftPlanner::new();
+        let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
+        let len = fwd
+            .get_inplace_scratch_len()
+            .max(inv.get_inplace_scratch_len());
+        Self {
+            n,
+            window,
+            fwd,
+            inv,
+            scratch: vec![Complex64::default(); len],
+            a: vec![Complex64::default(); n * n],
+            b: vec![Complex64::default(); n * n],
+        }
+    }
+
+    /// The transposed spectrum of the window `src(r, c)` embedded at the patch's padding, into `dst`,
+    /// times the column ramp `ramp_x[kx]` when given (folded into the transposition).
+    fn spectrum(
+        &mut self,
+        src: impl Fn(usize, usize) -> f64,
+        ramp_x: Option<&[Complex64]>,
+        dst: &mut [Complex64],
+    ) {
+        let (n, w, pad) = (self.n, self.window, REGISTER_PAD);
+        let rows = &mut self.a[pad * n..(pad + w) * n];
+        rows.fill(Complex64::default());
+        for (r, row) in rows.chunks_exact_mut(n).enumerate() {
+            for (c, v) in row[pad..pad + w].iter_mut().enumerate() {
+                *v = Complex64::new(src(r, c), 0.0);
+            }
+        }
+        self.fwd.process_with_scratch(rows, &mut self.scratch);
+        dst.fill(Complex64::default());
+        for (r, row) in rows.chunks_exact(n).enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                dst[c * n + pad + r] = ramp_x.map_or(v, |e| v * e[c]);
+            }
+        }
+        self.fwd.process_with_scratch(dst, &mut self.scratch);
+    }
+
+    /// The window of the patch whose transposed spectrum is `spec` times the phase ramps (conjugated when
+    /// `conj`; `None` for no shift), scaled by `scale / n²`: `out(r, c, value)` for every window pixel.
+    fn place(
+        &mut self,
+        spec: &[Complex64],
+        ramps: Option<(&[Complex64], &[Complex64], bool)>,
+        scale: f64,
+        mut out: impl FnMut(usize, usize, f64),
+    ) {
+        let (n, w, pad) = (self.n, self.window, REGISTER_PAD);
+        // The ramp is separable: the row factor before the inverse over ky, the column factor on the
+        // cropped rows only (folded into the transposition).
+        let conj = ramps.is_some_and(|r| r.2);
+        let phase = |e: Complex64| if conj { e.conj() } else { e };
+        match ramps {
+            Some((_, ry, _)) => {
+                for (col, s) in self.a.chunks_exact_mut(n).zip(spec.chunks_exact(n)) {
+                    for ((v, &sv), &ey) in col.iter_mut().zip(s).zip(ry) {
+                        *v = sv * phase(ey);
+                    }
+                }
+            }
+            None => self.a.copy_from_slice(spec),
+        }
+        self.inv
+            .process_with_scratch(&mut self.a, &mut self.scratch);
+        let rows = &mut self.b[..w * n];
+        for (y, row) in rows.chunks_exact_mut(n).enumerate() {
+            for (kx, v) in row.iter_mut().enumerate() {
+                let a = self.a[kx * n + pad + y];
+                *v = match ramps {
+                    Some((rx, _, _)) => a * phase(rx[kx]),
+                    None => a,
+                };
+            }
+        }
+        self.inv.process_with_scratch(rows, &mut self.scratch);
+        let s = scale / (n * n) as f64;
+        for (r, row) in rows.chunks_exact(n).enumerate() {
+            for (c, v) in row[pad..pad + w].iter().enumerate() {
+                out(r, c, s * v.re);
+            }
         }
     }
 }
 
-/// The beads' placements and the FFT plans of the operator `A: T ↦ Σ_b a_b P_b T` and its adjoint.
-struct Operator<'a> {
+/// The beads' placements of the operator `A: T ↦ Σ_b a_b P_b T` and its adjoint.
+struct Operator {
     places: Vec<Place>,
     window: usize,
-    origin: (f64, f64),
     frame: (usize, usize),
-    plans: Plans<'a>,
+    ffts: Ffts,
+    /// The template's spectrum and the adjoint's accumulated spectrum (transposed, n × n).
+    spec: Vec<Complex64>,
+    acc: Vec<Complex64>,
+    /// One bead's row ramp times its amplitude (n).
+    ramp: Vec<Complex64>,
 }
 
-impl Operator<'_> {
-    /// Bead `b`'s template shifted to its fractional position (window × window).
-    fn shifted(&self, t: &Array2<f32>, p: &Place) -> Array2<f32> {
-        let o = self.origin;
-        extract_registered(t, o.1 - p.gx, o.0 - p.gy, self.window, o, 0.0, self.plans)
+impl Operator {
+    fn new(pos: &[(f64, f64)], window: usize, origin: (f64, f64), frame: (usize, usize)) -> Self {
+        let ffts = Ffts::new(window);
+        let n = ffts.n;
+        Self {
+            places: pos.iter().map(|&p| Place::new(p, origin, n)).collect(),
+            window,
+            frame,
+            ffts,
+            spec: vec![Complex64::default(); n * n],
+            acc: vec![Complex64::default(); n * n],
+            ramp: vec![Complex64::default(); n],
+        }
+    }
+
+    /// Every bead's template `t` shifted to its fractional position (window × window, row-major), into
+    /// `patches` (one per bead).
+    fn shifted(&mut self, t: &Array2<f64>, patches: &mut [Vec<f64>]) {
+        self.ffts.spectrum(|r, c| t[(r, c)], None, &mut self.spec);
+        let w = self.window;
+        for (p, patch) in self.places.iter().zip(patches.iter_mut()) {
+            self.ffts.place(
+                &self.spec,
+                Some((&p.ramp_x, &p.ramp_y, true)),
+                1.0,
+                |r, c, v| patch[r * w + c] = v,
+            );
+        }
     }
 
     /// `A t` with amplitudes `amp`, added into `out` (frame).
-    fn apply(&self, t: &Array2<f32>, amp: &[f64], out: &mut Array2<f64>) {
-        let (h, w) = self.frame;
+    fn apply(&mut self, t: &Array2<f64>, amp: &[f64], out: &mut Array2<f64>) {
+        self.ffts.spectrum(|r, c| t[(r, c)], None, &mut self.spec);
+        let frame = self.frame;
         for (p, &a) in self.places.iter().zip(amp) {
             if !(a.is_finite() && a > 0.0) {
                 continue;
             }
-            let patch = self.shifted(t, p);
-            for ((r, c), &v) in patch.indexed_iter() {
-                let (fr, fc) = (p.r0 + r as i64, p.c0 + c as i64);
-                if fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w {
-                    out[(fr as usize, fc as usize)] += a * f64::from(v);
-                }
-            }
+            self.ffts.place(
+                &self.spec,
+                Some((&p.ramp_x, &p.ramp_y, true)),
+                a,
+                |r, c, v| {
+                    if let Some(px) = p.pixel(r, c, frame) {
+                        out[px] += v;
+                    }
+                },
+            );
         }
     }
 
-    /// `Aᵀ r` with amplitudes `amp` (window × window): the exact adjoint of [`Self::apply`].
-    fn adjoint(&self, r: &Array2<f64>, amp: &[f64]) -> Array2<f64> {
-        let (h, w) = self.frame;
-        let n = self.window;
-        let mut out = Array2::<f64>::zeros((n, n));
-        let mut win = Array2::<f32>::zeros((n, n));
+    /// `Aᵀ r` with amplitudes `amp` (window × window): the exact adjoint of [`Self::apply`] (the transpose
+    /// of "shift by −g, crop" is "embed, shift by +g"; the shifted spectra are summed before one inverse).
+    fn adjoint(&mut self, r: &Array2<f64>, amp: &[f64]) -> Array2<f64> {
+        let (n, w) = (self.ffts.n, self.window);
+        let frame = self.frame;
+        self.acc.fill(Complex64::default());
         for (p, &a) in self.places.iter().zip(amp) {
             if !(a.is_finite() && a > 0.0) {
                 continue;
             }
-            for ((rr, cc), v) in win.indexed_iter_mut() {
-                let (fr, fc) = (p.r0 + rr as i64, p.c0 + cc as i64);
-                *v = if fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w {
-                    r[(fr as usize, fc as usize)] as f32
-                } else {
-                    0.0
-                };
+            self.ffts.spectrum(
+                |rr, cc| p.pixel(rr, cc, frame).map_or(0.0, |px| r[px]),
+                Some(&p.ramp_x),
+                &mut self.spec,
+            );
+            for (e, &ry) in self.ramp.iter_mut().zip(&p.ramp_y) {
+                *e = ry * a;
             }
-            // The transpose of "shift by −g, crop" is "embed, shift by +g".
-            let o = self.origin;
-            let back = extract_registered(&win, o.1 + p.gx, o.0 + p.gy, n, o, 0.0, self.plans);
-            out.zip_mut_with(&back, |s, &v| *s += a * f64::from(v));
+            for (acc, s) in self.acc.chunks_exact_mut(n).zip(self.spec.chunks_exact(n)) {
+                for ((v, &sv), &e) in acc.iter_mut().zip(s).zip(&self.ramp) {
+                    *v += sv * e;
+                }
+            }
         }
+        let mut out = Array2::<f64>::zeros((w, w));
+        self.ffts
+            .place(&self.acc, None, 1.0, |rr, cc, v| out[(rr, cc)] = v);
         out
     }
 }
@@ -130,65 +305,70 @@ pub(super) fn joint_psf(
     origin: (f64, f64),
 ) -> Option<Array2<f32>> {
     let window = init.nrows();
-    let n = register_size(window);
-    let mut planner = FftPlanner::new();
-    let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
-    let places: Vec<Place> = pos
+    let pos: Vec<(f64, f64)> = pos
         .iter()
+        .copied()
         .filter(|p| p.0.is_finite() && p.1.is_finite())
-        .map(|&p| Place::new(p, origin))
         .collect();
-    if places.is_empty() || !init.iter().all(|v| v.is_finite()) {
+    if pos.is_empty() || !init.iter().all(|v| v.is_finite()) {
         return None;
     }
-    let op = Operator {
-        places,
-        window,
-        origin,
-        frame: img.dim(),
-        plans: (&*fwd, &*inv),
-    };
-    let nb = op.places.len();
+    let mut op = Operator::new(&pos, window, origin, img.dim());
+    let (nb, frame) = (op.places.len(), op.frame);
     let data: Array2<f64> = img.mapv(f64::from);
     let mut t = init.mapv(f64::from);
     let mut amp = vec![f64::NAN; nb];
     let mut bg = f64::from(detect::estimate_background_noise(img.view()).0);
+    let mut patches = vec![vec![0.0; window * window]; nb];
+    let mut model = Array2::<f64>::zeros(frame);
+    let mut q = Array2::<f64>::zeros(frame);
+    // The frame model of the current template from its shifted patches and the amplitudes `amp`.
+    let model_of =
+        |patches: &[Vec<f64>], amp: &[f64], places: &[Place], model: &mut Array2<f64>| {
+            model.fill(0.0);
+            for ((p, patch), &a) in places.iter().zip(patches).zip(amp) {
+                if !(a.is_finite() && a > 0.0) {
+                    continue;
+                }
+                for r in 0..window {
+                    for c in 0..window {
+                        if let Some(px) = p.pixel(r, c, frame) {
+                            model[px] += a * patch[r * window + c];
+                        }
+                    }
+                }
+            }
+        };
     for _ in 0..ROUNDS {
         // Amplitudes: each bead against the plane without its neighbours' models (one sweep from the
         // current model; the first round starts from every bead alone).
-        let t32 = t.mapv(|v| v as f32);
-        let mut model = Array2::<f64>::zeros(op.frame);
-        op.apply(&t32, &amp, &mut model);
-        let shifted: Vec<Array2<f64>> = op
-            .places
-            .iter()
-            .map(|p| op.shifted(&t32, p).mapv(f64::from))
-            .collect();
+        op.shifted(&t, &mut patches);
+        model_of(&patches, &amp, &op.places, &mut model);
         let mut next = vec![f64::NAN; nb];
-        for (b, (p, s)) in op.places.iter().zip(&shifted).enumerate() {
+        for (b, (p, patch)) in op.places.iter().zip(&patches).enumerate() {
             let (mut num, mut den) = (0.0, 0.0);
             let a_own = if amp[b].is_finite() { amp[b] } else { 0.0 };
-            for ((r, c), &m) in s.indexed_iter() {
-                let (fr, fc) = (p.r0 + r as i64, p.c0 + c as i64);
-                if fr < 0 || fc < 0 || fr as usize >= op.frame.0 || fc as usize >= op.frame.1 {
-                    continue;
+            for r in 0..window {
+                for c in 0..window {
+                    let Some(px) = p.pixel(r, c, frame) else {
+                        continue;
+                    };
+                    let m = patch[r * window + c];
+                    let own = data[px] - bg - (model[px] - a_own * m);
+                    num += own * m;
+                    den += m * m;
                 }
-                let (fr, fc) = (fr as usize, fc as usize);
-                let own = data[(fr, fc)] - bg - (model[(fr, fc)] - a_own * m);
-                num += own * m;
-                den += m * m;
             }
             next[b] = if den > 0.0 { num / den } else { f64::NAN };
         }
         amp = next;
         // Background: the residual's robust level.
-        let mut model = Array2::<f64>::zeros(op.frame);
-        op.apply(&t32, &amp, &mut model);
+        model_of(&patches, &amp, &op.places, &mut model);
         let resid: Array2<f32> = (&data - &model).mapv(|v| v as f32);
         bg = f64::from(detect::estimate_background_noise(resid.view()).0);
         // Template: CGLS on ‖data − bg − A t‖² from the current t.
-        let rhs = data.mapv(|v| v - bg);
-        let mut r = &rhs - &model;
+        let mut r = data.mapv(|v| v - bg);
+        r -= &model;
         let mut s = op.adjoint(&r, &amp);
         let mut p = s.clone();
         let mut gamma = dot(&s, &s);
@@ -196,8 +376,8 @@ pub(super) fn joint_psf(
             if !(gamma.is_finite() && gamma > 0.0) {
                 break;
             }
-            let mut q = Array2::<f64>::zeros(op.frame);
-            op.apply(&p.mapv(|v| v as f32), &amp, &mut q);
+            q.fill(0.0);
+            op.apply(&p, &amp, &mut q);
             let qq = dot(&q, &q);
             if !(qq.is_finite() && qq > 0.0) {
                 break;
@@ -207,7 +387,7 @@ pub(super) fn joint_psf(
             r.scaled_add(-alpha, &q);
             s = op.adjoint(&r, &amp);
             let g2 = dot(&s, &s);
-            p = &s + &(p * (g2 / gamma));
+            p.zip_mut_with(&s, |pv, &sv| *pv = sv + *pv * (g2 / gamma));
             gamma = g2;
         }
         // Unit sum; the amplitudes carry the scale.
@@ -254,6 +434,7 @@ pub(super) fn clean_stack(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::calibrate::psf::extract_registered;
 
     fn lobes(w: usize, origin: (f64, f64), dx: f64, dy: f64) -> Array2<f64> {
         Array2::from_shape_fn((w, w), |(r, c)| {
@@ -269,17 +450,8 @@ mod tests {
     #[test]
     fn adjoint_is_the_transpose_of_the_placement() {
         let (w, o) = (21, (12.5, 9.5));
-        let n = register_size(w);
-        let mut planner = FftPlanner::new();
-        let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
         let pos = [(20.37, 18.81), (27.9, 22.05), (5.2, 40.6), (44.5, 3.0)];
-        let op = Operator {
-            places: pos.iter().map(|&p| Place::new(p, o)).collect(),
-            window: w,
-            origin: o,
-            frame: (48, 50),
-            plans: (&*fwd, &*inv),
-        };
+        let mut op = Operator::new(&pos, w, o, (48, 50));
         let amp = [1.0, 2.5, 0.7, 1.3];
         let mut seed = 7u64;
         let mut rnd = || {
@@ -288,17 +460,41 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             ((seed >> 33) as f64 / (1u64 << 31) as f64) - 0.5
         };
-        let x = Array2::from_shape_fn((w, w), |_| rnd() as f32);
+        let x = Array2::from_shape_fn((w, w), |_| rnd());
         let y = Array2::from_shape_fn((48, 50), |_| rnd());
         let mut ax = Array2::<f64>::zeros((48, 50));
         op.apply(&x, &amp, &mut ax);
         let aty = op.adjoint(&y, &amp);
         let lhs = dot(&ax, &y);
-        let rhs = dot(&x.mapv(f64::from), &aty);
+        let rhs = dot(&x, &aty);
         assert!(
             (lhs - rhs).abs() < 1e-5 * lhs.abs().max(1.0),
             "{lhs} vs {rhs}"
         );
+    }
+
+    #[test]
+    fn placement_is_the_registrations_fourier_shift() {
+        // The operator's placement (one template spectrum, per-bead ramps, cropped inverse) equals the
+        // registration's shift of the template to each bead's fractional position.
+        let (w, o) = (21, (12.5, 9.5));
+        let t = lobes(w, o, 0.3, -0.2);
+        let pos = [(20.37, 18.81), (27.0, 22.5), (5.99, 40.01)];
+        let mut op = Operator::new(&pos, w, o, (48, 50));
+        let mut patches = vec![vec![0.0; w * w]; pos.len()];
+        op.shifted(&t, &mut patches);
+        let n = register_size(w);
+        let mut planner = FftPlanner::new();
+        let (fwd, inv) = (planner.plan_fft_forward(n), planner.plan_fft_inverse(n));
+        let t32 = t.mapv(|v| v as f32);
+        for (p, patch) in op.places.iter().zip(&patches) {
+            let want = extract_registered(&t32, o.1 - p.gx, o.0 - p.gy, w, o, 0.0, (&*fwd, &*inv));
+            let err = want
+                .iter()
+                .zip(patch)
+                .fold(0.0f64, |m, (&a, &b)| m.max((f64::from(a) - b).abs()));
+            assert!(err < 1e-6, "placement differs by {err}");
+        }
     }
 
     #[test]
@@ -322,7 +518,7 @@ mod tests {
             a / s
         };
         for &(x, y) in &truth_pos {
-            let p = Place::new((x, y), o);
+            let p = Place::new((x, y), o, register_size(w));
             let patch = lobes(w, o, p.gx, p.gy);
             let s: f64 = lobes(w, o, 0.0, 0.0).sum();
             for ((r, c), &v) in patch.indexed_iter() {

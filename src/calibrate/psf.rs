@@ -17,7 +17,7 @@ use crate::profile::spline::{self, SplineModel};
 use crate::util::fft::fft2_square;
 
 /// Padding (px) of the patch that is Fourier-shifted when registering bead windows.
-const REGISTER_PAD: usize = 4;
+pub(super) const REGISTER_PAD: usize = 4;
 
 /// Neighbour-correction passes of `average_psf` (0 = plain trimmed mean with a border-ring background).
 pub const NEIGHBOUR_PASSES: usize = 2;

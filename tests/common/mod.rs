@@ -72,10 +72,56 @@ pub fn bead_stack_sim() -> CalibrationSim {
 }
 
 /// The profile `ckm calibrate` makes (default parameters) from [`bead_stack_sim`] on the demo instrument.
+///
+/// Several test binaries start from it and it is their most expensive fixture, so it is computed once per
+/// build of the sources: the first binary saves it under the target's test directory, keyed by a hash of
+/// every file in `src/` and of this file, and the others load it (the way `ckm localize` loads a
+/// profile). Any change to the library or to the fixture's parameters gives a new key.
 pub fn bead_profile() -> Profile {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("bead-profile-{:016x}", sources_hash()));
+    if let Ok(p) = Profile::load(&dir) {
+        return p;
+    }
     let p = bead_stack_sim();
     let stack = simulate_calibration(&Setup::demo(), &p, None, &|_| {}).expect("simulate");
-    calibrated(&p, &stack)
+    let prof = calibrated(&p, &stack);
+    // Saved atomically; a binary that loses the race to save keeps its own copy.
+    let _ = prof.save(&dir, false);
+    prof
+}
+
+/// FNV-1a hash of the paths and contents of every file under `src/` and of this fixture file.
+fn sources_hash() -> u64 {
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = Vec::new();
+    walk(&root.join("src"), &mut files);
+    files.push(root.join("tests/common/mod.rs"));
+    files.sort();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for f in &files {
+        eat(f.strip_prefix(root).unwrap_or(f).to_string_lossy().as_bytes());
+        eat(&std::fs::read(f).unwrap_or_default());
+    }
+    h
 }
 
 /// The profile `ckm calibrate` makes (default parameters, demo instrument) from the stack `s` simulated with `p`.
