@@ -78,7 +78,8 @@ pub fn bead_stack_sim() -> CalibrationSim {
 /// every file in `src/` and of this file, and the others load it (the way `ckm localize` loads a
 /// profile). Any change to the library or to the fixture's parameters gives a new key.
 pub fn bead_profile() -> Profile {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("bead-profile-{:016x}", sources_hash()));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("bead-profile-{:016x}", sources_hash()));
     if let Ok(p) = Profile::load(&dir) {
         return p;
     }
@@ -118,7 +119,11 @@ fn sources_hash() -> u64 {
         }
     };
     for f in &files {
-        eat(f.strip_prefix(root).unwrap_or(f).to_string_lossy().as_bytes());
+        eat(f
+            .strip_prefix(root)
+            .unwrap_or(f)
+            .to_string_lossy()
+            .as_bytes());
         eat(&std::fs::read(f).unwrap_or_default());
     }
     h

@@ -3,14 +3,13 @@
 use image::{Rgb, RgbImage};
 use ndarray::Array2;
 
-use super::{draw_text, draw_text_up, fill_rect, nice_ticks, text_width, tick_label, Area, Plot};
-use super::{BLACK, GH, S};
+use super::{bar, fill_rect, Area, Plot};
 use crate::io::colormap::Colormap;
 
 /// Colour of cells without a value (NaN).
 const NO_DATA: Rgb<u8> = Rgb([215, 215, 215]);
-/// Width of the colour bar (px).
-const BAR_W: u32 = 18;
+/// Gap between the plot area and the colour bar (px).
+const BAR_GAP: i64 = 16;
 
 /// A grid of values covering a rectangle of the data plane.
 #[derive(Debug, Clone, PartialEq)]
@@ -63,18 +62,7 @@ impl HeatLayer {
     /// Width (px) the colour bar with its tick labels and label takes right of the plot area.
     pub(super) fn bar_width(&self) -> u32 {
         let (lo, hi) = self.range();
-        let ticks = nice_ticks(lo, hi, 6);
-        let step = if ticks.len() > 1 {
-            ticks[1] - ticks[0]
-        } else {
-            hi - lo
-        };
-        let lab = ticks
-            .iter()
-            .map(|&v| text_width(&tick_label(v, step), S))
-            .max()
-            .unwrap_or(0);
-        16 + BAR_W + 6 + lab + 8 + GH * S + 4
+        (BAR_GAP + bar::width(bar::labels_width(&bar::ticks(lo, hi))) + 4) as u32
     }
 
     /// Fill the plot area with the grid's colours (cells outside the grid are left as they are).
@@ -106,49 +94,16 @@ impl HeatLayer {
     /// Draw the colour bar right of the plot area (`area.px1`), spanning its height, with ticks and label.
     pub(super) fn draw_bar(&self, img: &mut RgbImage, area: &Area) {
         let (lo, hi) = self.range();
-        let bx = area.px1.round() as i64 + 16;
-        let (by0, by1) = (area.py0.round() as i64, area.py1.round() as i64);
-        let span = (by1 - by0).max(1) as f64;
-        for y in by0..=by1 {
-            let t = (by1 - y) as f64 / span;
-            let c = self.color(lo + t * (hi - lo), (lo, hi));
-            fill_rect(img, bx, y, BAR_W as i64, 1, c);
-        }
-        for y in [by0, by1] {
-            fill_rect(img, bx, y, BAR_W as i64, 1, BLACK);
-        }
-        for x in [bx, bx + BAR_W as i64 - 1] {
-            fill_rect(img, x, by0, 1, by1 - by0 + 1, BLACK);
-        }
-        let ticks = nice_ticks(lo, hi, 6);
-        let step = if ticks.len() > 1 {
-            ticks[1] - ticks[0]
-        } else {
-            hi - lo
-        };
-        let mut lab_w = 0;
-        for &v in &ticks {
-            let y = by1 - ((v - lo) / (hi - lo) * span).round() as i64;
-            fill_rect(img, bx + BAR_W as i64, y, 4, 1, BLACK);
-            let lab = tick_label(v, step);
-            lab_w = lab_w.max(text_width(&lab, S) as i64);
-            draw_text(
-                img,
-                bx + BAR_W as i64 + 6,
-                y - (7 * S / 2) as i64,
-                &lab,
-                S,
-                BLACK,
-            );
-        }
-        let tw = text_width(&self.label, S) as i64;
-        draw_text_up(
+        let ticks = bar::ticks(lo, hi);
+        bar::draw(
             img,
-            bx + BAR_W as i64 + 6 + lab_w + 8,
-            (by0 + by1) / 2 + tw / 2,
+            area.px1.round() as i64 + BAR_GAP,
+            (area.py0.round() as i64, area.py1.round() as i64),
+            (lo, hi),
+            |t| self.color(lo + t * (hi - lo), (lo, hi)),
+            &ticks,
+            bar::labels_width(&ticks),
             &self.label,
-            S,
-            BLACK,
         );
     }
 }

@@ -9,8 +9,8 @@
 use image::{Rgb, RgbImage};
 
 use super::{
-    draw_text, draw_text_up, fill_rect, hline, nice_ticks, text_width, tick_label, vline, BLACK,
-    GH, MAX_SIDE_PX, MIN_SIDE_PX, S, WHITE,
+    bar, draw_text, draw_text_up, fill_rect, hline, text_width, vline, BLACK, GH, MAX_SIDE_PX,
+    MIN_SIDE_PX, S, WHITE,
 };
 use crate::io::colormap::Colormap;
 
@@ -68,22 +68,11 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
     let line_h = (GH * S) as i64;
     let ylabels: Vec<String> = h.y_values.iter().map(|&v| short(v)).collect();
     let ylab_w = ylabels.iter().map(|s| text_width(s, S)).max().unwrap_or(0) as i64;
-    let bar_ticks = nice_ticks(lo, hi, 6);
-    let bar_step = if bar_ticks.len() > 1 {
-        bar_ticks[1] - bar_ticks[0]
-    } else {
-        hi - lo
-    };
-    let bar_labels: Vec<String> = bar_ticks.iter().map(|&v| tick_label(v, bar_step)).collect();
-    let bar_lab_w = bar_labels
-        .iter()
-        .map(|s| text_width(s, S))
-        .max()
-        .unwrap_or(0)
-        .max(text_width(">=", S)) as i64;
+    let bar_ticks = bar::ticks(lo, hi);
+    let bar_lab_w = bar::labels_width(&bar_ticks).max(i64::from(text_width(">=", S)));
     // Layout: [y label][row labels] map [gap][bar][tick labels][bar label].
     let left = 4 + line_h + 6 + ylab_w + 8;
-    let right = 16 + 18 + 6 + bar_lab_w + 8 + line_h + 6;
+    let right = 16 + bar::width(bar_lab_w) + 6;
     let top = if h.title.is_empty() { 12 } else { line_h + 16 };
     let bottom = line_h * 2 + 20;
     let (x0, x1) = (left, (w as i64 - right).max(left + nx.max(1) as i64));
@@ -148,36 +137,25 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
     }
     // Colour bar.
     let bx0 = x1 + 16;
-    let bw = 18;
-    for y in y0..=y1 {
-        let t = (y1 - y) as f64 / (y1 - y0).max(1) as f64;
-        hline(
-            &mut img,
-            bx0,
-            bx0 + bw,
-            y,
-            Rgb(lut[(t * 255.0).round() as usize]),
-        );
-    }
-    hline(&mut img, bx0, bx0 + bw, y0, BLACK);
-    hline(&mut img, bx0, bx0 + bw, y1, BLACK);
-    vline(&mut img, bx0, y0, y1, BLACK);
-    vline(&mut img, bx0 + bw, y0, y1, BLACK);
-    let bar_y = |v: f64| y1 - ((v - lo) / (hi - lo) * (y1 - y0) as f64).round() as i64;
-    for (&v, lab) in bar_ticks.iter().zip(&bar_labels) {
-        let y = bar_y(v);
-        hline(&mut img, bx0 + bw, bx0 + bw + 4, y, BLACK);
+    bar::draw(
+        &mut img,
+        bx0,
+        (y0, y1),
+        (lo, hi),
+        |t| Rgb(lut[(t * 255.0).round() as usize]),
+        &bar_ticks,
+        bar_lab_w,
+        &h.value_label,
+    );
+    if saturated {
         draw_text(
             &mut img,
-            bx0 + bw + 7,
-            y - (7 * S / 2) as i64,
-            lab,
+            bx0 + bar::BAR_W + 6,
+            y0 - line_h - 2,
+            ">=",
             S,
             BLACK,
         );
-    }
-    if saturated {
-        draw_text(&mut img, bx0 + bw + 7, y0 - line_h - 2, ">=", S, BLACK);
     }
     // Titles and axis labels.
     let tw = text_width(&h.title, S) as i64;
@@ -193,15 +171,6 @@ pub fn render_heatmap(h: &Heatmap, width: u32, height: u32) -> RgbImage {
     );
     let tw = text_width(&h.y_label, S) as i64;
     draw_text_up(&mut img, 4, (y0 + y1) / 2 + tw / 2, &h.y_label, S, BLACK);
-    let tw = text_width(&h.value_label, S) as i64;
-    draw_text_up(
-        &mut img,
-        bx0 + bw + 7 + bar_lab_w + 8,
-        (y0 + y1) / 2 + tw / 2,
-        &h.value_label,
-        S,
-        BLACK,
-    );
     img
 }
 

@@ -45,6 +45,7 @@ use std::path::{Path, PathBuf};
 use image::{Rgb, RgbImage};
 use ndarray::ArrayView2;
 
+mod bar;
 mod font;
 mod heat;
 mod heatmap;
