@@ -191,7 +191,7 @@ impl Out {
             Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
             _ => PathBuf::from("."),
         };
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        super::ensure_dir(&dir)?;
         let tmp = tempfile::Builder::new()
             .prefix(".ckm-locs-")
             .tempfile_in(&dir)

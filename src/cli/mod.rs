@@ -152,10 +152,22 @@ pub fn finite(s: &str) -> Result<f64, String> {
     Ok(v)
 }
 
-/// Create a directory (and parents), with a clear error.
+/// Create a directory (and parents), with a clear error naming the directory and, when a file is in
+/// the way, which one.
 pub fn ensure_dir(dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("cannot create directory {}", dir.display()))
+    std::fs::create_dir_all(dir).map_err(|e| {
+        let blocker = dir
+            .ancestors()
+            .find(|a| !a.as_os_str().is_empty() && a.exists() && !a.is_dir());
+        match blocker {
+            Some(f) => anyhow::anyhow!(
+                "cannot create directory {}: {} is a file, not a directory; choose another output path",
+                dir.display(),
+                f.display()
+            ),
+            None => anyhow::anyhow!("cannot create directory {}: {e}", dir.display()),
+        }
+    })
 }
 
 /// Write pretty JSON atomically.

@@ -37,9 +37,33 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 1_000_000)]
     pub max_frames: usize,
     /// Request timeout (s): a request body may stall this long; requests that do not upload must be answered
-    /// (response head) within it, else 408. Streamed result downloads are not cut.
+    /// (response head) within it, else 408. Streamed result downloads are not cut. A connection that does
+    /// not send a request's headers within it (or idles that long between requests) is closed.
     #[arg(long, default_value_t = 60.0)]
     pub request_timeout_s: f64,
+    /// Most open client connections; further connections wait until one closes.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// Most memory one request may decode its frames into (MiB): a calibration stack whole, a session
+    /// batch, an imported profile unpacked; more → 413.
+    #[arg(long, default_value_t = 1024)]
+    pub max_decoded_mb: usize,
+    /// Most live sessions open at once; more → 429.
+    #[arg(long, default_value_t = 16)]
+    pub max_sessions: usize,
+    /// A live session without requests for this long (s) is closed; its table is kept as a job.
+    #[arg(long, default_value_t = 1800.0)]
+    pub session_idle_s: f64,
+    /// Most session frame batches received or localised at once; more → 429.
+    #[arg(long, default_value_t = 4)]
+    pub max_session_uploads: usize,
+    /// Host name the server answers to besides localhost and its addresses (repeatable; `*` = any).
+    /// Needed when clients reach it through a DNS name or a proxy.
+    #[arg(long = "allowed-host", value_name = "NAME")]
+    pub allowed_hosts: Vec<String>,
+    /// Origin (`scheme://host[:port]`) of a web page allowed to make cross-origin requests (repeatable).
+    #[arg(long = "cors-origin", value_name = "ORIGIN")]
+    pub cors_origins: Vec<String>,
     /// Log as JSON lines instead of text (filter with RUST_LOG, default `info`).
     #[arg(long)]
     pub log_json: bool,
@@ -100,6 +124,25 @@ impl TryFrom<&ServeArgs> for Config {
         {
             bail!("--request-timeout-s must be in (0, 86400] s");
         }
+        if a.max_connections == 0 || a.max_sessions == 0 || a.max_session_uploads == 0 {
+            bail!("--max-connections, --max-sessions and --max-session-uploads must be ≥ 1");
+        }
+        if a.max_decoded_mb == 0 {
+            bail!("--max-decoded-mb must be ≥ 1");
+        }
+        if !(a.session_idle_s.is_finite() && a.session_idle_s > 0.0 && a.session_idle_s <= 1e7) {
+            bail!("--session-idle-s must be in (0, 1e7] s");
+        }
+        for o in &a.cors_origins {
+            let ok = (o.starts_with("http://") || o.starts_with("https://"))
+                && !o.ends_with('/')
+                && o.split("://")
+                    .nth(1)
+                    .is_some_and(|h| !h.is_empty() && !h.contains('/'));
+            if !ok {
+                bail!("--cors-origin {o:?}: expected scheme://host[:port], e.g. http://localhost:3000");
+            }
+        }
         let workers = match a.workers {
             Some(0) => bail!("--workers must be ≥ 1"),
             Some(w) => w,
@@ -116,6 +159,17 @@ impl TryFrom<&ServeArgs> for Config {
         cfg.limits.max_height = a.max_frame_px;
         cfg.limits.max_frames = a.max_frames;
         cfg.request_timeout = std::time::Duration::from_secs_f64(a.request_timeout_s);
+        cfg.max_connections = a.max_connections;
+        cfg.max_decoded_bytes = a.max_decoded_mb.saturating_mul(1024 * 1024);
+        cfg.max_sessions = a.max_sessions;
+        cfg.session_idle = std::time::Duration::from_secs_f64(a.session_idle_s);
+        cfg.max_session_uploads = a.max_session_uploads;
+        cfg.allowed_hosts = a
+            .allowed_hosts
+            .iter()
+            .map(|h| h.trim().trim_end_matches('.').to_ascii_lowercase())
+            .collect();
+        cfg.cors_origins = a.cors_origins.clone();
         Ok(cfg)
     }
 }

@@ -474,6 +474,21 @@ impl Db {
         })
     }
 
+    /// Number of queued or running jobs and depth maps that use calibration `id`.
+    ///
+    /// # Errors
+    /// SQLite errors.
+    pub fn calibration_users(&self, id: &str) -> Result<i64, ApiError> {
+        self.with(|c| {
+            c.query_row(
+                "SELECT (SELECT COUNT(*) FROM jobs WHERE calibration_id=?1 AND state IN ('queued','running')) + \
+                 (SELECT COUNT(*) FROM depthmaps WHERE calibration_id=?1 AND state IN ('queued','running'))",
+                params![id],
+                |r| r.get(0),
+            )
+        })
+    }
+
     /// Insert an open session.
     ///
     /// # Errors

@@ -14,6 +14,10 @@ pub enum ApiError {
     /// Missing or wrong bearer token → 401.
     #[error("a valid bearer token is required")]
     Unauthorized,
+    /// The request is refused: a `Host` the server does not answer to, or a cross-origin request from
+    /// an origin that is not allowed → 403.
+    #[error("{0}")]
+    Forbidden(String),
     /// No such resource → 404.
     #[error("{0}")]
     NotFound(String),
@@ -49,6 +53,9 @@ pub enum ApiError {
     /// The server is shutting down or overloaded → 503.
     #[error("{0}")]
     Unavailable(String),
+    /// The server's disk is full → 507.
+    #[error("{0}")]
+    InsufficientStorage(String),
 }
 
 impl ApiError {
@@ -57,6 +64,7 @@ impl ApiError {
         match self {
             ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
@@ -67,6 +75,7 @@ impl ApiError {
             ApiError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::InsufficientStorage(_) => StatusCode::INSUFFICIENT_STORAGE,
         }
     }
 
@@ -75,6 +84,7 @@ impl ApiError {
         match self {
             ApiError::BadRequest(_) => "bad-request",
             ApiError::Unauthorized => "unauthorized",
+            ApiError::Forbidden(_) => "forbidden",
             ApiError::NotFound(_) => "not-found",
             ApiError::MethodNotAllowed => "method-not-allowed",
             ApiError::RequestTimeout(_) => "request-timeout",
@@ -85,6 +95,7 @@ impl ApiError {
             ApiError::TooManyRequests { .. } => "too-many-requests",
             ApiError::Internal(_) => "internal",
             ApiError::Unavailable(_) => "unavailable",
+            ApiError::InsufficientStorage(_) => "insufficient-storage",
         }
     }
 
@@ -107,8 +118,18 @@ impl From<tokio::task::JoinError> for ApiError {
 }
 
 impl From<std::io::Error> for ApiError {
+    /// 507 for a full disk (or quota), 500 for any other I/O failure.
     fn from(e: std::io::Error) -> Self {
-        ApiError::Internal(format!("I/O: {e}"))
+        if matches!(
+            e.kind(),
+            std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+        ) {
+            ApiError::InsufficientStorage(
+                "the server's disk is full; free space on it and retry".into(),
+            )
+        } else {
+            ApiError::Internal(format!("I/O: {e}"))
+        }
     }
 }
 
@@ -151,7 +172,7 @@ impl IntoResponse for ApiError {
             // Internals are logged (inside the request's span, which carries the request id), never sent.
             tracing::error!(error = %self, "request failed");
             match &self {
-                ApiError::Unavailable(m) => m.clone(),
+                ApiError::Unavailable(m) | ApiError::InsufficientStorage(m) => m.clone(),
                 _ => "the server failed to process the request; see its log".to_string(),
             }
         } else {

@@ -34,8 +34,49 @@ pub(crate) fn known(name: &str) -> Option<&'static str> {
     PROFILE_FILES.iter().copied().find(|k| *k == name)
 }
 
+/// Printable text of an archive's message or name: control characters and non-ASCII escaped, at most
+/// 200 characters (a binary archive never echoes raw bytes).
+fn printable(s: &str) -> String {
+    let mut out: String = s
+        .chars()
+        .flat_map(|c| {
+            if c.is_ascii_graphic() || c == ' ' {
+                vec![c]
+            } else {
+                c.escape_default().collect()
+            }
+        })
+        .take(200)
+        .collect();
+    if out.len() == 200 {
+        out.push('…');
+    }
+    out
+}
+
 fn bad_tar(e: impl std::fmt::Display) -> ApiError {
-    ApiError::Unprocessable(format!("malformed tar archive: {e}"))
+    ApiError::Unprocessable(format!(
+        "malformed tar archive: {}",
+        printable(&e.to_string())
+    ))
+}
+
+/// Copy exactly `size` bytes of an archive entry to `out`: a read error is a malformed archive (422), a
+/// write error the server's (507 for a full disk, else 500). Returns the bytes copied.
+fn copy_entry(src: &mut impl Read, out: &mut std::fs::File, size: u64) -> Result<u64, ApiError> {
+    use std::io::Write;
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut n = 0u64;
+    while n < size {
+        let want = buf.len().min((size - n) as usize);
+        let got = src.read(&mut buf[..want]).map_err(bad_tar)?;
+        if got == 0 {
+            break;
+        }
+        out.write_all(&buf[..got])?;
+        n += got as u64;
+    }
+    Ok(n)
 }
 
 /// Unpack a (possibly gzip-compressed) tar of a profile directory into `dir` with the rules of the module
@@ -65,7 +106,7 @@ pub fn unpack_profile<R: std::io::BufRead>(
             continue;
         }
         let raw = e.path().map_err(bad_tar)?.into_owned();
-        let shown = raw.display().to_string();
+        let shown = printable(&raw.display().to_string());
         let mut parts: Vec<String> = Vec::new();
         for c in raw.components() {
             match c {
@@ -121,15 +162,18 @@ pub fn unpack_profile<R: std::io::BufRead>(
             )));
         }
         seen.push(k);
+        // The declared size is checked before anything is written; the copy never goes beyond it, so a
+        // compressed archive cannot unpack to more than `limit` whatever it claims.
         let size = e.header().size().map_err(bad_tar)?;
         if size > limit || total + size > limit {
             return Err(ApiError::PayloadTooLarge(format!(
-                "tar entry {shown:?} ({size} bytes) exceeds the unpacked size limit of {limit} bytes"
+                "tar entry {shown:?} ({size} bytes) would take the unpacked profile over the server's \
+                 limit of {limit} bytes"
             )));
         }
         let out = dir.join(k);
         let mut f = std::fs::File::create(&out)?;
-        let n = std::io::copy(&mut (&mut e).take(size), &mut f).map_err(bad_tar)?;
+        let n = copy_entry(&mut e, &mut f, size)?;
         if n != size {
             return Err(bad_tar(format!(
                 "entry {shown:?} is truncated ({n} of {size} bytes)"
@@ -146,12 +190,15 @@ pub fn unpack_profile<R: std::io::BufRead>(
     Ok(())
 }
 
-/// Check that `dir` holds a complete, usable profile: every file of [`PROFILE_FILES`], loadable by
-/// [`Profile::load`], a localiser can be built from it, and `fiducials.csv` parses and fits its planes.
+/// Check that `dir` holds a complete, usable profile: every file of [`PROFILE_FILES`], TIFFs that decode
+/// to at most `max_decoded` bytes (f32) each (checked from their headers before [`Profile::load`] decodes
+/// them), loadable by [`Profile::load`], a localiser can be built from it, and `fiducials.csv` parses
+/// and fits its planes.
 ///
 /// # Errors
-/// [`ApiError::Unprocessable`] naming the first problem (paths shown relative to the profile).
-pub fn validate_profile_dir(dir: &Path) -> Result<Profile, ApiError> {
+/// [`ApiError::Unprocessable`] naming the first problem (paths shown relative to the profile), 413 for a
+/// TIFF over `max_decoded`.
+pub fn validate_profile_dir(dir: &Path, max_decoded: usize) -> Result<Profile, ApiError> {
     let missing: Vec<&str> = PROFILE_FILES
         .iter()
         .copied()
@@ -167,6 +214,26 @@ pub fn validate_profile_dir(dir: &Path) -> Result<Profile, ApiError> {
         s.replace(&format!("{}/", dir.display()), "")
             .replace(&dir.display().to_string(), "profile")
     };
+    for name in PROFILE_FILES.iter().filter(|n| n.ends_with(".tif")) {
+        let path = dir.join(name);
+        let bad = |e: crate::io::tiff::TiffError| {
+            ApiError::Unprocessable(format!("invalid profile: {name}: {}", strip(e.to_string())))
+        };
+        let limits = crate::io::tiff::ReadLimits::default();
+        let r = crate::io::tiff::FrameReader::open_with_limits(&path, limits).map_err(bad)?;
+        let file = std::fs::File::open(&path)?;
+        let n = crate::io::tiff::count_frames_in(&mut std::io::BufReader::new(file), &limits)
+            .map_err(bad)?;
+        let bytes = (r.width() as u128) * (r.height() as u128) * (n as u128) * 4;
+        if bytes > max_decoded as u128 {
+            return Err(ApiError::PayloadTooLarge(format!(
+                "{name} ({n} planes of {}×{} px) decodes to more than the server's limit of {} MiB",
+                r.width(),
+                r.height(),
+                max_decoded / (1024 * 1024)
+            )));
+        }
+    }
     let profile = Profile::load(dir).map_err(|e| match e {
         ProfileError::Io { source, .. } if source.kind() != std::io::ErrorKind::InvalidData => {
             ApiError::internal(source)

@@ -41,8 +41,21 @@
 //! `{type, title, status, detail}`; 5xx details are logged with the request id (`x-request-id`) and never sent.
 //!
 //! ## Security
-//! Loopback address by default. With `--token-file`, every route except `/healthz` requires
-//! `Authorization: Bearer <token>` (compared in constant time); missing or wrong → 401.
+//! Loopback address by default (a warning at startup when it is not and no token is set). With
+//! `--token-file`, every route except `/healthz` requires `Authorization: Bearer <token>` (compared in
+//! constant time); missing or wrong → 401. Against web pages in a browser on the same machine: a `Host`
+//! that is not `localhost`, a loopback or listening address or an allowed name → 403 (DNS rebinding), and
+//! a state-changing request whose `Origin` is another site's → 403 (CSRF) unless that origin is allowed
+//! (then with CORS headers) — see `middleware`.
+//!
+//! ## Resource bounds
+//! [`serve_on`] serves HTTP/1.1 with a header-read timeout (a connection that does not send a request's
+//! headers within `request_timeout`, or stays idle that long between requests, is closed) and at most
+//! `max_connections` connections. Uploads decode to at most `max_decoded_bytes` per request (a
+//! calibration stack whole, a session batch's frames), every page's declared size is checked before it
+//! is decoded; decoding runs only on the `workers` permits, so the process decodes at most
+//! `workers × max_decoded_bytes` at once. Queue admission is atomic; live sessions and their batches in
+//! flight are capped (429 + `Retry-After`), and idle sessions are closed.
 
 pub mod db;
 pub mod error;
@@ -60,10 +73,10 @@ use axum::extract::{DefaultBodyLimit, Request};
 use axum::Router;
 
 pub use error::{ApiError, ApiResult};
-pub use frames::decode_frame_batch;
-pub use middleware::is_upload;
+pub use frames::{decode_frame_batch, BatchLimits};
+pub use middleware::{host_allowed, is_upload};
 pub use routes::ROUTES;
-pub use state::{AppState, Config, Inner, JobCtl, Metrics};
+pub use state::{AppState, Config, Inner, JobCtl, Metrics, WorkersPaused};
 
 /// The router with every route of [`ROUTES`], auth, body limit, request ids, tracing and timeouts.
 pub fn app(state: AppState) -> Router {
@@ -100,6 +113,10 @@ pub fn app(state: AppState) -> Router {
             state.clone(),
             middleware::auth,
         ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            middleware::browser_guard,
+        ))
         .layer(trace)
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
@@ -109,18 +126,128 @@ pub fn app(state: AppState) -> Router {
 /// Run the server on `addr` until SIGTERM or Ctrl-C, then finish in-flight requests.
 ///
 /// # Errors
-/// The address cannot be bound, or the data directory cannot be opened.
+/// The address cannot be bound (the message names it), or the data directory cannot be opened.
 pub async fn serve(addr: std::net::SocketAddr, cfg: Config) -> Result<(), ApiError> {
-    let state = AppState::open(cfg)?;
-    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| {
+        let hint = match e.kind() {
+            std::io::ErrorKind::AddrInUse => {
+                "; another program (perhaps another ckm serve) uses it: stop it or choose another address"
+            }
+            std::io::ErrorKind::AddrNotAvailable => "; it is not an address of this machine",
+            std::io::ErrorKind::PermissionDenied => "; ports below 1024 need privileges",
+            _ => "",
+        };
+        ApiError::Unavailable(format!("cannot listen on {addr}: {e}{hint}"))
+    })?;
+    serve_on(listener, cfg, shutdown_signal()).await
+}
+
+/// The warning to print when the server listens on `addr` with no token (`token` false): None on a
+/// loopback address.
+pub fn exposure_warning(addr: &std::net::SocketAddr, token: bool) -> Option<String> {
+    (!addr.ip().is_loopback() && !token).then(|| {
+        format!(
+            "listening on {addr}, which is not a loopback address, without a token: anyone who can reach \
+             it can use this server; set a token file"
+        )
+    })
+}
+
+/// Serve on `listener` until `shutdown` completes, then finish in-flight requests: HTTP/1.1 with a
+/// header-read timeout of `cfg.request_timeout` and at most `cfg.max_connections` open connections
+/// (further ones wait in the listen backlog); idle live sessions are closed in the background.
+///
+/// # Errors
+/// The data directory cannot be opened.
+pub async fn serve_on(
+    listener: tokio::net::TcpListener,
+    mut cfg: Config,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ApiError> {
+    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+    use hyper_util::server::conn::auto::Builder;
+    use hyper_util::service::TowerToHyperService;
+
     let local = listener.local_addr()?;
+    cfg.bind_ip = Some(local.ip());
+    if let Some(w) = exposure_warning(&local, cfg.token.is_some()) {
+        tracing::warn!("{w}");
+        eprintln!("warning: {w}");
+    }
+    let data = cfg.data_dir.clone();
+    let state = AppState::open(cfg).map_err(|e| {
+        ApiError::Unavailable(format!(
+            "cannot open the data directory {}: {e}",
+            data.display()
+        ))
+    })?;
     tracing::info!(%local, data = %state.cfg.data_dir.display(), workers = state.cfg.workers, "ckm serve listening");
     eprintln!("ckm serve listening on http://{local}");
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(shutdown_signal())
-        .await?;
+    let sweeper = tokio::spawn(sweep_sessions(state.clone()));
+    let router = app(state.clone());
+    let conns = std::sync::Arc::new(tokio::sync::Semaphore::new(
+        state.cfg.max_connections.max(1),
+    ));
+    let mut builder = Builder::new(TokioExecutor::new()).http1_only();
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(state.cfg.request_timeout);
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let permit = tokio::select! {
+            p = conns.clone().acquire_owned() => p.map_err(ApiError::internal)?,
+            _ = &mut shutdown => break,
+        };
+        let stream = tokio::select! {
+            r = listener.accept() => r,
+            _ = &mut shutdown => break,
+        };
+        let stream = match stream {
+            Ok((s, _)) => s,
+            Err(e) => {
+                // Out of file descriptors or a connection reset before it was accepted: keep serving.
+                tracing::warn!(error = %e, "accepting a connection failed");
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        let svc = TowerToHyperService::new(router.clone());
+        let conn = builder
+            .serve_connection(TokioIo::new(stream), svc)
+            .into_owned();
+        let fut = graceful.watch(conn);
+        tokio::spawn(async move {
+            if let Err(e) = fut.await {
+                tracing::debug!(error = %e, "connection ended with an error");
+            }
+            drop(permit);
+        });
+    }
+    tracing::info!("shutdown signal received");
+    drop(listener);
+    sweeper.abort();
+    graceful.shutdown().await;
     tracing::info!("ckm serve stopped");
     Ok(())
+}
+
+/// Close idle live sessions every `session_idle / 4` (at least 1 s, at most 60 s).
+async fn sweep_sessions(st: AppState) {
+    let every = (st.cfg.session_idle / 4).clamp(
+        std::time::Duration::from_secs(1),
+        std::time::Duration::from_secs(60),
+    );
+    loop {
+        tokio::time::sleep(every).await;
+        let s2 = st.clone();
+        match tokio::task::spawn_blocking(move || s2.expire_sessions()).await {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::error!(error = %e, "closing idle sessions"),
+            Err(e) => tracing::error!(error = %e, "closing idle sessions"),
+        }
+    }
 }
 
 async fn shutdown_signal() {
@@ -142,7 +269,6 @@ async fn shutdown_signal() {
         _ = ctrl_c => {},
         _ = term => {},
     }
-    tracing::info!("shutdown signal received");
 }
 
 #[cfg(test)]

@@ -219,6 +219,21 @@ pub(crate) async fn save_body(body: Body, path: &Path, limit: usize) -> ApiResul
     Ok(n)
 }
 
+/// A whole request body read chunk by chunk, at most `limit` bytes (413 as soon as it is exceeded).
+pub(crate) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    let mut s = body.into_data_stream();
+    let mut buf: Vec<u8> = Vec::new();
+    while let Some(chunk) = s.next().await {
+        let chunk =
+            chunk.map_err(|e| ApiError::BadRequest(format!("reading the request body: {e}")))?;
+        if buf.len() + chunk.len() > limit {
+            return Err(too_large(limit));
+        }
+        buf.extend_from_slice(&chunk);
+    }
+    Ok(Bytes::from(buf))
+}
+
 /// A whole (small) request body, or 413 / 400.
 pub(crate) fn body_bytes(b: Result<Bytes, BytesRejection>, limit: usize) -> ApiResult<Bytes> {
     b.map_err(|e| {
@@ -250,9 +265,15 @@ pub(crate) async fn probe_tiff(
 // ---------------------------------------------------------------------------------------------------------
 // Values
 
-/// Parse a path id: only canonical UUIDs are accepted (400 otherwise).
+/// Parse a path id: only canonical UUIDs (36 characters, lower-case hex and hyphens, as the server
+/// writes them) are accepted (400 otherwise; braced, URN, upper-case and unhyphenated forms included).
 pub(crate) fn parse_id(s: &str) -> ApiResult<uuid::Uuid> {
-    uuid::Uuid::try_parse(s).map_err(|_| ApiError::BadRequest("malformed id: ids are UUIDs".into()))
+    let bad = || ApiError::BadRequest("malformed id: ids are canonical lower-case UUIDs".into());
+    let u = uuid::Uuid::try_parse(s).map_err(|_| bad())?;
+    if u.hyphenated().to_string() != s {
+        return Err(bad());
+    }
+    Ok(u)
 }
 
 /// The query string as `T` (400 for unknown keys or bad values).
@@ -388,9 +409,31 @@ impl TryFrom<SessionOptions> for LocalizeParams {
             ..d
         };
         p.validate()
-            .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+            .map_err(|e| ApiError::Unprocessable(api_names(&e.to_string())))?;
         Ok(p)
     }
+}
+
+/// A library message with command-line option names (`--pair-max-px`) written as the API's field
+/// names (`pair_max_px`).
+fn api_names(msg: &str) -> String {
+    let mut out = String::with_capacity(msg.len());
+    let mut rest = msg;
+    while let Some(i) = rest.find("--") {
+        out.push_str(&rest[..i]);
+        let after = &rest[i + 2..];
+        let end = after
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+            .unwrap_or(after.len());
+        if end == 0 {
+            out.push_str("--");
+        } else {
+            out.push_str(&after[..end].replace('-', "_"));
+        }
+        rest = &after[end..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// `weighted`, `average` or `reference` (400 otherwise).

@@ -2,12 +2,13 @@
 //! semaphore, cached profiles, running jobs' progress and the live sessions held in memory.
 
 use std::collections::HashMap;
+use std::net::IpAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use uuid::Uuid;
 
 use super::db::Db;
@@ -33,12 +34,34 @@ pub struct Config {
     /// Frame size and count limits for uploaded TIFFs and raw frames.
     pub limits: ReadLimits,
     /// Request timeout: idle time allowed while reading a body, and, on routes that do not upload, the
-    /// whole time until the response head ([`super::is_upload`]).
+    /// whole time until the response head ([`super::is_upload`]); also the most time a connection may
+    /// take to send a request's headers (or stay idle between requests) before it is closed.
     pub request_timeout: Duration,
+    /// Most open client connections; further connections wait in the listen backlog.
+    pub max_connections: usize,
+    /// Most bytes one request may decode its frames into (f32 px × 4 bytes; a calibration stack whole,
+    /// a session batch all its frames); also bounds an imported profile's unpacked size. More → 413.
+    pub max_decoded_bytes: usize,
+    /// Most open live sessions; more → 429.
+    pub max_sessions: usize,
+    /// A live session with no request for this long is closed (its table kept as a job).
+    pub session_idle: Duration,
+    /// Most session frame batches being received or localised at once; more → 429.
+    pub max_session_uploads: usize,
+    /// Host names (lower case, without port) accepted in `Host` besides `localhost` and the addresses
+    /// the server listens on; `*` accepts any.
+    pub allowed_hosts: Vec<String>,
+    /// Origins (`scheme://host[:port]`) whose cross-origin requests are allowed (with CORS headers).
+    pub cors_origins: Vec<String>,
+    /// The address the server listens on (set by [`super::serve_on`]); `Host` may name it. None:
+    /// loopback addresses only.
+    pub bind_ip: Option<IpAddr>,
 }
 
 impl Config {
-    /// Defaults for `data_dir`: 2 GiB uploads, 2 workers, 16 queued, no token, default read limits, 60 s.
+    /// Defaults for `data_dir`: 2 GiB uploads, 2 workers, 16 queued, no token, default read limits, 60 s,
+    /// 512 connections, 1 GiB decoded per request, 16 sessions idle for at most 30 min, 4 session
+    /// uploads at once, no extra hosts or origins.
     pub fn new(data_dir: impl Into<PathBuf>) -> Self {
         Self {
             data_dir: data_dir.into(),
@@ -48,6 +71,14 @@ impl Config {
             token: None,
             limits: ReadLimits::default(),
             request_timeout: Duration::from_secs(60),
+            max_connections: 512,
+            max_decoded_bytes: 1024 * 1024 * 1024,
+            max_sessions: 16,
+            session_idle: Duration::from_secs(1800),
+            max_session_uploads: 4,
+            allowed_hosts: Vec::new(),
+            cors_origins: Vec::new(),
+            bind_ip: None,
         }
     }
 }
@@ -79,6 +110,10 @@ pub struct Session {
     pub(crate) frames: u32,
     pub(crate) calibration_id: Uuid,
     pub(crate) params: LocalizeParams,
+    /// When the session last served a request (for the idle expiry).
+    pub(crate) last_used: Instant,
+    /// The session's place among `max_sessions` (released when the session is dropped).
+    pub(crate) _slot: OwnedSemaphorePermit,
 }
 
 /// Shared state of the server (cheap to clone).
@@ -95,6 +130,13 @@ pub struct Inner {
     pub(crate) profiles: Mutex<HashMap<String, Arc<Profile>>>,
     pub(crate) jobs: Mutex<HashMap<String, Arc<JobCtl>>>,
     pub(crate) sessions: Mutex<HashMap<String, Arc<Mutex<Session>>>>,
+    /// Places for open sessions (`max_sessions` permits).
+    pub(crate) session_slots: Arc<Semaphore>,
+    /// Places for session batches in flight (`max_session_uploads` permits).
+    pub(crate) upload_slots: Arc<Semaphore>,
+    /// Admissions to the queue checked but not yet inserted; the lock also orders admissions against
+    /// deleting a calibration ([`AppState::reserve_queue`]).
+    pub(crate) admission: Mutex<usize>,
     pub(crate) metrics: Metrics,
 }
 
@@ -145,6 +187,9 @@ impl AppState {
         Ok(Self {
             inner: Arc::new(Inner {
                 sem: Arc::new(Semaphore::new(workers)),
+                session_slots: Arc::new(Semaphore::new(cfg.max_sessions)),
+                upload_slots: Arc::new(Semaphore::new(cfg.max_session_uploads.max(1))),
+                admission: Mutex::new(0),
                 cfg,
                 db,
                 profiles: Mutex::new(HashMap::new()),
@@ -201,9 +246,12 @@ impl AppState {
         .await?
     }
 
-    /// 429 when `max_queued` jobs, calibrations and depth maps already wait for a worker.
-    pub(crate) fn check_queue(&self) -> ApiResult<()> {
-        if self.db.queued()? as usize >= self.cfg.max_queued {
+    /// A place in the queue of jobs, calibrations and depth maps waiting for a worker, or 429 when
+    /// `max_queued` are already waiting. The place counts as queued from now on; [`QueueSlot::commit`]
+    /// inserts the row under the same lock, so parallel submissions can never exceed the bound.
+    pub(crate) fn reserve_queue(&self) -> ApiResult<QueueSlot> {
+        let mut pending = self.admission.lock().map_err(poison)?;
+        if self.db.queued()? as usize + *pending >= self.cfg.max_queued {
             return Err(ApiError::TooManyRequests {
                 msg: format!(
                     "{} jobs/calibrations/depth maps are already waiting for a worker; retry later",
@@ -212,6 +260,86 @@ impl AppState {
                 retry_after_s: 5,
             });
         }
-        Ok(())
+        *pending += 1;
+        Ok(QueueSlot {
+            st: self.clone(),
+            live: true,
+        })
+    }
+
+    /// Take every worker permit until the returned guard is dropped: queued work waits (maintenance,
+    /// e.g. before a backup of the data directory); running work finishes first.
+    ///
+    /// # Errors
+    /// The worker semaphore is closed (never while the state lives).
+    pub async fn pause_workers(&self) -> ApiResult<WorkersPaused> {
+        let n = u32::try_from(self.cfg.workers.max(1)).map_err(ApiError::internal)?;
+        let p = self
+            .sem
+            .clone()
+            .acquire_many_owned(n)
+            .await
+            .map_err(ApiError::internal)?;
+        Ok(WorkersPaused { _permit: p })
+    }
+
+    /// Close every live session idle for longer than `session_idle`: each is stored as a job like
+    /// `DELETE /v1/sessions/{id}` would. A session busy with a batch is never idle. Blocking (writes the
+    /// tables): call from a blocking thread.
+    pub(crate) fn expire_sessions(&self) -> ApiResult<usize> {
+        let idle: Vec<(String, Arc<Mutex<Session>>)> = {
+            let mut map = self.sessions.lock().map_err(poison)?;
+            let ids: Vec<String> = map
+                .iter()
+                .filter(|(_, s)| {
+                    s.try_lock()
+                        .is_ok_and(|s| s.last_used.elapsed() > self.cfg.session_idle)
+                })
+                .map(|(k, _)| k.clone())
+                .collect();
+            ids.into_iter()
+                .filter_map(|k| map.remove(&k).map(|s| (k, s)))
+                .collect()
+        };
+        let n = idle.len();
+        for (id, s) in idle {
+            let id = Uuid::try_parse(&id).map_err(ApiError::internal)?;
+            super::routes::close_session(self, id, &s)?;
+            tracing::info!(session = %id, "closed an idle session");
+        }
+        Ok(n)
+    }
+}
+
+/// Every worker permit, held ([`AppState::pause_workers`]); dropping it resumes the workers.
+pub struct WorkersPaused {
+    _permit: OwnedSemaphorePermit,
+}
+
+/// A reserved place in the queue ([`AppState::reserve_queue`]); released when dropped uncommitted.
+pub(crate) struct QueueSlot {
+    st: AppState,
+    live: bool,
+}
+
+impl QueueSlot {
+    /// Run `insert` (which must insert the queued row) under the admission lock and give the place up
+    /// to that row.
+    pub(crate) fn commit<T>(mut self, insert: impl FnOnce() -> ApiResult<T>) -> ApiResult<T> {
+        let mut pending = self.st.admission.lock().map_err(poison)?;
+        let r = insert();
+        *pending = pending.saturating_sub(1);
+        self.live = false;
+        r
+    }
+}
+
+impl Drop for QueueSlot {
+    fn drop(&mut self) {
+        if self.live {
+            if let Ok(mut p) = self.st.admission.lock() {
+                *p = p.saturating_sub(1);
+            }
+        }
     }
 }

@@ -275,8 +275,7 @@ fn localize_job(
     let side = st.path("results", &id, ".json");
     let text = serde_json::to_string_pretty(&meta).map_err(internal)?;
     crate::util::write_atomic(&side, text.as_bytes()).map_err(internal)?;
-    tmp.persist(st.path("results", &id, ".csv"))
-        .map_err(|e| internal(e.error))?;
+    publish(tmp, &st.path("results", &id, ".csv")).map_err(internal)?;
     Ok(n as usize)
 }
 
@@ -303,9 +302,24 @@ pub(crate) fn save_session_table(st: &AppState, job: &Uuid, s: &Session) -> Resu
     });
     let text = serde_json::to_string_pretty(&meta).map_err(ApiError::internal)?;
     crate::util::write_atomic(&st.path("results", job, ".json"), text.as_bytes())?;
-    tmp.persist(st.path("results", job, ".csv"))
-        .map_err(|e| ApiError::internal(e.error))?;
+    publish(tmp, &st.path("results", job, ".csv"))?;
     Ok(())
+}
+
+/// Move a finished (synced) temporary result file into place with the mode of every other output file
+/// (tempfile creates 0600, sidecars are 0644), and sync the directory.
+fn publish(tmp: tempfile::NamedTempFile, dest: &std::path::Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        tmp.as_file()
+            .set_permissions(std::fs::Permissions::from_mode(0o644))?;
+    }
+    tmp.persist(dest).map_err(|e| e.error)?;
+    match dest.parent() {
+        Some(d) => crate::util::sync_dir(d),
+        None => Ok(()),
+    }
 }
 
 /// Run a queued depth map on a worker and record the outcome.
@@ -331,7 +345,7 @@ pub(crate) fn spawn_depthmap(
             let summary = output::summary_json(&run.result, &run.params, run.seconds);
             let part = st2.tmp_dir().join(format!("{id}.depthmap"));
             output::write_outputs(&part, &run.result, &summary)?;
-            std::fs::rename(&part, st2.path("depthmaps", &id, ""))?;
+            crate::util::rename_synced(&part, &st2.path("depthmaps", &id, ""))?;
             serde_json::to_string(&summary).map_err(ApiError::internal)
         };
         let Some(res) = background(&st, running, work).await else {

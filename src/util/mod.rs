@@ -42,7 +42,32 @@ pub fn write_atomic_with(
             .set_permissions(std::fs::Permissions::from_mode(0o644))?;
     }
     tmp.persist(path).map_err(|e| e.error)?;
+    sync_dir(dir)
+}
+
+/// Flush a directory's entries to disk (after a rename into it, so the new name survives a crash).
+/// A no-op where directories cannot be opened for syncing (not Unix).
+///
+/// # Errors
+/// The directory cannot be opened or synced.
+pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    std::fs::File::open(dir)?.sync_all()?;
+    #[cfg(not(unix))]
+    let _ = dir;
     Ok(())
+}
+
+/// Rename `from` to `to` and sync `to`'s directory ([`sync_dir`]).
+///
+/// # Errors
+/// The rename or the sync fails.
+pub fn rename_synced(from: &Path, to: &Path) -> std::io::Result<()> {
+    std::fs::rename(from, to)?;
+    match to.parent() {
+        Some(d) if !d.as_os_str().is_empty() => sync_dir(d),
+        _ => sync_dir(Path::new(".")),
+    }
 }
 
 /// Write `bytes` to `path` atomically ([`write_atomic_with`]); errors name the path.

@@ -72,7 +72,7 @@ pub(crate) async fn post_calibration(
         return Err(ApiError::Unprocessable("z_step_nm must be non-zero".into()));
     }
     // Checked after the body is read: clients that send a whole body before reading fail on early replies.
-    st.check_queue()?;
+    let slot = st.reserve_queue()?;
     let setup = match setup_text {
         Some(t) => {
             Setup::from_json_str(&t).map_err(|e| ApiError::Unprocessable(format!("setup: {e}")))?
@@ -80,6 +80,16 @@ pub(crate) async fn post_calibration(
         None => Setup::demo(),
     };
     let (w, h, n) = probe_tiff(tmp_path.clone(), st.cfg.limits).await?;
+    // The calibration reads the whole stack into memory (f32).
+    let decoded = (w as u128) * (h as u128) * (n as u128) * 4;
+    if decoded > st.cfg.max_decoded_bytes as u128 {
+        return Err(ApiError::PayloadTooLarge(format!(
+            "the stack ({n} planes of {w}×{h} px) decodes to {} MiB, more than the server's limit of {} MiB \
+             per request",
+            decoded / (1024 * 1024),
+            st.cfg.max_decoded_bytes / (1024 * 1024)
+        )));
+    }
     if n < 5 {
         return Err(ApiError::Unprocessable(format!(
             "the stack has {n} planes; at least 5 are needed"
@@ -91,10 +101,11 @@ pub(crate) async fn post_calibration(
         ))
     })?;
     let upload = st.path("uploads", &id, ".tif");
-    std::fs::rename(&tmp_path, &upload)?;
-    tmp.0 = None;
+    crate::util::rename_synced(&tmp_path, &upload)?;
+    tmp.0 = Some(upload.clone());
     let ids = id.to_string();
-    st.db.insert_calibration(&ids, name.as_deref())?;
+    slot.commit(|| st.db.insert_calibration(&ids, name.as_deref()))?;
+    tmp.0 = None;
     workers::spawn_calibration(
         st.clone(),
         id,
@@ -151,8 +162,19 @@ pub(crate) async fn delete_calibration(
             row.state
         )));
     }
+    {
+        // Under the admission lock, so no job or depth map can be queued for it meanwhile.
+        let _admission = st.admission.lock().map_err(poison)?;
+        let users = st.db.calibration_users(&ids)?;
+        if users > 0 {
+            return Err(ApiError::Conflict(format!(
+                "calibration {id} is used by {users} queued or running job(s)/depth map(s); cancel them \
+                 or wait until they have finished"
+            )));
+        }
+        st.db.delete_calibration(&ids)?;
+    }
     st.profiles.lock().map_err(poison)?.remove(&ids);
-    st.db.delete_calibration(&ids)?;
     let dir = st.path("calibrations", &id, "");
     if dir.exists() {
         std::fs::remove_dir_all(&dir)?;
@@ -163,8 +185,9 @@ pub(crate) async fn delete_calibration(
 /// The calibration named by a request's `calibration_id` if it is done: 400 for a malformed id, 404 if
 /// unknown, 409 if not done.
 pub(crate) fn done_calibration(st: &AppState, text: &str) -> ApiResult<Uuid> {
-    let id = Uuid::try_parse(text.trim())
-        .map_err(|_| ApiError::BadRequest("calibration_id: malformed id (ids are UUIDs)".into()))?;
+    let id = crate::service::request::parse_id(text.trim()).map_err(|_| {
+        ApiError::BadRequest("calibration_id: malformed id (ids are canonical UUIDs)".into())
+    })?;
     let row = st
         .db
         .calibration(&id.to_string())?

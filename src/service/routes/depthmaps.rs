@@ -93,8 +93,16 @@ pub(crate) async fn post_depthmap(
                 "z_step_nm" => opts.z_step_nm = Some(f.number().await?),
                 "sigma_px" => opts.sigma_px = f.number().await?,
                 "nsr" => {
-                    opts.nsr = output::parse_nsr(&f.text().await?)
-                        .map_err(|e| ApiError::BadRequest(format!("nsr: {e}")))?
+                    let t = f.text().await?;
+                    opts.nsr = output::parse_nsr(&t).map_err(|e| {
+                        // A number out of range is invalid content (422); text that is no number, 400.
+                        let numeric = t.trim().trim_start_matches("auto*").trim().parse::<f64>();
+                        if numeric.is_ok_and(f64::is_finite) {
+                            ApiError::Unprocessable(format!("nsr: {e}"))
+                        } else {
+                            ApiError::BadRequest(format!("nsr: {e}"))
+                        }
+                    })?
                 }
                 "guided_radius_px" => radius = f.integer().await?,
                 "guided_eps" => eps = f.number().await?,
@@ -133,7 +141,7 @@ pub(crate) async fn post_depthmap(
         eps,
     });
     let cal = done_calibration(&st, &cal)?;
-    st.check_queue()?;
+    let slot = st.reserve_queue()?;
     let st2 = st.clone();
     let o2 = opts.clone();
     let (profile, dcal, frame) = tokio::task::spawn_blocking(
@@ -156,7 +164,10 @@ pub(crate) async fn post_depthmap(
     let params = opts.params(&profile);
     let pj = serde_json::to_string(&json!({"depthmap": params, "page": page}))
         .map_err(ApiError::internal)?;
-    st.db.insert_depthmap(&ids, &cal.to_string(), &pj)?;
+    slot.commit(|| {
+        done_calibration(&st, &cal.to_string())?;
+        st.db.insert_depthmap(&ids, &cal.to_string(), &pj)
+    })?;
     workers::spawn_depthmap(st.clone(), id, profile, dcal, frame, opts);
     Ok(json_response(
         StatusCode::ACCEPTED,

@@ -86,9 +86,11 @@ pub(crate) async fn import_calibration(
             let _guard_tar = Cleanup(Some(tar_path.clone()));
             save_body(req.into_body(), &tar_path, limit).await?;
             let d2 = dir.clone();
+            // A compressed archive may declare far more than it holds: bound what it unpacks to.
+            let unpacked = limit.min(st.cfg.max_decoded_bytes);
             st.on_worker(move || {
                 let file = std::fs::File::open(&tar_path)?;
-                unpack_profile(std::io::BufReader::new(file), &d2, limit as u64)
+                unpack_profile(std::io::BufReader::new(file), &d2, unpacked as u64)
             })
             .await?;
         }
@@ -104,10 +106,13 @@ pub(crate) async fn import_calibration(
         }
     }
     let d2 = dir.clone();
-    let profile = st.on_worker(move || validate_profile_dir(&d2)).await?;
+    let max_decoded = st.cfg.max_decoded_bytes;
+    let profile = st
+        .on_worker(move || validate_profile_dir(&d2, max_decoded))
+        .await?;
     let summary = serde_json::to_string(&profile.summary).map_err(ApiError::internal)?;
     let dest = st.path("calibrations", &id, "");
-    std::fs::rename(&dir, &dest)?;
+    crate::util::rename_synced(&dir, &dest)?;
     guard_dir.0 = None;
     let ids = id.to_string();
     if let Err(e) = st

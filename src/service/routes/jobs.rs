@@ -81,7 +81,7 @@ pub(crate) async fn post_job(
     }
     let params = LocalizeParams::try_from(opts)?;
     let cal = done_calibration(&st, &cal)?;
-    st.check_queue()?;
+    let slot = st.reserve_queue()?;
     let (w, h, n) = probe_tiff(tmp_path.clone(), st.cfg.limits).await?;
     let st2 = st.clone();
     let profile = tokio::task::spawn_blocking(move || st2.profile(&cal)).await??;
@@ -99,22 +99,28 @@ pub(crate) async fn post_job(
             first + 1
         )));
     }
-    std::fs::rename(&tmp_path, st.path("uploads", &id, ".tif"))?;
-    tmp.0 = None;
     let ids = id.to_string();
     let pj = serde_json::to_string(
         &json!({"localize": params, "frame_range": range.map(|(a, b)| [a + 1, b.min(n)])}),
     )
     .map_err(ApiError::internal)?;
-    st.db.insert_job(&NewJob {
-        id: &ids,
-        kind: "job",
-        calibration_id: &cal.to_string(),
-        state: state::QUEUED,
-        frames_total: total as i64,
-        localizations: 0,
-        params_json: &pj,
+    let upload = st.path("uploads", &id, ".tif");
+    crate::util::rename_synced(&tmp_path, &upload)?;
+    tmp.0 = Some(upload);
+    // Under the admission lock: the calibration may have been deleted since it was checked.
+    slot.commit(|| {
+        done_calibration(&st, &cal.to_string())?;
+        st.db.insert_job(&NewJob {
+            id: &ids,
+            kind: "job",
+            calibration_id: &cal.to_string(),
+            state: state::QUEUED,
+            frames_total: total as i64,
+            localizations: 0,
+            params_json: &pj,
+        })
     })?;
+    tmp.0 = None;
     let ctl = Arc::new(JobCtl::default());
     st.jobs
         .lock()

@@ -24,6 +24,8 @@ mod sessions;
 
 use axum::routing::{delete, get, post, MethodRouter};
 
+pub(crate) use sessions::close_session;
+
 use super::error::ApiError;
 use super::state::AppState;
 

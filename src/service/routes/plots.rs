@@ -42,12 +42,15 @@ pub(crate) async fn calibration_plot(
     let cached = dir.join("plots").join(format!("{name}.png"));
     let png = match tokio::fs::read(&cached).await {
         Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+        Err(e) => {
+            // Not cached yet, or the cache is unreadable: draw the figure again.
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!(calibration = %id, error = %e, "cannot read the plot cache");
+            }
             let st2 = st.clone();
             st.on_worker(move || render_and_cache(&st2, &id, &dir, name))
                 .await?
         }
-        Err(e) => return Err(e.into()),
     };
     Ok(typed("image/png", png))
 }
@@ -64,19 +67,28 @@ fn render_and_cache(
     let figs = calibration_figures(&profile, &rows, DEFAULT_SIZE_PX.0, DEFAULT_SIZE_PX.1)
         .map_err(ApiError::internal)?;
     let plots = dir.join("plots");
-    // Not `create_dir_all`: a calibration deleted meanwhile must not be re-created.
-    match std::fs::create_dir(&plots) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+    // Not `create_dir_all`: a calibration deleted meanwhile must not be re-created. The cache is an
+    // optimisation: when it cannot be written (read-only or full disk) the figure is still served.
+    let mut cache = match std::fs::create_dir(&plots) {
+        Ok(()) => true,
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => true,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             return Err(ApiError::NotFound(format!("calibration {id} was deleted")))
         }
-        Err(e) => return Err(e.into()),
-    }
+        Err(e) => {
+            tracing::warn!(calibration = %id, error = %e, "cannot cache plots");
+            false
+        }
+    };
     let mut out = None;
     for (n, img) in &figs.images {
         let bytes = crate::io::plot::encode_png(img).map_err(ApiError::internal)?;
-        crate::util::write_atomic(&plots.join(format!("{n}.png")), &bytes)?;
+        if cache {
+            if let Err(e) = crate::util::write_atomic(&plots.join(format!("{n}.png")), &bytes) {
+                tracing::warn!(calibration = %id, error = %e, "cannot cache plots");
+                cache = false;
+            }
+        }
         if *n == name {
             out = Some(bytes);
         }

@@ -1,11 +1,17 @@
 //! Live sessions: `POST /v1/sessions` keeps a localiser for a done calibration in memory; batches of frames
 //! posted to it (TIFF or raw u16) are localised at once and answered with their rows, frame numbers
 //! continuing across batches; `DELETE` closes it and stores its table as a job result.
+//!
+//! Bounds: at most `max_sessions` are open (429 beyond); one idle for `session_idle` is closed as if
+//! deleted; at most `max_session_uploads` batches are received or localised at once (429 with
+//! `Retry-After` beyond, before the body is read), each body at most the decoded-bytes budget.
 
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
-use axum::body::Bytes;
+use std::time::Instant;
+
+use axum::body::{Body, Bytes};
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path as UrlPath, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -22,10 +28,10 @@ use crate::io::table::{Localization, TableFormat};
 use crate::localize::{LocalizeParams, Localizer};
 use crate::service::db::{state, NewJob};
 use crate::service::error::{poison, ApiError, ApiResult};
-use crate::service::frames::decode_frame_batch;
+use crate::service::frames::{decode_frame_batch, BatchLimits};
 use crate::service::reply::{json_response, typed};
 use crate::service::request::{
-    body_bytes, content_type, dim, parse_id, query, table_format, SessionOptions,
+    body_bytes, content_type, dim, parse_id, query, read_body, table_format, SessionOptions,
 };
 use crate::service::state::{AppState, Session};
 use crate::service::workers;
@@ -57,22 +63,39 @@ pub(crate) async fn post_session(
     let params = LocalizeParams::try_from(req.options)?;
     let cal = done_calibration(&st, &req.calibration_id)?;
     let st2 = st.clone();
+    tokio::task::spawn_blocking(move || st2.expire_sessions()).await??;
+    let slot =
+        st.session_slots
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ApiError::TooManyRequests {
+                msg: format!(
+                "{} live sessions are open; close one (DELETE /v1/sessions/{{id}}) or retry later",
+                st.cfg.max_sessions
+            ),
+                retry_after_s: 5,
+            })?;
+    let st2 = st.clone();
     let p2 = params.clone();
-    let session = tokio::task::spawn_blocking(move || -> ApiResult<Session> {
-        let profile = st2.profile(&cal)?;
-        let loc =
-            Localizer::new(&profile, &p2).map_err(|e| ApiError::Unprocessable(e.to_string()))?;
-        let scratch = vec![Mutex::new(loc.scratch().map_err(ApiError::internal)?)];
-        Ok(Session {
-            loc,
-            scratch,
-            rows: Vec::new(),
-            frames: 0,
-            calibration_id: cal,
-            params: p2,
+    // Building the localiser is CPU work (the spline PSF's tables): it waits for a worker like a batch.
+    let session = st
+        .on_worker(move || -> ApiResult<Session> {
+            let profile = st2.profile(&cal)?;
+            let loc = Localizer::new(&profile, &p2)
+                .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+            let scratch = vec![Mutex::new(loc.scratch().map_err(ApiError::internal)?)];
+            Ok(Session {
+                loc,
+                scratch,
+                rows: Vec::new(),
+                frames: 0,
+                calibration_id: cal,
+                params: p2,
+                last_used: Instant::now(),
+                _slot: slot,
+            })
         })
-    })
-    .await??;
+        .await?;
     let (w, h) = session.loc.frame_size();
     let id = Uuid::new_v4();
     let ids = id.to_string();
@@ -94,6 +117,9 @@ fn open_session(st: &AppState, id: &str) -> ApiResult<(Uuid, Arc<Mutex<Session>>
     let id = parse_id(id)?;
     let ids = id.to_string();
     if let Some(s) = st.sessions.lock().map_err(poison)?.get(&ids) {
+        if let Ok(mut g) = s.try_lock() {
+            g.last_used = Instant::now();
+        }
         return Ok((id, s.clone()));
     }
     match st.db.session(&ids)? {
@@ -118,7 +144,7 @@ fn decode_frames(
     ct: &str,
     q: &RawQuery,
     body: &[u8],
-    limits: crate::io::tiff::ReadLimits,
+    limits: BatchLimits,
 ) -> ApiResult<Vec<Array2<f32>>> {
     decode_frame_batch(
         ct,
@@ -143,24 +169,44 @@ pub(crate) async fn post_frames(
     UrlPath(id): UrlPath<String>,
     q: Result<Query<RawQuery>, QueryRejection>,
     headers: HeaderMap,
-    body: Result<Bytes, BytesRejection>,
+    body: Body,
 ) -> ApiResult<Response> {
     let (id, session) = open_session(&st, &id)?;
     let q = query(q)?;
     let ct = content_type(&headers);
+    let (fw, fh) = session.lock().map_err(poison)?.loc.frame_size();
+    let limits = BatchLimits {
+        read: st.cfg.limits,
+        frame_size: Some((fw, fh)),
+        max_decoded_bytes: st.cfg.max_decoded_bytes,
+    };
     if !matches!(
         ct.as_str(),
         "image/tiff" | "image/tif" | "application/octet-stream"
     ) {
         // Reject before reading the body.
-        decode_frames(&ct, &q, &[], st.cfg.limits)?;
+        decode_frames(&ct, &q, &[], limits)?;
     }
-    let body = body_bytes(body, st.cfg.max_upload_bytes)?;
+    // Admitted before the body is read, so that refused batches are not buffered either.
+    let upload =
+        st.upload_slots
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ApiError::TooManyRequests {
+                msg: format!(
+                    "{} session batches are already being received or localised; retry shortly",
+                    st.cfg.max_session_uploads
+                ),
+                retry_after_s: 1,
+            })?;
+    let limit = st.cfg.max_upload_bytes.min(st.cfg.max_decoded_bytes);
+    let body = read_body(body, limit).await?;
     let nd = wants_ndjson(&headers);
     let st2 = st.clone();
     let out = st
         .on_worker(move || {
-            let frames = decode_frames(&ct, &q, &body, st2.cfg.limits)?;
+            let _upload = upload;
+            let frames = decode_frames(&ct, &q, &body, limits)?;
             drop(body);
             let mut s = session.lock().map_err(poison)?;
             let batch = localize_batch(&mut s, &frames, st2.cfg.limits.max_frames)?;
@@ -188,6 +234,7 @@ pub(crate) async fn post_frames(
                               "frames_total": s.frames, "frame_numbering": "0-based"}),
             )?;
             s.rows.extend(batch);
+            s.last_used = Instant::now();
             st2.db.set_session(
                 &id.to_string(),
                 state::OPEN,
@@ -318,17 +365,26 @@ pub(crate) async fn delete_session(
             "session {id} is already closing"
         )));
     };
-    let job = Uuid::new_v4();
     let st2 = st.clone();
-    let (frames, n, cal, pj) =
-        tokio::task::spawn_blocking(move || -> ApiResult<(u32, usize, Uuid, String)> {
-            let s = session.lock().map_err(poison)?;
-            workers::save_session_table(&st2, &job, &s)?;
-            let pj = serde_json::to_string(&json!({"localize": s.params, "session_id": ids}))
-                .map_err(ApiError::internal)?;
-            Ok((s.frames, s.rows.len(), s.calibration_id, pj))
-        })
-        .await??;
+    let v = tokio::task::spawn_blocking(move || close_session(&st2, id, &session)).await??;
+    Ok(json_response(StatusCode::OK, v))
+}
+
+/// Close a session already removed from the open ones: write its table as a `done` job of kind
+/// `session` and mark the session closed; returns the reply of `DELETE /v1/sessions/{id}`. Blocking.
+pub(crate) fn close_session(
+    st: &AppState,
+    id: Uuid,
+    session: &Arc<Mutex<Session>>,
+) -> ApiResult<serde_json::Value> {
+    let ids = id.to_string();
+    let job = Uuid::new_v4();
+    let s = session.lock().map_err(poison)?;
+    workers::save_session_table(st, &job, &s)?;
+    let pj = serde_json::to_string(&json!({"localize": s.params, "session_id": ids}))
+        .map_err(ApiError::internal)?;
+    let (frames, n, cal) = (s.frames, s.rows.len(), s.calibration_id);
+    drop(s);
     let jobs = job.to_string();
     st.db.insert_job(&NewJob {
         id: &jobs,
@@ -339,16 +395,10 @@ pub(crate) async fn delete_session(
         localizations: n as i64,
         params_json: &pj,
     })?;
-    st.db.set_session(
-        &id.to_string(),
-        state::CLOSED,
-        frames as i64,
-        n as i64,
-        Some(&jobs),
-    )?;
-    Ok(json_response(
-        StatusCode::OK,
-        json!({"id": id.to_string(), "state": state::CLOSED, "job_id": jobs, "frames": frames, "localizations": n,
+    st.db
+        .set_session(&ids, state::CLOSED, frames as i64, n as i64, Some(&jobs))?;
+    Ok(
+        json!({"id": ids, "state": state::CLOSED, "job_id": jobs, "frames": frames, "localizations": n,
                "localizations_url": format!("/v1/jobs/{jobs}/localizations")}),
-    ))
+    )
 }
