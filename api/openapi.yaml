@@ -9,7 +9,8 @@ info:
     nanometres on the object side, photons = photoelectrons; frames are 1-based in CSV and 0-based in
     JSON / NDJSON. A guide with examples: [docs/api.md](../docs/api.md).
 
-    Ids are server-generated UUIDs; a path id that is not a UUID gets 400. Every error is
+    Ids are server-generated UUIDs, accepted only in canonical form (36 characters, lower-case hex and
+    hyphens); any other path id or calibration_id gets 400. Every error is
     `application/problem+json` (schema `Problem`). With `--token-file`, every route except `/healthz` needs
     `Authorization: Bearer <token>` (401 otherwise). Work left `queued` or `running` when the server stopped
     is marked `failed` with error `interrupted` at the next start.
@@ -17,7 +18,19 @@ info:
     Timeouts (`--request-timeout-s`, default 60): a request body may not stall for longer (408); requests
     other than the uploads (POST /v1/calibrations, /v1/calibrations:import, /v1/jobs, /v1/depthmaps,
     /v1/sessions/{id}/frames) must reach their response head within it (408 otherwise, e.g. a plot or
-    render waiting for a busy worker). Streamed table downloads are not cut.
+    render waiting for a busy worker). Streamed table downloads are not cut. A connection that does not send
+    a complete request head within the same time, or idles that long between requests, is closed.
+
+    Browser checks (any route, before authentication; docs/api.md#security): a Host header that is not
+    localhost, a loopback or listening address or a name given with --allowed-host gets 403 (DNS
+    rebinding); a request other than GET/HEAD/OPTIONS whose Origin is neither the server's own nor one given
+    with --cors-origin gets 403 (cross-site request forgery). Replies to an allowed origin carry
+    Access-Control-Allow-Origin; its preflight OPTIONS requests are answered 204.
+
+    Resource bounds: what one request decodes (a calibration stack, a session batch, an unpacked import) is
+    at most --max-decoded-mb (413); every TIFF page's declared size is checked before it is decoded. Open
+    sessions (--max-sessions), session batches in flight (--max-session-uploads) and queued work
+    (--max-queued, admitted atomically) beyond their bounds get 429 with Retry-After. A full disk gives 507.
 servers:
   - url: http://127.0.0.1:8571
 security:
@@ -130,6 +143,7 @@ paths:
         '413': {$ref: '#/components/responses/Problem'}
         '415': {$ref: '#/components/responses/Problem'}
         '422': {$ref: '#/components/responses/Problem'}
+        '507': {$ref: '#/components/responses/Problem'}
   /v1/calibrations/{id}:
     parameters:
       - {$ref: '#/components/parameters/Id'}
@@ -144,7 +158,7 @@ paths:
         '400': {$ref: '#/components/responses/Problem'}
         '404': {$ref: '#/components/responses/Problem'}
     delete:
-      summary: Delete a finished (done or failed) calibration and its profile
+      summary: Delete a finished (done or failed) calibration and its profile (409 while it runs, or while queued or running jobs or depth maps use it)
       responses:
         '204': {description: deleted}
         '400': {$ref: '#/components/responses/Problem'}
@@ -321,6 +335,7 @@ paths:
         '409': {$ref: '#/components/responses/Problem'}
         '415': {$ref: '#/components/responses/Problem'}
         '422': {$ref: '#/components/responses/Problem'}
+        '429': {$ref: '#/components/responses/TooMany'}
   /v1/sessions/{id}:
     parameters:
       - {$ref: '#/components/parameters/Id'}
@@ -379,6 +394,7 @@ paths:
         '413': {$ref: '#/components/responses/Problem'}
         '415': {$ref: '#/components/responses/Problem'}
         '422': {$ref: '#/components/responses/Problem'}
+        '429': {$ref: '#/components/responses/TooMany'}
   /v1/sessions/{id}/localizations:
     parameters:
       - {$ref: '#/components/parameters/Id'}
