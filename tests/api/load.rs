@@ -17,7 +17,16 @@ use crate::server::{calibrate, client, post_tar, wait_done, Server};
 #[ignore = "load test: 20 concurrent clients (slow on 2 cores)"]
 fn twenty_concurrent_clients_each_run_a_job_and_a_session() {
     let f = fixtures();
-    let s = Server::start(&["--workers", "2", "--max-queued", "64"]);
+    let s = Server::start(&[
+        "--workers",
+        "2",
+        "--max-queued",
+        "64",
+        "--max-sessions",
+        "64",
+        "--max-session-uploads",
+        "64",
+    ]);
     let c = client();
     let cal = calibrate(&s, &c);
     // Reference row count from one job.

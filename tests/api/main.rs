@@ -13,6 +13,7 @@ mod wire;
 mod bad_input;
 mod depthmaps;
 mod design;
+mod hostile_load;
 mod import;
 mod jobs_sessions;
 mod load;

@@ -88,6 +88,11 @@ impl Server {
         panic!("server did not become ready");
     }
 
+    /// The server process's id (for its memory and descriptor counts in `/proc`).
+    pub(crate) fn pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, |c| c.id())
+    }
+
     /// The URL of path `p` on this server.
     pub(crate) fn url(&self, p: &str) -> String {
         format!("{}{p}", self.base)
