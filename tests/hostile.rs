@@ -628,6 +628,28 @@ async fn session_bomb_is_refused() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn depthmap_frame_larger_than_the_calibration_is_refused_undecoded() {
+    let (_d, _st, r) = server(|_| {});
+    let cal = import_demo(&r).await;
+    let bomb = declared_tiff(&[(8192, 8192, vec![0u8; 64])]);
+    let req = post_form(
+        "/v1/depthmaps",
+        &[
+            ("calibration_id", None, cal.as_bytes()),
+            ("frame", Some("frame.tif"), &bomb),
+        ],
+    );
+    let rep = call(&r, req).await;
+    assert_eq!(
+        rep.status,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "{}",
+        rep.detail()
+    );
+    assert!(rep.detail().contains("8192"), "{}", rep.detail());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn calibration_stack_over_the_decoded_budget_is_413() {
     let (dir, _st, r) = server(|c| c.max_decoded_bytes = 4 << 20);
     // Five planes declaring 2048 × 2048 px: 80 MiB decoded, from a file of a few KiB.
@@ -745,11 +767,17 @@ async fn session_uploads_in_flight_are_capped() {
     .await;
     let sid = rep.json()["id"].as_str().unwrap().to_string();
     let uri = format!("/v1/sessions/{sid}/frames");
-    // A batch whose body is still arriving holds the only place.
+    // A batch whose body is still arriving holds the only place. The body is read only once the batch is
+    // admitted, so its first poll says that the place is taken.
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(4);
-    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
-        rx.recv().await.map(|item| (item, rx))
-    });
+    let (polled_tx, polled_rx) = tokio::sync::oneshot::channel::<()>();
+    let stream =
+        futures_util::stream::unfold((rx, Some(polled_tx)), |(mut rx, mut polled)| async move {
+            if let Some(p) = polled.take() {
+                let _ = p.send(());
+            }
+            rx.recv().await.map(|item| (item, (rx, polled)))
+        });
     let slow = Request::post(&uri)
         .header(header::CONTENT_TYPE, "image/tiff")
         .body(Body::from_stream(stream))
@@ -759,22 +787,18 @@ async fn session_uploads_in_flight_are_capped() {
     tx.send(Ok(Bytes::copy_from_slice(&m[..100])))
         .await
         .unwrap();
+    tokio::time::timeout(Duration::from_secs(10), polled_rx)
+        .await
+        .expect("the first batch was never admitted")
+        .unwrap();
     let other = || {
         Request::post(&uri)
             .header(header::CONTENT_TYPE, "image/tiff")
             .body(Body::from(movie(1)))
             .unwrap()
     };
-    let mut refused = None;
-    for _ in 0..100 {
-        let rep = call(&r, other()).await;
-        if rep.status == StatusCode::TOO_MANY_REQUESTS {
-            refused = Some(rep);
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    let refused = refused.expect("a second batch was admitted while the first was in flight");
+    let refused = call(&r, other()).await;
+    assert_eq!(refused.status, StatusCode::TOO_MANY_REQUESTS);
     assert_eq!(refused.headers[header::RETRY_AFTER], "1");
     tx.send(Ok(Bytes::copy_from_slice(&m[100..])))
         .await

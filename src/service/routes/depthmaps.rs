@@ -146,8 +146,13 @@ pub(crate) async fn post_depthmap(
     let o2 = opts.clone();
     let (profile, dcal, frame) = tokio::task::spawn_blocking(
         move || -> ApiResult<(Arc<Profile>, DepthCalibration, Array2<f32>)> {
-            let frame = read_page(&tmp_path, page, st2.cfg.limits)?;
             let profile = st2.profile(&cal)?;
+            // Pages larger than the calibration's frames are refused from their headers, undecoded.
+            let (fw, fh) = profile.frame_size_px;
+            let mut limits = st2.cfg.limits;
+            limits.max_width = limits.max_width.min(fw);
+            limits.max_height = limits.max_height.min(fh);
+            let frame = read_page(&tmp_path, page, limits)?;
             output::check_frame(&profile, frame.view())?;
             let dcal = DepthCalibration::from_profile(&profile).map_err(|e| {
                 ApiError::Unprocessable(format!(

@@ -174,10 +174,11 @@ pub(crate) async fn post_frames(
     let (id, session) = open_session(&st, &id)?;
     let q = query(q)?;
     let ct = content_type(&headers);
-    let (fw, fh) = session.lock().map_err(poison)?.loc.frame_size();
-    let limits = BatchLimits {
+    // The frame size is the session's, checked on the worker with the session locked (a batch of the
+    // same session may be running: no lock is taken on the async runtime).
+    let mut limits = BatchLimits {
         read: st.cfg.limits,
-        frame_size: Some((fw, fh)),
+        frame_size: None,
         max_decoded_bytes: st.cfg.max_decoded_bytes,
     };
     if !matches!(
@@ -206,9 +207,10 @@ pub(crate) async fn post_frames(
     let out = st
         .on_worker(move || {
             let _upload = upload;
+            let mut s = session.lock().map_err(poison)?;
+            limits.frame_size = Some(s.loc.frame_size());
             let frames = decode_frames(&ct, &q, &body, limits)?;
             drop(body);
-            let mut s = session.lock().map_err(poison)?;
             let batch = localize_batch(&mut s, &frames, st2.cfg.limits.max_frames)?;
             let first = s.frames;
             s.frames += frames.len() as u32;
