@@ -234,6 +234,19 @@ pub(crate) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
     Ok(Bytes::from(buf))
 }
 
+/// Read and discard a request body (at most `limit` bytes; stops at the first error), so that an early
+/// reply reaches a client that sends its whole body first.
+pub(crate) async fn drain_body(body: Body, limit: usize) {
+    let mut s = body.into_data_stream();
+    let mut n = 0usize;
+    while let Some(Ok(chunk)) = s.next().await {
+        n += chunk.len();
+        if n > limit {
+            break;
+        }
+    }
+}
+
 /// A whole (small) request body, or 413 / 400.
 pub(crate) fn body_bytes(b: Result<Bytes, BytesRejection>, limit: usize) -> ApiResult<Bytes> {
     b.map_err(|e| {

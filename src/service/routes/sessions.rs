@@ -31,7 +31,8 @@ use crate::service::error::{poison, ApiError, ApiResult};
 use crate::service::frames::{decode_frame_batch, BatchLimits};
 use crate::service::reply::{json_response, typed};
 use crate::service::request::{
-    body_bytes, content_type, dim, parse_id, query, read_body, table_format, SessionOptions,
+    body_bytes, content_type, dim, drain_body, parse_id, query, read_body, table_format,
+    SessionOptions,
 };
 use crate::service::state::{AppState, Session};
 use crate::service::workers;
@@ -162,21 +163,31 @@ fn wants_ndjson(h: &HeaderMap) -> bool {
         .is_some_and(|v| v.contains("application/x-ndjson"))
 }
 
-/// `POST /v1/sessions/{id}/frames`: localise a batch (TIFF, or raw u16 with `?width=&height=&count=`) and
-/// answer its rows as JSON, or NDJSON with `Accept: application/x-ndjson`.
-pub(crate) async fn post_frames(
-    State(st): State<AppState>,
-    UrlPath(id): UrlPath<String>,
+/// What a batch needs once admitted: the session, the query, the content type, the decoding limits and
+/// its place among `max_session_uploads`.
+type Admitted = (
+    Uuid,
+    Arc<Mutex<Session>>,
+    RawQuery,
+    String,
+    BatchLimits,
+    tokio::sync::OwnedSemaphorePermit,
+);
+
+/// Admit a batch before its body is read: an open session, a valid query and content type, and a free
+/// place among `max_session_uploads` (429 with `Retry-After: 1` otherwise).
+fn admit_batch(
+    st: &AppState,
+    id: &str,
     q: Result<Query<RawQuery>, QueryRejection>,
-    headers: HeaderMap,
-    body: Body,
-) -> ApiResult<Response> {
-    let (id, session) = open_session(&st, &id)?;
+    headers: &HeaderMap,
+) -> ApiResult<Admitted> {
+    let (id, session) = open_session(st, id)?;
     let q = query(q)?;
-    let ct = content_type(&headers);
+    let ct = content_type(headers);
     // The frame size is the session's, checked on the worker with the session locked (a batch of the
     // same session may be running: no lock is taken on the async runtime).
-    let mut limits = BatchLimits {
+    let limits = BatchLimits {
         read: st.cfg.limits,
         frame_size: None,
         max_decoded_bytes: st.cfg.max_decoded_bytes,
@@ -185,10 +196,8 @@ pub(crate) async fn post_frames(
         ct.as_str(),
         "image/tiff" | "image/tif" | "application/octet-stream"
     ) {
-        // Reject before reading the body.
         decode_frames(&ct, &q, &[], limits)?;
     }
-    // Admitted before the body is read, so that refused batches are not buffered either.
     let upload =
         st.upload_slots
             .clone()
@@ -200,6 +209,27 @@ pub(crate) async fn post_frames(
                 ),
                 retry_after_s: 1,
             })?;
+    Ok((id, session, q, ct, limits, upload))
+}
+
+/// `POST /v1/sessions/{id}/frames`: localise a batch (TIFF, or raw u16 with `?width=&height=&count=`) and
+/// answer its rows as JSON, or NDJSON with `Accept: application/x-ndjson`.
+pub(crate) async fn post_frames(
+    State(st): State<AppState>,
+    UrlPath(id): UrlPath<String>,
+    q: Result<Query<RawQuery>, QueryRejection>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let (id, session, q, ct, mut limits, upload) = match admit_batch(&st, &id, q, &headers) {
+        Ok(a) => a,
+        Err(e) => {
+            // Read and drop the body before answering (nothing is kept): clients that send the whole body
+            // before reading the reply would otherwise see a reset connection.
+            drain_body(body, st.cfg.max_upload_bytes).await;
+            return Err(e);
+        }
+    };
     let limit = st.cfg.max_upload_bytes.min(st.cfg.max_decoded_bytes);
     let body = read_body(body, limit).await?;
     let nd = wants_ndjson(&headers);
