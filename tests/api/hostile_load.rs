@@ -40,8 +40,6 @@ fn hostile_load_sessions_and_slow_headers() {
         "64",
         "--max-session-uploads",
         "64",
-        "--request-timeout-s",
-        "5",
     ]);
     let c = client();
     let cal = calibrate(&s, &c);
@@ -61,6 +59,7 @@ fn hostile_load_sessions_and_slow_headers() {
                         .send()
                         .unwrap();
                     if r.status() != 201 {
+                        eprintln!("session refused: {}", r.status());
                         return (lat, 1);
                     }
                     let sid = r.json::<Value>().unwrap()["id"]
@@ -77,6 +76,7 @@ fn hostile_load_sessions_and_slow_headers() {
                             .send()
                             .unwrap();
                         if r.status() != 200 {
+                            eprintln!("batch refused: {}", r.status());
                             errors += 1;
                         }
                         let _ = r.bytes();
@@ -113,7 +113,10 @@ fn hostile_load_sessions_and_slow_headers() {
         hwm / 1024
     );
     assert_eq!(errors, 0);
-    // 2000 connections that send half a request head and then nothing.
+    drop(s);
+    // 2000 connections that send half a request head and then nothing, on a server with a 5 s timeout.
+    let s = Server::start(&["--request-timeout-s", "5"]);
+    let c = client();
     let fds0 = fds(s.pid());
     let t0 = Instant::now();
     let mut slow = Vec::new();
