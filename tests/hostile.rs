@@ -942,3 +942,43 @@ async fn session_results_share_one_mode_and_plots_survive_cache_failures() {
     assert_eq!(rep.status, StatusCode::OK, "{}", rep.detail());
     assert!(rep.body.starts_with(b"\x89PNG"));
 }
+
+#[test]
+fn cli_errors_name_the_address_and_the_path() {
+    let bin = env!("CARGO_BIN_EXE_ckm");
+    let dir = tempfile::tempdir().unwrap();
+    // The port is taken: the error names the address and what to do.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let out = std::process::Command::new(bin)
+        .args(["serve", "--addr", &addr, "--data"])
+        .arg(dir.path().join("data"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("cannot listen on {addr}")) && err.contains("another address"),
+        "{err}"
+    );
+    // --out below a file: the error names the file in the way.
+    let movie_path = dir.path().join("movie.tif");
+    std::fs::write(&movie_path, movie(1)).unwrap();
+    let afile = dir.path().join("afile");
+    std::fs::write(&afile, b"x").unwrap();
+    let out = std::process::Command::new(bin)
+        .arg("localize")
+        .arg(&movie_path)
+        .arg("--calibration")
+        .arg(demo_dir())
+        .arg("--out")
+        .arg(afile.join("l.csv"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{} is a file, not a directory", afile.display())),
+        "{err}"
+    );
+}
