@@ -279,6 +279,80 @@ paths:
         '404': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
         '422': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/drift:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - name: format
+        in: query
+        schema: {type: string, enum: [csv, json, ndjson], default: csv}
+    post:
+      summary: A done job's table drift-corrected in 3D (as `ckm drift`), answered as a new table
+      description: >-
+        Same rows in the same order with x, y, z = measured − drift(frame). The JSON table's
+        `metadata.drift` holds the report (method, `precision_nm` per axis from split halves, what was chosen
+        from the data, warnings) and `trajectory_nm` (`dx`, `dy`, `dz`: one value per frame, frame 1 first,
+        relative to frame 1). The job's own result is not changed. Runs on a worker.
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                method: {type: string, enum: [auto, rcc, fiducial], default: auto}
+                segment_frames: {type: integer, minimum: 1, description: 'lateral segment length (frames) instead of the one chosen from the data (auto only)'}
+                max_shift_nm: {type: number, default: 1000, description: largest drift between two coarse segments searched (nm)}
+                max_precision_xy_nm: {type: number, default: 10, description: a worse lateral drift precision (nm) is a 422, not a correction}
+                max_precision_z_nm: {type: number, default: 40, description: a worse axial drift precision (nm) is a 422}
+                fiducial_min_presence: {type: number, default: 0.5, description: 'fiducial method: fraction of the frames an emitter must be present in'}
+                fiducial_max_distance_nm: {type: number, default: 200, description: 'fiducial method: largest lateral step of one fiducial (nm)'}
+      responses:
+        '200':
+          description: the corrected table (columns in schema Localization)
+          content:
+            text/csv: {schema: {type: string}}
+            application/json: {schema: {$ref: '#/components/schemas/LocTable'}}
+            application/x-ndjson: {schema: {$ref: '#/components/schemas/Localization'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/merge:
+    parameters:
+      - {$ref: '#/components/parameters/Id'}
+      - name: format
+        in: query
+        schema: {type: string, enum: [csv, json, ndjson], default: csv}
+    post:
+      summary: A done job's table with the localisations of each blinking event merged (as `ckm merge`)
+      description: >-
+        One row per event: precision-weighted mean x, y, z, summed photons, first frame, reduced
+        uncertainties, plus columns `n_frames` (event length in frames) and `n_locs`. The JSON table's
+        `metadata.merge` holds the report. Meant for drift-corrected tables. Runs on a worker.
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                max_distance_nm: {type: number, description: 'lateral linking distance (nm); absent = a 99.9 % χ² gate from the uncertainty columns'}
+                max_gap_frames: {type: integer, minimum: 0, default: 1, description: dark frames allowed inside one event}
+      responses:
+        '200':
+          description: the merged table
+          content:
+            text/csv: {schema: {type: string}}
+            application/json: {schema: {$ref: '#/components/schemas/LocTable'}}
+            application/x-ndjson: {schema: {$ref: '#/components/schemas/Localization'}}
+        '400': {$ref: '#/components/responses/Problem'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
   /v1/sessions:
     post:
       summary: Open a live session

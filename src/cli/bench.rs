@@ -120,7 +120,7 @@ fn drift(a: DriftBench) -> Result<()> {
     use ckm::analysis::merge::{merge, MergeParams};
     println!(
         "| localisations | frames | time (s) | residual x / y / z (nm) | reported precision x / y / z (nm) | \
-         segments xy / z (frames) | merge: events merged / true | merge rms / ideal x, y, z | \
+         segments xy / z (frames, iterations of pass 1 + 2) | merge: events merged / true | merge rms / ideal x, y, z | \
          merge rms(err/unc) x, y, z |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
@@ -147,8 +147,11 @@ fn drift(a: DriftBench) -> Result<()> {
                         e.precision_nm[0], e.precision_nm[1], e.precision_nm[2]
                     ),
                     format!(
-                        "{} / {}",
-                        e.choices.segment_frames_xy, e.choices.segment_frames_z
+                        "{} / {} ({} + {} iterations)",
+                        e.choices.segment_frames_xy,
+                        e.choices.segment_frames_z,
+                        e.choices.iterations.0,
+                        e.choices.iterations.1
                     ),
                 )
             }

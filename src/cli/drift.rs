@@ -13,8 +13,8 @@ use clap::{Args, ValueEnum};
 use serde_json::{json, Value};
 
 use ckm::analysis::drift::{
-    apply, estimate, parse_drift_csv, picasso_drift_txt, write_drift_csv, Drift, DriftEstimate,
-    DriftMethod, DriftParams, FiducialParams,
+    apply, estimate, parse_drift_csv, picasso_drift_txt, write_drift_csv, Drift, DriftMethod,
+    DriftParams, FiducialParams,
 };
 use ckm::analysis::merge::{merge, MergeParams};
 use ckm::io::plot::{save_png, Plot, Series, Style, PALETTE};
@@ -183,17 +183,6 @@ pub fn plot_drift(drift: &Drift, path: &Path, title: &str) -> Result<()> {
     save_png(&plot, path).with_context(|| format!("writing {}", path.display()))
 }
 
-fn report_json(est: &DriftEstimate) -> Value {
-    json!({
-        "method": est.method,
-        "precision_nm": {"x": est.precision_nm[0], "y": est.precision_nm[1], "z": est.precision_nm[2]},
-        "drift_range_nm": est.drift.range_nm(),
-        "n_frames": est.drift.n_frames(),
-        "choices": est.choices,
-        "warnings": est.warnings,
-    })
-}
-
 /// Run `ckm drift`.
 pub fn run(a: DriftArgs) -> Result<()> {
     let table = read_table(&a.locs)?;
@@ -223,7 +212,7 @@ pub fn run(a: DriftArgs) -> Result<()> {
             },
         };
         let est = estimate(&rows, &p).with_context(|| format!("drift of {}", a.locs.display()))?;
-        let report = report_json(&est);
+        let report = est.report();
         if !a.json {
             let c = &est.choices;
             eprintln!(

@@ -336,6 +336,43 @@ class Job:
             params["frames"] = _frames_query(frames)
         return from_json_table(self._client._json("GET", f"/v1/jobs/{self.id}/localizations", params=params))
 
+    def drift(self, **options: Any) -> pd.DataFrame:
+        """The job's table drift-corrected in 3D on the server (``ckm drift``), as a new DataFrame.
+
+        Same rows in the same order with x, y, z = measured − drift(frame) (nm). ``options`` are the
+        server's names: ``method`` ("auto", "rcc", "fiducial"), ``segment_frames``, ``max_shift_nm``,
+        ``max_precision_xy_nm``, ``max_precision_z_nm``, ``fiducial_min_presence``,
+        ``fiducial_max_distance_nm``. ``df.attrs["drift"]`` holds the report (``precision_nm`` per axis,
+        ``choices``, ``warnings``) and ``df.attrs["trajectory"]`` a DataFrame ``frame`` (0-based), ``dx``,
+        ``dy``, ``dz`` (nm, relative to frame 0). Raises :class:`CkmError` (422) when the data are too
+        sparse for a trustworthy estimate. The job's own table is not changed.
+        """
+        doc = self._client._json("POST", f"/v1/jobs/{self.id}/drift", params={"format": "json"}, json=dict(options))
+        df = from_json_table(doc)
+        report = dict(df.attrs["metadata"].get("drift") or {})
+        tr = report.pop("trajectory_nm", None) or {"dx": [], "dy": [], "dz": []}
+        df.attrs["drift"] = report
+        df.attrs["trajectory"] = pd.DataFrame(
+            {"frame": np.arange(len(tr["dx"]), dtype=np.int64), "dx": tr["dx"], "dy": tr["dy"], "dz": tr["dz"]}
+        )
+        return df
+
+    def merge(self, max_distance_nm: Optional[float] = None, max_gap_frames: int = 1) -> pd.DataFrame:
+        """The job's table with each blinking event's localisations merged on the server (``ckm merge``).
+
+        One row per event: precision-weighted mean x, y, z (nm), summed intensity, first frame, reduced
+        uncertainties, plus columns ``n_frames`` and ``n_locs``. ``max_distance_nm`` None = the gate from the
+        uncertainty columns; ``max_gap_frames`` dark frames are allowed inside an event. Merge a
+        drift-corrected table. ``df.attrs["merge"]`` holds the report.
+        """
+        body: Dict[str, Any] = {"max_gap_frames": int(max_gap_frames)}
+        if max_distance_nm is not None:
+            body["max_distance_nm"] = float(max_distance_nm)
+        doc = self._client._json("POST", f"/v1/jobs/{self.id}/merge", params={"format": "json"}, json=body)
+        df = from_json_table(doc)
+        df.attrs["merge"] = dict(df.attrs["metadata"].get("merge") or {})
+        return df
+
     def render_png(
         self, pixel_nm: float = 10.0, z_min_nm: Optional[float] = None, z_max_nm: Optional[float] = None
     ) -> bytes:

@@ -9,8 +9,9 @@
 //!    two localisations' error ellipsoids, broadened by `b`, which anneals from 2 σ to 0 to widen the
 //!    basin of attraction); the update is one diagonal Newton step on the sum of `w`. z uses its own σ and
 //!    its own (longer) segments, so the axial drift is neither blurred by the lateral weighting nor
-//!    starved of data. Neighbours are found in a uniform grid with z scaled by σxy/σz; for dense data a
-//!    random subset of about 48 neighbours per localisation serves as the reference.
+//!    starved of data. Neighbours are found in a grid with z scaled by σxy/σz, reused across iterations
+//!    (`refine.rs`); for dense data a fixed random subset of about 20 neighbours per localisation serves
+//!    as the reference, and at most 1000 localisations per segment (evenly spaced) vote in pass 1.
 //! 3. **Segment lengths from the data, pass 2**: with `ρ` localisations per frame, the harmonic-mean
 //!    variance `σ²` per axis and the drift's rms curvature `κ` measured on the pass-1 trajectory, a
 //!    segment of `L` frames has a statistical error `≈ 2σ² / (ρL)` and an averaging bias `≈ κL² / 24`; the
@@ -23,22 +24,22 @@
 //! Missing uncertainty columns are replaced by 10 nm laterally and 50 nm axially, with a warning.
 //! Without z information (constant z) the axial drift is not estimated (0).
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::fiducial::{fiducial_drift, FiducialParams};
-use super::grid::Grid;
 use super::precision::split_half;
 use super::rcc::rcc;
+use super::refine::{refine, Segments};
 use super::{check_rows, Drift, DriftError};
 use crate::io::table::Localization;
 
 /// Fewest localisations the fiducial-free methods accept.
 const MIN_LOCALIZATIONS: usize = 200;
+/// Most localisations per segment that vote in pass 1 (it only needs the drift's shape for the
+/// segment-length choice and a start for pass 2, which uses every localisation).
+const PASS1_CAP: usize = 1000;
 /// Fewest localisations per refinement segment.
 const MIN_SEGMENT_LOCS: f64 = 30.0;
-/// Target number of reference neighbours per localisation (dense data are subsampled to it).
-const TARGET_NEIGHBOURS: f64 = 48.0;
 
 /// How the drift is estimated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -130,6 +131,21 @@ pub struct DriftEstimate {
     pub choices: DriftChoices,
     /// Notes for the user (assumed uncertainties, …).
     pub warnings: Vec<String>,
+}
+
+impl DriftEstimate {
+    /// The run's report as JSON: method, precision per axis (nm), drift range (nm), frames, what was
+    /// chosen from the data, warnings (the trajectory itself is not included).
+    pub fn report(&self) -> serde_json::Value {
+        serde_json::json!({
+            "method": self.method,
+            "precision_nm": {"x": self.precision_nm[0], "y": self.precision_nm[1], "z": self.precision_nm[2]},
+            "drift_range_nm": self.drift.range_nm(),
+            "n_frames": self.drift.n_frames(),
+            "choices": self.choices,
+            "warnings": self.warnings,
+        })
+    }
 }
 
 /// The localisations that vote, sorted by frame, with per-axis uncertainties.
@@ -348,256 +364,6 @@ pub(super) fn curve(centres: &[f64], nodes: &[f64], n_frames: usize) -> Vec<f64>
     out
 }
 
-/// Per-segment sums of the overlap's gradient (`g`), mean-shift (`m`) and Newton (`h`) terms per axis.
-#[derive(Clone, Copy, Default)]
-struct Acc {
-    g: [f64; 3],
-    m: [f64; 3],
-    h: [f64; 3],
-    pairs: u64,
-}
-
-impl Acc {
-    fn add(&mut self, o: &Acc) {
-        for a in 0..3 {
-            self.g[a] += o.g[a];
-            self.m[a] += o.m[a];
-            self.h[a] += o.h[a];
-        }
-        self.pairs += o.pairs;
-    }
-    /// The diagonal Newton step of axis `a` (at most twice the mean-shift step), if any pair voted.
-    fn step(&self, a: usize) -> Option<f64> {
-        (self.m[a] > 0.0).then(|| self.g[a] / self.h[a].max(0.5 * self.m[a]))
-    }
-}
-
-/// The segmentation of one refinement pass.
-struct Segments {
-    /// Lateral segment length (frames).
-    len: usize,
-    /// Lateral segments per axial segment.
-    zf: usize,
-}
-
-/// Summary of one refinement run.
-struct Refined {
-    iterations: usize,
-    unsupported_fraction: f64,
-}
-
-/// SplitMix64 hash, for reproducible subsampling.
-fn hash(i: u64) -> u64 {
-    let mut z = i.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// Refines `drift` in place by overlap maximisation (module docs) with segments `seg` and the broadening
-/// `schedule` (nm; its last value repeats until convergence, at most `max_iter` iterations in all).
-fn refine(
-    c: &Cloud,
-    drift: &mut Drift,
-    seg: &Segments,
-    schedule: &[f64],
-    max_iter: usize,
-) -> Refined {
-    let ranges = c.seg_ranges(seg.len);
-    let n_seg = ranges.len();
-    let zf = seg.zf.max(1);
-    let n_zseg = n_seg.div_ceil(zf);
-    let centre = |a: usize, b: usize| {
-        if b > a {
-            (f64::from(c.frame[a]) + f64::from(c.frame[b - 1])) / 2.0
-        } else {
-            f64::NAN
-        }
-    };
-    let centres: Vec<f64> = ranges.iter().map(|&(a, b)| centre(a, b)).collect();
-    let zranges: Vec<(usize, usize)> = (0..n_zseg)
-        .map(|z| (ranges[z * zf].0, ranges[((z + 1) * zf).min(n_seg) - 1].1))
-        .collect();
-    let zcentres: Vec<f64> = zranges.iter().map(|&(a, b)| centre(a, b)).collect();
-    let sample = |v: &[f64], t: f64| {
-        if t.is_finite() {
-            v[(t.round() as usize).min(v.len() - 1)]
-        } else {
-            f64::NAN
-        }
-    };
-    let mut nx: Vec<f64> = centres.iter().map(|&t| sample(&drift.dx_nm, t)).collect();
-    let mut ny: Vec<f64> = centres.iter().map(|&t| sample(&drift.dy_nm, t)).collect();
-    let mut nz: Vec<f64> = zcentres.iter().map(|&t| sample(&drift.dz_nm, t)).collect();
-    let seg_of: Vec<u32> = c.frame.iter().map(|&f| f / seg.len as u32).collect();
-    let kz = c.kz;
-    let scaled_sig: Vec<f64> = c
-        .sig
-        .iter()
-        .map(|s| {
-            if c.use_z {
-                s[0].max(s[1]).max(s[2] * kz)
-            } else {
-                s[0].max(s[1])
-            }
-        })
-        .collect();
-    // The search radius covers partners up to the 90th percentile of σ (beyond, the overlap is cut at
-    // slightly under 3 σ, symmetrically, which does not bias the shift).
-    let smax = {
-        let mut v = scaled_sig.clone();
-        if v.is_empty() {
-            0.0
-        } else {
-            let k = (v.len() - 1) * 9 / 10;
-            *v.select_nth_unstable_by(k, f64::total_cmp).1
-        }
-    };
-    let sig_xy = c.median_sigma()[0];
-    let tol = [0.02 * sig_xy, 0.02 * sig_xy, 0.02 * sig_xy / kz.max(1e-9)];
-    let mut iterations = 0;
-    let mut unsupported = 0usize;
-    for it in 0..max_iter {
-        let b = schedule[it.min(schedule.len() - 1)];
-        let last_stage = it + 1 >= schedule.len();
-        iterations = it + 1;
-        let cpos: Vec<[f64; 3]> = (0..c.len())
-            .into_par_iter()
-            .map(|i| {
-                let f = c.frame[i] as usize;
-                let p = c.pos[i];
-                [
-                    p[0] - drift.dx_nm[f],
-                    p[1] - drift.dy_nm[f],
-                    (p[2] - drift.dz_nm[f]) * kz,
-                ]
-            })
-            .collect();
-        let r_max = 3.0 * (2.0 * smax * smax + b * b).sqrt();
-        let full = Grid::new(&cpos, 0..c.len() as u32, r_max, c.use_z);
-        let radius = |i: usize| 3.0 * (scaled_sig[i].powi(2) + smax * smax + b * b).sqrt();
-        // Pilot: mean neighbour count, to subsample the reference of dense data.
-        let probe = c.len().clamp(1, 256);
-        let mut count = 0usize;
-        for k in 0..probe {
-            let i = k * c.len() / probe;
-            full.for_each_within(&cpos, &cpos[i], radius(i), |_| count += 1);
-        }
-        let fraction = (TARGET_NEIGHBOURS * probe as f64 / count.max(1) as f64).min(1.0);
-        let sub;
-        let grid = if fraction < 1.0 {
-            let cut = (fraction * u64::MAX as f64) as u64;
-            sub = Grid::new(
-                &cpos,
-                (0..c.len() as u32).filter(|&i| hash(u64::from(i) ^ it as u64) <= cut),
-                r_max,
-                c.use_z,
-            );
-            &sub
-        } else {
-            &full
-        };
-        let cap = if last_stage { usize::MAX } else { 4000 };
-        let bz = if kz > 0.0 { b / kz } else { 0.0 };
-        let accs: Vec<(Acc, Acc)> = ranges
-            .par_iter()
-            .enumerate()
-            .map(|(k, &(a0, a1))| {
-                let mut acc = Acc::default();
-                let mut accz = Acc::default();
-                let stride = (a1 - a0).div_ceil(cap).max(1);
-                let zk = k / zf;
-                for i in (a0..a1).step_by(stride) {
-                    let si = c.sig[i];
-                    let pi = cpos[i];
-                    grid.for_each_within(&cpos, &pi, radius(i), |j| {
-                        let j = j as usize;
-                        let sj_seg = seg_of[j] as usize;
-                        if sj_seg == k {
-                            return;
-                        }
-                        let sj = c.sig[j];
-                        let d = [
-                            cpos[j][0] - pi[0],
-                            cpos[j][1] - pi[1],
-                            if kz > 0.0 {
-                                (cpos[j][2] - pi[2]) / kz
-                            } else {
-                                0.0
-                            },
-                        ];
-                        let s2 = [
-                            si[0] * si[0] + sj[0] * sj[0] + b * b,
-                            si[1] * si[1] + sj[1] * sj[1] + b * b,
-                            si[2] * si[2] + sj[2] * sj[2] + bz * bz,
-                        ];
-                        let mut q = d[0] * d[0] / s2[0] + d[1] * d[1] / s2[1];
-                        let mut det = s2[0] * s2[1];
-                        if c.use_z {
-                            q += d[2] * d[2] / s2[2];
-                            det *= s2[2];
-                        }
-                        if q > 16.0 {
-                            return;
-                        }
-                        let w = (-0.5 * q).exp() / det.sqrt();
-                        for ax in 0..2 {
-                            acc.g[ax] += w * d[ax] / s2[ax];
-                            acc.m[ax] += w / s2[ax];
-                            acc.h[ax] += w * (1.0 / s2[ax] - d[ax] * d[ax] / (s2[ax] * s2[ax]));
-                        }
-                        acc.pairs += 1;
-                        if c.use_z && sj_seg / zf != zk {
-                            accz.g[2] += w * d[2] / s2[2];
-                            accz.m[2] += w / s2[2];
-                            accz.h[2] += w * (1.0 / s2[2] - d[2] * d[2] / (s2[2] * s2[2]));
-                            accz.pairs += 1;
-                        }
-                    });
-                }
-                (acc, accz)
-            })
-            .collect();
-        let mut max_step = [0.0f64; 3];
-        unsupported = 0;
-        for (k, (acc, _)) in accs.iter().enumerate() {
-            match (acc.step(0), acc.step(1)) {
-                (Some(sx), Some(sy)) if nx[k].is_finite() => {
-                    nx[k] -= sx;
-                    ny[k] -= sy;
-                    max_step[0] = max_step[0].max(sx.abs());
-                    max_step[1] = max_step[1].max(sy.abs());
-                }
-                _ => unsupported += 1,
-            }
-        }
-        if c.use_z {
-            for (z, nzv) in nz.iter_mut().enumerate() {
-                let mut tot = Acc::default();
-                for (_, az) in &accs[z * zf..((z + 1) * zf).min(n_seg)] {
-                    tot.add(az);
-                }
-                if let (Some(sz), true) = (tot.step(2), nzv.is_finite()) {
-                    *nzv -= sz;
-                    max_step[2] = max_step[2].max(sz.abs());
-                }
-            }
-        }
-        drift.dx_nm = curve(&centres, &nx, c.n_frames);
-        drift.dy_nm = curve(&centres, &ny, c.n_frames);
-        if c.use_z {
-            drift.dz_nm = curve(&zcentres, &nz, c.n_frames);
-        }
-        if last_stage && it >= 1 && (0..3).all(|a| max_step[a] <= tol[a]) {
-            break;
-        }
-    }
-    Refined {
-        iterations,
-        unsupported_fraction: unsupported as f64 / n_seg.max(1) as f64,
-    }
-}
-
 /// rms second derivative per axis (nm/frame²) of `drift` sampled every `h` frames, less the part
 /// expected from noise of variance `noise_var` (nm²) per sample.
 fn curvature(drift: &Drift, h: usize, noise_var: [f64; 3]) -> [f64; 3] {
@@ -686,13 +452,17 @@ pub fn estimate(rows: &[Localization], p: &DriftParams) -> Result<DriftEstimate,
     let pass1 = refine(
         &c,
         &mut drift,
-        &Segments { len: len1, zf: 1 },
+        &Segments {
+            len: len1,
+            zf: 1,
+            cap: PASS1_CAP,
+        },
         &[2.0 * sig, sig, 0.5 * sig, 0.0],
         10,
     );
 
     let var = c.harmonic_var();
-    let locs1 = (rho * len1 as f64).max(1.0);
+    let locs1 = (rho * len1 as f64).min(PASS1_CAP as f64).max(1.0);
     let h = (n_frames / 16).max(2 * len1);
     let kappa = curvature(&drift, h, std::array::from_fn(|a| 2.0 * var[a] / locs1));
     ch.curvature_nm_per_frame2 = kappa;
@@ -714,7 +484,11 @@ pub fn estimate(rows: &[Localization], p: &DriftParams) -> Result<DriftEstimate,
     };
     ch.segment_frames_xy = len_xy;
     ch.segment_frames_z = len_xy * zf;
-    let seg = Segments { len: len_xy, zf };
+    let seg = Segments {
+        len: len_xy,
+        zf,
+        cap: usize::MAX,
+    };
     let pass2 = refine(&c, &mut drift, &seg, &[0.5 * sig, 0.0], 12);
     ch.iterations = (pass1.iterations, pass2.iterations);
     ch.unsupported_fraction = pass2.unsupported_fraction;

@@ -11,6 +11,7 @@
 //! - `estimate.rs`: [`estimate`], `--method auto`: bootstrap, then iterative maximisation of the
 //!   precision-weighted 3D overlap of each segment with the rest of the drift-corrected point set, with the
 //!   segment lengths for x, y and for z chosen from the data;
+//! - `refine.rs`: that maximisation, with the neighbour search reused across iterations;
 //! - `precision.rs`: the drift's own precision per axis from two independent halves of the data;
 //! - `fiducial.rs`: drift from emitters present in most frames;
 //! - `file.rs`: `drift.csv` (`frame,dx_nm,dy_nm,dz_nm`) and Picasso's `_drift.txt`;
@@ -22,6 +23,7 @@ mod file;
 mod grid;
 mod precision;
 mod rcc;
+mod refine;
 mod score;
 mod simulate;
 

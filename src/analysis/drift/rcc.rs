@@ -108,8 +108,7 @@ fn pair_shift(
     let half = (nb / 2) as f64;
     let mut h = vec![0.0; nb * nb];
     for a in &pts[i] {
-        grids[j].for_each_within(&pts[j], a, r, |k| {
-            let b = &pts[j][k as usize];
+        grids[j].for_each_within(a, r, |_, b| {
             let ix = ((b[0] - a[0]) / bin + half + 0.5).floor();
             let iy = ((b[1] - a[1]) / bin + half + 0.5).floor();
             if ix >= 0.0 && iy >= 0.0 && (ix as usize) < nb && (iy as usize) < nb {
@@ -130,8 +129,7 @@ fn pair_shift(
     let mut near: Vec<[f64; 3]> = Vec::new();
     for a in &pts[i] {
         let q = [a[0] + c0[0], a[1] + c0[1], a[2]];
-        grids[j].for_each_within(&pts[j], &q, r_near, |k| {
-            let b = &pts[j][k as usize];
+        grids[j].for_each_within(&q, r_near, |_, b| {
             near.push([b[0] - a[0], b[1] - a[1], b[2] - a[2]]);
         });
     }

@@ -8,6 +8,7 @@
 //! - [`plots`]: a calibration's diagnostic figures;
 //! - [`jobs`]: localising an uploaded movie in the background;
 //! - [`results`]: a finished job's table (CSV/JSON/NDJSON, filtered by frame) and its rendering;
+//! - [`postprocess`]: a finished job's table drift-corrected or blink-merged, as a new table;
 //! - [`sessions`]: live sessions that localise batches of frames as they arrive;
 //! - [`depthmaps`]: depth maps of extended scenes;
 //! - [`design`]: the instrument-design sweep of the Cramér–Rao bound.
@@ -19,6 +20,7 @@ mod health;
 mod import;
 mod jobs;
 mod plots;
+mod postprocess;
 mod results;
 mod sessions;
 
@@ -44,6 +46,8 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("DELETE", "/v1/jobs/{id}"),
     ("GET", "/v1/jobs/{id}/localizations"),
     ("GET", "/v1/jobs/{id}/render.png"),
+    ("POST", "/v1/jobs/{id}/drift"),
+    ("POST", "/v1/jobs/{id}/merge"),
     ("POST", "/v1/sessions"),
     ("GET", "/v1/sessions/{id}"),
     ("DELETE", "/v1/sessions/{id}"),
@@ -73,6 +77,8 @@ pub(crate) fn handler(method: &str, path: &str) -> Option<MethodRouter<AppState>
         ("DELETE", "/v1/jobs/{id}") => delete(jobs::delete_job),
         ("GET", "/v1/jobs/{id}/localizations") => get(results::job_localizations),
         ("GET", "/v1/jobs/{id}/render.png") => get(results::job_render),
+        ("POST", "/v1/jobs/{id}/drift") => post(postprocess::post_drift),
+        ("POST", "/v1/jobs/{id}/merge") => post(postprocess::post_merge),
         ("POST", "/v1/sessions") => post(sessions::post_session),
         ("GET", "/v1/sessions/{id}") => get(sessions::get_session),
         ("DELETE", "/v1/sessions/{id}") => delete(sessions::delete_session),

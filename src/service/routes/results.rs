@@ -26,7 +26,7 @@ pub(crate) struct TableQuery {
 }
 
 /// A done job's id and result table (409 until it is done).
-fn done_result(st: &AppState, id: &str) -> ApiResult<(Uuid, std::path::PathBuf)> {
+pub(crate) fn done_result(st: &AppState, id: &str) -> ApiResult<(Uuid, std::path::PathBuf)> {
     let (id, row) = job_row(st, id)?;
     if row.state != state::DONE {
         return Err(ApiError::Conflict(format!(
@@ -44,7 +44,7 @@ fn done_result(st: &AppState, id: &str) -> ApiResult<(Uuid, std::path::PathBuf)>
 }
 
 /// The job's metadata sidecar (`{}` if unreadable).
-fn read_meta(st: &AppState, id: &Uuid) -> serde_json::Value {
+pub(crate) fn read_meta(st: &AppState, id: &Uuid) -> serde_json::Value {
     std::fs::read_to_string(st.path("results", id, ".json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
