@@ -5,6 +5,7 @@
 use std::future::IntoFuture;
 
 use ckm::analysis::drift::{residual_rms_nm, simulate, Drift, SimParams, SimTable};
+use ckm::analysis::merge::{merge, MergeParams};
 use ckm::io::table::{LocTable, TableFormat};
 use ckm::service::db::{state, Db, NewJob};
 use ckm::service::{app, AppState, Config};
@@ -150,10 +151,11 @@ fn drift_route_corrects_a_done_job_like_the_library() {
 #[test]
 fn merge_route_merges_a_done_job_into_events() {
     let srv = Server::start();
-    let s = sim(3000, 400, 12);
+    let s = sim(3000, 4000, 12);
     // Merging is meant for corrected tables: remove the true drift first.
     let mut rows = s.rows.clone();
     ckm::analysis::drift::apply(&mut rows, &s.drift).expect("apply");
+    let want = merge(&rows, &MergeParams::default()).expect("library merge");
     let id = srv.plant(&LocTable::new(rows), state::DONE);
     let r = srv.post(
         &format!("/v1/jobs/{id}/merge?format=json"),
@@ -169,6 +171,11 @@ fn merge_route_merges_a_done_job_into_events() {
         s.n_events
     );
     assert_eq!(n_locs.iter().sum::<f64>() as usize, s.rows.len());
+    // The route answers exactly the library's merge of the same table.
+    assert_eq!(n_locs.len(), want.rows.len());
+    for (x, w) in column(&doc, "x").iter().zip(&want.rows) {
+        assert!((x - w.x_nm).abs() < 1e-6, "{x} vs {}", w.x_nm);
+    }
     assert_eq!(doc["metadata"]["merge"]["events"], json!(n_locs.len()));
 }
 

@@ -114,7 +114,7 @@ impl Grid {
         let span = |c: f64, n: usize| {
             let lo = (c - 1.0).max(0.0);
             let hi = (c + 1.0).min(n as f64 - 1.0);
-            (lo <= hi).then(|| (lo as usize, hi as usize))
+            (lo <= hi).then_some((lo as usize, hi as usize))
         };
         let (Some((x_lo, x_hi)), Some((y_lo, y_hi))) = (span(qx, self.nx), span(qy, self.ny))
         else {
