@@ -85,7 +85,7 @@ impl Place {
     fn pixel(&self, r: usize, c: usize, (h, w): (usize, usize)) -> Option<(usize, usize)> {
         let (fr, fc) = (self.r0 + r as i64, self.c0 + c as i64);
         (fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w)
-            .then(|| (fr as usize, fc as usize))
+            .then_some((fr as usize, fc as usize))
     }
 }
 
