@@ -24,6 +24,20 @@ pub enum BenchCommand {
     /// `ckm drift --method auto` and `ckm merge` on simulated drifting DNA-PAINT tables: time, drift
     /// residual against the truth, reported precision, merge scores.
     Drift(DriftBench),
+    /// `ckm design`: wall and CPU time of one sweep (with the current setup's bound) and designs/s.
+    Design(DesignBench),
+}
+
+/// Options of `ckm bench design`.
+#[derive(Args, Debug)]
+pub struct DesignBench {
+    /// Timed runs; the fastest is reported (robust to a shared, noisy machine).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Options of `ckm design` for the timed sweep, after `--` (default: none, i.e. its default grid of
+    /// 10 α × 20 δ over ±10 µm in 500 nm steps).
+    #[arg(last = true, value_name = "DESIGN OPTIONS")]
+    pub design: Vec<String>,
 }
 
 /// Options of `ckm bench drift`.
@@ -110,7 +124,66 @@ pub fn run(c: BenchCommand) -> Result<()> {
         BenchCommand::Mle(a) => mle(a),
         BenchCommand::Fit(a) => fit(a),
         BenchCommand::Drift(a) => drift(a),
+        BenchCommand::Design(a) => design(a),
     }
+}
+
+fn design(a: DesignBench) -> Result<()> {
+    use clap::Parser;
+    /// `ckm design`'s options, parsed from the forwarded arguments.
+    #[derive(Parser, Debug)]
+    struct DesignCli {
+        #[command(flatten)]
+        args: super::design::DesignArgs,
+    }
+    let cli =
+        DesignCli::try_parse_from(std::iter::once("design".to_string()).chain(a.design.clone()))
+            .map_err(|e| anyhow::anyhow!("ckm design options after `--`: {e}"))?;
+    if a.repeats == 0 {
+        anyhow::bail!("--repeats must be ≥ 1");
+    }
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    let mut last = None;
+    for _ in 0..a.repeats {
+        let wall = Instant::now();
+        let cpu = cpu_time::ProcessTime::now();
+        let r = super::design::report(&cli.args)?;
+        let (w, c) = (wall.elapsed().as_secs_f64(), cpu.elapsed().as_secs_f64());
+        if w < best.0 {
+            best = (w, c);
+        }
+        last = Some(r);
+    }
+    let Some((r, current)) = last else {
+        anyhow::bail!("no run");
+    };
+    let p = &r.params;
+    let designs = r.points.len();
+    let setup_evals = 2 * current.z_nm.len();
+    println!(
+        "bench design: {} α × {} δ = {designs} designs, aperture {}, z {} … {} nm step {} nm ({} depths); \
+         {} distinct channel PSF evaluations + {setup_evals} for the current setup",
+        p.alphas_waves.len(),
+        p.separations_nm.len(),
+        p.aperture.name(),
+        p.z_min_nm,
+        p.z_max_nm,
+        p.z_step_nm,
+        r.z_nm.len(),
+        r.defocus_evaluations
+    );
+    println!(
+        "  fastest of {}: wall {:.3} s ({:.1} designs/s), CPU {:.3} s, {} threads; optimum mean σz {}",
+        a.repeats,
+        best.0,
+        designs as f64 / best.0,
+        best.1,
+        rayon::current_num_threads(),
+        r.optimum
+            .and_then(|i| r.points[i].mean.sigma_z_nm)
+            .map_or("–".to_string(), |v| format!("{v:.3} nm"))
+    );
+    Ok(())
 }
 
 fn drift(a: DriftBench) -> Result<()> {

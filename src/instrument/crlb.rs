@@ -359,11 +359,11 @@ pub(crate) fn channel_fisher(
             place_window(window, origin, n, &image)
         }
     };
-    // The PSF calls cannot fail: buffers have the window's size.
-    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Value, s, &mut val);
-    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::X, s, &mut dx);
-    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Y, s, &mut dy);
-    let _ = model.render_roi(spec, xe, ye, &rect, Deriv::Z, s, &mut dz);
+    // The PSF calls cannot fail: buffers have the window's size. Two quantities per FFT.
+    let pair = [Deriv::Value, Deriv::Z];
+    let _ = model.render_roi_pair(spec, xe, ye, &rect, pair, s, &mut val, &mut dz);
+    let pair = [Deriv::X, Deriv::Y];
+    let _ = model.render_roi_pair(spec, xe, ye, &rect, pair, s, &mut dx, &mut dy);
     let nu: Vec<f64> = val.iter().map(|v| photons_c * v + background).collect();
     for v in dx.iter_mut().chain(dy.iter_mut()).chain(dz.iter_mut()) {
         *v *= photons_c;

@@ -8,19 +8,24 @@
 //!
 //! Shared work: both channels of a design have the same pupil, and the Fisher information of one channel only
 //! depends on the emitter's defocus from that channel's focal plane. So each α plans one [`PsfModel`] over the
-//! defocus range of the whole grid, computes the one-channel Fisher matrix once per distinct defocus
-//! `z ∓ δ/2` (in parallel), and every (δ, z) adds two of them: a δ costs two 3 × 3 additions per depth. With
-//! δ/2 on the depth grid (e.g. δ in steps of 2·Δz) the distinct defocus values are just the depth grid
-//! extended by δ_max/2 at both ends.
+//! defocus range of the whole grid, the one-channel Fisher matrix is computed once per (α, distinct defocus
+//! `z ∓ δ/2`) in one parallel pass over all of them, and every (δ, z) adds two of them: a δ costs two 3 × 3
+//! additions per depth. With δ/2 on the depth grid (e.g. δ in steps of 2·Δz) the distinct defocus values are
+//! just the depth grid extended by δ_max/2 at both ends.
 //!
 //! Disparity: each channel's image translates with defocus; its translation `t(d)` is the peak of the
-//! cross-correlation of the PSF at defocus `d` with the channel's in-focus PSF
-//! ([`PsfModel::correlation_shift_between`], as the thesis measured it, §4.2). The disparity of a design at
-//! depth z is `t(z − δ/2) − t(z + δ/2)` (channel 2 minus channel 1) projected on the mask's diagonal, along
-//! which the cubic PSF moves. Its responsivity is the magnitude of the least-squares slope of disparity
-//! against z over the depth range (nm of disparity per nm of depth); the usable range is the longest run of
-//! consecutive depths over which the disparity is strictly monotonic (in the slope's direction) and σz exists
-//! and is at most [`DesignParams::sigma_z_limit_nm`].
+//! cross-correlation of the PSF at defocus `d` with a reference PSF of the same pupil
+//! ([`PsfModel::correlation_shift_between`], as the thesis measured it, §4.2). The reference is the PSF at
+//! the defocus where the pupil's own built-in defocus is cancelled ([`compensated_defocus_nm`]): the in-focus
+//! PSF (d = 0) for a centred aperture, d₀ = −W₀/c for a decentred one, whose PSF at d = 0 is already
+//! defocused by W₀. The search starts from [`predicted_translation_nm`] (the quadratic cubic-PSF law, relative
+//! to the reference). The reference is common to both channels
+//! and cancels in the disparity of a design at depth z, `t(z − δ/2) − t(z + δ/2)` (channel 2 minus
+//! channel 1) projected on the mask's diagonal, along which the cubic PSF moves; what it decides is that the
+//! correlation compares like shapes and locks onto the main lobe. The responsivity is the magnitude of the
+//! least-squares slope of disparity against z over the depth range (nm of disparity per nm of depth); the
+//! usable range is the longest run of consecutive depths over which the disparity is strictly monotonic (in
+//! the slope's direction) and σz exists and is at most [`DesignParams::sigma_z_limit_nm`].
 //!
 //! The shifted-aperture design ([`Aperture::Shifted`], thesis §2.1 and §2.5) decentres the aperture by
 //! `shift` pupil radii along `angle_rad` in the mask's axes, as `ckm crlb --config biplane-shifted-aperture`.
@@ -33,9 +38,11 @@ use serde::Serialize;
 
 use crate::instrument::crlb::{
     bounds_from_fisher, channel_fisher, channels_for, compute, depths, mean_defined, window_for,
-    CrlbConfig, CrlbError, CrlbMean, CrlbParams, CrlbReport, PixelNoise,
+    CrlbConfig, CrlbError, CrlbMean, CrlbParams, CrlbReport, PixelNoise, Window,
 };
-use crate::instrument::psf::{predicted_cubic_shift_nm, PsfModel, PupilParams};
+use crate::instrument::psf::{
+    predicted_cubic_shift_nm, PsfModel, PsfScratch, PsfSpectrum, PupilParams,
+};
 
 /// Most mask strengths in one sweep.
 pub const MAX_ALPHAS: usize = 64;
@@ -164,6 +171,9 @@ pub struct DesignReport {
     pub optimum: Option<usize>,
     /// Indices of the Pareto front of (mean σxy, mean σz) among the complete designs, by increasing σz.
     pub pareto: Vec<usize>,
+    /// Per α: the defocus (nm) of the PSF the channels' translations are measured against
+    /// ([`compensated_defocus_nm`] within the grid's defocus range; 0 for a centred aperture).
+    pub reference_defocus_nm: Vec<f64>,
     /// Distinct channel defocus values whose PSF work the grid shared, summed over α.
     pub defocus_evaluations: usize,
 }
@@ -233,49 +243,43 @@ pub fn sweep(base: &PupilParams, params: &DesignParams) -> Result<DesignReport, 
         }
     }
     let dvals: Vec<f64> = defocus.values().copied().collect();
-    let (dmin, dmax) = (dvals[0], dvals[dvals.len() - 1]);
+    let (dmin, dmax) = (dvals[0].min(0.0), dvals[dvals.len() - 1].max(0.0));
+    // One PSF model per α, planned in parallel.
+    let plans = params
+        .alphas_waves
+        .par_iter()
+        .map(|&alpha| AlphaPlan::new(base, alpha, params, (dmin, dmax)))
+        .collect::<Result<Vec<_>, CrlbError>>()?;
+    // Every (α, distinct defocus) in one parallel pass: the channel's Fisher matrix and translation. Jobs
+    // are α-major, so a thread keeps the scratch of one model while it works through that α.
+    let nv = dvals.len();
+    let jobs: Vec<(usize, f64)> = (0..na)
+        .flat_map(|ia| dvals.iter().map(move |&d| (ia, d)))
+        .collect();
+    let per_defocus: Vec<(DMatrix<f64>, (f64, f64))> = jobs
+        .par_iter()
+        .map_init(
+            || (0..na).map(|_| None).collect::<Vec<Option<PsfScratch>>>(),
+            |slots, &(ia, d)| {
+                let plan = &plans[ia];
+                if slots[ia].is_none() {
+                    slots.iter_mut().for_each(|s| *s = None);
+                }
+                let s = slots[ia].get_or_insert_with(|| plan.model.scratch());
+                plan.channel(d, params, s)
+            },
+        )
+        .collect();
     let mut points = Vec::with_capacity(na * nd);
-    for &alpha in &params.alphas_waves {
-        let mut pupil = *base;
-        pupil.cubic_alpha_waves = alpha;
-        // The same pupil conventions as `ckm crlb` (decentre, kept aberrations); both channels share it.
-        let pupil = channels_for(params.aperture.config(), &pupil, [0.0, 0.0])[0].pupil;
-        let model = PsfModel::new(&pupil, params.pixel_nm, dmin.min(0.0), dmax.max(0.0), 0)?;
-        let dom = model.domain_px();
-        let (window, _) = window_for(params.roi_px, dom)?;
-        let reference = model.spectrum(0.0, false, &mut model.scratch());
-        let per_defocus: Vec<(DMatrix<f64>, (f64, f64))> = dvals
-            .par_iter()
-            .map_init(
-                || model.scratch(),
-                |s, &d| {
-                    let spec = model.spectrum(d, true, s);
-                    let f = channel_fisher(
-                        &model,
-                        &spec,
-                        0.5 * params.photons,
-                        params.background,
-                        &params.noise,
-                        window,
-                        dom,
-                        None,
-                        s,
-                    );
-                    let g = predicted_cubic_shift_nm(&pupil, d);
-                    let t =
-                        model.correlation_shift_between(&spec, &reference, (0.9 * g.0, 0.9 * g.1));
-                    (f, t)
-                },
-            )
-            .collect();
+    for (ia, plan) in plans.iter().enumerate() {
         let at = |d: f64| {
             let i = dvals
                 .binary_search_by_key(&key(d), |&v| key(v))
                 .unwrap_or(0);
-            &per_defocus[i]
+            &per_defocus[ia * nv + i]
         };
         // Mask diagonal in the lab frame: the direction of the cubic PSF's translation.
-        let diag = pupil.cubic_angle_rad + std::f64::consts::FRAC_PI_4;
+        let diag = plan.pupil.cubic_angle_rad + std::f64::consts::FRAC_PI_4;
         let (ux, uy) = (diag.cos(), diag.sin());
         for &sep in &params.separations_nm {
             let mut sx = Vec::with_capacity(zs.len());
@@ -292,7 +296,7 @@ pub fn sweep(base: &PupilParams, params: &DesignParams) -> Result<DesignReport, 
                 sz.push(b[2]);
                 disparity.push((t2.0 - t1.0) * ux + (t2.1 - t1.1) * uy);
             }
-            points.push(point(alpha, sep, &zs, sx, sy, sz, disparity, params));
+            points.push(point(plan.alpha, sep, &zs, sx, sy, sz, disparity, params));
         }
     }
     let optimum = points
@@ -309,8 +313,137 @@ pub fn sweep(base: &PupilParams, params: &DesignParams) -> Result<DesignReport, 
         points,
         optimum,
         pareto,
-        defocus_evaluations: dvals.len() * na,
+        reference_defocus_nm: plans.iter().map(|p| p.reference_nm).collect(),
+        defocus_evaluations: nv * na,
     })
+}
+
+/// The PSF work of one mask strength: its pupil, one model over the grid's defocus range, and the spectrum
+/// the channels' translations are measured against.
+struct AlphaPlan {
+    alpha: f64,
+    pupil: PupilParams,
+    model: PsfModel,
+    window: Window,
+    /// Defocus (nm) of the reference PSF.
+    reference_nm: f64,
+    reference: PsfSpectrum,
+}
+
+impl AlphaPlan {
+    fn new(
+        base: &PupilParams,
+        alpha: f64,
+        params: &DesignParams,
+        (dmin, dmax): (f64, f64),
+    ) -> Result<Self, CrlbError> {
+        let mut pupil = *base;
+        pupil.cubic_alpha_waves = alpha;
+        // The same pupil conventions as `ckm crlb` (decentre, kept aberrations); both channels share it.
+        let pupil = channels_for(params.aperture.config(), &pupil, [0.0, 0.0])[0].pupil;
+        let model = PsfModel::new(&pupil, params.pixel_nm, dmin, dmax, 0)?;
+        let (window, _) = window_for(params.roi_px, model.domain_px())?;
+        let reference_nm = compensated_defocus_nm(&pupil).clamp(dmin, dmax);
+        let reference = model.spectrum(reference_nm, false, &mut model.scratch());
+        Ok(AlphaPlan {
+            alpha,
+            pupil,
+            model,
+            window,
+            reference_nm,
+            reference,
+        })
+    }
+
+    /// One channel at defocus `d` (nm): its Fisher matrix (x, y, z) and its translation relative to the
+    /// reference PSF (nm, lab axes).
+    fn channel(
+        &self,
+        d: f64,
+        params: &DesignParams,
+        s: &mut PsfScratch,
+    ) -> (DMatrix<f64>, (f64, f64)) {
+        let m = &self.model;
+        let spec = m.spectrum(d, true, s);
+        let f = channel_fisher(
+            m,
+            &spec,
+            0.5 * params.photons,
+            params.background,
+            &params.noise,
+            self.window,
+            m.domain_px(),
+            None,
+            s,
+        );
+        let guess = predicted_translation_nm(&self.pupil, d, self.reference_nm);
+        (
+            f,
+            m.correlation_shift_between(&spec, &self.reference, guess),
+        )
+    }
+}
+
+/// Defocus (nm) at which the emitter's defocus cancels the defocus the decentred aperture builds into the
+/// cubic mask (0 for a centred aperture). Over a disc decentred by `(t_u, t_v)` pupil radii in the mask's axes
+/// the cubic `α(u³ + v³)` holds the quadratic `3α(t_u·u″² + t_v·v″²)` about the disc's centre, whose defocus
+/// part is `W₀ = 1.5·α·(t_u + t_v)·ρ″²`; the emitter's exact defocus phase `d·(K_z − n/λ)` over the same disc
+/// has the defocus part `c″·d·ρ″²` (least squares over the disc with a piston and tilts; c″ < 0, larger than
+/// the centred disc's [`crate::instrument::psf::effective_defocus_coefficient`] because the disc reaches higher angles). They cancel
+/// at `d = −W₀/c″`, where the PSF is the compact in-focus cubic PSF (thesis §2.1).
+pub fn compensated_defocus_nm(p: &PupilParams) -> f64 {
+    let (sx, sy) = p.aperture_shift;
+    let (s, c) = p.cubic_angle_rad.sin_cos();
+    let (tu, tv) = (c * sx + s * sy, -s * sx + c * sy);
+    let w0 = 1.5 * p.cubic_alpha_waves * (tu + tv);
+    if w0 == 0.0 {
+        return 0.0;
+    }
+    // Least squares on a uniform grid over the disc: tilts are orthogonal to ρ″² and the piston there, so
+    // the ρ″² coefficient is cov(f, ρ″²)/var(ρ″²).
+    let (kna, kn) = (p.k_na(), p.immersion_index / p.wavelength_nm);
+    let m = 200;
+    let mut pts = Vec::with_capacity(m * m);
+    for i in 0..m {
+        for j in 0..m {
+            let u = 2.0 * (i as f64 + 0.5) / m as f64 - 1.0;
+            let v = 2.0 * (j as f64 + 0.5) / m as f64 - 1.0;
+            let r2 = u * u + v * v;
+            if r2 <= 1.0 {
+                let (kx, ky) = (kna * (sx + u), kna * (sy + v));
+                let f = (kn * kn - kx * kx - ky * ky).max(0.0).sqrt() - kn;
+                pts.push((r2, f));
+            }
+        }
+    }
+    let n = pts.len() as f64;
+    let (mr, mf) = pts
+        .iter()
+        .fold((0.0, 0.0), |a, (r, f)| (a.0 + r / n, a.1 + f / n));
+    let (cov, var) = pts.iter().fold((0.0, 0.0), |a, (r, f)| {
+        (a.0 + (r - mr) * (f - mf), a.1 + (r - mr) * (r - mr))
+    });
+    let cd = cov / var;
+    if cd.is_finite() && cd != 0.0 {
+        -w0 / cd
+    } else {
+        0.0
+    }
+}
+
+/// Predicted translation (nm, lab axes) of the PSF at defocus `d_nm` relative to the PSF at `ref_nm`, scaled
+/// by 0.9 (which starts the correlation search on the main lobe): the difference of the cubic PSF's quadratic
+/// law ([`predicted_cubic_shift_nm`]) at the two. The law holds about d = 0 for a decentred aperture too: the
+/// main lobe is the fold of the rays at the pupil point u* = −W/(3α) (W = c·d), which moves across the pupil
+/// with defocus, and its position λW²/(3α·NA) does not depend on which part of the pupil the aperture
+/// transmits (the decentre's chief-ray walk and the quadratic about d₀ add up to it) as long as u* lies
+/// inside the aperture.
+pub fn predicted_translation_nm(p: &PupilParams, d_nm: f64, ref_nm: f64) -> (f64, f64) {
+    let (g, r) = (
+        predicted_cubic_shift_nm(p, d_nm),
+        predicted_cubic_shift_nm(p, ref_nm),
+    );
+    (0.9 * (g.0 - r.0), 0.9 * (g.1 - r.1))
 }
 
 /// The bound of the current setup under the sweep's conditions and aperture: the setup's pupil `base` (its own
@@ -587,6 +720,17 @@ impl DesignReport {
             p.noise.describe(),
             self.defocus_evaluations
         );
+        if p.aperture != Aperture::Clear {
+            let refs: Vec<String> = self
+                .reference_defocus_nm
+                .iter()
+                .map(|d| format!("{d:.0}"))
+                .collect();
+            s += &format!(
+                "Disparity measured against each α's PSF at its compensated defocus (nm): {}\n",
+                refs.join(", ")
+            );
+        }
         let head = "  α [waves]  δ [nm]   σx [nm] σy [nm] σz [nm] σxy [nm]  resp. [nm/nm]  usable z [nm]\n";
         let row = |q: &DesignPoint| {
             let usable = q

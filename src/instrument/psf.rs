@@ -36,6 +36,9 @@ use rustfft::{Fft, FftPlanner};
 
 use crate::util::geometry::Rect;
 
+mod fft;
+use fft::{fft2_t, fft2_t_out, wrapped};
+
 /// Errors of the PSF model.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -245,11 +248,13 @@ pub struct PsfScratch {
     field: Vec<Complex64>,
     field_z: Vec<Complex64>,
     tmp: Vec<Complex64>,
+    aux: Vec<Complex64>,
     dom: Vec<Complex64>,
     fft: Vec<Complex64>,
     ramp_x: Vec<Complex64>,
     ramp_y: Vec<Complex64>,
     out: Vec<f64>,
+    out_b: Vec<f64>,
 }
 
 /// One aperture sample of the pupil grid.
@@ -276,6 +281,10 @@ pub struct PsfModel {
     band: usize,
     centre_nm: (f64, f64),
     samples: Vec<PupilSample>,
+    /// Largest |row offset| of a pupil sample on the fine grid (the pupil's rows are `wrapped(pupil_rows)`).
+    pupil_rows: usize,
+    /// `1/(2π·max|Kz − n/λ|)` (nm): scales ∂I/∂d to the size of I when both share one FFT.
+    z_scale_nm: f64,
     fft_f_inv: Arc<dyn Fft<f64>>,
     fft_f_fwd: Arc<dyn Fft<f64>>,
     fft_d_inv: Arc<dyn Fft<f64>>,
@@ -456,6 +465,20 @@ impl PsfModel {
                 });
             }
         }
+        let pupil_rows = samples
+            .iter()
+            .map(|p| {
+                let r = p.index / nf;
+                r.min(nf - r)
+            })
+            .max()
+            .unwrap_or(0);
+        let kz_max = samples.iter().map(|p| p.kz.abs()).fold(0.0, f64::max);
+        let z_scale_nm = if kz_max > 0.0 {
+            1.0 / (2.0 * PI * kz_max)
+        } else {
+            1.0
+        };
         // Intensity band: |m| ≤ 2·NA/λ·L (+1 for safety), clipped to the fine grid.
         let band = ((2.0 * kna * period).ceil() as usize + 1).min(nf / 2 - 1);
 
@@ -477,6 +500,8 @@ impl PsfModel {
             band,
             centre_nm,
             samples,
+            pupil_rows,
+            z_scale_nm,
             fft_f_inv,
             fft_f_fwd,
             fft_d_inv,
@@ -522,11 +547,13 @@ impl PsfModel {
             field: vec![Complex64::default(); nf2],
             field_z: vec![Complex64::default(); nf2],
             tmp: vec![Complex64::default(); nf2],
+            aux: vec![Complex64::default(); nf2],
             dom: vec![Complex64::default(); n2],
             fft: vec![Complex64::default(); self.scratch_len],
             ramp_x: vec![Complex64::default(); 2 * self.band + 1],
             ramp_y: vec![Complex64::default(); 2 * self.band + 1],
             out: vec![0.0; n2],
+            out_b: vec![0.0; n2],
         }
     }
 
@@ -534,9 +561,15 @@ impl PsfModel {
     /// optionally with its z derivative (for the Cramér–Rao bound).
     pub fn spectrum(&self, defocus_nm: f64, with_z: bool, s: &mut PsfScratch) -> PsfSpectrum {
         let nf = self.nf;
-        s.field.iter_mut().for_each(|c| *c = Complex64::default());
-        if with_z {
-            s.field_z.iter_mut().for_each(|c| *c = Complex64::default());
+        let nf2 = nf * nf;
+        let pupil = wrapped(self.pupil_rows, nf);
+        let all = wrapped(nf, nf);
+        // Only the pupil's rows are read by the first FFT pass.
+        for r in &pupil {
+            s.field[r.start * nf..r.end * nf].fill(Complex64::default());
+            if with_z {
+                s.field_z[r.start * nf..r.end * nf].fill(Complex64::default());
+            }
         }
         for smp in &self.samples {
             let ph = 2.0 * PI * (smp.phase + smp.kz * defocus_nm);
@@ -546,50 +579,66 @@ impl PsfModel {
                 s.field_z[smp.index] = e * Complex64::new(0.0, 2.0 * PI * smp.kz);
             }
         }
-        fft2(&mut s.field, nf, &self.fft_f_inv, &mut s.tmp, &mut s.fft);
+        // The field E and ∂E/∂d, transposed (index x·nf + y).
+        let (field, tmp) = (&mut s.field[..nf2], &mut s.tmp[..nf2]);
+        fft2_t(field, tmp, nf, &self.fft_f_inv, &pupil, &all, &mut s.fft);
         if with_z {
-            fft2(&mut s.field_z, nf, &self.fft_f_inv, &mut s.tmp, &mut s.fft);
-            for (ez, e) in s.field_z.iter_mut().zip(s.field.iter()) {
-                *ez = Complex64::new(2.0 * (e.conj() * *ez).re, 0.0);
+            let (fz, aux) = (&mut s.field_z[..nf2], &mut s.aux[..nf2]);
+            fft2_t(fz, aux, nf, &self.fft_f_inv, &pupil, &all, &mut s.fft);
+        }
+        // I = |E|² and, in the same complex array, c·∂I/∂d = c·2·Re(E*·∂E/∂d) (c scales it to I's size).
+        let c = self.z_scale_nm;
+        if with_z {
+            for ((z, e), ez) in s.field.iter_mut().zip(&s.tmp).zip(&s.aux) {
+                *z = Complex64::new(e.norm_sqr(), c * 2.0 * (e.conj() * *ez).re);
+            }
+        } else {
+            for (z, e) in s.field.iter_mut().zip(&s.tmp) {
+                *z = Complex64::new(e.norm_sqr(), 0.0);
             }
         }
-        for e in s.field.iter_mut() {
-            *e = Complex64::new(e.norm_sqr(), 0.0);
-        }
-        fft2(&mut s.field, nf, &self.fft_f_fwd, &mut s.tmp, &mut s.fft);
-        if with_z {
-            fft2(&mut s.field_z, nf, &self.fft_f_fwd, &mut s.tmp, &mut s.fft);
-        }
+        // Its Fourier coefficients on the band's rows (index ky·nf + kx).
+        let band_rows = wrapped(self.band, nf);
+        let (field, tmp) = (&mut s.field[..nf2], &mut s.tmp[..nf2]);
+        fft2_t_out(field, tmp, nf, &self.fft_f_fwd, &band_rows, &mut s.fft);
+        // Two real arrays in one transform: Î(m) = (Z(m) + Z(−m)*)/2, ∂Î(m) = (Z(m) − Z(−m)*)/(2i·c).
+        let at = |mx: i64, my: i64| {
+            s.tmp[my.rem_euclid(nf as i64) as usize * nf + mx.rem_euclid(nf as i64) as usize]
+        };
         // Fourier coefficients of the unit-energy PSF are Î_m/(Î_0·L²); pixel integration multiplies by
         // p²·sinc·sinc, and p²/L² = 1/N².
-        let norm = 1.0 / (s.field[0].re * (self.n * self.n) as f64);
+        let norm = 1.0 / (at(0, 0).re * (self.n * self.n) as f64);
         let b = self.band as i64;
         let w = 2 * self.band + 1;
         let p = self.pixel_nm;
+        let sinc: Vec<f64> = (-b..=b)
+            .map(|m| {
+                let t = PI * p * m as f64 / self.period_nm;
+                if t == 0.0 {
+                    1.0
+                } else {
+                    t.sin() / t
+                }
+            })
+            .collect();
         let mut g = vec![Complex64::default(); w * w];
         let mut gz = if with_z {
             Some(vec![Complex64::default(); w * w])
         } else {
             None
         };
-        let sinc = |m: i64| {
-            let t = PI * p * m as f64 / self.period_nm;
-            if t == 0.0 {
-                1.0
-            } else {
-                t.sin() / t
-            }
-        };
+        let half = Complex64::new(0.5, 0.0);
+        let to_z = Complex64::new(0.0, -0.5 / c);
         for my in -b..=b {
-            let sy = sinc(my);
-            let iy = my.rem_euclid(nf as i64) as usize;
+            let sy = sinc[(my + b) as usize];
             for mx in -b..=b {
-                let f = norm * sy * sinc(mx);
-                let ix = mx.rem_euclid(nf as i64) as usize;
+                let f = norm * sy * sinc[(mx + b) as usize];
                 let k = ((my + b) as usize) * w + (mx + b) as usize;
-                g[k] = s.field[iy * nf + ix] * f;
+                let zp = at(mx, my);
+                let zm = at(-mx, -my).conj();
+                g[k] = (zp + zm) * half * f;
                 if let Some(gz) = gz.as_mut() {
-                    gz[k] = s.field_z[iy * nf + ix] * f;
+                    gz[k] = (zp - zm) * to_z * f;
                 }
             }
         }
@@ -627,49 +676,66 @@ impl PsfModel {
         let df = 1.0 / self.period_nm;
         let cross: Vec<Complex64> = a.g.iter().zip(&r.g).map(|(x, y)| x * y.conj()).collect();
         // corr(x, y) = Re Σ_my e^{2πi·df·my·y} Σ_mx cross[my, mx]·e^{2πi·df·mx·x}: separable, so a row of x
-        // values costs one pass over the spectrum and each y then a sum over rows.
+        // values costs one pass over the spectrum and each y then a sum over rows (or the same with the
+        // roles of x and y exchanged).
         let ramp = |t: f64| -> Vec<Complex64> {
             (-b..=b)
                 .map(|m| Complex64::from_polar(1.0, 2.0 * PI * df * m as f64 * t))
                 .collect()
         };
-        let rows_at = |x: f64| -> Vec<Complex64> {
-            let ex = ramp(x);
+        // Σ_mx cross[my, mx]·ex[mx] for every my.
+        let rows_at = |ex: &[Complex64]| -> Vec<Complex64> {
             cross
                 .chunks_exact(w)
-                .map(|row| row.iter().zip(&ex).map(|(c, e)| c * e).sum())
+                .map(|row| row.iter().zip(ex).map(|(c, e)| c * e).sum())
                 .collect()
         };
-        let finish = |inner: &[Complex64], y: f64| -> f64 {
-            ramp(y).iter().zip(inner).map(|(e, v)| (e * v).re).sum()
+        // Σ_my cross[my, mx]·ey[my] for every mx.
+        let cols_at = |ey: &[Complex64]| -> Vec<Complex64> {
+            let mut acc = vec![Complex64::default(); w];
+            for (row, e) in cross.chunks_exact(w).zip(ey) {
+                for (a, c) in acc.iter_mut().zip(row) {
+                    *a += c * e;
+                }
+            }
+            acc
         };
-        let corr = |x: f64, y: f64| finish(&rows_at(x), y);
+        let finish = |e: &[Complex64], inner: &[Complex64]| -> f64 {
+            e.iter().zip(inner).map(|(e, v)| (e * v).re).sum()
+        };
         let mut best = (guess.0, guess.1, f64::NEG_INFINITY);
         let step = 40.0;
+        let ys: Vec<(f64, Vec<Complex64>)> = (-15..=15)
+            .map(|j| {
+                let y = guess.1 + j as f64 * step;
+                (y, ramp(y))
+            })
+            .collect();
         for i in -15..=15 {
             let x = guess.0 + i as f64 * step;
-            let inner = rows_at(x);
-            for j in -15..=15 {
-                let y = guess.1 + j as f64 * step;
-                let c = finish(&inner, y);
+            let inner = rows_at(&ramp(x));
+            for (y, ey) in &ys {
+                let c = finish(ey, &inner);
                 if c > best.2 {
-                    best = (x, y, c);
+                    best = (x, *y, c);
                 }
             }
         }
         let (mut x, mut y) = (best.0, best.1);
+        // Parabola through three values along one axis, the other fixed: one pass over the spectrum each.
+        let parabola = |inner: &[Complex64], t: f64, h: f64| -> f64 {
+            let [cm, c0, cp] = [t - h, t, t + h].map(|u| finish(&ramp(u), inner));
+            let den = cm - 2.0 * c0 + cp;
+            if den < 0.0 {
+                t + h * 0.5 * (cm - cp) / den
+            } else {
+                t
+            }
+        };
         for h in [10.0, 2.0] {
             for _ in 0..3 {
-                let (cm, c0, cp) = (corr(x - h, y), corr(x, y), corr(x + h, y));
-                let den = cm - 2.0 * c0 + cp;
-                if den < 0.0 {
-                    x += h * 0.5 * (cm - cp) / den;
-                }
-                let (cm, c0, cp) = (corr(x, y - h), corr(x, y), corr(x, y + h));
-                let den = cm - 2.0 * c0 + cp;
-                if den < 0.0 {
-                    y += h * 0.5 * (cm - cp) / den;
-                }
+                x = parabola(&cols_at(&ramp(y)), x, h);
+                y = parabola(&rows_at(&ramp(x)), y, h);
             }
         }
         (x, y)
@@ -683,15 +749,17 @@ impl PsfModel {
         (c0, r0)
     }
 
-    /// Render the PSF (or a derivative) of an emitter at `(x_nm, y_nm)` (channel coordinates, nm) over the whole
-    /// periodic domain into `s`'s output buffer; returns the domain origin. Values are fractions of the emitter's
-    /// photons per pixel.
+    /// Render the PSF (or a derivative) `a` of an emitter at `(x_nm, y_nm)` (channel coordinates, nm) over the
+    /// whole periodic domain into `s.out`, and optionally a second quantity `b` into `s.out_b` by the same
+    /// complex FFT (both are real: `F⁻¹{A + i·c·B} = a + i·c·b`); returns the domain origin. Values are
+    /// fractions of the emitter's photons per pixel.
     fn render_domain(
         &self,
         spec: &PsfSpectrum,
         x_nm: f64,
         y_nm: f64,
-        deriv: Deriv,
+        a: Deriv,
+        b: Option<Deriv>,
         s: &mut PsfScratch,
     ) -> (i64, i64) {
         let (c0, r0) = self.domain_origin(x_nm, y_nm);
@@ -699,39 +767,78 @@ impl PsfModel {
         // Pixel (c, r) of the domain has its centre at x_e + c·p + δx.
         let dx = (c0 as f64 + 0.5) * p - x_nm;
         let dy = (r0 as f64 + 0.5) * p - y_nm;
-        let b = spec.band as i64;
+        let band = spec.band as i64;
         let w = 2 * spec.band + 1;
         let df = 1.0 / self.period_nm;
-        for m in -b..=b {
+        for m in -band..=band {
             let f = m as f64 * df;
-            s.ramp_x[(m + b) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dx);
-            s.ramp_y[(m + b) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dy);
+            s.ramp_x[(m + band) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dx);
+            s.ramp_y[(m + band) as usize] = Complex64::from_polar(1.0, 2.0 * PI * f * dy);
         }
-        let src = match deriv {
+        let src = |d: Deriv| match d {
             Deriv::Z => spec.gz.as_deref().unwrap_or(&spec.g),
             _ => &spec.g,
         };
-        let n = self.n as i64;
-        s.dom.iter_mut().for_each(|c| *c = Complex64::default());
-        for my in -b..=b {
-            let ry = s.ramp_y[(my + b) as usize];
-            let iy = my.rem_euclid(n) as usize;
-            let row = &src[(my + b) as usize * w..(my + b + 1) as usize * w];
-            for mx in -b..=b {
-                let mut v = row[(mx + b) as usize] * ry * s.ramp_x[(mx + b) as usize];
-                // d/dx_e of exp(2πi f (x_c − x_e)) = −2πi f.
-                match deriv {
-                    Deriv::X => v *= Complex64::new(0.0, -2.0 * PI * mx as f64 * df),
-                    Deriv::Y => v *= Complex64::new(0.0, -2.0 * PI * my as f64 * df),
-                    Deriv::Value | Deriv::Z => {}
+        // d/dx_e of exp(2πi f (x_c − x_e)) = −2πi f.
+        let factor = |d: Deriv, mx: i64, my: i64| match d {
+            Deriv::X => Complex64::new(0.0, -2.0 * PI * mx as f64 * df),
+            Deriv::Y => Complex64::new(0.0, -2.0 * PI * my as f64 * df),
+            Deriv::Value | Deriv::Z => Complex64::new(1.0, 0.0),
+        };
+        // The second quantity is scaled to the first's size in the shared transform (z derivatives are
+        // ≈ 2π·max|Kz − n/λ| times smaller than the PSF).
+        let size = |d: Deriv| {
+            if d == Deriv::Z {
+                1.0 / self.z_scale_nm
+            } else {
+                1.0
+            }
+        };
+        let cb = b.map_or(1.0, |d| size(a) / size(d));
+        let n = self.n;
+        let rows = wrapped(spec.band, n);
+        // The spectrum transposed (index kx·n + ky), only on the band's rows.
+        for r in &rows {
+            s.dom[r.start * n..r.end * n].fill(Complex64::default());
+        }
+        let (sa, sb) = (src(a), b.map(src));
+        for my in -band..=band {
+            let ry = s.ramp_y[(my + band) as usize];
+            let iy = my.rem_euclid(n as i64) as usize;
+            let k0 = (my + band) as usize * w;
+            for mx in -band..=band {
+                let k = k0 + (mx + band) as usize;
+                let e = ry * s.ramp_x[(mx + band) as usize];
+                let mut v = sa[k] * e * factor(a, mx, my);
+                if let (Some(sb), Some(db)) = (sb, b) {
+                    v += sb[k] * e * factor(db, mx, my) * Complex64::new(0.0, cb);
                 }
-                let ix = mx.rem_euclid(n) as usize;
-                s.dom[iy * self.n + ix] += v;
+                let ix = mx.rem_euclid(n as i64) as usize;
+                s.dom[ix * n + iy] += v;
             }
         }
-        fft2(&mut s.dom, self.n, &self.fft_d_inv, &mut s.tmp, &mut s.fft);
-        for (o, c) in s.out.iter_mut().zip(s.dom.iter()) {
-            *o = c.re;
+        let tmp = &mut s.tmp[..n * n];
+        fft2_t(
+            &mut s.dom,
+            tmp,
+            n,
+            &self.fft_d_inv,
+            &rows,
+            &wrapped(n, n),
+            &mut s.fft,
+        );
+        match b {
+            Some(_) => {
+                for ((o, ob), c) in s.out.iter_mut().zip(s.out_b.iter_mut()).zip(tmp.iter()) {
+                    *o = c.re;
+                    *ob = c.im / cb;
+                }
+            }
+            None => {
+                for (o, c) in s.out.iter_mut().zip(tmp.iter()) {
+                    *o = c.re;
+                }
+            }
         }
         (c0, r0)
     }
@@ -761,12 +868,50 @@ impl PsfModel {
             });
         }
         out.iter_mut().for_each(|v| *v = 0.0);
+        let origin = self.render_domain(spec, x_nm, y_nm, deriv, None, s);
         let mut total = 0.0;
-        self.for_each_pixel(spec, x_nm, y_nm, roi, deriv, s, |i, v| {
-            out[i] = v;
-            total += v;
+        self.for_each_pixel(origin, roi, |i, k| {
+            out[i] = s.out[k];
+            total += s.out[k];
         });
         Ok(total)
+    }
+
+    /// [`PsfModel::render_roi`] of two quantities at once (e.g. the PSF and ∂/∂z, or ∂/∂x and ∂/∂y), by one
+    /// FFT: `derivs[0]` into `out_a`, `derivs[1]` into `out_b`, equal to two calls of `render_roi` up to
+    /// rounding.
+    ///
+    /// # Errors
+    /// An output of the wrong length.
+    #[allow(clippy::too_many_arguments)]
+    pub fn render_roi_pair(
+        &self,
+        spec: &PsfSpectrum,
+        x_nm: f64,
+        y_nm: f64,
+        roi: &Rect,
+        derivs: [Deriv; 2],
+        s: &mut PsfScratch,
+        out_a: &mut [f64],
+        out_b: &mut [f64],
+    ) -> Result<(), PsfError> {
+        let need = roi.width * roi.height;
+        for got in [out_a.len(), out_b.len()] {
+            if got != need {
+                return Err(PsfError::BufferSize {
+                    expected: need,
+                    got,
+                });
+            }
+        }
+        out_a.fill(0.0);
+        out_b.fill(0.0);
+        let origin = self.render_domain(spec, x_nm, y_nm, derivs[0], Some(derivs[1]), s);
+        self.for_each_pixel(origin, roi, |i, k| {
+            out_a[i] = s.out[k];
+            out_b[i] = s.out_b[k];
+        });
+        Ok(())
     }
 
     /// Add `photons ×` the PSF of an emitter at `(x_nm, y_nm)` into `image` (row-major, `roi.width ×
@@ -789,24 +934,16 @@ impl PsfModel {
                 got: image.len(),
             });
         }
-        self.for_each_pixel(spec, x_nm, y_nm, roi, Deriv::Value, s, |i, v| {
-            image[i] += photons * v;
+        let origin = self.render_domain(spec, x_nm, y_nm, Deriv::Value, None, s);
+        self.for_each_pixel(origin, roi, |i, k| {
+            image[i] += photons * s.out[k];
         });
         Ok(())
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn for_each_pixel(
-        &self,
-        spec: &PsfSpectrum,
-        x_nm: f64,
-        y_nm: f64,
-        roi: &Rect,
-        deriv: Deriv,
-        s: &mut PsfScratch,
-        mut f: impl FnMut(usize, f64),
-    ) {
-        let (c0, r0) = self.render_domain(spec, x_nm, y_nm, deriv, s);
+    /// Call `f(window index, domain index)` for every pixel of `roi` inside the domain whose first pixel is
+    /// `(c0, r0)`.
+    fn for_each_pixel(&self, (c0, r0): (i64, i64), roi: &Rect, mut f: impl FnMut(usize, usize)) {
         let n = self.n as i64;
         let (rx0, ry0) = (roi.x as i64, roi.y as i64);
         let (rw, rh) = (roi.width as i64, roi.height as i64);
@@ -823,36 +960,7 @@ impl PsfModel {
             let orow = (cy - ry0) as usize * roi.width;
             for cx in cx_lo..cx_hi {
                 let dc = (cx - c0) as usize;
-                f(orow + (cx - rx0) as usize, s.out[dr * self.n + dc]);
-            }
-        }
-    }
-}
-
-/// In-place 2D FFT of a square `n × n` row-major buffer (rows, transpose, rows, transpose).
-fn fft2(
-    buf: &mut [Complex64],
-    n: usize,
-    fft: &Arc<dyn Fft<f64>>,
-    tmp: &mut [Complex64],
-    scratch: &mut [Complex64],
-) {
-    let tmp = &mut tmp[..n * n];
-    let scratch = &mut scratch[..fft.get_inplace_scratch_len()];
-    fft.process_with_scratch(buf, scratch);
-    transpose(buf, tmp, n);
-    fft.process_with_scratch(tmp, scratch);
-    transpose(tmp, buf, n);
-}
-
-fn transpose(src: &[Complex64], dst: &mut [Complex64], n: usize) {
-    const B: usize = 32;
-    for bi in (0..n).step_by(B) {
-        for bj in (0..n).step_by(B) {
-            for i in bi..(bi + B).min(n) {
-                for j in bj..(bj + B).min(n) {
-                    dst[j * n + i] = src[i * n + j];
-                }
+                f(orow + (cx - rx0) as usize, dr * self.n + dc);
             }
         }
     }

@@ -100,6 +100,9 @@ impl PixelNoise {
 pub fn fisher_information(nu: &[f64], dnu: &[&[f64]], noise: &PixelNoise) -> DMatrix<f64> {
     let p = dnu.len();
     let added = noise.added_variance_e2();
+    if let [a, b, c] = dnu {
+        return fisher_3(nu, [*a, *b, *c], noise.excess_factor, added);
+    }
     let mut m = DMatrix::zeros(p, p);
     for k in 0..nu.len() {
         let v = noise.excess_factor * nu[k].max(0.0) + added;
@@ -122,6 +125,39 @@ pub fn fisher_information(nu: &[f64], dnu: &[&[f64]], noise: &PixelNoise) -> DMa
         }
     }
     m
+}
+
+/// [`fisher_information`] for three parameters with the sums in local variables (the same terms in the
+/// same order, so the same result; this is the inner loop of every (x, y, z) bound).
+fn fisher_3(nu: &[f64], d: [&[f64]; 3], excess: f64, added: f64) -> DMatrix<f64> {
+    let mut s = [0.0; 6];
+    for (k, &n) in nu.iter().enumerate() {
+        let v = excess * n.max(0.0) + added;
+        if v <= 0.0 || !v.is_finite() {
+            continue;
+        }
+        let g = [d[0][k], d[1][k], d[2][k]];
+        let d0 = g[0] / v;
+        if d0 != 0.0 {
+            s[0] += d0 * g[0];
+            s[1] += d0 * g[1];
+            s[2] += d0 * g[2];
+        }
+        let d1 = g[1] / v;
+        if d1 != 0.0 {
+            s[3] += d1 * g[1];
+            s[4] += d1 * g[2];
+        }
+        let d2 = g[2] / v;
+        if d2 != 0.0 {
+            s[5] += d2 * g[2];
+        }
+    }
+    DMatrix::from_row_slice(
+        3,
+        3,
+        &[s[0], s[1], s[2], s[1], s[3], s[4], s[2], s[4], s[5]],
+    )
 }
 
 #[cfg(test)]
