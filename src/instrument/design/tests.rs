@@ -431,3 +431,168 @@ fn grid_points_match_a_brute_force_fisher_matrix() {
         }
     }
 }
+
+/// Main-lobe position (nm, lab axes) and peak intensity of the PSF of the cubic pupil (mask angle 0, 0.5 NA,
+/// air, 532 nm) decentred by `shift` pupil radii at defocus `d` nm: the field by a direct Fourier sum over a
+/// hard-edged pupil on its own 80 × 80 grid, the intensity's maximum over one period on a 100 nm grid, then
+/// on a 10 nm grid about it, refined by a parabola per axis. A translation measured without the correlation
+/// or the PSF model of the sweep.
+fn lobe(alpha: f64, shift: (f64, f64), d: f64) -> ((f64, f64), f64) {
+    let (na, lambda) = (0.5, 532.0);
+    let (kna, kn) = (na / lambda, 1.0 / lambda);
+    let nk = 80;
+    let dk = 2.0 * kna / nk as f64;
+    let axis = |c: f64| -> Vec<f64> {
+        (0..nk)
+            .map(|i| c * kna + (i as f64 + 0.5 - nk as f64 / 2.0) * dk)
+            .collect()
+    };
+    let (kxs, kys) = (axis(shift.0), axis(shift.1));
+    let mut a = vec![Complex64::default(); nk * nk];
+    for (j, &ky) in kys.iter().enumerate() {
+        for (i, &kx) in kxs.iter().enumerate() {
+            let (u, v) = (kx / kna, ky / kna);
+            if (u - shift.0).powi(2) + (v - shift.1).powi(2) > 1.0 {
+                continue;
+            }
+            let kz = (kn * kn - kx * kx - ky * ky).sqrt() - kn;
+            a[j * nk + i] =
+                Complex64::from_polar(1.0, 2.0 * PI * (alpha * (u * u * u + v * v * v) + d * kz));
+        }
+    }
+    let intensity = |xs: &[f64], ys: &[f64]| -> Vec<f64> {
+        // B[j][s] = Σ_i A[j][i]·e^{2πi kx_i x_s}; E[t][s] = Σ_j e^{2πi ky_j y_t}·B[j][s].
+        let nx = xs.len();
+        let ex: Vec<Complex64> = kxs
+            .iter()
+            .flat_map(|&kx| {
+                xs.iter()
+                    .map(move |&x| Complex64::from_polar(1.0, 2.0 * PI * kx * x))
+            })
+            .collect();
+        let mut bm = vec![Complex64::default(); nk * nx];
+        for j in 0..nk {
+            for i in 0..nk {
+                let c = a[j * nk + i];
+                if c == Complex64::default() {
+                    continue;
+                }
+                for (b, e) in bm[j * nx..(j + 1) * nx]
+                    .iter_mut()
+                    .zip(&ex[i * nx..(i + 1) * nx])
+                {
+                    *b += c * e;
+                }
+            }
+        }
+        let mut out = vec![0.0; xs.len() * ys.len()];
+        let mut e = vec![Complex64::default(); xs.len()];
+        for (t, &y) in ys.iter().enumerate() {
+            e.fill(Complex64::default());
+            for (j, &ky) in kys.iter().enumerate() {
+                let f = Complex64::from_polar(1.0, 2.0 * PI * ky * y);
+                for (v, b) in e.iter_mut().zip(&bm[j * xs.len()..(j + 1) * xs.len()]) {
+                    *v += f * b;
+                }
+            }
+            for (o, v) in out[t * xs.len()..(t + 1) * xs.len()].iter_mut().zip(&e) {
+                *o = v.norm_sqr();
+            }
+        }
+        out
+    };
+    let argmax = |v: &[f64]| {
+        v.iter().enumerate().fold(
+            (0, f64::NEG_INFINITY),
+            |b, (i, &x)| if x > b.1 { (i, x) } else { b },
+        )
+    };
+    // One period of the sampled pupil is 1/dk ≈ 42.6 µm: the whole PSF.
+    let period = 1.0 / dk;
+    let coarse: Vec<f64> = (0..(period / 100.0) as usize)
+        .map(|i| -0.5 * period + 100.0 * i as f64)
+        .collect();
+    let img = intensity(&coarse, &coarse);
+    let (k, _) = argmax(&img);
+    let (cx, cy) = (coarse[k % coarse.len()], coarse[k / coarse.len()]);
+    let fine = |c: f64| -> Vec<f64> { (-15..=15).map(|i| c + 10.0 * i as f64).collect() };
+    let (fx, fy) = (fine(cx), fine(cy));
+    let img = intensity(&fx, &fy);
+    let (k, peak) = argmax(&img);
+    let (ix, iy) = ((k % 31).clamp(1, 29), (k / 31).clamp(1, 29));
+    let vertex = |m: f64, c: f64, p: f64| {
+        let den = m - 2.0 * c + p;
+        if den < 0.0 {
+            0.5 * (m - p) / den
+        } else {
+            0.0
+        }
+    };
+    let at = |i: usize, j: usize| img[j * 31 + i];
+    let x = fx[ix] + 10.0 * vertex(at(ix - 1, iy), at(ix, iy), at(ix + 1, iy));
+    let y = fy[iy] + 10.0 * vertex(at(ix, iy - 1), at(ix, iy), at(ix, iy + 1));
+    ((x, y), peak)
+}
+
+#[test]
+fn shifted_aperture_disparity_follows_the_main_lobes() {
+    // The default decentre (0.52 radii along the mask diagonal), α = 3, δ = 7.7 µm, depths about the
+    // compensated defocus (12 µm), where the shifted aperture is used (thesis Table 2.1: +2 … +32 µm).
+    for (shift, z0) in [(0.52, 9000.0)] {
+        let mut p = params(&[3.0], &[7700.0], (z0, z0 + 8000.0, 1000.0), None);
+        p.aperture = Aperture::Shifted {
+            shift,
+            angle_rad: PI / 4.0,
+        };
+        p.sigma_z_limit_nm = 1e6;
+        let r = sweep(&pupil(3.0), &p).unwrap();
+        let q = &r.points[0];
+        let d_ref = r.reference_defocus_nm[0];
+        let t = shift * std::f64::consts::FRAC_1_SQRT_2;
+        // The reference is more compact than the PSF at the channel's focal plane (d = 0, where the fold of
+        // the rays lies off the aperture's centre): its main lobe is brighter.
+        let [at_ref, at_0] = [d_ref, 0.0].map(|d| lobe(3.0, (t, t), d).1);
+        println!(
+            "shift {shift:.3}: reference {d_ref:.0} nm; peak there {at_ref:.4e}, at 0 {at_0:.4e}"
+        );
+        assert!(at_ref > 1.1 * at_0, "shift {shift}");
+        // Disparity of the main lobes (channel 2 at z − δ/2 minus channel 1 at z + δ/2, along the diagonal).
+        let diag = std::f64::consts::FRAC_1_SQRT_2;
+        let brute: Vec<f64> = r
+            .z_nm
+            .iter()
+            .map(|&z| {
+                let p2 = lobe(3.0, (t, t), z - 3850.0).0;
+                let p1 = lobe(3.0, (t, t), z + 3850.0).0;
+                (p2.0 - p1.0) * diag + (p2.1 - p1.1) * diag
+            })
+            .collect();
+        for (i, z) in r.z_nm.iter().enumerate() {
+            println!(
+                "  z {z}: sweep disparity {:.1} nm, main lobes {:.1} nm",
+                q.disparity_nm[i], brute[i]
+            );
+        }
+        assert!(at_ref > 1.1 * at_0, "shift {shift}");
+        let slope = ls_slope(&r.z_nm, &brute).unwrap().abs();
+        let got = q.responsivity.expect("responsivity");
+        println!("  responsivity: sweep {got:.5}, main lobes {slope:.5}");
+        // The brightest lobe jumps by ±200–400 nm at some depths: 10 % on the slope over 8 µm.
+        assert!(
+            (got / slope - 1.0).abs() < 0.1,
+            "shift {shift}: responsivity {got} vs main lobes {slope}"
+        );
+        // The values agree too (the reference cancels in the disparity), up to the lobe peaks' scatter.
+        let offset = q
+            .disparity_nm
+            .iter()
+            .zip(&brute)
+            .map(|(a, b)| a - b)
+            .sum::<f64>()
+            / brute.len() as f64;
+        assert!(
+            offset.abs() < 150.0,
+            "shift {shift}: mean offset {offset} nm"
+        );
+    }
+}
