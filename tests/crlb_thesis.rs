@@ -74,3 +74,47 @@ fn biplane_bound_is_finite_everywhere_and_worse_than_published() {
     assert!(sx > 30.0 && sx < 42.0, "biplane σx {sx}");
     assert!(sz > 180.0 && sz < 230.0, "biplane σz {sz}");
 }
+
+/// The bound of `config` over `z0 … z1` (nm, 1 µm steps) with the thesis' conditions.
+fn over(config: CrlbConfig, z0: f64, z1: f64) -> CrlbReport {
+    let base = PupilParams::cubic(0.5, 1.0, 530.0, 3.0, 0.0);
+    let ch = channels_for(config, &base, [-3850.0, 3850.0]);
+    let p = CrlbParams {
+        pixel_nm: 162.5,
+        photons: 4000.0,
+        background: 5.0,
+        z_min_nm: z0,
+        z_max_nm: z1,
+        z_step_nm: 1000.0,
+        roi_px: None,
+        nuisance: false,
+        noise: PixelNoise::POISSON,
+    };
+    compute(config.name(), &ch, &p).expect("crlb")
+}
+
+#[test]
+fn shifted_aperture_beats_the_clear_biplane_on_the_thesis_ranges() {
+    // Table 2.1 compares the shifted aperture over +2 … +32 µm with the clear biplane over ±20 µm: mean σz
+    // 48.14 vs 82.12 nm (ratio 0.59). CKM's absolute bounds are higher (as for the clear biplane above),
+    // but the gain is reproduced: ratio ≈ 0.77 for the default decentre (0.52 radii along the diagonal).
+    // The decentre builds in a defocus that helps one side of focus only, so on −32 … −2 µm the same design
+    // is several times worse (docs/physics.md, "The shifted aperture").
+    let shifted = CrlbConfig::BiplaneShiftedAperture {
+        shift: 0.52,
+        angle_rad: std::f64::consts::FRAC_PI_4,
+    };
+    let sz = |r: CrlbReport| r.mean.sigma_z_nm.expect("finite mean σz");
+    let pos = sz(over(shifted, 2000.0, 32000.0));
+    let neg = sz(over(shifted, -32000.0, -2000.0));
+    let clear = sz(over(CrlbConfig::Biplane, -20000.0, 20000.0));
+    let ratio = pos / clear;
+    assert!(
+        (0.67..0.87).contains(&ratio),
+        "shifted +2…+32 µm {pos:.1} nm / clear ±20 µm {clear:.1} nm = {ratio:.3}"
+    );
+    assert!(
+        neg > 3.0 * pos,
+        "−32…−2 µm {neg:.1} nm vs +2…+32 µm {pos:.1} nm"
+    );
+}
