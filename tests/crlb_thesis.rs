@@ -5,22 +5,9 @@ use ckm::instrument::crlb::{
 };
 use ckm::instrument::psf::PupilParams;
 
+/// The bound of `config` over ±`z` (nm) in steps of `step` with the thesis' conditions.
 fn thesis(config: CrlbConfig, z: f64, step: f64) -> CrlbReport {
-    let base = PupilParams::cubic(0.5, 1.0, 530.0, 3.0, 0.0);
-    let ch = channels_for(config, &base, [-3850.0, 3850.0]);
-    let p = CrlbParams {
-        pixel_nm: 162.5,
-        photons: 4000.0,
-        background: 5.0,
-        z_min_nm: -z,
-        z_max_nm: z,
-        z_step_nm: step,
-        roi_px: None,
-        nuisance: false,
-        // Table 2.1 is the Poisson bound.
-        noise: PixelNoise::POISSON,
-    };
-    compute(config.name(), &ch, &p).expect("crlb")
+    over(config, -z, z, step)
 }
 
 fn within(got: Option<f64>, published: f64, what: &str) {
@@ -75,8 +62,8 @@ fn biplane_bound_is_finite_everywhere_and_worse_than_published() {
     assert!(sz > 180.0 && sz < 230.0, "biplane σz {sz}");
 }
 
-/// The bound of `config` over `z0 … z1` (nm, 1 µm steps) with the thesis' conditions.
-fn over(config: CrlbConfig, z0: f64, z1: f64) -> CrlbReport {
+/// The bound of `config` over `z0 … z1` in steps of `step` (nm) with the thesis' conditions.
+fn over(config: CrlbConfig, z0: f64, z1: f64, step: f64) -> CrlbReport {
     let base = PupilParams::cubic(0.5, 1.0, 530.0, 3.0, 0.0);
     let ch = channels_for(config, &base, [-3850.0, 3850.0]);
     let p = CrlbParams {
@@ -85,9 +72,10 @@ fn over(config: CrlbConfig, z0: f64, z1: f64) -> CrlbReport {
         background: 5.0,
         z_min_nm: z0,
         z_max_nm: z1,
-        z_step_nm: 1000.0,
+        z_step_nm: step,
         roi_px: None,
         nuisance: false,
+        // Table 2.1 is the Poisson bound.
         noise: PixelNoise::POISSON,
     };
     compute(config.name(), &ch, &p).expect("crlb")
@@ -105,9 +93,9 @@ fn shifted_aperture_beats_the_clear_biplane_on_the_thesis_ranges() {
         angle_rad: std::f64::consts::FRAC_PI_4,
     };
     let sz = |r: CrlbReport| r.mean.sigma_z_nm.expect("finite mean σz");
-    let pos = sz(over(shifted, 2000.0, 32000.0));
-    let neg = sz(over(shifted, -32000.0, -2000.0));
-    let clear = sz(over(CrlbConfig::Biplane, -20000.0, 20000.0));
+    let pos = sz(over(shifted, 2000.0, 32000.0, 1000.0));
+    let neg = sz(over(shifted, -32000.0, -2000.0, 1000.0));
+    let clear = sz(over(CrlbConfig::Biplane, -20000.0, 20000.0, 1000.0));
     let ratio = pos / clear;
     assert!(
         (0.67..0.87).contains(&ratio),
