@@ -81,11 +81,46 @@ impl Place {
         }
     }
 
-    /// Frame pixel of window pixel `(r, c)`, if inside a frame of `(h, w)`.
-    fn pixel(&self, r: usize, c: usize, (h, w): (usize, usize)) -> Option<(usize, usize)> {
-        let (fr, fc) = (self.r0 + r as i64, self.c0 + c as i64);
-        (fr >= 0 && fc >= 0 && (fr as usize) < h && (fc as usize) < w)
-            .then_some((fr as usize, fc as usize))
+    /// Where row `r` of a `window`-wide window lies in a frame of `(h, w)`: the frame row, the window
+    /// columns `cs..ce` inside the frame and the frame column of window column `cs`; `None` if the row is
+    /// outside.
+    fn span(&self, r: usize, window: usize, (h, w): (usize, usize)) -> Option<Span> {
+        let fr = self.r0 + r as i64;
+        let cs = (-self.c0).clamp(0, window as i64);
+        let ce = (w as i64 - self.c0).clamp(0, window as i64);
+        (fr >= 0 && (fr as usize) < h && cs < ce).then_some(Span {
+            fr: fr as usize,
+            cs: cs as usize,
+            ce: ce as usize,
+            fcs: (self.c0 + cs) as usize,
+        })
+    }
+
+    /// Add `a` times the window `win` (`window` × `window`, row-major) into `out` at this place.
+    fn add_window(&self, win: &[f64], a: f64, window: usize, out: &mut Array2<f64>) {
+        for r in 0..window {
+            if let Some(sp) = self.span(r, window, out.dim()) {
+                let mut row = out.row_mut(sp.fr);
+                for c in sp.cs..sp.ce {
+                    row[sp.col(c)] += a * win[r * window + c];
+                }
+            }
+        }
+    }
+}
+
+/// The part of one window row inside the frame (see [`Place::span`]).
+struct Span {
+    fr: usize,
+    cs: usize,
+    ce: usize,
+    fcs: usize,
+}
+
+impl Span {
+    /// Frame column of window column `c` (`cs ≤ c < ce`).
+    fn col(&self, c: usize) -> usize {
+        self.fcs + (c - self.cs)
     }
 }
 
@@ -124,11 +159,12 @@ impl Ffts {
         }
     }
 
-    /// The transposed spectrum of the window `src(r, c)` embedded at the patch's padding, into `dst`,
-    /// times the column ramp `ramp_x[kx]` when given (folded into the transposition).
+    /// The transposed spectrum of a window embedded at the patch's padding, into `dst`, times the column
+    /// ramp `ramp_x[kx]` when given (folded into the transposition); `fill(r, row)` writes the window's row
+    /// `r` into the zeroed `row` (window wide).
     fn spectrum(
         &mut self,
-        src: impl Fn(usize, usize) -> f64,
+        fill: impl Fn(usize, &mut [Complex64]),
         ramp_x: Option<&[Complex64]>,
         dst: &mut [Complex64],
     ) {
@@ -136,9 +172,7 @@ impl Ffts {
         let rows = &mut self.a[pad * n..(pad + w) * n];
         rows.fill(Complex64::default());
         for (r, row) in rows.chunks_exact_mut(n).enumerate() {
-            for (c, v) in row[pad..pad + w].iter_mut().enumerate() {
-                *v = Complex64::new(src(r, c), 0.0);
-            }
+            fill(r, &mut row[pad..pad + w]);
         }
         self.fwd.process_with_scratch(rows, &mut self.scratch);
         dst.fill(Complex64::default());
@@ -151,13 +185,13 @@ impl Ffts {
     }
 
     /// The window of the patch whose transposed spectrum is `spec` times the phase ramps (conjugated when
-    /// `conj`; `None` for no shift), scaled by `scale / n²`: `out(r, c, value)` for every window pixel.
+    /// `conj`; `None` for no shift), scaled by `scale / n²`, into `out` (window × window, row-major).
     fn place(
         &mut self,
         spec: &[Complex64],
         ramps: Option<(&[Complex64], &[Complex64], bool)>,
         scale: f64,
-        mut out: impl FnMut(usize, usize, f64),
+        out: &mut [f64],
     ) {
         let (n, w, pad) = (self.n, self.window, REGISTER_PAD);
         // The ramp is separable: the row factor before the inverse over ky, the column factor on the
@@ -188,9 +222,9 @@ impl Ffts {
         }
         self.inv.process_with_scratch(rows, &mut self.scratch);
         let s = scale / (n * n) as f64;
-        for (r, row) in rows.chunks_exact(n).enumerate() {
-            for (c, v) in row[pad..pad + w].iter().enumerate() {
-                out(r, c, s * v.re);
+        for (row, o) in rows.chunks_exact(n).zip(out.chunks_exact_mut(w)) {
+            for (v, o) in row[pad..pad + w].iter().zip(o) {
+                *o = s * v.re;
             }
         }
     }
@@ -207,6 +241,8 @@ struct Operator {
     acc: Vec<Complex64>,
     /// One bead's row ramp times its amplitude (n).
     ramp: Vec<Complex64>,
+    /// One placed window (window × window).
+    win: Vec<f64>,
 }
 
 impl Operator {
@@ -221,28 +257,23 @@ impl Operator {
             spec: vec![Complex64::default(); n * n],
             acc: vec![Complex64::default(); n * n],
             ramp: vec![Complex64::default(); n],
+            win: vec![0.0; window * window],
         }
     }
 
     /// Every bead's template `t` shifted to its fractional position (window × window, row-major), into
     /// `patches` (one per bead).
     fn shifted(&mut self, t: &Array2<f64>, patches: &mut [Vec<f64>]) {
-        self.ffts.spectrum(|r, c| t[(r, c)], None, &mut self.spec);
-        let w = self.window;
+        self.ffts.spectrum(template_rows(t), None, &mut self.spec);
         for (p, patch) in self.places.iter().zip(patches.iter_mut()) {
-            self.ffts.place(
-                &self.spec,
-                Some((&p.ramp_x, &p.ramp_y, true)),
-                1.0,
-                |r, c, v| patch[r * w + c] = v,
-            );
+            self.ffts
+                .place(&self.spec, Some((&p.ramp_x, &p.ramp_y, true)), 1.0, patch);
         }
     }
 
     /// `A t` with amplitudes `amp`, added into `out` (frame).
     fn apply(&mut self, t: &Array2<f64>, amp: &[f64], out: &mut Array2<f64>) {
-        self.ffts.spectrum(|r, c| t[(r, c)], None, &mut self.spec);
-        let frame = self.frame;
+        self.ffts.spectrum(template_rows(t), None, &mut self.spec);
         for (p, &a) in self.places.iter().zip(amp) {
             if !(a.is_finite() && a > 0.0) {
                 continue;
@@ -251,12 +282,9 @@ impl Operator {
                 &self.spec,
                 Some((&p.ramp_x, &p.ramp_y, true)),
                 a,
-                |r, c, v| {
-                    if let Some(px) = p.pixel(r, c, frame) {
-                        out[px] += v;
-                    }
-                },
+                &mut self.win,
             );
+            p.add_window(&self.win, 1.0, self.window, out);
         }
     }
 
@@ -271,7 +299,14 @@ impl Operator {
                 continue;
             }
             self.ffts.spectrum(
-                |rr, cc| p.pixel(rr, cc, frame).map_or(0.0, |px| r[px]),
+                |rr, row| {
+                    if let Some(sp) = p.span(rr, w, frame) {
+                        let src = r.row(sp.fr);
+                        for c in sp.cs..sp.ce {
+                            row[c] = Complex64::new(src[sp.col(c)], 0.0);
+                        }
+                    }
+                },
                 Some(&p.ramp_x),
                 &mut self.spec,
             );
@@ -284,10 +319,17 @@ impl Operator {
                 }
             }
         }
-        let mut out = Array2::<f64>::zeros((w, w));
-        self.ffts
-            .place(&self.acc, None, 1.0, |rr, cc, v| out[(rr, cc)] = v);
-        out
+        self.ffts.place(&self.acc, None, 1.0, &mut self.win);
+        Array2::from_shape_fn((w, w), |(rr, cc)| self.win[rr * w + cc])
+    }
+}
+
+/// The row filler of [`Ffts::spectrum`] for a window-sized template.
+fn template_rows(t: &Array2<f64>) -> impl Fn(usize, &mut [Complex64]) + '_ {
+    move |r, row| {
+        for (v, &x) in row.iter_mut().zip(t.row(r)) {
+            *v = Complex64::new(x, 0.0);
+        }
     }
 }
 
@@ -327,15 +369,8 @@ pub(super) fn joint_psf(
         |patches: &[Vec<f64>], amp: &[f64], places: &[Place], model: &mut Array2<f64>| {
             model.fill(0.0);
             for ((p, patch), &a) in places.iter().zip(patches).zip(amp) {
-                if !(a.is_finite() && a > 0.0) {
-                    continue;
-                }
-                for r in 0..window {
-                    for c in 0..window {
-                        if let Some(px) = p.pixel(r, c, frame) {
-                            model[px] += a * patch[r * window + c];
-                        }
-                    }
+                if a.is_finite() && a > 0.0 {
+                    p.add_window(patch, a, window, model);
                 }
             }
         };
@@ -349,12 +384,13 @@ pub(super) fn joint_psf(
             let (mut num, mut den) = (0.0, 0.0);
             let a_own = if amp[b].is_finite() { amp[b] } else { 0.0 };
             for r in 0..window {
-                for c in 0..window {
-                    let Some(px) = p.pixel(r, c, frame) else {
-                        continue;
-                    };
+                let Some(sp) = p.span(r, window, frame) else {
+                    continue;
+                };
+                let (d, md) = (data.row(sp.fr), model.row(sp.fr));
+                for c in sp.cs..sp.ce {
                     let m = patch[r * window + c];
-                    let own = data[px] - bg - (model[px] - a_own * m);
+                    let own = d[sp.col(c)] - bg - (md[sp.col(c)] - a_own * m);
                     num += own * m;
                     den += m * m;
                 }
