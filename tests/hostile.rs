@@ -135,6 +135,18 @@ async fn import_demo(r: &Router) -> String {
     rep.json()["id"].as_str().unwrap().to_string()
 }
 
+/// Import the demo profile and open a session on it; the calibration's and the session's ids.
+async fn open_demo_session(r: &Router) -> (String, String) {
+    let cal = import_demo(r).await;
+    let rep = call(
+        r,
+        post_json("/v1/sessions", &json!({ "calibration_id": cal })),
+    )
+    .await;
+    assert_eq!(rep.status, StatusCode::CREATED, "{}", rep.detail());
+    (cal, rep.json()["id"].as_str().unwrap().to_string())
+}
+
 /// A movie of `n` dark frames of the demo camera.
 fn movie(n: usize) -> Vec<u8> {
     let frames: Vec<ndarray::Array2<u16>> = (0..n)
@@ -601,14 +613,7 @@ fn batch_decoded_bytes_are_budgeted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn session_bomb_is_refused() {
     let (_d, _st, r) = server(|_| {});
-    let cal = import_demo(&r).await;
-    let rep = call(
-        &r,
-        post_json("/v1/sessions", &json!({ "calibration_id": cal })),
-    )
-    .await;
-    assert_eq!(rep.status, StatusCode::CREATED, "{}", rep.detail());
-    let sid = rep.json()["id"].as_str().unwrap().to_string();
+    let (_, sid) = open_demo_session(&r).await;
     let pages: Vec<(u32, u32, Vec<u8>)> = (0..20).map(|_| (8192, 8192, vec![0u8; 64])).collect();
     let req = Request::post(format!("/v1/sessions/{sid}/frames"))
         .header(header::CONTENT_TYPE, "image/tiff")
@@ -759,13 +764,7 @@ async fn sessions_are_capped_and_expire_when_idle() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn session_uploads_in_flight_are_capped() {
     let (_d, _st, r) = server(|c| c.max_session_uploads = 1);
-    let cal = import_demo(&r).await;
-    let rep = call(
-        &r,
-        post_json("/v1/sessions", &json!({ "calibration_id": cal })),
-    )
-    .await;
-    let sid = rep.json()["id"].as_str().unwrap().to_string();
+    let (_, sid) = open_demo_session(&r).await;
     let uri = format!("/v1/sessions/{sid}/frames");
     // A batch whose body is still arriving holds the only place. The body is read only once the batch is
     // admitted, so its first poll says that the place is taken.
@@ -903,13 +902,7 @@ async fn binary_tar_errors_are_printable() {
 async fn session_results_share_one_mode_and_plots_survive_cache_failures() {
     use std::os::unix::fs::PermissionsExt;
     let (dir, _st, r) = server(|_| {});
-    let cal = import_demo(&r).await;
-    let rep = call(
-        &r,
-        post_json("/v1/sessions", &json!({ "calibration_id": cal })),
-    )
-    .await;
-    let sid = rep.json()["id"].as_str().unwrap().to_string();
+    let (cal, sid) = open_demo_session(&r).await;
     let rep = call(
         &r,
         Request::delete(format!("/v1/sessions/{sid}"))
